@@ -1,0 +1,3 @@
+"""whyfail: causal explanations of robot task failures."""
+
+__version__ = "0.1.0"

@@ -1,0 +1,89 @@
+"""The `whyfail` command: one subcommand per stage.
+
+Each stage lives in `pipeline/cli/<stage>.py` and defines:
+  HELP: str                               one line for `whyfail --help`
+  Params: a StrictModel subclass          the stage's section of params.yaml
+  add_arguments(parser) -> None           its command-line arguments
+  run(args, params) -> int                the work; returns the exit code
+`--params FILE` reads the stage's section of FILE (default: the Params model's defaults);
+`stages/<stage>.py` is `stage_main("<stage>")`, i.e. the same command with `--params params.yaml`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+from pipeline import __version__
+from pipeline.errors import WhyfailError
+from pipeline.params import load_section
+
+# Order shown in --help; the params section of a command is its name (predict shares explain's).
+COMMANDS = ["simulate", "ingest", "tabulate", "learn", "explain", "predict", "sim2real", "review"]
+PARAMS_SECTION = {"predict": "explain"}
+
+
+def _load(name: str):
+    try:
+        return importlib.import_module(f"pipeline.cli.{name}")
+    except ModuleNotFoundError as e:
+        if e.name == f"pipeline.cli.{name}":
+            return None
+        raise
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="whyfail",
+        description="Learn a causal model of a robot task from trials and explain its failures.",
+    )
+    parser.add_argument("--version", action="version", version=f"whyfail {__version__}")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log more")
+    sub = parser.add_subparsers(dest="command", metavar="STAGE", required=True)
+    for name in COMMANDS:
+        mod = _load(name)
+        if mod is None:
+            continue
+        p = sub.add_parser(name, help=mod.HELP, description=mod.HELP)
+        p.add_argument(
+            "--params",
+            metavar="FILE",
+            help=f"read parameters from section '{PARAMS_SECTION.get(name, name)}' of this YAML file",
+        )
+        mod.add_arguments(p)
+        p.set_defaults(_module=mod, _section=PARAMS_SECTION.get(name, name))
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the `whyfail` console script."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(levelname)s %(name)s: %(message)s",
+    )
+    mod = args._module
+    try:
+        if args.params:
+            params = load_section(args.params, args._section, mod.Params)
+        else:
+            params = mod.Params()
+        return int(mod.run(args, params) or 0)
+    except WhyfailError as e:
+        print(f"whyfail {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"whyfail {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+def stage_main(name: str, params_file: str = "params.yaml") -> int:
+    """Entry point of `stages/<name>.py`: the CLI command with the project's params file."""
+    return main([name, "--params", params_file, *sys.argv[1:]])
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,40 @@
+"""Typed errors. Every message names the file, record or row, and what is wrong."""
+
+
+class WhyfailError(Exception):
+    """Base class of every error whyfail raises on purpose (the CLI prints it and exits 2)."""
+
+
+class SpecError(WhyfailError):
+    """A task spec is malformed or a name is not in it."""
+
+
+class ParamsError(WhyfailError):
+    """A params file or command-line parameter is invalid."""
+
+
+class RecordingError(WhyfailError):
+    """An MCAP recording is missing, damaged or inconsistent."""
+
+
+class SheetError(WhyfailError):
+    """An operator sheet failed validation; `problems` lists (line, column, message)."""
+
+    def __init__(self, path, problems):
+        self.path = str(path)
+        self.problems = list(problems)
+        lines = [f"{self.path}: rejected, {len(self.problems)} problem(s); nothing was written"]
+        lines += [f"  line {ln}, column {col!r}: {msg}" for ln, col, msg in self.problems]
+        super().__init__("\n".join(lines))
+
+
+class TableError(WhyfailError):
+    """A Parquet table does not match its schema or the task spec."""
+
+
+class ModelError(WhyfailError):
+    """Learning failed or a model artifact is invalid."""
+
+
+class QueryError(WhyfailError):
+    """A query (explain, predict) names unknown variables or values."""

@@ -1,0 +1,117 @@
+"""Write trials to an MCAP file: the trial channel (JSON schema) and trajectories as Foxglove
+FrameTransforms. The caller opens the file; `TrialWriter` is handed the binary stream."""
+
+from __future__ import annotations
+
+import json
+from typing import IO, Any
+
+from mcap.writer import CompressionType, Writer
+
+from pipeline import schema
+from pipeline.tasks import TaskSpec
+from pipeline.trajectory import Trajectory
+
+
+def _stamp(ns: int) -> dict[str, int]:
+    return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
+
+
+def _meta(d: dict[str, Any]) -> dict[str, str]:
+    return {str(k): v if isinstance(v, str) else json.dumps(v, sort_keys=True) for k, v in d.items()}
+
+
+class TrialWriter:
+    """Writes trials one after another into one MCAP stream.
+
+    Trials are laid end to end on the log-time axis (schema.TRIAL_GAP_NS apart): the trial
+    message at the trial's start, then its trajectory samples with MCAP `sequence` = the
+    trial's index in this file.
+    """
+
+    def __init__(
+        self,
+        stream: IO[bytes],
+        spec: TaskSpec,
+        run_metadata: dict[str, Any],
+        chunk_size: int = 256 * 1024,
+    ):
+        self._spec = spec
+        self._writer = Writer(stream, compression=CompressionType.ZSTD, chunk_size=chunk_size, enable_crcs=True)
+        self._writer.start(profile="", library="whyfail")
+        trial_schema = self._writer.register_schema(
+            name=schema.TRIAL_SCHEMA_NAME,
+            encoding="jsonschema",
+            data=json.dumps(schema.trial_json_schema(spec)).encode(),
+        )
+        tf_schema = self._writer.register_schema(
+            name=schema.TRAJECTORY_SCHEMA_NAME,
+            encoding="jsonschema",
+            data=json.dumps(schema.FRAME_TRANSFORMS_JSON_SCHEMA).encode(),
+        )
+        self._trial_channel = self._writer.register_channel(
+            topic=schema.TRIAL_TOPIC, message_encoding="json", schema_id=trial_schema
+        )
+        self._tf_channel = self._writer.register_channel(
+            topic=schema.TRAJECTORY_TOPIC, message_encoding="json", schema_id=tf_schema
+        )
+        self._writer.add_metadata(schema.RUN_METADATA, _meta(run_metadata))
+        self._clock_ns = 0
+        self._count = 0
+
+    def write_trial(self, trial: dict[str, Any], trajectory: Trajectory | None = None) -> None:
+        """Append one trial (a dict with schema.TRIAL_FIELDS' keys, the variables, the outcome)."""
+        start = self._clock_ns
+        duration_ns = int(round(trajectory.duration * 1e9)) if trajectory is not None else 0
+        record = dict(trial)
+        record["has_trajectory"] = trajectory is not None and len(trajectory) > 0
+        record["t_start_ns"] = start
+        record["t_end_ns"] = start + duration_ns
+        self._writer.add_message(
+            channel_id=self._trial_channel,
+            log_time=start,
+            publish_time=start,
+            sequence=self._count,
+            data=json.dumps(record, separators=(",", ":")).encode(),
+        )
+        if trajectory is not None:
+            self._write_trajectory(trajectory, start, self._count)
+        self._clock_ns = start + duration_ns + schema.TRIAL_GAP_NS
+        self._count += 1
+
+    def _write_trajectory(self, traj: Trajectory, start_ns: int, sequence: int) -> None:
+        pos = traj.positions.tolist()
+        quat = traj.quaternions.tolist()
+        for i, t in enumerate(traj.t.tolist()):
+            ns = start_ns + int(round(t * 1e9))
+            stamp = _stamp(ns)
+            transforms = []
+            for b, body in enumerate(traj.bodies):
+                p = pos[b][i]
+                q = quat[b][i]
+                transforms.append(
+                    {
+                        "timestamp": stamp,
+                        "parent_frame_id": schema.WORLD_FRAME,
+                        "child_frame_id": body,
+                        "translation": {"x": p[0], "y": p[1], "z": p[2]},
+                        "rotation": {"x": q[0], "y": q[1], "z": q[2], "w": q[3]},
+                    }
+                )
+            self._writer.add_message(
+                channel_id=self._tf_channel,
+                log_time=ns,
+                publish_time=ns,
+                sequence=sequence,
+                data=json.dumps({"transforms": transforms}, separators=(",", ":")).encode(),
+            )
+
+    def add_metadata(self, name: str, data: dict[str, Any]) -> None:
+        self._writer.add_metadata(name, _meta(data))
+
+    @property
+    def trials_written(self) -> int:
+        return self._count
+
+    def finish(self) -> None:
+        self._writer.finish()

@@ -1,0 +1,155 @@
+"""Every on-disk name in one place: MCAP topics and schemas, Parquet columns, file layouts,
+rerun entity paths. Stages and modules import these; nothing else spells them out."""
+
+from __future__ import annotations
+
+import pyarrow as pa
+
+from pipeline.tasks import TaskSpec
+
+# --- MCAP -----------------------------------------------------------------------------
+# One JSON message per trial: its setup, measured variables and outcome.
+TRIAL_TOPIC = "/whyfail/trial"
+TRIAL_SCHEMA_NAME = "whyfail.Trial"
+# Trajectories of the moving bodies, Foxglove's well-known FrameTransforms (JSON encoding):
+# one message per sample time with one transform per body, parent frame WORLD_FRAME.
+TRAJECTORY_TOPIC = "/whyfail/tf"
+TRAJECTORY_SCHEMA_NAME = "foxglove.FrameTransforms"
+WORLD_FRAME = "world"
+# MCAP metadata record names.
+RUN_METADATA = "whyfail.run"  # params, package version, git commit, pybullet version
+CHUNK_METADATA = "whyfail.chunk"  # chunk index and the trial ids it holds
+# Trials in one file are laid end to end on the log-time axis, TRIAL_GAP_NS apart; each trial's
+# message carries its [t_start_ns, t_end_ns] and trajectory messages carry the trial's index in
+# the file as their MCAP `sequence`: that is the trial boundary.
+TRIAL_GAP_NS = 1_000_000_000
+
+CHUNK_GLOB = "chunk-*.mcap"
+
+
+def chunk_name(index: int) -> str:
+    """File name of chunk `index` of a simulate run."""
+    return f"chunk-{index:06d}.mcap"
+
+
+# Fields of every trial message besides the task's variables and outcome.
+TRIAL_FIELDS = {
+    "trial_id": {"type": "string"},
+    "task": {"type": "string"},
+    "source": {"type": "string", "enum": ["sim", "real"]},
+    "robot": {"type": ["string", "null"]},
+    "operator": {"type": ["string", "null"]},
+    "seed": {"type": ["integer", "null"]},
+    "profile": {"type": ["string", "null"]},
+    "timestamp": {"type": ["string", "null"]},
+    "notes": {"type": ["string", "null"]},
+    "steps": {"type": ["integer", "null"]},
+    "sim_seconds": {"type": ["number", "null"]},
+    "capped": {"type": ["boolean", "null"]},
+    "has_trajectory": {"type": "boolean"},
+    "t_start_ns": {"type": "integer"},
+    "t_end_ns": {"type": "integer"},
+}
+
+
+def trial_json_schema(spec: TaskSpec) -> dict:
+    """JSON schema of the trial channel of task `spec` (values may be null when not recorded)."""
+    props = dict(TRIAL_FIELDS)
+    for v in spec.variables:
+        if v.is_continuous:
+            props[v.name] = {"type": ["number", "null"], "description": f"unit: {v.unit}"}
+        else:
+            props[v.name] = {"type": ["string", "null"], "enum": [*v.categories, None]}
+    props[spec.outcome.name] = {"type": "boolean"}
+    return {
+        "title": f"{TRIAL_SCHEMA_NAME} ({spec.name})",
+        "type": "object",
+        "properties": props,
+        "required": ["trial_id", "task", "source", spec.outcome.name],
+    }
+
+
+# Foxglove FrameTransforms JSON schema (from @foxglove/schemas, jsonschema/FrameTransforms.json).
+_TIME = {
+    "type": "object",
+    "properties": {"sec": {"type": "integer", "minimum": 0}, "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}},
+}
+_VEC3 = {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}}
+_QUAT = {"type": "object", "properties": {k: {"type": "number"} for k in "xyzw"}}
+FRAME_TRANSFORMS_JSON_SCHEMA = {
+    "title": "foxglove.FrameTransforms",
+    "description": "An array of FrameTransform messages",
+    "type": "object",
+    "properties": {
+        "transforms": {
+            "type": "array",
+            "items": {
+                "title": "foxglove.FrameTransform",
+                "type": "object",
+                "properties": {
+                    "timestamp": _TIME,
+                    "parent_frame_id": {"type": "string"},
+                    "child_frame_id": {"type": "string"},
+                    "translation": _VEC3,
+                    "rotation": _QUAT,
+                },
+            },
+        }
+    },
+}
+
+# --- Parquet ----------------------------------------------------------------------------
+TRIALS_FILE = "trials.parquet"
+TRAJECTORIES_FILE = "trajectories.parquet"
+
+# Columns of trials.parquet before the task's variables; then each variable (continuous:
+# float64 metres; categorical/ordinal: dictionary-encoded string), then the outcome (bool),
+# then RECORDING_COLUMN.
+TRIAL_BASE_COLUMNS = [
+    ("trial_id", pa.string()),
+    ("task", pa.string()),
+    ("source", pa.string()),
+    ("robot", pa.string()),
+    ("operator", pa.string()),
+    ("seed", pa.int64()),
+    ("profile", pa.string()),
+    ("timestamp", pa.string()),
+    ("steps", pa.int64()),
+    ("sim_seconds", pa.float64()),
+    ("capped", pa.bool_()),
+    ("has_trajectory", pa.bool_()),
+]
+RECORDING_COLUMN = ("recording", pa.string())
+
+
+def trials_schema(spec: TaskSpec) -> pa.Schema:
+    """Arrow schema of trials.parquet for task `spec`."""
+    fields = [pa.field(n, t) for n, t in TRIAL_BASE_COLUMNS]
+    for v in spec.variables:
+        t = pa.float64() if v.is_continuous else pa.dictionary(pa.int32(), pa.string())
+        fields.append(pa.field(v.name, t, metadata={"unit": v.unit, "kind": v.kind}))
+    fields.append(pa.field(spec.outcome.name, pa.bool_()))
+    fields.append(pa.field(*RECORDING_COLUMN))
+    return pa.schema(fields, metadata={"task": spec.name})
+
+
+TRAJECTORIES_SCHEMA = pa.schema(
+    [
+        ("trial_id", pa.string()),
+        ("t", pa.float64()),  # seconds since the trial's release
+        ("body", pa.dictionary(pa.int32(), pa.string())),
+        ("x", pa.float64()),  # metres, world frame
+        ("y", pa.float64()),
+        ("z", pa.float64()),
+        ("qx", pa.float64()),  # orientation quaternion, world frame
+        ("qy", pa.float64()),
+        ("qz", pa.float64()),
+        ("qw", pa.float64()),
+    ]
+)
+
+# --- rerun ------------------------------------------------------------------------------
+RERUN_APP_ID = "whyfail"
+RERUN_TIMELINE = "sim_time"
+RERUN_WORLD = "world"
+RERUN_TRIALS = "trials"  # trials/<trial_id>/...
