@@ -1,0 +1,289 @@
+"""The paper's figures as PNG files, headless (matplotlib's Agg canvas, no pyplot state).
+
+Inputs are plain arrays and small dataclasses; the caller decides what to draw (see
+pipeline.sim2real for the functions that turn a model and a points table into them). Lengths
+are drawn in the units they are handed in (the callers pass centimetres, like the paper).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.colors import Normalize
+from matplotlib.figure import Figure
+from matplotlib.patches import FancyArrowPatch, Rectangle
+
+from pipeline.atomic import atomic_path
+
+CMAP = "viridis"
+# Cells with no data behind them (unsupported parent configurations) are drawn in this grey.
+NO_DATA = "#d0d0d0"
+HAND_ORIENTED = "tab:blue"
+# The range evaluated on the real robot (the paper draws it black; red reads on dark cells).
+EVALUATED = "tab:red"
+DPI = 110
+
+
+@dataclass(frozen=True)
+class Heatmap:
+    """One panel: P(goal) over the cells of two interval axes.
+
+    `grid[j, i]` is the probability in x interval i and y interval j (NaN: no data).
+    """
+
+    title: str
+    grid: np.ndarray
+    x_edges: np.ndarray
+    y_edges: np.ndarray
+
+
+@dataclass(frozen=True)
+class Measured:
+    """Real trials at evaluation points of one panel (x, y in plot units)."""
+
+    x: np.ndarray
+    y: np.ndarray
+    successes: np.ndarray
+    trials: np.ndarray
+
+    @property
+    def rate(self) -> np.ndarray:
+        return np.asarray(self.successes, float) / np.asarray(self.trials, float)
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """One row of a sim-vs-real figure: the model's panel and the real trials beside it."""
+
+    title: str
+    model: Heatmap
+    real: Measured
+    # P_model at each measured point, same order as `real`.
+    p_model: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+
+def _save(fig: Figure, path: str | Path) -> Path:
+    FigureCanvasAgg(fig)
+    path = Path(path)
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, format="png", dpi=DPI)
+    return path
+
+
+def _grid_shape(n: int, cols: int | None) -> tuple[int, int]:
+    cols = cols or min(n, 4)
+    return math.ceil(n / cols), cols
+
+
+def _draw_heatmap(ax, hm: Heatmap, norm: Normalize, annotate: bool, fontsize: float = 7):
+    grid = np.ma.masked_invalid(np.asarray(hm.grid, float))
+    ax.set_facecolor(NO_DATA)
+    mesh = ax.pcolormesh(hm.x_edges, hm.y_edges, grid, cmap=CMAP, norm=norm, edgecolors="white", linewidth=0.4)
+    if annotate:
+        xc = (hm.x_edges[:-1] + hm.x_edges[1:]) / 2
+        yc = (hm.y_edges[:-1] + hm.y_edges[1:]) / 2
+        for j, y in enumerate(yc):
+            for i, x in enumerate(xc):
+                v = hm.grid[j, i]
+                text = "n/a" if np.isnan(v) else f"{v:.2f}".lstrip("0") if v < 1 else "1"
+                color = "black" if np.isnan(v) or v > 0.6 else "white"
+                ax.text(x, y, text, ha="center", va="center", fontsize=fontsize, color=color)
+    ax.set_xlim(hm.x_edges[0], hm.x_edges[-1])
+    ax.set_ylim(hm.y_edges[0], hm.y_edges[-1])
+    return mesh
+
+
+def plot_cpt(
+    path: str | Path,
+    panels: Sequence[Heatmap],
+    x_label: str,
+    y_label: str,
+    title: str,
+    cols: int | None = None,
+    rect: tuple[float, float, float, float] | None = None,
+) -> Path:
+    """Heatmaps of P(goal | x, y, panel) in a grid of panels (the paper's Fig. 6 and 9).
+
+    `rect` = (x0, y0, x1, y1) draws a black rectangle (the range evaluated on the real robot)
+    on every panel (red). Cell values are written in when there are at most 12 panels.
+    """
+    if not panels:
+        raise ValueError("plot_cpt: no panels")
+    rows, cols = _grid_shape(len(panels), cols)
+    annotate = len(panels) <= 12
+    fig = Figure(figsize=(2.6 * cols + 1.2, 2.5 * rows + 0.9), layout="constrained")
+    axes = np.atleast_2d(fig.subplots(rows, cols, squeeze=False, sharex=True, sharey=True))
+    norm = Normalize(0.0, 1.0)
+    mesh = None
+    for k, ax in enumerate(axes.flat):
+        if k >= len(panels):
+            ax.set_axis_off()
+            continue
+        hm = panels[k]
+        mesh = _draw_heatmap(ax, hm, norm, annotate, fontsize=7 if cols <= 4 else 5.5)
+        if rect is not None:
+            x0, y0, x1, y1 = rect
+            ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, edgecolor=EVALUATED, linewidth=1.6))
+        ax.set_title(hm.title, fontsize=8 if cols <= 4 else 7)
+        ax.set_aspect("equal")
+        if k % cols == 0:
+            ax.set_ylabel(y_label, fontsize=8)
+        if k // cols == rows - 1 or k + cols >= len(panels):
+            ax.set_xlabel(x_label, fontsize=8)
+        ax.tick_params(labelsize=7)
+    fig.colorbar(mesh, ax=axes.ravel().tolist(), shrink=0.8, label="P(success)")
+    fig.suptitle(title, fontsize=10)
+    return _save(fig, path)
+
+
+def _draw_real(ax, m: Measured, norm: Normalize):
+    """Contours of the real success rate when the points form a full grid, else coloured dots."""
+    xs, ys = np.unique(m.x), np.unique(m.y)
+    rate = m.rate
+    full = len(xs) >= 2 and len(ys) >= 2 and len(m.x) == len(xs) * len(ys)
+    levels = np.linspace(0.0, 1.0, 11)
+    if full:
+        z = np.full((len(ys), len(xs)), np.nan)
+        for x, y, r in zip(m.x, m.y, rate):
+            z[np.searchsorted(ys, y), np.searchsorted(xs, x)] = r
+        cs = ax.contourf(xs, ys, z, levels=levels, cmap=CMAP, norm=norm, extend="neither")
+        ax.scatter(m.x, m.y, c="black", s=14, zorder=3)
+    else:
+        cs = ax.scatter(m.x, m.y, c=rate, cmap=CMAP, norm=norm, s=120, edgecolors="black", zorder=3)
+    for x, y, k, n in zip(m.x, m.y, m.successes, m.trials):
+        ax.annotate(f"{int(k)}/{int(n)}", (x, y), xytext=(3, 3), textcoords="offset points", fontsize=7,
+                    color="black", bbox=dict(boxstyle="round,pad=0.1", fc="white", ec="none", alpha=0.7))
+    pad_x = 0.15 * (xs[-1] - xs[0]) if len(xs) > 1 else 1.0
+    pad_y = 0.15 * (ys[-1] - ys[0]) if len(ys) > 1 else 1.0
+    ax.set_xlim(xs[0] - pad_x, xs[-1] + pad_x)
+    ax.set_ylim(ys[0] - pad_y, ys[-1] + pad_y)
+    return cs
+
+
+def plot_sim_vs_real(
+    path: str | Path,
+    rows: Sequence[Comparison],
+    x_label: str,
+    y_label: str,
+    title: str,
+) -> Path:
+    """Model and real robot side by side, one row per panel (the paper's Fig. 7 and 8).
+
+    Left: the model's P(goal) over the interval cells, the evaluated range boxed and the
+    measured points dotted. Right: the real success rate at the points (contours when the
+    points form a full grid), each labelled successes/trials.
+    """
+    if not rows:
+        raise ValueError("plot_sim_vs_real: no rows")
+    n = len(rows)
+    fig = Figure(figsize=(7.6, 2.9 * n + 0.8), layout="constrained")
+    axes = fig.subplots(n, 2, squeeze=False)
+    norm = Normalize(0.0, 1.0)
+    mesh = None
+    for r, row in enumerate(rows):
+        ax_m, ax_r = axes[r]
+        mesh = _draw_heatmap(ax_m, row.model, norm, annotate=False)
+        m = row.real
+        if len(m.x):
+            x0, x1, y0, y1 = m.x.min(), m.x.max(), m.y.min(), m.y.max()
+            ax_m.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, edgecolor=EVALUATED, linewidth=1.6))
+            ax_m.scatter(m.x, m.y, c="black", edgecolors="white", linewidths=0.6, s=16, zorder=3)
+            for x, y, p in zip(m.x, m.y, row.p_model):
+                ax_m.annotate(f"{p:.2f}", (x, y), xytext=(3, 3), textcoords="offset points", fontsize=6.5,
+                              bbox=dict(boxstyle="round,pad=0.1", fc="white", ec="none", alpha=0.7))
+            _draw_real(ax_r, m, norm)
+        ax_m.set_aspect("equal")
+        ax_r.set_aspect("equal")
+        ax_m.set_title(f"model: {row.title}", fontsize=8)
+        ax_r.set_title(f"real: {row.title}", fontsize=8)
+        for ax in (ax_m, ax_r):
+            ax.set_xlabel(x_label, fontsize=8)
+            ax.set_ylabel(y_label, fontsize=8)
+            ax.tick_params(labelsize=7)
+    fig.colorbar(mesh, ax=axes.ravel().tolist(), shrink=0.6, label="P(success)")
+    fig.suptitle(title, fontsize=10)
+    return _save(fig, path)
+
+
+def _layers(nodes: Sequence[str], edges: Sequence[tuple[str, str]], outcome: str | None) -> dict[str, tuple[float, float]]:
+    """Node positions in layers: the outcome alone at the bottom, each of its ancestors as
+    many layers above it as its longest path to it; other nodes by depth from their roots."""
+    parents: dict[str, list[str]] = {n: [] for n in nodes}
+    for a, b in edges:
+        parents[b].append(a)
+    to_out: dict[str, int] = {}
+    if outcome in parents:
+        to_out[outcome] = 0
+        frontier = [outcome]
+        while frontier:
+            nxt = []
+            for child in frontier:
+                for par in parents[child]:
+                    if to_out.get(par, -1) < to_out[child] + 1:
+                        to_out[par] = to_out[child] + 1
+                        nxt.append(par)
+            frontier = nxt
+    bottom = max(to_out.values(), default=0)
+    depth: dict[str, int] = {}
+
+    def from_top(n: str) -> int:
+        if n not in depth:
+            depth[n] = 0 if not parents[n] else 1 + max(from_top(p) for p in parents[n])
+        return depth[n]
+
+    layer = {}
+    for n in nodes:
+        layer[n] = bottom - to_out[n] if n in to_out else min(from_top(n), max(bottom - 1, 0))
+    if outcome in layer and any(layer[n] == layer[outcome] for n in nodes if n != outcome):
+        layer[outcome] = max(layer.values()) + 1
+    n_layers = max(layer.values()) + 1
+    pos = {}
+    for d in range(n_layers):
+        names = [n for n in nodes if layer[n] == d]
+        for i, name in enumerate(names):
+            pos[name] = ((i + 0.5) / len(names), 1.0 - (d + 0.5) / n_layers)
+    return pos
+
+
+def plot_dag(
+    path: str | Path,
+    nodes: Sequence[str],
+    edges: Sequence[tuple[str, str]],
+    hand_oriented: Sequence[tuple[str, str]] = (),
+    outcome: str | None = None,
+    title: str = "",
+) -> Path:
+    """The learned DAG; arcs directed by hand are drawn in blue (the paper's Fig. 5)."""
+    hand = {tuple(e) for e in hand_oriented}
+    pos = _layers(list(nodes), [tuple(e) for e in edges], outcome)
+    width = max(6.0, 1.6 * max(sum(1 for p in pos.values() if abs(p[1] - y) < 1e-9) for y in {p[1] for p in pos.values()}))
+    fig = Figure(figsize=(width, 4.2), layout="constrained")
+    ax = fig.subplots()
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.set_axis_off()
+    boxes = {}
+    for name, (x, y) in pos.items():
+        style = dict(boxstyle="round,pad=0.4", fc="#fde7c8" if name == outcome else "#eef2f7", ec="black")
+        boxes[name] = ax.text(x, y, name, ha="center", va="center", fontsize=10, bbox=style, zorder=3)
+    for a, b in edges:
+        color = HAND_ORIENTED if (a, b) in hand else "black"
+        ax.add_patch(FancyArrowPatch(
+            pos[a], pos[b], arrowstyle="-|>", mutation_scale=14, color=color,
+            linewidth=2.0 if (a, b) in hand else 1.2, patchA=boxes[a].get_bbox_patch(),
+            patchB=boxes[b].get_bbox_patch(), shrinkA=2, shrinkB=2, zorder=2,
+            connectionstyle="arc3,rad=0.25" if abs(pos[a][1] - pos[b][1]) < 1e-9 else "arc3,rad=0.0",
+        ))
+    legend = [("learned arc", "black")]
+    if hand:
+        legend.append(("undirected by the data, directed by hand", HAND_ORIENTED))
+    for k, (label, color) in enumerate(legend):
+        ax.annotate(label, (0.01, 0.04 + 0.06 * k), xycoords="axes fraction", color=color, fontsize=8)
+    if title:
+        ax.set_title(title, fontsize=11)
+    return _save(fig, path)
