@@ -1,0 +1,163 @@
+"""The one module that imports pybullet: a thin world wrapper the scenes build on.
+
+Units are SI (metres, kilograms, seconds); +z is up; the table is the plane z = 0.
+Quaternions are x, y, z, w (pybullet's order).
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import numpy as np
+import pybullet as p
+
+
+def pybullet_version() -> str:
+    """The installed pybullet version (for recording metadata)."""
+    try:
+        from importlib.metadata import version
+
+        return version("pybullet")
+    except Exception:  # pragma: no cover - metadata missing in odd installs
+        return str(p.getAPIVersion())
+
+
+def quaternion_from_euler(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
+    """Quaternion (x, y, z, w) of the extrinsic x-y-z rotation (radians)."""
+    return tuple(p.getQuaternionFromEuler((roll, pitch, yaw)))
+
+
+@dataclass(frozen=True)
+class Contact:
+    """One contact point: the position on body B (world frame, metres) and the normal force (N)."""
+
+    position_on_b: tuple[float, float, float]
+    normal_force: float
+
+
+class World:
+    """One pybullet DIRECT client: a plane at z = 0 and whatever bodies a scene adds.
+
+    Collision shapes cannot be freed while used, so scenes keep the shape ids they make
+    (see `box_shape`, `sphere_shape`, `mesh_shape`) and reuse them.
+    """
+
+    def __init__(self, time_step: float, solver_iterations: int, gravity: float = 9.81):
+        self.client = p.connect(p.DIRECT)
+        self.time_step = time_step
+        self.solver_iterations = solver_iterations
+        self.gravity = gravity
+        self._configure()
+        self.plane = self._make_plane()
+
+    def _configure(self) -> None:
+        c = self.client
+        p.setGravity(0, 0, -self.gravity, physicsClientId=c)
+        p.setPhysicsEngineParameter(
+            fixedTimeStep=self.time_step,
+            numSolverIterations=self.solver_iterations,
+            numSubSteps=0,
+            deterministicOverlappingPairs=1,
+            physicsClientId=c,
+        )
+
+    def _make_plane(self) -> int:
+        shape = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=self.client)
+        return p.createMultiBody(0, shape, useMaximalCoordinates=True, physicsClientId=self.client)
+
+    # ---- shapes (kept by the caller and reused) -------------------------------------------
+    def box_shape(self, half_extents: tuple[float, float, float]) -> int:
+        return p.createCollisionShape(p.GEOM_BOX, halfExtents=half_extents, physicsClientId=self.client)
+
+    def sphere_shape(self, radius: float) -> int:
+        return p.createCollisionShape(p.GEOM_SPHERE, radius=radius, physicsClientId=self.client)
+
+    def mesh_shape(self, vertices: np.ndarray, indices: np.ndarray) -> int:
+        """A static concave triangle mesh (vertices (n, 3) metres; indices (m, 3))."""
+        return p.createCollisionShape(
+            p.GEOM_MESH,
+            vertices=np.asarray(vertices, dtype=float).tolist(),
+            indices=np.asarray(indices, dtype=int).ravel().tolist(),
+            flags=p.GEOM_FORCE_CONCAVE_TRIMESH,
+            physicsClientId=self.client,
+        )
+
+    # ---- bodies ---------------------------------------------------------------------------
+    def add_body(
+        self,
+        shape: int,
+        mass: float,
+        position,
+        orientation=(0.0, 0.0, 0.0, 1.0),
+    ) -> int:
+        """A rigid body (mass 0: static) with maximal coordinates (the fast path)."""
+        return p.createMultiBody(
+            baseMass=mass,
+            baseCollisionShapeIndex=shape,
+            basePosition=position,
+            baseOrientation=orientation,
+            useMaximalCoordinates=True,
+            physicsClientId=self.client,
+        )
+
+    def remove_body(self, body: int) -> None:
+        p.removeBody(body, physicsClientId=self.client)
+
+    def set_material(
+        self,
+        body: int,
+        lateral_friction: float,
+        restitution: float,
+        rolling_friction: float = 0.0,
+        spinning_friction: float = 0.0,
+    ) -> None:
+        p.changeDynamics(
+            body,
+            -1,
+            lateralFriction=lateral_friction,
+            restitution=restitution,
+            rollingFriction=rolling_friction,
+            spinningFriction=spinning_friction,
+            physicsClientId=self.client,
+        )
+
+    def set_damping(self, body: int, linear: float, angular: float) -> None:
+        p.changeDynamics(body, -1, linearDamping=linear, angularDamping=angular, physicsClientId=self.client)
+
+    def set_velocity(self, body: int, linear, angular=(0.0, 0.0, 0.0)) -> None:
+        p.resetBaseVelocity(body, linear, angular, physicsClientId=self.client)
+
+    # ---- stepping and queries -------------------------------------------------------------
+    def step_function(self):
+        """A zero-argument callable advancing the world one time step (the hot loop's call)."""
+        return functools.partial(p.stepSimulation, physicsClientId=self.client)
+
+    def step(self, n: int = 1) -> None:
+        c = self.client
+        for _ in range(n):
+            p.stepSimulation(physicsClientId=c)
+
+    def pose(self, body: int) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:
+        """(position, quaternion xyzw) of the body's centre of mass, world frame."""
+        return p.getBasePositionAndOrientation(body, physicsClientId=self.client)
+
+    def position(self, body: int) -> tuple[float, float, float]:
+        return p.getBasePositionAndOrientation(body, physicsClientId=self.client)[0]
+
+    def velocity(self, body: int) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        """(linear m/s, angular rad/s), world frame."""
+        return p.getBaseVelocity(body, physicsClientId=self.client)
+
+    def contacts(self, a: int, b: int) -> list[Contact]:
+        """Contact points between bodies a and b after the last step."""
+        pts = p.getContactPoints(a, b, physicsClientId=self.client)
+        return [Contact(tuple(pt[6]), float(pt[9])) for pt in pts]
+
+    def touching(self, a: int, b: int) -> bool:
+        return len(p.getContactPoints(a, b, physicsClientId=self.client)) > 0
+
+    def close(self) -> None:
+        if self.client is not None and p.isConnected(self.client):
+            p.disconnect(self.client)
+        self.client = None

@@ -1,0 +1,103 @@
+"""Cube stacking (paper IV-A): CubeUp released above CubeDown, which rests on the table.
+
+Frame: world, metres, table top z = 0, +x the robot's right, +y away from the robot.
+CubeDown's centre is at (0, 0, EDGE/2). CubeUp's centre is released at (xOff, yOff, z) where
+z puts CubeUp's lowest point `dropOff` above CubeDown's top face (the tilt of the release
+perturbation lowers a corner, so z is computed from the tilted cube's lowest vertex).
+
+The gripper opening is modelled by a release perturbation drawn from the trial's rng: tilt
+about x and y and yaw about z (normal, std `tilt_std_deg`, `yaw_std_deg`), a horizontal
+velocity (std `lateral_speed_std` per axis) and an angular velocity (std `spin_std` per axis).
+Six standard normals are drawn in that order on every trial, whatever the profile.
+
+onTop: at rest, CubeUp touches CubeDown, does not touch the table, and its centre lies
+higher than CubeDown's top face. Decided early (False) once CubeUp's centre drops below
+CubeDown's top face (it can no longer end on top).
+Colours are visual only.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from pipeline.sim.bullet import World, quaternion_from_euler
+from pipeline.sim.physics import PhysicsProfile
+from pipeline.sim.scenes import Setup
+
+# Cube edge length (m).
+EDGE = 0.05
+_HALF = EDGE / 2
+# The 8 vertices of a cube centred at the origin, body frame.
+_VERTICES = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * _HALF
+
+
+def _lowest_vertex_offset(q: tuple[float, float, float, float]) -> float:
+    """How far below its centre the lowest vertex of a cube with orientation q (xyzw) lies."""
+    x, y, z, w = q
+    # Third row of the rotation matrix: world z of each body-frame axis.
+    r20 = 2 * (x * z - w * y)
+    r21 = 2 * (y * z + w * x)
+    r22 = 1 - 2 * (x * x + y * y)
+    return float(_HALF * (abs(r20) + abs(r21) + abs(r22)))
+
+
+class Scene:
+    """Two cubes on a table; one World reused across trials."""
+
+    def __init__(self, world: World, physics: PhysicsProfile):
+        self.world = world
+        self.physics = physics
+        self.shape = world.box_shape((_HALF, _HALF, _HALF))
+        world.set_material(world.plane, physics.table_friction, physics.table_restitution)
+        self.down: int | None = None
+        self.up: int | None = None
+
+    def _clear(self) -> None:
+        # New bodies every trial: no contact cache survives from the previous trial.
+        for b in (self.up, self.down):
+            if b is not None:
+                self.world.remove_body(b)
+        self.up = self.down = None
+
+    def reset(self, values: dict, rng: np.random.Generator) -> Setup:
+        ph, w = self.physics, self.world
+        self._clear()
+        n = rng.standard_normal(6)
+        roll, pitch = np.radians(ph.tilt_std_deg * n[0:2])
+        yaw = math.radians(ph.yaw_std_deg * n[2])
+        vx, vy = ph.lateral_speed_std * n[3:5]
+        spin = ph.spin_std * n[5]
+        q = quaternion_from_euler(float(roll), float(pitch), yaw)
+        z = EDGE + float(values["dropOff"]) + _lowest_vertex_offset(q)
+
+        self.down = w.add_body(self.shape, ph.support_mass, (0.0, 0.0, _HALF))
+        w.set_material(self.down, ph.support_friction, ph.support_restitution)
+        w.set_damping(self.down, ph.linear_damping, ph.angular_damping)
+        self.up = w.add_body(self.shape, ph.body_mass, (float(values["xOff"]), float(values["yOff"]), z), q)
+        w.set_material(
+            self.up, ph.friction, ph.restitution, ph.rolling_friction, ph.spinning_friction
+        )
+        w.set_damping(self.up, ph.linear_damping, ph.angular_damping)
+        # The spin is about the tilt axis (the gripper fingers letting go unevenly).
+        axis = np.array([n[0], n[1], 0.0])
+        norm = float(np.linalg.norm(axis)) or 1.0
+        w.set_velocity(self.up, (float(vx), float(vy), 0.0), tuple(float(a) for a in spin * axis / norm))
+        fall = math.sqrt(2 * max(float(values["dropOff"]), 0.0) / ph.gravity)
+        return Setup(bodies=(self.down, self.up), moving=(self.down, self.up), settle_after_s=fall + 0.02)
+
+    def early_outcome(self) -> bool | None:
+        z_up = self.world.position(self.up)[2]
+        z_top = self.world.position(self.down)[2] + _HALF
+        if z_up < z_top:
+            return False
+        return None
+
+    def final_outcome(self) -> bool:
+        w = self.world
+        z_up = w.position(self.up)[2]
+        z_top = w.position(self.down)[2] + _HALF
+        return bool(
+            z_up > z_top and w.touching(self.up, self.down) and not w.touching(self.up, w.plane)
+        )

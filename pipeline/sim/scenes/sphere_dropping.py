@@ -1,0 +1,228 @@
+"""Sphere dropping (paper IV-B): a sphere released above a static container on the table.
+
+Frame: world, metres, table top z = 0, the container's axis is the z axis.
+The sphere's centre is released at (xOff, yOff, DROP_HEIGHT + RADIUS): its lowest point is
+DROP_HEIGHT = 0.4 m above the table. The release perturbation (trial rng only): a horizontal
+velocity (std `lateral_speed_std` per axis) and an angular velocity (std `spin_std` per
+axis); five standard normals drawn on every trial.
+
+Containers are surfaces of revolution (static concave triangle meshes) of a base profile
+uniformly scaled by scalingFactor s (`BASE_DIMENSIONS`, at s = 1):
+  Glass  straight, slightly tapered wall, flat bottom      curvature None
+  Plate  wide flat bottom, low rim rising on a shallow arc  curvature Low
+  Bowl   a spherical cap                                    curvature High
+Each stands on a short foot so its floor is above the table. contSize is the rim diameter
+and contHeight the rim height above the table, both measured from the scaled mesh's
+vertices, so contSize = s * BASE_SIZE[type] and contHeight = s * BASE_HEIGHT[type]
+(up to the 1e-3 quantisation of s used to reuse meshes); `scaling_for_size` inverts it.
+
+inCont: at rest, the sphere touches the container and not the table, its centre lies within
+the rim radius horizontally, and its lowest contact with the container is below 90 % of the
+rim height (it is held by the inside, not balanced on the rim of a too-narrow glass).
+Decided early (False) as soon as the sphere's centre is lower than the container's floor
+would allow, i.e. it lies on the table.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.sim.bullet import World
+from pipeline.sim.physics import PhysicsProfile
+from pipeline.sim.scenes import Setup
+
+# Sphere diameter 6.6 cm (a tennis ball).
+RADIUS = 0.033
+# Height of the sphere's lowest point above the table at release (m).
+DROP_HEIGHT = 0.4
+# Scaling factors are rounded to this step to reuse meshes (collision shapes cannot be freed).
+SCALE_STEP = 1e-3
+# Segments around the axis of every container mesh.
+_SEGMENTS = 32
+
+
+@dataclass(frozen=True)
+class ContainerDims:
+    """A container's base profile at scalingFactor 1 (metres)."""
+
+    # Rim radius and rim height above the table.
+    rim_radius: float
+    height: float
+    # Height of the container's floor above the table (its foot).
+    floor: float
+    # Radius of the flat floor (Glass, Plate); the Bowl's floor is the bottom of its cap.
+    floor_radius: float
+    # contCurvature class.
+    curvature: str
+
+
+BASE_DIMENSIONS: dict[str, ContainerDims] = {
+    "Glass": ContainerDims(rim_radius=0.07, height=0.15, floor=0.01, floor_radius=0.06, curvature="None"),
+    "Plate": ContainerDims(rim_radius=0.15, height=0.035, floor=0.008, floor_radius=0.10, curvature="Low"),
+    "Bowl": ContainerDims(rim_radius=0.11, height=0.10, floor=0.008, floor_radius=0.0, curvature="High"),
+}
+# contSize and contHeight at scalingFactor 1 (m).
+BASE_SIZE = {k: 2 * d.rim_radius for k, d in BASE_DIMENSIONS.items()}
+BASE_HEIGHT = {k: d.height for k, d in BASE_DIMENSIONS.items()}
+
+
+def _check_type(cont_type: str) -> ContainerDims:
+    if cont_type not in BASE_DIMENSIONS:
+        raise ValueError(f"unknown contType {cont_type!r}; valid: {', '.join(BASE_DIMENSIONS)}")
+    return BASE_DIMENSIONS[cont_type]
+
+
+def scaling_for_size(cont_type: str, size: float) -> float:
+    """The scalingFactor that gives a `cont_type` container of rim diameter `size` (m)."""
+    return float(size) / (2 * _check_type(cont_type).rim_radius)
+
+
+def scaling_for_height(cont_type: str, height: float) -> float:
+    """The scalingFactor that gives a `cont_type` container of rim height `height` (m)."""
+    return float(height) / _check_type(cont_type).height
+
+
+def container_profile(cont_type: str) -> np.ndarray:
+    """The inner profile at scale 1: (k, 2) points (radius, z) from the floor's centre to the rim."""
+    d = _check_type(cont_type)
+    if cont_type == "Glass":
+        return np.array([[0.0, d.floor], [d.floor_radius, d.floor], [d.rim_radius, d.height]])
+    if cont_type == "Plate":
+        # A quarter-ellipse rim from the edge of the flat floor up to the rim.
+        a = np.linspace(0.0, math.pi / 2, 7)
+        r = d.floor_radius + (d.rim_radius - d.floor_radius) * np.sin(a)
+        z = d.floor + (d.height - d.floor) * (1 - np.cos(a))
+        return np.vstack([[0.0, d.floor], np.column_stack([r, z])])
+    # Bowl: a spherical cap of radius rho through the floor's centre and the rim.
+    depth = d.height - d.floor
+    rho = (d.rim_radius**2 + depth**2) / (2 * depth)
+    r = np.linspace(0.0, d.rim_radius, 13)
+    z = d.floor + rho - np.sqrt(rho**2 - r**2)
+    return np.column_stack([r, z])
+
+
+def _foot(cont_type: str) -> np.ndarray:
+    """The foot: a vertical ring (radius, z) from the table up to the container's underside."""
+    d = BASE_DIMENSIONS[cont_type]
+    prof = container_profile(cont_type)
+    r_foot = d.floor_radius if d.floor_radius > 0 else 0.4 * d.rim_radius
+    z_top = float(np.interp(r_foot, prof[:, 0], prof[:, 1]))
+    return np.array([[r_foot, 0.0], [r_foot, z_top]])
+
+
+def revolve(profile: np.ndarray, segments: int = _SEGMENTS) -> tuple[np.ndarray, np.ndarray]:
+    """Triangle mesh (vertices (n, 3), indices (m, 3)) of a profile (radius, z) revolved about z.
+
+    A first point on the axis (radius 0) becomes one vertex and a fan of triangles.
+    """
+    ang = np.linspace(0.0, 2 * math.pi, segments, endpoint=False)
+    ring = np.column_stack([np.cos(ang), np.sin(ang)])
+    verts: list[np.ndarray] = []
+    tris: list[tuple[int, int, int]] = []
+    start = 0
+    if profile[0, 0] == 0.0:
+        verts.append(np.array([[0.0, 0.0, profile[0, 1]]]))
+        profile = profile[1:]
+        start = 1
+        for j in range(segments):
+            tris.append((0, 1 + j, 1 + (j + 1) % segments))
+    for i, (r, z) in enumerate(profile):
+        verts.append(np.column_stack([r * ring, np.full(segments, z)]))
+    for i in range(len(profile) - 1):
+        a0, b0 = start + i * segments, start + (i + 1) * segments
+        for j in range(segments):
+            j1 = (j + 1) % segments
+            tris.append((a0 + j, b0 + j, b0 + j1))
+            tris.append((a0 + j, b0 + j1, a0 + j1))
+    return np.vstack(verts), np.array(tris, dtype=int)
+
+
+def container_mesh(cont_type: str, scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """The container's mesh (inner surface plus foot) scaled uniformly by `scale`."""
+    v1, t1 = revolve(container_profile(cont_type))
+    v2, t2 = revolve(_foot(cont_type))
+    verts = np.vstack([v1, v2]) * scale
+    return verts, np.vstack([t1, t2 + len(v1)])
+
+
+def measure_container(vertices: np.ndarray) -> tuple[float, float]:
+    """(contSize, contHeight) of a container mesh: rim diameter and top height (m)."""
+    return float(2 * np.hypot(vertices[:, 0], vertices[:, 1]).max()), float(vertices[:, 2].max())
+
+
+class Scene:
+    """A sphere over one container on a table; one World reused across trials."""
+
+    def __init__(self, world: World, physics: PhysicsProfile):
+        self.world = world
+        self.physics = physics
+        self.sphere_shape = world.sphere_shape(RADIUS)
+        world.set_material(world.plane, physics.table_friction, physics.table_restitution)
+        # (contType, quantised scale) -> (shape id, contSize, contHeight)
+        self._shapes: dict[tuple[str, int], tuple[int, float, float]] = {}
+        self.sphere: int | None = None
+        self.container: int | None = None
+        self._rim_radius = 0.0
+        self._height = 0.0
+        self._floor = 0.0
+
+    def _container_shape(self, cont_type: str, scale: float) -> tuple[int, float, float]:
+        key = (cont_type, int(round(scale / SCALE_STEP)))
+        if key not in self._shapes:
+            verts, tris = container_mesh(cont_type, key[1] * SCALE_STEP)
+            size, height = measure_container(verts)
+            self._shapes[key] = (self.world.mesh_shape(verts, tris), size, height)
+        return self._shapes[key]
+
+    def _clear(self) -> None:
+        # New bodies every trial: no contact cache survives from the previous trial.
+        for b in (self.sphere, self.container):
+            if b is not None:
+                self.world.remove_body(b)
+        self.sphere = self.container = None
+
+    def reset(self, values: dict, rng: np.random.Generator) -> Setup:
+        ph, w = self.physics, self.world
+        self._clear()
+        n = rng.standard_normal(5)
+        cont_type = str(values["contType"])
+        dims = _check_type(cont_type)
+        scale = float(values["scalingFactor"])
+        shape, size, height = self._container_shape(cont_type, scale)
+        self._rim_radius, self._height = size / 2, height
+        self._floor = dims.floor * round(scale / SCALE_STEP) * SCALE_STEP
+
+        self.container = w.add_body(shape, 0.0, (0.0, 0.0, 0.0))
+        w.set_material(self.container, ph.support_friction, ph.support_restitution)
+        self.sphere = w.add_body(
+            self.sphere_shape, ph.body_mass, (float(values["xOff"]), float(values["yOff"]), DROP_HEIGHT + RADIUS)
+        )
+        w.set_material(self.sphere, ph.friction, ph.restitution, ph.rolling_friction, ph.spinning_friction)
+        w.set_damping(self.sphere, ph.linear_damping, ph.angular_damping)
+        v = ph.lateral_speed_std * n[0:2]
+        spin = ph.spin_std * n[2:5]
+        w.set_velocity(self.sphere, (float(v[0]), float(v[1]), 0.0), tuple(float(a) for a in spin))
+        fall = math.sqrt(2 * max(DROP_HEIGHT - height, 0.0) / ph.gravity)
+        return Setup(
+            bodies=(self.sphere, self.container),
+            moving=(self.sphere,),
+            settle_after_s=fall,
+            measured={"contSize": size, "contHeight": height, "contCurvature": dims.curvature},
+        )
+
+    def early_outcome(self) -> bool | None:
+        z = self.world.position(self.sphere)[2]
+        if z < RADIUS + 0.5 * self._floor:
+            return False
+        return None
+
+    def final_outcome(self) -> bool:
+        w = self.world
+        x, y, _ = w.position(self.sphere)
+        if math.hypot(x, y) >= self._rim_radius or w.touching(self.sphere, w.plane):
+            return False
+        pts = w.contacts(self.sphere, self.container)
+        return bool(pts) and min(c.position_on_b[2] for c in pts) < 0.9 * self._height

@@ -1,0 +1,151 @@
+"""Run one trial of a task in pybullet: build the scene, release, step to rest, measure."""
+
+from __future__ import annotations
+
+import importlib
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.errors import SpecError
+from pipeline.sim.bullet import World
+from pipeline.sim.physics import PhysicsProfile
+from pipeline.tasks import TaskSpec
+from pipeline.trajectory import Trajectory
+
+
+@dataclass(frozen=True)
+class TrialResult:
+    """The outcome of one simulated trial."""
+
+    # Every task variable: the sampled ones as given plus the measured ones (SI units).
+    values: dict
+    # The task's outcome (onTop, inCont), measured from the physics at rest.
+    outcome: bool
+    # Physics steps taken and the simulated time they cover (s).
+    steps: int
+    sim_seconds: float
+    # True if the time cap was reached before rest (the outcome is then measured there).
+    capped: bool
+    # Poses of spec.bodies at record_hz (plus the final pose), None if not recorded.
+    trajectory: Trajectory | None
+
+
+def load_scene_module(scene: str):
+    """The module pipeline.sim.scenes.<scene>; SpecError if there is none."""
+    try:
+        return importlib.import_module(f"pipeline.sim.scenes.{scene}")
+    except ModuleNotFoundError as e:
+        if e.name == f"pipeline.sim.scenes.{scene}":
+            raise SpecError(f"no scene module pipeline/sim/scenes/{scene}.py for scene {scene!r}") from None
+        raise
+
+
+class Simulator:
+    """One pybullet DIRECT client per process, reused across trials.
+
+    Each trial removes the previous trial's bodies and creates new ones, so no contact cache
+    carries over: a trial's outcome depends on its values, its rng and the physics alone.
+    """
+
+    def __init__(self, spec: TaskSpec, physics: PhysicsProfile, record_hz: float = 30.0):
+        if record_hz <= 0:
+            raise ValueError(f"record_hz must be positive, got {record_hz}")
+        self.spec = spec
+        self.physics = physics
+        self.record_hz = record_hz
+        self.world = World(physics.time_step, physics.solver_iterations, physics.gravity)
+        self.scene = load_scene_module(spec.scene).Scene(self.world, physics)
+        dt = physics.time_step
+        self._check_every = max(1, round(1.0 / (physics.check_hz * dt)))
+        self._record_every = max(1, round(1.0 / (record_hz * dt)))
+        self._cap_steps = max(1, math.ceil(physics.time_cap_s / dt - 1e-9))
+
+    def run_trial(self, values: dict, rng: np.random.Generator, record: bool = True) -> TrialResult:
+        """Simulate one trial with the sampled `values`; `rng` draws the release perturbation only."""
+        ph, w, scene = self.physics, self.world, self.scene
+        setup = scene.reset(values, rng)
+        step = w.step_function()
+        velocity = w.velocity
+        moving = setup.moving
+        check_every, record_every = self._check_every, self._record_every
+        settle_steps = math.ceil(setup.settle_after_s / ph.time_step)
+        speed2, spin2 = ph.rest_speed**2, ph.rest_spin**2
+        need = ph.rest_checks
+
+        samples: list[list] = []
+        times: list[int] = []
+        if record:
+            times.append(0)
+            samples.append([w.pose(b) for b in setup.bodies])
+
+        streak = 0
+        outcome: bool | None = None
+        n = 0
+        capped = False
+        while True:
+            step()
+            n += 1
+            if record and n % record_every == 0:
+                times.append(n)
+                samples.append([w.pose(b) for b in setup.bodies])
+            if n % check_every == 0:
+                early = scene.early_outcome()
+                if early is not None:
+                    outcome = early
+                    break
+                if n >= settle_steps:
+                    still = True
+                    for b in moving:
+                        (vx, vy, vz), (wx, wy, wz) = velocity(b)
+                        if vx * vx + vy * vy + vz * vz > speed2 or wx * wx + wy * wy + wz * wz > spin2:
+                            still = False
+                            break
+                    streak = streak + 1 if still else 0
+                    if streak >= need:
+                        break
+            if n >= self._cap_steps:
+                capped = True
+                break
+        if outcome is None:
+            outcome = scene.final_outcome()
+
+        trajectory = None
+        if record:
+            if times[-1] != n:
+                times.append(n)
+                samples.append([w.pose(b) for b in setup.bodies])
+            trajectory = _trajectory(self.spec.bodies, times, samples, ph.time_step)
+        out_values = dict(values)
+        out_values.update(setup.measured)
+        return TrialResult(
+            values=out_values,
+            outcome=bool(outcome),
+            steps=n,
+            sim_seconds=n * ph.time_step,
+            capped=capped,
+            trajectory=trajectory,
+        )
+
+    def close(self) -> None:
+        """Disconnect the pybullet client."""
+        self.world.close()
+
+    def __enter__(self) -> "Simulator":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _trajectory(bodies, times: list[int], samples: list[list], dt: float) -> Trajectory:
+    """Pack per-sample [(position, quaternion) per body] into a Trajectory."""
+    arr_p = np.array([[s[0] for s in row] for row in samples], dtype=np.float64)  # (n, B, 3)
+    arr_q = np.array([[s[1] for s in row] for row in samples], dtype=np.float64)  # (n, B, 4)
+    return Trajectory(
+        bodies=tuple(bodies),
+        t=np.asarray(times, dtype=np.float64) * dt,
+        positions=np.ascontiguousarray(arr_p.transpose(1, 0, 2)),
+        quaternions=np.ascontiguousarray(arr_q.transpose(1, 0, 2)),
+    )
