@@ -1,0 +1,151 @@
+"""`whyfail simulate TASK`: simulate trials in pybullet and record them to MCAP chunk files."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import subprocess
+import sys
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import Field, NonNegativeInt, PositiveFloat, PositiveInt
+
+from pipeline import __version__
+from pipeline.errors import ParamsError
+from pipeline.params import StrictModel
+from pipeline.simulate import EXECUTORS, TRAJECTORY_MODES, make_plan, run_simulation
+from pipeline.tasks import list_tasks
+
+HELP = "simulate trials of a task in pybullet and record them to MCAP (chunked, resumable, parallel)"
+
+
+class Params(StrictModel):
+    """The `simulate` section of params.yaml."""
+
+    # Trials per task (the paper's counts); --trials overrides.
+    trials: dict[str, PositiveInt] = {"cube_stacking": 20_000, "sphere_dropping": 800_000}
+    # Seed of the run: trial k draws from SeedSequence(seed, spawn_key=(k,)).
+    seed: NonNegativeInt = 0
+    # Physics profile: default | reality-gap.
+    profile: str = "default"
+    # Trials per MCAP file.
+    chunk_size: PositiveInt = 1000
+    # Worker processes; 0 = all cores.
+    workers: NonNegativeInt = 0
+    # process (a local pool) or ray (RAY_ADDRESS, else a local Ray).
+    executor: Literal["process", "ray"] = "process"
+    # Trajectory sample rate (Hz).
+    record_hz: PositiveFloat = 30.0
+    # Which trials keep a trajectory: all | failures | fraction | none.
+    trajectories: Literal["all", "failures", "fraction", "none"] = "failures"
+    # Share kept of the trials the mode selects, one number or per task (bounds 800k-trial runs).
+    trajectory_fraction: float | dict[str, float] = Field(
+        default_factory=lambda: {"cube_stacking": 1.0, "sphere_dropping": 0.02}
+    )
+    # Physics overrides: profile -> task -> {PhysicsProfile field: value}.
+    physics: dict[str, dict[str, dict[str, Any]]] = {}
+    # Sampling range overrides: task -> {variable: [min, max]} (SI units).
+    ranges: dict[str, dict[str, list[float]]] = {}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("task", metavar="TASK", help=f"task name ({', '.join(list_tasks())})")
+    parser.add_argument("--trials", type=int, metavar="N", help="number of trials (default: params trials.TASK)")
+    parser.add_argument("--out", metavar="DIR", help="output folder (default: recordings/sim/TASK)")
+    parser.add_argument("--seed", type=int, metavar="S", help="seed of the run")
+    parser.add_argument("--workers", type=int, metavar="W", help="worker processes (0 = all cores)")
+    parser.add_argument("--chunk-size", type=int, metavar="C", help="trials per MCAP file")
+    parser.add_argument("--profile", metavar="NAME", help="physics profile (default, reality-gap)")
+    parser.add_argument("--executor", choices=EXECUTORS, help="process pool (default) or Ray tasks")
+    parser.add_argument("--trajectories", choices=TRAJECTORY_MODES, help="which trials keep a trajectory")
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace chunks made with other params instead of refusing to mix them",
+    )
+
+
+def _pick(cli: Any, param: Any) -> Any:
+    return param if cli is None else cli
+
+
+def git_commit() -> str:
+    """The git commit of the checkout holding this package, or "unknown"."""
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            cwd=Path(__file__).resolve().parent,
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return out.stdout.strip() if out.returncode == 0 and out.stdout.strip() else "unknown"
+
+
+def provenance() -> dict[str, str]:
+    """Code versions and the wall time, for the MCAP metadata only."""
+    from pipeline.sim.bullet import pybullet_version
+
+    return {
+        "whyfail_version": __version__,
+        "git_commit": git_commit(),
+        "pybullet_version": pybullet_version(),
+        "python_version": platform.python_version(),
+        "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+    }
+
+
+def _show_progress() -> bool:
+    return sys.stderr.isatty() and os.environ.get("CI", "").lower() not in ("1", "true", "yes")
+
+
+def run(args: argparse.Namespace, params: Params) -> int:
+    task = args.task
+    trials = args.trials
+    if trials is None:
+        if task not in params.trials:
+            if task not in list_tasks():
+                make_plan(task, 1)  # SpecError naming the valid tasks
+            raise ParamsError(f"no trial count for task {task!r}: pass --trials N or set simulate.trials.{task}")
+        trials = params.trials[task]
+    fraction = params.trajectory_fraction
+    if isinstance(fraction, dict):
+        fraction = fraction.get(task, 1.0)
+    plan = make_plan(
+        task,
+        trials,
+        seed=_pick(args.seed, params.seed),
+        profile=_pick(args.profile, params.profile),
+        chunk_size=_pick(args.chunk_size, params.chunk_size),
+        record_hz=params.record_hz,
+        trajectories=_pick(args.trajectories, params.trajectories),
+        trajectory_fraction=fraction,
+        physics_overrides=params.physics,
+        ranges=params.ranges,
+    )
+    out = Path(args.out or Path("recordings") / "sim" / plan.task)
+    bar = None
+    if _show_progress():
+        from tqdm import tqdm
+
+        bar = tqdm(total=plan.trials, unit="trial", desc=plan.task, smoothing=0.1, file=sys.stderr)
+    try:
+        summary = run_simulation(
+            plan,
+            out,
+            provenance(),
+            workers=_pick(args.workers, params.workers),
+            executor=_pick(args.executor, params.executor),
+            overwrite=args.overwrite,
+            progress=bar.update if bar is not None else None,
+        )
+    finally:
+        if bar is not None:
+            bar.close()
+    print(f"{summary.line()} -> {out}")
+    return 0

@@ -1,0 +1,655 @@
+"""The simulate stage's run logic: plan a run as chunks of trials, simulate a chunk into one
+MCAP file's bytes, find the chunks a folder already holds (resume), and run the missing ones
+in-process, on a process pool or as Ray tasks.
+
+Trial k of a run depends on (task, physics profile, seed, k) alone: its randomness is
+`trial_rng(seed, k)` and each worker runs trials in a fresh-per-trial scene, so the set of
+trial messages is the same whatever the number of workers or the chunk size.
+
+Trial ids are ``f"{task}-{profile}-s{seed}-{k:07d}"`` (k from 0), e.g.
+``cube_stacking-default-s0-0000042``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import io
+import json
+import logging
+import os
+import re
+import struct
+import time
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass, field
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from mcap.exceptions import McapError
+from mcap.records import Channel, Message, Metadata
+from mcap.stream_reader import StreamReader
+
+from pipeline import schema
+from pipeline.atomic import atomic_path
+from pipeline.errors import ParamsError, RecordingError
+from pipeline.params import parse_params
+from pipeline.recording.reader import read_metadata
+from pipeline.recording.writer import TrialWriter
+from pipeline.tasks import TaskSpec, load_task, sample_values, trial_rng
+
+log = logging.getLogger(__name__)
+
+# Which trials keep their trajectory in the recording: every trial; failures; a share
+# `trajectory_fraction` of all trials ("fraction") or of the failures ("failures"), drawn
+# per trial from its own seeded stream; none.
+TRAJECTORY_MODES = ("all", "failures", "fraction", "none")
+EXECUTORS = ("process", "ray")
+# Second spawn-key element of the per-trial stream that decides "fraction" keeping; kept
+# apart from trial_rng(seed, k) so the choice never perturbs the physics' randomness.
+_KEEP_STREAM = 1
+_CHUNK_RE = re.compile(r"^chunk-(\d{6})\.mcap$")
+
+
+@dataclass(frozen=True)
+class RunPlan:
+    """Everything that decides what a simulate run writes (but not how it is executed)."""
+
+    # The task, with any sampling ranges overridden by params.
+    spec: TaskSpec
+    profile: str
+    seed: int
+    # Number of trials of the run: trials 0 .. trials-1.
+    trials: int
+    # Trials per MCAP file; the last chunk may hold fewer.
+    chunk_size: int
+    # Trajectory sample rate, Hz.
+    record_hz: float
+    # all | failures | fraction | none.
+    trajectories: str
+    # Share kept of the trials the mode selects ("fraction": all trials; "failures": failures).
+    trajectory_fraction: float
+    # The resolved physics profile (a pipeline.sim.PhysicsProfile).
+    physics: Any = field(compare=False)
+
+    @property
+    def task(self) -> str:
+        return self.spec.name
+
+    @property
+    def n_chunks(self) -> int:
+        return -(-self.trials // self.chunk_size)
+
+    def chunk_trials(self, index: int) -> range:
+        """Trial numbers k held by chunk `index`."""
+        start = index * self.chunk_size
+        return range(start, min(start + self.chunk_size, self.trials))
+
+    def trial_id(self, k: int) -> str:
+        return f"{self.task}-{self.profile}-s{self.seed}-{k:07d}"
+
+    def content_params(self) -> dict[str, Any]:
+        """The params that decide a chunk's content (the trial count is not one of them)."""
+        return {
+            "task": self.task,
+            "profile": self.profile,
+            "seed": self.seed,
+            "chunk_size": self.chunk_size,
+            "record_hz": self.record_hz,
+            "trajectories": self.trajectories,
+            "trajectory_fraction": (
+                self.trajectory_fraction if self.trajectories in ("fraction", "failures") else None
+            ),
+            "physics": physics_dict(self.physics),
+            "ranges": {v.name: list(v.sample_range) for v in self.spec.variables if v.sample_range},
+        }
+
+    def fingerprint(self) -> str:
+        """Short hash of content_params(); chunks with another fingerprint are not mixed in."""
+        text = json.dumps(self.content_params(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def physics_dict(physics: Any) -> dict[str, Any]:
+    """A physics profile as a plain JSON-able dict (for params metadata and fingerprints)."""
+    if dataclasses.is_dataclass(physics):
+        d = dataclasses.asdict(physics)
+    elif hasattr(physics, "model_dump"):
+        d = physics.model_dump()
+    elif isinstance(physics, dict):
+        d = dict(physics)
+    else:
+        raise TypeError(f"cannot describe physics profile {physics!r}")
+    return json.loads(json.dumps(d, sort_keys=True, default=_jsonable))
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, (set, frozenset)):
+        return sorted(x)
+    raise TypeError(f"not JSON-able: {type(x).__name__}")
+
+
+def make_plan(
+    task: str,
+    trials: int,
+    seed: int = 0,
+    profile: str = "default",
+    chunk_size: int = 1000,
+    record_hz: float = 30.0,
+    trajectories: str = "failures",
+    trajectory_fraction: float = 1.0,
+    physics_overrides: dict[str, dict[str, dict[str, Any]]] | None = None,
+    ranges: dict[str, dict[str, list[float]]] | None = None,
+) -> RunPlan:
+    """Validate a run's parameters (before any simulation) and resolve its physics profile.
+
+    `physics_overrides` maps profile name -> task name -> {PhysicsProfile field: value}; only
+    the chosen profile's and task's entry is applied. `ranges` maps task name -> {variable:
+    [min, max]} and replaces that uniform variable's sampling range. Raises SpecError
+    (unknown task or variable) or ParamsError (anything else), naming the bad key.
+    """
+    from pipeline.sim import DEFAULT_PROFILES, PhysicsProfile
+
+    spec = load_task(task)
+    if isinstance(trials, bool) or not isinstance(trials, (int, np.integer)) or trials <= 0:
+        raise ParamsError(f"trials must be a positive integer, got {trials!r}")
+    if isinstance(chunk_size, bool) or not isinstance(chunk_size, (int, np.integer)) or chunk_size <= 0:
+        raise ParamsError(f"chunk size must be a positive integer, got {chunk_size!r}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ParamsError(f"seed must be a non-negative integer, got {seed!r}")
+    if not record_hz > 0:
+        raise ParamsError(f"record_hz must be > 0 Hz, got {record_hz!r}")
+    if trajectories not in TRAJECTORY_MODES:
+        raise ParamsError(f"trajectories must be one of {', '.join(TRAJECTORY_MODES)}, got {trajectories!r}")
+    if not 0.0 <= trajectory_fraction <= 1.0:
+        raise ParamsError(f"trajectory_fraction must lie in [0, 1], got {trajectory_fraction!r}")
+    valid = ", ".join(DEFAULT_PROFILES)
+    if profile not in DEFAULT_PROFILES:
+        raise ParamsError(f"unknown physics profile {profile!r}; valid profiles: {valid}")
+    physics = None
+    for name, per_task in (physics_overrides or {}).items():
+        if name not in DEFAULT_PROFILES:
+            raise ParamsError(f"physics: unknown physics profile {name!r}; valid profiles: {valid}")
+        for t, fields in (per_task or {}).items():
+            base = DEFAULT_PROFILES[name].get(load_task(t).name)
+            if base is None:
+                raise ParamsError(f"physics.{name}: profile {name!r} has no physics for task {t!r}")
+            merged = parse_params(PhysicsProfile, {**base.model_dump(), **(fields or {})}, f"physics.{name}.{t}")
+            if name == profile and t == spec.name:
+                physics = merged
+    if physics is None:
+        if spec.name not in DEFAULT_PROFILES[profile]:
+            raise ParamsError(f"physics profile {profile!r} has no physics for task {spec.name!r}")
+        physics = DEFAULT_PROFILES[profile][spec.name]
+    for t, by_var in (ranges or {}).items():
+        narrowed = with_ranges(load_task(t), by_var or {})
+        if narrowed.name == spec.name:
+            spec = narrowed
+    return RunPlan(
+        spec=spec,
+        profile=profile,
+        seed=int(seed),
+        trials=int(trials),
+        chunk_size=int(chunk_size),
+        record_hz=float(record_hz),
+        trajectories=trajectories,
+        trajectory_fraction=float(trajectory_fraction),
+        physics=physics,
+    )
+
+
+def with_ranges(spec: TaskSpec, ranges: dict[str, list[float]]) -> TaskSpec:
+    """`spec` with the sampling range of uniform variables replaced ({name: [min, max]})."""
+    variables = list(spec.variables)
+    for name, rng in ranges.items():
+        v = spec.variable(name)
+        where = f"ranges.{spec.name}.{name}"
+        if v.sample_range is None:
+            raise ParamsError(f"{where}: {name!r} is not a uniformly sampled variable ({v.sample})")
+        try:
+            lo, hi = (float(x) for x in rng)
+        except (TypeError, ValueError):
+            raise ParamsError(f"{where}: expected [min, max], got {rng!r}") from None
+        if not lo < hi:
+            raise ParamsError(f"{where}: range min {lo} >= max {hi}")
+        if v.physical_range and not (v.physical_range[0] <= lo and hi <= v.physical_range[1]):
+            raise ParamsError(f"{where}: [{lo}, {hi}] leaves the physical range {list(v.physical_range)} {v.unit}")
+        variables[variables.index(v)] = dataclasses.replace(v, sample={"uniform": [lo, hi]})
+    return dataclasses.replace(spec, variables=tuple(variables))
+
+
+# --- one chunk ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ChunkResult:
+    """What a worker hands back for one chunk: the MCAP file's bytes and its counts."""
+
+    index: int
+    data: bytes
+    trials: int
+    successes: int
+    capped: int
+    steps: int
+
+
+# Each worker process keeps one Simulator (pybullet client + cached shapes) for its plan.
+_worker_sim: tuple[tuple, Any] | None = None
+
+
+def _simulator(plan: RunPlan):
+    global _worker_sim
+    key = (plan.task, plan.fingerprint())
+    if _worker_sim is None or _worker_sim[0] != key:
+        from pipeline.sim import Simulator
+
+        if _worker_sim is not None:
+            _worker_sim[1].close()
+        _worker_sim = (key, Simulator(plan.spec, plan.physics, record_hz=plan.record_hz))
+    return _worker_sim[1]
+
+
+def close_simulator() -> None:
+    """Close this process's cached Simulator, if any."""
+    global _worker_sim
+    if _worker_sim is not None:
+        _worker_sim[1].close()
+        _worker_sim = None
+
+
+def _records(plan: RunPlan, k: int) -> bool:
+    """Whether trial k is simulated with a trajectory (for "failures", kept if it fails)."""
+    mode = plan.trajectories
+    if mode == "all":
+        return True
+    if mode == "none":
+        return False
+    if plan.trajectory_fraction >= 1.0:
+        return True
+    rng = np.random.default_rng(np.random.SeedSequence(plan.seed, spawn_key=(k, _KEEP_STREAM)))
+    return bool(rng.random() < plan.trajectory_fraction)
+
+
+def trial_message(plan: RunPlan, spec: TaskSpec, k: int, result: Any) -> dict[str, Any]:
+    """The trial channel's message of trial k (schema.TRIAL_FIELDS, every variable, outcome)."""
+    msg: dict[str, Any] = {
+        "trial_id": plan.trial_id(k),
+        "task": spec.name,
+        "source": "sim",
+        "robot": None,
+        "operator": None,
+        "seed": plan.seed,
+        "profile": plan.profile,
+        "timestamp": None,
+        "notes": None,
+        "steps": int(result.steps),
+        "sim_seconds": float(result.sim_seconds),
+        "capped": bool(result.capped),
+    }
+    for v in spec.variables:
+        if v.name not in result.values:
+            raise RecordingError(f"trial {msg['trial_id']}: the simulator returned no value for {v.name!r}")
+        x = result.values[v.name]
+        msg[v.name] = float(x) if v.is_continuous else str(x)
+    msg[spec.outcome.name] = bool(result.outcome)
+    return msg
+
+
+def run_metadata_for(plan: RunPlan, provenance: dict[str, str]) -> dict[str, Any]:
+    """The RUN_METADATA record: params (JSON), fingerprint, trial count, code provenance."""
+    return {
+        "params": plan.content_params(),
+        "fingerprint": plan.fingerprint(),
+        "trials": plan.trials,
+        **provenance,
+    }
+
+
+def simulate_chunk(plan: RunPlan, index: int, provenance: dict[str, str]) -> ChunkResult:
+    """Simulate chunk `index` of `plan` and return its MCAP file as bytes.
+
+    Runs in a worker (process pool or Ray task); touches no file.
+    """
+    spec = plan.spec
+    sim = _simulator(plan)
+    goal = set(spec.outcome.goal)
+    buf = io.BytesIO()
+    writer = TrialWriter(buf, spec, run_metadata_for(plan, provenance))
+    ks = plan.chunk_trials(index)
+    successes = capped = steps = 0
+    for k in ks:
+        rng = trial_rng(plan.seed, k)
+        values = sample_values(spec, rng)
+        record = _records(plan, k)
+        res = sim.run_trial(values, rng, record=record)
+        ok = bool(res.outcome) in goal
+        keep = record and not (plan.trajectories == "failures" and ok)
+        writer.write_trial(trial_message(plan, spec, k, res), res.trajectory if keep else None)
+        successes += ok
+        capped += bool(res.capped)
+        steps += int(res.steps)
+    writer.add_metadata(
+        schema.CHUNK_METADATA,
+        {
+            "index": index,
+            "first_trial": ks.start,
+            "trials": len(ks),
+            "first_trial_id": plan.trial_id(ks.start),
+            "last_trial_id": plan.trial_id(ks.stop - 1),
+        },
+    )
+    writer.finish()
+    return ChunkResult(index, buf.getvalue(), len(ks), successes, capped, steps)
+
+
+# --- what a folder already holds ------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ChunkCheck:
+    """Verdict on one chunk file found in the output folder."""
+
+    index: int
+    path: Path
+    # complete: holds exactly the expected trials, CRCs valid; damaged: redo it;
+    # stale: same params but other trials (a run with another trial count): redo it.
+    status: str
+    reason: str = ""
+    trials: int = 0
+    successes: int = 0
+    capped: int = 0
+
+
+def scan_trial_messages(path: Path) -> tuple[dict[str, dict[str, str]], list[dict[str, Any]]]:
+    """Read one MCAP file end to end, validating every CRC (also of chunks holding only
+    trajectories, which an indexed read by topic would skip), and decode only trial messages."""
+    metadata: dict[str, dict[str, str]] = {}
+    trials: list[dict[str, Any]] = []
+    trial_channels: set[int] = set()
+    try:
+        with open(path, "rb") as f:
+            for rec in StreamReader(f, validate_crcs=True).records:
+                if isinstance(rec, Message):
+                    if rec.channel_id in trial_channels:
+                        trials.append(json.loads(rec.data))
+                elif isinstance(rec, Channel):
+                    if rec.topic == schema.TRIAL_TOPIC:
+                        trial_channels.add(rec.id)
+                elif isinstance(rec, Metadata):
+                    metadata[rec.name] = dict(rec.metadata)
+    except (McapError, struct.error, ValueError, OSError, EOFError) as e:
+        raise RecordingError(f"{path}: damaged or unreadable MCAP: {type(e).__name__}: {e}") from None
+    return metadata, trials
+
+
+def _differences(found: dict[str, Any], expected: dict[str, Any], prefix: str = "") -> list[str]:
+    out = []
+    for key in sorted(set(found) | set(expected)):
+        a, b = found.get(key), expected.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += _differences(a, b, f"{prefix}{key}.")
+        elif a != b:
+            out.append(f"{prefix}{key}: {a!r} in the file, {b!r} now")
+    return out
+
+
+def check_folder(out_dir: Path, plan: RunPlan, overwrite: bool = False) -> list[ChunkCheck]:
+    """Inspect the chunk files already in `out_dir` against `plan`.
+
+    Raises RecordingError if a readable chunk was made with other params (naming the file
+    and the differing keys) or lies beyond the plan's trials, unless `overwrite` is set
+    (then such chunks are marked for deletion or redoing). Damaged chunks are marked for
+    redoing. Returns one ChunkCheck per chunk file.
+    """
+    checks: list[ChunkCheck] = []
+    if not out_dir.exists():
+        return checks
+    expected_params = plan.content_params()
+    fingerprint = plan.fingerprint()
+    goal = set(plan.spec.outcome.goal)
+    outcome = plan.spec.outcome.name
+    for path in sorted(out_dir.glob(schema.CHUNK_GLOB)):
+        m = _CHUNK_RE.match(path.name)
+        if not m:
+            raise RecordingError(f"{path}: not a chunk file name of the form {schema.chunk_name(0)}")
+        index = int(m.group(1))
+        try:
+            meta = read_metadata(path)
+        except RecordingError as e:
+            checks.append(ChunkCheck(index, path, "damaged", str(e)))
+            continue
+        run = meta.get(schema.RUN_METADATA, {})
+        if run.get("fingerprint") != fingerprint:
+            try:
+                found = json.loads(run.get("params", "{}"))
+            except json.JSONDecodeError:
+                found = {}
+            diffs = _differences(found, expected_params) or ["fingerprint differs"]
+            if not overwrite:
+                raise RecordingError(
+                    f"{path}: made with other params than this run; refusing to mix them "
+                    f"(use another output folder, or --overwrite to replace them): " + "; ".join(diffs)
+                )
+            checks.append(ChunkCheck(index, path, "other", "; ".join(diffs)))
+            continue
+        if index >= plan.n_chunks:
+            if not overwrite:
+                raise RecordingError(
+                    f"{path}: chunk {index} lies beyond this run's {plan.trials} trials "
+                    f"({plan.n_chunks} chunks); remove it, use another output folder, or --overwrite"
+                )
+            checks.append(ChunkCheck(index, path, "other", "beyond the run's trials"))
+            continue
+        try:
+            _meta, trials = scan_trial_messages(path)
+        except RecordingError as e:
+            checks.append(ChunkCheck(index, path, "damaged", str(e)))
+            continue
+        ids = [t.get("trial_id") for t in trials]
+        want = [plan.trial_id(k) for k in plan.chunk_trials(index)]
+        if ids != want:
+            checks.append(ChunkCheck(index, path, "stale", f"holds {len(ids)} trials, expected {len(want)}"))
+            continue
+        checks.append(
+            ChunkCheck(
+                index,
+                path,
+                "complete",
+                trials=len(trials),
+                successes=sum(bool(t.get(outcome)) in goal for t in trials),
+                capped=sum(bool(t.get("capped")) for t in trials),
+            )
+        )
+    return checks
+
+
+def remove_leftovers(out_dir: Path) -> int:
+    """Delete temporary chunk files a killed run left behind; returns how many."""
+    n = 0
+    for tmp in out_dir.glob(".chunk-*.tmp"):
+        tmp.unlink(missing_ok=True)
+        n += 1
+    return n
+
+
+# --- executing a run ------------------------------------------------------------------------
+
+
+@dataclass
+class RunSummary:
+    """Counts of a finished run (resumed chunks included in the totals)."""
+
+    task: str
+    trials: int = 0
+    simulated: int = 0
+    successes: int = 0
+    capped: int = 0
+    steps: int = 0
+    chunks_written: int = 0
+    chunks_resumed: int = 0
+    seconds: float = 0.0
+    workers: int = 1
+
+    @property
+    def trials_per_second(self) -> float:
+        return self.simulated / self.seconds if self.seconds > 0 else 0.0
+
+    def line(self) -> str:
+        rate = 100.0 * self.successes / self.trials if self.trials else 0.0
+        return (
+            f"{self.task}: {self.trials} trials ({self.simulated} simulated, "
+            f"{self.trials - self.simulated} resumed), {self.successes} successes ({rate:.1f} %), "
+            f"{self.capped} capped, {self.trials_per_second:.0f} trials/s on {self.workers} worker(s)"
+        )
+
+
+def _iter_inprocess(plan: RunPlan, todo: list[int], provenance: dict[str, str]) -> Iterator[ChunkResult]:
+    try:
+        for index in todo:
+            yield simulate_chunk(plan, index, provenance)
+    finally:
+        close_simulator()
+
+
+def _iter_pool(
+    plan: RunPlan, todo: list[int], provenance: dict[str, str], workers: int
+) -> Iterator[ChunkResult]:
+    # spawn: workers start without the parent's state (no pybullet client, no threads).
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        pending = iter(todo)
+        running: set = set()
+        try:
+            # At most two chunks per worker in flight: memory stays flat with the trial count.
+            for index in pending:
+                running.add(pool.submit(simulate_chunk, plan, index, provenance))
+                if len(running) >= 2 * workers:
+                    break
+            while running:
+                done, running = wait(running, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    for index in pending:
+                        running.add(pool.submit(simulate_chunk, plan, index, provenance))
+                        break
+                    yield fut.result()
+        finally:
+            for fut in running:
+                fut.cancel()
+
+
+def _import_ray():
+    try:
+        import ray
+    except ImportError:
+        raise ParamsError(
+            "--executor ray needs the 'ray' package: pip install 'whyfail[ray]' (or pip install ray)"
+        ) from None
+    return ray
+
+
+def _iter_ray(plan: RunPlan, todo: list[int], provenance: dict[str, str], workers: int) -> Iterator[ChunkResult]:
+    ray = _import_ray()
+    started = False
+    if not ray.is_initialized():
+        # RAY_ADDRESS set: join that cluster; otherwise start a local instance.
+        address = os.environ.get("RAY_ADDRESS") or None
+        ray.init(address=address, include_dashboard=False, log_to_driver=False)
+        started = True
+    try:
+        task = ray.remote(num_cpus=1)(simulate_chunk)
+        window = max(2 * workers, 2 * int(ray.cluster_resources().get("CPU", 1)))
+        pending = iter(todo)
+        running = [task.remote(plan, index, provenance) for index, _ in zip(pending, range(window))]
+        while running:
+            done, running = ray.wait(running, num_returns=1)
+            for index in pending:
+                running.append(task.remote(plan, index, provenance))
+                break
+            yield ray.get(done[0])
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def default_workers() -> int:
+    """All cores this process may use."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        return os.cpu_count() or 1
+
+
+def run_simulation(
+    plan: RunPlan,
+    out_dir: str | Path,
+    provenance: dict[str, str],
+    workers: int = 0,
+    executor: str = "process",
+    overwrite: bool = False,
+    progress: Callable[[int], None] | None = None,
+) -> RunSummary:
+    """Simulate every chunk of `plan` that `out_dir` does not already hold complete.
+
+    Each chunk is written to a temporary name and renamed when complete. `workers` = 0 means
+    all cores; 1 runs in this process. `progress(n)` is called with each finished chunk's
+    trial count (resumed chunks included, before any simulation starts).
+    """
+    if executor not in EXECUTORS:
+        raise ParamsError(f"executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
+    if workers < 0:
+        raise ParamsError(f"workers must be >= 0 (0 = all cores), got {workers}")
+    if executor == "ray":
+        _import_ray()
+    out_dir = Path(out_dir)
+    checks = check_folder(out_dir, plan, overwrite=overwrite)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if n := remove_leftovers(out_dir):
+        log.info("%s: removed %d temporary file(s) of an interrupted run", out_dir, n)
+    summary = RunSummary(task=plan.task)
+    done: set[int] = set()
+    for c in checks:
+        if c.status == "complete":
+            done.add(c.index)
+            summary.trials += c.trials
+            summary.successes += c.successes
+            summary.capped += c.capped
+            summary.chunks_resumed += 1
+        elif c.status == "other" and c.index >= plan.n_chunks:
+            log.warning("%s: removing (%s)", c.path, c.reason)
+            c.path.unlink()
+        else:
+            log.warning("%s: will be redone (%s: %s)", c.path, c.status, c.reason)
+    if progress and summary.trials:
+        progress(summary.trials)
+    todo = [i for i in range(plan.n_chunks) if i not in done]
+    workers = workers or default_workers()
+    workers = max(1, min(workers, len(todo) or 1))
+    summary.workers = workers
+    t0 = time.perf_counter()
+    if not todo:
+        results: Iterable[ChunkResult] = ()
+    elif executor == "ray":
+        results = _iter_ray(plan, todo, provenance, workers)
+    elif workers == 1:
+        results = _iter_inprocess(plan, todo, provenance)
+    else:
+        results = _iter_pool(plan, todo, provenance, workers)
+    for res in results:
+        with atomic_path(out_dir / schema.chunk_name(res.index)) as tmp:
+            tmp.write_bytes(res.data)
+        summary.trials += res.trials
+        summary.simulated += res.trials
+        summary.successes += res.successes
+        summary.capped += res.capped
+        summary.steps += res.steps
+        summary.chunks_written += 1
+        if progress:
+            progress(res.trials)
+    summary.seconds = time.perf_counter() - t0
+    return summary
