@@ -1,0 +1,62 @@
+"""A query's values: `name=value` arguments checked against the task spec and the model."""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Iterable, Mapping, Sequence
+
+from pipeline.errors import QueryError
+from pipeline.tasks import TaskSpec
+
+
+def parse_assignments(spec: TaskSpec, items: Iterable[str]) -> dict[str, Any]:
+    """`["xOff=0.015", "colorUp=Red"]` -> {"xOff": 0.015, "colorUp": "Red"}, validated.
+
+    Continuous values are numbers in the spec's unit (metres); categories are spelled as in
+    the spec. QueryError lists the valid names or values on any mistake.
+    """
+    model_vars = {v.name: v for v in spec.model_variables}
+    valid = ", ".join(model_vars)
+    values: dict[str, Any] = {}
+    for item in items:
+        name, sep, raw = item.partition("=")
+        name, raw = name.strip(), raw.strip()
+        if not sep or not name or not raw:
+            raise QueryError(f"{item!r}: expected name=value, e.g. {next(iter(model_vars))}=0.01; variables: {valid}")
+        if name in values:
+            raise QueryError(f"{name!r} is given twice")
+        if name not in model_vars:
+            hint = ""
+            if name in spec.variable_names:
+                hint = " (it is not a variable of the causal model)"
+            raise QueryError(f"task {spec.name!r} has no model variable {name!r}{hint}; valid: {valid}")
+        var = model_vars[name]
+        if var.is_continuous:
+            try:
+                x = float(raw)
+            except ValueError:
+                raise QueryError(f"{name}={raw!r}: not a number (unit: {var.unit})") from None
+            if not math.isfinite(x):
+                raise QueryError(f"{name}={raw!r}: not a finite number")
+            if var.physical_range and not var.physical_range[0] <= x <= var.physical_range[1]:
+                lo, hi = var.physical_range
+                raise QueryError(
+                    f"{name}={x:g} {var.unit} is outside the physically plausible range [{lo:g}, {hi:g}] {var.unit}"
+                )
+            values[name] = x
+        else:
+            if raw not in var.categories:
+                raise QueryError(f"{name}={raw!r}: not a category of {name}; valid: {', '.join(var.categories)}")
+            values[name] = raw
+    return values
+
+
+def check_complete(spec: TaskSpec, values: Mapping[str, Any], required: Sequence[str], where: str = "query") -> None:
+    """QueryError if a variable the outcome depends on directly (`required`) is missing."""
+    missing = [v for v in required if v not in values]
+    if missing:
+        optional = [v.name for v in spec.model_variables if v.name not in required]
+        raise QueryError(
+            f"{where}: missing {', '.join(missing)}; required (the parents of {spec.outcome.name} "
+            f"in the model): {', '.join(required)}; optional: {', '.join(optional) or 'none'}"
+        )

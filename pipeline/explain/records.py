@@ -1,0 +1,201 @@
+"""The explanation record (DESIGN.md), how one is made from a search, and how a set of them
+is written: `explanations/<task>.parquet` (typed columns, nested structs) and `.jsonl`
+(one JSON object a line, the same fields) for the review stage.
+
+Fields, in order:
+  trial_id, task, source, robot       where the failure comes from (None for a CLI query)
+  values                              variable -> value given (metres / category)
+  intervals                           variable -> its state (interval label or category)
+  outside_range                       variables whose value lies outside the trained range
+  p_now                               P(outcome in X_goal | the failure's states)
+  found                               whether a solution reaching epsilon was found
+  solution_intervals, p_solution      the closest solution (None when not found)
+  changed                             variables the closest solution changes
+  sentence                            the explanation in words (or why there is none)
+  other_solutions                     [{intervals, p, changed, sentence}]: the other
+                                      solutions at the same minimal depth, most probable first
+  best_p                              highest P among supported nodes visited
+  nodes_expanded, search_ms           search statistics (search_ms is wall time: the only
+                                      field that differs between two runs)
+  tree                                [{id, parent, intervals, changed_var, p, supported,
+                                      solution}]: every node generated; id 0 is the failure
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from typing import Any, Mapping, Sequence
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from pipeline.atomic import atomic_path
+from pipeline.explain.search import Explainer, SearchResult, Solution
+from pipeline.explain.words import contrast_sentence, no_solution_sentence, success_sentence
+from pipeline.tasks import TaskSpec
+
+EXPLANATIONS_DIR = "explanations"
+
+FIELDS = (
+    "trial_id", "task", "source", "robot", "values", "intervals", "outside_range", "p_now",
+    "found", "solution_intervals", "p_solution", "changed", "sentence", "other_solutions",
+    "best_p", "nodes_expanded", "search_ms", "tree",
+)
+
+
+def explanation_paths(task: str, root: str = EXPLANATIONS_DIR) -> tuple[str, str]:
+    """(parquet, jsonl) paths of a task's explanations."""
+    return f"{root}/{task}.parquet", f"{root}/{task}.jsonl"
+
+
+def _sentence(explainer: Explainer, start: Mapping[str, str], sol: Solution) -> str:
+    m = explainer.model
+    states = {v: m.states(v) for v in sol.changed}
+    return contrast_sentence(m.spec, states, start, sol.states, sol.changed)
+
+
+def explain_states(explainer: Explainer, start: Mapping[str, str]) -> tuple[SearchResult, float, str]:
+    """Search from `start` (skipped when the failure already reaches epsilon): the result,
+    its wall time in ms, and the sentence."""
+    s = explainer.settings
+    t0 = time.perf_counter()
+    if start and _p_now_reaches(explainer, start):
+        result = explainer.search(start, expand=False)
+        sentence = success_sentence(explainer.model.spec, result.p_now, s.epsilon)
+    else:
+        result = explainer.search(start)
+        if result.found:
+            sentence = _sentence(explainer, start, result.solution)
+        else:
+            sentence = no_solution_sentence(s.epsilon, result.best_p, s.max_changes, result.stop_reason)
+    ms = (time.perf_counter() - t0) * 1000.0
+    return result, ms, sentence
+
+
+def _p_now_reaches(explainer: Explainer, start: Mapping[str, str]) -> bool:
+    p, _ = explainer.query(start, start)
+    return p > explainer.settings.epsilon
+
+
+def explanation_record(
+    explainer: Explainer,
+    values: Mapping[str, Any],
+    *,
+    trial_id: str | None = None,
+    source: str | None = None,
+    robot: str | None = None,
+) -> dict[str, Any]:
+    """The explanation record of one failure given by its variable values."""
+    m = explainer.model
+    states, outside = m.to_states(dict(values))
+    start = {v: states[v] for v in m.nodes if v in states and v != m.outcome}
+    result, ms, sentence = explain_states(explainer, start)
+    sol = result.solution
+    return {
+        "trial_id": trial_id,
+        "task": m.spec.name,
+        "source": source,
+        "robot": robot,
+        "values": {v: values[v] for v in start},
+        "intervals": dict(start),
+        "outside_range": [v for v in start if v in set(outside)],
+        "p_now": result.p_now,
+        "found": result.found,
+        "solution_intervals": dict(sol.states) if sol else None,
+        "p_solution": sol.p if sol else None,
+        "changed": list(sol.changed) if sol else [],
+        "sentence": sentence,
+        "other_solutions": [
+            {"intervals": dict(o.states), "p": o.p, "changed": list(o.changed), "sentence": _sentence(explainer, start, o)}
+            for o in result.others
+        ],
+        "best_p": result.best_p,
+        "nodes_expanded": result.nodes_expanded,
+        "search_ms": ms,
+        "tree": [
+            {
+                "id": n.id,
+                "parent": n.parent,
+                "intervals": dict(n.states),
+                "changed_var": n.changed_var,
+                "p": n.p,
+                "supported": n.supported,
+                "solution": n.solution,
+            }
+            for n in result.tree
+        ],
+    }
+
+
+# -- writing ---------------------------------------------------------------------------
+def explanations_schema(spec: TaskSpec) -> pa.Schema:
+    """Arrow schema of explanations/<task>.parquet: nested structs keyed by variable name."""
+    mv = spec.model_variables
+    values_t = pa.struct([pa.field(v.name, pa.float64() if v.is_continuous else pa.string()) for v in mv])
+    states_t = pa.struct([pa.field(v.name, pa.string()) for v in mv])
+    strings = pa.list_(pa.string())
+    other_t = pa.struct([("intervals", states_t), ("p", pa.float64()), ("changed", strings), ("sentence", pa.string())])
+    node_t = pa.struct(
+        [
+            ("id", pa.int64()),
+            ("parent", pa.int64()),
+            ("intervals", states_t),
+            ("changed_var", pa.string()),
+            ("p", pa.float64()),
+            ("supported", pa.bool_()),
+            ("solution", pa.bool_()),
+        ]
+    )
+    return pa.schema(
+        [
+            ("trial_id", pa.string()),
+            ("task", pa.string()),
+            ("source", pa.string()),
+            ("robot", pa.string()),
+            ("values", values_t),
+            ("intervals", states_t),
+            ("outside_range", strings),
+            ("p_now", pa.float64()),
+            ("found", pa.bool_()),
+            ("solution_intervals", states_t),
+            ("p_solution", pa.float64()),
+            ("changed", strings),
+            ("sentence", pa.string()),
+            ("other_solutions", pa.list_(other_t)),
+            ("best_p", pa.float64()),
+            ("nodes_expanded", pa.int64()),
+            ("search_ms", pa.float64()),
+            ("tree", pa.list_(node_t)),
+        ],
+        metadata={"task": spec.name},
+    )
+
+
+def _json_default(x: Any) -> Any:
+    if hasattr(x, "item"):  # numpy scalars
+        return x.item()
+    raise TypeError(f"not JSON serializable: {type(x).__name__}")
+
+
+def record_json(record: Mapping[str, Any]) -> str:
+    """One record as a JSON line (NaN written as null)."""
+    clean = {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in record.items()}
+    return json.dumps(clean, default=_json_default, separators=(",", ":"))
+
+
+def write_explanations(spec: TaskSpec, records: Sequence[Mapping[str, Any]], parquet_path, jsonl_path) -> None:
+    """Write `records` to both files atomically (neither is left half-written)."""
+    table = pa.Table.from_pylist([{k: r[k] for k in FIELDS} for r in records], schema=explanations_schema(spec))
+    with atomic_path(parquet_path, ".parquet") as tp, atomic_path(jsonl_path, ".jsonl") as tj:
+        pq.write_table(table, tp)
+        with open(tj, "w") as f:
+            for r in records:
+                f.write(record_json(r) + "\n")
+
+
+def read_explanations_jsonl(path) -> list[dict[str, Any]]:
+    """The records of an explanations .jsonl file."""
+    with open(path) as f:
+        return [json.loads(line) for line in f if line.strip()]

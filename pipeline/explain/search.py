@@ -1,0 +1,284 @@
+"""The closest successful parametrization: breadth-first search over interval changes
+(the paper's Algorithm 1), on any model that offers the small `ExplainModel` protocol.
+
+A search state ("node") gives every variable of the failure a state (an interval label such
+as "x4", or a category). A child differs from its parent in one variable: an ordered
+variable (continuous, discretized; or ordinal) moves to an adjacent interval, lower first,
+then higher; a categorical one to any other category, in spec order. Variables are tried in
+the order of `priority`, then in spec order for those it does not list.
+
+Probability of a node: P(outcome in X_goal | do(changed variables), evidence), where the
+changed variables (those whose state differs from the failure's) are intervened on, and the
+evidence is every other given state except those of descendants of a changed variable.
+A descendant of an intervened variable is a consequence of it and would change with it (a
+bowl instead of a glass brings a bowl's size and height), so its observed state is released
+and marginalized, unless it is itself changed. When no variable with descendants is changed,
+do() and conditioning agree for the root variables of both tasks.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Mapping, Protocol, Sequence
+
+from pipeline.tasks import TaskSpec
+
+
+class ExplainModel(Protocol):
+    """What the search needs from a causal model (pipeline.causal.model.CausalModel has it)."""
+
+    spec: TaskSpec
+    outcome: str
+    nodes: list[str]
+
+    def parents(self, node: str) -> list[str]: ...
+
+    def states(self, var: str) -> list[str]: ...
+
+    def p_goal(self, evidence: dict[str, str], do: dict[str, str] = ...) -> float: ...
+
+    def support(self, var: str, config: dict[str, str]) -> int: ...
+
+
+@dataclass(frozen=True)
+class SearchSettings:
+    """Parameters of one search."""
+
+    # Success threshold: a solution has P(outcome in X_goal | ...) > epsilon.
+    epsilon: float = 0.8
+    # A solution's outcome-parent configuration must have at least this many training rows.
+    min_support: int = 20
+    # Deepest level searched (number of single-interval steps from the failure).
+    max_changes: int = 8
+    # Most nodes generated before giving up.
+    max_nodes: int = 20000
+    # Variables tried first, in this order; the others follow in spec order.
+    priority: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class Solution:
+    """One parametrization that reaches epsilon."""
+
+    states: dict[str, str]
+    p: float
+    # Variables whose state differs from the failure's, in search priority order.
+    changed: tuple[str, ...]
+    depth: int
+    node_id: int
+
+
+@dataclass(frozen=True)
+class TreeNode:
+    """A node of the search tree (for review): `parent` is None at the root (the failure)."""
+
+    id: int
+    parent: int | None
+    states: dict[str, str]
+    changed_var: str | None
+    p: float
+    supported: bool
+    solution: bool
+
+
+@dataclass(frozen=True)
+class SearchResult:
+    """Outcome of one search."""
+
+    start: dict[str, str]
+    p_now: float
+    found: bool
+    # The first solution in breadth-first order (None if nothing reached epsilon).
+    solution: Solution | None
+    # The other solutions at the same depth, most probable first.
+    others: tuple[Solution, ...]
+    # Highest P among supported nodes visited (the failure included).
+    best_p: float
+    nodes_expanded: int
+    tree: tuple[TreeNode, ...]
+    # Variables the search could change (actionable ancestors of the outcome that were given).
+    searchable: tuple[str, ...]
+    # Why the search stopped without a solution: "", "exhausted", "max_changes", "max_nodes".
+    stop_reason: str = ""
+
+
+def ancestors(model: ExplainModel, node: str) -> set[str]:
+    """Every ancestor of `node` in the model's graph."""
+    seen: set[str] = set()
+    stack = list(model.parents(node))
+    while stack:
+        n = stack.pop()
+        if n not in seen:
+            seen.add(n)
+            stack.extend(model.parents(n))
+    return seen
+
+
+def descendants(model: ExplainModel) -> dict[str, set[str]]:
+    """node -> every descendant of it, for all nodes of the model."""
+    children: dict[str, list[str]] = {n: [] for n in model.nodes}
+    for n in model.nodes:
+        for p in model.parents(n):
+            children[p].append(n)
+    out: dict[str, set[str]] = {}
+    for n in model.nodes:
+        seen: set[str] = set()
+        stack = list(children[n])
+        while stack:
+            c = stack.pop()
+            if c not in seen:
+                seen.add(c)
+                stack.extend(children[c])
+        out[n] = seen
+    return out
+
+
+def searchable_variables(model: ExplainModel, given: Sequence[str], priority: Sequence[str]) -> list[str]:
+    """Given variables the robot can act on and that can change the outcome, in search order."""
+    anc = ancestors(model, model.outcome)
+    spec_order = [v.name for v in model.spec.model_variables]
+    order = [v for v in priority if v in spec_order] + [v for v in spec_order if v not in priority]
+    return [
+        v for v in order if v in given and v in anc and model.spec.variable(v).actionable
+    ]
+
+
+class Explainer:
+    """Runs searches on one model with one set of settings, caching P across searches.
+
+    The cache is exact: P depends only on (evidence, do); and when every parent of the outcome
+    is either given or intervened on, P is the outcome's CPT entry for that configuration
+    (the parents block every other path), so those queries share one key per configuration.
+    """
+
+    def __init__(self, model: ExplainModel, settings: SearchSettings):
+        self.model = model
+        self.settings = settings
+        self.outcome_parents = tuple(model.parents(model.outcome))
+        self._desc = descendants(model)
+        self._ordered = {
+            v.name: v.kind in ("continuous", "ordinal") for v in model.spec.model_variables
+        }
+        self._states = {v: list(model.states(v)) for v in model.nodes if v != model.outcome}
+        self._index = {v: {s: i for i, s in enumerate(st)} for v, st in self._states.items()}
+        self._p_cache: dict[tuple, float] = {}
+        self._support_cache: dict[tuple, int] = {}
+        self.queries = 0  # model.p_goal calls (cache misses)
+
+    # -- probabilities -------------------------------------------------------------------
+    def query(self, start: Mapping[str, str], states: Mapping[str, str]) -> tuple[float, dict[str, str]]:
+        """P(goal) of node `states` searched from failure `start`, and the outcome-parent
+        configuration it determines (parents that are given or intervened on)."""
+        changed = [v for v in states if states[v] != start[v]]
+        released: set[str] = set()
+        for v in changed:
+            released |= self._desc[v]
+        do = {v: states[v] for v in changed}
+        evidence = {v: s for v, s in states.items() if v not in do and v not in released}
+        fixed = {**evidence, **do}
+        config = {p: fixed[p] for p in self.outcome_parents if p in fixed}
+        if len(config) == len(self.outcome_parents):
+            key: tuple = ("cpt", tuple(config[p] for p in self.outcome_parents))
+        else:
+            key = ("q", tuple(sorted(evidence.items())), tuple(sorted(do.items())))
+        p = self._p_cache.get(key)
+        if p is None:
+            self.queries += 1
+            p = float(self.model.p_goal(evidence, do))
+            self._p_cache[key] = p
+        return p, config
+
+    def support(self, config: Mapping[str, str]) -> int:
+        """Training rows with this outcome-parent configuration (cached)."""
+        key = tuple(sorted(config.items()))
+        n = self._support_cache.get(key)
+        if n is None:
+            n = int(self.model.support(self.model.outcome, dict(config)))
+            self._support_cache[key] = n
+        return n
+
+    # -- the search ----------------------------------------------------------------------
+    def neighbours(self, var: str, state: str) -> list[str]:
+        """States one step from `state`: adjacent intervals (lower first) or other categories."""
+        st = self._states[var]
+        i = self._index[var][state]
+        if self._ordered.get(var, False):
+            return [st[j] for j in (i - 1, i + 1) if 0 <= j < len(st)]
+        return [s for s in st if s != state]
+
+    def search(self, start: Mapping[str, str], expand: bool = True) -> SearchResult:
+        """Breadth-first search from the failure's states `start` (model variable -> state).
+
+        Goal test on generation, as in Algorithm 1; once a level holds a solution the level is
+        completed so that every solution at the minimal depth is returned. `expand=False`
+        evaluates the failure alone (a tree of one node).
+        """
+        s = self.settings
+        start = dict(start)
+        for v, st in start.items():
+            if v not in self._index or st not in self._index[v]:
+                raise KeyError(f"{v}={st!r} is not a state of the model")
+        order = searchable_variables(self.model, list(start), s.priority)
+        rank = {v: i for i, v in enumerate(order)}
+        p0, config0 = self.query(start, start)
+        supported0 = self.support(config0) >= s.min_support
+        tree = [TreeNode(0, None, start, None, p0, supported0, False)]
+        best_p = p0 if supported0 else float("-inf")
+        key0 = tuple(start[v] for v in order)
+        seen = {key0}
+        level = [(0, start)] if expand else []
+        depth = 0
+        expanded = 0
+        solutions: list[Solution] = []
+        stop = "exhausted" if expand else "not_searched"
+        while level and not solutions:
+            if depth >= s.max_changes:
+                stop = "max_changes"
+                break
+            depth += 1
+            nxt: list[tuple[int, dict[str, str]]] = []
+            for node_id, node in level:
+                expanded += 1
+                for var in order:
+                    for new in self.neighbours(var, node[var]):
+                        child = {**node, var: new}
+                        key = tuple(child[v] for v in order)
+                        if key in seen:
+                            continue
+                        if len(tree) >= s.max_nodes:
+                            stop = "max_nodes"
+                            break
+                        seen.add(key)
+                        p, config = self.query(start, child)
+                        ok = self.support(config) >= s.min_support
+                        is_sol = ok and p > s.epsilon
+                        cid = len(tree)
+                        tree.append(TreeNode(cid, node_id, child, var, p, ok, is_sol))
+                        if ok:
+                            best_p = max(best_p, p)
+                        if is_sol:
+                            changed = tuple(sorted((v for v in order if child[v] != start[v]), key=rank.get))
+                            solutions.append(Solution(child, p, changed, depth, cid))
+                        nxt.append((cid, child))
+                    if stop == "max_nodes":
+                        break
+                if stop == "max_nodes":
+                    break
+            if stop == "max_nodes":
+                break
+            level = nxt
+        first = solutions[0] if solutions else None
+        others = tuple(sorted(solutions[1:], key=lambda x: -x.p))
+        return SearchResult(
+            start=start,
+            p_now=p0,
+            found=first is not None,
+            solution=first,
+            others=others,
+            best_p=best_p if best_p != float("-inf") else p0,
+            nodes_expanded=expanded,
+            tree=tuple(tree),
+            searchable=tuple(order),
+            stop_reason="" if first else stop,
+        )

@@ -1,0 +1,96 @@
+"""Sentences from the task spec's words (pipeline/tasks/*.yaml `words`), as in Table I.
+
+An ordered variable whose failed interval lies above the solution's reads with its `up`
+phrase ("too high": the value was higher than what would have worked), below with `down`.
+Consecutive changed variables with the same subject share one sentence, joined with "and",
+closed by the `relation` of the last of them, if it has one ("of the lower cube"). A categorical change reads
+"<subject> <old name>; <new name> would have worked.".
+"""
+
+from __future__ import annotations
+
+from typing import Mapping, Sequence
+
+from pipeline.tasks import TaskSpec, Variable
+
+
+def _join(phrases: Sequence[str]) -> str:
+    if len(phrases) == 1:
+        return phrases[0]
+    return ", ".join(phrases[:-1]) + " and " + phrases[-1]
+
+
+def _name(var: Variable, state: str) -> str:
+    return var.words.names.get(state, state)
+
+
+def _is_ordered_with_words(var: Variable) -> bool:
+    return var.kind in ("continuous", "ordinal") and bool(var.words.up or var.words.down)
+
+
+def direction_phrase(var: Variable, order: Sequence[str], was: str, fix: str) -> str:
+    """The `up` phrase if state `was` lies above `fix` in `order`, else the `down` phrase."""
+    up = order.index(was) > order.index(fix)
+    phrase = var.words.up if up else var.words.down
+    return phrase or f"{'too high' if up else 'too low'} in {var.name}"
+
+
+def contrast_sentence(
+    spec: TaskSpec,
+    states: Mapping[str, Sequence[str]],
+    failure: Mapping[str, str],
+    solution: Mapping[str, str],
+    changed: Sequence[str],
+) -> str:
+    """The explanation of moving the `changed` variables from `failure` to `solution`.
+
+    `states[var]` lists the variable's states in order (interval labels low to high);
+    `changed` gives the order of the phrases (the search priority order).
+    """
+    sentences: list[str] = []
+    group_subject: str | None = None
+    group: list[tuple[str, str]] = []  # (phrase, relation)
+
+    def flush() -> None:
+        nonlocal group, group_subject
+        if group:
+            # The relation of the group's last variable closes the sentence ("too high and
+            # too far to the front of the lower cube"); a variable without one ("too high")
+            # ends it bare.
+            body = " ".join([_join([p for p, _ in group]), group[-1][1]]).strip()
+            sentences.append(f"{group_subject} {body}.")
+        group, group_subject = [], None
+
+    for name in changed:
+        var = spec.variable(name)
+        subject = var.words.subject or f"The {name}"
+        if _is_ordered_with_words(var):
+            if subject != group_subject:
+                flush()
+                group_subject = subject
+            group.append((direction_phrase(var, states[name], failure[name], solution[name]), var.words.relation))
+        else:
+            flush()
+            sentences.append(
+                f"{subject} {_name(var, failure[name])}; {_name(var, solution[name])} would have worked."
+            )
+    flush()
+    return " ".join(sentences)
+
+
+def no_solution_sentence(epsilon: float, best_p: float, max_changes: int, reason: str = "") -> str:
+    """The result when nothing within the search limit reaches epsilon."""
+    limit = {
+        "max_changes": f" within {max_changes} interval changes",
+        "max_nodes": " within the search's node limit",
+    }.get(reason, "")
+    return (
+        f"No parametrization{limit} reaches P(success) > {epsilon:g} on enough training data; "
+        f"the best found is {best_p:.3f}."
+    )
+
+
+def success_sentence(spec: TaskSpec, p: float, epsilon: float) -> str:
+    """The result when the given parametrization already reaches epsilon."""
+    what = spec.outcome.success_words or "success"
+    return f"Nothing to correct: P({what}) = {p:.3f} > {epsilon:g}."

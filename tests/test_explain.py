@@ -1,0 +1,313 @@
+"""The closest-solution search, records and the explain/predict commands.
+
+The first half uses small hand-built networks that implement the search's model protocol
+(pipeline.explain.search.ExplainModel) with exact inference by enumeration, so every
+probability below is worked by hand. The second half fits a real CausalModel (pgmpy) on a
+generated table with a planted outcome rule.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+
+import numpy as np
+import pytest
+
+from pipeline.causal.discretize import Intervals
+from pipeline.errors import QueryError
+from pipeline.explain.query import check_complete, parse_assignments
+from pipeline.explain.records import FIELDS, explanation_record, read_explanations_jsonl, write_explanations
+from pipeline.explain.search import Explainer, SearchSettings, searchable_variables
+from pipeline.tasks import load_task
+
+
+class TinyNetwork:
+    """A discrete Bayesian network small enough for exact inference by enumeration."""
+
+    def __init__(self, spec, nodes, parents, states, cpts, intervals, support=None):
+        self.spec = spec
+        self.outcome = spec.outcome.name
+        self.nodes = nodes
+        self._parents = parents
+        self._states = states
+        self._cpts = cpts  # node -> f(state, parent_states dict) -> probability
+        self.intervals = intervals
+        self._support = support or (lambda config: 100)
+
+    def parents(self, node):
+        return list(self._parents.get(node, []))
+
+    def states(self, var):
+        return list(self._states[var])
+
+    def to_states(self, values):
+        states, outside = {}, []
+        for v, x in values.items():
+            if v in self.intervals:
+                i, out = self.intervals[v].index(x)
+                states[v] = self.intervals[v].labels[i]
+                if out:
+                    outside.append(v)
+            else:
+                states[v] = x
+        return states, outside
+
+    def p_goal(self, evidence, do={}):
+        fixed = {**evidence, **do}
+        free = [n for n in self.nodes if n not in fixed]
+        num = den = 0.0
+        for combo in itertools.product(*(self._states[n] for n in free)):
+            a = {**fixed, **dict(zip(free, combo))}
+            w = 1.0
+            for n in self.nodes:
+                if n in do:
+                    continue
+                w *= self._cpts[n](a[n], {p: a[p] for p in self.parents(n)})
+            den += w
+            if a[self.outcome] == "True":
+                num += w
+        return num / den
+
+    def support(self, var, config):
+        assert var == self.outcome
+        return self._support(config)
+
+
+CUBE_X = [0.0, 0.5, 1.0, 0.85, 0.1]  # P factor of xOff x1..x5 (and of yOff y1..y5)
+CUBE_Z = [1.0, 1.0, 0.95, 0.85, 0.6, 0.3, 0.1]  # P factor of dropOff z1..z7
+
+
+def cube_network(support=None):
+    """P(onTop | x, y, z) = CUBE_X[x] * CUBE_X[y] * CUBE_Z[z]; colours are not parents."""
+    spec = load_task("cube_stacking")
+    xy = (-0.03, -0.018, -0.006, 0.006, 0.018, 0.03)
+    z = (0.004, 0.018, 0.032, 0.045, 0.059, 0.073, 0.086, 0.099)
+    intervals = {
+        "xOff": Intervals("xOff", xy, tuple(f"x{i}" for i in range(1, 6))),
+        "yOff": Intervals("yOff", xy, tuple(f"y{i}" for i in range(1, 6))),
+        "dropOff": Intervals("dropOff", z, tuple(f"z{i}" for i in range(1, 8))),
+    }
+    states = {v: list(iv.labels) for v, iv in intervals.items()}
+    states.update(colorUp=["Red", "Blue", "Green", "Orange"], colorDown=["Red", "Blue", "Green", "Orange"])
+    states["onTop"] = ["False", "True"]
+    idx = lambda s: int(s[1:]) - 1  # noqa: E731  "x4" -> 3
+
+    def ontop(s, pa):
+        p = CUBE_X[idx(pa["xOff"])] * CUBE_X[idx(pa["yOff"])] * CUBE_Z[idx(pa["dropOff"])]
+        return p if s == "True" else 1 - p
+
+    uniform = {v: (lambda s, pa, n=len(states[v]): 1.0 / n) for v in states if v != "onTop"}
+    return TinyNetwork(
+        spec,
+        ["xOff", "yOff", "dropOff", "colorUp", "colorDown", "onTop"],
+        {"onTop": ["xOff", "yOff", "dropOff"]},
+        states,
+        {**uniform, "onTop": ontop},
+        intervals,
+        support,
+    )
+
+
+SIZE_GIVEN_TYPE = {"Glass": [0.8, 0.2, 0.0], "Plate": [0.1, 0.6, 0.3], "Bowl": [0.0, 0.2, 0.8]}
+IN_X = [0.5, 1.0, 0.5]
+IN_SIZE = [0.3, 0.7, 0.95]
+
+
+def sphere_network():
+    """contType -> contSize -> inCont <- xOff; P(inCont) = IN_X[x] * IN_SIZE[s]."""
+    spec = load_task("sphere_dropping")
+    intervals = {
+        "xOff": Intervals("xOff", (-0.06, -0.02, 0.02, 0.06), ("x1", "x2", "x3")),
+        "contSize": Intervals("contSize", (0.06, 0.12, 0.18, 0.3), ("s1", "s2", "s3")),
+    }
+    states = {
+        "xOff": ["x1", "x2", "x3"],
+        "contType": ["Glass", "Plate", "Bowl"],
+        "contSize": ["s1", "s2", "s3"],
+        "inCont": ["False", "True"],
+    }
+
+    def incont(s, pa):
+        p = IN_X[int(pa["xOff"][1]) - 1] * IN_SIZE[int(pa["contSize"][1]) - 1]
+        return p if s == "True" else 1 - p
+
+    return TinyNetwork(
+        spec,
+        ["xOff", "contType", "contSize", "inCont"],
+        {"contSize": ["contType"], "inCont": ["xOff", "contSize"]},
+        states,
+        {
+            "xOff": lambda s, pa: 1 / 3,
+            "contType": lambda s, pa: 1 / 3,
+            "contSize": lambda s, pa: SIZE_GIVEN_TYPE[pa["contType"]][int(s[1]) - 1],
+            "inCont": incont,
+        },
+        intervals,
+    )
+
+
+CUBE_PRIORITY = ("dropOff", "xOff", "yOff")
+
+
+def cube_start(x, y, z):
+    return {"xOff": x, "yOff": y, "dropOff": z, "colorUp": "Red", "colorDown": "Blue"}
+
+
+# -- the search, hand-worked -------------------------------------------------------------
+def test_colours_are_not_searched_as_they_are_not_ancestors_of_the_outcome():
+    m = cube_network()
+    assert searchable_variables(m, list(cube_start("x1", "y1", "z1")), CUBE_PRIORITY) == ["dropOff", "xOff", "yOff"]
+
+
+def test_table1_example2_two_minimal_solutions_first_by_priority():
+    # Start (x4, y3, z4): 0.85 * 1 * 0.85 = 0.7225. Depth 1: z3 -> 0.85 * 0.95 = 0.8075 and
+    # x3 -> 1 * 0.85 = 0.85 reach 0.8; nothing else does.
+    ex = Explainer(cube_network(), SearchSettings(epsilon=0.8, priority=CUBE_PRIORITY))
+    r = ex.search(cube_start("x4", "y3", "z4"))
+    assert r.p_now == pytest.approx(0.7225)
+    assert r.found and r.solution.changed == ("dropOff",)
+    assert r.solution.states["dropOff"] == "z3" and r.solution.p == pytest.approx(0.8075)
+    assert [(o.changed, o.p) for o in r.others] == [(("xOff",), pytest.approx(0.85))]
+    # Depth 1 is completed: the root's 6 children (z3, z5, x3, x5, y2, y4) and nothing deeper.
+    assert len(r.tree) == 7 and r.nodes_expanded == 1
+    assert r.best_p == pytest.approx(0.85)
+
+
+def test_priority_decides_which_minimal_solution_comes_first():
+    ex = Explainer(cube_network(), SearchSettings(priority=("xOff", "dropOff", "yOff")))
+    r = ex.search(cube_start("x4", "y3", "z4"))
+    assert r.solution.changed == ("xOff",) and [o.changed for o in r.others] == [("dropOff",)]
+
+
+def test_min_support_rejects_a_fix_resting_on_too_few_rows():
+    thin = {("x3", "y3", "z4")}
+    support = lambda c: 5 if (c["xOff"], c["yOff"], c["dropOff"]) in thin else 100  # noqa: E731
+    ex = Explainer(cube_network(support), SearchSettings(min_support=20, priority=CUBE_PRIORITY))
+    r = ex.search(cube_start("x4", "y3", "z4"))
+    assert r.solution.changed == ("dropOff",) and r.others == ()
+    node = next(n for n in r.tree if n.states["xOff"] == "x3")
+    assert node.p == pytest.approx(0.85) and not node.supported and not node.solution
+
+
+def test_table1_example1_needs_four_steps_on_two_variables():
+    # (x3, y5, z6): 1 * 0.1 * 0.3. Depth 4 holds (y4, z3) 0.85 * 0.95 and (y3, z4) 1 * 0.85;
+    # nothing at depth 3 does (best (y4, z4): 0.85 * 0.85).
+    ex = Explainer(cube_network(), SearchSettings(priority=CUBE_PRIORITY))
+    r = ex.search(cube_start("x3", "y5", "z6"))
+    assert r.p_now == pytest.approx(0.03)
+    assert r.solution.depth == 4 and set(r.solution.changed) == {"dropOff", "yOff"}
+    ps = sorted([r.solution.p] + [o.p for o in r.others])
+    assert ps == [pytest.approx(0.8075), pytest.approx(0.85)]
+
+
+def test_nothing_reaches_epsilon_is_a_result_with_the_best_p():
+    # Within 2 steps of (x4, y3, z4) the best is (x3, y3, z3): 1 * 1 * 0.95.
+    ex = Explainer(cube_network(), SearchSettings(epsilon=0.99, max_changes=2, priority=CUBE_PRIORITY))
+    r = ex.search(cube_start("x4", "y3", "z4"))
+    assert not r.found and r.solution is None and r.others == ()
+    assert r.best_p == pytest.approx(0.95) and r.stop_reason == "max_changes"
+
+
+def test_cache_answers_repeated_configurations_without_the_model():
+    ex = Explainer(cube_network(), SearchSettings(priority=CUBE_PRIORITY))
+    ex.search(cube_start("x4", "y3", "z4"))
+    first = ex.queries
+    ex.search(cube_start("x4", "y3", "z4") | {"colorUp": "Green"})  # same parent configurations
+    assert first == 7 and ex.queries == first
+
+
+def test_derived_variables_contsize_given_makes_conttype_irrelevant():
+    m = sphere_network()
+    ex = Explainer(m, SearchSettings())
+    a, _ = ex.query(*(2 * [{"xOff": "x2", "contType": "Glass", "contSize": "s1"}]))
+    b, _ = ex.query(*(2 * [{"xOff": "x2", "contType": "Bowl", "contSize": "s1"}]))
+    assert a == pytest.approx(0.3) and b == pytest.approx(0.3)
+
+
+def test_intervening_on_the_type_releases_its_size():
+    # do(contType=Bowl) with the glass's size released: 1.0 * (0.2 * 0.7 + 0.8 * 0.95) = 0.90;
+    # Plate: 0.1 * 0.3 + 0.6 * 0.7 + 0.3 * 0.95 = 0.735; do(contSize=s2): 0.7.
+    m = sphere_network()
+    ex = Explainer(m, SearchSettings(priority=("xOff", "contSize", "contType")))
+    r = ex.search({"xOff": "x2", "contType": "Glass", "contSize": "s1"})
+    ps = {n.changed_var + "=" + n.states[n.changed_var]: n.p for n in r.tree[1:]}
+    assert ps["contType=Bowl"] == pytest.approx(0.90)
+    assert ps["contType=Plate"] == pytest.approx(0.735)
+    assert ps["contSize=s2"] == pytest.approx(0.7)
+    assert r.solution.changed == ("contType",) and r.solution.p == pytest.approx(0.90)
+
+
+# -- records -----------------------------------------------------------------------------
+def test_record_has_the_design_fields_and_a_sentence():
+    ex = Explainer(cube_network(), SearchSettings(priority=CUBE_PRIORITY))
+    rec = explanation_record(ex, {"xOff": 0.015, "yOff": 0.0, "dropOff": 0.05, "colorUp": "Red", "colorDown": "Red"}, trial_id="t1")
+    assert tuple(rec) == FIELDS
+    assert rec["intervals"] == {"xOff": "x4", "yOff": "y3", "dropOff": "z4", "colorUp": "Red", "colorDown": "Red"}
+    assert rec["sentence"] == "The upper cube was stacked too high."
+    assert rec["other_solutions"][0]["sentence"] == "The upper cube was stacked too far to the right of the lower cube."
+    assert rec["tree"][0] == {
+        "id": 0, "parent": None, "intervals": rec["intervals"], "changed_var": None,
+        "p": pytest.approx(0.7225), "supported": True, "solution": False,
+    }
+
+
+def test_outside_range_is_flagged_and_explained():
+    ex = Explainer(cube_network(), SearchSettings(priority=CUBE_PRIORITY))
+    rec = explanation_record(ex, {"xOff": 0.05, "yOff": 0.0, "dropOff": 0.05})
+    assert rec["outside_range"] == ["xOff"] and rec["intervals"]["xOff"] == "x5" and rec["found"]
+
+
+def test_predicted_success_is_not_searched():
+    ex = Explainer(cube_network(), SearchSettings(priority=CUBE_PRIORITY))
+    rec = explanation_record(ex, {"xOff": 0.0, "yOff": 0.0, "dropOff": 0.01})
+    assert not rec["found"] and len(rec["tree"]) == 1 and rec["sentence"].startswith("Nothing to correct")
+
+
+def test_records_round_trip_parquet_and_jsonl(tmp_path):
+    import pyarrow.parquet as pq
+
+    spec = load_task("cube_stacking")
+    ex = Explainer(cube_network(), SearchSettings(priority=CUBE_PRIORITY))
+    recs = [
+        explanation_record(ex, {"xOff": 0.015, "yOff": 0.0, "dropOff": 0.05}, trial_id="a", source="sim"),
+        explanation_record(ex, {"xOff": 0.0, "yOff": 0.02, "dropOff": 0.08}, trial_id="b", source="real", robot="ur3"),
+    ]
+    write_explanations(spec, recs, tmp_path / "e.parquet", tmp_path / "e.jsonl")
+    t = pq.read_table(tmp_path / "e.parquet")
+    assert t.column_names == list(FIELDS) and t.num_rows == 2
+    row = t.to_pylist()[1]
+    assert row["robot"] == "ur3" and row["intervals"]["yOff"] == "y5" and row["values"]["colorUp"] is None
+    assert row["tree"][1]["parent"] == 0
+    back = read_explanations_jsonl(tmp_path / "e.jsonl")
+    assert [b["trial_id"] for b in back] == ["a", "b"] and back[0]["changed"] == ["dropOff"]
+    assert json.loads(json.dumps(back[0]))["tree"][0]["parent"] is None
+    assert not list(tmp_path.glob(".*tmp"))
+
+
+# -- query parsing -------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "items, message",
+    [
+        (["zOff=1"], "valid: xOff, yOff, dropOff, colorUp, colorDown"),
+        (["xOff=abc"], "not a number"),
+        (["colorUp=Pink"], "valid: Red, Blue, Green, Orange"),
+        (["xOff"], "expected name=value"),
+        (["xOff=2"], "physically plausible range"),
+        (["xOff=0", "xOff=1"], "given twice"),
+    ],
+)
+def test_bad_queries_name_the_valid_choices(items, message):
+    with pytest.raises(QueryError, match=message):
+        parse_assignments(load_task("cube_stacking"), items)
+
+
+def test_scaling_factor_is_not_a_model_variable():
+    with pytest.raises(QueryError, match="not a variable of the causal model"):
+        parse_assignments(load_task("sphere_dropping"), ["scalingFactor=0.5"])
+
+
+def test_missing_parent_is_an_error_listing_required_and_optional():
+    spec = load_task("cube_stacking")
+    with pytest.raises(QueryError, match="missing dropOff; required .*xOff, yOff, dropOff; optional: colorUp, colorDown"):
+        check_complete(spec, {"xOff": 0.0, "yOff": 0.0}, ["xOff", "yOff", "dropOff"])
