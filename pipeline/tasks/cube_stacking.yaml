@@ -36,7 +36,7 @@ variables:
     actionable: true
     bins: 7
     physical_range: [0.0, 0.3]
-    words: {subject: The upper cube was stacked, up: too high, down: too low, relation: of the lower cube}
+    words: {subject: The upper cube was stacked, up: too high, down: too low}
   - name: colorUp
     kind: categorical
     categories: [Red, Blue, Green, Orange]
