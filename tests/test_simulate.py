@@ -1,0 +1,271 @@
+"""The simulate stage: chunks read back whole, determinism across workers and chunk sizes,
+resume after a real kill, refusal to mix runs, bad input. Real pybullet, real MCAP, small N."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from pipeline import schema
+from pipeline.cli import main
+from pipeline.cli.simulate import provenance
+from pipeline.errors import ParamsError, RecordingError, SpecError
+from pipeline.recording.reader import read_metadata, read_recording
+from pipeline.simulate import check_folder, make_plan, run_simulation
+
+CLI = "import sys; from pipeline.cli import main; sys.exit(main(sys.argv[1:]))"
+# Fields that depend on where a trial sits in its file, not on the trial.
+PLACEMENT = {"t_start_ns", "t_end_ns"}
+
+
+def read_folder(folder: Path) -> tuple[dict[str, dict], dict]:
+    """trial_id -> trial message (placement fields dropped), and trial_id -> trajectory."""
+    trials, trajs = {}, {}
+    for path in sorted(folder.glob(schema.CHUNK_GLOB)):
+        rec = read_recording(path)  # CRCs validated
+        for t in rec.trials:
+            assert t["trial_id"] not in trials, f"duplicate {t['trial_id']} in {path}"
+            trials[t["trial_id"]] = {k: v for k, v in t.items() if k not in PLACEMENT}
+        trajs.update(rec.trajectories)
+    return trials, trajs
+
+
+@pytest.fixture(scope="module")
+def prov():
+    return provenance()
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory, prov):
+    """30 cube trials, one worker, chunks of 8, every trajectory kept."""
+    out = tmp_path_factory.mktemp("ref")
+    plan = make_plan("cube_stacking", 30, seed=3, chunk_size=8, trajectories="all")
+    summary = run_simulation(plan, out, prov, workers=1)
+    return plan, out, summary
+
+
+def test_chunks_hold_exactly_n_trials_with_crcs(reference):
+    plan, out, summary = reference
+    files = sorted(out.glob(schema.CHUNK_GLOB))
+    assert [f.name for f in files] == [schema.chunk_name(i) for i in range(4)]
+    trials, trajs = read_folder(out)
+    assert sorted(trials) == [plan.trial_id(k) for k in range(30)]
+    assert summary.trials == summary.simulated == 30
+    assert summary.successes == sum(t["onTop"] for t in trials.values())
+    t = trials[plan.trial_id(0)]
+    assert (t["source"], t["robot"], t["operator"], t["task"], t["seed"], t["profile"]) == (
+        "sim", None, None, "cube_stacking", 3, "default"
+    )
+    assert t["steps"] > 0 and t["sim_seconds"] == pytest.approx(t["steps"] / 240.0)
+    for v in plan.spec.variables:
+        assert v.name in t
+    assert -0.03 <= t["xOff"] <= 0.03 and t["colorUp"] in ("Red", "Blue", "Green", "Orange")
+    # every trial kept its trajectory ("all"), both bodies, starting at release
+    assert set(trajs) == set(trials)
+    tr = trajs[plan.trial_id(0)]
+    assert tr.bodies == ("cube_down", "cube_up") and tr.t[0] == 0.0 and len(tr) > 2
+    meta = read_metadata(files[0])
+    run = meta[schema.RUN_METADATA]
+    assert json.loads(run["params"])["seed"] == 3
+    assert run["fingerprint"] == plan.fingerprint()
+    for key in ("git_commit", "pybullet_version", "whyfail_version", "python_version", "created_utc"):
+        assert run[key]
+    chunk = meta[schema.CHUNK_METADATA]
+    assert (chunk["index"], chunk["trials"], chunk["first_trial_id"]) == ("0", "8", plan.trial_id(0))
+    assert read_metadata(files[-1])[schema.CHUNK_METADATA]["trials"] == "6"
+
+
+def test_same_trials_whatever_workers_and_chunk_size(reference, tmp_path, prov):
+    plan, out, _ = reference
+    other = make_plan("cube_stacking", 30, seed=3, chunk_size=7, trajectories="all")
+    run_simulation(other, tmp_path, prov, workers=2)
+    assert len(list(tmp_path.glob(schema.CHUNK_GLOB))) == 5
+    want, want_traj = read_folder(out)
+    got, got_traj = read_folder(tmp_path)
+    assert got == want
+    for tid, tr in want_traj.items():
+        np.testing.assert_array_equal(got_traj[tid].positions, tr.positions)
+        np.testing.assert_array_equal(got_traj[tid].t, tr.t)
+
+
+def test_other_seed_gives_other_trials(reference, tmp_path, prov):
+    plan, out, _ = reference
+    run_simulation(make_plan("cube_stacking", 8, seed=4, chunk_size=8), tmp_path, prov, workers=1)
+    a, _ = read_folder(out)
+    b, _ = read_folder(tmp_path)
+    assert [t["xOff"] for t in b.values()] != [a[plan.trial_id(k)]["xOff"] for k in range(8)]
+
+
+def test_trajectory_modes(tmp_path, prov):
+    plan = make_plan("cube_stacking", 24, seed=1, chunk_size=24, trajectories="failures")
+    run_simulation(plan, tmp_path / "f", prov, workers=1)
+    trials, trajs = read_folder(tmp_path / "f")
+    assert 0 < len(trajs) < 24  # this seed has both successes and failures
+    assert set(trajs) == {tid for tid, t in trials.items() if not t["onTop"]}
+    assert all(t["has_trajectory"] == (not t["onTop"]) for t in trials.values())
+
+    run_simulation(make_plan("cube_stacking", 24, seed=1, chunk_size=24, trajectories="none"), tmp_path / "n", prov, workers=1)
+    none_trials, none_trajs = read_folder(tmp_path / "n")
+    assert none_trajs == {} and not any(t["has_trajectory"] for t in none_trials.values())
+    # outcomes do not depend on whether a trajectory was recorded
+    assert {k: v["onTop"] for k, v in none_trials.items()} == {k: v["onTop"] for k, v in trials.items()}
+
+    kept = []
+    for run in ("a", "b"):
+        p = make_plan("cube_stacking", 24, seed=1, chunk_size=24, trajectories="fraction", trajectory_fraction=0.5)
+        run_simulation(p, tmp_path / run, prov, workers=1)
+        kept.append(set(read_folder(tmp_path / run)[1]))
+    assert kept[0] == kept[1] and 3 <= len(kept[0]) <= 21
+
+
+def _wait_for_chunk(proc: subprocess.Popen, out: Path, timeout: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if out.exists() and any(out.glob(schema.CHUNK_GLOB)):
+            return
+        if proc.poll() is not None:
+            raise AssertionError(f"run ended before the kill: {proc.communicate()}")
+        time.sleep(0.002)
+    raise AssertionError("no chunk appeared")
+
+
+def test_resume_after_kill(tmp_path, prov):
+    out = tmp_path / "run"
+    args = ["simulate", "cube_stacking", "--trials", "600", "--chunk-size", "40", "--seed", "5",
+            "--workers", "1", "--out", str(out)]
+    env = {**os.environ, "CI": "true"}
+    proc = subprocess.Popen([sys.executable, "-c", CLI, *args], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    _wait_for_chunk(proc, out)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    assert proc.returncode == -signal.SIGKILL
+    landed = sorted(out.glob(schema.CHUNK_GLOB))
+    assert 1 <= len(landed) < 15
+    # what a crash can leave besides: a temporary file, and a damaged chunk (cut short)
+    (out / ".chunk-000099.mcap.abc.tmp").write_bytes(b"partial")
+    damaged = landed[0]
+    damaged.write_bytes(damaged.read_bytes()[:500])
+
+    assert main(args) == 0
+    assert not list(out.glob(".chunk-*.tmp"))
+    trials, _ = read_folder(out)
+    plan = make_plan("cube_stacking", 600, seed=5, chunk_size=40)
+    assert sorted(trials) == [plan.trial_id(k) for k in range(600)]
+    # exactly the trials of an uninterrupted run (first two chunks' worth compared)
+    ref = tmp_path / "ref"
+    run_simulation(make_plan("cube_stacking", 80, seed=5, chunk_size=40), ref, prov, workers=1)
+    want, _ = read_folder(ref)
+    assert {k: trials[k] for k in want} == want
+
+
+def test_grow_then_refuse_shrink(tmp_path, prov):
+    run_simulation(make_plan("cube_stacking", 10, seed=2, chunk_size=4), tmp_path, prov, workers=1)
+    summary = run_simulation(make_plan("cube_stacking", 14, seed=2, chunk_size=4), tmp_path, prov, workers=1)
+    # chunks 0 and 1 are kept; chunk 2 (2 trials before, 4 now) is redone; chunk 3 is new
+    assert (summary.chunks_resumed, summary.chunks_written, summary.simulated) == (2, 2, 6)
+    trials, _ = read_folder(tmp_path)
+    assert len(trials) == 14
+    with pytest.raises(RecordingError, match=r"chunk-000002\.mcap: chunk 2 lies beyond this run.s 8 trials"):
+        run_simulation(make_plan("cube_stacking", 8, seed=2, chunk_size=4), tmp_path, prov, workers=1)
+
+
+def test_refuses_to_mix_params(tmp_path, prov, capsys):
+    run_simulation(make_plan("cube_stacking", 6, seed=0, chunk_size=3), tmp_path, prov, workers=1)
+    before = {p.name: p.read_bytes() for p in tmp_path.glob(schema.CHUNK_GLOB)}
+    with pytest.raises(RecordingError, match=r"chunk-000000\.mcap.*seed: 0 in the file, 1 now"):
+        check_folder(tmp_path, make_plan("cube_stacking", 6, seed=1, chunk_size=3))
+    overrides = {"default": {"cube_stacking": {"friction": 0.9}}}
+    with pytest.raises(RecordingError, match=r"physics\.friction: 0\.4 in the file, 0\.9 now"):
+        check_folder(tmp_path, make_plan("cube_stacking", 6, chunk_size=3, physics_overrides=overrides))
+    code = main(["simulate", "cube_stacking", "--trials", "6", "--chunk-size", "2", "--out", str(tmp_path)])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "chunk-000000.mcap" in err and "chunk_size: 3 in the file, 2 now" in err
+    assert {p.name: p.read_bytes() for p in tmp_path.glob(schema.CHUNK_GLOB)} == before
+    # --overwrite replaces them
+    assert main(["simulate", "cube_stacking", "--trials", "4", "--chunk-size", "2", "--out", str(tmp_path),
+                 "--overwrite", "--workers", "1"]) == 0
+    assert sorted(p.name for p in tmp_path.glob(schema.CHUNK_GLOB)) == [schema.chunk_name(0), schema.chunk_name(1)]
+
+
+def _params_file(tmp_path: Path, section: dict) -> str:
+    path = tmp_path / "params.yaml"
+    path.write_text(yaml.safe_dump({"simulate": section}))
+    return str(path)
+
+
+@pytest.mark.parametrize(
+    "argv, section, message",
+    [
+        (["simulate", "cube_stack", "--trials", "5"], None, "unknown task 'cube_stack'"),
+        (["simulate", "cube_stacking", "--trials", "0"], None, "trials must be a positive integer"),
+        (["simulate", "cube_stacking", "--trials", "-3"], None, "trials must be a positive integer"),
+        (["simulate", "cube_stacking", "--trials", "5", "--profile", "moon"], None, "unknown physics profile 'moon'"),
+        (["simulate", "cube_stacking", "--trials", "5", "--chunk-size", "0"], None, "chunk size must be a positive"),
+        (["simulate", "cube_stacking", "--trials", "5"], {"seeed": 1}, "seeed"),
+        (["simulate", "cube_stacking", "--trials", "5"], {"trials": {"cube_stacking": -1}}, "trials.cube_stacking"),
+        (["simulate", "cube_stacking", "--trials", "5"], {"ranges": {"cube_stacking": {"xOff": [0.02, -0.02]}}},
+         "ranges.cube_stacking.xOff: range min 0.02 >= max -0.02"),
+        (["simulate", "cube_stacking", "--trials", "5"], {"ranges": {"cube_stacking": {"colorUp": [0, 1]}}},
+         "not a uniformly sampled variable"),
+        (["simulate", "cube_stacking", "--trials", "5"], {"physics": {"default": {"cube_stacking": {"frcition": 1}}}},
+         "physics.default.cube_stacking: invalid params: frcition"),
+        (["simulate", "cube_stacking", "--trials", "5"], {"physics": {"default": {"cube_stacking": {"friction": -1}}}},
+         "friction"),
+        (["simulate", "cube_stacking", "--trials", "5"], {"physics": {"lunar": {}}}, "unknown physics profile 'lunar'"),
+    ],
+)
+def test_bad_input_exits_2_before_simulating(tmp_path, capsys, argv, section, message):
+    out = tmp_path / "out"
+    argv = [*argv, "--out", str(out)]
+    if section is not None:
+        argv = [argv[0], "--params", _params_file(tmp_path, section), *argv[1:]]
+    assert main(argv) == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_plan_errors_are_typed():
+    with pytest.raises(SpecError):
+        make_plan("juggling", 5)
+    with pytest.raises(ParamsError, match="trajectories must be one of"):
+        make_plan("cube_stacking", 5, trajectories="some")
+    with pytest.raises(ParamsError, match="executor must be one of"):
+        run_simulation(make_plan("cube_stacking", 1), "unused", {}, executor="dask")
+
+
+def test_ranges_override_narrows_sampling(tmp_path, prov):
+    plan = make_plan("cube_stacking", 12, chunk_size=12, ranges={"cube_stacking": {"xOff": [0.0, 0.001]}})
+    run_simulation(plan, tmp_path, prov, workers=1)
+    trials, _ = read_folder(tmp_path)
+    assert all(0.0 <= t["xOff"] <= 0.001 for t in trials.values())
+
+
+def test_ray_missing_is_a_clear_error(monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # makes `import ray` fail
+    with pytest.raises(ParamsError, match=r"pip install 'whyfail\[ray\]'"):
+        run_simulation(make_plan("cube_stacking", 1), "unused", {}, executor="ray")
+
+
+def test_ray_executor_gives_the_same_trials(reference, tmp_path, prov):
+    ray = pytest.importorskip("ray")
+    plan, out, _ = reference
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        run_simulation(make_plan("cube_stacking", 16, seed=3, chunk_size=8, trajectories="all"), tmp_path, prov,
+                       executor="ray")
+    finally:
+        ray.shutdown()
+    got, _ = read_folder(tmp_path)
+    want, _ = read_folder(out)
+    assert got == {k: want[k] for k in got} and len(got) == 16
