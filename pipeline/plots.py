@@ -287,3 +287,60 @@ def plot_dag(
     if title:
         ax.set_title(title, fontsize=11)
     return _save(fig, path)
+
+
+# --- the figures of one task, from a model and its sim2real result ------------------------------
+
+
+def _heatmap(model, title: str, grid: np.ndarray, axes: Sequence[str]) -> Heatmap:
+    from pipeline import sim2real
+
+    (fx, _), (fy, _) = (sim2real.display_factor(model, v) for v in axes)
+    return Heatmap(title, grid, np.asarray(model.intervals[axes[0]].edges) * fx, np.asarray(model.intervals[axes[1]].edges) * fy)
+
+
+def write_task_figures(model, result, out_dir: str | Path, axes: Sequence[str], cpt_panels: Sequence[str] | None = None) -> list[Path]:
+    """Write the figures of one task into `out_dir` and return their paths:
+    cpt_<task>.png (Fig. 6 / 9), sim2real_<task>_<robot>.png per robot (Fig. 7 / 8),
+    dag_<task>.png (Fig. 5, hand-directed arcs in blue)."""
+    from pipeline import sim2real
+
+    out_dir = Path(out_dir)
+    task = result.task
+    written = []
+    x_label, y_label = (sim2real.axis_label(model, v) for v in axes)
+    panel_vars = sim2real.cpt_panel_variables(model, axes, cpt_panels)
+    panels = [_heatmap(model, t, g, axes) for t, g in sim2real.cpt_panels(model, axes, panel_vars)]
+    pts = result.points
+    rect = None
+    if len(pts) and all(v in pts for v in axes):
+        (fx, _), (fy, _) = (sim2real.display_factor(model, v) for v in axes)
+        xs, ys = pts[axes[0]].astype(float) * fx, pts[axes[1]].astype(float) * fy
+        if xs.notna().all() and ys.notna().all():
+            rect = (xs.min(), ys.min(), xs.max(), ys.max())
+    given = ", ".join([*axes, *panel_vars])
+    cols = len(model.states(panel_vars[-1])) if len(panel_vars) == 2 else None
+    written.append(plot_cpt(out_dir / f"cpt_{task}.png", panels, x_label, y_label,
+                            f"{task}: P({model.outcome} | {given})" + (", real-robot range in red" if rect else ""),
+                            cols=cols, rect=rect))
+    if all(v in result.point_vars for v in axes):
+        (fx, _), (fy, _) = (sim2real.display_factor(model, v) for v in axes)
+        for robot in sorted(pts["robot"].unique()):
+            mine = pts[pts["robot"] == robot]
+            rows = []
+            for panel in sim2real.point_panels(mine, result.point_vars, axes):
+                first = panel.iloc[0]
+                evidence = {v: first[f"{v}_interval"] for v in result.point_vars
+                            if v not in axes and first[f"{v}_interval"] is not None}
+                grid = sim2real.cpt_grid(model, axes[0], axes[1], evidence)
+                title = sim2real.panel_title(model, panel, result.point_vars, axes)
+                real = Measured(panel[axes[0]].to_numpy(float) * fx, panel[axes[1]].to_numpy(float) * fy,
+                                panel["successes"].to_numpy(), panel["trials"].to_numpy())
+                rows.append(Comparison(title, _heatmap(model, title, grid, axes), real, panel["p_model"].to_numpy()))
+            acc = result.summary["accuracy"][robot]
+            head = (f"{task}, {robot}: model vs real, sim2real accuracy {acc['value']:.2f} "
+                    f"[{acc['ci_low']:.2f}, {acc['ci_high']:.2f}]")
+            written.append(plot_sim_vs_real(out_dir / f"sim2real_{task}_{robot}.png", rows, x_label, y_label, head))
+    written.append(plot_dag(out_dir / f"dag_{task}.png", list(model.nodes), list(model.edges),
+                            list(model.hand_oriented), model.outcome, f"{task}: learned DAG"))
+    return written

@@ -181,6 +181,44 @@ def _sort_key(key: tuple) -> tuple:
     return tuple((v is None, v if v is not None else 0) for v in key)
 
 
+def point_keys(trials: pd.DataFrame, point_vars: Sequence[str]) -> list[tuple]:
+    """The point key (values of `point_vars`, None where missing) of every row."""
+    frame = trials[list(point_vars)].astype(object)
+    return [tuple(_key_value(v) for v in row) for row in frame.itertuples(index=False)]
+
+
+def point_ids(keys: Iterable[tuple]) -> dict[tuple, str]:
+    """Ids p01, p02, ... of the distinct keys, in sorted key order."""
+    return {k: f"p{i + 1:02d}" for i, k in enumerate(sorted(set(keys), key=_sort_key))}
+
+
+def point_settings(trials: pd.DataFrame, spec: TaskSpec, point_vars: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """Per point id, the sampled variables' values the real trials there agree on.
+
+    These are what a re-simulation at the point can set: the point's own values plus any
+    other sampled variable every real trial at the point recorded with one value (e.g. the
+    sphere's scalingFactor). Variables left out are drawn from the task's sampling.
+    """
+    real = trials[trials["source"] == "real"]
+    keys = point_keys(real, point_vars)
+    ids = point_ids(keys)
+    by_point: dict[str, list[int]] = {}
+    for row, key in enumerate(keys):
+        by_point.setdefault(ids[key], []).append(row)
+    out: dict[str, dict[str, Any]] = {}
+    for pid, rows in sorted(by_point.items()):
+        settings: dict[str, Any] = {}
+        for v in spec.sampled_variables:
+            if v.name not in real:
+                continue
+            vals = {_key_value(x) for x in real[v.name].astype(object).iloc[rows]}
+            if len(vals) == 1 and None not in vals:
+                val = real[v.name].iloc[rows[0]]
+                settings[v.name] = float(val) if v.is_continuous else str(val)
+        out[pid] = settings
+    return out
+
+
 def evaluation_points(
     trials: pd.DataFrame, spec: TaskSpec, point_vars: Sequence[str], level: float = 0.95
 ) -> pd.DataFrame:
@@ -199,9 +237,9 @@ def evaluation_points(
     if real.empty:
         return pd.DataFrame(columns=[*POINT_COLUMNS[:3], *point_vars, *POINT_COLUMNS[3:]])
     robots = real["robot"].astype(object).where(real["robot"].notna(), "unknown").astype(str)
-    keys = [tuple(_key_value(row[v]) for v in point_vars) for _, row in real[list(point_vars)].astype(object).iterrows()]
+    keys = point_keys(real, point_vars)
     ok = success_of(real[spec.outcome.name], spec)
-    ids = {k: f"p{i + 1:02d}" for i, k in enumerate(sorted(set(keys), key=_sort_key))}
+    ids = point_ids(keys)
     counts: dict[tuple[str, tuple], list[int]] = {}
     for robot, key, s in zip(robots, keys, ok):
         c = counts.setdefault((robot, key), [0, 0])
@@ -288,7 +326,7 @@ def summarize(
     against those simulated trials at the same points, and the simulation's against reality."""
     task = str(points["task"].iloc[0])
     robots = sorted(points["robot"].unique())
-    res: dict[str, Any] = {"robots": {}, "correspondence": {}}
+    res: dict[str, Any] = {"accuracy": {}, "correspondence": {}}
     for robot in robots:
         p = points[points["robot"] == robot]
         fig = bootstrap_agreement(
@@ -297,7 +335,7 @@ def summarize(
         entry = fig.as_dict()
         entry["outside_points"] = int((p["outside"] != "").sum())
         entry["single_trial_points"] = int((p["trials"] == 1).sum())
-        res["robots"][robot] = entry
+        res["accuracy"][robot] = entry
     for i, ra in enumerate(robots):
         for rb in robots[i + 1 :]:
             sp = shared_points(points, ra, rb)
@@ -335,3 +373,274 @@ def unique_points(points: pd.DataFrame, point_vars: Iterable[str]) -> pd.DataFra
     keep = ["point", *point_vars, *[f"{v}_interval" for v in point_vars], "p_model", "outside"]
     keep = [c for c in keep if c in points]
     return points[keep].drop_duplicates("point").sort_values("point", ignore_index=True)
+
+
+# --- what the figures show -------------------------------------------------------------------
+
+
+def display_factor(model, var: str) -> tuple[float, str]:
+    """(factor, unit) turning a continuous variable's SI values into the printed unit (cm)."""
+    iv = model.intervals[var]
+    unit = iv.printed_unit
+    return (100.0 if unit == "cm" and iv.unit == "m" else 1.0), unit
+
+
+def axis_label(model, var: str) -> str:
+    """`xOff (cm)` for a continuous variable, the name alone otherwise."""
+    if var in model.intervals:
+        return f"{var} ({display_factor(model, var)[1]})"
+    return var
+
+
+def state_title(model, var: str, state: str) -> str:
+    """A state as a panel title: `dropOff z2: (1.8, 3.2] cm`, or `contType = Bowl`."""
+    if var not in model.intervals:
+        return f"{var} = {state}"
+    iv = model.intervals[var]
+    i = iv.labels.index(state)
+    factor, unit = display_factor(model, var)
+    lo, hi = iv.bounds(i)
+    opening = "[" if i == 0 else "("
+    return f"{var} {state}: {opening}{lo * factor:.1f}, {hi * factor:.1f}] {unit}"
+
+
+def cpt_grid(model, x_var: str, y_var: str, evidence: dict[str, str]) -> np.ndarray:
+    """P(goal | x interval i, y interval j, evidence) as grid[j, i]; NaN where the model has
+    no data behind the cell (an unsupported configuration of the outcome's parents)."""
+    xs, ys = model.states(x_var), model.states(y_var)
+    grid = np.empty((len(ys), len(xs)))
+    supported = getattr(model, "supported", None)
+    for j, ys_ in enumerate(ys):
+        for i, xs_ in enumerate(xs):
+            ev = {**evidence, x_var: xs_, y_var: ys_}
+            if supported is not None and not supported(ev):
+                grid[j, i] = math.nan
+            else:
+                grid[j, i] = model.p_goal(ev)
+    return grid
+
+
+def cpt_panel_variables(model, axes: Sequence[str], panels: Sequence[str] | None = None) -> list[str]:
+    """The variables that get one panel per state: the given ones, or the outcome's parents
+    other than the two axes (at most two: further parents are marginalized)."""
+    if panels is not None:
+        return list(panels)
+    rest = [p for p in model.parents(model.outcome) if p not in axes]
+    if len(rest) > 2:
+        log.warning("CPT figure: %d further parents of %s; panels for %s, %s marginalized",
+                    len(rest), model.outcome, rest[:2], rest[2:])
+    return rest[:2]
+
+
+def cpt_panels(model, axes: Sequence[str], panel_vars: Sequence[str]) -> list[tuple[str, np.ndarray]]:
+    """(title, grid) for every combination of the panel variables' states (first varies slowest)."""
+    x_var, y_var = axes
+    combos: list[dict[str, str]] = [{}]
+    for v in panel_vars:
+        combos = [{**c, v: s} for c in combos for s in model.states(v)]
+    out = []
+    for ev in combos:
+        title = ", ".join(state_title(model, v, s) for v, s in ev.items()) or f"P({model.outcome})"
+        out.append((title, cpt_grid(model, x_var, y_var, ev)))
+    return out
+
+
+def point_panels(points: pd.DataFrame, point_vars: Sequence[str], axes: Sequence[str]) -> list[pd.DataFrame]:
+    """The points of one robot split by the values of the point variables other than the axes
+    (cube: one panel per dropOff value; sphere: one per container), in point order."""
+    others = [v for v in point_vars if v not in axes]
+    if not others:
+        return [points]
+    keys = points[others].astype(object).apply(lambda r: tuple(_key_value(v) for v in r), axis=1)
+    order = sorted(set(keys), key=_sort_key)
+    return [points[keys == k] for k in order]
+
+
+def panel_title(model, panel: pd.DataFrame, point_vars: Sequence[str], axes: Sequence[str]) -> str:
+    """`dropOff = 2.0 cm (z2)` / `contType = Bowl, contSize = 14.2 cm (s3), ...`."""
+    parts = []
+    first = panel.iloc[0]
+    for v in point_vars:
+        if v in axes or _key_value(first[v]) is None:
+            continue
+        if v in model.intervals:
+            factor, unit = display_factor(model, v)
+            parts.append(f"{v} = {float(first[v]) * factor:.1f} {unit} ({first[f'{v}_interval']})")
+        else:
+            parts.append(f"{v} = {first[v]}")
+    return ", ".join(parts) or "all points"
+
+
+# --- the simulated reference at the same points ------------------------------------------------
+
+REFERENCE_COLUMNS = ["point", "sim_trials", "sim_successes", "sim_discarded", "p_sim"]
+
+
+def _point_interval_states(point: pd.Series, point_vars: Sequence[str]) -> dict[str, str]:
+    return {v: point[f"{v}_interval"] for v in point_vars if _key_value(point[v]) is not None}
+
+
+def simulate_points(
+    run_trial,
+    model,
+    spec: TaskSpec,
+    points: pd.DataFrame,
+    point_vars: Sequence[str],
+    settings: dict[str, dict[str, Any]],
+    trials_per_point: int,
+    seed: int,
+) -> pd.DataFrame:
+    """Fresh simulated trials at each point (never seen by the model): P_sim per point.
+
+    `run_trial(values, rng) -> (all values, outcome)` runs one trial. Trial i of a point sets
+    the point's `settings` and draws every other sampled variable from the task's sampling
+    with a generator seeded by (seed, task, the point's settings, i), so results do not depend
+    on point order. A trial whose measured point variables (e.g. a container's contSize)
+    fall in other intervals than the point's is discarded and counted.
+    """
+    from pipeline.tasks import sample_values
+
+    rows = []
+    for _, point in points.iterrows():
+        pid = point["point"]
+        fixed = settings.get(pid, {})
+        want = _point_interval_states(point, point_vars)
+        key = repr(sorted((k, _key_value(v)) for k, v in fixed.items()))
+        n = k = dropped = 0
+        for i in range(trials_per_point):
+            rng = stream_rng(seed, spec.name, key, str(i))
+            values = sample_values(spec, rng)
+            values.update(fixed)
+            out_values, outcome = run_trial(values, rng)
+            got, _ = model.to_states({v: out_values[v] for v in want if v in out_values})
+            if any(got.get(v, want[v]) != s for v, s in want.items()):
+                dropped += 1
+                continue
+            n += 1
+            k += int(outcome in spec.outcome.goal)
+        rows.append({"point": pid, "sim_trials": n, "sim_successes": k, "sim_discarded": dropped,
+                     "p_sim": k / n if n else math.nan})
+    return pd.DataFrame(rows, columns=REFERENCE_COLUMNS)
+
+
+def table_states(model, trials: pd.DataFrame, var: str) -> np.ndarray:
+    """The model state (interval label or category) of every row's value of `var`."""
+    if var in model.intervals:
+        iv = model.intervals[var]
+        vals = trials[var].to_numpy(np.float64, na_value=np.nan)
+        idx, _ = iv.codes(np.nan_to_num(vals, nan=iv.edges[0]))
+        labels = np.asarray(iv.labels, dtype=object)[idx]
+        labels[np.isnan(vals)] = None
+        return labels
+    return np.array([None if pd.isna(x) else str(x) for x in trials[var]], dtype=object)
+
+
+def table_reference(model, trials: pd.DataFrame, spec: TaskSpec, points: pd.DataFrame, point_vars: Sequence[str]) -> pd.DataFrame:
+    """P_sim per point from the table's simulated trials whose states equal the point's.
+
+    These are the trials the model was learned from (unless the table was split), so this is
+    an in-sample check of the model's arithmetic, not a held-out figure.
+    """
+    sim = trials[trials["source"] == "sim"]
+    ok = success_of(sim[spec.outcome.name], spec)
+    states = {v: table_states(model, sim, v) for v in point_vars if v in sim}
+    rows = []
+    for _, point in points.iterrows():
+        want = _point_interval_states(point, point_vars)
+        mask = np.ones(len(sim), bool)
+        for v, s in want.items():
+            mask &= states[v] == s
+        n, k = int(mask.sum()), int(ok[mask].sum())
+        rows.append({"point": point["point"], "sim_trials": n, "sim_successes": k, "sim_discarded": 0,
+                     "p_sim": k / n if n else math.nan})
+    return pd.DataFrame(rows, columns=REFERENCE_COLUMNS)
+
+
+# --- one task, end to end ---------------------------------------------------------------------
+
+
+@dataclass
+class TaskResult:
+    """Everything sim2real computes for one task."""
+
+    task: str
+    point_vars: list[str]
+    # One row per (robot, point): values, intervals, counts, P_real, P_model, difference, flags.
+    points: pd.DataFrame
+    # One row per point: the simulated reference (None if not asked for).
+    reference: pd.DataFrame | None
+    # The figures (accuracy per robot, correspondence, model_vs_sim, sim_vs_real).
+    summary: dict[str, Any]
+    warnings: list[str]
+
+
+def notes_for(points: pd.DataFrame) -> list[str]:
+    """The per-point `note` column: outside the model's range, a single trial."""
+    notes = []
+    for _, r in points.iterrows():
+        parts = []
+        if r["outside"]:
+            parts.append(f"outside trained range: {r['outside'].replace(';', ', ')}")
+        if r["trials"] == 1:
+            parts.append("single trial: wide interval")
+        notes.append("; ".join(parts))
+    return notes
+
+
+def evaluate_task(
+    model,
+    trials: pd.DataFrame,
+    point_vars: Sequence[str],
+    seed: int = 0,
+    resamples: int = 2000,
+    level: float = 0.95,
+    reference: str = "none",
+    run_trial=None,
+    sim_trials_per_point: int = 40,
+) -> TaskResult:
+    """sim2real for one task: points, the model's predictions, the figures, the warnings.
+
+    `reference` is "resimulate" (fresh trials through `run_trial` at each point), "table"
+    (the table's own simulated trials in the point's intervals) or "none".
+    """
+    spec = model.spec
+    unknown = [v for v in point_vars if v not in spec.model_nodes]
+    if unknown:
+        raise TableError(f"point variables {unknown} are not nodes of the {spec.name!r} model ({', '.join(spec.model_nodes)})")
+    points = evaluation_points(trials, spec, point_vars, level)
+    points = predict_points(model, points, point_vars)
+    points["note"] = notes_for(points)
+    uniq = unique_points(points, point_vars)
+    ref = None
+    if reference == "resimulate":
+        if run_trial is None:
+            raise ValueError("evaluate_task: reference='resimulate' needs run_trial")
+        settings = point_settings(trials, spec, point_vars)
+        ref = simulate_points(run_trial, model, spec, uniq, point_vars, settings, sim_trials_per_point, seed)
+    elif reference == "table":
+        ref = table_reference(model, trials, spec, uniq, point_vars)
+    elif reference != "none":
+        raise ValueError(f"evaluate_task: unknown reference {reference!r}")
+    if ref is not None:
+        ref = uniq.merge(ref, on="point")
+    summary = summarize(points, seed, resamples, level, ref)
+    if ref is not None:
+        summary["reference"] = reference
+        points = points.merge(ref[REFERENCE_COLUMNS], on="point", how="left")
+    warns = warnings_for(points)
+    if ref is not None:
+        for _, r in ref.iterrows():
+            if r["sim_trials"] == 0:
+                warns.append(f"{spec.name} / {r['point']}: no simulated reference trials in the point's intervals")
+    return TaskResult(spec.name, list(point_vars), points, ref, summary, warns)
+
+
+def points_csv_frame(result: TaskResult) -> pd.DataFrame:
+    """The per-point table as written to sim2real_<task>.csv (column order fixed)."""
+    pv = result.point_vars
+    cols = ["task", "robot", "point", *pv, *[f"{v}_interval" for v in pv], "trials", "successes",
+            "p_real", "p_real_low", "p_real_high", "p_model", "difference", "abs_difference",
+            "outside", "note"]
+    if result.reference is not None:
+        cols += ["sim_trials", "sim_successes", "sim_discarded", "p_sim"]
+    return result.points[cols]

@@ -1,0 +1,181 @@
+"""`whyfail sim2real MODEL_DIR TRIALS [MODEL_DIR TRIALS ...] --out metrics/ [--plots plots/]`."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from pathlib import Path
+from typing import Literal
+
+import pandas as pd
+from pydantic import field_validator
+
+from pipeline import sim2real
+from pipeline.atomic import atomic_path, write_text
+from pipeline.errors import ParamsError, TableError
+from pipeline.params import StrictModel
+
+HELP = "Measure the model's sim2real accuracy on the real trials; write metrics and the paper's plots."
+METRICS_FILE = "sim2real.json"
+log = logging.getLogger("whyfail.sim2real")
+
+
+class Params(StrictModel):
+    # Bootstrap resamples behind every interval.
+    resamples: int = 2000
+    # Seed of the bootstrap and of the re-simulated reference trials.
+    seed: int = 0
+    # Level of the bootstrap intervals (and of the per-point Wilson intervals).
+    level: float = 0.95
+    # Variables whose values identify an evaluation point, per task; a task not listed uses
+    # every model variable its real trials record.
+    point_variables: dict[str, list[str]] = {
+        "cube_stacking": ["xOff", "yOff", "dropOff"],
+        "sphere_dropping": ["contType", "contSize", "contHeight", "xOff", "yOff"],
+    }
+    # The two axes of every heatmap.
+    axes: tuple[str, str] = ("xOff", "yOff")
+    # Variables given one CPT panel per state, per task (default: the outcome's parents other
+    # than the axes, at most two).
+    cpt_panels: dict[str, list[str]] = {}
+    # The simulated reference at the evaluation points: fresh trials simulated there
+    # ("resimulate", held out by construction), the table's own simulated trials in the
+    # point's intervals ("table", in-sample), or none.
+    sim_reference: Literal["resimulate", "table", "none"] = "resimulate"
+    # Fresh simulated trials per evaluation point (sim_reference: resimulate).
+    sim_trials_per_point: int = 40
+    # Physics profile of the re-simulation (the one the model was learned from).
+    sim_profile: str = "default"
+
+    @field_validator("resamples")
+    @classmethod
+    def _resamples(cls, v: int) -> int:
+        if v < 100:
+            raise ValueError(f"need at least 100 bootstrap resamples, got {v}")
+        return v
+
+    @field_validator("level")
+    @classmethod
+    def _level(cls, v: float) -> float:
+        if not 0.0 < v < 1.0:
+            raise ValueError(f"level must lie in (0, 1), got {v}")
+        return v
+
+    @field_validator("sim_trials_per_point")
+    @classmethod
+    def _sim_trials(cls, v: int) -> int:
+        if v < 1:
+            raise ValueError(f"sim_trials_per_point must be positive, got {v}")
+        return v
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "inputs", nargs="+", metavar="MODEL_DIR TRIALS",
+        help="pairs of a model folder (models/<task>) and its trials table (data/<task>/trials.parquet)",
+    )
+    parser.add_argument("--out", required=True, type=Path, help="metrics folder: sim2real.json, sim2real_<task>.csv")
+    parser.add_argument("--plots", type=Path, help="write the PNG figures into this folder")
+
+
+def _read_trials(path: Path, task: str) -> pd.DataFrame:
+    try:
+        trials = pd.read_parquet(path)
+    except FileNotFoundError:
+        raise TableError(f"{path}: trials table not found") from None
+    except Exception as e:  # pyarrow raises several types for a damaged file
+        raise TableError(f"{path}: cannot read as Parquet: {type(e).__name__}: {e}") from None
+    for col in ("task", "source"):
+        if col not in trials:
+            raise TableError(f"{path}: no column {col!r}; is this a trials table?")
+    other = sorted(set(trials["task"].dropna().astype(str)) - {task})
+    if other:
+        raise TableError(f"{path}: holds trials of {other}, but the model is of task {task!r}")
+    return trials
+
+
+def _run_trial_for(spec, profile: str):
+    """A `run_trial(values, rng)` on pybullet with the named physics profile, and its closer."""
+    from pipeline.sim.physics import resolve_profile
+    from pipeline.sim.simulator import Simulator
+
+    sim = Simulator(spec, resolve_profile(profile, spec.name))
+
+    def run_trial(values, rng):
+        r = sim.run_trial(values, rng, record=False)
+        return r.values, r.outcome
+
+    return run_trial, sim.close
+
+
+def run(args: argparse.Namespace, params: Params) -> int:
+    from pipeline.causal.model import CausalModel
+
+    if len(args.inputs) % 2:
+        raise ParamsError(f"inputs must be pairs of MODEL_DIR TRIALS; got {len(args.inputs)} paths: {args.inputs}")
+    pairs = [(Path(a), Path(b)) for a, b in zip(args.inputs[::2], args.inputs[1::2])]
+    metrics: dict = {
+        "definition": sim2real.DEFINITION,
+        "level": params.level,
+        "resamples": params.resamples,
+        "seed": params.seed,
+        "tasks": {},
+    }
+    results = []
+    for model_dir, trials_path in pairs:
+        model = CausalModel.load(model_dir)
+        task = model.spec.name
+        trials = _read_trials(trials_path, task)
+        real = trials[trials["source"] == "real"]
+        if real.empty:
+            msg = f"{trials_path}: no real trials of {task}; sim2real skipped for this task"
+            print(f"whyfail sim2real: {msg}")
+            metrics["tasks"][task] = {"skipped": msg}
+            continue
+        point_vars = params.point_variables.get(task) or sim2real.default_point_variables(model.spec, real)
+        missing = [v for v in point_vars if v not in trials]
+        if missing:
+            raise TableError(f"{trials_path}: no column {missing} (point variables of {task}, params sim2real.point_variables)")
+        run_trial, close = (None, lambda: None)
+        if params.sim_reference == "resimulate":
+            run_trial, close = _run_trial_for(model.spec, params.sim_profile)
+        try:
+            result = sim2real.evaluate_task(
+                model, trials, point_vars, params.seed, params.resamples, params.level,
+                params.sim_reference, run_trial, params.sim_trials_per_point,
+            )
+        finally:
+            close()
+        for w in result.warnings:
+            log.warning(w)
+        entry = dict(result.summary)
+        entry["point_variables"] = point_vars
+        entry["warnings"] = result.warnings
+        metrics["tasks"][task] = entry
+        results.append((model, result))
+        for robot, fig in result.summary["accuracy"].items():
+            print(f"{task} {robot}: sim2real accuracy {fig['value']:.3f} "
+                  f"[{fig['ci_low']:.3f}, {fig['ci_high']:.3f}] over {fig['points']} points, {fig['trials']} trials")
+        for pair, fig in result.summary["correspondence"].items():
+            print(f"{task} {pair}: correspondence {fig['value']:.3f} [{fig['ci_low']:.3f}, {fig['ci_high']:.3f}] "
+                  f"over {fig['points']} shared points")
+        if "model_vs_sim" in result.summary:
+            fig = result.summary["model_vs_sim"]
+            print(f"{task}: model vs {params.sim_reference} sim trials at the points {fig['value']:.3f} "
+                  f"[{fig['ci_low']:.3f}, {fig['ci_high']:.3f}]")
+    args.out.mkdir(parents=True, exist_ok=True)
+    for model, result in results:
+        with atomic_path(args.out / f"sim2real_{result.task}.csv", suffix=".csv") as tmp:
+            sim2real.points_csv_frame(result).to_csv(tmp, index=False, float_format="%.6g")
+    if args.plots is not None:
+        from pipeline.plots import write_task_figures
+
+        args.plots.mkdir(parents=True, exist_ok=True)
+        for model, result in results:
+            panels = params.cpt_panels.get(result.task)
+            for path in write_task_figures(model, result, args.plots, params.axes, panels):
+                print(f"wrote {path}")
+    write_text(args.out / METRICS_FILE, json.dumps(metrics, indent=2, sort_keys=False) + "\n")
+    print(f"wrote {args.out / METRICS_FILE}")
+    return 0
