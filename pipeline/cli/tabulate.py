@@ -1,0 +1,54 @@
+"""`whyfail tabulate RECORDINGS... --out data/<task>/`: MCAP recordings -> Parquet tables."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from pathlib import Path
+
+from pydantic import Field
+
+from pipeline import schema
+from pipeline.atomic import atomic_path, write_text
+from pipeline.params import StrictModel
+from pipeline.tables import SALVAGE_REPORT_FILE, ParquetSink, find_recordings, tabulate
+
+HELP = "turn MCAP recordings (sim and real, one task) into trials.parquet and trajectories.parquet"
+log = logging.getLogger("whyfail.tabulate")
+
+
+class Params(StrictModel):
+    # Rows buffered before a Parquet row group is written (bounds memory).
+    batch_rows: int = Field(65536, gt=0)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("recordings", nargs="+", help="MCAP files or folders of them (their *.mcap)")
+    parser.add_argument("--out", required=True, help="output folder, e.g. data/cube_stacking/")
+    parser.add_argument("--task", help="expected task (default: the task of the first trial)")
+    parser.add_argument(
+        "--salvage",
+        action="store_true",
+        help=f"keep the intact chunks of damaged files and write {SALVAGE_REPORT_FILE} saying what was lost",
+    )
+
+
+def run(args: argparse.Namespace, params: Params) -> int:
+    sources = find_recordings(args.recordings)
+    out = Path(args.out)
+    with atomic_path(out / schema.TRIALS_FILE) as trials_tmp, atomic_path(out / schema.TRAJECTORIES_FILE) as traj_tmp:
+        sink = ParquetSink(trials_tmp, traj_tmp)
+        try:
+            result = tabulate(sources, sink, batch_rows=params.batch_rows, salvage=args.salvage, task=args.task)
+        finally:
+            sink.close()
+        if args.salvage:
+            write_text(out / SALVAGE_REPORT_FILE, json.dumps(result.salvage_report(), indent=2) + "\n")
+    damaged = sum(1 for f in result.files if f.damage)
+    log.info(
+        "%s: %d trials, %d trajectory rows from %d file(s)%s -> %s",
+        result.task, result.trials, result.trajectory_rows, len(sources),
+        f", {damaged} damaged (salvaged, see {out / SALVAGE_REPORT_FILE})" if damaged else "", out,
+    )
+    return 0

@@ -1,0 +1,448 @@
+"""MCAP recordings -> the `trials` and `trajectories` Parquet tables, streamed in batches.
+
+Messages are taken one chunk at a time from `pipeline.recording.reader` (CRCs checked) and
+decoded in bulk by Arrow's JSON reader; rows are buffered up to `batch_rows` and handed to a
+sink, so memory is bounded by the batch size and the largest chunk, not the number of trials.
+The per-file map from a trial's MCAP sequence to its id is the only state that grows with a
+file (one entry per trial of that file), plus 8 bytes a trial for the duplicate check.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import logging
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.json as pj
+import pyarrow.parquet as pq
+
+from pipeline import schema
+from pipeline.errors import RecordingError, TableError
+from pipeline.recording.reader import TopicMessages, interval_lost, iter_chunks, scan_recording
+from pipeline.tasks import TaskSpec, load_task
+
+log = logging.getLogger(__name__)
+
+# Salvage report written beside the tables by `tabulate --salvage`.
+SALVAGE_REPORT_FILE = "salvage.json"
+
+_TOPICS = [schema.TRIAL_TOPIC, schema.TRAJECTORY_TOPIC]
+_VEC = pa.struct([(k, pa.float64()) for k in "xyz"])
+_QUAT = pa.struct([(k, pa.float64()) for k in "xyzw"])
+# Arrow form of schema.FRAME_TRANSFORMS_JSON_SCHEMA, for decoding trajectory messages.
+_TF_ARROW = pa.schema(
+    [
+        (
+            "transforms",
+            pa.list_(
+                pa.struct(
+                    [
+                        ("parent_frame_id", pa.string()),
+                        ("child_frame_id", pa.string()),
+                        ("translation", _VEC),
+                        ("rotation", _QUAT),
+                    ]
+                )
+            ),
+        )
+    ]
+)
+
+
+@dataclass(frozen=True)
+class Source:
+    """One MCAP file to tabulate and the text its rows carry in the `recording` column."""
+
+    path: Path
+    label: str
+
+
+class Sink(Protocol):
+    """Receives the tables batch by batch (see ParquetSink)."""
+
+    def start(self, spec: TaskSpec) -> None: ...
+    def write_trials(self, table: pa.Table) -> None: ...
+    def write_trajectories(self, table: pa.Table) -> None: ...
+
+
+class ParquetSink:
+    """Writes trials and trajectories to two Parquet files, one row group a batch."""
+
+    def __init__(self, trials_path: str | Path, trajectories_path: str | Path):
+        self._paths = (Path(trials_path), Path(trajectories_path))
+        self._writers: tuple[pq.ParquetWriter, pq.ParquetWriter] | None = None
+
+    def start(self, spec: TaskSpec) -> None:
+        self._writers = (
+            pq.ParquetWriter(self._paths[0], schema.trials_schema(spec), compression="zstd"),
+            pq.ParquetWriter(self._paths[1], schema.TRAJECTORIES_SCHEMA, compression="zstd"),
+        )
+
+    def write_trials(self, table: pa.Table) -> None:
+        self._writers[0].write_table(table)
+
+    def write_trajectories(self, table: pa.Table) -> None:
+        self._writers[1].write_table(table)
+
+    def close(self) -> None:
+        if self._writers:
+            for w in self._writers:
+                w.close()
+
+
+@dataclass
+class FileReport:
+    """What tabulating one file gave, and (with salvage) what was lost."""
+
+    file: str
+    trials: int = 0
+    trajectory_rows: int = 0
+    damage: list[str] = field(default_factory=list)
+    lost_seconds: list[tuple[float, float | None]] = field(default_factory=list)
+    intact_chunks: int | None = None
+    # Trials whose message survived but whose trajectory touches a lost interval.
+    dropped_incomplete: list[str] = field(default_factory=list)
+    # Trial indexes in the file (MCAP sequence) never seen, as [first, last] ranges; a cut
+    # file may also have lost trials after the last one seen.
+    missing_trial_indexes: list[list[int]] = field(default_factory=list)
+    truncated_tail: bool = False
+
+
+@dataclass
+class TabulateResult:
+    task: str
+    trials: int
+    trajectory_rows: int
+    files: list[FileReport]
+
+    def salvage_report(self) -> dict[str, Any]:
+        """The JSON-ready salvage report: every damaged file and what was lost."""
+        damaged = [f for f in self.files if f.damage]
+        return {
+            "task": self.task,
+            "files": len(self.files),
+            "damaged_files": len(damaged),
+            "trials_written": self.trials,
+            "trajectory_rows_written": self.trajectory_rows,
+            "damaged": [
+                {
+                    "file": f.file,
+                    "damage": f.damage,
+                    "intact_chunks": f.intact_chunks,
+                    "lost_log_time_s": f.lost_seconds,
+                    "trials_kept": f.trials,
+                    "trials_dropped_incomplete": f.dropped_incomplete,
+                    "missing_trial_indexes": f.missing_trial_indexes,
+                    "trials_after_the_cut_unknown": f.truncated_tail,
+                }
+                for f in damaged
+            ],
+        }
+
+
+# --- inputs -----------------------------------------------------------------------------
+
+
+def find_recordings(paths: list[str | Path], cwd: str | Path | None = None) -> list[Source]:
+    """Expand files and folders (their `*.mcap`, sorted) into Sources, in the order given.
+
+    The label is the path relative to `cwd` when the file lies under it, else as given.
+    """
+    cwd = Path(cwd or os.getcwd()).resolve()
+    out: list[Source] = []
+    seen: set[Path] = set()
+    for given in paths:
+        p = Path(given)
+        if p.is_dir():
+            files = sorted(p.glob("*.mcap"))
+            if not files:
+                raise RecordingError(f"{p}: folder holds no .mcap files")
+        elif p.is_file():
+            files = [p]
+        else:
+            raise RecordingError(f"{p}: no such file or folder")
+        for f in files:
+            r = f.resolve()
+            if r in seen:
+                continue
+            seen.add(r)
+            try:
+                label = r.relative_to(cwd).as_posix()
+            except ValueError:
+                label = f.as_posix()
+            out.append(Source(path=f, label=label))
+    if not out:
+        raise RecordingError("no recordings given")
+    return out
+
+
+# --- decoding ---------------------------------------------------------------------------
+
+
+def _trial_arrow_schema(spec: TaskSpec) -> pa.Schema:
+    """Arrow schema to decode trial messages (categories as plain strings, no recording)."""
+    fields = []
+    for f in schema.trials_schema(spec):
+        if f.name == schema.RECORDING_COLUMN[0]:
+            continue
+        fields.append(pa.field(f.name, pa.string() if pa.types.is_dictionary(f.type) else f.type))
+    fields += [pa.field("t_start_ns", pa.int64()), pa.field("t_end_ns", pa.int64())]
+    return pa.schema(fields)
+
+
+def _read_json(datas: list[bytes], arrow_schema: pa.Schema) -> pa.Table:
+    opts = pj.ParseOptions(explicit_schema=arrow_schema, unexpected_field_behavior="ignore")
+    table = pj.read_json(io.BytesIO(b"\n".join(datas)), parse_options=opts)
+    if table.num_rows != len(datas):  # a message with raw newlines: parse it the slow way
+        opts = pj.ParseOptions(
+            explicit_schema=arrow_schema, unexpected_field_behavior="ignore", newlines_in_values=True
+        )
+        table = pa.concat_tables([pj.read_json(io.BytesIO(d), parse_options=opts) for d in datas])
+    return table
+
+
+def decode_trials(spec: TaskSpec, msgs: TopicMessages, where: str) -> pa.Table:
+    """Decode and check trial messages: task, source, required fields, categories."""
+    try:
+        t = _read_json(msgs.data, _trial_arrow_schema(spec))
+    except pa.ArrowInvalid as e:
+        raise RecordingError(f"{where}: a trial message does not match the {spec.name} trial schema: {e}") from None
+    ids = t.column("trial_id")
+
+    def bad(mask: pa.ChunkedArray, what: str):
+        if pc.any(mask).as_py():
+            i = pc.index(mask, True).as_py()
+            raise RecordingError(f"{where}: trial {ids[i].as_py()!r} (trial index {msgs.sequence[i]}): {what}")
+
+    bad(pc.is_null(ids), "trial_id is missing")
+    task = t.column("task")
+    bad(pc.invert(pc.fill_null(pc.equal(task, spec.name), False)),
+        f"task is not {spec.name!r}: every recording of one tabulate run must be the same task")
+    bad(pc.invert(pc.fill_null(pc.is_in(t.column("source"), value_set=pa.array(["sim", "real"])), False)),
+        "source must be 'sim' or 'real'")
+    bad(pc.is_null(t.column(spec.outcome.name)), f"outcome {spec.outcome.name!r} is missing")
+    for v in spec.variables:
+        if not v.is_continuous:
+            col = t.column(v.name)
+            ok = pc.or_kleene(pc.is_null(col), pc.is_in(col, value_set=pa.array(list(v.categories))))
+            bad(pc.invert(ok), f"{v.name} is not one of {list(v.categories)}")
+    return t
+
+
+def trials_table(spec: TaskSpec, decoded: pa.Table, label: str) -> pa.Table:
+    """Decoded trial messages -> rows of trials.parquet (schema.trials_schema(spec))."""
+    target = schema.trials_schema(spec)
+    cols = []
+    for f in target:
+        if f.name == schema.RECORDING_COLUMN[0]:
+            cols.append(pa.array([label] * decoded.num_rows, pa.string()))
+        elif pa.types.is_dictionary(f.type):
+            cols.append(decoded.column(f.name).combine_chunks().dictionary_encode())
+        else:
+            cols.append(decoded.column(f.name))
+    return pa.Table.from_arrays(cols, schema=target)
+
+
+def trajectory_table(msgs: TopicMessages, trial_ids: list, t0_ns: list, where: str, strict: bool) -> pa.Table:
+    """Trajectory messages -> rows of trajectories.parquet.
+
+    trial_ids/t0_ns are indexed by the trial's MCAP sequence (None / -1 when unknown or
+    dropped); rows of unknown trials raise when `strict`, else are dropped.
+    """
+    try:
+        t = _read_json(msgs.data, _TF_ARROW)
+    except pa.ArrowInvalid as e:
+        raise RecordingError(f"{where}: a trajectory message is not a FrameTransforms message: {e}") from None
+    lists = t.column("transforms").combine_chunks()
+    parents = pc.list_parent_indices(lists).to_numpy()
+    flat = pc.list_flatten(lists)
+    seq = np.asarray(msgs.sequence, dtype=np.int64)
+    lo, hi = int(seq.min()), int(seq.max())
+    known_t0 = np.full(hi - lo + 1, -1, dtype=np.int64)
+    upto = min(hi + 1, len(t0_ns))
+    if upto > lo:
+        known_t0[: upto - lo] = np.asarray(t0_ns[lo:upto], dtype=np.int64)
+    msg_t0 = known_t0[seq - lo]
+    if strict and (msg_t0 < 0).any():
+        i = int(np.argmax(msg_t0 < 0))
+        raise RecordingError(f"{where}: trajectory message of trial index {int(seq[i])} has no trial message before it")
+    row_seq = seq[parents]
+    row_t0 = msg_t0[parents]
+    keep = row_t0 >= 0
+    ids = pa.array((trial_ids + [None] * (hi + 1 - len(trial_ids)))[lo : hi + 1], pa.string())
+    lt = np.asarray(msgs.log_time, dtype=np.int64)[parents]
+    trans, rot = flat.field("translation"), flat.field("rotation")
+    table = pa.Table.from_arrays(
+        [
+            ids.take(pa.array(row_seq - lo)),
+            pa.array((lt - row_t0) / 1e9),  # seconds since the trial's start (release)
+            flat.field("child_frame_id").dictionary_encode(),
+            trans.field("x"), trans.field("y"), trans.field("z"),
+            rot.field("x"), rot.field("y"), rot.field("z"), rot.field("w"),
+        ],
+        schema=schema.TRAJECTORIES_SCHEMA,
+    )
+    return table if keep.all() else table.filter(pa.array(keep))
+
+
+# --- the stage --------------------------------------------------------------------------
+
+
+class _Buffer:
+    """Concatenates small tables and flushes them `rows` at a time."""
+
+    def __init__(self, write, rows: int):
+        self._write, self._rows = write, rows
+        self._tables: list[pa.Table] = []
+        self._n = 0
+
+    def add(self, table: pa.Table) -> None:
+        if table.num_rows:
+            self._tables.append(table)
+            self._n += table.num_rows
+            if self._n >= self._rows:
+                self.flush()
+
+    def flush(self) -> None:
+        if self._tables:
+            self._write(pa.concat_tables(self._tables).unify_dictionaries())
+            self._tables, self._n = [], 0
+
+
+def _ranges(missing: np.ndarray) -> list[list[int]]:
+    if not len(missing):
+        return []
+    breaks = np.flatnonzero(np.diff(missing) != 1)
+    starts = np.r_[missing[0], missing[breaks + 1]]
+    ends = np.r_[missing[breaks], missing[-1]]
+    return [[int(a), int(b)] for a, b in zip(starts, ends)]
+
+
+def _first_task(sources: list[Source], salvage: bool) -> str:
+    for src in sources:
+        scan = scan_recording(src.path) if salvage else None
+        for chunk in iter_chunks(src.path, [schema.TRIAL_TOPIC], salvage=scan):
+            tm = chunk.topics.get(schema.TRIAL_TOPIC)
+            if tm:
+                try:
+                    return str(json.loads(tm.data[0])["task"])
+                except (ValueError, KeyError, TypeError):
+                    raise RecordingError(f"{src.label}, chunk {chunk.index}: first trial message has no task") from None
+    raise RecordingError("no trial messages in any of the recordings: nothing to tabulate")
+
+
+def tabulate(
+    sources: list[Source], sink: Sink, batch_rows: int = 65536, salvage: bool = False, task: str | None = None
+) -> TabulateResult:
+    """Stream every trial and trajectory sample of `sources` into `sink`.
+
+    Raises RecordingError on damage (unless `salvage`), on a trial of another task and on a
+    trial_id that appears twice (naming both files). With `salvage`, intact chunks are kept and
+    trials that touch a lost interval are dropped; the result records what was lost.
+    """
+    spec = load_task(task or _first_task(sources, salvage))
+    sink.start(spec)
+    trials_buf = _Buffer(sink.write_trials, batch_rows)
+    traj_buf = _Buffer(sink.write_trajectories, batch_rows)
+    hashes: list[np.ndarray] = []
+    owners: list[np.ndarray] = []
+    reports: list[FileReport] = []
+    total_trials = total_rows = 0
+    for file_no, src in enumerate(sources):
+        rep = FileReport(file=src.label)
+        scan = scan_recording(src.path) if salvage else None
+        lost: list[tuple[int, int]] = []
+        if scan is not None and scan.damaged:
+            rep.damage = [d.describe() for d in scan.damage]
+            rep.intact_chunks = len(scan.good)
+            lost = scan.lost_intervals
+            rep.lost_seconds = [(lo / 1e9, None if hi >= 2**63 else hi / 1e9) for lo, hi in lost]
+            rep.truncated_tail = any(hi >= 2**63 for _, hi in lost)
+            log.warning("%s: damaged, salvaging %d intact chunk(s): %s", src.label, len(scan.good), "; ".join(rep.damage))
+        trial_ids: list[str | None] = []
+        t0_ns: list[int] = []
+        dropped_seqs: set[int] = set()
+        for chunk in iter_chunks(src.path, _TOPICS, salvage=scan):
+            where = f"{src.label}, chunk {chunk.index} (byte offset {chunk.offset})"
+            tm = chunk.topics.get(schema.TRIAL_TOPIC)
+            if tm:
+                decoded = decode_trials(spec, tm, where)
+                ids = decoded.column("trial_id").to_pylist()
+                starts = decoded.column("t_start_ns").to_numpy(zero_copy_only=False)
+                ends = decoded.column("t_end_ns").to_numpy(zero_copy_only=False)
+                if lost:
+                    drop = np.array([interval_lost(int(a), int(b), lost) for a, b in zip(starts, ends)])
+                    drop &= decoded.column("has_trajectory").to_numpy(zero_copy_only=False).astype(bool)
+                    for i in np.flatnonzero(drop):
+                        rep.dropped_incomplete.append(ids[i])
+                else:
+                    drop = np.zeros(len(ids), dtype=bool)
+                for seq, tid, start, dropped in zip(tm.sequence, ids, starts, drop):
+                    if seq >= len(trial_ids):
+                        grow = seq + 1 - len(trial_ids)
+                        trial_ids.extend([None] * grow)
+                        t0_ns.extend([-1] * grow)
+                    if dropped:
+                        dropped_seqs.add(seq)
+                    else:
+                        trial_ids[seq], t0_ns[seq] = tid, int(start)
+                if drop.any():
+                    decoded = decoded.filter(pa.array(~drop))
+                    ids = [i for i, d in zip(ids, drop) if not d]
+                rows = trials_table(spec, decoded, src.label)
+                trials_buf.add(rows)
+                rep.trials += rows.num_rows
+                hashes.append(pd.util.hash_array(np.asarray(ids, dtype=object)))
+                owners.append(np.full(len(ids), file_no, dtype=np.int32))
+            tf = chunk.topics.get(schema.TRAJECTORY_TOPIC)
+            if tf:
+                rows = trajectory_table(tf, trial_ids, t0_ns, where, strict=scan is None)
+                traj_buf.add(rows)
+                rep.trajectory_rows += rows.num_rows
+        if scan is not None and scan.damaged:
+            # Trial indexes never seen (the dropped-incomplete ones are listed by id instead).
+            missing = [i for i, tid in enumerate(trial_ids) if tid is None and i not in dropped_seqs]
+            rep.missing_trial_indexes = _ranges(np.array(missing, dtype=np.int64))
+        total_trials += rep.trials
+        total_rows += rep.trajectory_rows
+        reports.append(rep)
+    trials_buf.flush()
+    traj_buf.flush()
+    _check_duplicates(sources, hashes, owners, salvage)
+    return TabulateResult(task=spec.name, trials=total_trials, trajectory_rows=total_rows, files=reports)
+
+
+def _check_duplicates(sources: list[Source], hashes: list[np.ndarray], owners: list[np.ndarray], salvage: bool) -> None:
+    """TableError naming the trial_id and both files when a trial_id appears twice."""
+    if not hashes:
+        return
+    h = np.concatenate(hashes)
+    o = np.concatenate(owners)
+    order = np.argsort(h, kind="stable")
+    hs = h[order]
+    dup = np.flatnonzero(hs[1:] == hs[:-1])
+    if not len(dup):
+        return
+    first, second = order[dup[0]], order[dup[0] + 1]
+    fa, fb = sources[o[first]], sources[o[second]]
+    target = hs[dup[0]]
+    name = "?"
+    for chunk in iter_chunks(fb.path, [schema.TRIAL_TOPIC], salvage=scan_recording(fb.path) if salvage else None):
+        tm = chunk.topics.get(schema.TRIAL_TOPIC)
+        if tm:
+            ids = [json.loads(d).get("trial_id") for d in tm.data]
+            match = [x for hv, x in zip(pd.util.hash_array(np.asarray(ids, dtype=object)), ids) if hv == target]
+            if match:
+                name = match[0]
+                break
+    n = len(dup)
+    where = f"in {fa.label} and in {fb.label}" if fa.label != fb.label else f"twice in {fa.label}"
+    raise TableError(f"duplicate trial_id {name!r} {where} ({n} duplicate(s) in all); nothing was written")
