@@ -1,0 +1,891 @@
+"""Review failures in the rerun viewer: the one module that imports rerun.
+
+One recording holds every reviewed trial, each under its own entity `trials/<trial_id>/`:
+
+  world/table                        the table top (static), z = 0
+  trials/<id>/world/<body>           the body's shape (static) and its pose over `sim_time`
+                                     (seconds since release; from the recorded trajectory, or
+                                     the trial's setup when it has none)
+  trials/<id>/world/ghost/<body>     translucent bodies at the closest successful
+                                     parametrization (the solution intervals' midpoints)
+  trials/<id>/explanation            the explanation as markdown
+  trials/<id>/tree                   the breadth-first search tree (GraphNodes, GraphEdges)
+  model/cpt, model/cpt_image         P(outcome in X_goal | parents) as a tensor and a heat map
+  model/legend, index                markdown: the CPT's axes; the list of reviewed trials
+
+The default blueprint has one tab per trial (3D view, explanation, search tree, CPT), after an
+index tab: moving between trials is clicking a tab. Everything but the poses is static.
+
+Frame: world, metres, +x the robot's right, +y away from the robot, +z up; quaternions xyzw.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+from urllib.parse import quote
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from pipeline.errors import WhyfailError
+from pipeline.schema import RERUN_APP_ID, RERUN_TIMELINE, RERUN_TRIALS, RERUN_WORLD
+from pipeline.tasks import TaskSpec
+from pipeline.trajectory import Trajectory
+
+MODEL_ROOT = "model"
+INDEX_ENTITY = "index"
+
+# --- geometry of the scenes (metres) ------------------------------------------------------
+CUBE_EDGE = 0.05
+SPHERE_DIAMETER = 0.066
+SPHERE_RELEASE_HEIGHT = 0.4  # the sphere's centre at release, above the table
+TABLE_HALF_SIZE = (0.3, 0.3, 0.001)
+
+COLORS = {
+    "Red": (214, 39, 40),
+    "Blue": (31, 119, 180),
+    "Green": (44, 160, 44),
+    "Orange": (255, 127, 14),
+}
+NEUTRAL = (170, 170, 170)
+GHOST_ALPHA = 70
+TABLE_COLOR = (205, 190, 160)
+
+
+class ReviewError(WhyfailError):
+    """The inputs of a review do not fit together (a trial without a row, a bad record)."""
+
+
+@dataclass(frozen=True)
+class Shape:
+    """A body's shape in its own frame: a box, a sphere or a triangle mesh."""
+
+    kind: str  # "box" | "sphere" | "mesh"
+    half_size: tuple[float, float, float] = (0.0, 0.0, 0.0)  # box and sphere, metres
+    vertices: np.ndarray | None = None  # mesh: (n, 3) metres
+    triangles: np.ndarray | None = None  # mesh: (m, 3) vertex indices
+
+
+@dataclass(frozen=True)
+class BodyView:
+    """One body of a scene as the viewer draws it, with its pose at the trial's setup."""
+
+    name: str
+    shape: Shape
+    color: tuple[int, int, int]
+    position: tuple[float, float, float]
+    quaternion: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0)
+
+
+@dataclass(frozen=True)
+class OutcomeCPT:
+    """P(outcome in X_goal | parents) over every parent configuration.
+
+    p_goal has one axis per parent, in `parents` order, of length len(parent_states[i]).
+    """
+
+    outcome: str
+    parents: tuple[str, ...]
+    parent_states: tuple[tuple[str, ...], ...]
+    p_goal: np.ndarray
+
+
+@dataclass(frozen=True)
+class TrialReview:
+    """Everything shown for one trial: its row, trajectory (or None) and explanation record."""
+
+    trial_id: str
+    values: Mapping[str, Any]
+    source: str = "sim"
+    robot: str | None = None
+    trajectory: Trajectory | None = None
+    explanation: Mapping[str, Any] | None = None
+    # Values at the closest solution (changed variables at their intervals' midpoints).
+    solution_values: Mapping[str, Any] | None = None
+    outcome: bool | None = None
+    extra: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Review:
+    """A whole review: the task, its trials, the outcome's CPT and the model's intervals
+    (duck-typed: `.labels`, `.bounds(i)`, `.midpoint(i)`, `.unit`, as pipeline.causal has them)."""
+
+    spec: TaskSpec
+    trials: tuple[TrialReview, ...]
+    cpt: OutcomeCPT | None = None
+    intervals: Mapping[str, Any] = field(default_factory=dict)
+
+
+# --- scenes ---------------------------------------------------------------------------------
+def _color(values: Mapping[str, Any], var: str) -> tuple[int, int, int]:
+    return COLORS.get(str(values.get(var)), NEUTRAL)
+
+
+def _num(values: Mapping[str, Any], var: str) -> float | None:
+    try:
+        f = float(values.get(var))
+    except (TypeError, ValueError):
+        return None
+    return None if math.isnan(f) else f
+
+
+def _cube_stacking_bodies(values: Mapping[str, Any]) -> list[BodyView]:
+    from pipeline.sim.scenes import cube_stacking as scene
+
+    h = scene.EDGE / 2
+    box = Shape("box", half_size=(h, h, h))
+    # dropOff: the gap between CubeUp's bottom face and CubeDown's top face (untilted release).
+    up_z = scene.EDGE + (_num(values, "dropOff") or 0.0) + h
+    up_xy = (_num(values, "xOff") or 0.0, _num(values, "yOff") or 0.0)
+    return [
+        BodyView("cube_down", box, _color(values, "colorDown"), (0.0, 0.0, h)),
+        BodyView("cube_up", box, _color(values, "colorUp"), (*up_xy, up_z)),
+    ]
+
+
+def _sphere_dropping_bodies(values: Mapping[str, Any]) -> list[BodyView]:
+    from pipeline.sim.scenes import sphere_dropping as scene
+
+    cont_type = str(values.get("contType"))
+    if cont_type not in scene.BASE_DIMENSIONS:
+        cont_type = "Bowl"  # not recorded: drawn as a bowl of the recorded size
+    scale = _num(values, "scalingFactor")
+    if scale is None and _num(values, "contSize") is not None:
+        scale = scene.scaling_for_size(cont_type, _num(values, "contSize"))
+    if scale is None and _num(values, "contHeight") is not None:
+        scale = scene.scaling_for_height(cont_type, _num(values, "contHeight"))
+    verts, tris = scene.container_mesh(cont_type, scale if scale is not None else 1.0)
+    r = scene.RADIUS
+    # DROP_HEIGHT is the sphere's lowest point above the table at release.
+    centre = (_num(values, "xOff") or 0.0, _num(values, "yOff") or 0.0, scene.DROP_HEIGHT + r)
+    return [
+        BodyView("sphere", Shape("sphere", half_size=(r, r, r)), (200, 210, 60), centre),
+        BodyView(
+            "container",
+            Shape("mesh", vertices=np.asarray(verts, dtype=np.float32), triangles=np.asarray(tris, dtype=np.uint32)),
+            _color(values, "contColor"),
+            (0.0, 0.0, 0.0),
+        ),
+    ]
+
+
+# Review geometry per scene (the spec's `scene` key); shapes and constants come from the
+# scene modules of pipeline.sim so the viewer draws what was simulated.
+SCENES = {"cube_stacking": _cube_stacking_bodies, "sphere_dropping": _sphere_dropping_bodies}
+
+
+def scene_bodies(spec: TaskSpec, values: Mapping[str, Any]) -> list[BodyView]:
+    """The bodies of `spec`'s scene at the setup given by `values` (missing values: neutral)."""
+    try:
+        make = SCENES[spec.scene]
+    except KeyError:
+        raise ReviewError(f"task {spec.name!r}: no review geometry for scene {spec.scene!r}") from None
+    return make(values)
+
+
+# --- inputs -----------------------------------------------------------------------------
+def read_explanation_records(path, task: str | None = None) -> list[dict[str, Any]]:
+    """The records of an explanations .jsonl file, checked: ReviewError naming the file and
+    line of a line that is not a JSON object with a trial_id, or of another task's record."""
+    records = []
+    try:
+        f = open(path, encoding="utf-8")
+    except FileNotFoundError:
+        raise ReviewError(f"{path}: explanations file not found (run `whyfail explain` first)") from None
+    with f:
+        for n, line in enumerate(f, 1):
+            if not line.strip():
+                continue
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError as e:
+                raise ReviewError(f"{path}, line {n}: not valid JSON ({e.msg})") from None
+            if not isinstance(rec, dict) or "trial_id" not in rec:
+                raise ReviewError(f"{path}, line {n}: an explanation record must be an object with a trial_id")
+            if task and rec.get("task") not in (None, task):
+                raise ReviewError(f"{path}, line {n}: record of task {rec.get('task')!r}, expected {task!r}")
+            for key in ("tree", "other_solutions", "changed"):
+                if rec.get(key) is not None and not isinstance(rec[key], list):
+                    raise ReviewError(f"{path}, line {n}: {key!r} must be a list")
+            records.append(rec)
+    return records
+
+
+def trajectories_from_frame(df, bodies: Sequence[str] | None = None) -> dict[str, Trajectory]:
+    """Trajectories by trial id from rows of the trajectories table (TRAJECTORIES_SCHEMA).
+
+    Bodies are ordered as `bodies` (the task spec's) when given; a body sampled at other times
+    than the others is held at its last pose on the union of the sample times.
+    """
+    out: dict[str, Trajectory] = {}
+    if len(df) == 0:
+        return out
+    df = df.assign(body=df["body"].astype(str)).sort_values(["trial_id", "body", "t"], kind="stable")
+    for tid, g in df.groupby("trial_id", sort=False):
+        names = [b for b in (bodies or []) if b in set(g["body"])]
+        names += sorted(set(g["body"]) - set(names))
+        t = np.unique(g["t"].to_numpy(dtype=float))
+        pos = np.empty((len(names), len(t), 3))
+        quat = np.empty((len(names), len(t), 4))
+        for i, b in enumerate(names):
+            gb = g[g["body"] == b]
+            tb = gb["t"].to_numpy(dtype=float)
+            k = np.clip(np.searchsorted(tb, t, side="right") - 1, 0, len(tb) - 1)
+            pos[i] = gb[["x", "y", "z"]].to_numpy(dtype=float)[k]
+            quat[i] = gb[["qx", "qy", "qz", "qw"]].to_numpy(dtype=float)[k]
+        out[str(tid)] = Trajectory(tuple(names), t, pos, quat)
+    return out
+
+
+def downsample(traj: Trajectory, rate_hz: float | None) -> Trajectory:
+    """At most one pose per 1/rate_hz seconds (the first of each period, and the last pose)."""
+    if not rate_hz or len(traj) < 3:
+        return traj
+    slot = np.floor(np.asarray(traj.t) * rate_hz + 1e-9).astype(np.int64)
+    keep = np.flatnonzero(np.r_[True, slot[1:] != slot[:-1]])
+    if keep[-1] != len(traj) - 1:
+        keep = np.r_[keep, len(traj) - 1]
+    return Trajectory(traj.bodies, traj.t[keep], traj.positions[:, keep], traj.quaternions[:, keep])
+
+
+def select_trials(
+    explanations: Sequence[Mapping[str, Any]],
+    trial_ids: Sequence[str] | None = None,
+    failures: int | None = None,
+    sources: Sequence[str] | None = None,
+) -> list[str]:
+    """Trial ids to review: the given ids in their order, else the first `failures` explained
+    failures (in the explanations' order) whose source is in `sources`."""
+    if trial_ids:
+        return list(dict.fromkeys(str(t) for t in trial_ids))
+    picked = [
+        str(e["trial_id"])
+        for e in explanations
+        if e.get("trial_id") is not None and (not sources or e.get("source") in sources)
+    ]
+    picked = list(dict.fromkeys(picked))
+    return picked if failures is None else picked[: max(failures, 0)]
+
+
+def build_review(
+    spec: TaskSpec,
+    trial_ids: Sequence[str],
+    trials,
+    trajectories: Mapping[str, Trajectory],
+    explanations: Sequence[Mapping[str, Any]],
+    intervals: Mapping[str, Any] | None = None,
+    cpt: OutcomeCPT | None = None,
+    rate_hz: float | None = None,
+) -> Review:
+    """Join the trials table rows (a DataFrame indexed by nothing in particular, with a
+    trial_id column), their trajectories and explanation records into a Review.
+
+    ReviewError names a requested trial found neither in the trials table nor the explanations.
+    """
+    by_id = {str(e["trial_id"]): e for e in explanations if e.get("trial_id") is not None}
+    rows = {str(r["trial_id"]): r for r in trials.to_dict("records")} if len(trials) else {}
+    names = [v.name for v in spec.variables]
+    out = []
+    for tid in trial_ids:
+        row, e = rows.get(tid), by_id.get(tid)
+        if row is None and e is None:
+            raise ReviewError(f"trial {tid!r} is in neither the trials table nor the explanations")
+        values = {k: row[k] for k in names if row is not None and k in row}
+        if e is not None:
+            values = {**(e.get("values") or {}), **{k: v for k, v in values.items() if _present(v)}}
+        traj = trajectories.get(tid)
+        if traj is not None and row is not None and row.get("has_trajectory") is False:
+            traj = None
+        outcome = row.get(spec.outcome.name) if row is not None else (False if e is not None else None)
+        out.append(
+            TrialReview(
+                trial_id=tid,
+                values=values,
+                source=str((row or {}).get("source") or (e or {}).get("source") or "sim"),
+                robot=(row or {}).get("robot") or (e or {}).get("robot"),
+                trajectory=downsample(traj, rate_hz) if traj is not None else None,
+                explanation=e,
+                solution_values=solution_values(spec, values, e, intervals),
+                outcome=None if outcome is None else bool(outcome),
+            )
+        )
+    return Review(spec=spec, trials=tuple(out), cpt=cpt, intervals=dict(intervals or {}))
+
+
+def _present(v: Any) -> bool:
+    return v is not None and not (isinstance(v, float) and math.isnan(v))
+
+
+def outcome_cpt(model: Any) -> OutcomeCPT:
+    """P(outcome in X_goal | parents) from a causal model with `outcome_cpt()` -> (parents,
+    table of shape (outcome states, *parent states) or (outcome states, configurations)),
+    `states(var)`, `spec` (pipeline.causal.model.CausalModel)."""
+    spec = model.spec
+    parents, table = model.outcome_cpt()
+    parents = tuple(parents)
+    pstates = tuple(tuple(str(s) for s in model.states(v)) for v in parents)
+    ostates = [str(s) for s in model.states(spec.outcome.name)]
+    goal = {str(g).lower() for g in spec.outcome.goal}
+    rows = [i for i, s in enumerate(ostates) if s.lower() in goal]
+    if not rows:
+        raise ReviewError(f"outcome {spec.outcome.name!r}: no state among {ostates} is a goal {sorted(goal)}")
+    t = np.asarray(table, dtype=float).reshape(len(ostates), *[len(s) for s in pstates])
+    return OutcomeCPT(spec.outcome.name, parents, pstates, t[rows].sum(axis=0))
+
+
+# --- text ---------------------------------------------------------------------------------
+def _fmt_value(spec: TaskSpec, var: str, value: Any) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "not recorded"
+    try:
+        v = spec.variable(var)
+    except WhyfailError:
+        return str(value)
+    if v.is_continuous and v.unit == "m":
+        return f"{float(value) * 100:.2f} cm"
+    if v.is_continuous:
+        return f"{float(value):.3g}"
+    return str(value)
+
+
+def _fmt_p(p: Any) -> str:
+    try:
+        return f"{float(p):.3f}"
+    except (TypeError, ValueError):
+        return "–"
+
+
+def _fmt_interval(var: str, iv: Any, intervals: Mapping[str, Any] | None = None) -> str:
+    """An interval label as the paper prints it, with its range when the model's intervals are
+    known: "z4 (3.2, 4.6] cm"; a category prints as itself."""
+    if iv is None:
+        return "–"
+    label = str(iv)
+    ivs = (intervals or {}).get(var)
+    if ivs is None or label not in tuple(ivs.labels):
+        return label
+    i = tuple(ivs.labels).index(label)
+    lo, hi = ivs.bounds(i)
+    factor, unit = (100.0, "cm") if getattr(ivs, "unit", "m") == "m" else (1.0, getattr(ivs, "unit", ""))
+    opening = "[" if i == 0 else "("
+    return f"{label} {opening}{lo * factor:.1f}, {hi * factor:.1f}] {unit}".rstrip()
+
+
+def solution_values(
+    spec: TaskSpec,
+    values: Mapping[str, Any],
+    explanation: Mapping[str, Any] | None,
+    intervals: Mapping[str, Any] | None = None,
+) -> dict[str, Any] | None:
+    """The trial's values moved to the closest solution: each changed continuous variable at its
+    solution interval's midpoint, each changed category to the solution's category. None when the
+    explanation found no solution or an interval is unknown to the model."""
+    e = explanation or {}
+    if not e.get("found") or not e.get("changed"):
+        return None
+    sol = e.get("solution_intervals") or {}
+    out = dict(values)
+    for var in e["changed"]:
+        label = sol.get(var)
+        if label is None:
+            return None
+        try:
+            v = spec.variable(var)
+        except WhyfailError:
+            return None
+        if v.is_continuous:
+            ivs = (intervals or {}).get(var)
+            if ivs is None or str(label) not in tuple(ivs.labels):
+                return None
+            out[var] = float(ivs.midpoint(tuple(ivs.labels).index(str(label))))
+        else:
+            out[var] = str(label)
+    # Measured variables follow from the setup: when the solution changes one, the cause the
+    # experiment drew (e.g. scalingFactor) and the other measured values no longer hold.
+    if any(spec.variable(v).is_measured for v in e["changed"]):
+        for v in spec.variables:
+            if v.name not in e["changed"] and (v.is_measured or not v.model):
+                out.pop(v.name, None)
+    return out
+
+
+def explanation_markdown(spec: TaskSpec, trial: TrialReview, intervals: Mapping[str, Any] | None = None) -> str:
+    """The explanation of one trial as markdown: values, intervals, P now and at the solution,
+    the sentence, and the other minimal solutions."""
+    e = trial.explanation or {}
+    lines = [f"# Trial `{trial.trial_id}`", ""]
+    who = f"{trial.source}" + (f", robot {trial.robot}" if trial.robot else "")
+    outcome = {True: "succeeded", False: "failed", None: "outcome unknown"}[trial.outcome]
+    lines += [f"**{spec.name}** ({who}): {outcome}.", ""]
+    if trial.trajectory is None:
+        lines += ["_No recorded trajectory: the 3D view shows the setup._", ""]
+    if not e:
+        lines += ["_No explanation record for this trial._"]
+        return "\n".join(lines) + "\n"
+    sentence = e.get("sentence") or ""
+    if e.get("found", True) and sentence:
+        lines += [f"> {sentence}", ""]
+    elif not e.get("found", True):
+        lines += [
+            f"> No parametrization reaches epsilon; the best P(success) found was {_fmt_p(e.get('best_p'))}.",
+            "",
+        ]
+    values = e.get("values") or trial.values
+    ivals = e.get("intervals") or {}
+    sol = e.get("solution_intervals") or {}
+    changed = set(e.get("changed") or [])
+    outside = set(e.get("outside_range") or [])
+    lines += ["| variable | value | interval | closest solution |", "|---|---|---|---|"]
+    for var in [v.name for v in spec.model_variables]:
+        if var not in values and var not in ivals:
+            continue
+        val = _fmt_value(spec, var, values.get(var))
+        if var in outside:
+            val += " (outside the trained range)"
+        now = _fmt_interval(var, ivals.get(var), intervals)
+        then = _fmt_interval(var, sol.get(var), intervals) if var in sol else now
+        if var in changed:
+            now, then = f"**{now}**", f"**{then}** (changed)"
+        lines.append(f"| {var} | {val} | {now} | {then} |")
+    lines += [
+        "",
+        f"- P(success) now: **{_fmt_p(e.get('p_now'))}**",
+        f"- P(success) at the closest solution: **{_fmt_p(e.get('p_solution'))}**",
+    ]
+    if e.get("nodes_expanded") is not None:
+        ms = e.get("search_ms")
+        lines.append(
+            f"- search: {e['nodes_expanded']} nodes expanded" + (f" in {float(ms):.2f} ms" if ms is not None else "")
+        )
+    others = e.get("other_solutions") or []
+    lines += ["", f"## Other minimal solutions ({len(others)})", ""]
+    if not others:
+        lines.append("none")
+    for o in others:
+        ch = ", ".join(
+            f"{v} → {_fmt_interval(v, (o.get('intervals') or {}).get(v), intervals)}" for v in (o.get("changed") or [])
+        )
+        lines.append(f"- P = {_fmt_p(o.get('p'))}: {ch}. {o.get('sentence') or ''}".rstrip())
+    return "\n".join(lines) + "\n"
+
+
+def index_markdown(spec: TaskSpec, trials: Sequence[TrialReview]) -> str:
+    """A table of the reviewed trials: one tab each in the viewer."""
+    lines = [
+        f"# {spec.name}: {len(trials)} trial(s) under review",
+        "",
+        "Each trial has its own tab (and entity `trials/<trial_id>/`); scrub `sim_time` to replay it.",
+        "",
+        "| trial | source | P now | P solution | explanation |",
+        "|---|---|---|---|---|",
+    ]
+    for t in trials:
+        e = t.explanation or {}
+        lines.append(
+            f"| {t.trial_id} | {t.source} | {_fmt_p(e.get('p_now'))} | {_fmt_p(e.get('p_solution'))} | "
+            f"{(e.get('sentence') or '').replace('|', '/')} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+# --- the search tree ------------------------------------------------------------------------
+def _node_label(spec: TaskSpec, node: Mapping[str, Any], root: bool) -> str:
+    p = _fmt_p(node.get("p"))
+    if root:
+        return f"failure\nP={p}"
+    var = node.get("changed_var") or "?"
+    iv = (node.get("intervals") or {}).get(var)
+    return f"{var}={_fmt_interval(var, iv)}\nP={p}"
+
+
+def tree_layout(tree: Sequence[Mapping[str, Any]]) -> dict[str, tuple[float, float]]:
+    """Positions of a tree's nodes drawn top-down: depth on y (down), siblings side by side."""
+    ids = [str(n["id"]) for n in tree]
+    parent = {str(n["id"]): (None if n.get("parent") is None else str(n["parent"])) for n in tree}
+    depth: dict[str, int] = {}
+    for i in ids:
+        d, cur, seen = 0, parent.get(i), {i}
+        while cur is not None and cur in parent and cur not in seen:
+            seen.add(cur)
+            d += 1
+            cur = parent[cur]
+        depth[i] = d
+    by_depth: dict[int, list[str]] = {}
+    for i in ids:
+        by_depth.setdefault(depth[i], []).append(i)
+    pos = {}
+    for d, row in by_depth.items():
+        w = len(row)
+        for k, i in enumerate(row):
+            pos[i] = ((k - (w - 1) / 2) * 160.0, d * 120.0)
+    return pos
+
+
+def closest_solution_node(explanation: Mapping[str, Any]) -> str | None:
+    """Id of the tree node that is the explanation's closest solution: the solution node whose
+    states match the solution intervals, else the first solution node in breadth-first order."""
+    tree = list(explanation.get("tree") or [])
+    sol = explanation.get("solution_intervals") or {}
+    changed = list(explanation.get("changed") or [])
+    for n in tree:
+        states = n.get("intervals") or {}
+        if n.get("solution") and changed and all(str(states.get(v)) == str(sol.get(v)) for v in changed):
+            return str(n["id"])
+    return next((str(n["id"]) for n in tree if n.get("solution")), None)
+
+
+def tree_graph(spec: TaskSpec, explanation: Mapping[str, Any]) -> tuple[rr.GraphNodes, rr.GraphEdges] | None:
+    """The BFS tree as rerun graph archetypes: the failure (red), expanded nodes with their P
+    (blue; grey when unsupported by data), solutions (pale green), the closest one (green)."""
+    tree = list(explanation.get("tree") or [])
+    if not tree:
+        return None
+    ids = [str(n["id"]) for n in tree]
+    known = set(ids)
+    first_solution = closest_solution_node(explanation)
+    pos = tree_layout(tree)
+    labels, colors, radii = [], [], []
+    for n in tree:
+        i = str(n["id"])
+        root = n.get("parent") is None
+        labels.append(_node_label(spec, n, root))
+        if root:
+            colors.append((214, 39, 40)), radii.append(14.0)
+        elif i == first_solution:
+            colors.append((20, 170, 60)), radii.append(16.0)
+        elif n.get("solution"):
+            colors.append((150, 220, 150)), radii.append(12.0)
+        elif n.get("supported") is False:
+            colors.append((160, 160, 160)), radii.append(8.0)
+        else:
+            colors.append((31, 119, 180)), radii.append(10.0)
+    edges = [(str(n["parent"]), str(n["id"])) for n in tree if n.get("parent") is not None and str(n["parent"]) in known]
+    nodes = rr.GraphNodes(
+        ids,
+        labels=labels,
+        colors=colors,
+        radii=radii,
+        positions=[pos[i] for i in ids],
+        show_labels=True,
+    )
+    return nodes, rr.GraphEdges(edges, graph_type="directed")
+
+
+# --- CPT ----------------------------------------------------------------------------------
+def cpt_heatmap(cpt: OutcomeCPT, cell: int = 24) -> np.ndarray:
+    """An RGB image of P(goal | parents): rows are the configurations of all parents but the
+    last, columns the last parent's states; red = 0, yellow = 0.5, green = 1."""
+    p = np.asarray(cpt.p_goal, dtype=float)
+    if p.ndim == 0:
+        p2 = p.reshape(1, 1)
+    else:
+        p2 = p.reshape(-1, p.shape[-1])
+    p2 = np.nan_to_num(p2, nan=0.0).clip(0.0, 1.0)
+    r = np.where(p2 < 0.5, 1.0, 2 * (1 - p2))
+    g = np.where(p2 < 0.5, 2 * p2, 1.0)
+    rgb = (np.stack([r, g, np.zeros_like(p2)], axis=-1) * 220).astype(np.uint8)
+    return np.repeat(np.repeat(rgb, cell, axis=0), cell, axis=1)
+
+
+def cpt_legend(cpt: OutcomeCPT) -> str:
+    """Markdown naming the CPT's axes and the states along each."""
+    lines = [f"# P({cpt.outcome} in X_goal | {', '.join(cpt.parents) or '∅'})", ""]
+    if cpt.parents:
+        lines.append(
+            "Heat map: one column per state of the last parent, one row per configuration of the "
+            "others (first parent slowest); red 0, yellow 0.5, green 1."
+        )
+        lines.append("")
+    for par, states in zip(cpt.parents, cpt.parent_states):
+        lines.append(f"- **{par}**: {', '.join(states)}")
+    return "\n".join(lines) + "\n"
+
+
+# --- logging ------------------------------------------------------------------------------
+def trial_root(trial_id: str) -> str:
+    """Entity path of one trial: trials/<trial_id> (the id escaped as one path part)."""
+    return f"{RERUN_TRIALS}/{rr.escape_entity_path_part(str(trial_id))}"
+
+
+def _shape_archetype(shape: Shape, color: tuple[int, ...], ghost: bool = False):
+    c = (*color[:3], GHOST_ALPHA) if ghost else (*color[:3], 255)
+    if shape.kind == "box":
+        return rr.Boxes3D(half_sizes=[shape.half_size], colors=[c], fill_mode="solid")
+    if shape.kind == "sphere":
+        return rr.Ellipsoids3D(half_sizes=[shape.half_size], colors=[c], fill_mode="solid")
+    return rr.Mesh3D(
+        vertex_positions=shape.vertices,
+        triangle_indices=shape.triangles,
+        albedo_factor=c,
+    )
+
+
+def log_scene(rec: rr.RecordingStream) -> None:
+    """The static world: axes convention and the table top."""
+    rec.log("/", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    rec.log(
+        f"{RERUN_WORLD}/table",
+        rr.Boxes3D(
+            half_sizes=[TABLE_HALF_SIZE],
+            centers=[(0.0, 0.0, -TABLE_HALF_SIZE[2])],
+            colors=[TABLE_COLOR],
+            fill_mode="solid",
+        ),
+        static=True,
+    )
+
+
+def log_trajectory_columns(rec: rr.RecordingStream, root: str, traj: Trajectory) -> None:
+    """All poses of a trajectory with one send_columns call per body (sim_time in seconds)."""
+    t = np.asarray(traj.t, dtype=float)
+    for b, body in enumerate(traj.bodies):
+        rec.send_columns(
+            f"{root}/{rr.escape_entity_path_part(body)}",
+            indexes=[rr.TimeColumn(RERUN_TIMELINE, duration=t)],
+            columns=rr.Transform3D.columns(
+                translation=np.asarray(traj.positions[b], dtype=np.float32),
+                quaternion=np.asarray(traj.quaternions[b], dtype=np.float32),
+            ),
+        )
+
+
+def log_trajectory_rows(rec: rr.RecordingStream, root: str, traj: Trajectory) -> None:
+    """The same poses with one log call per pose (the slow way; kept for the benchmark)."""
+    for k, t in enumerate(np.asarray(traj.t, dtype=float)):
+        rec.set_time(RERUN_TIMELINE, duration=float(t))
+        for b, body in enumerate(traj.bodies):
+            rec.log(
+                f"{root}/{rr.escape_entity_path_part(body)}",
+                rr.Transform3D(
+                    translation=traj.positions[b, k],
+                    quaternion=rr.Quaternion(xyzw=traj.quaternions[b, k]),
+                ),
+            )
+    rec.reset_time()
+
+
+def log_trial(
+    rec: rr.RecordingStream,
+    spec: TaskSpec,
+    trial: TrialReview,
+    intervals: Mapping[str, Any] | None = None,
+    per_pose: bool = False,
+) -> None:
+    """Log one trial under trials/<trial_id>/: bodies, their poses over sim_time (or the setup),
+    the ghost of the closest solution, the explanation and the search tree."""
+    root = trial_root(trial.trial_id)
+    world = f"{root}/{RERUN_WORLD}"
+    bodies = scene_bodies(spec, trial.values)
+    moving = set(trial.trajectory.bodies) if trial.trajectory is not None else set()
+    for body in bodies:
+        path = f"{world}/{rr.escape_entity_path_part(body.name)}"
+        rec.log(path, _shape_archetype(body.shape, body.color), static=True)
+        if body.name not in moving:
+            rec.log(
+                path,
+                rr.Transform3D(translation=body.position, quaternion=rr.Quaternion(xyzw=body.quaternion)),
+                static=True,
+            )
+    if trial.trajectory is not None:
+        (log_trajectory_rows if per_pose else log_trajectory_columns)(rec, world, trial.trajectory)
+    if trial.solution_values is not None:
+        for body, ghost in zip(bodies, scene_bodies(spec, trial.solution_values)):
+            if _same_setup(body, ghost):
+                continue
+            path = f"{world}/ghost/{rr.escape_entity_path_part(ghost.name)}"
+            rec.log(path, _shape_archetype(ghost.shape, ghost.color, ghost=True), static=True)
+            rec.log(
+                path,
+                rr.Transform3D(translation=ghost.position, quaternion=rr.Quaternion(xyzw=ghost.quaternion)),
+                static=True,
+            )
+    rec.log(
+        f"{root}/explanation",
+        rr.TextDocument(explanation_markdown(spec, trial, intervals), media_type=rr.MediaType.MARKDOWN),
+        static=True,
+    )
+    graph = tree_graph(spec, trial.explanation or {})
+    if graph is not None:
+        rec.log(f"{root}/tree", *graph, static=True)
+
+
+def _same_setup(a: BodyView, b: BodyView) -> bool:
+    if tuple(a.color) != tuple(b.color):
+        return False
+    if not np.allclose(a.position, b.position, atol=1e-6) or a.shape.kind != b.shape.kind:
+        return False
+    if a.shape.kind == "mesh":
+        return a.shape.vertices.shape == b.shape.vertices.shape and np.allclose(a.shape.vertices, b.shape.vertices)
+    return np.allclose(a.shape.half_size, b.shape.half_size)
+
+
+def log_model(rec: rr.RecordingStream, cpt: OutcomeCPT | None) -> None:
+    """The outcome's CPT as a tensor (one axis per parent) and a heat map, with a legend."""
+    if cpt is None:
+        return
+    rec.log(
+        f"{MODEL_ROOT}/cpt",
+        rr.Tensor(np.asarray(cpt.p_goal, dtype=np.float32), dim_names=list(cpt.parents) or None, value_range=(0.0, 1.0)),
+        static=True,
+    )
+    rec.log(f"{MODEL_ROOT}/cpt_image", rr.Image(cpt_heatmap(cpt)), static=True)
+    rec.log(f"{MODEL_ROOT}/legend", rr.TextDocument(cpt_legend(cpt), media_type=rr.MediaType.MARKDOWN), static=True)
+
+
+def review_blueprint(review: Review) -> rrb.Blueprint:
+    """One tab per trial (3D replay, explanation, search tree, CPT) after an index tab; the
+    first trial's tab is open and the time panel shows `sim_time`."""
+    with_cpt = review.cpt is not None
+    side_model = [rrb.TensorView(origin=f"{MODEL_ROOT}/cpt", name="CPT")] if with_cpt else []
+    index_views: list[Any] = [rrb.TextDocumentView(origin=INDEX_ENTITY, name="Trials")]
+    if with_cpt:
+        index_views.append(
+            rrb.Vertical(
+                rrb.Spatial2DView(origin=f"{MODEL_ROOT}/cpt_image", name="P(success | parents)"),
+                rrb.TextDocumentView(origin=f"{MODEL_ROOT}/legend", name="CPT axes"),
+            )
+        )
+    tabs: list[Any] = [rrb.Horizontal(*index_views, name="Index")]
+    for t in review.trials:
+        root = trial_root(t.trial_id)
+        view3d = rrb.Spatial3DView(
+            origin="/",
+            contents=[f"+ /{RERUN_WORLD}/**", f"+ /{root}/{RERUN_WORLD}/**"],
+            name=f"{t.trial_id}: replay",
+            eye_controls=rrb.EyeControls3D(position=(0.35, -0.45, 0.35), look_target=(0.0, 0.0, 0.05)),
+        )
+        right = rrb.Vertical(
+            rrb.TextDocumentView(origin=f"{root}/explanation", name="Explanation"),
+            rrb.GraphView(origin=f"{root}/tree", name="Search tree"),
+            *side_model,
+            row_shares=[3, 3, 2] if with_cpt else [1, 1],
+        )
+        tabs.append(rrb.Horizontal(view3d, right, column_shares=[3, 2], name=str(t.trial_id)))
+    return rrb.Blueprint(
+        rrb.Tabs(*tabs, active_tab=1 if review.trials else 0),
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(state="expanded", timeline=RERUN_TIMELINE),
+        auto_views=False,
+    )
+
+
+def log_review(rec: rr.RecordingStream, review: Review, per_pose: bool = False) -> None:
+    """Log a whole review into `rec`: the scene, the model, the index and every trial."""
+    log_scene(rec)
+    log_model(rec, review.cpt)
+    rec.log(
+        INDEX_ENTITY,
+        rr.TextDocument(index_markdown(review.spec, review.trials), media_type=rr.MediaType.MARKDOWN),
+        static=True,
+    )
+    for t in review.trials:
+        log_trial(rec, review.spec, t, review.intervals, per_pose=per_pose)
+
+
+def new_recording(spec: TaskSpec, recording_id: str | None = None) -> rr.RecordingStream:
+    """A headless recording stream of the whyfail app (the id is stable per task by default, so
+    the same review gives the same recording id)."""
+    return rr.RecordingStream(
+        RERUN_APP_ID,
+        recording_id=recording_id or f"{RERUN_APP_ID}-review-{spec.name}",
+        send_properties=False,
+    )
+
+
+def save_review(path, review: Review, per_pose: bool = False) -> None:
+    """Write `review` with its blueprint to the .rrd file `path` (the caller makes it atomic).
+
+    per_pose=True logs the trajectories one pose per call (the slow way, for the benchmark)."""
+    rec = new_recording(review.spec)
+    rec.save(str(path), default_blueprint=review_blueprint(review))
+    log_review(rec, review, per_pose=per_pose)
+    rec.flush()
+    rec.disconnect()
+
+
+def connect_review(url: str, review: Review) -> None:
+    """Stream `review` to a running viewer or server at `url` (rerun+http://host:port/proxy)."""
+    rec = new_recording(review.spec)
+    rec.connect_grpc(url, default_blueprint=review_blueprint(review))
+    log_review(rec, review)
+    rec.flush()
+    rec.disconnect()
+
+
+# --- serving ------------------------------------------------------------------------------
+def viewer_url(bind: str, web_port: int, grpc_port: int) -> str:
+    """The address a browser opens to see a review served by `serve_web`."""
+    host = "127.0.0.1" if bind in ("0.0.0.0", "::", "") else bind
+    host = f"[{host}]" if ":" in host else host
+    proxy = quote(f"rerun+http://{host}:{grpc_port}/proxy", safe="")
+    return f"http://{host}:{web_port}/?url={proxy}"
+
+
+def _analytics_off_env(config_home: Path) -> dict[str, str]:
+    """The environment of a rerun process whose analytics are off, whatever the user's rerun
+    config says: a config folder of its own holding rerun/analytics.json disabled."""
+    cfg = config_home / "rerun" / "analytics.json"
+    cfg.parent.mkdir(parents=True, exist_ok=True)
+    cfg.write_text(
+        json.dumps(
+            {
+                "analytics_enabled": False,
+                "analytics_id": "0" * 32,
+                "metadata": {},
+                "config_file_path": str(cfg),
+                "data_dir_path": str(config_home / "rerun-data"),
+            }
+        )
+    )
+    env = dict(os.environ)
+    env["XDG_CONFIG_HOME"] = str(config_home)
+    env.pop("FORCE_RERUN_ANALYTICS", None)
+    return env
+
+
+def serve_web(rrd_path, bind: str, web_port: int, grpc_port: int, config_home) -> subprocess.Popen:
+    """Start the rerun CLI serving the web viewer on bind:web_port and the recording `rrd_path`
+    over gRPC on bind:grpc_port, analytics off. The caller stops the returned process."""
+    cmd = [
+        sys.executable, "-m", "rerun_cli", "--serve-web", "--bind", bind,
+        "--port", str(grpc_port), "--web-viewer-port", str(web_port), str(rrd_path),
+    ]
+    return subprocess.Popen(
+        cmd,
+        env=_analytics_off_env(Path(config_home)),
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def wait_listening(proc: subprocess.Popen, bind: str, ports: Sequence[int], timeout_s: float = 20.0) -> None:
+    """Return once every port accepts TCP connections; ReviewError if the server exits first or
+    does not listen within `timeout_s`."""
+    host = "127.0.0.1" if bind in ("0.0.0.0", "::", "") else bind
+    deadline = time.monotonic() + timeout_s
+    pending = list(ports)
+    while pending:
+        if proc.poll() is not None:
+            err = (proc.stderr.read() if proc.stderr else "") or ""
+            raise ReviewError(f"the rerun web viewer exited ({proc.returncode}): {err.strip()[-500:]}")
+        try:
+            with socket.create_connection((host, pending[0]), timeout=0.5):
+                pending.pop(0)
+        except OSError:
+            if time.monotonic() > deadline:
+                raise ReviewError(f"the rerun web viewer did not listen on {host}:{pending[0]} within {timeout_s:g} s")
+            time.sleep(0.1)
