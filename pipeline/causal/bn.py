@@ -1,0 +1,115 @@
+"""The one module that imports pgmpy: networks to and from pgmpy and XMLBIF, and pgmpy
+baselines for the benchmark (PC structure, DiscreteMLE, predict)."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from pipeline.errors import ModelError
+
+logging.getLogger("pgmpy").setLevel(logging.WARNING)
+
+
+def _pgmpy():
+    import pgmpy
+    from pgmpy.factors.discrete import TabularCPD
+    from pgmpy.models import DiscreteBayesianNetwork
+
+    pgmpy.config.set_show_progress(False)
+    return DiscreteBayesianNetwork, TabularCPD
+
+
+def to_pgmpy(nodes: list[str], states: dict[str, list[str]], cpts: dict) -> "object":
+    """A pgmpy DiscreteBayesianNetwork of `cpts` (node -> CPT with .parents, .table)."""
+    DiscreteBayesianNetwork, TabularCPD = _pgmpy()
+    bn = DiscreteBayesianNetwork()
+    bn.add_nodes_from(nodes)
+    bn.add_edges_from([(p, v) for v in nodes for p in cpts[v].parents])
+    for v in nodes:
+        c = cpts[v]
+        r = len(states[v])
+        bn.add_cpds(
+            TabularCPD(
+                v,
+                r,
+                c.table.reshape(r, -1),
+                evidence=list(c.parents) or None,
+                evidence_card=[len(states[p]) for p in c.parents] or None,
+                state_names={n: list(states[n]) for n in (v, *c.parents)},
+            )
+        )
+    bn.check_model()
+    return bn
+
+
+def save_xmlbif(bn, path: str | Path) -> None:
+    """Write `bn` as XMLBIF to `path`."""
+    bn.save(str(path), filetype="xmlbif")
+
+
+def load_xmlbif(path: str | Path) -> tuple[dict[str, list[str]], dict[str, tuple[list[str], np.ndarray]], object]:
+    """Read an XMLBIF network: (states per node, node -> (parents, table (r, *r_parents)), bn)."""
+    DiscreteBayesianNetwork, _ = _pgmpy()
+    try:
+        bn = DiscreteBayesianNetwork.load(str(path), filetype="xmlbif")
+    except FileNotFoundError:
+        raise ModelError(f"{path}: network file not found") from None
+    except Exception as e:  # pgmpy raises assorted parser errors
+        raise ModelError(f"{path}: not a readable XMLBIF network: {e}") from None
+    states: dict[str, list[str]] = {}
+    tables: dict[str, tuple[list[str], np.ndarray]] = {}
+    for cpd in bn.get_cpds():
+        v = cpd.variable
+        states[v] = [str(s) for s in cpd.state_names[v]]
+        parents = [str(p) for p in cpd.variables[1:]]
+        card = [len(cpd.state_names[n]) for n in cpd.variables]
+        tables[v] = (parents, np.asarray(cpd.values, dtype=np.float64).reshape(card))
+    return states, tables, bn
+
+
+def pc_structure(df: pd.DataFrame, alpha: float = 0.05) -> list[tuple[str, str]]:
+    """pgmpy's PC (chi-square test) on discrete data: the learned edges (benchmark baseline)."""
+    _pgmpy()
+    from pgmpy.causal_discovery import PC
+
+    est = PC(ci_test="chi_square", significance_level=alpha)
+    est.fit(df)
+    return [tuple(e) for e in est.causal_graph_.edges()]
+
+
+def mle_fit(df: pd.DataFrame, edges: list[tuple[str, str]], nodes: list[str], states: dict[str, list[str]]):
+    """pgmpy DiscreteMLE fit of the DAG `edges` on `df` (benchmark baseline)."""
+    DiscreteBayesianNetwork, _ = _pgmpy()
+    from pgmpy.parameter_estimator import DiscreteMLE
+
+    bn = DiscreteBayesianNetwork()
+    bn.add_nodes_from(nodes)
+    bn.add_edges_from(edges)
+    bn.fit(df, estimator=DiscreteMLE(), state_names=states)
+    return bn
+
+
+def predict(bn, df: pd.DataFrame) -> pd.DataFrame:
+    """pgmpy's MAP prediction of the variables of `bn` missing from `df` (benchmark baseline)."""
+    return bn.predict(df)
+
+
+def mutilated_query(bn, target: str, evidence: dict[str, str], do: dict[str, str]) -> dict[str, float]:
+    """P(target | evidence, do(do)) by variable elimination on the mutilated network."""
+    _, TabularCPD = _pgmpy()
+    from pgmpy.inference import VariableElimination
+
+    m = bn.copy()
+    for v, val in do.items():
+        for p in list(m.get_parents(v)):
+            m.remove_edge(p, v)
+        names = m.get_cpds(v).state_names[v]
+        m.remove_cpds(m.get_cpds(v))
+        m.add_cpds(TabularCPD(v, len(names), [[1.0 if s == val else 0.0] for s in names], state_names={v: names}))
+    q = VariableElimination(m).query([target], evidence={**evidence, **do}, show_progress=False)
+    names = q.state_names[target]
+    return {str(s): float(p) for s, p in zip(names, q.values)}
