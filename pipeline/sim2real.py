@@ -27,7 +27,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 import pandas as pd
 
-from pipeline.errors import TableError
+from pipeline.errors import QueryError, TableError
 from pipeline.tasks import TaskSpec
 
 log = logging.getLogger(__name__)
@@ -262,22 +262,24 @@ def _point_values(row: pd.Series, point_vars: Sequence[str]) -> dict[str, Any]:
 
 
 def predict_points(model, points: pd.DataFrame, point_vars: Sequence[str]) -> pd.DataFrame:
-    """Add the model's view of each point: `<var>_interval` (state), p_model and `outside`.
+    """Add the model's view of each point: `<var>_interval` (state), p_model, `outside` and
+    `query` ("evidence", or "do" when the point's states have probability 0, see p_model_at).
 
     `outside` lists (';'-joined) the variables whose value lies outside the model's trained
     range: such a point is still computed, in the end interval, and flagged.
     """
     out = points.copy()
     states_col: dict[str, list] = {v: [] for v in point_vars}
-    p_model, outside = [], []
-    cache: dict[tuple, tuple[dict, list, float]] = {}
+    p_model, outside, query = [], [], []
+    cache: dict[tuple, tuple[dict, list, float, str]] = {}
     for _, row in points.iterrows():
         values = _point_values(row, point_vars)
         key = tuple(sorted((k, _key_value(v)) for k, v in values.items()))
         if key not in cache:
             states, out_vars = model.to_states(values)
-            cache[key] = (states, list(out_vars), float(model.p_goal(dict(states))))
-        states, out_vars, p = cache[key]
+            cache[key] = (states, list(out_vars), *p_model_at(model, states))
+        states, out_vars, p, how = cache[key]
+        query.append(how)
         for v in point_vars:
             states_col[v].append(states.get(v))
         p_model.append(p)
@@ -288,7 +290,17 @@ def predict_points(model, points: pd.DataFrame, point_vars: Sequence[str]) -> pd
     out["difference"] = out["p_model"] - out["p_real"]
     out["abs_difference"] = out["difference"].abs()
     out["outside"] = outside
+    out["query"] = query
     return out
+
+
+def p_model_at(model, states: dict[str, str]) -> tuple[float, str]:
+    """(P(goal | states), "evidence"); if those states have probability 0 under the model
+    (e.g. a container size never simulated for its type), (P(goal | do(states)), "do")."""
+    try:
+        return float(model.p_goal(dict(states))), "evidence"
+    except QueryError:
+        return float(model.p_goal({}, do=dict(states))), "do"
 
 
 def shared_points(points: pd.DataFrame, robot_a: str, robot_b: str) -> pd.DataFrame:
@@ -370,7 +382,7 @@ def summarize(
 
 def unique_points(points: pd.DataFrame, point_vars: Iterable[str]) -> pd.DataFrame:
     """One row per point id with its values, intervals, p_model and outside flag."""
-    keep = ["point", *point_vars, *[f"{v}_interval" for v in point_vars], "p_model", "outside"]
+    keep = ["point", *point_vars, *[f"{v}_interval" for v in point_vars], "p_model", "outside", "query"]
     keep = [c for c in keep if c in points]
     return points[keep].drop_duplicates("point").sort_values("point", ignore_index=True)
 
@@ -408,15 +420,18 @@ def cpt_grid(model, x_var: str, y_var: str, evidence: dict[str, str]) -> np.ndar
     """P(goal | x interval i, y interval j, evidence) as grid[j, i]; NaN where the model has
     no data behind the cell (an unsupported configuration of the outcome's parents)."""
     xs, ys = model.states(x_var), model.states(y_var)
+    parents = set(model.parents(model.outcome))
     grid = np.empty((len(ys), len(xs)))
-    supported = getattr(model, "supported", None)
     for j, ys_ in enumerate(ys):
         for i, xs_ in enumerate(xs):
             ev = {**evidence, x_var: xs_, y_var: ys_}
-            if supported is not None and not supported(ev):
+            if not model.supported(None, {v: s for v, s in ev.items() if v in parents}):
                 grid[j, i] = math.nan
-            else:
+                continue
+            try:
                 grid[j, i] = model.p_goal(ev)
+            except QueryError:  # evidence of probability 0 under the model
+                grid[j, i] = math.nan
     return grid
 
 
@@ -583,6 +598,8 @@ def notes_for(points: pd.DataFrame) -> list[str]:
             parts.append(f"outside trained range: {r['outside'].replace(';', ', ')}")
         if r["trials"] == 1:
             parts.append("single trial: wide interval")
+        if r.get("query") == "do":
+            parts.append("states have probability 0 under the model: P_model from do()")
         notes.append("; ".join(parts))
     return notes
 
@@ -640,7 +657,7 @@ def points_csv_frame(result: TaskResult) -> pd.DataFrame:
     pv = result.point_vars
     cols = ["task", "robot", "point", *pv, *[f"{v}_interval" for v in pv], "trials", "successes",
             "p_real", "p_real_low", "p_real_high", "p_model", "difference", "abs_difference",
-            "outside", "note"]
+            "outside", "query", "note"]
     if result.reference is not None:
         cols += ["sim_trials", "sim_successes", "sim_discarded", "p_sim"]
     return result.points[cols]
