@@ -21,8 +21,8 @@ from matplotlib.patches import FancyArrowPatch, Rectangle
 from pipeline.atomic import atomic_path
 
 CMAP = "viridis"
-# Cells with no data behind them (unsupported parent configurations) are drawn in this grey.
-NO_DATA = "#d0d0d0"
+# Cells with no data behind them (unsupported parent configurations) are drawn in this beige.
+NO_DATA = "#e3cfbd"
 HAND_ORIENTED = "tab:blue"
 # The range evaluated on the real robot (the paper draws it black; red reads on dark cells).
 EVALUATED = "tab:red"
