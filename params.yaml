@@ -2,7 +2,27 @@
 simulate: {}
 ingest: {}
 tabulate: {}
-learn: {}
+learn:
+  # Per task; keys (all optional): bins, labels, algorithm (gs), alpha, orient, required,
+  # forbidden, estimator (mle|bdeu), ess, cv {folds, seed}, missing (fail|drop), batch_size.
+  tasks:
+    cube_stacking:
+      bins: {xOff: 5, yOff: 5, dropOff: 7}
+      labels: {xOff: x, yOff: y, dropOff: z}
+      alpha: 0.05
+      estimator: mle
+      cv: {folds: 10, seed: 1}
+      missing: fail
+    sphere_dropping:
+      bins: {xOff: 5, yOff: 5, contSize: 5, contHeight: 5}
+      labels: {xOff: x, yOff: y, contSize: s, contHeight: h}
+      alpha: 0.05
+      # The paper directed these by hand; contSize - contHeight share the unmodelled cause
+      # scalingFactor, and the data cannot orient that edge.
+      orient: [[contType, contHeight], [contType, contSize], [contType, contCurvature], [contSize, contHeight]]
+      estimator: mle
+      cv: {folds: 10, seed: 1}
+      missing: fail
 explain: {}
 sim2real: {}
 review: {}

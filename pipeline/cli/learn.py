@@ -1,0 +1,80 @@
+"""`whyfail learn data/<task>/trials.parquet --task TASK --out models/<task>/`: the causal
+Bayesian network of a task from its simulated trials (intervals, Grow-Shrink, CPTs, k-fold CV)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from pathlib import Path
+
+import pyarrow.parquet as pq
+from pydantic import Field
+
+from pipeline import schema
+from pipeline.atomic import atomic_dir, write_text
+from pipeline.causal.cv import cross_validate, cv_metrics
+from pipeline.causal.data import check_columns, encode_table, parquet_source
+from pipeline.causal.model import CV_FILE, DAG_PNG_FILE, fit_encoded
+from pipeline.causal.params import LearnParams
+from pipeline.causal.plot import write_dag_png
+from pipeline.errors import TableError
+from pipeline.params import StrictModel
+from pipeline.tasks import load_task
+
+HELP = "learn the causal Bayesian network of a task from its simulated trials"
+log = logging.getLogger("whyfail.learn")
+
+
+class Params(StrictModel):
+    # Per task name: how its network is learned (a task not listed uses the defaults).
+    tasks: dict[str, LearnParams] = Field(default_factory=dict)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("trials", help="trials table, e.g. data/sphere_dropping/trials.parquet")
+    parser.add_argument("--task", help="task name (default: the table's task metadata)")
+    parser.add_argument("--out", required=True, help="model folder, e.g. models/sphere_dropping/")
+    parser.add_argument("--metrics", help="also write the CV metrics JSON here, e.g. metrics/learn_sphere_dropping.json")
+
+
+def _task_of(path: Path) -> str:
+    try:
+        meta = pq.read_schema(path).metadata or {}
+    except FileNotFoundError:
+        raise TableError(f"{path}: trials table not found") from None
+    except Exception as e:
+        raise TableError(f"{path}: not a readable Parquet file: {e}") from None
+    task = meta.get(b"task")
+    if not task:
+        raise TableError(f"{path}: no task in the table's metadata: pass --task")
+    return task.decode()
+
+
+def run(args: argparse.Namespace, params: Params) -> int:
+    path = Path(args.trials)
+    spec = load_task(args.task or _task_of(path))
+    p = params.tasks.get(spec.name, LearnParams())
+    p.check_against(spec, f"learn.tasks.{spec.name}")
+    columns = ["trial_id", "source", *spec.model_nodes]
+    source, names = parquet_source(path, columns, p.batch_size)
+    check_columns(spec, names, str(path))
+    enc = encode_table(source, spec, p, str(path))
+    model = fit_encoded(enc, spec, p)
+    report = cross_validate(enc, spec, p, model) if p.cv.folds else None
+    with atomic_dir(args.out) as tmp:
+        model.save(tmp)
+        write_dag_png(tmp / DAG_PNG_FILE, model.nodes, model.edges, model.arc_origin, model.outcome, f"{spec.name}: learned DAG")
+        if report is not None:
+            (tmp / CV_FILE).write_text(json.dumps(report, indent=2, allow_nan=False) + "\n")
+    if args.metrics:
+        metrics = cv_metrics(report, model) if report else {"n_rows": enc.n_rows, "n_arcs": len(model.edges)}
+        write_text(args.metrics, json.dumps(metrics, indent=2, allow_nan=False) + "\n")
+    log.info("%s: %d sim rows (%d dropped for missing values) -> %s", spec.name, enc.n_rows, enc.n_dropped, args.out)
+    log.info("arcs: %s", ", ".join(f"{a}->{b}" for a, b in model.edges) or "none")
+    for iv in model.intervals.values():
+        log.info("%s (%s): %s", iv.name, iv.printed_unit, iv.describe())
+    if report:
+        pred, logl = report["loss"]["pred"], report["loss"]["logl"]
+        log.info("%d-fold CV: pred %.5f (sd %s), logl %s nats/row", report["folds"], pred["mean"], pred["sd"], logl["mean"])
+    return 0
