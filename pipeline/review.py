@@ -594,7 +594,7 @@ def cpt_heatmap(cpt: OutcomeCPT, cell: int = 24) -> np.ndarray:
     p2 = np.nan_to_num(p2, nan=0.0).clip(0.0, 1.0)
     r = np.where(p2 < 0.5, 1.0, 2 * (1 - p2))
     g = np.where(p2 < 0.5, 2 * p2, 1.0)
-    rgb = (np.stack([r, g, np.zeros_like(p2)], axis=-1) * 220).astype(np.uint8)
+    rgb = np.rint(np.stack([r, g, np.zeros_like(p2)], axis=-1) * 220).astype(np.uint8)
     return np.repeat(np.repeat(rgb, cell, axis=0), cell, axis=1)
 
 

@@ -1,0 +1,376 @@
+"""Review in rerun: real pybullet trials, MCAP, Parquet and .rrd files read back."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+os.environ.setdefault("RERUN_ANALYTICS", "0")
+
+from rerun.chunk import RrdReader  # noqa: E402
+
+from pipeline import review as rv  # noqa: E402
+from pipeline.causal.discretize import make_intervals  # noqa: E402
+from pipeline.cli import main as whyfail  # noqa: E402
+from pipeline.tasks import load_task  # noqa: E402
+
+CUBE = load_task("cube_stacking")
+SPHERE = load_task("sphere_dropping")
+
+
+# --- helpers ------------------------------------------------------------------------------
+def read_rrd(path) -> dict[str, list[dict]]:
+    """entity path -> every row logged to it (static and temporal), as dicts."""
+    out: dict[str, list[dict]] = {}
+    for chunk in RrdReader(str(path)).store().stream():
+        rows = chunk.to_record_batch().to_pylist()
+        for r in rows:
+            r["_static"] = chunk.is_static
+        out.setdefault(chunk.entity_path, []).extend(rows)
+    return out
+
+
+def column(rows: list[dict], name: str) -> list:
+    return [r[name] for r in rows if r.get(name) is not None]
+
+
+def cube_intervals():
+    """Intervals like a learned cube model's (metres)."""
+    return {
+        "xOff": make_intervals("xOff", np.array([-0.03, -0.018, -0.006, 0.006, 0.018, 0.03]), "x"),
+        "yOff": make_intervals("yOff", np.array([-0.03, -0.018, -0.006, 0.006, 0.018, 0.03]), "y"),
+        "dropOff": make_intervals("dropOff", np.linspace(0.004, 0.10, 8), "z"),
+    }
+
+
+def explanation_for(row: dict, intervals, found: bool = True) -> dict:
+    """An explanation record (pipeline.explain.records fields) for a failed trial row: the
+    closest solution moves dropOff one interval down, another minimal one moves xOff."""
+    start = {v: intervals[v].labels[intervals[v].index(row[v])[0]] for v in intervals}
+    start.update(colorUp=row["colorUp"], colorDown=row["colorDown"])
+    z = intervals["dropOff"].labels.index(start["dropOff"])
+    x = intervals["xOff"].labels.index(start["xOff"])
+    z_sol = intervals["dropOff"].labels[max(z - 1, 0)]
+    x_sol = intervals["xOff"].labels[2]
+    sol = {**start, "dropOff": z_sol}
+    other = {**start, "xOff": x_sol}
+    tree = [
+        {"id": 0, "parent": None, "intervals": start, "changed_var": None, "p": 0.31, "supported": True, "solution": False},
+        {"id": 1, "parent": 0, "intervals": other, "changed_var": "xOff", "p": 0.84, "supported": True, "solution": found},
+        {"id": 2, "parent": 0, "intervals": sol, "changed_var": "dropOff", "p": 0.93, "supported": True, "solution": found},
+        {"id": 3, "parent": 0, "intervals": {**start, "yOff": "y1"}, "changed_var": "yOff", "p": 0.2, "supported": False, "solution": False},
+        {"id": 4, "parent": 3, "intervals": {**start, "yOff": "y1", "xOff": "x1"}, "changed_var": "xOff", "p": 0.1, "supported": True, "solution": False},
+    ]
+    rec = {
+        "trial_id": row["trial_id"], "task": CUBE.name, "source": row["source"], "robot": None,
+        "values": {v: row[v] for v in ("xOff", "yOff", "dropOff", "colorUp", "colorDown")},
+        "intervals": start, "outside_range": [], "p_now": 0.31, "found": found,
+        "solution_intervals": sol if found else None, "p_solution": 0.93 if found else None,
+        "changed": ["dropOff"] if found else [],
+        "sentence": "The upper cube was stacked too high." if found else "No parametrization reaches epsilon = 0.8.",
+        "other_solutions": [{"intervals": other, "p": 0.84, "changed": ["xOff"], "sentence": "The upper cube was stacked too far to the right of the lower cube."}] if found else [],
+        "best_p": 0.93 if found else 0.31, "nodes_expanded": 4, "search_ms": 0.2, "tree": tree,
+    }
+    if x == 2:  # the failure already sits in x3: the other solution changes nothing there
+        rec["other_solutions"] = []
+    return rec
+
+
+@pytest.fixture(scope="module")
+def cube_data(tmp_path_factory):
+    """16 real cube trials: simulated in pybullet, recorded to MCAP, tabulated to Parquet."""
+    root = tmp_path_factory.mktemp("cube")
+    assert whyfail(["simulate", "cube_stacking", "--trials", "16", "--out", str(root / "rec"),
+                    "--workers", "1", "--chunk-size", "8", "--trajectories", "failures"]) == 0
+    assert whyfail(["tabulate", str(root / "rec"), "--out", str(root / "data")]) == 0
+    trials = pd.read_parquet(root / "data" / "trials.parquet")
+    traj = pd.read_parquet(root / "data" / "trajectories.parquet")
+    return root, trials, traj
+
+
+@pytest.fixture(scope="module")
+def cube_review(cube_data, tmp_path_factory):
+    """The review of three failures and one success (which has no trajectory) saved to .rrd."""
+    root, trials, traj = cube_data
+    ivs = cube_intervals()
+    failed = trials[~trials["onTop"]].to_dict("records")
+    success = trials[trials["onTop"]].to_dict("records")
+    assert len(failed) >= 3 and success, "the simulated sample needs failures and a success"
+    records = [explanation_for(failed[0], ivs), explanation_for(failed[1], ivs, found=False), explanation_for(failed[2], ivs)]
+    ids = rv.select_trials(records, failures=3) + [success[0]["trial_id"]]
+    trajectories = rv.trajectories_from_frame(traj, CUBE.bodies)
+    cpt = rv.OutcomeCPT("onTop", ("xOff", "dropOff"), (ivs["xOff"].labels, ivs["dropOff"].labels),
+                        np.linspace(0, 1, 35).reshape(5, 7))
+    review = rv.build_review(CUBE, ids, trials, trajectories, records, intervals=ivs, cpt=cpt)
+    path = tmp_path_factory.mktemp("rrd") / "cube.rrd"
+    rv.save_review(path, review)
+    return path, review, records, trajectories, success[0]
+
+
+# --- the .rrd read back -------------------------------------------------------------------
+def test_rrd_verifies_and_holds_a_blueprint(cube_review):
+    path = cube_review[0]
+    out = subprocess.run([sys.executable, "-m", "rerun_cli", "rrd", "verify", str(path)], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    reader = RrdReader(str(path))
+    assert [r.application_id for r in reader.recordings()] == ["whyfail"]
+    assert len(reader.blueprints()) == 1
+
+
+def test_entities_per_trial(cube_review):
+    path, review, *_ = cube_review
+    ents = read_rrd(path)
+    assert "/world/table" in ents and "/model/cpt" in ents and "/index" in ents
+    for t in review.trials:
+        root = "/" + rv.trial_root(t.trial_id)
+        for sub in ("world/cube_down", "world/cube_up", "explanation"):
+            assert f"{root}/{sub}" in ents, f"{root}/{sub} missing"
+        assert column(ents[f"{root}/world/cube_up"], "Boxes3D:half_sizes")[0] == [[pytest.approx(0.025)] * 3]
+
+
+def test_poses_per_trial_match_the_trajectory(cube_review):
+    path, review, _, trajectories, success = cube_review
+    ents = read_rrd(path)
+    for t in review.trials:
+        rows = [r for r in ents["/" + rv.trial_root(t.trial_id) + "/world/cube_up"] if not r["_static"]]
+        if t.trajectory is None:
+            assert rows == []
+            continue
+        traj = trajectories[t.trial_id]
+        assert len(rows) == len(traj) > 2
+        got = np.array([r["Transform3D:translation"][0] for r in rows])
+        b = traj.bodies.index("cube_up")
+        np.testing.assert_allclose(got, traj.positions[b], atol=1e-6)  # stored as float32
+        times = np.array([r["sim_time"].total_seconds() for r in rows])
+        np.testing.assert_allclose(times, traj.t, atol=1e-6)
+
+
+def test_trial_without_trajectory_shows_its_setup(cube_review):
+    path, review, _, _, success = cube_review
+    ents = read_rrd(path)
+    rows = ents["/" + rv.trial_root(success["trial_id"]) + "/world/cube_up"]
+    static = column(rows, "Transform3D:translation")
+    assert len(static) == 1
+    x, y, z = static[0][0]
+    assert (x, y) == pytest.approx((success["xOff"], success["yOff"]), abs=1e-6)
+    assert z == pytest.approx(0.05 + success["dropOff"] + 0.025, abs=1e-6)
+    text = column(ents["/" + rv.trial_root(success["trial_id"]) + "/explanation"], "TextDocument:text")[0][0]
+    assert "No recorded trajectory" in text and "succeeded" in text
+
+
+def test_explanation_markdown(cube_review):
+    path, review, records, *_ = cube_review
+    ents = read_rrd(path)
+    rec = records[0]
+    text = column(ents["/" + rv.trial_root(rec["trial_id"]) + "/explanation"], "TextDocument:text")[0][0]
+    assert column(ents["/" + rv.trial_root(rec["trial_id"]) + "/explanation"], "TextDocument:media_type")[0] == ["text/markdown"]
+    assert "> The upper cube was stacked too high." in text
+    assert "P(success) now: **0.310**" in text and "at the closest solution: **0.930**" in text
+    z_now, z_sol = rec["intervals"]["dropOff"], rec["solution_intervals"]["dropOff"]
+    assert f"**{z_now} (" in text and f"**{z_sol} (" in text and "(changed)" in text
+    assert f"{rec['values']['xOff'] * 100:.2f} cm" in text
+    if rec["other_solutions"]:
+        assert "Other minimal solutions (1)" in text and "too far to the right" in text
+    nf = records[1]
+    text_nf = column(ents["/" + rv.trial_root(nf["trial_id"]) + "/explanation"], "TextDocument:text")[0][0]
+    assert "No parametrization reaches epsilon" in text_nf and "0.310" in text_nf
+
+
+def test_search_tree_graph(cube_review):
+    path, review, records, *_ = cube_review
+    ents = read_rrd(path)
+    rows = ents["/" + rv.trial_root(records[0]["trial_id"]) + "/tree"]
+    ids = column(rows, "GraphNodes:node_ids")[0]
+    labels = column(rows, "GraphNodes:labels")[0]
+    colors = column(rows, "GraphNodes:colors")[0]
+    edges = column(rows, "GraphEdges:edges")[0]
+    assert ids == ["0", "1", "2", "3", "4"]
+    assert labels[0] == "failure\nP=0.310"
+    assert labels[2] == f"dropOff={records[0]['solution_intervals']['dropOff']}\nP=0.930"
+    # The closest solution (node 2, not the first solution node 1) is the bright green one.
+    rgba = [((c >> 24) & 255, (c >> 16) & 255, (c >> 8) & 255) for c in colors]
+    assert rgba[0] == (214, 39, 40) and rgba[2] == (20, 170, 60) and rgba[1] == (150, 220, 150)
+    assert rgba[3] == (160, 160, 160)  # unsupported
+    assert {(e["first"], e["second"]) for e in edges} == {("0", "1"), ("0", "2"), ("0", "3"), ("3", "4")}
+
+
+def test_ghost_at_the_solution_midpoint(cube_review):
+    path, review, records, *_ = cube_review
+    ents = read_rrd(path)
+    rec = records[0]
+    ivs = cube_intervals()
+    z_mid = ivs["dropOff"].midpoint(ivs["dropOff"].labels.index(rec["solution_intervals"]["dropOff"]))
+    ghost = ents["/" + rv.trial_root(rec["trial_id"]) + "/world/ghost/cube_up"]
+    x, y, z = column(ghost, "Transform3D:translation")[0][0]
+    assert z == pytest.approx(0.05 + z_mid + 0.025, abs=1e-6)
+    assert (x, y) == pytest.approx((rec["values"]["xOff"], rec["values"]["yOff"]), abs=1e-6)
+    alpha = column(ghost, "Boxes3D:colors")[0][0] & 255
+    assert alpha < 128  # translucent
+    # Nothing else moves, so cube_down has no ghost; no solution, no ghost.
+    assert "/" + rv.trial_root(rec["trial_id"]) + "/world/ghost/cube_down" not in ents
+    assert not any(k.startswith("/" + rv.trial_root(records[1]["trial_id"]) + "/world/ghost") for k in ents)
+
+
+def test_cpt_tensor_and_heatmap(cube_review):
+    path = cube_review[0]
+    ents = read_rrd(path)
+    assert "/model/cpt_image" in ents
+    data = column(ents["/model/cpt"], "Tensor:data")[0][0]
+    assert data["shape"] == [5, 7]
+    assert data["names"] == ["xOff", "dropOff"]
+    legend = column(ents["/model/legend"], "TextDocument:text")[0][0]
+    assert "**dropOff**: z1, z2, z3, z4, z5, z6, z7" in legend
+
+
+def test_send_columns_and_per_pose_logging_agree(cube_review, tmp_path):
+    _, review, *_ = cube_review
+    rv.save_review(tmp_path / "rows.rrd", review, per_pose=True)
+    rv.save_review(tmp_path / "cols.rrd", review)
+
+    def poses(path):
+        ents = read_rrd(path)
+        return {
+            k: sorted((r["sim_time"].total_seconds(), tuple(r["Transform3D:translation"][0])) for r in v if not r["_static"] and r.get("Transform3D:translation"))
+            for k, v in ents.items()
+        }
+
+    a, b = poses(tmp_path / "rows.rrd"), poses(tmp_path / "cols.rrd")
+    assert a == b and sum(len(v) for v in a.values()) > 20
+
+
+def test_same_review_same_data(cube_review, tmp_path):
+    """Two saves of one review hold the same entities and values (row ids aside)."""
+    _, review, *_ = cube_review
+    rv.save_review(tmp_path / "a.rrd", review)
+    rv.save_review(tmp_path / "b.rrd", review)
+
+    def content(path):
+        return {k: [{c: x for c, x in r.items() if c != "rerun.controls.RowId"} for r in v] for k, v in read_rrd(path).items()}
+
+    assert content(tmp_path / "a.rrd") == content(tmp_path / "b.rrd")
+
+
+# --- sphere: the container mesh, a ghost container ----------------------------------------
+def test_sphere_setup_mesh_and_ghost(tmp_path):
+    from pipeline.sim.scenes import sphere_dropping as scene
+
+    size = 2 * scene.BASE_DIMENSIONS["Glass"].rim_radius * 0.5
+    values = {"xOff": 0.04, "yOff": 0.0, "contType": "Glass", "scalingFactor": 0.5, "contSize": size,
+              "contHeight": 0.075, "contCurvature": "None", "contColor": "Red"}
+    ivs = {"contSize": make_intervals("contSize", np.array([0.05, 0.1, 0.15, 0.2, 0.25, 0.3]), "s"),
+           "xOff": make_intervals("xOff", np.array([-0.06, -0.036, -0.012, 0.012, 0.036, 0.06]), "x")}
+    rec = {"trial_id": "real/glass 1", "found": True, "changed": ["contSize"], "p_now": 0.1, "p_solution": 0.9,
+           "solution_intervals": {"contSize": "s4"}, "intervals": {"contSize": "s2"}, "sentence": "The container was too small.", "tree": []}
+    review = rv.build_review(SPHERE, ["real/glass 1"], pd.DataFrame(), {}, [rec], intervals=ivs)
+    t = review.trials[0]
+    assert t.solution_values["contSize"] == pytest.approx(0.225)
+    assert "scalingFactor" not in t.solution_values  # re-derived from the new size
+    rv.save_review(tmp_path / "s.rrd", review)
+    ents = read_rrd(tmp_path / "s.rrd")
+    root = "/" + rv.trial_root("real/glass 1")
+    assert root == "/trials/real\\/glass\\ 1"
+    assert column(ents[f"{root}/world/sphere"], "Ellipsoids3D:half_sizes")[0] == [[pytest.approx(0.033)] * 3]
+    verts = np.array(column(ents[f"{root}/world/container"], "Mesh3D:vertex_positions")[0])
+    assert 2 * np.hypot(verts[:, 0], verts[:, 1]).max() == pytest.approx(size, rel=1e-5)
+    ghost = np.array(column(ents[f"{root}/world/ghost/container"], "Mesh3D:vertex_positions")[0])
+    assert 2 * np.hypot(ghost[:, 0], ghost[:, 1]).max() == pytest.approx(0.225, rel=1e-5)
+    assert f"{root}/world/ghost/sphere" not in ents  # the sphere's release did not change
+    sphere_z = column(ents[f"{root}/world/sphere"], "Transform3D:translation")[0][0][2]
+    assert sphere_z == pytest.approx(scene.DROP_HEIGHT + scene.RADIUS)
+
+
+# --- pure pieces, hand-checked --------------------------------------------------------------
+def test_tree_layout_by_depth():
+    tree = [{"id": 0, "parent": None}, {"id": 1, "parent": 0}, {"id": 2, "parent": 0}, {"id": 3, "parent": 1}]
+    pos = rv.tree_layout(tree)
+    assert pos["0"] == (0.0, 0.0)
+    assert pos["1"] == (-80.0, 120.0) and pos["2"] == (80.0, 120.0)
+    assert pos["3"] == (0.0, 240.0)
+
+
+def test_outcome_cpt_from_a_model():
+    class Model:
+        spec = CUBE
+
+        def outcome_cpt(self):
+            # pgmpy's layout: one row per outcome state, one column per parent configuration.
+            return ["xOff"], np.array([[0.9, 0.2, 0.6], [0.1, 0.8, 0.4]])
+
+        def states(self, var):
+            return {"onTop": ["False", "True"], "xOff": ["x1", "x2", "x3"]}[var]
+
+    cpt = rv.outcome_cpt(Model())
+    assert cpt.parents == ("xOff",)
+    np.testing.assert_allclose(cpt.p_goal, [0.1, 0.8, 0.4])
+    img = rv.cpt_heatmap(cpt, cell=2)
+    assert img.shape == (2, 6, 3)
+    assert img[0, 0].tolist() == [220, 44, 0] and img[0, 2].tolist() == [88, 220, 0]
+
+
+def test_downsample_keeps_the_last_pose():
+    from pipeline.trajectory import Trajectory
+
+    t = np.arange(0, 1.0001, 1 / 240)
+    traj = Trajectory(("a",), t, np.zeros((1, len(t), 3)), np.tile([0, 0, 0, 1.0], (1, len(t), 1)))
+    d = rv.downsample(traj, 30)
+    assert len(d) == 31 and d.t[-1] == t[-1]
+    assert np.allclose(np.diff(d.t), 1 / 30)
+
+
+def test_select_trials():
+    recs = [{"trial_id": "a", "source": "sim"}, {"trial_id": "b", "source": "real"}, {"trial_id": "c", "source": "sim"}]
+    assert rv.select_trials(recs, failures=2) == ["a", "b"]
+    assert rv.select_trials(recs, failures=5, sources=["sim"]) == ["a", "c"]
+    assert rv.select_trials(recs, trial_ids=["c", "c", "z"]) == ["c", "z"]
+
+
+# --- bad input ------------------------------------------------------------------------------
+def test_bad_explanations_file_names_the_line(tmp_path):
+    p = tmp_path / "e.jsonl"
+    p.write_text('{"trial_id": "a", "task": "cube_stacking"}\n{"trial_id": "b", \n')
+    with pytest.raises(rv.ReviewError, match=r"e\.jsonl, line 2: not valid JSON"):
+        rv.read_explanation_records(p, "cube_stacking")
+    p.write_text('{"trial_id": "a", "task": "sphere_dropping"}\n')
+    with pytest.raises(rv.ReviewError, match=r"line 1: record of task 'sphere_dropping'"):
+        rv.read_explanation_records(p, "cube_stacking")
+    with pytest.raises(rv.ReviewError, match="not found"):
+        rv.read_explanation_records(tmp_path / "missing.jsonl")
+
+
+def test_unknown_trial_is_named(cube_data):
+    _, trials, _ = cube_data
+    with pytest.raises(rv.ReviewError, match="'nope' is in neither"):
+        rv.build_review(CUBE, ["nope"], trials, {}, [])
+
+
+# --- serving ----------------------------------------------------------------------------------
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_serve_web_on_loopback(cube_review, tmp_path):
+    path = cube_review[0]
+    web, grpc = _free_port(), _free_port()
+    proc = rv.serve_web(path, "127.0.0.1", web, grpc, tmp_path / "cfg")
+    try:
+        rv.wait_listening(proc, "127.0.0.1", [grpc, web], timeout_s=30)
+        url = rv.viewer_url("127.0.0.1", web, grpc)
+        assert url == f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy"
+        with urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=10) as r:
+            assert r.status == 200 and b"rerun" in r.read().lower()
+        cfg = json.loads((tmp_path / "cfg" / "rerun" / "analytics.json").read_text())
+        assert cfg["analytics_enabled"] is False
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
