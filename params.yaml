@@ -1,7 +1,15 @@
 # One top-level key per stage; dvc.yaml lists exactly the keys each stage reads.
 simulate: {}
-ingest: {}
-tabulate: {}
+ingest:
+  # TF frame of the world in the robots' ROS 2 bags.
+  world_frame: world
+  # Per task: body -> TF frame id in the bags.
+  frames:
+    cube_stacking: {cube_down: cube_down, cube_up: cube_up}
+    sphere_dropping: {sphere: sphere, container: container}
+tabulate:
+  # Rows buffered per Parquet row group: bounds memory whatever the number of trials.
+  batch_rows: 65536
 learn:
   # Per task; keys (all optional): bins, labels, algorithm (gs), alpha, orient, required,
   # forbidden, estimator (mle|bdeu), ess, cv {folds, seed}, missing (fail|drop), batch_size.
