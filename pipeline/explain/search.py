@@ -22,6 +22,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Mapping, Protocol, Sequence
 
+from pipeline.errors import QueryError
 from pipeline.tasks import TaskSpec
 
 
@@ -39,6 +40,8 @@ class ExplainModel(Protocol):
     def p_goal(self, evidence: dict[str, str], do: dict[str, str] = ...) -> float: ...
 
     def support(self, var: str, config: dict[str, str]) -> int: ...
+
+    # Optional: outcome_cpt() -> (parents, P(goal | parents) array), a fast path for P.
 
 
 @dataclass(frozen=True)
@@ -163,6 +166,12 @@ class Explainer:
         self._states = {v: list(model.states(v)) for v in model.nodes if v != model.outcome}
         self._index = {v: {s: i for i, s in enumerate(st)} for v, st in self._states.items()}
         self._p_cache: dict[tuple, float] = {}
+        # P(goal | outcome parents) as an array with one axis per parent, if the model has it.
+        self._cpt = None
+        if hasattr(model, "outcome_cpt"):
+            cpt_parents, table = model.outcome_cpt()
+            if tuple(cpt_parents) == self.outcome_parents:
+                self._cpt = table
         self._support_cache: dict[tuple, int] = {}
         self.queries = 0  # model.p_goal calls (cache misses)
 
@@ -185,7 +194,16 @@ class Explainer:
         p = self._p_cache.get(key)
         if p is None:
             self.queries += 1
-            p = float(self.model.p_goal(evidence, do))
+            if key[0] == "cpt" and self._cpt is not None:
+                p = float(self._cpt[tuple(self._index[v][config[v]] for v in self.outcome_parents)])
+            else:
+                try:
+                    p = float(self.model.p_goal(evidence, do))
+                except QueryError:
+                    # The evidence has probability 0 under the model (e.g. a real trial's
+                    # container combination never simulated): read every given setting as
+                    # an intervention instead, which is always defined.
+                    p = float(self.model.p_goal({}, {**evidence, **do}))
             self._p_cache[key] = p
         return p, config
 

@@ -1,0 +1,284 @@
+"""`whyfail explain`: why did a trial fail, and what would have worked?
+
+One query:   whyfail explain models/cube_stacking xOff=0.015 yOff=0 dropOff=0.05 [--json]
+The stage:   whyfail explain cube_stacking [sphere_dropping ...]  (python stages/explain.py ...)
+             models/<task> + data/<task>/trials.parquet -> explanations/<task>.parquet, .jsonl,
+             and the closed-loop re-simulation -> metrics/prevention.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import re
+import sys
+from pathlib import Path
+from typing import Any
+
+from pydantic import Field, field_validator
+
+from pipeline import schema
+from pipeline.atomic import write_text
+from pipeline.errors import ParamsError, QueryError, TableError
+from pipeline.params import StrictModel
+from pipeline.tasks import list_tasks
+
+HELP = "explain failures: the closest successful parametrization and a sentence (one query, or every failed trial)"
+log = logging.getLogger("whyfail.explain")
+
+MODELS_DIR = "models"
+DATA_DIR = "data"
+METRICS_FILE = "metrics/prevention.json"
+
+
+class ClosedLoopParams(StrictModel):
+    # Failed simulated trials re-simulated per task (0 turns the closed loop off).
+    sample_size: int = Field(300, ge=0)
+    # Seed of the sample and of the values drawn inside solution intervals.
+    seed: int = Field(5, ge=0)
+
+
+class Params(StrictModel):
+    """The `explain` section of params.yaml (also read by `whyfail predict`)."""
+
+    # Success threshold: a solution has P(outcome in X_goal | do(solution)) > epsilon.
+    epsilon: float = 0.8
+    # A solution's outcome-parent configuration needs at least this many training rows.
+    min_support: int = Field(20, ge=0)
+    # Search limit: most single-interval steps from the failure, and most nodes generated.
+    max_changes: int = Field(8, ge=1)
+    max_nodes: int = Field(20000, ge=1)
+    # Variables tried first, per task (the others follow in spec order): decides which of
+    # several minimal solutions is "the" closest one (Table I, Example 2).
+    priority: dict[str, list[str]] = Field(
+        default_factory=lambda: {
+            "cube_stacking": ["dropOff", "xOff", "yOff", "colorUp", "colorDown"],
+            "sphere_dropping": ["xOff", "yOff", "contSize", "contHeight", "contType", "contColor"],
+        }
+    )
+    # Which records keep their search tree: all | reviewable (real trials and simulated trials
+    # with a recorded trajectory) | none.
+    trees: str = "reviewable"
+    closed_loop: ClosedLoopParams = Field(default_factory=ClosedLoopParams)
+
+    @field_validator("epsilon")
+    @classmethod
+    def _epsilon(cls, v: float) -> float:
+        if not 0.0 < v < 1.0:
+            raise ValueError("epsilon must lie in (0, 1)")
+        return v
+
+    @field_validator("trees")
+    @classmethod
+    def _trees(cls, v: str) -> str:
+        from pipeline.explain.batch import TREE_MODES
+
+        if v not in TREE_MODES:
+            raise ValueError(f"trees must be one of {', '.join(TREE_MODES)}")
+        return v
+
+
+def search_settings(params: Params, spec) -> "Any":
+    """The SearchSettings of `spec`'s task; ParamsError for a priority name not in the spec."""
+    from pipeline.explain.search import SearchSettings
+
+    priority = params.priority.get(spec.name, [])
+    unknown = [v for v in priority if v not in spec.variable_names]
+    if unknown:
+        raise ParamsError(
+            f"explain.priority.{spec.name}: unknown variable(s) {', '.join(unknown)}; "
+            f"valid: {', '.join(v.name for v in spec.model_variables)}"
+        )
+    return SearchSettings(
+        epsilon=params.epsilon,
+        min_support=params.min_support,
+        max_changes=params.max_changes,
+        max_nodes=params.max_nodes,
+        priority=tuple(priority),
+    )
+
+
+def add_query_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "targets",
+        nargs="*",
+        metavar="MODEL|TASK [NAME=VALUE ...]",
+        help="a model folder (or task name, meaning models/TASK) and the failure's values "
+        "(metres, categories); without values: explain every failed trial of each task "
+        f"({', '.join(list_tasks())}; default: all)",
+    )
+    add_query_arguments(parser)
+    parser.add_argument("--trials", metavar="FILE", help="trials table (default: data/TASK/trials.parquet)")
+    parser.add_argument("--out", metavar="FILE", help="output .parquet (default: explanations/TASK.parquet; .jsonl beside it)")
+    parser.add_argument("--prevention", metavar="FILE", default=METRICS_FILE, help=f"closed-loop metrics (default {METRICS_FILE})")
+    parser.add_argument("--no-closed-loop", action="store_true", help="skip the closed-loop re-simulation")
+
+
+# -- shared by explain and predict ------------------------------------------------------
+def split_targets(targets: list[str]) -> tuple[list[str], list[str]]:
+    """(model folders or task names, NAME=VALUE items)."""
+    items = [t for t in targets if "=" in t]
+    places = [t for t in targets if "=" not in t]
+    return places, items
+
+
+def model_dir(place: str) -> Path:
+    """A model folder, or models/<task> for a task name."""
+    if place in list_tasks() and not Path(place).is_dir():
+        return Path(MODELS_DIR) / place
+    return Path(place)
+
+
+def load_model(place: str):
+    from pipeline.causal.model import CausalModel
+
+    return CausalModel.load(model_dir(place))
+
+
+def query_record(place: str, items: list[str], params: Params) -> tuple[Any, dict[str, Any]]:
+    """Load the model, check the values, search: (model, explanation record)."""
+    from pipeline.explain.query import check_complete, parse_assignments
+    from pipeline.explain.records import explanation_record
+    from pipeline.explain.search import Explainer
+
+    m = load_model(place)
+    values = parse_assignments(m.spec, items)
+    check_complete(m.spec, values, m.parents(m.outcome))
+    ex = Explainer(m, search_settings(params, m.spec))
+    return m, explanation_record(ex, values)
+
+
+_LABEL = re.compile(r"(\S+): ([\[(][^\]]*\])")
+
+
+def interval_text(m, var: str, state: str) -> str:
+    """'(0.6, 1.8] cm' for an interval state, '' for a category."""
+    if var not in m.intervals:
+        return ""
+    iv = m.intervals[var]
+    spans = dict(_LABEL.findall(iv.describe()))
+    return f"{spans.get(state, '?')} {iv.printed_unit}"
+
+
+def _states_line(m, states: dict[str, str], base: dict[str, str] | None = None) -> str:
+    parts = []
+    for v, s in states.items():
+        mark = "*" if base is not None and base.get(v) != s else ""
+        parts.append(f"{v}={s}{mark}")
+    return " ".join(parts)
+
+
+def format_record(m, rec: dict[str, Any], epsilon: float) -> str:
+    """The human-readable form of an explanation record."""
+    lines = [f"task {rec['task']}: P({m.outcome} in X_goal), epsilon {epsilon:g}"]
+    lines.append(f"  {'variable':<14}{'value':>12}  {'interval':<9}range")
+    for v, s in rec["intervals"].items():
+        x = rec["values"][v]
+        shown = f"{x:g}" if isinstance(x, float) else str(x)
+        unit = m.spec.variable(v).unit
+        flag = "  (outside the trained range)" if v in rec["outside_range"] else ""
+        lines.append(f"  {v:<14}{shown + (' ' + unit if unit else ''):>12}  {s:<9}{interval_text(m, v, s)}{flag}")
+    lines.append(f"P(success) now: {rec['p_now']:.3f}")
+    if rec["found"]:
+        lines.append(
+            f"closest solution: {_states_line(m, rec['solution_intervals'], rec['intervals'])}"
+            f"  P = {rec['p_solution']:.3f}  (changed: {', '.join(rec['changed'])})"
+        )
+        for v in rec["changed"]:
+            s = rec["solution_intervals"][v]
+            lines.append(f"  {v}: {rec['intervals'][v]} -> {s} {interval_text(m, v, s)}".rstrip())
+    lines.append(rec["sentence"])
+    if rec["other_solutions"]:
+        lines.append("other minimal solutions:")
+        for o in rec["other_solutions"]:
+            lines.append(f"  {_states_line(m, o['intervals'], rec['intervals'])}  P = {o['p']:.3f}  {o['sentence']}")
+    lines.append(f"search: {len(rec['tree'])} nodes, {rec['nodes_expanded']} expanded, {rec['search_ms']:.2f} ms")
+    return "\n".join(lines)
+
+
+def print_json(obj: Any) -> None:
+    from pipeline.explain.records import record_json
+
+    sys.stdout.write(record_json(obj) + "\n")
+
+
+# -- the command -------------------------------------------------------------------------
+def run(args: argparse.Namespace, params: Params) -> int:
+    places, items = split_targets(args.targets)
+    if items:
+        if len(places) != 1:
+            raise QueryError(
+                f"a query names one model folder (or task) before its values, got {len(places)}: {places or 'none'}"
+            )
+        m, rec = query_record(places[0], items, params)
+        if args.json:
+            print_json(rec)
+        else:
+            print(format_record(m, rec, params.epsilon))
+        return 0
+    return run_stage(args, params, places or list_tasks())
+
+
+def run_stage(args: argparse.Namespace, params: Params, places: list[str]) -> int:
+    """Explain every failed trial of each task; closed loop on a sample of the sim failures."""
+    import pandas as pd
+
+    from pipeline.explain.batch import explain_failures, failed_trials
+    from pipeline.explain.closed_loop import run_closed_loop
+    from pipeline.explain.records import explanation_paths, write_explanations
+    from pipeline.explain.search import Explainer
+
+    if (args.trials or args.out) and len(places) != 1:
+        raise ParamsError("--trials and --out name the files of one task; give one model folder or task")
+    metrics: dict[str, Any] = {}
+    for place in places:
+        m = load_model(place)
+        spec = m.spec
+        trials_path = Path(args.trials or Path(DATA_DIR) / spec.name / schema.TRIALS_FILE)
+        if not trials_path.exists():
+            raise TableError(f"{trials_path}: trials table not found (run tabulate for {spec.name})")
+        df = pd.read_parquet(trials_path)
+        for col in ("trial_id", "source", m.outcome):
+            if col not in df.columns:
+                raise TableError(f"{trials_path}: no column {col!r}")
+        failed = failed_trials(df, m.outcome, spec.outcome.goal)
+        ex = Explainer(m, search_settings(params, spec))
+        records = list(explain_failures(ex, failed, params.trees))
+        if args.out:
+            out_parquet = Path(args.out)
+            out_jsonl = out_parquet.with_suffix(".jsonl")
+        else:
+            p, j = explanation_paths(spec.name)
+            out_parquet, out_jsonl = Path(p), Path(j)
+        write_explanations(spec, records, out_parquet, out_jsonl)
+        found = sum(r["found"] for r in records)
+        ms = sorted(r["search_ms"] for r in records)
+        log.info(
+            "%s: %d failed trials of %d, %d explained (P > %g), %d without a solution, median search %.3f ms -> %s",
+            spec.name, len(records), len(df), found, params.epsilon, len(records) - found,
+            ms[len(ms) // 2] if ms else 0.0, out_parquet,
+        )
+        # Deterministic numbers only (a DVC metric): no timings.
+        task_metrics: dict[str, Any] = {"failures": len(records), "explained": found}
+        cl = params.closed_loop
+        if not args.no_closed_loop and cl.sample_size > 0:
+            sim_rows = df[df["source"] == "sim"].to_dict("records")
+            loop, _ = run_closed_loop(spec, m.intervals, sim_rows, records, cl.sample_size, cl.seed)
+            task_metrics.update(loop)
+            log.info(
+                "%s closed loop: %s of %s re-simulated failures prevented (midpoint), %s (drawn value)",
+                spec.name, _pct(loop["prevented_midpoint"]), loop["sampled"], _pct(loop["prevented_draw"]),
+            )
+        metrics[spec.name] = task_metrics
+    if not args.no_closed_loop:
+        write_text(args.prevention, json.dumps(metrics, indent=2, sort_keys=True) + "\n")
+    return 0
+
+
+def _pct(x: float | None) -> str:
+    return "n/a" if x is None else f"{100 * x:.1f} %"

@@ -1,0 +1,94 @@
+"""Explain every failed trial of a trials table (simulated and real)."""
+
+from __future__ import annotations
+
+import copy
+import logging
+import math
+import time
+from typing import Any, Iterator, Mapping
+
+import pandas as pd
+
+from pipeline.explain.records import FIELDS, explanation_record
+from pipeline.explain.search import Explainer
+
+log = logging.getLogger(__name__)
+
+# Which records keep their search tree: every one; real trials and simulated trials whose
+# trajectory was recorded (the ones the review stage can show); none.
+TREE_MODES = ("all", "reviewable", "none")
+
+
+def failed_trials(df: pd.DataFrame, outcome: str, goal: tuple[bool, ...]) -> pd.DataFrame:
+    """The rows whose outcome is not in X_goal, in trial_id order."""
+    failed = df[~df[outcome].astype(bool).isin(list(goal))]
+    return failed.sort_values("trial_id", kind="stable").reset_index(drop=True)
+
+
+def _value(x: Any) -> Any:
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return None
+    if hasattr(x, "item"):
+        return x.item()
+    return x
+
+
+def unexplained_record(spec, meta: Mapping[str, Any], values: Mapping[str, Any], reason: str) -> dict[str, Any]:
+    """A record for a failure that cannot be searched (e.g. a value the outcome needs is missing)."""
+    rec = {k: None for k in FIELDS}
+    rec.update(
+        trial_id=meta.get("trial_id"), task=spec.name, source=meta.get("source"), robot=meta.get("robot"),
+        values=dict(values), intervals={}, outside_range=[], found=False, changed=[], sentence=reason,
+        other_solutions=[], nodes_expanded=0, search_ms=0.0, tree=[],
+    )
+    return rec
+
+
+def explain_failures(explainer: Explainer, failed: pd.DataFrame, trees: str = "reviewable") -> Iterator[dict[str, Any]]:
+    """One explanation record per row of `failed` (trials-table columns), in row order.
+
+    Failures with the same states share one search (the search depends on the states alone);
+    each record still gets its own trial fields, values and outside-range flags.
+    """
+    if trees not in TREE_MODES:
+        raise ValueError(f"trees must be one of {TREE_MODES}, got {trees!r}")
+    m = explainer.model
+    spec = m.spec
+    names = [v.name for v in spec.model_variables if v.name in m.nodes]
+    required = m.parents(m.outcome)
+    memo: dict[tuple, dict[str, Any]] = {}
+    for row in failed.to_dict("records"):
+        meta = {k: _value(row.get(k)) for k in ("trial_id", "source", "robot")}
+        values = {n: _value(row.get(n)) for n in names}
+        values = {n: v for n, v in values.items() if v is not None}
+        missing = [n for n in required if n not in values]
+        if missing:
+            log.warning("trial %s: no value for %s; not explained", meta["trial_id"], ", ".join(missing))
+            yield unexplained_record(
+                spec, meta, values,
+                f"Not explained: the trial has no value for {', '.join(missing)} "
+                f"(the outcome depends on {', '.join(required)}).",
+            )
+            continue
+        states, outside = m.to_states(values)
+        key = tuple(states.get(n) for n in names)
+        t0 = time.perf_counter()
+        base = memo.get(key)
+        if base is None:
+            base = explanation_record(explainer, values)
+            memo[key] = base
+            ms = base["search_ms"]
+        else:
+            ms = (time.perf_counter() - t0) * 1000.0
+        rec = copy.copy(base)
+        rec.update(meta)
+        rec["values"] = {n: values[n] for n in base["intervals"]}
+        rec["outside_range"] = [n for n in base["intervals"] if n in set(outside)]
+        rec["search_ms"] = ms
+        keep = trees == "all" or (
+            trees == "reviewable" and (meta["source"] == "real" or bool(_value(row.get("has_trajectory"))))
+        )
+        if not keep:
+            rec["tree"] = []
+        yield rec
