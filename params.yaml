@@ -31,6 +31,23 @@ learn:
       estimator: mle
       cv: {folds: 10, seed: 1}
       missing: fail
-explain: {}
+explain:
+  # Success threshold: a solution has P(outcome in X_goal | do(solution)) > epsilon.
+  epsilon: 0.8
+  # A solution's outcome-parent configuration needs at least this many training rows.
+  min_support: 20
+  # Search limit: single-interval steps from the failure, nodes generated.
+  max_changes: 8
+  max_nodes: 20000
+  # Variables tried first (BFS order among minimal solutions), per task.
+  priority:
+    cube_stacking: [dropOff, xOff, yOff, colorUp, colorDown]
+    sphere_dropping: [xOff, yOff, contSize, contHeight, contType, contColor]
+  # Search trees kept in the outputs: all | reviewable (real, or with a trajectory) | none.
+  trees: reviewable
+  closed_loop:
+    # Failed sim trials re-simulated per task with the solution applied (0: off).
+    sample_size: 300
+    seed: 5
 sim2real: {}
 review: {}
