@@ -268,7 +268,7 @@ def test_sphere_setup_mesh_and_ghost(tmp_path):
               "contHeight": 0.075, "contCurvature": "None", "contColor": "Red"}
     ivs = {"contSize": make_intervals("contSize", np.array([0.05, 0.1, 0.15, 0.2, 0.25, 0.3]), "s"),
            "xOff": make_intervals("xOff", np.array([-0.06, -0.036, -0.012, 0.012, 0.036, 0.06]), "x")}
-    rec = {"trial_id": "real/glass 1", "found": True, "changed": ["contSize"], "p_now": 0.1, "p_solution": 0.9,
+    rec = {"trial_id": "real/glass 1", "values": values, "found": True, "changed": ["contSize"], "p_now": 0.1, "p_solution": 0.9,
            "solution_intervals": {"contSize": "s4"}, "intervals": {"contSize": "s2"}, "sentence": "The container was too small.", "tree": []}
     review = rv.build_review(SPHERE, ["real/glass 1"], pd.DataFrame(), {}, [rec], intervals=ivs)
     t = review.trials[0]
