@@ -37,7 +37,9 @@ class TrialWriter:
         chunk_size: int = 256 * 1024,
     ):
         self._spec = spec
-        self._writer = Writer(stream, compression=CompressionType.ZSTD, chunk_size=chunk_size, enable_crcs=True)
+        self._writer = Writer(
+            stream, compression=CompressionType.ZSTD, chunk_size=chunk_size, enable_crcs=True, enable_data_crcs=True
+        )
         self._writer.start(profile="", library="whyfail")
         trial_schema = self._writer.register_schema(
             name=schema.TRIAL_SCHEMA_NAME,

@@ -1,0 +1,200 @@
+"""tabulate: real simulated MCAP files -> Parquet, read back by pandas, pyarrow, polars, DuckDB;
+damaged files (cut, flipped bytes) rejected or salvaged."""
+
+import json
+import shutil
+from pathlib import Path
+
+import duckdb
+import numpy as np
+import pandas as pd
+import polars as pl
+import pyarrow.parquet as pq
+import pytest
+
+from pipeline import schema
+from pipeline.cli import main
+from pipeline.errors import RecordingError, TableError
+from pipeline.recording.reader import iter_chunks, read_recording, scan_recording
+from pipeline.recording.writer import TrialWriter
+from pipeline.simulate import make_plan, run_simulation
+from pipeline.tables import ParquetSink, find_recordings, tabulate
+from pipeline.tasks import load_task
+
+
+@pytest.fixture(scope="module")
+def sim(tmp_path_factory) -> Path:
+    """Real pybullet trials: one 300-trial file (several MCAP chunks) and one of 60."""
+    root = tmp_path_factory.mktemp("sim")
+    for name, n in (("big", 300), ("small", 60)):
+        plan = make_plan("cube_stacking", n, seed=7 if name == "big" else 8, chunk_size=n, trajectories="all")
+        run_simulation(plan, root / name, {"git_commit": "test"}, workers=1)
+    big = root / "big" / schema.chunk_name(0)
+    assert len(scan_recording(big).good) >= 3  # the damage tests need several chunks
+    return root
+
+
+def _files(sim: Path) -> list[Path]:
+    return [sim / "big" / schema.chunk_name(0), sim / "small" / schema.chunk_name(0)]
+
+
+def _tabulate(tmp_path, files, salvage=False, batch_rows=65536, name="out"):
+    out = tmp_path / name
+    out.mkdir(exist_ok=True)
+    sink = ParquetSink(out / schema.TRIALS_FILE, out / schema.TRAJECTORIES_FILE)
+    try:
+        result = tabulate(find_recordings(files, cwd=tmp_path), sink, batch_rows=batch_rows, salvage=salvage)
+    finally:
+        sink.close()
+    return result, pd.read_parquet(out / schema.TRIALS_FILE), pd.read_parquet(out / schema.TRAJECTORIES_FILE)
+
+
+@pytest.fixture(scope="module")
+def clean(sim, tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("clean")
+    return _tabulate(tmp, _files(sim))
+
+
+def test_round_trip_matches_the_recordings(sim, clean):
+    result, trials, traj = clean
+    recs = [read_recording(f) for f in _files(sim)]
+    expected = [t for r in recs for t in r.trials]
+    assert result.trials == len(trials) == len(expected) == 360
+    assert list(trials.trial_id) == [t["trial_id"] for t in expected]
+    spec = load_task("cube_stacking")
+    for v in spec.variables:
+        got = trials[v.name].astype(object).tolist()
+        assert got == [t[v.name] for t in expected], v.name
+    assert trials.onTop.tolist() == [t["onTop"] for t in expected]
+    assert set(trials.source) == {"sim"} and set(trials.task) == {"cube_stacking"}
+    assert trials.seed.tolist() == [t["seed"] for t in expected]
+    # every trajectory sample of one trial, exactly
+    tid = expected[123]["trial_id"]
+    tr = recs[0].trajectories[tid]
+    rows = traj[traj.trial_id == tid]
+    assert len(rows) == len(tr) * len(tr.bodies)
+    for b, body in enumerate(tr.bodies):
+        r = rows[rows.body == body]
+        np.testing.assert_allclose(r.t.to_numpy(), tr.t)
+        np.testing.assert_allclose(r[["x", "y", "z"]].to_numpy(), tr.positions[b])
+        np.testing.assert_allclose(r[["qx", "qy", "qz", "qw"]].to_numpy(), tr.quaternions[b])
+    assert result.trajectory_rows == len(traj) == sum(len(t) * len(t.bodies) for r in recs for t in r.trajectories.values())
+
+
+def test_schemas_and_other_readers(tmp_path, sim):
+    out = tmp_path / "data"
+    assert main(["tabulate", *map(str, _files(sim)), "--out", str(out)]) == 0
+    spec = load_task("cube_stacking")
+    assert pq.read_schema(out / schema.TRIALS_FILE).remove_metadata().equals(schema.trials_schema(spec).remove_metadata())
+    assert pq.read_schema(out / schema.TRAJECTORIES_FILE).equals(schema.TRAJECTORIES_SCHEMA)
+    trials = pd.read_parquet(out / schema.TRIALS_FILE)
+    assert trials.colorUp.dtype == "category" and trials.xOff.dtype == "float64" and trials.onTop.dtype == bool
+    assert pl.read_parquet(out / schema.TRIALS_FILE).height == 360
+    n = duckdb.sql(f"select count(*), count(distinct trial_id) from '{out / schema.TRAJECTORIES_FILE}'").fetchall()[0]
+    assert n[0] > 0 and n[1] == trials.has_trajectory.sum()
+    # the recording column names each file as given (here: absolute, outside the cwd)
+    assert set(trials.recording) == {f.as_posix() for f in _files(sim)}
+
+
+def test_batches_do_not_change_the_tables(tmp_path, sim, clean):
+    _, trials, traj = clean
+    result, t2, j2 = _tabulate(tmp_path, _files(sim), batch_rows=50)
+    pd.testing.assert_frame_equal(trials, t2)
+    pd.testing.assert_frame_equal(traj, j2)
+    assert pq.ParquetFile(tmp_path / "out" / schema.TRIALS_FILE).num_row_groups > 3
+
+
+def test_folders_and_relative_labels(tmp_path, sim, monkeypatch):
+    monkeypatch.chdir(sim)
+    sources = find_recordings(["big", "small/" + schema.chunk_name(0)])
+    assert [s.label for s in sources] == ["big/chunk-000000.mcap", "small/chunk-000000.mcap"]
+    with pytest.raises(RecordingError, match="no such file"):
+        find_recordings(["nope"])
+
+
+def test_duplicate_trial_ids_name_both_files(tmp_path, sim):
+    copy = tmp_path / "copy.mcap"
+    shutil.copy(_files(sim)[1], copy)
+    with pytest.raises(TableError, match=r"duplicate trial_id 'cube_stacking-default-s8-.*' in .*small.* and in .*copy\.mcap"):
+        _tabulate(tmp_path, [_files(sim)[1], copy])
+
+
+def test_mixed_tasks_rejected(tmp_path, sim):
+    spec = load_task("sphere_dropping")
+    other = tmp_path / "sphere.mcap"
+    with open(other, "wb") as f:
+        w = TrialWriter(f, spec, {})
+        w.write_trial({"trial_id": "s1", "task": "sphere_dropping", "source": "sim", "inCont": True, "contType": "Bowl"})
+        w.finish()
+    out = tmp_path / "data"
+    assert main(["tabulate", str(_files(sim)[1]), str(other), "--out", str(out)]) == 2
+    assert not (out / schema.TRIALS_FILE).exists()
+    with pytest.raises(RecordingError, match=r"sphere\.mcap.*trial 's1'.*task is not 'cube_stacking'"):
+        _tabulate(tmp_path, [_files(sim)[1], other])
+
+
+def _damaged(sim, tmp_path, how) -> Path:
+    data = bytearray(_files(sim)[0].read_bytes())
+    good = scan_recording(_files(sim)[0]).good
+    second = good[1][1]  # byte offset of the second chunk
+    if how == "cut":
+        data = data[: second + 200]  # cut inside the second chunk
+    elif how == "flip":
+        data[second + 500] ^= 0xFF  # inside the second chunk's compressed records
+    elif how == "index":
+        # a byte of the first message index record (between chunk 0 and chunk 1)
+        data[second - 5] ^= 0x01
+    p = tmp_path / f"{how}.mcap"
+    p.write_bytes(bytes(data))
+    return p
+
+
+@pytest.mark.parametrize("how", ["cut", "flip", "index"])
+def test_damaged_files_rejected_and_nothing_written(tmp_path, sim, how, capsys):
+    bad = _damaged(sim, tmp_path, how)
+    out = tmp_path / "data"
+    assert main(["tabulate", str(_files(sim)[1]), str(bad), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert f"{how}.mcap" in err and "byte offset" in err
+    if how != "index":
+        assert "chunk 1 at byte offset" in err
+    assert not (out / schema.TRIALS_FILE).exists() and not (out / schema.TRAJECTORIES_FILE).exists()
+    assert list(out.glob("*")) == [] if out.exists() else True
+    with pytest.raises(RecordingError):
+        read_recording(bad)
+
+
+@pytest.mark.parametrize("how", ["cut", "flip", "index"])
+def test_salvage_keeps_intact_trials_exactly(tmp_path, sim, clean, how):
+    _, trials, traj = clean
+    bad = _damaged(sim, tmp_path, how)
+    out = tmp_path / "data"
+    assert main(["tabulate", str(bad), "--salvage", "--out", str(out)]) == 0
+    got = pd.read_parquet(out / schema.TRIALS_FILE)
+    got_traj = pd.read_parquet(out / schema.TRAJECTORIES_FILE)
+    report = json.loads((out / "salvage.json").read_text())
+    assert report["damaged_files"] == 1
+    entry = report["damaged"][0]
+    assert entry["file"].endswith(f"{how}.mcap") and entry["damage"]
+    big = trials[trials.recording.str.endswith("big/chunk-000000.mcap")]
+    if how == "index":  # damage outside the chunks: every trial survives
+        assert len(got) == len(big) and entry["trials_dropped_incomplete"] == []
+    else:
+        assert 0 < len(got) < len(big)
+        assert entry["trials_kept"] == len(got)
+        assert entry["missing_trial_indexes"] or entry["trials_after_the_cut_unknown"]
+    # every kept row is exactly the clean row; no kept trajectory is partial
+    ref = big.set_index("trial_id").loc[got.trial_id]
+    cols = [c for c in got.columns if c not in ("trial_id", "recording")]
+    pd.testing.assert_frame_equal(got.set_index("trial_id")[cols], ref[cols], check_categorical=False)
+    ref_traj = traj[traj.trial_id.isin(got.trial_id)].reset_index(drop=True)
+    pd.testing.assert_frame_equal(got_traj.reset_index(drop=True), ref_traj, check_categorical=False)
+    lost = set(big.trial_id) - set(got.trial_id)
+    assert set(entry["trials_dropped_incomplete"]) <= lost
+
+
+def test_iter_chunks_strict_names_the_chunk(tmp_path, sim):
+    bad = _damaged(sim, tmp_path, "flip")
+    with pytest.raises(RecordingError, match=r"flip\.mcap: damaged MCAP: chunk 1 at byte offset \d+: chunk (CRC mismatch|cannot be decompressed)"):
+        for _ in iter_chunks(bad):
+            pass
