@@ -246,8 +246,10 @@ def test_record_has_the_design_fields_and_a_sentence():
     assert rec["intervals"] == {"xOff": "x4", "yOff": "y3", "dropOff": "z4", "colorUp": "Red", "colorDown": "Red"}
     assert rec["sentence"] == "The upper cube was stacked too high."
     assert rec["other_solutions"][0]["sentence"] == "The upper cube was stacked too far to the right of the lower cube."
+    assert rec["solution_intervals"] == {**rec["intervals"], "dropOff": "z3"}
+    # The colours are not connected to onTop: the search state leaves them out.
     assert rec["tree"][0] == {
-        "id": 0, "parent": None, "intervals": rec["intervals"], "changed_var": None,
+        "id": 0, "parent": None, "intervals": {"xOff": "x4", "yOff": "y3", "dropOff": "z4"}, "changed_var": None,
         "p": pytest.approx(0.7225), "supported": True, "solution": False,
     }
 
@@ -311,3 +313,142 @@ def test_missing_parent_is_an_error_listing_required_and_optional():
     spec = load_task("cube_stacking")
     with pytest.raises(QueryError, match="missing dropOff; required .*xOff, yOff, dropOff; optional: colorUp, colorDown"):
         check_complete(spec, {"xOff": 0.0, "yOff": 0.0}, ["xOff", "yOff", "dropOff"])
+
+
+# -- a real CausalModel fitted on a planted rule --------------------------------------------
+def planted_cube_trials(n=60000, seed=0):
+    """Cube trials whose success follows a known rule: P = a(x) a(y) c(z) with
+    a = 1 inside 0.6 cm, 0.88 inside 1.8 cm, else 0.05; c = 1 below 4.5 cm, 0.88 below 5.9, else 0.4
+    (the equal-frequency intervals of uniform offsets are the paper's: x3 = (-0.6, 0.6] cm ...)."""
+    import pandas as pd
+
+    rng = np.random.default_rng(seed)
+    x, y = rng.uniform(-0.03, 0.03, n), rng.uniform(-0.03, 0.03, n)
+    z = rng.uniform(0.004, 0.1, n)
+    a = lambda v: np.select([np.abs(v) <= 0.006, np.abs(v) <= 0.018], [1.0, 0.88], 0.05)  # noqa: E731
+    p = a(x) * a(y) * np.select([z <= 0.045, z <= 0.059], [1.0, 0.88], 0.4)
+    colors = np.array(["Red", "Blue", "Green", "Orange"])
+    return pd.DataFrame(
+        {
+            "trial_id": [f"cube_stacking-default-s0-{i:07d}" for i in range(n)],
+            "task": "cube_stacking",
+            "source": np.where(np.arange(n) % 50 == 0, "real", "sim"),
+            "robot": np.where(np.arange(n) % 50 == 0, "tiago", None),
+            "has_trajectory": np.arange(n) % 10 == 0,
+            "xOff": x, "yOff": y, "dropOff": z,
+            "colorUp": colors[rng.integers(4, size=n)], "colorDown": colors[rng.integers(4, size=n)],
+            "onTop": rng.random(n) < p,
+        }
+    )
+
+
+@pytest.fixture(scope="module")
+def cube_model_dir(tmp_path_factory):
+    from pipeline.causal.model import fit_model
+    from pipeline.causal.params import LearnParams
+
+    df = planted_cube_trials()
+    m = fit_model(df, load_task("cube_stacking"), LearnParams(labels={"dropOff": "z"}, cv={"folds": 0}))
+    d = tmp_path_factory.mktemp("model") / "cube_stacking"
+    m.save(d)
+    df.iloc[:2000].to_parquet(d.parent / "trials.parquet")
+    return d
+
+
+def test_real_model_fast_path_equals_p_goal(cube_model_dir):
+    from pipeline.causal.model import CausalModel
+
+    m = CausalModel.load(cube_model_dir)
+    ex = Explainer(m, SearchSettings())
+    for x, y, z in [("x4", "y3", "z4"), ("x1", "y5", "z7"), ("x3", "y3", "z1")]:
+        start = {"xOff": x, "yOff": y, "dropOff": z, "colorUp": "Red", "colorDown": "Green"}
+        p, _ = ex.query(start, start)
+        assert p == pytest.approx(m.p_goal(start))
+
+
+def test_real_model_table1_example2(cube_model_dir):
+    from pipeline.causal.model import CausalModel
+
+    m = CausalModel.load(cube_model_dir)
+    assert sorted(m.parents("onTop")) == ["dropOff", "xOff", "yOff"]
+    ex = Explainer(m, SearchSettings(priority=CUBE_PRIORITY))
+    rec = explanation_record(ex, {"xOff": 0.015, "yOff": 0.0, "dropOff": 0.05})
+    # Planted: 0.88 * 1 * 0.88 now; z3 -> 0.88, x3 -> 0.88 (sampled: within a few points).
+    assert rec["intervals"] == {"xOff": "x4", "yOff": "y3", "dropOff": "z4"}
+    assert rec["p_now"] == pytest.approx(0.7744, abs=0.05)
+    assert rec["changed"] == ["dropOff"] and rec["solution_intervals"]["dropOff"] == "z3"
+    assert [o["changed"] for o in rec["other_solutions"]] == [["xOff"]]
+    assert rec["sentence"] == "The upper cube was stacked too high."
+
+
+def run_cli(argv, capsys):
+    from pipeline.cli import main
+
+    code = main(argv)
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def test_cli_explain_json_and_text(cube_model_dir, capsys):
+    code, out, _ = run_cli(["explain", str(cube_model_dir), "xOff=0.0", "yOff=0.02", "dropOff=0.08", "--json"], capsys)
+    rec = json.loads(out)
+    assert code == 0 and tuple(rec) == FIELDS
+    assert rec["intervals"] == {"xOff": "x3", "yOff": "y5", "dropOff": "z6"} and rec["found"]
+    assert rec["sentence"] == "The upper cube was stacked too high and too far to the front of the lower cube."
+    code, out, _ = run_cli(["explain", str(cube_model_dir), "xOff=0.015", "yOff=0", "dropOff=0.05"], capsys)
+    assert code == 0 and "P(success) now:" in out and "dropOff: z4 -> z3 (3.1, 4.5] cm" in out
+    assert "other minimal solutions:" in out
+
+
+@pytest.mark.parametrize(
+    "items, message",
+    [
+        (["xOff=0", "yOff=0"], "missing dropOff"),
+        (["xOff=0", "yOff=0", "dropOff=x"], "not a number"),
+        (["xOff=0", "yOff=0", "dropOff=0.02", "colorUp=Pink"], "valid: Red, Blue, Green, Orange"),
+        (["xOff=0", "yOff=0", "dropOff=0.02", "height=2"], "valid: xOff, yOff, dropOff"),
+    ],
+)
+def test_cli_bad_input_exits_2_with_the_valid_choices(cube_model_dir, capsys, items, message):
+    code, out, err = run_cli(["explain", str(cube_model_dir), *items], capsys)
+    assert code == 2 and message in err and out == ""
+
+
+def test_cli_predict(cube_model_dir, capsys):
+    code, out, _ = run_cli(["predict", str(cube_model_dir), "xOff=0", "yOff=0", "dropOff=0.01"], capsys)
+    assert code == 0 and "go ahead" in out
+    code, out, _ = run_cli(["predict", str(cube_model_dir), "xOff=0", "yOff=0", "dropOff=0.2", "--json"], capsys)
+    res = json.loads(out)
+    assert res["outside_range"] == ["dropOff"] and not res["above_epsilon"]
+    assert res["correction"]["changed"] == ["dropOff"]
+
+
+def test_stage_explains_every_failure_deterministically(cube_model_dir, tmp_path, capsys):
+    import pyarrow.parquet as pq
+
+    from pipeline.causal.model import CausalModel
+
+    trials = cube_model_dir.parent / "trials.parquet"
+    outs = []
+    for i in range(2):
+        out = tmp_path / f"run{i}" / "cube_stacking.parquet"
+        code, _, err = run_cli(
+            ["explain", str(cube_model_dir), "--trials", str(trials), "--out", str(out), "--no-closed-loop"], capsys
+        )
+        assert code == 0, err
+        outs.append(out)
+    t = pq.read_table(outs[0]).to_pandas()
+    df = pq.read_table(trials).to_pandas()
+    assert list(t["trial_id"]) == sorted(df.loc[~df["onTop"], "trial_id"])
+    assert set(t["source"]) == {"sim", "real"} and (t.loc[t["source"] == "real", "robot"] == "tiago").all()
+    # Trees are kept for real trials and trials with a trajectory only.
+    has_tree = t["tree"].map(len) > 0
+    reviewable = (t["source"] == "real") | t["trial_id"].isin(df.loc[df["has_trajectory"], "trial_id"])
+    assert (has_tree == reviewable).all()
+    # A record's intervals agree with the model's discretization of its values.
+    m = CausalModel.load(cube_model_dir)
+    row = t.iloc[0]
+    assert m.to_states(dict(row["values"]))[0] == {k: v for k, v in row["intervals"].items() if v is not None}
+    a = [dict(r, search_ms=0) for r in read_explanations_jsonl(outs[0].with_suffix(".jsonl"))]
+    b = [dict(r, search_ms=0) for r in read_explanations_jsonl(outs[1].with_suffix(".jsonl"))]
+    assert a == b and len(a) == len(t)

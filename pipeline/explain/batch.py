@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-import copy
 import logging
 import math
-import time
 from typing import Any, Iterator, Mapping
 
 import pandas as pd
@@ -48,8 +46,8 @@ def unexplained_record(spec, meta: Mapping[str, Any], values: Mapping[str, Any],
 def explain_failures(explainer: Explainer, failed: pd.DataFrame, trees: str = "reviewable") -> Iterator[dict[str, Any]]:
     """One explanation record per row of `failed` (trials-table columns), in row order.
 
-    Failures with the same states share one search (the search depends on the states alone);
-    each record still gets its own trial fields, values and outside-range flags.
+    Failures with the same states share one search (Explainer.search_cached); each record
+    still gets its own trial fields, values and outside-range flags.
     """
     if trees not in TREE_MODES:
         raise ValueError(f"trees must be one of {TREE_MODES}, got {trees!r}")
@@ -57,7 +55,6 @@ def explain_failures(explainer: Explainer, failed: pd.DataFrame, trees: str = "r
     spec = m.spec
     names = [v.name for v in spec.model_variables if v.name in m.nodes]
     required = m.parents(m.outcome)
-    memo: dict[tuple, dict[str, Any]] = {}
     for row in failed.to_dict("records"):
         meta = {k: _value(row.get(k)) for k in ("trial_id", "source", "robot")}
         values = {n: _value(row.get(n)) for n in names}
@@ -71,24 +68,7 @@ def explain_failures(explainer: Explainer, failed: pd.DataFrame, trees: str = "r
                 f"(the outcome depends on {', '.join(required)}).",
             )
             continue
-        states, outside = m.to_states(values)
-        key = tuple(states.get(n) for n in names)
-        t0 = time.perf_counter()
-        base = memo.get(key)
-        if base is None:
-            base = explanation_record(explainer, values)
-            memo[key] = base
-            ms = base["search_ms"]
-        else:
-            ms = (time.perf_counter() - t0) * 1000.0
-        rec = copy.copy(base)
-        rec.update(meta)
-        rec["values"] = {n: values[n] for n in base["intervals"]}
-        rec["outside_range"] = [n for n in base["intervals"] if n in set(outside)]
-        rec["search_ms"] = ms
         keep = trees == "all" or (
             trees == "reviewable" and (meta["source"] == "real" or bool(_value(row.get("has_trajectory"))))
         )
-        if not keep:
-            rec["tree"] = []
-        yield rec
+        yield explanation_record(explainer, values, with_tree=keep, **meta)

@@ -18,7 +18,9 @@ Fields, in order:
   nodes_expanded, search_ms           search statistics (search_ms is wall time: the only
                                       field that differs between two runs)
   tree                                [{id, parent, intervals, changed_var, p, supported,
-                                      solution}]: every node generated; id 0 is the failure
+                                      solution}]: every node generated; id 0 is the failure;
+                                      its intervals hold the variables connected to the
+                                      outcome in the graph (the others cannot change P)
 """
 
 from __future__ import annotations
@@ -56,27 +58,34 @@ def _sentence(explainer: Explainer, start: Mapping[str, str], sol: Solution) -> 
     return contrast_sentence(m.spec, states, start, sol.states, sol.changed)
 
 
-def explain_states(explainer: Explainer, start: Mapping[str, str]) -> tuple[SearchResult, float, str]:
-    """Search from `start` (skipped when the failure already reaches epsilon): the result,
-    its wall time in ms, and the sentence."""
+def explain_states(explainer: Explainer, start: Mapping[str, str]) -> tuple[SearchResult, str]:
+    """Search from `start` (only the failure is evaluated when it already reaches epsilon):
+    the result and its sentence. Searches are remembered by the explainer."""
     s = explainer.settings
-    t0 = time.perf_counter()
-    if start and _p_now_reaches(explainer, start):
+    p_now, _ = explainer.query(start, start)
+    if p_now > s.epsilon:
         result = explainer.search(start, expand=False)
-        sentence = success_sentence(explainer.model.spec, result.p_now, s.epsilon)
-    else:
-        result = explainer.search(start)
-        if result.found:
-            sentence = _sentence(explainer, start, result.solution)
-        else:
-            sentence = no_solution_sentence(s.epsilon, result.best_p, s.max_changes, result.stop_reason)
-    ms = (time.perf_counter() - t0) * 1000.0
-    return result, ms, sentence
+        return result, success_sentence(explainer.model.spec, result.p_now, s.epsilon)
+    result = explainer.search_cached(start)
+    if result.found:
+        return result, _sentence(explainer, start, result.solution)
+    return result, no_solution_sentence(s.epsilon, result.best_p, s.max_changes, result.stop_reason)
 
 
-def _p_now_reaches(explainer: Explainer, start: Mapping[str, str]) -> bool:
-    p, _ = explainer.query(start, start)
-    return p > explainer.settings.epsilon
+def tree_records(result: SearchResult) -> list[dict[str, Any]]:
+    """The search tree as plain dicts (the `tree` field)."""
+    return [
+        {
+            "id": n.id,
+            "parent": n.parent,
+            "intervals": dict(n.states),
+            "changed_var": n.changed_var,
+            "p": n.p,
+            "supported": n.supported,
+            "solution": n.solution,
+        }
+        for n in result.tree
+    ]
 
 
 def explanation_record(
@@ -86,47 +95,46 @@ def explanation_record(
     trial_id: str | None = None,
     source: str | None = None,
     robot: str | None = None,
+    with_tree: bool = True,
 ) -> dict[str, Any]:
-    """The explanation record of one failure given by its variable values."""
+    """The explanation record of one failure given by its variable values.
+
+    `intervals` holds every given model variable; the search (and the tree's intervals) only
+    the variables connected to the outcome in the graph; solution intervals are the failure's
+    with the solution's changes applied.
+    """
+    t0 = time.perf_counter()
     m = explainer.model
     states, outside = m.to_states(dict(values))
-    start = {v: states[v] for v in m.nodes if v in states and v != m.outcome}
-    result, ms, sentence = explain_states(explainer, start)
+    given = {v: states[v] for v in m.nodes if v in states and v != m.outcome}
+    start = {v: s for v, s in given.items() if v in explainer.relevant}
+    result, sentence = explain_states(explainer, start)
     sol = result.solution
-    return {
+    rec = {
         "trial_id": trial_id,
         "task": m.spec.name,
         "source": source,
         "robot": robot,
-        "values": {v: values[v] for v in start},
-        "intervals": dict(start),
-        "outside_range": [v for v in start if v in set(outside)],
+        "values": {v: values[v] for v in given},
+        "intervals": given,
+        "outside_range": [v for v in given if v in set(outside)],
         "p_now": result.p_now,
         "found": result.found,
-        "solution_intervals": dict(sol.states) if sol else None,
+        "solution_intervals": {**given, **sol.states} if sol else None,
         "p_solution": sol.p if sol else None,
         "changed": list(sol.changed) if sol else [],
         "sentence": sentence,
         "other_solutions": [
-            {"intervals": dict(o.states), "p": o.p, "changed": list(o.changed), "sentence": _sentence(explainer, start, o)}
+            {"intervals": {**given, **o.states}, "p": o.p, "changed": list(o.changed), "sentence": _sentence(explainer, start, o)}
             for o in result.others
         ],
         "best_p": result.best_p,
         "nodes_expanded": result.nodes_expanded,
-        "search_ms": ms,
-        "tree": [
-            {
-                "id": n.id,
-                "parent": n.parent,
-                "intervals": dict(n.states),
-                "changed_var": n.changed_var,
-                "p": n.p,
-                "supported": n.supported,
-                "solution": n.solution,
-            }
-            for n in result.tree
-        ],
+        "search_ms": 0.0,
+        "tree": tree_records(result) if with_tree else [],
     }
+    rec["search_ms"] = (time.perf_counter() - t0) * 1000.0
+    return rec
 
 
 # -- writing ---------------------------------------------------------------------------

@@ -137,6 +137,23 @@ def descendants(model: ExplainModel) -> dict[str, set[str]]:
     return out
 
 
+def connected(model: ExplainModel, node: str) -> set[str]:
+    """Nodes joined to `node` by a path of the graph's skeleton (`node` included)."""
+    nbrs: dict[str, set[str]] = {n: set() for n in model.nodes}
+    for n in model.nodes:
+        for p in model.parents(n):
+            nbrs[n].add(p)
+            nbrs[p].add(n)
+    seen = {node}
+    stack = [node]
+    while stack:
+        for m in nbrs[stack.pop()]:
+            if m not in seen:
+                seen.add(m)
+                stack.append(m)
+    return seen
+
+
 def searchable_variables(model: ExplainModel, given: Sequence[str], priority: Sequence[str]) -> list[str]:
     """Given variables the robot can act on and that can change the outcome, in search order."""
     anc = ancestors(model, model.outcome)
@@ -166,6 +183,10 @@ class Explainer:
         self._states = {v: list(model.states(v)) for v in model.nodes if v != model.outcome}
         self._index = {v: {s: i for i, s in enumerate(st)} for v, st in self._states.items()}
         self._p_cache: dict[tuple, float] = {}
+        self._results: dict[tuple, SearchResult] = {}
+        # Nodes linked to the outcome by some path of the graph; the others (e.g. colours the
+        # outcome does not depend on) cannot change P and are left out of the search state.
+        self.relevant = connected(model, model.outcome) - {model.outcome}
         # P(goal | outcome parents) as an array with one axis per parent, if the model has it.
         self._cpt = None
         if hasattr(model, "outcome_cpt"):
@@ -217,6 +238,15 @@ class Explainer:
         return n
 
     # -- the search ----------------------------------------------------------------------
+    def search_cached(self, start: Mapping[str, str]) -> SearchResult:
+        """`search(start)`, remembered: failures with the same states share one search."""
+        key = tuple(sorted(start.items()))
+        r = self._results.get(key)
+        if r is None:
+            r = self.search(start)
+            self._results[key] = r
+        return r
+
     def neighbours(self, var: str, state: str) -> list[str]:
         """States one step from `state`: adjacent intervals (lower first) or other categories."""
         st = self._states[var]
