@@ -8,6 +8,7 @@ are drawn in the units they are handed in (the callers pass centimetres, like th
 from __future__ import annotations
 
 import math
+import textwrap
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -50,6 +51,12 @@ class Measured:
     y: np.ndarray
     successes: np.ndarray
     trials: np.ndarray
+    # True where a value lies outside the model's trained range (drawn apart, not contoured).
+    outside: np.ndarray | None = None
+
+    @property
+    def inside(self) -> np.ndarray:
+        return np.ones(len(self.x), bool) if self.outside is None else ~np.asarray(self.outside, bool)
 
     @property
     def rate(self) -> np.ndarray:
@@ -141,28 +148,54 @@ def plot_cpt(
     return _save(fig, path)
 
 
+def _full_grid(x: np.ndarray, y: np.ndarray) -> bool:
+    """Whether the points are every combination of their distinct x and y (at least 2 x 2)."""
+    xs, ys = np.unique(x), np.unique(y)
+    return len(xs) >= 2 and len(ys) >= 2 and len(set(zip(x.tolist(), y.tolist()))) == len(x) == len(xs) * len(ys)
+
+
+def _limits(ax, x: np.ndarray, y: np.ndarray, base: tuple[float, float, float, float] | None = None) -> None:
+    """Axis limits: the points' range padded (no `base`), or `base` = (x0, x1, y0, y1)
+    widened, with a pad, on each side where a point lies beyond it."""
+
+    def side(lo: float, hi: float, vals: np.ndarray, fixed: tuple[float, float] | None):
+        pad = 0.12 * ((fixed[1] - fixed[0]) if fixed else (vals.max() - vals.min()) or 1.0 / 0.12)
+        if fixed is None:
+            return vals.min() - pad, vals.max() + pad
+        return (fixed[0] if vals.min() >= fixed[0] else vals.min() - pad,
+                fixed[1] if vals.max() <= fixed[1] else vals.max() + pad)
+
+    ax.set_xlim(*side(0, 0, x, base[:2] if base else None))
+    ax.set_ylim(*side(0, 0, y, base[2:] if base else None))
+
+
 def _draw_real(ax, m: Measured, norm: Normalize):
-    """Contours of the real success rate when the points form a full grid, else coloured dots."""
-    xs, ys = np.unique(m.x), np.unique(m.y)
+    """Contours of the real success rate where the points inside the trained range form a
+    full grid; every other point as a dot coloured by its rate (outside ones as triangles)."""
     rate = m.rate
-    full = len(xs) >= 2 and len(ys) >= 2 and len(m.x) == len(xs) * len(ys)
-    levels = np.linspace(0.0, 1.0, 11)
-    if full:
-        z = np.full((len(ys), len(xs)), np.nan)
-        for x, y, r in zip(m.x, m.y, rate):
-            z[np.searchsorted(ys, y), np.searchsorted(xs, x)] = r
-        cs = ax.contourf(xs, ys, z, levels=levels, cmap=CMAP, norm=norm, extend="neither")
-        ax.scatter(m.x, m.y, c="black", s=14, zorder=3)
-    else:
-        cs = ax.scatter(m.x, m.y, c=rate, cmap=CMAP, norm=norm, s=120, edgecolors="black", zorder=3)
-    for x, y, k, n in zip(m.x, m.y, m.successes, m.trials):
-        ax.annotate(f"{int(k)}/{int(n)}", (x, y), xytext=(3, 3), textcoords="offset points", fontsize=7,
-                    color="black", bbox=dict(boxstyle="round,pad=0.1", fc="white", ec="none", alpha=0.7))
-    pad_x = 0.15 * (xs[-1] - xs[0]) if len(xs) > 1 else 1.0
-    pad_y = 0.15 * (ys[-1] - ys[0]) if len(ys) > 1 else 1.0
-    ax.set_xlim(xs[0] - pad_x, xs[-1] + pad_x)
-    ax.set_ylim(ys[0] - pad_y, ys[-1] + pad_y)
-    return cs
+    inside = m.inside
+    contoured = np.zeros(len(m.x), bool)
+    for subset in (np.ones(len(m.x), bool), inside):
+        if _full_grid(m.x[subset], m.y[subset]):
+            xs, ys = np.unique(m.x[subset]), np.unique(m.y[subset])
+            z = np.full((len(ys), len(xs)), np.nan)
+            for x, y, r in zip(m.x[subset], m.y[subset], rate[subset]):
+                z[np.searchsorted(ys, y), np.searchsorted(xs, x)] = r
+            ax.contourf(xs, ys, z, levels=np.linspace(0.0, 1.0, 11), cmap=CMAP, norm=norm)
+            contoured = subset
+            break
+    for mask, marker in ((contoured & inside, "o"), (contoured & ~inside, "^")):
+        if mask.any():
+            ax.scatter(m.x[mask], m.y[mask], c="black", s=16 if marker == "o" else 30, marker=marker, zorder=3)
+    for mask, marker in ((~contoured & inside, "o"), (~contoured & ~inside, "^")):
+        if mask.any():
+            ax.scatter(m.x[mask], m.y[mask], c=rate[mask], cmap=CMAP, norm=norm, s=110, marker=marker,
+                       edgecolors="black", zorder=3)
+    for x, y, k, n, ok in zip(m.x, m.y, m.successes, m.trials, inside):
+        ax.annotate(f"{int(k)}/{int(n)}" + ("" if ok else "*"), (x, y), xytext=(3, 3),
+                    textcoords="offset points", fontsize=7, color="black",
+                    bbox=dict(boxstyle="round,pad=0.1", fc="white", ec="none", alpha=0.7))
+    _limits(ax, m.x, m.y)
 
 
 def plot_sim_vs_real(
@@ -175,8 +208,9 @@ def plot_sim_vs_real(
     """Model and real robot side by side, one row per panel (the paper's Fig. 7 and 8).
 
     Left: the model's P(goal) over the interval cells, the evaluated range boxed and the
-    measured points dotted. Right: the real success rate at the points (contours when the
-    points form a full grid), each labelled successes/trials.
+    measured points dotted with P_model. Right: the real success rate at the points
+    (contours when the points form a full grid), each labelled successes/trials; points
+    outside the model's trained range are triangles and their label has a `*`.
     """
     if not rows:
         raise ValueError("plot_sim_vs_real: no rows")
@@ -185,6 +219,7 @@ def plot_sim_vs_real(
     axes = fig.subplots(n, 2, squeeze=False)
     norm = Normalize(0.0, 1.0)
     mesh = None
+    any_outside = False
     for r, row in enumerate(rows):
         ax_m, ax_r = axes[r]
         mesh = _draw_heatmap(ax_m, row.model, norm, annotate=False)
@@ -192,21 +227,30 @@ def plot_sim_vs_real(
         if len(m.x):
             x0, x1, y0, y1 = m.x.min(), m.x.max(), m.y.min(), m.y.max()
             ax_m.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, edgecolor=EVALUATED, linewidth=1.6))
+            any_outside = any_outside or not m.inside.all()
             ax_m.scatter(m.x, m.y, c="black", edgecolors="white", linewidths=0.6, s=16, zorder=3)
+            # Points outside the trained range widen the axes: they sit off the model's cells.
+            hm = row.model
+            _limits(ax_m, m.x, m.y, (hm.x_edges[0], hm.x_edges[-1], hm.y_edges[0], hm.y_edges[-1]))
             for x, y, p in zip(m.x, m.y, row.p_model):
                 ax_m.annotate(f"{p:.2f}", (x, y), xytext=(3, 3), textcoords="offset points", fontsize=6.5,
                               bbox=dict(boxstyle="round,pad=0.1", fc="white", ec="none", alpha=0.7))
             _draw_real(ax_r, m, norm)
         ax_m.set_aspect("equal")
         ax_r.set_aspect("equal")
-        ax_m.set_title(f"model: {row.title}", fontsize=8)
-        ax_r.set_title(f"real: {row.title}", fontsize=8)
+        wrapped = textwrap.fill(row.title, 48)
+        ax_m.set_title(f"model: {wrapped}", fontsize=8)
+        ax_r.set_title(f"real: {wrapped}", fontsize=8)
         for ax in (ax_m, ax_r):
             ax.set_xlabel(x_label, fontsize=8)
             ax.set_ylabel(y_label, fontsize=8)
             ax.tick_params(labelsize=7)
     fig.colorbar(mesh, ax=axes.ravel().tolist(), shrink=0.6, label="P(success)")
     fig.suptitle(title, fontsize=10)
+    note = "red box: the range evaluated on the robot; labels: successes/trials"
+    if any_outside:
+        note += "; triangle, *: a value outside the model's trained range (end interval used)"
+    fig.supxlabel(note, fontsize=7)
     return _save(fig, path)
 
 
@@ -335,7 +379,8 @@ def write_task_figures(model, result, out_dir: str | Path, axes: Sequence[str], 
                 grid = sim2real.cpt_grid(model, axes[0], axes[1], evidence)
                 title = sim2real.panel_title(model, panel, result.point_vars, axes)
                 real = Measured(panel[axes[0]].to_numpy(float) * fx, panel[axes[1]].to_numpy(float) * fy,
-                                panel["successes"].to_numpy(), panel["trials"].to_numpy())
+                                panel["successes"].to_numpy(), panel["trials"].to_numpy(),
+                                (panel["outside"] != "").to_numpy())
                 rows.append(Comparison(title, _heatmap(model, title, grid, axes), real, panel["p_model"].to_numpy()))
             acc = result.summary["accuracy"][robot]
             head = (f"{task}, {robot}: model vs real, sim2real accuracy {acc['value']:.2f} "

@@ -141,6 +141,26 @@ def bootstrap_agreement(
     return Figure(value, float(low), float(high), int(p_b.size), trials)
 
 
+def noise_ceiling(p_model: Sequence[float], trials: Sequence[int]) -> float:
+    """The sim2real accuracy a perfect model would be expected to score at these points:
+    1 - mean_i E|P_i - K_i / n_i| with K_i ~ Binomial(n_i, P_i), P_i = the model's value.
+
+    With few trials per point the observed rate is noisy, so even an exact model loses
+    accuracy (P = 0.5 at 5 trials: E|0.5 - K/5| = 0.1875); read the figure against this.
+    """
+    from scipy.stats import binom
+
+    p = np.asarray(p_model, float)
+    n = np.asarray(trials, np.int64)
+    if p.size == 0:
+        return math.nan
+    losses = []
+    for pi, ni in zip(p, n):
+        k = np.arange(ni + 1)
+        losses.append(float(np.sum(binom.pmf(k, ni, pi) * np.abs(pi - k / ni))))
+    return float(1.0 - np.mean(losses))
+
+
 def wilson_interval(successes, trials, level: float = 0.95) -> tuple[np.ndarray, np.ndarray]:
     """Wilson score interval of a binomial rate, per point (wide for few trials)."""
     from scipy.stats import norm
@@ -270,7 +290,7 @@ def predict_points(model, points: pd.DataFrame, point_vars: Sequence[str]) -> pd
     """
     out = points.copy()
     states_col: dict[str, list] = {v: [] for v in point_vars}
-    p_model, outside, query = [], [], []
+    p_model, outside, query, beyond = [], [], [], []
     cache: dict[tuple, tuple[dict, list, float, str]] = {}
     for _, row in points.iterrows():
         values = _point_values(row, point_vars)
@@ -280,6 +300,7 @@ def predict_points(model, points: pd.DataFrame, point_vars: Sequence[str]) -> pd
             cache[key] = (states, list(out_vars), *p_model_at(model, states))
         states, out_vars, p, how = cache[key]
         query.append(how)
+        beyond.append(", ".join(_beyond(model, v, values[v]) for v in out_vars))
         for v in point_vars:
             states_col[v].append(states.get(v))
         p_model.append(p)
@@ -291,7 +312,16 @@ def predict_points(model, points: pd.DataFrame, point_vars: Sequence[str]) -> pd
     out["abs_difference"] = out["difference"].abs()
     out["outside"] = outside
     out["query"] = query
+    out["outside_by"] = beyond
     return out
+
+
+def _beyond(model, var: str, value: float) -> str:
+    """How far `value` lies outside the trained range of `var`, in the printed unit."""
+    iv = model.intervals[var]
+    factor, unit = display_factor(model, var)
+    gap = max(iv.edges[0] - float(value), float(value) - iv.edges[-1], 0.0)
+    return f"{var} {gap * factor:.2g} {unit}"
 
 
 def p_model_at(model, states: dict[str, str]) -> tuple[float, str]:
@@ -312,16 +342,19 @@ def shared_points(points: pd.DataFrame, robot_a: str, robot_b: str) -> pd.DataFr
 
 
 def warnings_for(points: pd.DataFrame) -> list[str]:
-    """Human-readable warnings: points outside the model's range, points with one trial."""
+    """Human-readable warnings: points outside the model's range (one line per robot),
+    points with a single trial (one line each)."""
     out = []
-    for _, r in points.iterrows():
-        where = f"{r['task']} / {r['robot']} / {r['point']}"
-        if r.get("outside"):
-            out.append(f"{where}: value of {r['outside'].replace(';', ', ')} outside the model's trained range (computed in the end interval)")
-        if r["trials"] == 1:
+    for (task, robot), g in points.groupby(["task", "robot"], sort=True):
+        off = g[g["outside"] != ""]
+        if len(off):
+            listed = ", ".join(f"{r.point} ({r.outside.replace(';', ', ')})" for r in off.itertuples())
+            out.append(f"{task} / {robot}: {len(off)} point(s) with a value outside the model's trained range, "
+                       f"computed in the end interval and flagged: {listed}")
+        for r in g[g["trials"] == 1].itertuples():
             out.append(
-                f"{where}: a single trial; its success rate is 0 or 1 and its interval is wide "
-                f"(Wilson {r['p_real_low']:.2f}-{r['p_real_high']:.2f}); the bootstrap cannot resample it"
+                f"{task} / {robot} / {r.point}: a single trial; its success rate is 0 or 1 and its interval is "
+                f"wide (Wilson {r.p_real_low:.2f}-{r.p_real_high:.2f}); the bootstrap cannot resample it"
             )
     return out
 
@@ -345,6 +378,7 @@ def summarize(
             stream_rng(seed, task, robot), p["p_model"].to_numpy(), (p["successes"], p["trials"]), resamples, level
         )
         entry = fig.as_dict()
+        entry["noise_ceiling"] = round(noise_ceiling(p["p_model"], p["trials"]), 6)
         entry["outside_points"] = int((p["outside"] != "").sum())
         entry["single_trial_points"] = int((p["trials"] == 1).sum())
         res["accuracy"][robot] = entry
@@ -595,7 +629,8 @@ def notes_for(points: pd.DataFrame) -> list[str]:
     for _, r in points.iterrows():
         parts = []
         if r["outside"]:
-            parts.append(f"outside trained range: {r['outside'].replace(';', ', ')}")
+            parts.append(f"outside trained range: {r['outside'].replace(';', ', ')}"
+                         + (f" (by {r['outside_by']})" if r.get("outside_by") else ""))
         if r["trials"] == 1:
             parts.append("single trial: wide interval")
         if r.get("query") == "do":
@@ -646,9 +681,10 @@ def evaluate_task(
         points = points.merge(ref[REFERENCE_COLUMNS], on="point", how="left")
     warns = warnings_for(points)
     if ref is not None:
-        for _, r in ref.iterrows():
-            if r["sim_trials"] == 0:
-                warns.append(f"{spec.name} / {r['point']}: no simulated reference trials in the point's intervals")
+        empty = ref[ref["sim_trials"] == 0]["point"].tolist()
+        if empty:
+            warns.append(f"{spec.name}: no simulated reference trial fell in the intervals of {len(empty)} point(s), "
+                         f"left out of model_vs_sim: {', '.join(empty)}")
     return TaskResult(spec.name, list(point_vars), points, ref, summary, warns)
 
 
@@ -657,7 +693,7 @@ def points_csv_frame(result: TaskResult) -> pd.DataFrame:
     pv = result.point_vars
     cols = ["task", "robot", "point", *pv, *[f"{v}_interval" for v in pv], "trials", "successes",
             "p_real", "p_real_low", "p_real_high", "p_model", "difference", "abs_difference",
-            "outside", "query", "note"]
+            "outside", "outside_by", "query", "note"]
     if result.reference is not None:
         cols += ["sim_trials", "sim_successes", "sim_discarded", "p_sim"]
     return result.points[cols]

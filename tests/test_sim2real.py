@@ -136,3 +136,10 @@ def test_evaluation_points_missing_value_is_unspecified():
     # The point without dropOff does not set it (a re-simulation draws it); both set the colours.
     assert "dropOff" not in settings["p02"] and settings["p01"]["dropOff"] == 0.005
     assert settings["p01"]["colorUp"] == "Red"
+
+
+def test_noise_ceiling_hand_worked():
+    # P = 0.5, 2 trials: K = 0, 1, 2 with 1/4, 1/2, 1/4 -> E|0.5 - K/2| = 0.25 -> 0.75.
+    assert sim2real.noise_ceiling([0.5], [2]) == pytest.approx(0.75)
+    # P = 0.5, 5 trials: E|0.5 - K/5| = 0.1875 -> 0.8125; certain outcomes lose nothing.
+    assert sim2real.noise_ceiling([0.5, 1.0, 0.0], [5, 5, 1]) == pytest.approx(1 - 0.1875 / 3)
