@@ -143,3 +143,160 @@ def test_noise_ceiling_hand_worked():
     assert sim2real.noise_ceiling([0.5], [2]) == pytest.approx(0.75)
     # P = 0.5, 5 trials: E|0.5 - K/5| = 0.1875 -> 0.8125; certain outcomes lose nothing.
     assert sim2real.noise_ceiling([0.5, 1.0, 0.0], [5, 5, 1]) == pytest.approx(1 - 0.1875 / 3)
+
+
+# --- the CLI on a small real fitted model --------------------------------------------------------
+
+import pyarrow as pa  # noqa: E402
+import pyarrow.parquet as pq  # noqa: E402
+import yaml  # noqa: E402
+
+from pipeline import schema  # noqa: E402
+from pipeline.cli import main  # noqa: E402
+from pipeline.causal.model import CausalModel, fit_model  # noqa: E402
+
+COLOURS = ["Red", "Blue", "Green", "Orange"]
+
+
+def p_planted(x, y, d):
+    """Planted truth: success near the centre, falling with the drop height; else 5 %."""
+    return np.where((np.abs(x) < 0.012) & (np.abs(y) < 0.012), 0.95 - 6 * d, 0.05)
+
+
+def cube_frame(rows: list[dict]) -> pd.DataFrame:
+    df = pd.DataFrame(rows)
+    for name, _ in schema.TRIAL_BASE_COLUMNS + [schema.RECORDING_COLUMN]:
+        if name not in df:
+            df[name] = None
+    return df
+
+
+def sim_rows(n: int, seed: int) -> pd.DataFrame:
+    rng = np.random.default_rng(seed)
+    x, y = rng.uniform(-0.03, 0.03, n), rng.uniform(-0.03, 0.03, n)
+    d = rng.uniform(0.004, 0.1, n)
+    return cube_frame({
+        "trial_id": [f"sim-{i}" for i in range(n)], "task": "cube_stacking", "source": "sim",
+        "xOff": x, "yOff": y, "dropOff": d, "colorUp": rng.choice(COLOURS, n), "colorDown": rng.choice(COLOURS, n),
+        "onTop": rng.random(n) < p_planted(x, y, d),
+    })
+
+
+def real_rows(seed: int) -> pd.DataFrame:
+    rng = np.random.default_rng(seed)
+    rows = []
+    for robot in ("tiago", "ur3"):
+        for x in (0.0, 0.01, 0.02):
+            for y in (0.0, 0.01, 0.02):
+                for d in (0.005, 0.05):
+                    for _ in range(3):
+                        rows.append((robot, x, y, d, bool(rng.random() < p_planted(x, y, d))))
+    rows.append(("ur3", 0.05, 0.0, 0.005, False))  # outside the trained xOff range, one trial
+    df = pd.DataFrame(rows, columns=["robot", "xOff", "yOff", "dropOff", "onTop"])
+    df["trial_id"] = [f"real-{i}" for i in range(len(df))]
+    return cube_frame(df.assign(task="cube_stacking", source="real", operator="op", colorUp="Red", colorDown="Blue").to_dict("records"))
+
+
+def write_trials(path, df: pd.DataFrame) -> None:
+    sch = schema.trials_schema(CUBE)
+    pq.write_table(pa.Table.from_pandas(df[[f.name for f in sch]], schema=sch, preserve_index=False), path)
+
+
+@pytest.fixture(scope="module")
+def cube_case(tmp_path_factory):
+    root = tmp_path_factory.mktemp("s2r")
+    sim = sim_rows(6000, 1)
+    model = fit_model(sim, CUBE)
+    assert sorted(model.parents("onTop")) == ["dropOff", "xOff", "yOff"]  # planted structure
+    model.save(root / "model")
+    write_trials(root / "trials.parquet", pd.concat([sim, real_rows(5)], ignore_index=True))
+    write_trials(root / "sim_only.parquet", sim)
+    params = {"sim2real": {"resamples": 300, "seed": 3, "sim_trials_per_point": 2}}
+    (root / "params.yaml").write_text(yaml.safe_dump(params))
+    (root / "table.yaml").write_text(yaml.safe_dump({"sim2real": {**params["sim2real"], "sim_reference": "table"}}))
+    return root
+
+
+def run_cli(root, *extra, params="params.yaml", out="metrics"):
+    return main(["sim2real", "--params", str(root / params), str(root / "model"), str(root / "trials.parquet"),
+                 "--out", str(root / out), *extra])
+
+
+def test_cli_end_to_end(cube_case, capsys):
+    root = cube_case
+    assert run_cli(root, "--plots", str(root / "plots")) == 0
+    metrics = json.loads((root / "metrics" / "sim2real.json").read_text())
+    assert "1 - mean over evaluation points" in metrics["definition"]
+    task = metrics["tasks"]["cube_stacking"]
+    table = pd.read_csv(root / "metrics" / "sim2real_cube_stacking.csv", keep_default_na=False)
+    assert len(table) == 18 + 19
+    model = CausalModel.load(root / "model")
+    # P_model is the model's P(goal) at the point's intervals; the figure is recomputed by hand.
+    for r in table.itertuples():
+        states, _ = model.to_states({"xOff": r.xOff, "yOff": r.yOff, "dropOff": r.dropOff})
+        assert r.p_model == pytest.approx(model.p_goal(states), rel=1e-5)
+        assert r.p_real == pytest.approx(r.successes / r.trials)
+    for robot in ("tiago", "ur3"):
+        mine = table[table["robot"] == robot]
+        fig = task["accuracy"][robot]
+        assert fig["value"] == pytest.approx(1 - np.mean(np.abs(mine["p_model"] - mine["p_real"])), abs=1e-5)
+        assert fig["ci_low"] <= fig["value"] + 1e-9 and fig["ci_low"] < fig["ci_high"]
+    a = table[table["robot"] == "tiago"].set_index("point")["p_real"]
+    b = table[table["robot"] == "ur3"].set_index("point")["p_real"]
+    shared = a.index.intersection(b.index)
+    assert len(shared) == 18
+    assert task["correspondence"]["tiago-ur3"]["value"] == pytest.approx(1 - np.mean(np.abs(a[shared] - b[shared])), abs=1e-5)
+    # The outside point is computed and flagged; its single trial is warned about.
+    off = table[table["outside"] != ""]
+    assert list(off["outside"]) == ["xOff"] and "single trial" in off["note"].iloc[0]
+    assert task["accuracy"]["ur3"]["outside_points"] == 1
+    assert any("single trial" in w for w in task["warnings"])
+    # The re-simulated reference: pybullet trials at every point.
+    assert task["reference"] == "resimulate"
+    assert (table["sim_trials"] + table["sim_discarded"] == 2).all()
+    assert 0.0 <= task["model_vs_sim"]["value"] <= 1.0
+    pngs = sorted(p.name for p in (root / "plots").iterdir())
+    assert pngs == ["cpt_cube_stacking.png", "dag_cube_stacking.png", "sim2real_cube_stacking_tiago.png",
+                    "sim2real_cube_stacking_ur3.png"]
+    for p in pngs:
+        assert (root / "plots" / p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "sim2real accuracy" in capsys.readouterr().out
+
+
+def test_cli_deterministic(cube_case):
+    assert run_cli(cube_case, out="again") == 0
+    assert run_cli(cube_case, out="again2") == 0
+    for name in ("sim2real.json", "sim2real_cube_stacking.csv"):
+        assert (cube_case / "again" / name).read_bytes() == (cube_case / "again2" / name).read_bytes()
+
+
+def test_cli_table_reference_equals_model_in_sample(cube_case):
+    # With every parent given, the MLE model's P is the frequency of the table's simulated
+    # trials in those intervals: the in-sample reference agrees exactly.
+    assert run_cli(cube_case, params="table.yaml", out="table") == 0
+    task = json.loads((cube_case / "table" / "sim2real.json").read_text())["tasks"]["cube_stacking"]
+    assert task["reference"] == "table"
+    assert task["model_vs_sim"]["value"] == pytest.approx(1.0)
+
+
+def test_cli_no_real_trials_skips(cube_case, capsys):
+    root = cube_case
+    code = main(["sim2real", str(root / "model"), str(root / "sim_only.parquet"), "--out", str(root / "none")])
+    assert code == 0
+    assert "no real trials" in capsys.readouterr().out
+    metrics = json.loads((root / "none" / "sim2real.json").read_text())
+    assert "skipped" in metrics["tasks"]["cube_stacking"]
+    assert not (root / "none" / "sim2real_cube_stacking.csv").exists()
+
+
+def test_cli_bad_input(cube_case, tmp_path, capsys):
+    root = cube_case
+    other = real_rows(1).assign(task="sphere_dropping")
+    write_trials(tmp_path / "other.parquet", other)
+    code = main(["sim2real", str(root / "model"), str(tmp_path / "other.parquet"), "--out", str(tmp_path / "m")])
+    assert code == 2
+    assert "sphere_dropping" in capsys.readouterr().err
+    assert not (tmp_path / "m").exists()
+    assert main(["sim2real", str(root / "model"), "--out", str(tmp_path / "m")]) == 2
+    assert main(["sim2real", str(root / "model"), str(tmp_path / "missing.parquet"), "--out", str(tmp_path / "m")]) == 2
+    assert "not found" in capsys.readouterr().err
