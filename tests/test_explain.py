@@ -109,38 +109,38 @@ def cube_network(support=None):
     )
 
 
-SIZE_GIVEN_TYPE = {"Glass": [0.8, 0.2, 0.0], "Plate": [0.1, 0.6, 0.3], "Bowl": [0.0, 0.2, 0.8]}
+CURV_GIVEN_TYPE = {"Glass": [0.8, 0.2, 0.0], "Plate": [0.1, 0.6, 0.3], "Bowl": [0.0, 0.2, 0.8]}
+CURVATURES = ["None", "Low", "High"]
 IN_X = [0.5, 1.0, 0.5]
-IN_SIZE = [0.3, 0.7, 0.95]
+IN_CURV = [0.3, 0.7, 0.95]
 
 
 def sphere_network():
-    """contType -> contSize -> inCont <- xOff; P(inCont) = IN_X[x] * IN_SIZE[s]."""
+    """contType -> contCurvature -> inCont <- xOff; P(inCont) = IN_X[x] * IN_CURV[c].
+
+    contCurvature is not actionable in the spec: it follows the container type."""
     spec = load_task("sphere_dropping")
-    intervals = {
-        "xOff": Intervals("xOff", (-0.06, -0.02, 0.02, 0.06), ("x1", "x2", "x3")),
-        "contSize": Intervals("contSize", (0.06, 0.12, 0.18, 0.3), ("s1", "s2", "s3")),
-    }
+    intervals = {"xOff": Intervals("xOff", (-0.06, -0.02, 0.02, 0.06), ("x1", "x2", "x3"))}
     states = {
         "xOff": ["x1", "x2", "x3"],
         "contType": ["Glass", "Plate", "Bowl"],
-        "contSize": ["s1", "s2", "s3"],
+        "contCurvature": CURVATURES,
         "inCont": ["False", "True"],
     }
 
     def incont(s, pa):
-        p = IN_X[int(pa["xOff"][1]) - 1] * IN_SIZE[int(pa["contSize"][1]) - 1]
+        p = IN_X[int(pa["xOff"][1]) - 1] * IN_CURV[CURVATURES.index(pa["contCurvature"])]
         return p if s == "True" else 1 - p
 
     return TinyNetwork(
         spec,
-        ["xOff", "contType", "contSize", "inCont"],
-        {"contSize": ["contType"], "inCont": ["xOff", "contSize"]},
+        ["xOff", "contType", "contCurvature", "inCont"],
+        {"contCurvature": ["contType"], "inCont": ["xOff", "contCurvature"]},
         states,
         {
             "xOff": lambda s, pa: 1 / 3,
             "contType": lambda s, pa: 1 / 3,
-            "contSize": lambda s, pa: SIZE_GIVEN_TYPE[pa["contType"]][int(s[1]) - 1],
+            "contCurvature": lambda s, pa: CURV_GIVEN_TYPE[pa["contType"]][CURVATURES.index(s)],
             "inCont": incont,
         },
         intervals,
@@ -217,24 +217,22 @@ def test_cache_answers_repeated_configurations_without_the_model():
     assert first == 7 and ex.queries == first
 
 
-def test_derived_variables_contsize_given_makes_conttype_irrelevant():
-    m = sphere_network()
-    ex = Explainer(m, SearchSettings())
-    a, _ = ex.query(*(2 * [{"xOff": "x2", "contType": "Glass", "contSize": "s1"}]))
-    b, _ = ex.query(*(2 * [{"xOff": "x2", "contType": "Bowl", "contSize": "s1"}]))
+def test_given_curvature_makes_the_type_irrelevant():
+    ex = Explainer(sphere_network(), SearchSettings())
+    a, _ = ex.query(*(2 * [{"xOff": "x2", "contType": "Glass", "contCurvature": "None"}]))
+    b, _ = ex.query(*(2 * [{"xOff": "x2", "contType": "Bowl", "contCurvature": "None"}]))
     assert a == pytest.approx(0.3) and b == pytest.approx(0.3)
 
 
-def test_intervening_on_the_type_releases_its_size():
-    # do(contType=Bowl) with the glass's size released: 1.0 * (0.2 * 0.7 + 0.8 * 0.95) = 0.90;
-    # Plate: 0.1 * 0.3 + 0.6 * 0.7 + 0.3 * 0.95 = 0.735; do(contSize=s2): 0.7.
-    m = sphere_network()
-    ex = Explainer(m, SearchSettings(priority=("xOff", "contSize", "contType")))
-    r = ex.search({"xOff": "x2", "contType": "Glass", "contSize": "s1"})
+def test_intervening_on_the_type_releases_what_the_robot_cannot_set():
+    # do(contType=Bowl) releases the glass's curvature (not actionable): 1.0 * (0.2 * 0.7 +
+    # 0.8 * 0.95) = 0.90; Plate: 0.1 * 0.3 + 0.6 * 0.7 + 0.3 * 0.95 = 0.735. Curvature itself
+    # is not actionable, so it is never changed.
+    ex = Explainer(sphere_network(), SearchSettings(priority=("xOff", "contType")))
+    r = ex.search({"xOff": "x2", "contType": "Glass", "contCurvature": "None"})
     ps = {n.changed_var + "=" + n.states[n.changed_var]: n.p for n in r.tree[1:]}
-    assert ps["contType=Bowl"] == pytest.approx(0.90)
-    assert ps["contType=Plate"] == pytest.approx(0.735)
-    assert ps["contSize=s2"] == pytest.approx(0.7)
+    assert ps == {"xOff=x1": pytest.approx(0.15), "xOff=x3": pytest.approx(0.15),
+                  "contType=Plate": pytest.approx(0.735), "contType=Bowl": pytest.approx(0.90)}
     assert r.solution.changed == ("contType",) and r.solution.p == pytest.approx(0.90)
 
 

@@ -7,13 +7,16 @@ variable (continuous, discretized; or ordinal) moves to an adjacent interval, lo
 then higher; a categorical one to any other category, in spec order. Variables are tried in
 the order of `priority`, then in spec order for those it does not list.
 
-Probability of a node: P(outcome in X_goal | do(changed variables), evidence), where the
-changed variables (those whose state differs from the failure's) are intervened on, and the
-evidence is every other given state except those of descendants of a changed variable.
-A descendant of an intervened variable is a consequence of it and would change with it (a
-bowl instead of a glass brings a bowl's size and height), so its observed state is released
-and marginalized, unless it is itself changed. When no variable with descendants is changed,
-do() and conditioning agree for the root variables of both tasks.
+Probability of a node: P(outcome in X_goal | do(set), evidence). The changed variables
+(those whose state differs from the failure's) are intervened on; so are the given
+variables that the robot can act on and that a changed variable causes: "everything else
+unchanged" means the robot holds them (a contSize change keeps the contHeight it was given,
+so a fix needing both reads "too small and too high", as in Table I). Given variables that a
+changed variable causes and the robot cannot set (contCurvature under a contType change) are
+released and marginalized. Every other given state is evidence. Consequence for derived
+variables: with contSize and contHeight given, contType is d-separated from inCont, so a
+type change alone cannot fix a failure; when the sizes are not given, do(contType) acts
+through them (marginalized), and a type change can be the fix ("a bowl would have worked").
 """
 
 from __future__ import annotations
@@ -177,6 +180,7 @@ class Explainer:
         self.settings = settings
         self.outcome_parents = tuple(model.parents(model.outcome))
         self._desc = descendants(model)
+        self._actionable = {v.name for v in model.spec.model_variables if v.actionable}
         self._ordered = {
             v.name: v.kind in ("continuous", "ordinal") for v in model.spec.model_variables
         }
@@ -201,11 +205,13 @@ class Explainer:
         """P(goal) of node `states` searched from failure `start`, and the outcome-parent
         configuration it determines (parents that are given or intervened on)."""
         changed = [v for v in states if states[v] != start[v]]
-        released: set[str] = set()
+        below: set[str] = set()
         for v in changed:
-            released |= self._desc[v]
-        do = {v: states[v] for v in changed}
-        evidence = {v: s for v, s in states.items() if v not in do and v not in released}
+            below |= self._desc[v]
+        # Changed variables, and the actionable ones they cause (held by the robot), are set;
+        # non-actionable consequences of a change are released; the rest is evidence.
+        do = {v: s for v, s in states.items() if v in changed or (v in below and v in self._actionable)}
+        evidence = {v: s for v, s in states.items() if v not in do and v not in below}
         fixed = {**evidence, **do}
         config = {p: fixed[p] for p in self.outcome_parents if p in fixed}
         if len(config) == len(self.outcome_parents):
