@@ -39,10 +39,11 @@ explain:
   # Search limit: single-interval steps from the failure, nodes generated.
   max_changes: 8
   max_nodes: 20000
-  # Variables tried first (BFS order among minimal solutions), per task.
+  # Variables tried first (BFS order among minimal solutions), per task; these orders
+  # reproduce the choices of the paper's Table I.
   priority:
     cube_stacking: [dropOff, xOff, yOff, colorUp, colorDown]
-    sphere_dropping: [xOff, yOff, contSize, contHeight, contType, contColor]
+    sphere_dropping: [contSize, contHeight, xOff, yOff, contType, contColor]
   # Search trees kept in the outputs: all | reviewable (real, or with a trajectory) | none.
   trees: reviewable
   closed_loop:

@@ -54,7 +54,7 @@ class Params(StrictModel):
     priority: dict[str, list[str]] = Field(
         default_factory=lambda: {
             "cube_stacking": ["dropOff", "xOff", "yOff", "colorUp", "colorDown"],
-            "sphere_dropping": ["xOff", "yOff", "contSize", "contHeight", "contType", "contColor"],
+            "sphere_dropping": ["contSize", "contHeight", "xOff", "yOff", "contType", "contColor"],
         }
     )
     # Which records keep their search tree: all | reviewable (real trials and simulated trials
