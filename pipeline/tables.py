@@ -18,7 +18,6 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
-import pandas as pd
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.json as pj
@@ -400,7 +399,7 @@ def tabulate(
                 rows = trials_table(spec, decoded, src.label)
                 trials_buf.add(rows)
                 rep.trials += rows.num_rows
-                hashes.append(pd.util.hash_array(np.asarray(ids, dtype=object)))
+                hashes.append(_hashes(ids))
                 owners.append(np.full(len(ids), file_no, dtype=np.int32))
             tf = chunk.topics.get(schema.TRAJECTORY_TOPIC)
             if tf:
@@ -418,6 +417,11 @@ def tabulate(
     traj_buf.flush()
     _check_duplicates(sources, hashes, owners, salvage)
     return TabulateResult(task=spec.name, trials=total_trials, trajectory_rows=total_rows, files=reports)
+
+
+def _hashes(ids: list[str]) -> np.ndarray:
+    """64-bit hashes of trial ids (Python's string hash: stable within one process)."""
+    return np.fromiter(map(hash, ids), dtype=np.int64, count=len(ids))
 
 
 def _check_duplicates(sources: list[Source], hashes: list[np.ndarray], owners: list[np.ndarray], salvage: bool) -> None:
@@ -439,7 +443,7 @@ def _check_duplicates(sources: list[Source], hashes: list[np.ndarray], owners: l
         tm = chunk.topics.get(schema.TRIAL_TOPIC)
         if tm:
             ids = [json.loads(d).get("trial_id") for d in tm.data]
-            match = [x for hv, x in zip(pd.util.hash_array(np.asarray(ids, dtype=object)), ids) if hv == target]
+            match = [x for hv, x in zip(_hashes(ids), ids) if hv == target]
             if match:
                 name = match[0]
                 break

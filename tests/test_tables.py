@@ -198,3 +198,21 @@ def test_iter_chunks_strict_names_the_chunk(tmp_path, sim):
     with pytest.raises(RecordingError, match=r"flip\.mcap: damaged MCAP: chunk 1 at byte offset \d+: chunk (CRC mismatch|cannot be decompressed)"):
         for _ in iter_chunks(bad):
             pass
+
+
+def test_sim_and_real_mixed(tmp_path, sim, monkeypatch):
+    sheet = tmp_path / "ur3.csv"
+    sheet.write_text(
+        "trial_id,task,robot,operator,timestamp,xOff,yOff,dropOff,onTop\n"
+        "u1,cube_stacking,ur3,eve,2026-12-01T10:00:00Z,0.01,0.02,0.035,no\n"
+        "u2,cube_stacking,ur3,eve,2026-12-01T10:01:00Z,0,0,0.005,yes\n"
+    )
+    monkeypatch.chdir(tmp_path)
+    assert main(["ingest", "ur3.csv", "--out", "real"]) == 0
+    assert main(["tabulate", str(_files(sim)[1]), "real", "--out", "data"]) == 0
+    trials = pd.read_parquet(tmp_path / "data" / schema.TRIALS_FILE)
+    assert trials.source.value_counts().to_dict() == {"sim": 60, "real": 2}
+    real = trials[trials.source == "real"]
+    assert real.recording.tolist() == ["real/ur3.mcap"] * 2
+    assert real.robot.tolist() == ["ur3", "ur3"] and real.seed.isna().all() and real.colorUp.isna().all()
+    assert real.onTop.tolist() == [False, True] and real.xOff.tolist() == [0.01, 0.0]
