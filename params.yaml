@@ -1,5 +1,26 @@
 # One top-level key per stage; dvc.yaml lists exactly the keys each stage reads.
-simulate: {}
+simulate:
+  # Trials per task (the paper's counts); `whyfail simulate --trials N` overrides.
+  trials: {cube_stacking: 20000, sphere_dropping: 800000}
+  # Trial k draws all its randomness from SeedSequence(seed, spawn_key=(k,)).
+  seed: 0
+  # Physics profile: default | reality-gap (a stand-in for a real robot).
+  profile: default
+  # Trials per MCAP file (the unit of resume and of parallel work).
+  chunk_size: 1000
+  # Worker processes (0 = all cores); process (local pool) | ray (RAY_ADDRESS, else local).
+  workers: 0
+  executor: process
+  # Trajectories: sample rate (Hz); which trials keep one: all | failures | fraction | none;
+  # the share kept of the trials the mode selects, per task (bounds 800k-trial runs).
+  record_hz: 30.0
+  trajectories: failures
+  trajectory_fraction: {cube_stacking: 1.0, sphere_dropping: 0.02}
+  # Physics overrides, profile -> task -> {PhysicsProfile field: value}, e.g.
+  # {default: {cube_stacking: {friction: 0.5}}}.
+  physics: {}
+  # Sampling-range overrides, task -> {variable: [min, max]} in SI units.
+  ranges: {}
 ingest:
   # TF frame of the world in the robots' ROS 2 bags.
   world_frame: world

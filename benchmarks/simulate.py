@@ -1,0 +1,164 @@
+"""Speed of the simulate stage against the physics-only limit.
+
+Side by side in one run, per task, on one core:
+  stage: `run_simulation(..., workers=1)`: sampling, rest detection, early exit, outcome,
+         trajectories (the params.yaml default: failures; a share of them for spheres),
+         MCAP encoding, atomic chunk files, the folder check;
+  bare:  the same scenes (same trials, same reset) stepped the same number of steps per
+         trial as the stage took, with nothing else (no rest checks, no recording, no files).
+Rounds alternate stage and bare so both see the same load on a shared machine; the best
+round of each is compared. Then the stage on every core (trials/s, the paper profile's
+time estimate: 20,000 cubes, 800,000 spheres) and peak RSS at growing trial counts.
+
+    .venv/bin/python benchmarks/simulate.py [--cube 2000] [--sphere 1000] [--rounds 3]
+        [--parallel-cube 8000] [--parallel-sphere 4000] [--rss 10000,100000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from pipeline import schema
+from pipeline.cli.simulate import Params, provenance
+from pipeline.recording.reader import read_recording
+from pipeline.sim import Simulator
+from pipeline.simulate import default_workers, make_plan, run_simulation
+from pipeline.tasks import sample_values, trial_rng
+
+PAPER = {"cube_stacking": 20_000, "sphere_dropping": 800_000}
+
+
+def plan_for(task: str, trials: int, chunk_size: int = 1000):
+    """The plan params.yaml's defaults give this task."""
+    p = Params()
+    fraction = p.trajectory_fraction
+    if isinstance(fraction, dict):
+        fraction = fraction.get(task, 1.0)
+    return make_plan(
+        task, trials, seed=p.seed, profile=p.profile, chunk_size=chunk_size, record_hz=p.record_hz,
+        trajectories=p.trajectories, trajectory_fraction=fraction,
+    )
+
+
+def stage_round(plan, prov, workers: int = 1) -> tuple[float, list[int]]:
+    """Seconds the stage takes for `plan`, and the steps of each trial."""
+    with tempfile.TemporaryDirectory(prefix="whyfail-bench-") as d:
+        t0 = time.process_time()
+        run_simulation(plan, d, prov, workers=workers)
+        seconds = time.process_time() - t0
+        steps: dict[str, int] = {}
+        for path in sorted(Path(d).glob(schema.CHUNK_GLOB)):
+            for t in read_recording(path, trajectories=False).trials:
+                steps[t["trial_id"]] = t["steps"]
+    return seconds, [steps[plan.trial_id(k)] for k in range(plan.trials)]
+
+
+def bare_round(plan, steps: list[int]) -> float:
+    """Seconds to reset each trial's scene and step it steps[k] times, nothing else."""
+    sim = Simulator(plan.spec, plan.physics, record_hz=plan.record_hz)
+    try:
+        scene, step = sim.scene, sim.world.step_function()
+        t0 = time.process_time()
+        for k, n in enumerate(steps):
+            rng = trial_rng(plan.seed, k)
+            scene.reset(sample_values(plan.spec, rng), rng)
+            for _ in range(n):
+                step()
+        return time.process_time() - t0
+    finally:
+        sim.close()
+
+
+def per_core(task: str, trials: int, rounds: int, prov) -> dict:
+    plan = plan_for(task, trials)
+    stage_s, bare_s = [], []
+    steps: list[int] = []
+    for _ in range(rounds):
+        s, steps = stage_round(plan, prov)
+        stage_s.append(s)
+        bare_s.append(bare_round(plan, steps))
+    stage, bare = trials / min(stage_s), trials / min(bare_s)
+    return {
+        "task": task,
+        "trials": trials,
+        "mean_steps": sum(steps) / len(steps),
+        "stage_per_s": stage,
+        "bare_per_s": bare,
+        "ratio": stage / bare,
+        "stage_rounds_s": [round(x, 3) for x in stage_s],
+        "bare_rounds_s": [round(x, 3) for x in bare_s],
+    }
+
+
+_RSS_CODE = """
+import json, resource, sys, tempfile
+from pipeline.cli.simulate import provenance
+from pipeline.simulate import run_simulation
+sys.path.insert(0, sys.argv[3])
+from simulate import plan_for
+with tempfile.TemporaryDirectory(prefix="whyfail-bench-") as d:
+    s = run_simulation(plan_for(sys.argv[1], int(sys.argv[2])), d, provenance(), workers=0)
+print(json.dumps({
+    "trials_per_s": s.trials_per_second,
+    "driver_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    "worker_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024,
+}))
+"""
+
+
+def all_cores(task: str, trials: int) -> dict:
+    """The stage on every core, in a fresh process: trials/s and peak RSS (MB)."""
+    out = subprocess.run(
+        [sys.executable, "-c", _RSS_CODE, task, str(trials), str(Path(__file__).resolve().parent)],
+        capture_output=True, text=True, check=True,
+    )
+    return {"task": task, "trials": trials, **json.loads(out.stdout.strip().splitlines()[-1])}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cube", type=int, default=2000, help="cube trials per round (one core)")
+    ap.add_argument("--sphere", type=int, default=1000, help="sphere trials per round (one core)")
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--parallel-cube", type=int, default=8000, help="cube trials on all cores (0: skip)")
+    ap.add_argument("--parallel-sphere", type=int, default=4000, help="sphere trials on all cores (0: skip)")
+    ap.add_argument("--rss", default="10000,100000", help="cube trial counts for peak RSS ('' to skip)")
+    args = ap.parse_args()
+    prov = provenance()
+    cores = default_workers()
+
+    print(f"one core, best of {args.rounds} alternating rounds")
+    print(f"{'task':16} {'trials':>7} {'steps':>6} {'stage/s':>8} {'bare/s':>8} {'ratio':>6}")
+    for task, n in (("cube_stacking", args.cube), ("sphere_dropping", args.sphere)):
+        if n <= 0:
+            continue
+        r = per_core(task, n, args.rounds, prov)
+        print(f"{task:16} {n:7d} {r['mean_steps']:6.0f} {r['stage_per_s']:8.0f} {r['bare_per_s']:8.0f} "
+              f"{r['ratio']:6.2f}   rounds stage {r['stage_rounds_s']} s, bare {r['bare_rounds_s']} s")
+
+    print(f"\nall {cores} cores (fresh process, pool of {cores})")
+    for task, n in (("cube_stacking", args.parallel_cube), ("sphere_dropping", args.parallel_sphere)):
+        if n <= 0:
+            continue
+        r = all_cores(task, n)
+        est = PAPER[task] / r["trials_per_s"]
+        print(f"{task:16} {n:7d} trials: {r['trials_per_s']:6.0f} trials/s -> paper's {PAPER[task]} "
+              f"in {est / 60:.1f} min; peak RSS driver {r['driver_mb']:.0f} MB, worker {r['worker_mb']:.0f} MB")
+
+    counts = [int(x) for x in args.rss.split(",") if x.strip()]
+    if counts:
+        print("\npeak RSS against trial count (cube_stacking, all cores)")
+    for n in counts:
+        r = all_cores("cube_stacking", n)
+        print(f"{n:7d} trials: {r['trials_per_s']:6.0f} trials/s, peak RSS driver {r['driver_mb']:.0f} MB, "
+              f"worker {r['worker_mb']:.0f} MB")
+
+
+if __name__ == "__main__":
+    main()
