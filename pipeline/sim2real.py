@@ -8,9 +8,11 @@ other variables marginalized). Then
     sim2real accuracy = 1 - mean over points |P_model - P_real|
     correspondence(A, B) = 1 - mean over the points both robots ran |P_A - P_B|
 
-Each figure gets a seeded percentile bootstrap interval that resamples trials within each
-point (with replacement): for a point with k successes in n trials that is a draw of
-Binomial(n, k / n), done for every point and every resample at once.
+Each figure gets a seeded bootstrap interval that resamples trials within each point (with
+replacement): for a point with k successes in n trials that is a draw of Binomial(n, k / n),
+done for every point and every resample at once; the interval is the figure plus or minus
+z times the spread of the resampled figures (see `bootstrap_agreement` for why not
+percentiles).
 
 Everything here is a pure function over DataFrames and arrays; the model is any object with
 the CausalModel query API (`to_states`, `p_goal`, `intervals`).
@@ -37,8 +39,9 @@ DEFINITION = (
     "evaluation point is a set of real trials with identical values of the point variables, "
     "P_real = successes / trials at the point and P_model = P(outcome in goal | the intervals "
     "of the point's values), other variables marginalized. correspondence(A, B) = 1 - mean "
-    "over the points both robots ran of |P_A - P_B|. Intervals: percentile bootstrap that "
-    "resamples trials within each point."
+    "over the points both robots ran of |P_A - P_B|. Intervals: seeded bootstrap resampling "
+    "trials within each point, value +- z * sd of the resampled figures. noise_ceiling: the "
+    "accuracy a perfect model would be expected to score with these trials per point."
 )
 
 # Columns of the per-point table besides the point variables and their intervals.
@@ -114,11 +117,14 @@ def bootstrap_agreement(
     resamples: int = 2000,
     level: float = 0.95,
 ) -> Figure:
-    """Agreement of `a` and `b` with a percentile bootstrap interval.
+    """Agreement of `a` and `b` with a seeded bootstrap interval.
 
     `b` is observed counts (successes, trials) per point; `a` is either fixed probabilities
     (the model's, for sim2real accuracy) or counts too (another robot, for correspondence),
-    in which case both sides are resampled independently.
+    in which case both sides are resampled independently. Trials are resampled with
+    replacement within each point; the interval is value ± z * sd of the resampled figures
+    (clipped to [0, 1]). It covers the figure's expected value for the same experiment (same
+    points, same trials per point); read the noise ceiling for what a perfect model scores.
     """
     kb, nb = (np.asarray(x, np.int64) for x in b)
     p_b = kb / nb
@@ -133,12 +139,17 @@ def bootstrap_agreement(
     value = agreement(p_a, p_b)
     if p_b.size == 0:
         return Figure(math.nan, math.nan, math.nan, 0, 0)
+    from scipy.stats import norm
+
     rates_b = _resample_rates(rng, kb, nb, resamples)
     rates_a = _resample_rates(rng, ka, na, resamples) if ka is not None else p_a[None, :]
     boots = 1.0 - np.mean(np.abs(rates_a - rates_b), axis=1)
-    tail = (1.0 - level) / 2.0
-    low, high = np.quantile(boots, [tail, 1.0 - tail])
-    return Figure(value, float(low), float(high), int(p_b.size), trials)
+    # Normal interval from the bootstrap spread. Percentiles would not do: resampling adds
+    # binomial noise to |P_a - P_b| a second time, so the resampled figures sit below the
+    # observed one (often the whole percentile interval does, at 5 trials a point).
+    half = float(norm.ppf(0.5 + level / 2.0)) * float(np.std(boots, ddof=1))
+    low, high = max(0.0, value - half), min(1.0, value + half)
+    return Figure(value, low, high, int(p_b.size), trials)
 
 
 def noise_ceiling(p_model: Sequence[float], trials: Sequence[int]) -> float:
@@ -213,11 +224,12 @@ def point_ids(keys: Iterable[tuple]) -> dict[tuple, str]:
 
 
 def point_settings(trials: pd.DataFrame, spec: TaskSpec, point_vars: Sequence[str]) -> dict[str, dict[str, Any]]:
-    """Per point id, the sampled variables' values the real trials there agree on.
+    """Per point id, the variables' values every real trial at the point recorded alike.
 
-    These are what a re-simulation at the point can set: the point's own values plus any
-    other sampled variable every real trial at the point recorded with one value (e.g. the
-    sphere's scalingFactor). Variables left out are drawn from the task's sampling.
+    These are what a re-simulation at the point can set: sampled variables directly (the
+    point's own values, and others such as a constant scalingFactor), measured ones (the
+    sphere's contSize) through the scene knob they derive from (see `measured_knobs`).
+    Variables left out are drawn from the task's sampling.
     """
     real = trials[trials["source"] == "real"]
     keys = point_keys(real, point_vars)
@@ -228,7 +240,7 @@ def point_settings(trials: pd.DataFrame, spec: TaskSpec, point_vars: Sequence[st
     out: dict[str, dict[str, Any]] = {}
     for pid, rows in sorted(by_point.items()):
         settings: dict[str, Any] = {}
-        for v in spec.sampled_variables:
+        for v in spec.variables:
             if v.name not in real:
                 continue
             vals = {_key_value(x) for x in real[v.name].astype(object).iloc[rows]}
@@ -538,17 +550,20 @@ def simulate_points(
     settings: dict[str, dict[str, Any]],
     trials_per_point: int,
     seed: int,
+    scene_module=None,
 ) -> pd.DataFrame:
     """Fresh simulated trials at each point (never seen by the model): P_sim per point.
 
     `run_trial(values, rng) -> (all values, outcome)` runs one trial. Trial i of a point sets
-    the point's `settings` and draws every other sampled variable from the task's sampling
-    with a generator seeded by (seed, task, the point's settings, i), so results do not depend
-    on point order. A trial whose measured point variables (e.g. a container's contSize)
+    the point's sampled `settings` (and, given the task's `scene_module`, the knobs of its
+    measured ones) and draws every other sampled variable from the task's sampling with a
+    generator seeded by (seed, task, the point's settings, i), so results do not depend on
+    point order. A trial whose measured point variables (e.g. a container's contSize)
     fall in other intervals than the point's is discarded and counted.
     """
     from pipeline.tasks import sample_values
 
+    sampled = {v.name for v in spec.sampled_variables}
     rows = []
     for _, point in points.iterrows():
         pid = point["point"]
@@ -559,7 +574,9 @@ def simulate_points(
         for i in range(trials_per_point):
             rng = stream_rng(seed, spec.name, key, str(i))
             values = sample_values(spec, rng)
-            values.update(fixed)
+            values.update({name: v for name, v in fixed.items() if name in sampled})
+            if scene_module is not None:
+                values.update(measured_knobs(spec, scene_module, fixed))
             out_values, outcome = run_trial(values, rng)
             got, _ = model.to_states({v: out_values[v] for v in want if v in out_values})
             if any(got.get(v, want[v]) != s for v, s in want.items()):
@@ -570,6 +587,20 @@ def simulate_points(
         rows.append({"point": pid, "sim_trials": n, "sim_successes": k, "sim_discarded": dropped,
                      "p_sim": k / n if n else math.nan})
     return pd.DataFrame(rows, columns=REFERENCE_COLUMNS)
+
+
+def measured_knobs(spec: TaskSpec, scene_module, fixed: dict[str, Any]) -> dict[str, float]:
+    """Sampled knobs that reproduce the measured values in `fixed` (the sphere's contSize =
+    scalingFactor x the type's base size), through the inverses the scene module provides
+    (the same table the closed loop uses). A knob already in `fixed` is left alone; the
+    first measured variable listed wins when two derive from one knob."""
+    from pipeline.explain.closed_loop import MEASURED_KNOBS
+
+    out: dict[str, float] = {}
+    for name, (knob, selector, inverse) in MEASURED_KNOBS.items():
+        if name in fixed and knob not in fixed and knob not in out and selector in fixed and knob in spec.variable_names:
+            out[knob] = float(getattr(scene_module, inverse)(fixed[selector], float(fixed[name])))
+    return out
 
 
 def table_states(model, trials: pd.DataFrame, var: str) -> np.ndarray:
@@ -649,6 +680,7 @@ def evaluate_task(
     reference: str = "none",
     run_trial=None,
     sim_trials_per_point: int = 40,
+    scene_module=None,
 ) -> TaskResult:
     """sim2real for one task: points, the model's predictions, the figures, the warnings.
 
@@ -668,7 +700,7 @@ def evaluate_task(
         if run_trial is None:
             raise ValueError("evaluate_task: reference='resimulate' needs run_trial")
         settings = point_settings(trials, spec, point_vars)
-        ref = simulate_points(run_trial, model, spec, uniq, point_vars, settings, sim_trials_per_point, seed)
+        ref = simulate_points(run_trial, model, spec, uniq, point_vars, settings, sim_trials_per_point, seed, scene_module)
     elif reference == "table":
         ref = table_reference(model, trials, spec, uniq, point_vars)
     elif reference != "none":

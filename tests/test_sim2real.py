@@ -300,3 +300,24 @@ def test_cli_bad_input(cube_case, tmp_path, capsys):
     assert main(["sim2real", str(root / "model"), "--out", str(tmp_path / "m")]) == 2
     assert main(["sim2real", str(root / "model"), str(tmp_path / "missing.parquet"), "--out", str(tmp_path / "m")]) == 2
     assert "not found" in capsys.readouterr().err
+
+
+def test_bootstrap_covers_expected_figure_at_five_trials():
+    # The paper's design: 5 trials a point, a model close to the truth. The figure's expected
+    # value for this design (exact, by summing the binomial) must be covered most of the time;
+    # a percentile interval covered it in ~10 % of repetitions here.
+    from scipy.stats import binom
+
+    p_true = np.linspace(0.05, 0.95, 36)
+    p_model = np.clip(p_true + np.where(np.arange(36) % 2, 0.05, -0.05), 0, 1)
+    k = np.arange(6)
+    expected = 1 - np.mean([np.sum(binom.pmf(k, 5, p) * np.abs(m - k / 5)) for p, m in zip(p_true, p_model)])
+    rng = np.random.default_rng(2)
+    n = np.full(36, 5)
+    reps = 200
+    covered = 0
+    for r in range(reps):
+        fig = sim2real.bootstrap_agreement(np.random.default_rng(r), p_model, (rng.binomial(n, p_true), n), 300)
+        covered += fig.low <= expected <= fig.high
+        assert fig.low <= fig.value <= fig.high
+    assert covered / reps >= 0.85

@@ -98,7 +98,7 @@ def _read_trials(path: Path, task: str) -> pd.DataFrame:
 def _run_trial_for(spec, profile: str):
     """A `run_trial(values, rng)` on pybullet with the named physics profile, and its closer."""
     from pipeline.sim.physics import resolve_profile
-    from pipeline.sim.simulator import Simulator
+    from pipeline.sim.simulator import Simulator, load_scene_module
 
     sim = Simulator(spec, resolve_profile(profile, spec.name))
 
@@ -106,7 +106,7 @@ def _run_trial_for(spec, profile: str):
         r = sim.run_trial(values, rng, record=False)
         return r.values, r.outcome
 
-    return run_trial, sim.close
+    return run_trial, sim.close, load_scene_module(spec.scene)
 
 
 def run(args: argparse.Namespace, params: Params) -> int:
@@ -137,13 +137,13 @@ def run(args: argparse.Namespace, params: Params) -> int:
         missing = [v for v in point_vars if v not in trials]
         if missing:
             raise TableError(f"{trials_path}: no column {missing} (point variables of {task}, params sim2real.point_variables)")
-        run_trial, close = (None, lambda: None)
+        run_trial, close, scene_module = (None, lambda: None, None)
         if params.sim_reference == "resimulate":
-            run_trial, close = _run_trial_for(model.spec, params.sim_profile)
+            run_trial, close, scene_module = _run_trial_for(model.spec, params.sim_profile)
         try:
             result = sim2real.evaluate_task(
                 model, trials, point_vars, params.seed, params.resamples, params.level,
-                params.sim_reference, run_trial, params.sim_trials_per_point,
+                params.sim_reference, run_trial, params.sim_trials_per_point, scene_module,
             )
         finally:
             close()
