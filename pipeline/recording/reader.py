@@ -293,9 +293,10 @@ def _plausible_chunk(buf: bytes, p: int, size_left: int) -> bool:
     return True
 
 
-def _walk(path: Path, topics: set[str] | None, salvage: bool, only: set[int] | None = None):
+def _walk(path: Path, topics: set[str] | None, salvage: bool, only: set[int] | None = None, chunks: bool = True):
     """Yield ("chunk", Chunk) for every intact chunk, ("metadata", name, map), ("damage",
-    DamageReport); strict mode raises on the first damage instead."""
+    DamageReport); strict mode raises on the first damage instead. With `chunks` False,
+    chunks are skipped undecoded (their bytes still count in the data-section CRC)."""
     with open(path, "rb") as f:
         size = os.fstat(f.fileno()).st_size
         summary_channels, summary_chunks, summary_ok = _summary(f, size) if salvage else ({}, [], True)
@@ -349,7 +350,9 @@ def _walk(path: Path, topics: set[str] | None, salvage: bool, only: set[int] | N
             crc = zlib.crc32(body, zlib.crc32(head, crc))
             try:
                 if op == CHUNK:
-                    if only is None or index in only:
+                    if not chunks:
+                        pass
+                    elif only is None or index in only:
                         ch = _decode_chunk(body, pos, index, channels, topics)
                         yield ("chunk", ch)
                     index += 1
@@ -465,11 +468,14 @@ def interval_lost(start_ns: int, end_ns: int, lost: list[tuple[int, int]]) -> bo
 
 
 def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:
-    """The metadata records of an MCAP file (name -> {key: value}); RecordingError if damaged."""
+    """The metadata records of an MCAP file (name -> {key: value}).
+
+    RecordingError if the file's framing, data-section CRC or summary is damaged (chunks are
+    not decompressed here: use iter_chunks or read_recording to check them)."""
     path = Path(path)
     out: dict[str, dict[str, str]] = {}
     try:
-        for event in _walk(path, set(), False):
+        for event in _walk(path, set(), False, chunks=False):
             if event[0] == "metadata":
                 out[event[1]] = event[2]
     except OSError as e:
