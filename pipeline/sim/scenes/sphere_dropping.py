@@ -8,9 +8,9 @@ axis); five standard normals drawn on every trial.
 
 Containers are surfaces of revolution (static concave triangle meshes) of a base profile
 uniformly scaled by scalingFactor s (`BASE_DIMENSIONS`, at s = 1):
-  Glass  straight, slightly tapered wall, flat bottom      curvature None
-  Plate  wide flat bottom, low rim rising on a shallow arc  curvature Low
-  Bowl   a spherical cap                                    curvature High
+  Glass  straight, slightly tapered wall, flat bottom   curvature None
+  Plate  a wide flat floor and a low, sloped rim       curvature Low
+  Bowl   a deep spherical cap                           curvature High
 Each stands on a short foot so its floor is above the table. contSize is the rim diameter
 and contHeight the rim height above the table, both measured from the scaled mesh's
 vertices, so contSize = s * BASE_SIZE[type] and contHeight = s * BASE_HEIGHT[type]
@@ -19,8 +19,8 @@ vertices, so contSize = s * BASE_SIZE[type] and contHeight = s * BASE_HEIGHT[typ
 inCont: at rest, the sphere touches the container and not the table, its centre lies within
 the rim radius horizontally, and its lowest contact with the container is below 90 % of the
 rim height (it is held by the inside, not balanced on the rim of a too-narrow glass).
-Decided early (False) as soon as the sphere's centre is lower than the container's floor
-would allow, i.e. it lies on the table.
+Decided early (False) as soon as the sphere lies on the table outside the rim (its centre
+lower than the container's floor would allow, horizontally beyond the rim radius).
 """
 
 from __future__ import annotations
@@ -53,16 +53,16 @@ class ContainerDims:
     height: float
     # Height of the container's floor above the table (its foot).
     floor: float
-    # Radius of the flat floor (Glass, Plate); the Bowl's floor is the bottom of its cap.
+    # Radius of the flat floor (Glass, Plate); 0 for a spherical cap (Bowl).
     floor_radius: float
     # contCurvature class.
     curvature: str
 
 
 BASE_DIMENSIONS: dict[str, ContainerDims] = {
-    "Glass": ContainerDims(rim_radius=0.07, height=0.15, floor=0.01, floor_radius=0.06, curvature="None"),
-    "Plate": ContainerDims(rim_radius=0.15, height=0.035, floor=0.008, floor_radius=0.10, curvature="Low"),
-    "Bowl": ContainerDims(rim_radius=0.11, height=0.10, floor=0.008, floor_radius=0.0, curvature="High"),
+    "Glass": ContainerDims(rim_radius=0.062, height=0.15, floor=0.01, floor_radius=0.052, curvature="None"),
+    "Plate": ContainerDims(rim_radius=0.10, height=0.022, floor=0.006, floor_radius=0.06, curvature="Low"),
+    "Bowl": ContainerDims(rim_radius=0.13, height=0.10, floor=0.008, floor_radius=0.0, curvature="High"),
 }
 # contSize and contHeight at scalingFactor 1 (m).
 BASE_SIZE = {k: 2 * d.rim_radius for k, d in BASE_DIMENSIONS.items()}
@@ -88,14 +88,9 @@ def scaling_for_height(cont_type: str, height: float) -> float:
 def container_profile(cont_type: str) -> np.ndarray:
     """The inner profile at scale 1: (k, 2) points (radius, z) from the floor's centre to the rim."""
     d = _check_type(cont_type)
-    if cont_type == "Glass":
+    if d.floor_radius > 0:
+        # Glass, Plate: a flat floor and a straight (conical) wall up to the rim.
         return np.array([[0.0, d.floor], [d.floor_radius, d.floor], [d.rim_radius, d.height]])
-    if cont_type == "Plate":
-        # A quarter-ellipse rim from the edge of the flat floor up to the rim.
-        a = np.linspace(0.0, math.pi / 2, 7)
-        r = d.floor_radius + (d.rim_radius - d.floor_radius) * np.sin(a)
-        z = d.floor + (d.height - d.floor) * (1 - np.cos(a))
-        return np.vstack([[0.0, d.floor], np.column_stack([r, z])])
     # Bowl: a spherical cap of radius rho through the floor's centre and the rim.
     depth = d.height - d.floor
     rho = (d.rim_radius**2 + depth**2) / (2 * depth)
@@ -214,8 +209,10 @@ class Scene:
         )
 
     def early_outcome(self) -> bool | None:
-        z = self.world.position(self.sphere)[2]
-        if z < RADIUS + 0.5 * self._floor:
+        x, y, z = self.world.position(self.sphere)
+        # At table level outside the rim: on the table. (Inside the rim, a fast sphere can
+        # dip below the container's floor for a step while the impact is resolved.)
+        if z < RADIUS + 0.5 * self._floor and x * x + y * y > self._rim_radius**2:
             return False
         return None
 
