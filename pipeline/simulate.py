@@ -503,10 +503,15 @@ class RunSummary:
 
     def line(self) -> str:
         rate = 100.0 * self.successes / self.trials if self.trials else 0.0
+        speed = (
+            f"{self.trials_per_second:.0f} trials/s on {self.workers} worker(s)"
+            if self.simulated
+            else "nothing left to simulate"
+        )
         return (
             f"{self.task}: {self.trials} trials ({self.simulated} simulated, "
             f"{self.trials - self.simulated} resumed), {self.successes} successes ({rate:.1f} %), "
-            f"{self.capped} capped, {self.trials_per_second:.0f} trials/s on {self.workers} worker(s)"
+            f"{self.capped} capped, {speed}"
         )
 
 

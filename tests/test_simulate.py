@@ -168,6 +168,23 @@ def test_resume_after_kill(tmp_path, prov):
     assert {k: trials[k] for k in want} == want
 
 
+def test_dvc_stage_entry_reads_params_yaml(tmp_path):
+    """stages/simulate.py as DVC runs it: params.yaml of the working folder, a spawned pool."""
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(
+        {"simulate": {"trials": {"cube_stacking": 6}, "chunk_size": 3, "workers": 2, "seed": 9}}
+    ))
+    stage = Path(__file__).resolve().parents[1] / "stages" / "simulate.py"
+    done = subprocess.run([sys.executable, str(stage), "cube_stacking", "--out", "rec"], cwd=tmp_path,
+                          capture_output=True, text=True, env={**os.environ, "CI": "true"}, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert "6 trials (6 simulated, 0 resumed)" in done.stdout and "2 worker(s)" in done.stdout
+    trials, _ = read_folder(tmp_path / "rec")
+    assert sorted(trials) == [f"cube_stacking-default-s9-{k:07d}" for k in range(6)]
+    again = subprocess.run([sys.executable, str(stage), "cube_stacking", "--out", "rec"], cwd=tmp_path,
+                           capture_output=True, text=True, env={**os.environ, "CI": "true"}, timeout=120)
+    assert "6 trials (0 simulated, 6 resumed)" in again.stdout and "nothing left to simulate" in again.stdout
+
+
 def test_grow_then_refuse_shrink(tmp_path, prov):
     run_simulation(make_plan("cube_stacking", 10, seed=2, chunk_size=4), tmp_path, prov, workers=1)
     summary = run_simulation(make_plan("cube_stacking", 14, seed=2, chunk_size=4), tmp_path, prov, workers=1)
