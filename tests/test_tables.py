@@ -144,12 +144,21 @@ def _damaged(sim, tmp_path, how) -> Path:
     elif how == "index":
         # a byte of the first message index record (between chunk 0 and chunk 1)
         data[second - 5] ^= 0x01
+    elif how == "length":
+        # the record length of chunk 1: the walk loses the record boundaries and resumes at
+        # the next chunk through the summary's chunk index
+        data[second + 2] ^= 0x01
+    elif how == "length-cut":
+        # the same, in a file also cut inside chunk 3: no summary, the walk searches for the
+        # next well-formed chunk record
+        data[second + 2] ^= 0x01
+        data = data[: good[3][1] + 300]
     p = tmp_path / f"{how}.mcap"
     p.write_bytes(bytes(data))
     return p
 
 
-@pytest.mark.parametrize("how", ["cut", "flip", "index"])
+@pytest.mark.parametrize("how", ["cut", "flip", "index", "length"])
 def test_damaged_files_rejected_and_nothing_written(tmp_path, sim, how, capsys):
     bad = _damaged(sim, tmp_path, how)
     out = tmp_path / "data"
@@ -164,7 +173,7 @@ def test_damaged_files_rejected_and_nothing_written(tmp_path, sim, how, capsys):
         read_recording(bad)
 
 
-@pytest.mark.parametrize("how", ["cut", "flip", "index"])
+@pytest.mark.parametrize("how", ["cut", "flip", "index", "length", "length-cut"])
 def test_salvage_keeps_intact_trials_exactly(tmp_path, sim, clean, how):
     _, trials, traj = clean
     bad = _damaged(sim, tmp_path, how)
@@ -183,6 +192,9 @@ def test_salvage_keeps_intact_trials_exactly(tmp_path, sim, clean, how):
         assert 0 < len(got) < len(big)
         assert entry["trials_kept"] == len(got)
         assert entry["missing_trial_indexes"] or entry["trials_after_the_cut_unknown"]
+        assert entry["trials_after_the_cut_unknown"] == how.endswith("cut")
+    if how.startswith("length"):  # chunk 1 lost; chunk 2 found again (and, uncut, the rest)
+        assert entry["intact_chunks"] == (2 if how == "length-cut" else len(scan_recording(_files(sim)[0]).good) - 1)
     # every kept row is exactly the clean row; no kept trajectory is partial
     ref = big.set_index("trial_id").loc[got.trial_id]
     cols = [c for c in got.columns if c not in ("trial_id", "recording")]
