@@ -11,6 +11,7 @@ from pydantic import Field
 
 from pipeline import schema
 from pipeline.atomic import atomic_path, write_text
+from pipeline.errors import RecordingError
 from pipeline.params import StrictModel
 from pipeline.tables import SALVAGE_REPORT_FILE, ParquetSink, find_recordings, tabulate
 
@@ -41,10 +42,17 @@ def run(args: argparse.Namespace, params: Params) -> int:
         sink = ParquetSink(trials_tmp, traj_tmp)
         try:
             result = tabulate(sources, sink, batch_rows=params.batch_rows, salvage=args.salvage, task=args.task)
+        except RecordingError as e:
+            if "damaged MCAP" in str(e) and not args.salvage:
+                raise RecordingError(f"{e}\n(nothing was written; --salvage keeps the intact chunks' trials)") from None
+            raise
         finally:
             sink.close()
+        report = out / SALVAGE_REPORT_FILE
         if args.salvage:
-            write_text(out / SALVAGE_REPORT_FILE, json.dumps(result.salvage_report(), indent=2) + "\n")
+            write_text(report, json.dumps(result.salvage_report(), indent=2) + "\n")
+        else:
+            report.unlink(missing_ok=True)  # a report of an earlier run would describe other tables
     damaged = sum(1 for f in result.files if f.damage)
     log.info(
         "%s: %d trials, %d trajectory rows from %d file(s)%s -> %s",
