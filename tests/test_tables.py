@@ -228,3 +228,14 @@ def test_sim_and_real_mixed(tmp_path, sim, monkeypatch):
     assert real.recording.tolist() == ["real/ur3.mcap"] * 2
     assert real.robot.tolist() == ["ur3", "ur3"] and real.seed.isna().all() and real.colorUp.isna().all()
     assert real.onTop.tolist() == [False, True] and real.xOff.tolist() == [0.01, 0.0]
+
+
+def test_same_inputs_same_bytes(tmp_path, sim):
+    outs = []
+    for name in ("a", "b"):
+        out = tmp_path / name
+        # the folder and a file inside it: the file is read once
+        assert main(["tabulate", str(sim / "small"), str(_files(sim)[1]), "--out", str(out)]) == 0
+        outs.append([(out / f).read_bytes() for f in (schema.TRIALS_FILE, schema.TRAJECTORIES_FILE)])
+    assert outs[0] == outs[1]
+    assert len(pd.read_parquet(tmp_path / "a" / schema.TRIALS_FILE)) == 60
