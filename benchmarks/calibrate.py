@@ -31,15 +31,19 @@ SPHERE_OFF_EDGES = [0, 1.2, 3.6, 6.0, 8.5]
 
 
 def run_random(spec, physics, n: int, seed: int, record: bool = False) -> tuple[pd.DataFrame, float]:
-    """n random trials of the stage's sampling; (one row a trial, trials/s)."""
+    """n random trials of the stage's sampling; (one row a trial, trials per CPU-second).
+
+    The rate is per second of this process's CPU time, i.e. per core, so that other load on
+    a shared machine does not count against it.
+    """
     sim = Simulator(spec, physics)
     rows = []
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     for k in range(n):
         rng = trial_rng(seed, k)
         r = sim.run_trial(sample_values(spec, rng), rng, record=record)
         rows.append({**r.values, "outcome": r.outcome, "steps": r.steps, "capped": r.capped})
-    rate = n / (time.perf_counter() - t0)
+    rate = n / (time.process_time() - t0)
     sim.close()
     return pd.DataFrame(rows), rate
 
@@ -127,7 +131,7 @@ def main() -> None:
         physics = base.model_validate({**base.model_dump(), **overrides})
         print(f"\n===== {task}, profile {args.profile}, overrides {overrides or 'none'} =====")
         df, rate = run_random(spec, physics, args.trials, args.seed)
-        print(f"{args.trials} trials, seed {args.seed}: {rate:.0f} trials/s (no recording), "
+        print(f"{args.trials} trials, seed {args.seed}: {rate:.0f} trials per CPU-second (no recording), "
               f"mean steps {df.steps.mean():.0f}, capped {int(df.capped.sum())}")
         if task == "cube_stacking":
             cube_tables(df)

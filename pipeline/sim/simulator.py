@@ -55,8 +55,9 @@ class Simulator:
         self.spec = spec
         self.physics = physics
         self.record_hz = record_hz
+        scene_module = load_scene_module(spec.scene)
         self.world = World(physics.time_step, physics.solver_iterations, physics.gravity)
-        self.scene = load_scene_module(spec.scene).Scene(self.world, physics)
+        self.scene = scene_module.Scene(self.world, physics)
         dt = physics.time_step
         self._check_every = max(1, round(1.0 / (physics.check_hz * dt)))
         self._record_every = max(1, round(1.0 / (record_hz * dt)))
