@@ -228,6 +228,8 @@ def decode_trials(spec: TaskSpec, msgs: TopicMessages, where: str) -> pa.Table:
     bad(pc.invert(pc.fill_null(pc.is_in(t.column("source"), value_set=pa.array(["sim", "real"])), False)),
         "source must be 'sim' or 'real'")
     bad(pc.is_null(t.column(spec.outcome.name)), f"outcome {spec.outcome.name!r} is missing")
+    for name in ("t_start_ns", "t_end_ns", "has_trajectory"):
+        bad(pc.is_null(t.column(name)), f"{name} is missing (not written by TrialWriter?)")
     for v in spec.variables:
         if not v.is_continuous:
             col = t.column(v.name)
