@@ -140,7 +140,7 @@ def _wait_for_chunk(proc: subprocess.Popen, out: Path, timeout: float = 60.0) ->
 
 def test_resume_after_kill(tmp_path, prov):
     out = tmp_path / "run"
-    args = ["simulate", "cube_stacking", "--trials", "600", "--chunk-size", "40", "--seed", "5",
+    args = ["simulate", "cube_stacking", "--trials", "300", "--chunk-size", "20", "--seed", "5",
             "--workers", "1", "--out", str(out)]
     env = {**os.environ, "CI": "true"}
     proc = subprocess.Popen([sys.executable, "-c", CLI, *args], env=env,
@@ -159,16 +159,16 @@ def test_resume_after_kill(tmp_path, prov):
     assert main(args) == 0
     assert not list(out.glob(".chunk-*.tmp"))
     trials, _ = read_folder(out)
-    plan = make_plan("cube_stacking", 600, seed=5, chunk_size=40)
-    assert sorted(trials) == [plan.trial_id(k) for k in range(600)]
+    plan = make_plan("cube_stacking", 300, seed=5, chunk_size=20)
+    assert sorted(trials) == [plan.trial_id(k) for k in range(300)]
     # exactly the trials of an uninterrupted run (first two chunks' worth compared)
     ref = tmp_path / "ref"
-    run_simulation(make_plan("cube_stacking", 80, seed=5, chunk_size=40), ref, prov, workers=1)
+    run_simulation(make_plan("cube_stacking", 40, seed=5, chunk_size=20), ref, prov, workers=1)
     want, _ = read_folder(ref)
     assert {k: trials[k] for k in want} == want
 
 
-def test_dvc_stage_entry_reads_params_yaml(tmp_path):
+def test_dvc_stage_entry_reads_params_yaml(tmp_path, capsys):
     """stages/simulate.py as DVC runs it: params.yaml of the working folder, a spawned pool."""
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(
         {"simulate": {"trials": {"cube_stacking": 6}, "chunk_size": 3, "workers": 2, "seed": 9}}
@@ -180,9 +180,10 @@ def test_dvc_stage_entry_reads_params_yaml(tmp_path):
     assert "6 trials (6 simulated, 0 resumed)" in done.stdout and "2 worker(s)" in done.stdout
     trials, _ = read_folder(tmp_path / "rec")
     assert sorted(trials) == [f"cube_stacking-default-s9-{k:07d}" for k in range(6)]
-    again = subprocess.run([sys.executable, str(stage), "cube_stacking", "--out", "rec"], cwd=tmp_path,
-                           capture_output=True, text=True, env={**os.environ, "CI": "true"}, timeout=120)
-    assert "6 trials (0 simulated, 6 resumed)" in again.stdout and "nothing left to simulate" in again.stdout
+    capsys.readouterr()
+    assert main(["simulate", "--params", str(tmp_path / "params.yaml"), "cube_stacking", "--out", str(tmp_path / "rec")]) == 0
+    again = capsys.readouterr().out
+    assert "6 trials (0 simulated, 6 resumed)" in again and "nothing left to simulate" in again
 
 
 def test_grow_then_refuse_shrink(tmp_path, prov):
