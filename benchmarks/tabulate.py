@@ -42,6 +42,16 @@ print(n)
 """
 
 
+# The stage's own work without the CLI's start-up (which imports every stage's module).
+BARE = r"""
+import sys
+from pipeline.tables import ParquetSink, find_recordings, tabulate
+sink = ParquetSink(sys.argv[2] + "/t.parquet", sys.argv[2] + "/j.parquet")
+tabulate(find_recordings([sys.argv[1]]), sink, batch_rows=int(sys.argv[3]))
+sink.close()
+"""
+
+
 def make_files(folder: Path, trials: int, with_traj: bool) -> None:
     """Synthetic cube_stacking trials, PER_FILE a file (cached: skipped if already there)."""
     from pipeline import schema
@@ -115,22 +125,28 @@ def main() -> None:
         base_s, base_cpu, base_mb, base_out = measure([py, "-c", BASELINE, str(folder)])
         out = work / f"out-{name}"
         stage_s, stage_cpu, stage_mb, _ = measure([*whyfail, "tabulate", "--params", str(params), str(folder), "--out", str(out)])
+        out.mkdir(parents=True, exist_ok=True)
+        bare_s, bare_cpu, bare_mb, _ = measure([py, "-c", BARE, str(folder), str(out), str(args.batch_rows)])
         import pyarrow.parquet as pq
 
         n_trials = pq.ParquetFile(out / "trials.parquet").metadata.num_rows
         n_traj = pq.ParquetFile(out / "trajectories.parquet").metadata.num_rows
         unit, count = ("trajectory rows", n_traj) if with_traj else ("trial rows", n_trials)
-        rows.append((name, unit, count, base_cpu, base_s, stage_s, base_mb, stage_mb, stage_cpu))
+        rows.append((name, unit, count, base_cpu, base_s, stage_s, base_mb, stage_mb, stage_cpu, bare_s, bare_cpu, bare_mb))
         print(
             f"{name}: {count:,} {unit} ({n_trials:,} trials), {int(base_out):,} messages | read limit {base_s:.2f} s wall, "
             f"{base_cpu:.2f} s CPU, {base_mb:.0f} MB peak RSS | tabulate {stage_s:.2f} s wall, {stage_cpu:.2f} s CPU, "
-            f"{stage_mb:.0f} MB | ratio stage/limit wall {stage_s / base_s:.2f}, CPU {stage_cpu / base_cpu:.2f}",
+            f"{stage_mb:.0f} MB | ratio stage/limit wall {stage_s / base_s:.2f}, CPU {stage_cpu / base_cpu:.2f} | "
+            f"without the CLI start-up {bare_s:.2f} s wall, {bare_cpu:.2f} s CPU, {bare_mb:.0f} MB "
+            f"(ratio wall {bare_s / base_s:.2f}, CPU {bare_cpu / base_cpu:.2f})",
             flush=True,
         )
         shutil.rmtree(out, ignore_errors=True)
-    print("\nset | rows | read limit wall/CPU s | tabulate wall/CPU s | ratio wall | ratio CPU | peak RSS limit/stage MB")
-    for name, unit, count, bc, b, s, bm, sm, sc in rows:
-        print(f"{name} | {count:,} {unit} | {b:.2f}/{bc:.2f} | {s:.2f}/{sc:.2f} | {s / b:.2f} | {sc / bc:.2f} | {bm:.0f}/{sm:.0f}")
+    print("\nset | rows | read limit wall/CPU s | whyfail tabulate wall/CPU s | ratio wall/CPU | "
+          "tables.tabulate alone wall/CPU s | ratio wall/CPU | peak RSS limit/CLI/alone MB")
+    for name, unit, count, bc, b, s, bm, sm, sc, xs, xc, xm in rows:
+        print(f"{name} | {count:,} {unit} | {b:.2f}/{bc:.2f} | {s:.2f}/{sc:.2f} | {s / b:.2f}/{sc / bc:.2f} | "
+              f"{xs:.2f}/{xc:.2f} | {xs / b:.2f}/{xc / bc:.2f} | {bm:.0f}/{sm:.0f}/{xm:.0f}")
 
 
 if __name__ == "__main__":

@@ -408,6 +408,11 @@ def tabulate(
                 rows = trajectory_table(tf, trial_ids, t0_ns, where, strict=scan is None)
                 traj_buf.add(rows)
                 rep.trajectory_rows += rows.num_rows
+        if not trial_ids and not (scan is not None and scan.damaged):
+            raise RecordingError(
+                f"{src.label}: holds no trial messages (topic {schema.TRIAL_TOPIC}); a robot's ROS 2 bag "
+                "goes through `whyfail ingest` first"
+            )
         if scan is not None and scan.damaged:
             # Trial indexes never seen (the dropped-incomplete ones are listed by id instead).
             missing = [i for i, tid in enumerate(trial_ids) if tid is None and i not in dropped_seqs]

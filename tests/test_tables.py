@@ -239,3 +239,14 @@ def test_same_inputs_same_bytes(tmp_path, sim):
         outs.append([(out / f).read_bytes() for f in (schema.TRIALS_FILE, schema.TRAJECTORIES_FILE)])
     assert outs[0] == outs[1]
     assert len(pd.read_parquet(tmp_path / "a" / schema.TRIALS_FILE)) == 60
+
+
+def test_a_ros_bag_is_not_a_trial_recording(tmp_path, sim):
+    from pipeline.rosbag import write_tf_bag
+
+    rec = read_recording(_files(sim)[1])
+    bag = tmp_path / "bag.mcap"
+    with open(bag, "wb") as f:
+        write_tf_bag(f, next(iter(rec.trajectories.values())), {"cube_down": "cube_down", "cube_up": "cube_up"})
+    with pytest.raises(RecordingError, match=r"bag\.mcap: holds no trial messages"):
+        _tabulate(tmp_path, [_files(sim)[1], bag])
