@@ -180,3 +180,13 @@ def test_unknown_scene_is_a_spec_error():
     spec = dataclasses.replace(CUBE, scene="no_such_scene")
     with pytest.raises(SpecError, match="no_such_scene"):
         Simulator(spec, resolve_profile("default", "cube_stacking"))
+
+
+def test_record_rate_that_does_not_divide_the_step_rate():
+    physics = resolve_profile("default", "cube_stacking")
+    with Simulator(CUBE, physics, record_hz=50.0) as sim:
+        r = sim.run_trial(cube_values(0.0, 0.0, 0.08), trial_rng(11, 0))
+    t = r.trajectory.t
+    # Samples at the first step at or after each multiple of 1/50 s.
+    expected = np.ceil(np.arange(len(t) - 1) * 240 / 50 - 1e-9) / 240
+    np.testing.assert_allclose(t[:-1], expected)

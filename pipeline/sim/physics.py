@@ -104,12 +104,12 @@ _CUBE_REALITY_GAP = _CUBE_DEFAULT.model_copy(
         body_mass=0.022,
         friction=0.3,
         support_friction=0.3,
-        restitution=0.7,
-        support_restitution=0.7,
-        tilt_std_deg=3.0,
+        restitution=0.6,
+        support_restitution=0.6,
+        tilt_std_deg=5.0,
         yaw_std_deg=2.0,
-        lateral_speed_std=0.05,
-        spin_std=0.6,
+        lateral_speed_std=0.02,
+        spin_std=0.3,
     )
 )
 
@@ -117,9 +117,10 @@ _SPHERE_REALITY_GAP = _SPHERE_DEFAULT.model_copy(
     update=dict(
         body_mass=0.056,
         friction=0.5,
+        support_friction=0.4,
         rolling_friction=0.002,
         restitution=0.85,
-        support_restitution=0.85,
+        support_restitution=0.6,
         lateral_speed_std=0.04,
         spin_std=2.0,
     )

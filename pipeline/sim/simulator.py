@@ -60,7 +60,9 @@ class Simulator:
         self.scene = scene_module.Scene(self.world, physics)
         dt = physics.time_step
         self._check_every = max(1, round(1.0 / (physics.check_hz * dt)))
-        self._record_every = max(1, round(1.0 / (record_hz * dt)))
+        # Steps between samples (fractional if record_hz does not divide 1/time_step: samples
+        # are then taken at the first step at or after each multiple of 1/record_hz).
+        self._steps_per_sample = max(1.0, 1.0 / (record_hz * dt))
         self._cap_steps = max(1, math.ceil(physics.time_cap_s / dt - 1e-9))
 
     def run_trial(self, values: dict, rng: np.random.Generator, record: bool = True) -> TrialResult:
@@ -70,7 +72,9 @@ class Simulator:
         step = w.step_function()
         velocity = w.velocity
         moving = setup.moving
-        check_every, record_every = self._check_every, self._record_every
+        check_every, per_sample = self._check_every, self._steps_per_sample
+        k_sample = 1
+        next_sample = math.ceil(per_sample - 1e-9)
         settle_steps = math.ceil(setup.settle_after_s / ph.time_step)
         speed2, spin2 = ph.rest_speed**2, ph.rest_spin**2
         need = ph.rest_checks
@@ -88,9 +92,11 @@ class Simulator:
         while True:
             step()
             n += 1
-            if record and n % record_every == 0:
+            if record and n >= next_sample:
                 times.append(n)
                 samples.append([w.pose(b) for b in setup.bodies])
+                k_sample += 1
+                next_sample = math.ceil(k_sample * per_sample - 1e-9)
             if n % check_every == 0:
                 early = scene.early_outcome()
                 if early is not None:

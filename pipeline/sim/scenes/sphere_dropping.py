@@ -25,6 +25,7 @@ lower than the container's floor would allow, horizontally beyond the rim radius
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -135,12 +136,20 @@ def revolve(profile: np.ndarray, segments: int = _SEGMENTS) -> tuple[np.ndarray,
     return np.vstack(verts), np.array(tris, dtype=int)
 
 
-def container_mesh(cont_type: str, scale: float) -> tuple[np.ndarray, np.ndarray]:
-    """The container's mesh (inner surface plus foot) scaled uniformly by `scale`."""
+@functools.lru_cache(maxsize=None)
+def _unit_mesh(cont_type: str) -> tuple[np.ndarray, np.ndarray]:
     v1, t1 = revolve(container_profile(cont_type))
     v2, t2 = revolve(_foot(cont_type))
-    verts = np.vstack([v1, v2]) * scale
-    return verts, np.vstack([t1, t2 + len(v1)])
+    verts, tris = np.vstack([v1, v2]), np.vstack([t1, t2 + len(v1)])
+    verts.flags.writeable = tris.flags.writeable = False
+    return verts, tris
+
+
+def container_mesh(cont_type: str, scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """The container's mesh (inner surface plus foot) scaled uniformly by `scale`."""
+    _check_type(cont_type)
+    verts, tris = _unit_mesh(cont_type)
+    return verts * scale, tris.copy()
 
 
 def measure_container(vertices: np.ndarray) -> tuple[float, float]:
