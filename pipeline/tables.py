@@ -113,6 +113,8 @@ class FileReport:
     # file may also have lost trials after the last one seen.
     missing_trial_indexes: list[list[int]] = field(default_factory=list)
     truncated_tail: bool = False
+    # Trials the file should hold, from its chunk metadata (simulate writes it), if readable.
+    trials_expected: int | None = None
 
 
 @dataclass
@@ -137,6 +139,7 @@ class TabulateResult:
                     "damage": f.damage,
                     "intact_chunks": f.intact_chunks,
                     "lost_log_time_s": f.lost_seconds,
+                    "trials_expected": f.trials_expected,
                     "trials_kept": f.trials,
                     "trials_dropped_incomplete": f.dropped_incomplete,
                     "missing_trial_indexes": f.missing_trial_indexes,
@@ -367,6 +370,8 @@ def tabulate(
             lost = scan.lost_intervals
             rep.lost_seconds = [(lo / 1e9, None if hi >= 2**63 else hi / 1e9) for lo, hi in lost]
             rep.truncated_tail = any(hi >= 2**63 for _, hi in lost)
+            expected = scan.metadata.get(schema.CHUNK_METADATA, {}).get("trials")
+            rep.trials_expected = int(expected) if expected and expected.isdigit() else None
             log.warning("%s: damaged, salvaging %d intact chunk(s): %s", src.label, len(scan.good), "; ".join(rep.damage))
         trial_ids: list[str | None] = []
         t0_ns: list[int] = []

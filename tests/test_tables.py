@@ -185,6 +185,8 @@ def test_salvage_keeps_intact_trials_exactly(tmp_path, sim, clean, how):
     assert report["damaged_files"] == 1
     entry = report["damaged"][0]
     assert entry["file"].endswith(f"{how}.mcap") and entry["damage"]
+    # simulate's chunk metadata sits after the chunks: lost with a cut
+    assert entry["trials_expected"] == (None if how.endswith("cut") else 300)
     big = trials[trials.recording.str.endswith("big/chunk-000000.mcap")]
     if how == "index":  # damage outside the chunks: every trial survives
         assert len(got) == len(big) and entry["trials_dropped_incomplete"] == []
