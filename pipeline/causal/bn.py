@@ -89,13 +89,13 @@ def mle_fit(df: pd.DataFrame, edges: list[tuple[str, str]], nodes: list[str], st
     bn = DiscreteBayesianNetwork()
     bn.add_nodes_from(nodes)
     bn.add_edges_from(edges)
-    bn.fit(df, estimator=DiscreteMLE(), state_names=states)
+    bn.fit(df, estimator=DiscreteMLE(state_names=states, n_jobs=1))
     return bn
 
 
 def predict(bn, df: pd.DataFrame) -> pd.DataFrame:
-    """pgmpy's MAP prediction of the variables of `bn` missing from `df` (benchmark baseline)."""
-    return bn.predict(df)
+    """pgmpy's MAP prediction of the variables of `bn` missing from `df`, one process (benchmark baseline)."""
+    return bn.predict(df, n_jobs=1)
 
 
 def mutilated_query(bn, target: str, evidence: dict[str, str], do: dict[str, str]) -> dict[str, float]:
