@@ -1,8 +1,9 @@
 """The paper's figures as PNG files, headless (matplotlib's Agg canvas, no pyplot state).
 
-Inputs are plain arrays and small dataclasses; the caller decides what to draw (see
-pipeline.sim2real for the functions that turn a model and a points table into them). Lengths
-are drawn in the units they are handed in (the callers pass centimetres, like the paper).
+`plot_cpt` and `plot_sim_vs_real` take plain arrays and small dataclasses and draw what
+they are handed, in the units they are handed (the callers pass centimetres, like the
+paper). `write_task_figures` turns a model and a sim2real result into those inputs (through
+the builders in pipeline.sim2real) and writes every figure of one task.
 """
 
 from __future__ import annotations
@@ -17,14 +18,13 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
-from matplotlib.patches import FancyArrowPatch, Rectangle
+from matplotlib.patches import Rectangle
 
 from pipeline.atomic import atomic_path
 
 CMAP = "viridis"
 # Cells with no data behind them (unsupported parent configurations) are drawn in this beige.
 NO_DATA = "#e3cfbd"
-HAND_ORIENTED = "tab:blue"
 # The range evaluated on the real robot (the paper draws it black; red reads on dark cells).
 EVALUATED = "tab:red"
 DPI = 110
@@ -254,85 +254,6 @@ def plot_sim_vs_real(
     return _save(fig, path)
 
 
-def _layers(nodes: Sequence[str], edges: Sequence[tuple[str, str]], outcome: str | None) -> dict[str, tuple[float, float]]:
-    """Node positions in layers: the outcome alone at the bottom, each of its ancestors as
-    many layers above it as its longest path to it; other nodes by depth from their roots."""
-    parents: dict[str, list[str]] = {n: [] for n in nodes}
-    for a, b in edges:
-        parents[b].append(a)
-    to_out: dict[str, int] = {}
-    if outcome in parents:
-        to_out[outcome] = 0
-        frontier = [outcome]
-        while frontier:
-            nxt = []
-            for child in frontier:
-                for par in parents[child]:
-                    if to_out.get(par, -1) < to_out[child] + 1:
-                        to_out[par] = to_out[child] + 1
-                        nxt.append(par)
-            frontier = nxt
-    bottom = max(to_out.values(), default=0)
-    depth: dict[str, int] = {}
-
-    def from_top(n: str) -> int:
-        if n not in depth:
-            depth[n] = 0 if not parents[n] else 1 + max(from_top(p) for p in parents[n])
-        return depth[n]
-
-    layer = {}
-    for n in nodes:
-        layer[n] = bottom - to_out[n] if n in to_out else min(from_top(n), max(bottom - 1, 0))
-    if outcome in layer and any(layer[n] == layer[outcome] for n in nodes if n != outcome):
-        layer[outcome] = max(layer.values()) + 1
-    n_layers = max(layer.values()) + 1
-    pos = {}
-    for d in range(n_layers):
-        names = [n for n in nodes if layer[n] == d]
-        for i, name in enumerate(names):
-            pos[name] = ((i + 0.5) / len(names), 1.0 - (d + 0.5) / n_layers)
-    return pos
-
-
-def plot_dag(
-    path: str | Path,
-    nodes: Sequence[str],
-    edges: Sequence[tuple[str, str]],
-    hand_oriented: Sequence[tuple[str, str]] = (),
-    outcome: str | None = None,
-    title: str = "",
-) -> Path:
-    """The learned DAG; arcs directed by hand are drawn in blue (the paper's Fig. 5)."""
-    hand = {tuple(e) for e in hand_oriented}
-    pos = _layers(list(nodes), [tuple(e) for e in edges], outcome)
-    width = max(6.0, 1.6 * max(sum(1 for p in pos.values() if abs(p[1] - y) < 1e-9) for y in {p[1] for p in pos.values()}))
-    fig = Figure(figsize=(width, 4.2), layout="constrained")
-    ax = fig.subplots()
-    ax.set_xlim(0, 1)
-    ax.set_ylim(0, 1)
-    ax.set_axis_off()
-    boxes = {}
-    for name, (x, y) in pos.items():
-        style = dict(boxstyle="round,pad=0.4", fc="#fde7c8" if name == outcome else "#eef2f7", ec="black")
-        boxes[name] = ax.text(x, y, name, ha="center", va="center", fontsize=10, bbox=style, zorder=3)
-    for a, b in edges:
-        color = HAND_ORIENTED if (a, b) in hand else "black"
-        ax.add_patch(FancyArrowPatch(
-            pos[a], pos[b], arrowstyle="-|>", mutation_scale=14, color=color,
-            linewidth=2.0 if (a, b) in hand else 1.2, patchA=boxes[a].get_bbox_patch(),
-            patchB=boxes[b].get_bbox_patch(), shrinkA=2, shrinkB=2, zorder=2,
-            connectionstyle="arc3,rad=0.25" if abs(pos[a][1] - pos[b][1]) < 1e-9 else "arc3,rad=0.0",
-        ))
-    legend = [("learned arc", "black")]
-    if hand:
-        legend.append(("undirected by the data, directed by hand", HAND_ORIENTED))
-    for k, (label, color) in enumerate(legend):
-        ax.annotate(label, (0.01, 0.04 + 0.06 * k), xycoords="axes fraction", color=color, fontsize=8)
-    if title:
-        ax.set_title(title, fontsize=11)
-    return _save(fig, path)
-
-
 # --- the figures of one task, from a model and its sim2real result ------------------------------
 
 
@@ -346,7 +267,7 @@ def _heatmap(model, title: str, grid: np.ndarray, axes: Sequence[str]) -> Heatma
 def write_task_figures(model, result, out_dir: str | Path, axes: Sequence[str], cpt_panels: Sequence[str] | None = None) -> list[Path]:
     """Write the figures of one task into `out_dir` and return their paths:
     cpt_<task>.png (Fig. 6 / 9), sim2real_<task>_<robot>.png per robot (Fig. 7 / 8),
-    dag_<task>.png (Fig. 5, hand-directed arcs in blue)."""
+    dag_<task>.png (Fig. 5, hand-directed arcs in blue, drawn by pipeline.causal.plot)."""
     from pipeline import sim2real
 
     out_dir = Path(out_dir)
@@ -386,6 +307,12 @@ def write_task_figures(model, result, out_dir: str | Path, axes: Sequence[str], 
             head = (f"{task}, {robot}: model vs real, sim2real accuracy {acc['value']:.2f} "
                     f"[{acc['ci_low']:.2f}, {acc['ci_high']:.2f}]")
             written.append(plot_sim_vs_real(out_dir / f"sim2real_{task}_{robot}.png", rows, x_label, y_label, head))
-    written.append(plot_dag(out_dir / f"dag_{task}.png", list(model.nodes), list(model.edges),
-                            list(model.hand_oriented), model.outcome, f"{task}: learned DAG"))
+    # The DAG is drawn by the learn stage's own drawer (hand-directed arcs in blue).
+    from pipeline.causal.plot import write_dag_png
+
+    dag = out_dir / f"dag_{task}.png"
+    with atomic_path(dag, suffix=".png") as tmp:
+        write_dag_png(tmp, list(model.nodes), list(model.edges), dict(model.arc_origin), model.outcome,
+                      f"{task}: learned DAG")
+    written.append(dag)
     return written

@@ -64,16 +64,6 @@ def test_sim_vs_real_one_row_per_panel(tmp_path):
     assert read_png(plots.plot_sim_vs_real(tmp_path / "p.png", partial, "x", "y", "t")).shape[0] == round(3.7 * plots.DPI)
 
 
-def test_dag_hand_oriented_arcs_blue(tmp_path):
-    nodes = ["xOff", "yOff", "contType", "contSize", "contHeight", "contCurvature", "contColor", "inCont"]
-    learned = [("xOff", "inCont"), ("yOff", "inCont"), ("contSize", "inCont"), ("contHeight", "inCont")]
-    hand = [("contType", "contSize"), ("contType", "contHeight"), ("contType", "contCurvature")]
-    with_hand = read_png(plots.plot_dag(tmp_path / "a.png", nodes, learned + hand, hand, "inCont", "spheres"))
-    without = read_png(plots.plot_dag(tmp_path / "b.png", nodes, learned + hand, [], "inCont", "spheres"))
-    assert has_colour(with_hand, plots.HAND_ORIENTED, tol=20, min_pixels=200)
-    assert not has_colour(without, plots.HAND_ORIENTED, tol=20, min_pixels=200)
-
-
 def test_no_half_written_png_on_error(tmp_path):
     with pytest.raises(ValueError):
         plots.plot_cpt(tmp_path / "x.png", [], "x", "y", "t")
