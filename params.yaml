@@ -71,5 +71,7 @@ explain:
     # Failed sim trials re-simulated per task with the solution applied (0: off).
     sample_size: 300
     seed: 5
+    # Also re-simulate the solutions of a stricter search at this epsilon (null: off).
+    epsilon: 0.9
 sim2real: {}
 review: {}

@@ -37,6 +37,15 @@ class ClosedLoopParams(StrictModel):
     sample_size: int = Field(300, ge=0)
     # Seed of the sample and of the values drawn inside solution intervals.
     seed: int = Field(5, ge=0)
+    # Also re-simulate the solutions of a stricter search (None: only explain's epsilon).
+    epsilon: float | None = 0.9
+
+    @field_validator("epsilon")
+    @classmethod
+    def _epsilon(cls, v: float | None) -> float | None:
+        if v is not None and not 0.0 < v < 1.0:
+            raise ValueError("closed_loop.epsilon must lie in (0, 1)")
+        return v
 
 
 class Params(StrictModel):
@@ -268,12 +277,21 @@ def run_stage(args: argparse.Namespace, params: Params, places: list[str]) -> in
         cl = params.closed_loop
         if not args.no_closed_loop and cl.sample_size > 0:
             sim_rows = df[df["source"] == "sim"].to_dict("records")
-            loop, _ = run_closed_loop(spec, m.intervals, sim_rows, records, cl.sample_size, cl.seed)
-            task_metrics.update(loop)
-            log.info(
-                "%s closed loop: %s of %s re-simulated failures prevented (midpoint), %s (drawn value)",
-                spec.name, _pct(loop["prevented_midpoint"]), loop["sampled"], _pct(loop["prevented_draw"]),
-            )
+            sim_failed = failed[failed["source"] == "sim"]
+            loops: dict[str, Any] = {}
+            for eps in dict.fromkeys([params.epsilon, *([cl.epsilon] if cl.epsilon else [])]):
+                if eps == params.epsilon:
+                    recs = records
+                else:
+                    strict = Explainer(m, search_settings(params.model_copy(update={"epsilon": eps}), spec))
+                    recs = list(explain_failures(strict, sim_failed, "none"))
+                loop, _ = run_closed_loop(spec, m.intervals, sim_rows, recs, cl.sample_size, cl.seed)
+                loops[f"epsilon_{eps:g}"] = loop
+                log.info(
+                    "%s closed loop, epsilon %g: %s of %s re-simulated failures prevented (midpoint), %s (drawn value)",
+                    spec.name, eps, _pct(loop["prevented_midpoint"]), loop["sampled"], _pct(loop["prevented_draw"]),
+                )
+            task_metrics["closed_loop"] = loops
         metrics[spec.name] = task_metrics
     if not args.no_closed_loop:
         write_text(args.prevention, json.dumps(metrics, indent=2, sort_keys=True) + "\n")
