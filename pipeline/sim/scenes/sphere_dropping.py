@@ -14,7 +14,7 @@ uniformly scaled by scalingFactor s (`BASE_DIMENSIONS`, at s = 1):
 Each stands on a short foot so its floor is above the table. contSize is the rim diameter
 and contHeight the rim height above the table, both measured from the scaled mesh's
 vertices, so contSize = s * BASE_SIZE[type] and contHeight = s * BASE_HEIGHT[type]
-(up to the 1e-3 quantisation of s used to reuse meshes); `scaling_for_size` inverts it.
+(s rounded to a multiple of SCALE_STEP = 0.002 to reuse meshes); `scaling_for_size` inverts it.
 
 inCont: at rest, the sphere touches the container and not the table, its centre lies within
 the rim radius horizontally, and its lowest contact with the container is below 90 % of the
@@ -39,10 +39,12 @@ from pipeline.sim.scenes import Setup
 RADIUS = 0.033
 # Height of the sphere's lowest point above the table at release (m).
 DROP_HEIGHT = 0.4
-# Scaling factors are rounded to this step to reuse meshes (collision shapes cannot be freed).
-SCALE_STEP = 1e-3
+# Scaling factors are rounded to this step to reuse meshes: pybullet never frees a mesh
+# collision shape (not even on disconnect; ~30-110 KB each), so the number of distinct meshes
+# a process makes must be bounded: at most 301 per type over U[0.4, 1], ~50 MB in all.
+SCALE_STEP = 2e-3
 # Segments around the axis of every container mesh.
-_SEGMENTS = 32
+_SEGMENTS = 24
 
 
 @dataclass(frozen=True)
@@ -95,7 +97,7 @@ def container_profile(cont_type: str) -> np.ndarray:
     # Bowl: a spherical cap of radius rho through the floor's centre and the rim.
     depth = d.height - d.floor
     rho = (d.rim_radius**2 + depth**2) / (2 * depth)
-    r = np.linspace(0.0, d.rim_radius, 13)
+    r = np.linspace(0.0, d.rim_radius, 7)
     z = d.floor + rho - np.sqrt(rho**2 - r**2)
     return np.column_stack([r, z])
 
