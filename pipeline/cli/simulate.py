@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import shutil
 import subprocess
 import sys
 from datetime import datetime, timezone
@@ -133,7 +134,10 @@ def run(args: argparse.Namespace, params: Params) -> int:
     if _show_progress():
         from tqdm import tqdm
 
-        bar = tqdm(total=plan.trials, unit="trial", desc=plan.task, smoothing=0.1, file=sys.stderr)
+        # A pty without a size reports 0 x 0, and tqdm then draws nothing: fall back to 100 x 24.
+        size = shutil.get_terminal_size((100, 24))
+        bar = tqdm(total=plan.trials, unit="trial", desc=plan.task, smoothing=0.1, file=sys.stderr,
+                   ncols=size.columns if size.columns > 20 else 100, nrows=size.lines if size.lines > 2 else 24)
     try:
         summary = run_simulation(
             plan,
