@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -104,10 +105,15 @@ sys.path.insert(0, sys.argv[3])
 from simulate import plan_for
 with tempfile.TemporaryDirectory(prefix="whyfail-bench-") as d:
     s = run_simulation(plan_for(sys.argv[1], int(sys.argv[2])), d, provenance(), workers=0)
+me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
 print(json.dumps({
     "trials_per_s": s.trials_per_second,
-    "driver_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-    "worker_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024,
+    "cpu_s": me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime,
+    # VmHWM: this process's own peak (ru_maxrss would carry the launching process's peak
+    # across fork and exec). Workers: the largest ru_maxrss among them (at least this
+    # driver's size when it spawned them).
+    "driver_mb": int(next(l for l in open("/proc/self/status") if l.startswith("VmHWM")).split()[1]) / 1024,
+    "worker_mb": kids.ru_maxrss / 1024,
 }))
 """
 
@@ -133,6 +139,7 @@ def main() -> None:
     prov = provenance()
     cores = default_workers()
 
+    print(f"load average {os.getloadavg()[0]:.1f} on {cores} cores; rates below use CPU time")
     print(f"one core, best of {args.rounds} alternating rounds")
     print(f"{'task':16} {'trials':>7} {'steps':>6} {'stage/s':>8} {'bare/s':>8} {'ratio':>6}")
     for task, n in (("cube_stacking", args.cube), ("sphere_dropping", args.sphere)):
@@ -148,15 +155,18 @@ def main() -> None:
             continue
         r = all_cores(task, n)
         est = PAPER[task] / r["trials_per_s"]
-        print(f"{task:16} {n:7d} trials: {r['trials_per_s']:6.0f} trials/s -> paper's {PAPER[task]} "
-              f"in {est / 60:.1f} min; peak RSS driver {r['driver_mb']:.0f} MB, worker {r['worker_mb']:.0f} MB")
+        # CPU time of the driver and every worker: what the run costs whatever else loads the host.
+        cpu_rate = n / r["cpu_s"]
+        print(f"{task:16} {n:7d} trials: {r['trials_per_s']:6.0f} trials/s wall -> paper's {PAPER[task]} "
+              f"in {est / 60:.1f} min; {cpu_rate:.0f} trials per CPU-second -> {PAPER[task] / (cores * cpu_rate) / 60:.1f} "
+              f"min on {cores} idle cores; peak RSS driver {r['driver_mb']:.0f} MB, worker {r['worker_mb']:.0f} MB")
 
     counts = [int(x) for x in args.rss.split(",") if x.strip()]
     if counts:
         print("\npeak RSS against trial count (cube_stacking, all cores)")
     for n in counts:
         r = all_cores("cube_stacking", n)
-        print(f"{n:7d} trials: {r['trials_per_s']:6.0f} trials/s, peak RSS driver {r['driver_mb']:.0f} MB, "
+        print(f"{n:7d} trials: {r['trials_per_s']:6.0f} trials/s wall, {n / r['cpu_s']:.0f} per CPU-second, peak RSS driver {r['driver_mb']:.0f} MB, "
               f"worker {r['worker_mb']:.0f} MB")
 
 
