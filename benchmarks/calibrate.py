@@ -30,13 +30,15 @@ SPHERE_SIZE_EDGES = [0, 11.2, 14, 17, 22, 40]
 SPHERE_OFF_EDGES = [0, 1.2, 3.6, 6.0, 8.5]
 
 
-def run_random(spec, physics, n: int, seed: int, record: bool = False) -> tuple[pd.DataFrame, float]:
+def run_random(
+    spec, physics, n: int, seed: int, record: bool = False, early_exit: bool = True
+) -> tuple[pd.DataFrame, float]:
     """n random trials of the stage's sampling; (one row a trial, trials per CPU-second).
 
     The rate is per second of this process's CPU time, i.e. per core, so that other load on
     a shared machine does not count against it.
     """
-    sim = Simulator(spec, physics)
+    sim = Simulator(spec, physics, early_exit=early_exit)
     rows = []
     t0 = time.process_time()
     for k in range(n):
@@ -122,6 +124,8 @@ def main() -> None:
     ap.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE", help="override profile fields")
     ap.add_argument("--probes", type=int, default=200, help="repetitions per probe point (0: none)")
     ap.add_argument("--speed-trials", type=int, default=1000, help="trials for the recording-cost ratio")
+    ap.add_argument("--check-rest", type=int, default=0, metavar="N",
+                    help="compare N trials' outcomes with a run of 8 s without rest detection or early exit")
     args = ap.parse_args()
     tasks = ["cube_stacking", "sphere_dropping"] if args.task == "all" else [args.task]
     overrides = {k: yaml.safe_load(v) for k, v in (s.split("=", 1) for s in args.set)}
@@ -142,6 +146,14 @@ def main() -> None:
                     print(f"  {pr:5.2f}  {label}")
         else:
             sphere_tables(df)
+        if args.check_rest:
+            n = args.check_rest
+            quick, _ = run_random(spec, physics, n, args.seed)
+            full_physics = physics.model_copy(update={"rest_checks": 10**9, "time_cap_s": 8.0})
+            full, _ = run_random(spec, full_physics, n, args.seed, early_exit=False)
+            agree = (quick.outcome == full.outcome).mean()
+            print(f"\nrest detection + early exit vs 8 s full runs, {n} trials: outcomes agree on {agree:.3f}; "
+                  f"mean steps {quick.steps.mean():.0f} vs {full.steps.mean():.0f}")
         if args.speed_trials:
             n = args.speed_trials
             _, bare = run_random(spec, physics, n, args.seed + 7, record=False)

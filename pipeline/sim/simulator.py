@@ -47,14 +47,18 @@ class Simulator:
 
     Each trial removes the previous trial's bodies and creates new ones, so no contact cache
     carries over: a trial's outcome depends on its values, its rng and the physics alone.
+    `early_exit=False` ignores the scenes' early decisions (to validate them against full runs).
     """
 
-    def __init__(self, spec: TaskSpec, physics: PhysicsProfile, record_hz: float = 30.0):
+    def __init__(
+        self, spec: TaskSpec, physics: PhysicsProfile, record_hz: float = 30.0, early_exit: bool = True
+    ):
         if record_hz <= 0:
             raise ValueError(f"record_hz must be positive, got {record_hz}")
         self.spec = spec
         self.physics = physics
         self.record_hz = record_hz
+        self.early_exit = early_exit
         scene_module = load_scene_module(spec.scene)
         self.world = World(physics.time_step, physics.solver_iterations, physics.gravity)
         self.scene = scene_module.Scene(self.world, physics)
@@ -68,6 +72,7 @@ class Simulator:
     def run_trial(self, values: dict, rng: np.random.Generator, record: bool = True) -> TrialResult:
         """Simulate one trial with the sampled `values`; `rng` draws the release perturbation only."""
         ph, w, scene = self.physics, self.world, self.scene
+        early_exit = self.early_exit
         setup = scene.reset(values, rng)
         step = w.step_function()
         velocity = w.velocity
@@ -98,7 +103,7 @@ class Simulator:
                 k_sample += 1
                 next_sample = math.ceil(k_sample * per_sample - 1e-9)
             if n % check_every == 0:
-                early = scene.early_outcome()
+                early = scene.early_outcome() if early_exit else None
                 if early is not None:
                     outcome = early
                     break
