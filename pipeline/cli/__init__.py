@@ -20,8 +20,19 @@ from pipeline import __version__
 from pipeline.errors import WhyfailError
 from pipeline.params import load_section
 
-# Order shown in --help; the params section of a command is its name (predict shares explain's).
-COMMANDS = ["simulate", "ingest", "tabulate", "learn", "explain", "predict", "sim2real", "review"]
+# Order and one-line summary shown in `whyfail --help`; only the chosen command's module is
+# imported (the stages import pybullet, pgmpy, rerun: loading them all costs seconds).
+COMMANDS = {
+    "simulate": "simulate trials in pybullet and record them to MCAP",
+    "ingest": "validate operator sheets (and ROS 2 bags) of real trials into MCAP",
+    "tabulate": "turn MCAP recordings into trials.parquet and trajectories.parquet",
+    "learn": "learn the causal Bayesian network (discretize, Grow-Shrink, MLE, CV)",
+    "explain": "explain failures: the closest successful parametrization, in words",
+    "predict": "P(success) of a planned parametrization, and a correction below epsilon",
+    "sim2real": "sim2real accuracy of a model against real trials, and the paper's plots",
+    "review": "review failures in the rerun viewer",
+}
+# The params section of a command is its name, except predict, which shares explain's.
 PARAMS_SECTION = {"predict": "explain"}
 
 
@@ -34,7 +45,8 @@ def _load(name: str):
         raise
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The argument parser; only `command`'s module is imported and given its arguments."""
     parser = argparse.ArgumentParser(
         prog="whyfail",
         description="Learn a causal model of a robot task from trials and explain its failures.",
@@ -42,11 +54,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"whyfail {__version__}")
     parser.add_argument("-v", "--verbose", action="store_true", help="log more")
     sub = parser.add_subparsers(dest="command", metavar="STAGE", required=True)
-    for name in COMMANDS:
+    for name, summary in COMMANDS.items():
+        if name != command:
+            sub.add_parser(name, help=summary, add_help=False)
+            continue
         mod = _load(name)
         if mod is None:
             continue
-        p = sub.add_parser(name, help=mod.HELP, description=mod.HELP)
+        p = sub.add_parser(name, help=summary, description=mod.HELP)
         p.add_argument(
             "--params",
             metavar="FILE",
@@ -59,7 +74,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the `whyfail` console script."""
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    command = next((a for a in argv if not a.startswith("-")), None)
+    parser = build_parser(command if command in COMMANDS else None)
     args = parser.parse_args(argv)
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
