@@ -114,6 +114,7 @@ TRIAL_BASE_COLUMNS = [
     ("seed", pa.int64()),
     ("profile", pa.string()),
     ("timestamp", pa.string()),
+    ("notes", pa.string()),
     ("steps", pa.int64()),
     ("sim_seconds", pa.float64()),
     ("capped", pa.bool_()),
