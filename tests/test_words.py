@@ -76,25 +76,28 @@ def test_three_phrases_and_no_solution():
 
 
 # -- Table I end to end, on models fitted to planted rules -----------------------------------
-def planted_sphere_trials(n=40000, seed=1):
-    """Sphere trials on the scene's container geometry (contSize = s * base size, contHeight =
-    s * base height) with a planted rule: inside (P 0.97) iff the release point lies more than
-    3 cm inside the rim, times 0.3 for containers taller than 9.5 cm (the sphere bounces out)."""
-    from pipeline.sim.scenes.sphere_dropping import BASE_DIMENSIONS, BASE_HEIGHT, BASE_SIZE
+# Container geometry of the planted table at scalingFactor 1: type -> (rim diameter, height,
+# curvature), metres (fixed here, independent of the simulator's calibration).
+BASE = {"Glass": (0.12, 0.14, "None"), "Plate": (0.24, 0.025, "Low"), "Bowl": (0.26, 0.10, "High")}
 
+
+def planted_sphere_trials(n=40000, seed=1, margin=0.035):
+    """Sphere trials on a fixed container geometry (contSize = s * base size, contHeight =
+    s * base height) with a planted rule: inside (P 0.97) iff the release point lies more than
+    3.5 cm inside the rim, times 0.3 for containers taller than 9.5 cm (the sphere bounces out)."""
     rng = np.random.default_rng(seed)
     types = np.array(["Glass", "Plate", "Bowl"])[rng.integers(3, size=n)]
     s = rng.uniform(0.4, 1.0, n)
-    size = s * np.array([BASE_SIZE[t] for t in types])
-    height = s * np.array([BASE_HEIGHT[t] for t in types])
+    size = s * np.array([BASE[t][0] for t in types])
+    height = s * np.array([BASE[t][1] for t in types])
     x, y = rng.uniform(-0.06, 0.06, n), rng.uniform(-0.06, 0.06, n)
-    p = 0.97 * (np.hypot(x, y) < size / 2 - 0.03) * np.where(height > 0.095, 0.3, 1.0)
+    p = 0.97 * (np.hypot(x, y) < size / 2 - margin) * np.where(height > 0.095, 0.3, 1.0)
     return pd.DataFrame(
         {
             "trial_id": [f"sphere_dropping-default-s1-{i:07d}" for i in range(n)],
             "source": "sim",
             "xOff": x, "yOff": y, "contType": types, "scalingFactor": s, "contSize": size, "contHeight": height,
-            "contCurvature": [BASE_DIMENSIONS[t].curvature for t in types],
+            "contCurvature": [BASE[t][2] for t in types],
             "contColor": np.array(["Red", "Blue", "Green", "Orange"])[rng.integers(4, size=n)],
             "inCont": rng.random(n) < p,
         }
