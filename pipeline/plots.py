@@ -136,7 +136,7 @@ def plot_cpt(
         if rect is not None:
             x0, y0, x1, y1 = rect
             ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, edgecolor=EVALUATED, linewidth=1.6))
-        ax.set_title(hm.title, fontsize=8 if cols <= 4 else 7)
+        ax.set_title(hm.title, fontsize=8 if cols <= 4 else 6.5)
         ax.set_aspect("equal")
         if k % cols == 0:
             ax.set_ylabel(y_label, fontsize=8)
@@ -145,6 +145,8 @@ def plot_cpt(
         ax.tick_params(labelsize=7)
     fig.colorbar(mesh, ax=axes.ravel().tolist(), shrink=0.8, label="P(success)")
     fig.suptitle(title, fontsize=10)
+    if any(np.isnan(np.asarray(hm.grid, float)).any() for hm in panels):
+        fig.supxlabel("beige: no training data behind the cell (a combination the simulation never produced)", fontsize=7)
     return _save(fig, path)
 
 

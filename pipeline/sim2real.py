@@ -501,7 +501,7 @@ def cpt_panels(model, axes: Sequence[str], panel_vars: Sequence[str]) -> list[tu
         combos = [{**c, v: s} for c in combos for s in model.states(v)]
     out = []
     for ev in combos:
-        title = ", ".join(state_title(model, v, s) for v, s in ev.items()) or f"P({model.outcome})"
+        title = "\n".join(state_title(model, v, s) for v, s in ev.items()) or f"P({model.outcome})"
         out.append((title, cpt_grid(model, x_var, y_var, ev)))
     return out
 

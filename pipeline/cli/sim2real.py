@@ -36,9 +36,12 @@ class Params(StrictModel):
     }
     # The two axes of every heatmap.
     axes: tuple[str, str] = ("xOff", "yOff")
-    # Variables given one CPT panel per state, per task (default: the outcome's parents other
-    # than the axes, at most two).
-    cpt_panels: dict[str, list[str]] = {}
+    # Variables given one CPT panel per state, per task (a task not listed: the outcome's
+    # parents other than the axes, at most two). The paper's Fig. 6 and 9.
+    cpt_panels: dict[str, list[str]] = {
+        "cube_stacking": ["dropOff"],
+        "sphere_dropping": ["contSize", "contHeight"],
+    }
     # The simulated reference at the evaluation points: fresh trials simulated there
     # ("resimulate", held out by construction), the table's own simulated trials in the
     # point's intervals ("table", in-sample), or none.
@@ -162,7 +165,8 @@ def run(args: argparse.Namespace, params: Params) -> int:
                   f"over {fig['points']} shared points")
         if "model_vs_sim" in result.summary:
             fig = result.summary["model_vs_sim"]
-            print(f"{task}: model vs {params.sim_reference} sim trials at the points {fig['value']:.3f} "
+            what = "fresh simulated" if params.sim_reference == "resimulate" else "the table's simulated"
+            print(f"{task}: model vs {what} trials at the points {fig['value']:.3f} "
                   f"[{fig['ci_low']:.3f}, {fig['ci_high']:.3f}]")
     args.out.mkdir(parents=True, exist_ok=True)
     for model, result in results:
