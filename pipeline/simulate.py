@@ -23,7 +23,7 @@ import struct
 import time
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
@@ -73,7 +73,7 @@ class RunPlan:
     # Share kept of the trials the mode selects ("fraction": all trials; "failures": failures).
     trajectory_fraction: float
     # The resolved physics profile (a pipeline.sim.PhysicsProfile).
-    physics: Any = field(compare=False)
+    physics: Any
 
     @property
     def task(self) -> str:
@@ -358,8 +358,9 @@ class ChunkCheck:
 
     index: int
     path: Path
-    # complete: holds exactly the expected trials, CRCs valid; damaged: redo it;
-    # stale: same params but other trials (a run with another trial count): redo it.
+    # complete: holds exactly the expected trials, CRCs valid; damaged: redo it (or remove
+    # it if it lies beyond the run); stale: same params but other trials (a run with another
+    # trial count): redo it; other: other params or beyond the run, with --overwrite.
     status: str
     reason: str = ""
     trials: int = 0
@@ -625,8 +626,9 @@ def run_simulation(
             summary.successes += c.successes
             summary.capped += c.capped
             summary.chunks_resumed += 1
-        elif c.status == "other" and c.index >= plan.n_chunks:
-            log.warning("%s: removing (%s)", c.path, c.reason)
+        elif c.index >= plan.n_chunks:
+            # beyond this run: damaged (nothing to redo), or other params with --overwrite
+            log.warning("%s: removing (%s: %s)", c.path, c.status, c.reason)
             c.path.unlink()
         else:
             log.warning("%s: will be redone (%s: %s)", c.path, c.status, c.reason)
