@@ -73,5 +73,24 @@ explain:
     seed: 5
     # Also re-simulate the solutions of a stricter search at this epsilon (null: off).
     epsilon: 0.9
-sim2real: {}
+sim2real:
+  # Bootstrap resamples behind every interval, their seed (also of the re-simulated
+  # reference trials) and the interval level.
+  resamples: 2000
+  seed: 0
+  level: 0.95
+  # Variables whose values identify an evaluation point (the colours vary per trial).
+  point_variables:
+    cube_stacking: [xOff, yOff, dropOff]
+    sphere_dropping: [contType, contSize, contHeight, xOff, yOff]
+  # Heatmap axes, and the variables with one CPT panel per interval (Fig. 6 and 9).
+  axes: [xOff, yOff]
+  cpt_panels:
+    cube_stacking: [dropOff]
+    sphere_dropping: [contSize, contHeight]
+  # Simulated reference at the points: resimulate (fresh pybullet trials, held out by
+  # construction) | table (the table's own sim trials in the point's intervals) | none.
+  sim_reference: resimulate
+  sim_trials_per_point: 40
+  sim_profile: default
 review: {}
