@@ -197,6 +197,13 @@ def test_grow_then_refuse_shrink(tmp_path, prov):
         run_simulation(make_plan("cube_stacking", 8, seed=2, chunk_size=4), tmp_path, prov, workers=1)
 
 
+def test_damaged_chunk_beyond_the_run_is_removed(tmp_path, prov):
+    (tmp_path / schema.chunk_name(5)).write_bytes(b"\x89MCAP0\r\n garbage")
+    summary = run_simulation(make_plan("cube_stacking", 4, chunk_size=2), tmp_path, prov, workers=1)
+    assert summary.chunks_written == 2
+    assert sorted(p.name for p in tmp_path.glob(schema.CHUNK_GLOB)) == [schema.chunk_name(0), schema.chunk_name(1)]
+
+
 def test_refuses_to_mix_params(tmp_path, prov, capsys):
     run_simulation(make_plan("cube_stacking", 6, seed=0, chunk_size=3), tmp_path, prov, workers=1)
     before = {p.name: p.read_bytes() for p in tmp_path.glob(schema.CHUNK_GLOB)}
