@@ -175,9 +175,13 @@ class Explainer:
     (the parents block every other path), so those queries share one key per configuration.
     """
 
-    def __init__(self, model: ExplainModel, settings: SearchSettings):
+    def __init__(self, model: ExplainModel, settings: SearchSettings, cache: bool = True, remember: bool = True):
         self.model = model
         self.settings = settings
+        # cache=False: ask the model at every node (a baseline); remember=False: search every
+        # failure afresh even when an earlier one had the same states.
+        self.cache = cache
+        self.remember = remember and cache
         self.outcome_parents = tuple(model.parents(model.outcome))
         self._desc = descendants(model)
         self._actionable = {v.name for v in model.spec.model_variables if v.actionable}
@@ -218,10 +222,10 @@ class Explainer:
             key: tuple = ("cpt", tuple(config[p] for p in self.outcome_parents))
         else:
             key = ("q", tuple(sorted(evidence.items())), tuple(sorted(do.items())))
-        p = self._p_cache.get(key)
+        p = self._p_cache.get(key) if self.cache else None
         if p is None:
             self.queries += 1
-            if key[0] == "cpt" and self._cpt is not None:
+            if key[0] == "cpt" and self._cpt is not None and self.cache:
                 p = float(self._cpt[tuple(self._index[v][config[v]] for v in self.outcome_parents)])
             else:
                 try:
@@ -231,21 +235,25 @@ class Explainer:
                     # container combination never simulated): read every given setting as
                     # an intervention instead, which is always defined.
                     p = float(self.model.p_goal({}, {**evidence, **do}))
-            self._p_cache[key] = p
+            if self.cache:
+                self._p_cache[key] = p
         return p, config
 
     def support(self, config: Mapping[str, str]) -> int:
         """Training rows with this outcome-parent configuration (cached)."""
         key = tuple(sorted(config.items()))
-        n = self._support_cache.get(key)
+        n = self._support_cache.get(key) if self.cache else None
         if n is None:
             n = int(self.model.support(self.model.outcome, dict(config)))
-            self._support_cache[key] = n
+            if self.cache:
+                self._support_cache[key] = n
         return n
 
     # -- the search ----------------------------------------------------------------------
     def search_cached(self, start: Mapping[str, str]) -> SearchResult:
         """`search(start)`, remembered: failures with the same states share one search."""
+        if not self.remember:
+            return self.search(start)
         key = tuple(sorted(start.items()))
         r = self._results.get(key)
         if r is None:
