@@ -563,9 +563,10 @@ def _iter_ray(plan: RunPlan, todo: list[int], provenance: dict[str, str], worker
     ray = _import_ray()
     started = False
     if not ray.is_initialized():
-        # RAY_ADDRESS set: join that cluster; otherwise start a local instance.
-        address = os.environ.get("RAY_ADDRESS") or None
-        ray.init(address=address, include_dashboard=False, log_to_driver=False)
+        if os.environ.get("RAY_ADDRESS"):
+            ray.init(log_to_driver=False)  # joins the cluster RAY_ADDRESS names
+        else:
+            ray.init(include_dashboard=False, log_to_driver=False)  # a local instance
         started = True
     try:
         task = ray.remote(num_cpus=1)(simulate_chunk)
