@@ -44,6 +44,13 @@ DEFINITION = (
     "accuracy a perfect model would be expected to score with these trials per point."
 )
 
+# The same, short, for the metrics file (`dvc metrics show` prints every string in full).
+DEFINITIONS = {
+    "sim2real_accuracy": "1 - mean over points |P_model - P_real|",
+    "correspondence": "1 - mean over shared points |P_A - P_B|",
+    "interval": "bootstrap of trials within points: value +- z sd",
+}
+
 # Columns of the per-point table besides the point variables and their intervals.
 POINT_COLUMNS = ["task", "robot", "point", "trials", "successes", "p_real", "p_real_low", "p_real_high"]
 # Values are compared at this resolution when trials are grouped into points (metres: 1 nm).

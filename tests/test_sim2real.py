@@ -226,7 +226,7 @@ def test_cli_end_to_end(cube_case, capsys):
     root = cube_case
     assert run_cli(root, "--plots", str(root / "plots")) == 0
     metrics = json.loads((root / "metrics" / "sim2real.json").read_text())
-    assert "1 - mean over evaluation points" in metrics["definition"]
+    assert metrics["definition"]["sim2real_accuracy"] == "1 - mean over points |P_model - P_real|"
     task = metrics["tasks"]["cube_stacking"]
     table = pd.read_csv(root / "metrics" / "sim2real_cube_stacking.csv", keep_default_na=False)
     assert len(table) == 18 + 19

@@ -119,7 +119,7 @@ def run(args: argparse.Namespace, params: Params) -> int:
         raise ParamsError(f"inputs must be pairs of MODEL_DIR TRIALS; got {len(args.inputs)} paths: {args.inputs}")
     pairs = [(Path(a), Path(b)) for a, b in zip(args.inputs[::2], args.inputs[1::2])]
     metrics: dict = {
-        "definition": sim2real.DEFINITION,
+        "definition": sim2real.DEFINITIONS,
         "level": params.level,
         "resamples": params.resamples,
         "seed": params.seed,
