@@ -21,6 +21,7 @@ Frame: world, metres, +x the robot's right, +y away from the robot, +z up; quate
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -46,9 +47,6 @@ MODEL_ROOT = "model"
 INDEX_ENTITY = "index"
 
 # --- geometry of the scenes (metres) ------------------------------------------------------
-CUBE_EDGE = 0.05
-SPHERE_DIAMETER = 0.066
-SPHERE_RELEASE_HEIGHT = 0.4  # the sphere's centre at release, above the table
 TABLE_HALF_SIZE = (0.3, 0.3, 0.001)
 
 COLORS = {
@@ -60,6 +58,11 @@ COLORS = {
 NEUTRAL = (170, 170, 170)
 GHOST_ALPHA = 70
 TABLE_COLOR = (205, 190, 160)
+# Where the 3D view's camera starts, per scene: (eye position, look target), metres.
+EYES = {
+    "cube_stacking": ((0.16, -0.24, 0.17), (0.0, 0.0, 0.06)),
+    "sphere_dropping": ((0.45, -0.75, 0.5), (0.0, 0.0, 0.18)),
+}
 
 
 class ReviewError(WhyfailError):
@@ -98,6 +101,8 @@ class OutcomeCPT:
     parents: tuple[str, ...]
     parent_states: tuple[tuple[str, ...], ...]
     p_goal: np.ndarray
+    # Training rows per parent configuration (same shape); cells with none are drawn grey.
+    support: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -312,8 +317,8 @@ def build_review(
             TrialReview(
                 trial_id=tid,
                 values=values,
-                source=str((row or {}).get("source") or (e or {}).get("source") or "sim"),
-                robot=(row or {}).get("robot") or (e or {}).get("robot"),
+                source=next((str(r) for r in ((row or {}).get("source"), (e or {}).get("source")) if _present(r)), "sim"),
+                robot=next((str(r) for r in ((row or {}).get("robot"), (e or {}).get("robot")) if _present(r)), None),
                 trajectory=downsample(traj, rate_hz) if traj is not None else None,
                 explanation=e,
                 solution_values=solution_values(spec, values, e, intervals),
@@ -328,20 +333,22 @@ def _present(v: Any) -> bool:
 
 
 def outcome_cpt(model: Any) -> OutcomeCPT:
-    """P(outcome in X_goal | parents) from a causal model with `outcome_cpt()` -> (parents,
-    table of shape (outcome states, *parent states) or (outcome states, configurations)),
-    `states(var)`, `spec` (pipeline.causal.model.CausalModel)."""
+    """The outcome's CPT of a causal model (pipeline.causal.model.CausalModel: `outcome_cpt()`
+    -> (parents, P(goal | parents) with one axis per parent), `states(var)`, `cpt(var).support`)."""
     spec = model.spec
-    parents, table = model.outcome_cpt()
+    parents, p_goal = model.outcome_cpt()
     parents = tuple(parents)
     pstates = tuple(tuple(str(s) for s in model.states(v)) for v in parents)
-    ostates = [str(s) for s in model.states(spec.outcome.name)]
-    goal = {str(g).lower() for g in spec.outcome.goal}
-    rows = [i for i, s in enumerate(ostates) if s.lower() in goal]
-    if not rows:
-        raise ReviewError(f"outcome {spec.outcome.name!r}: no state among {ostates} is a goal {sorted(goal)}")
-    t = np.asarray(table, dtype=float).reshape(len(ostates), *[len(s) for s in pstates])
-    return OutcomeCPT(spec.outcome.name, parents, pstates, t[rows].sum(axis=0))
+    p_goal = np.asarray(p_goal, dtype=float)
+    shape = tuple(len(s) for s in pstates)
+    if p_goal.shape != shape:
+        raise ReviewError(f"outcome CPT of {spec.outcome.name!r}: shape {p_goal.shape}, expected {shape}")
+    support = None
+    if hasattr(model, "cpt"):
+        sup = getattr(model.cpt(spec.outcome.name), "support", None)
+        if sup is not None and np.shape(sup) == shape:
+            support = np.asarray(sup)
+    return OutcomeCPT(spec.outcome.name, parents, pstates, p_goal, support)
 
 
 # --- text ---------------------------------------------------------------------------------
@@ -434,7 +441,7 @@ def explanation_markdown(spec: TaskSpec, trial: TrialReview, intervals: Mapping[
         lines += ["_No explanation record for this trial._"]
         return "\n".join(lines) + "\n"
     sentence = e.get("sentence") or ""
-    if e.get("found", True) and sentence:
+    if sentence:
         lines += [f"> {sentence}", ""]
     elif not e.get("found", True):
         lines += [
@@ -591,10 +598,14 @@ def cpt_heatmap(cpt: OutcomeCPT, cell: int = 24) -> np.ndarray:
         p2 = p.reshape(1, 1)
     else:
         p2 = p.reshape(-1, p.shape[-1])
+    unseen = np.isnan(p2)
+    if cpt.support is not None:
+        unseen |= np.asarray(cpt.support).reshape(p2.shape) == 0
     p2 = np.nan_to_num(p2, nan=0.0).clip(0.0, 1.0)
     r = np.where(p2 < 0.5, 1.0, 2 * (1 - p2))
     g = np.where(p2 < 0.5, 2 * p2, 1.0)
     rgb = np.rint(np.stack([r, g, np.zeros_like(p2)], axis=-1) * 220).astype(np.uint8)
+    rgb[unseen] = NEUTRAL
     return np.repeat(np.repeat(rgb, cell, axis=0), cell, axis=1)
 
 
@@ -604,7 +615,7 @@ def cpt_legend(cpt: OutcomeCPT) -> str:
     if cpt.parents:
         lines.append(
             "Heat map: one column per state of the last parent, one row per configuration of the "
-            "others (first parent slowest); red 0, yellow 0.5, green 1."
+            "others (first parent slowest); red 0, yellow 0.5, green 1; grey: never seen in training."
         )
         lines.append("")
     for par, states in zip(cpt.parents, cpt.parent_states):
@@ -619,16 +630,18 @@ def trial_root(trial_id: str) -> str:
 
 
 def _shape_archetype(shape: Shape, color: tuple[int, ...], ghost: bool = False):
-    c = (*color[:3], GHOST_ALPHA) if ghost else (*color[:3], 255)
-    if shape.kind == "box":
-        return rr.Boxes3D(half_sizes=[shape.half_size], colors=[c], fill_mode="solid")
-    if shape.kind == "sphere":
-        return rr.Ellipsoids3D(half_sizes=[shape.half_size], colors=[c], fill_mode="solid")
-    return rr.Mesh3D(
-        vertex_positions=shape.vertices,
-        triangle_indices=shape.triangles,
-        albedo_factor=c,
-    )
+    c = (*color[:3], GHOST_ALPHA if ghost else 255)
+    if shape.kind == "mesh":
+        return rr.Mesh3D(vertex_positions=shape.vertices, triangle_indices=shape.triangles, albedo_factor=c)
+    return _solid(shape.kind, tuple(shape.half_size), c)
+
+
+@functools.lru_cache(maxsize=256)
+def _solid(kind: str, half_size: tuple[float, float, float], rgba: tuple[int, int, int, int]):
+    # Building an archetype costs ~1 ms; the few distinct boxes and spheres are made once.
+    if kind == "box":
+        return rr.Boxes3D(half_sizes=[half_size], colors=[rgba], fill_mode="solid")
+    return rr.Ellipsoids3D(half_sizes=[half_size], colors=[rgba], fill_mode="solid")
 
 
 def log_scene(rec: rr.RecordingStream) -> None:
@@ -734,11 +747,11 @@ def log_model(rec: rr.RecordingStream, cpt: OutcomeCPT | None) -> None:
     """The outcome's CPT as a tensor (one axis per parent) and a heat map, with a legend."""
     if cpt is None:
         return
-    rec.log(
-        f"{MODEL_ROOT}/cpt",
-        rr.Tensor(np.asarray(cpt.p_goal, dtype=np.float32), dim_names=list(cpt.parents) or None, value_range=(0.0, 1.0)),
-        static=True,
-    )
+    p = np.asarray(cpt.p_goal, dtype=np.float32)
+    names = list(cpt.parents)
+    if p.ndim == 0:  # no parents: P(goal) alone
+        p, names = p.reshape(1), [cpt.outcome]
+    rec.log(f"{MODEL_ROOT}/cpt", rr.Tensor(p, dim_names=names, value_range=(0.0, 1.0)), static=True)
     rec.log(f"{MODEL_ROOT}/cpt_image", rr.Image(cpt_heatmap(cpt)), static=True)
     rec.log(f"{MODEL_ROOT}/legend", rr.TextDocument(cpt_legend(cpt), media_type=rr.MediaType.MARKDOWN), static=True)
 
@@ -757,13 +770,14 @@ def review_blueprint(review: Review) -> rrb.Blueprint:
             )
         )
     tabs: list[Any] = [rrb.Horizontal(*index_views, name="Index")]
+    eye, target = EYES.get(review.spec.scene, ((0.5, -0.7, 0.5), (0.0, 0.0, 0.1)))
     for t in review.trials:
         root = trial_root(t.trial_id)
         view3d = rrb.Spatial3DView(
             origin="/",
             contents=[f"+ /{RERUN_WORLD}/**", f"+ /{root}/{RERUN_WORLD}/**"],
             name=f"{t.trial_id}: replay",
-            eye_controls=rrb.EyeControls3D(position=(0.35, -0.45, 0.35), look_target=(0.0, 0.0, 0.05)),
+            eye_controls=rrb.EyeControls3D(position=eye, look_target=target),
         )
         right = rrb.Vertical(
             rrb.TextDocumentView(origin=f"{root}/explanation", name="Explanation"),
@@ -776,7 +790,7 @@ def review_blueprint(review: Review) -> rrb.Blueprint:
         rrb.Tabs(*tabs, active_tab=1 if review.trials else 0),
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
-        rrb.TimePanel(state="expanded", timeline=RERUN_TIMELINE),
+        rrb.TimePanel(state="collapsed", timeline=RERUN_TIMELINE),
         auto_views=False,
     )
 

@@ -87,10 +87,10 @@ def explanation_for(row: dict, intervals, found: bool = True) -> dict:
 
 @pytest.fixture(scope="module")
 def cube_data(tmp_path_factory):
-    """16 real cube trials: simulated in pybullet, recorded to MCAP, tabulated to Parquet."""
+    """300 real cube trials: simulated in pybullet, recorded to MCAP, tabulated to Parquet."""
     root = tmp_path_factory.mktemp("cube")
-    assert whyfail(["simulate", "cube_stacking", "--trials", "16", "--out", str(root / "rec"),
-                    "--workers", "1", "--chunk-size", "8", "--trajectories", "failures"]) == 0
+    assert whyfail(["simulate", "cube_stacking", "--trials", "300", "--out", str(root / "rec"),
+                    "--workers", "1", "--chunk-size", "150", "--trajectories", "failures"]) == 0
     assert whyfail(["tabulate", str(root / "rec"), "--out", str(root / "data")]) == 0
     trials = pd.read_parquet(root / "data" / "trials.parquet")
     traj = pd.read_parquet(root / "data" / "trajectories.parquet")
@@ -182,7 +182,7 @@ def test_explanation_markdown(cube_review):
         assert "Other minimal solutions (1)" in text and "too far to the right" in text
     nf = records[1]
     text_nf = column(ents["/" + rv.trial_root(nf["trial_id"]) + "/explanation"], "TextDocument:text")[0][0]
-    assert "No parametrization reaches epsilon" in text_nf and "0.310" in text_nf
+    assert "> No parametrization reaches epsilon = 0.8." in text_nf and "0.310" in text_nf
 
 
 def test_search_tree_graph(cube_review):
@@ -254,7 +254,11 @@ def test_same_review_same_data(cube_review, tmp_path):
     rv.save_review(tmp_path / "b.rrd", review)
 
     def content(path):
-        return {k: [{c: x for c, x in r.items() if c != "rerun.controls.RowId"} for r in v] for k, v in read_rrd(path).items()}
+        # Chunking depends on the batcher's timing: compare each entity's rows as a sorted set.
+        return {
+            k: sorted(repr(sorted((c, x) for c, x in r.items() if c != "rerun.controls.RowId")) for r in v)
+            for k, v in read_rrd(path).items()
+        }
 
     assert content(tmp_path / "a.rrd") == content(tmp_path / "b.rrd")
 
@@ -298,22 +302,29 @@ def test_tree_layout_by_depth():
 
 
 def test_outcome_cpt_from_a_model():
+    class CPT:
+        support = np.array([5, 0, 9])
+
     class Model:
         spec = CUBE
 
         def outcome_cpt(self):
-            # pgmpy's layout: one row per outcome state, one column per parent configuration.
-            return ["xOff"], np.array([[0.9, 0.2, 0.6], [0.1, 0.8, 0.4]])
+            return ["xOff"], np.array([0.1, 0.8, 0.4])
 
         def states(self, var):
             return {"onTop": ["False", "True"], "xOff": ["x1", "x2", "x3"]}[var]
 
+        def cpt(self, var):
+            return CPT()
+
     cpt = rv.outcome_cpt(Model())
-    assert cpt.parents == ("xOff",)
+    assert cpt.parents == ("xOff",) and cpt.parent_states == (("x1", "x2", "x3"),)
     np.testing.assert_allclose(cpt.p_goal, [0.1, 0.8, 0.4])
     img = rv.cpt_heatmap(cpt, cell=2)
     assert img.shape == (2, 6, 3)
-    assert img[0, 0].tolist() == [220, 44, 0] and img[0, 2].tolist() == [88, 220, 0]
+    # p 0.1 -> (220, 0.2 * 220, 0); p 0.4 -> (220, 0.8 * 220, 0); x2 was never seen: grey.
+    assert img[0, 0].tolist() == [220, 44, 0] and img[0, 4].tolist() == [220, 176, 0]
+    assert img[0, 2].tolist() == list(rv.NEUTRAL)
 
 
 def test_downsample_keeps_the_last_pose():
@@ -374,3 +385,54 @@ def test_serve_web_on_loopback(cube_review, tmp_path):
     finally:
         proc.terminate()
         proc.wait(timeout=10)
+
+
+# --- the command, end to end: simulate, tabulate, learn, explain, review ------------------
+def test_review_command_end_to_end(cube_data, tmp_path, capsys):
+    import yaml
+
+    root, trials, _ = cube_data
+    models = tmp_path / "models" / "cube_stacking"
+    assert whyfail(["learn", str(root / "data" / "trials.parquet"), "--out", str(models)]) == 0
+    params = tmp_path / "params.yaml"
+    params.write_text(yaml.safe_dump({
+        "explain": {"epsilon": 0.5, "min_support": 1, "trees": "all"},
+        "review": {"failures": 3, "rate_hz": 15},
+    }))
+    expl = tmp_path / "explanations" / "cube_stacking.parquet"
+    assert whyfail(["explain", str(models), "--trials", str(root / "data" / "trials.parquet"), "--out", str(expl),
+                    "--no-closed-loop", "--params", str(params)]) == 0
+    jsonl = expl.with_suffix(".jsonl")
+    records = [json.loads(line) for line in jsonl.read_text().splitlines()]
+    out = tmp_path / "review" / "cube.rrd"
+    capsys.readouterr()
+    assert whyfail(["review", str(models), "--data", str(root / "data"), "--explanations", str(jsonl),
+                    "--save", str(out), "--params", str(params)]) == 0
+    assert f"wrote {out} (3 trial(s))" in capsys.readouterr().out
+    ents = read_rrd(out)
+    for rec in records[:3]:
+        base = "/" + rv.trial_root(rec["trial_id"])
+        text = column(ents[f"{base}/explanation"], "TextDocument:text")[0][0]
+        assert rec["sentence"] in text
+        assert f"P(success) now: **{rec['p_now']:.3f}**" in text
+        nodes = column(ents[f"{base}/tree"], "GraphNodes:node_ids")[0]
+        assert nodes == [str(n["id"]) for n in rec["tree"]]
+        # 15 Hz: at most one pose per 1/15 s, plus the last one.
+        rows = [r for r in ents[f"{base}/world/cube_up"] if not r["_static"]]
+        t = [r["sim_time"].total_seconds() for r in rows]
+        assert len(rows) >= 2 and len(t) <= int(t[-1] * 15) + 2
+        if rec["found"]:
+            assert any(k.startswith(f"{base}/world/ghost/") for k in ents)
+    assert len([k for k in ents if k.endswith("/explanation")]) == 3
+    from pipeline.causal.model import CausalModel
+
+    m = CausalModel.load(models)
+    parents = m.parents("onTop")
+    data = column(ents["/model/cpt"], "Tensor:data")[0][0]
+    assert data["shape"] == ([len(m.states(v)) for v in parents] or [1])
+    assert data["names"] == (parents or ["onTop"])
+    # A trial that does not exist is named, exit 2, nothing written.
+    bad = tmp_path / "review" / "bad.rrd"
+    assert whyfail(["review", str(models), "--data", str(root / "data"), "--explanations", str(jsonl),
+                    "--trial", "no-such-trial", "--save", str(bad)]) == 2
+    assert "no-such-trial" in capsys.readouterr().err and not bad.exists()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 import tempfile
 from pathlib import Path
@@ -105,10 +106,17 @@ def run(args: argparse.Namespace, params: Params) -> int:
     if args.serve:
         return _serve(rv, review, args, params)
     save = Path(args.save or f"review/{spec.name}.rrd")
-    with atomic_path(save, ".rrd") as tmp:
-        rv.save_review(tmp, review)
+    _save(rv, review, save)
     print(f"wrote {save} ({len(review.trials)} trial(s)); open it with: rerun {save}")
     return 0
+
+
+def _save(rv, review, path: Path) -> None:
+    with atomic_path(path, ".rrd") as tmp:
+        rv.save_review(tmp, review)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # the temporary file was private
 
 
 def _serve(rv, review, args: argparse.Namespace, params: Params) -> int:
@@ -117,8 +125,7 @@ def _serve(rv, review, args: argparse.Namespace, params: Params) -> int:
     with tempfile.TemporaryDirectory(prefix="whyfail-review-") as tmpdir:
         if args.save:
             rrd = Path(args.save)
-            with atomic_path(rrd, ".rrd") as tmp:
-                rv.save_review(tmp, review)
+            _save(rv, review, rrd)
         else:
             rrd = Path(tmpdir) / f"{review.spec.name}.rrd"
             rv.save_review(rrd, review)

@@ -1,0 +1,97 @@
+"""Benchmark: the review of N failures written to .rrd with send_columns (the stage's way)
+against one log call per pose (the baseline), side by side in one run.
+
+Real inputs: cube trials simulated in pybullet with trajectories at --record-hz, a model
+learned from them, and every failure's explanation record from the search.
+
+    .venv/bin/python benchmarks/review.py [--failures 100] [--record-hz 30] [--repeat 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("RERUN_ANALYTICS", "0")
+
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+
+from pipeline import review as rv  # noqa: E402
+from pipeline.causal.model import fit_model  # noqa: E402
+from pipeline.explain.records import explanation_record  # noqa: E402
+from pipeline.explain.search import Explainer, SearchSettings  # noqa: E402
+from pipeline.sim.physics import resolve_profile  # noqa: E402
+from pipeline.sim.simulator import Simulator  # noqa: E402
+from pipeline.tasks import load_task, sample_values, trial_rng  # noqa: E402
+
+
+def simulate_failures(n_failures: int, record_hz: float, seed: int = 0):
+    """Simulate cube trials until `n_failures` failed; returns (trials frame, trajectories)."""
+    spec = load_task("cube_stacking")
+    rows, trajs = [], {}
+    with Simulator(spec, resolve_profile("default", spec.name), record_hz=record_hz) as sim:
+        k = 0
+        while sum(not r["onTop"] for r in rows) < n_failures:
+            values = sample_values(spec, trial_rng(seed, k))
+            res = sim.run_trial(values, trial_rng(seed, k), record=True)
+            tid = f"bench-{k:06d}"
+            rows.append({"trial_id": tid, "source": "sim", "has_trajectory": not res.outcome, **res.values, "onTop": res.outcome})
+            if not res.outcome:
+                trajs[tid] = res.trajectory
+            k += 1
+    return spec, pd.DataFrame(rows), trajs
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--failures", type=int, default=100)
+    ap.add_argument("--record-hz", type=float, default=30.0)
+    ap.add_argument("--repeat", type=int, default=3)
+    args = ap.parse_args()
+
+    t0 = time.perf_counter()
+    spec, trials, trajs = simulate_failures(args.failures, args.record_hz)
+    model = fit_model(trials, spec)
+    ex = Explainer(model, SearchSettings(epsilon=0.8, min_support=5))
+    failed = trials[~trials["onTop"]]
+    names = [v.name for v in spec.model_variables]
+    records = [
+        explanation_record(ex, {v: r[v] for v in names}, trial_id=r["trial_id"], source="sim")
+        for r in failed.to_dict("records")
+    ]
+    ids = rv.select_trials(records, failures=args.failures)
+    review = rv.build_review(spec, ids, trials, trajs, records, intervals=model.intervals, cpt=rv.outcome_cpt(model))
+    poses = sum(len(t.trajectory) * len(t.trajectory.bodies) for t in review.trials if t.trajectory is not None)
+    print(
+        f"inputs: {len(trials)} simulated trials, {len(review.trials)} failures, {poses} poses "
+        f"({args.record_hz:g} Hz), {sum(r['found'] for r in records)} with a solution; "
+        f"prepared in {time.perf_counter() - t0:.1f} s"
+    )
+
+    times: dict[str, list[float]] = {"send_columns": [], "per-pose log": []}
+    sizes: dict[str, int] = {}
+    with tempfile.TemporaryDirectory() as d:
+        for _ in range(args.repeat):
+            for name, per_pose in (("send_columns", False), ("per-pose log", True)):
+                path = Path(d) / f"{per_pose}.rrd"
+                t = time.perf_counter()
+                rv.save_review(path, review, per_pose=per_pose)
+                times[name].append(time.perf_counter() - t)
+                sizes[name] = path.stat().st_size
+    med = {k: statistics.median(v) for k, v in times.items()}
+    print(f"{'way':<14}{'median s':>10}{'poses/s':>12}{'rrd MB':>9}")
+    for k in times:
+        print(f"{k:<14}{med[k]:>10.3f}{poses / med[k]:>12.0f}{sizes[k] / 1e6:>9.2f}")
+    print(f"ratio per-pose / send_columns: {med['per-pose log'] / med['send_columns']:.1f}x "
+          f"(medians of {args.repeat}; review of {len(review.trials)} failures)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
