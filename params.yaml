@@ -93,4 +93,14 @@ sim2real:
   sim_reference: resimulate
   sim_trials_per_point: 40
   sim_profile: default
-review: {}
+review:
+  # Failures reviewed (explanations' order) when neither --trial nor --failures is given.
+  failures: 20
+  # Sources of the failures reviewed: sim and/or real.
+  sources: [sim, real]
+  # Trajectory rate shown in the viewer (Hz); null keeps every recorded pose.
+  rate_hz: null
+  # --serve: web viewer (HTTP) and gRPC ports; seconds to wait for them to listen.
+  web_port: 9090
+  grpc_port: 9876
+  serve_timeout_s: 20.0

@@ -142,6 +142,7 @@ def test_poses_per_trial_match_the_trajectory(cube_review):
     ents = read_rrd(path)
     for t in review.trials:
         rows = [r for r in ents["/" + rv.trial_root(t.trial_id) + "/world/cube_up"] if not r["_static"]]
+        rows.sort(key=lambda r: r["sim_time"])
         if t.trajectory is None:
             assert rows == []
             continue
