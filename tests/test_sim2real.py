@@ -321,3 +321,76 @@ def test_bootstrap_covers_expected_figure_at_five_trials():
         covered += fig.low <= expected <= fig.high
         assert fig.low <= fig.value <= fig.high
     assert covered / reps >= 0.85
+
+
+# --- the sphere task: measured variables, impossible points, real re-simulation ----------------
+
+
+@pytest.fixture(scope="module")
+def sphere_model():
+    from pipeline.causal.params import LearnParams
+    from pipeline.sim.scenes import sphere_dropping as scene
+
+    spec = load_task("sphere_dropping")
+    rng = np.random.default_rng(0)
+    n = 8000
+    kind = rng.choice(["Glass", "Plate", "Bowl"], n)
+    s = rng.uniform(0.4, 1.0, n)
+    size = s * np.vectorize(scene.BASE_SIZE.get)(kind)
+    df = pd.DataFrame({
+        "source": "sim", "xOff": rng.uniform(-0.06, 0.06, n), "yOff": rng.uniform(-0.06, 0.06, n),
+        "contType": kind, "contSize": size, "contHeight": s * np.vectorize(scene.BASE_HEIGHT.get)(kind),
+        "contCurvature": np.vectorize({"Glass": "None", "Plate": "Low", "Bowl": "High"}.get)(kind),
+        "contColor": rng.choice(COLOURS, n),
+    })
+    df["inCont"] = rng.random(n) < np.where(np.hypot(df["xOff"], df["yOff"]) < size / 2 - 0.03, 0.9, 0.05)
+    orient = [["contType", "contHeight"], ["contType", "contSize"], ["contType", "contCurvature"], ["contSize", "contHeight"]]
+    return fit_model(df, spec, LearnParams(orient=orient)), scene
+
+
+def sphere_real(scene) -> pd.DataFrame:
+    rows = []
+    for x in (0.0, 0.03):
+        for ok in (True, False):
+            rows.append({"xOff": x, "yOff": 0.0, "contType": "Bowl", "contSize": 0.7 * scene.BASE_SIZE["Bowl"],
+                         "contHeight": 0.7 * scene.BASE_HEIGHT["Bowl"], "inCont": ok})
+    # A plate 14 cm high: a combination the simulation never produced.
+    rows.append({"xOff": 0.0, "yOff": 0.0, "contType": "Plate", "contSize": 0.2, "contHeight": 0.14, "inCont": False})
+    return pd.DataFrame(rows).assign(source="real", robot="tiago", task="sphere_dropping", contColor="Red")
+
+
+def test_measured_knobs_invert_the_scene(sphere_model):
+    _, scene = sphere_model
+    spec = load_task("sphere_dropping")
+    fixed = {"contType": "Bowl", "contSize": 0.7 * scene.BASE_SIZE["Bowl"], "contHeight": 0.1}
+    assert sim2real.measured_knobs(spec, scene, fixed) == {"scalingFactor": pytest.approx(0.7)}
+    assert sim2real.measured_knobs(spec, scene, {**fixed, "scalingFactor": 0.5}) == {}
+
+
+def test_sphere_points_resimulated_and_impossible_point(sphere_model):
+    from pipeline.sim.physics import resolve_profile
+    from pipeline.sim.simulator import Simulator
+
+    model, scene = sphere_model
+    spec = model.spec
+    with Simulator(spec, resolve_profile("default", spec.name)) as sim:
+        def run_trial(values, rng):
+            r = sim.run_trial(values, rng, record=False)
+            return r.values, r.outcome
+
+        res = sim2real.evaluate_task(model, sphere_real(scene), ["contType", "contSize", "contHeight", "xOff", "yOff"],
+                                     seed=1, resamples=200, reference="resimulate", run_trial=run_trial,
+                                     sim_trials_per_point=2, scene_module=scene)
+    pts = res.points.set_index("point")
+    bowl = pts[pts["contType"] == "Bowl"]
+    assert list(bowl["trials"]) == [2, 2] and list(bowl["p_real"]) == [0.5, 0.5]
+    assert (bowl["query"] == "evidence").all()
+    # The bowl's scalingFactor comes from its contSize, so every fresh trial is at the point.
+    assert (bowl["sim_discarded"] == 0).all() and (bowl["sim_trials"] == 2).all()
+    plate = pts[pts["contType"] == "Plate"].iloc[0]
+    assert plate["query"] == "do" and "probability 0" in plate["note"]
+    assert 0.0 <= plate["p_model"] <= 1.0
+    # In the CPT figure that combination is a cell without data.
+    grid = sim2real.cpt_grid(model, "xOff", "yOff", {"contSize": plate["contSize_interval"], "contType": "Plate",
+                                                     "contHeight": plate["contHeight_interval"]})
+    assert np.isnan(grid).all()
