@@ -214,7 +214,20 @@ def test_cache_answers_repeated_configurations_without_the_model():
     ex.search(cube_start("x4", "y3", "z4"))
     first = ex.queries
     ex.search(cube_start("x4", "y3", "z4") | {"colorUp": "Green"})  # same parent configurations
-    assert first == 7 and ex.queries == first
+    # The first search asked once per configuration of the 5 x 5 x 7 parents (the reachable
+    # best is checked first); the second asks nothing.
+    assert first == 175 and ex.queries == first
+
+
+def test_unreachable_epsilon_stops_at_once_with_the_best_supported_p():
+    # Configurations above 0.9 have too few rows; the best supported is 0.85 (e.g. x4 y3 z1).
+    support = lambda c: 5 if CUBE_X[int(c["xOff"][1]) - 1] * CUBE_X[int(c["yOff"][1]) - 1] * CUBE_Z[int(c["dropOff"][1]) - 1] > 0.9 else 100  # noqa: E731
+    ex = Explainer(cube_network(support), SearchSettings(epsilon=0.86, priority=CUBE_PRIORITY))
+    r = ex.search(cube_start("x4", "y3", "z4"))
+    assert not r.found and r.stop_reason == "unreachable" and len(r.tree) == 1
+    assert r.best_p == pytest.approx(0.85)
+    ex = Explainer(cube_network(support), SearchSettings(epsilon=0.84, priority=CUBE_PRIORITY))
+    assert ex.search(cube_start("x4", "y3", "z4")).found
 
 
 def test_given_curvature_makes_the_type_irrelevant():

@@ -21,7 +21,7 @@ through them (marginalized), and a type change can be the fix ("a bowl would hav
 
 from __future__ import annotations
 
-from collections import deque
+import itertools
 from dataclasses import dataclass, field
 from typing import Mapping, Protocol, Sequence
 
@@ -76,16 +76,37 @@ class Solution:
 
 
 @dataclass(frozen=True)
+class _Frame:
+    """What the nodes of one search share: the failure's states and the searched variables."""
+
+    start: dict[str, str]
+    order: tuple[str, ...]
+    labels: tuple[tuple[str, ...], ...]
+
+    def states(self, values: tuple[int, ...]) -> dict[str, str]:
+        out = dict(self.start)
+        for v, lab, i in zip(self.order, self.labels, values):
+            out[v] = lab[i]
+        return out
+
+
+@dataclass(frozen=True)
 class TreeNode:
     """A node of the search tree (for review): `parent` is None at the root (the failure)."""
 
     id: int
     parent: int | None
-    states: dict[str, str]
     changed_var: str | None
     p: float
     supported: bool
     solution: bool
+    # State indices of the searched variables (frame.order); `states` spells them out.
+    values: tuple[int, ...] = field(repr=False)
+    frame: _Frame = field(repr=False, compare=False)
+
+    @property
+    def states(self) -> dict[str, str]:
+        return self.frame.states(self.values)
 
 
 @dataclass(frozen=True)
@@ -105,7 +126,9 @@ class SearchResult:
     tree: tuple[TreeNode, ...]
     # Variables the search could change (actionable ancestors of the outcome that were given).
     searchable: tuple[str, ...]
-    # Why the search stopped without a solution: "", "exhausted", "max_changes", "max_nodes".
+    # Why the search stopped without a solution: "", "exhausted", "max_changes", "max_nodes",
+    # "unreachable" (no supported configuration of the outcome's parents reaches epsilon at
+    # all: nothing is searched), "not_searched".
     stop_reason: str = ""
 
 
@@ -202,6 +225,11 @@ class Explainer:
             if tuple(cpt_parents) == self.outcome_parents:
                 self._cpt = table
         self._support_cache: dict[tuple, int] = {}
+        # Outcome-parent configuration (state indices) -> (P, support), and the best supported
+        # P over the configurations reachable with some parents held (see _reachable_best).
+        self._cfg_cache: dict[tuple, tuple[float, int]] = {}
+        self._best_cache: dict[tuple, float] = {}
+        self._nbrs = {v: [self._neighbour_indices(v, i) for i in range(len(st))] for v, st in self._states.items()}
         self.queries = 0  # model.p_goal calls (cache misses)
 
     # -- probabilities -------------------------------------------------------------------
@@ -261,13 +289,55 @@ class Explainer:
             self._results[key] = r
         return r
 
+    def _neighbour_indices(self, var: str, i: int) -> list[int]:
+        n = len(self._states[var])
+        if self._ordered.get(var, False):
+            return [j for j in (i - 1, i + 1) if 0 <= j < n]
+        return [j for j in range(n) if j != i]
+
     def neighbours(self, var: str, state: str) -> list[str]:
         """States one step from `state`: adjacent intervals (lower first) or other categories."""
         st = self._states[var]
-        i = self._index[var][state]
-        if self._ordered.get(var, False):
-            return [st[j] for j in (i - 1, i + 1) if 0 <= j < len(st)]
-        return [s for s in st if s != state]
+        return [st[j] for j in self._nbrs[var][self._index[var][state]]]
+
+    def _parent_determined(self, start: Mapping[str, str], order: Sequence[str]) -> bool:
+        """Whether P of every node is the outcome CPT entry of its parents' states: every
+        parent is given, and no change releases one (see the module docstring)."""
+        if not self.cache or any(p not in start for p in self.outcome_parents):
+            return False
+        for v in order:
+            if any(p in self._desc[v] and p not in self._actionable for p in self.outcome_parents):
+                return False
+        return True
+
+    def _config_value(self, key: tuple[int, ...]) -> tuple[float, int]:
+        """(P, support) of an outcome-parent configuration given as state indices."""
+        r = self._cfg_cache.get(key)
+        if r is None:
+            config = {p: self._states[p][i] for p, i in zip(self.outcome_parents, key)}
+            self.queries += 1
+            if self._cpt is not None:
+                p = float(self._cpt[key])
+            else:
+                p = float(self.model.p_goal({}, config))
+            r = (p, int(self.model.support(self.model.outcome, config)))
+            self._cfg_cache[key] = r
+        return r
+
+    def _reachable_best(self, slots: list[tuple[int | None, int]], order: Sequence[str]) -> float:
+        """Highest supported P over every configuration of the searched parents (the others
+        held at the failure's states); -inf if none is supported."""
+        held = tuple(c if i is None else None for i, c in slots)
+        best = self._best_cache.get(held)
+        if best is None:
+            best = float("-inf")
+            ranges = [range(len(self._states[p])) if i is not None else (c,) for p, (i, c) in zip(self.outcome_parents, slots)]
+            for key in itertools.product(*ranges):
+                p, n = self._config_value(key)
+                if n >= self.settings.min_support and p > best:
+                    best = p
+            self._best_cache[held] = best
+        return best
 
     def search(self, start: Mapping[str, str], expand: bool = True) -> SearchResult:
         """Breadth-first search from the failure's states `start` (model variable -> state).
@@ -281,48 +351,70 @@ class Explainer:
         for v, st in start.items():
             if v not in self._index or st not in self._index[v]:
                 raise KeyError(f"{v}={st!r} is not a state of the model")
-        order = searchable_variables(self.model, list(start), s.priority)
-        rank = {v: i for i, v in enumerate(order)}
-        p0, config0 = self.query(start, start)
-        supported0 = self.support(config0) >= s.min_support
-        tree = [TreeNode(0, None, start, None, p0, supported0, False)]
+        order = tuple(searchable_variables(self.model, list(start), s.priority))
+        frame = _Frame(start, order, tuple(tuple(self._states[v]) for v in order))
+        pos = {v: i for i, v in enumerate(order)}
+        x0 = tuple(self._index[v][start[v]] for v in order)
+        nbrs = [self._nbrs[v] for v in order]
+
+        fast = self._parent_determined(start, order)
+        if fast:
+            # Per outcome parent: (its position among the searched variables, or None and
+            # the failure's state index).
+            slots = [(pos.get(p), self._index[p][start[p]]) for p in self.outcome_parents]
+
+            def evaluate(x: tuple[int, ...]) -> tuple[float, int]:
+                return self._config_value(tuple(c if i is None else x[i] for i, c in slots))
+
+        else:
+
+            def evaluate(x: tuple[int, ...]) -> tuple[float, int]:
+                p, config = self.query(start, frame.states(x))
+                return p, self.support(config)
+
+        p0, n0 = evaluate(x0)
+        supported0 = n0 >= s.min_support
+        raw: list[tuple] = [(0, None, None, p0, supported0, False, x0)]
         best_p = p0 if supported0 else float("-inf")
-        key0 = tuple(start[v] for v in order)
-        seen = {key0}
-        level = [(0, start)] if expand else []
-        depth = 0
+        solutions: list[tuple[int, tuple[int, ...], float, int]] = []
         expanded = 0
-        solutions: list[Solution] = []
         stop = "exhausted" if expand else "not_searched"
+        if expand and fast:
+            reachable = self._reachable_best(slots, order)
+            if reachable <= s.epsilon:
+                expand, stop = False, "unreachable"
+                best_p = max(best_p, reachable)
+        seen = {x0}
+        level = [(0, x0)] if expand else []
+        depth = 0
+        eps, min_support, max_nodes = s.epsilon, s.min_support, s.max_nodes
         while level and not solutions:
             if depth >= s.max_changes:
                 stop = "max_changes"
                 break
             depth += 1
-            nxt: list[tuple[int, dict[str, str]]] = []
-            for node_id, node in level:
+            nxt: list[tuple[int, tuple[int, ...]]] = []
+            for node_id, x in level:
                 expanded += 1
-                for var in order:
-                    for new in self.neighbours(var, node[var]):
-                        child = {**node, var: new}
-                        key = tuple(child[v] for v in order)
-                        if key in seen:
+                for i, var in enumerate(order):
+                    for j in nbrs[i][x[i]]:
+                        y = x[:i] + (j,) + x[i + 1 :]
+                        if y in seen:
                             continue
-                        if len(tree) >= s.max_nodes:
+                        if len(raw) >= max_nodes:
                             stop = "max_nodes"
                             break
-                        seen.add(key)
-                        p, config = self.query(start, child)
-                        ok = self.support(config) >= s.min_support
-                        is_sol = ok and p > s.epsilon
-                        cid = len(tree)
-                        tree.append(TreeNode(cid, node_id, child, var, p, ok, is_sol))
-                        if ok:
-                            best_p = max(best_p, p)
+                        seen.add(y)
+                        p, n = evaluate(y)
+                        ok = n >= min_support
+                        is_sol = ok and p > eps
+                        cid = len(raw)
+                        raw.append((cid, node_id, var, p, ok, is_sol, y))
+                        if ok and p > best_p:
+                            best_p = p
                         if is_sol:
-                            changed = tuple(sorted((v for v in order if child[v] != start[v]), key=rank.get))
-                            solutions.append(Solution(child, p, changed, depth, cid))
-                        nxt.append((cid, child))
+                            solutions.append((cid, y, p, depth))
+                        nxt.append((cid, y))
                     if stop == "max_nodes":
                         break
                 if stop == "max_nodes":
@@ -330,8 +422,13 @@ class Explainer:
             if stop == "max_nodes":
                 break
             level = nxt
-        first = solutions[0] if solutions else None
-        others = tuple(sorted(solutions[1:], key=lambda x: -x.p))
+        sols = [
+            Solution(frame.states(y), p, tuple(v for v, a, b in zip(order, x0, y) if a != b), d, cid)
+            for cid, y, p, d in solutions
+        ]
+        first = sols[0] if sols else None
+        others = tuple(sorted(sols[1:], key=lambda x: -x.p))
+        tree = tuple(TreeNode(cid, par, var, p, ok, sol, y, frame) for cid, par, var, p, ok, sol, y in raw)
         return SearchResult(
             start=start,
             p_now=p0,
@@ -340,7 +437,7 @@ class Explainer:
             others=others,
             best_p=best_p if best_p != float("-inf") else p0,
             nodes_expanded=expanded,
-            tree=tuple(tree),
-            searchable=tuple(order),
+            tree=tree,
+            searchable=order,
             stop_reason="" if first else stop,
         )

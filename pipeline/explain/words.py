@@ -84,6 +84,11 @@ def no_solution_sentence(epsilon: float, best_p: float, max_changes: int, reason
         "max_changes": f" within {max_changes} interval changes",
         "max_nodes": " within the search's node limit",
     }.get(reason, "")
+    if reason == "unreachable":
+        return (
+            f"No parametrization reaches P(success) > {epsilon:g} on enough training data; "
+            f"the best possible is {best_p:.3f}."
+        )
     return (
         f"No parametrization{limit} reaches P(success) > {epsilon:g} on enough training data; "
         f"the best found is {best_p:.3f}."
