@@ -34,17 +34,8 @@ from pipeline.tasks import TaskSpec
 
 log = logging.getLogger(__name__)
 
-DEFINITION = (
-    "sim2real accuracy = 1 - mean over evaluation points of |P_model - P_real|, where an "
-    "evaluation point is a set of real trials with identical values of the point variables, "
-    "P_real = successes / trials at the point and P_model = P(outcome in goal | the intervals "
-    "of the point's values), other variables marginalized. correspondence(A, B) = 1 - mean "
-    "over the points both robots ran of |P_A - P_B|. Intervals: seeded bootstrap resampling "
-    "trials within each point, value +- z * sd of the resampled figures. noise_ceiling: the "
-    "accuracy a perfect model would be expected to score with these trials per point."
-)
-
-# The same, short, for the metrics file (`dvc metrics show` prints every string in full).
+# The definitions (module docstring), short, for the metrics file (`dvc metrics show`
+# prints every string in full).
 DEFINITIONS = {
     "sim2real_accuracy": "1 - mean over points |P_model - P_real|",
     "correspondence": "1 - mean over shared points |P_A - P_B|",
