@@ -190,3 +190,16 @@ def test_record_rate_that_does_not_divide_the_step_rate():
     # Samples at the first step at or after each multiple of 1/50 s.
     expected = np.ceil(np.arange(len(t) - 1) * 240 / 50 - 1e-9) / 240
     np.testing.assert_allclose(t[:-1], expected)
+
+
+def test_bad_trial_values_are_rejected_before_simulating(cube_sim, sphere_sim):
+    with pytest.raises(ParamsError, match="lack variable 'dropOff'"):
+        cube_sim.run_trial({"xOff": 0.0, "yOff": 0.0, "colorUp": "Red", "colorDown": "Red"}, trial_rng(12, 0))
+    with pytest.raises(ParamsError, match="'xOff': 0.5 is outside its physical range"):
+        cube_sim.run_trial(cube_values(0.5, 0.0, 0.01), trial_rng(12, 0))
+    with pytest.raises(ParamsError, match="'contType': 'Cup' is not one of Glass, Plate, Bowl"):
+        sphere_sim.run_trial(sphere_values(0.0, 0.0, "Cup", 0.5), trial_rng(12, 0))
+    with pytest.raises(ParamsError, match="scalingFactor"):
+        sphere_sim.run_trial(sphere_values(0.0, 0.0, "Bowl", float("nan")), trial_rng(12, 0))
+    with pytest.raises(SpecError, match="unknown contType 'Cup'"):
+        sphere_scene.scaling_for_size("Cup", 0.1)

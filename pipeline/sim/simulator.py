@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.errors import SpecError
+from pipeline.errors import ParamsError, SpecError
 from pipeline.sim.bullet import World
 from pipeline.sim.physics import PhysicsProfile
 from pipeline.tasks import TaskSpec
@@ -71,6 +71,7 @@ class Simulator:
 
     def run_trial(self, values: dict, rng: np.random.Generator, record: bool = True) -> TrialResult:
         """Simulate one trial with the sampled `values`; `rng` draws the release perturbation only."""
+        check_values(self.spec, values)
         ph, w, scene = self.physics, self.world, self.scene
         early_exit = self.early_exit
         setup = scene.reset(values, rng)
@@ -149,6 +150,29 @@ class Simulator:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def check_values(spec: TaskSpec, values: dict) -> None:
+    """ParamsError unless `values` holds every sampled variable of `spec` with a valid value:
+    a category of the variable, or a finite number inside its physical range."""
+    for var in spec.sampled_variables:
+        if var.name not in values:
+            raise ParamsError(f"trial values for task {spec.name!r} lack variable {var.name!r}")
+        x = values[var.name]
+        if var.is_continuous:
+            try:
+                f = float(x)
+            except (TypeError, ValueError):
+                raise ParamsError(f"task {spec.name!r}, variable {var.name!r}: {x!r} is not a number") from None
+            lo, hi = var.physical_range or (-math.inf, math.inf)
+            if not (math.isfinite(f) and lo <= f <= hi):
+                raise ParamsError(
+                    f"task {spec.name!r}, variable {var.name!r}: {f} is outside its physical range [{lo}, {hi}]"
+                )
+        elif str(x) not in var.categories:
+            raise ParamsError(
+                f"task {spec.name!r}, variable {var.name!r}: {x!r} is not one of {', '.join(var.categories)}"
+            )
 
 
 def _trajectory(bodies, times: list[int], samples: list[list], dt: float) -> Trajectory:

@@ -31,6 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.errors import SpecError
 from pipeline.sim.bullet import World
 from pipeline.sim.physics import PhysicsProfile
 from pipeline.sim.scenes import Setup
@@ -74,7 +75,7 @@ BASE_HEIGHT = {k: d.height for k, d in BASE_DIMENSIONS.items()}
 
 def _check_type(cont_type: str) -> ContainerDims:
     if cont_type not in BASE_DIMENSIONS:
-        raise ValueError(f"unknown contType {cont_type!r}; valid: {', '.join(BASE_DIMENSIONS)}")
+        raise SpecError(f"unknown contType {cont_type!r}; valid: {', '.join(BASE_DIMENSIONS)}")
     return BASE_DIMENSIONS[cont_type]
 
 
