@@ -34,20 +34,19 @@ def _choice(rng, probs: np.ndarray, given: np.ndarray) -> np.ndarray:
 
 
 def _frame(spec: TaskSpec, n: int, values: dict, rng) -> pd.DataFrame:
-    cols = {
+    # Every base column of the schema (None where a planted trial has no value).
+    cols = {name: None for name, _ in schema.TRIAL_BASE_COLUMNS}
+    cols.update({
         "trial_id": [f"t{i:07d}" for i in range(n)],
         "task": spec.name,
         "source": "sim",
-        "robot": None,
-        "operator": None,
         "seed": np.arange(n, dtype=np.int64),
         "profile": "planted",
-        "timestamp": None,
         "steps": np.zeros(n, dtype=np.int64),
         "sim_seconds": np.zeros(n),
         "capped": False,
         "has_trajectory": False,
-    }
+    })
     for v in spec.variables:
         cols[v.name] = values[v.name] if v.name in values else rng.uniform(0.4, 1.0, n)
     cols[spec.outcome.name] = values[spec.outcome.name]

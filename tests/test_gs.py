@@ -149,3 +149,15 @@ def test_forbidding_both_directions_removes_the_edge():
 def test_unknown_names_in_params_are_rejected():
     with pytest.raises(ParamsError, match="zz"):
         fit_model(_chain_frame(), _chain_spec(), LearnParams(orient=[("zz", "a")]))
+
+
+def test_a_function_of_a_randomized_variable_becomes_its_deterministic_child():
+    # As in simulation: the curvature is a function of the container type.
+    df = sphere_frame(30_000, seed=8)
+    df["contCurvature"] = df["contType"].map({"Glass": "None", "Plate": "Low", "Bowl": "High"})
+    m = fit_model(df, load_task("sphere_dropping"))
+    assert m.arc_origin[("contType", "contCurvature")] == "deterministic"
+    assert m.parents("contCurvature") == ["contType"]
+    assert {("contType", "contSize"), ("contType", "contHeight")} <= set(m.edges)
+    p = m.p_by_category()
+    assert p["contCurvature"]["High"] == pytest.approx(p["contType"]["Bowl"], abs=1e-12)

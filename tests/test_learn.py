@@ -112,7 +112,7 @@ def test_to_states_flags_outside_values_and_rejects_unknowns(sphere):
 
 def test_support_counts_and_unsupported_configurations():
     df = cube_frame(400, seed=4)  # 175 parent configurations of onTop: many never seen
-    m = fit_model(df, CUBE, LearnParams(required=[("dropOff", "onTop")]))  # too weak to detect in 400 rows
+    m = fit_model(df, CUBE, LearnParams(required=[("yOff", "onTop"), ("dropOff", "onTop")]))  # 400 rows: too few to detect
     assert m.parents("onTop") == ["xOff", "yOff", "dropOff"]
     assert m.arc_origin[("dropOff", "onTop")] == "required"
     codes = [m.intervals[v].codes(df[v].to_numpy())[0] for v in ["xOff", "yOff", "dropOff"]]

@@ -8,7 +8,9 @@ so fold f's training counts are the total minus fold f, and every loss is a sum 
   training folds never saw (uniform CPT), go to the first state in `states(outcome)` order.
 - `logl`: mean negative log-likelihood of a held-out row under the fold's network, in nats
   (bnlearn `loss = "logl"`). It is infinite when a held-out row has probability 0 under the
-  maximum-likelihood estimate; such a fold's value is reported as null and listed.
+  maximum-likelihood estimate; such a fold's value is reported as null and listed, and
+  `logl_bdeu` (the same folds and structures with BDeu parameters, ess from params) is
+  always finite.
 Edges a fold cannot orient take the full model's direction where it has the arc (else the
 order of the spec) and are counted in `fold_arbitrary_orientations`.
 """
@@ -65,6 +67,7 @@ def cross_validate(enc: Encoded, spec: TaskSpec, params: LearnParams, model: Cau
     nodes, outcome = enc.nodes, spec.outcome.name
     preds: list[float] = []
     logls: list[float | None] = []
+    logls_bdeu: list[float | None] = []
     arc_count: dict[tuple[str, str], int] = {}
     arbitrary = 0
     sizes = []
@@ -87,6 +90,7 @@ def cross_validate(enc: Encoded, spec: TaskSpec, params: LearnParams, model: Cau
         p, ll = fold_losses(train, test, nodes, parents, outcome, params.estimator, params.ess)
         preds.append(p)
         logls.append(ll)
+        logls_bdeu.append(ll if params.estimator == "bdeu" else fold_losses(train, test, nodes, parents, outcome, "bdeu", params.ess)[1])
     order = {n: i for i, n in enumerate(nodes)}
     return {
         "folds": k,
@@ -95,7 +99,7 @@ def cross_validate(enc: Encoded, spec: TaskSpec, params: LearnParams, model: Cau
         "fold_sizes": sizes,
         "target": outcome,
         "estimator": params.estimator,
-        "loss": {"pred": _stats(preds), "logl": _stats(logls)},
+        "loss": {"pred": _stats(preds), "logl": _stats(logls), "logl_bdeu": _stats(logls_bdeu)},
         "logl_infinite_folds": [i + 1 for i, v in enumerate(logls) if v is None],
         "arc_frequency": [
             {"from": a, "to": b, "frequency": c / k, "in_model": (a, b) in model.arc_origin}
@@ -115,4 +119,5 @@ def cv_metrics(report: dict, model: CausalModel) -> dict:
         "cv_pred_sd": report["loss"]["pred"]["sd"],
         "cv_logl_mean": report["loss"]["logl"]["mean"],
         "cv_logl_sd": report["loss"]["logl"]["sd"],
+        "cv_logl_bdeu_mean": report["loss"]["logl_bdeu"]["mean"],
     }

@@ -2,7 +2,8 @@
 
 1. Markov blanket of each node: grow (add every node dependent on it given the blanket so
    far, until nothing changes), then shrink (remove every member independent of it given the
-   rest). Blankets are made symmetric (a pair stays only if each is in the other's blanket).
+   rest), scanning in the order of the nodes as bnlearn's `gs.markov.blanket` does. Blankets
+   are made symmetric (a pair stays only if each is in the other's blanket).
 2. Neighbours: y in MB(x) is a neighbour of x unless some subset S of the smaller of
    MB(x) - {y}, MB(y) - {x} separates them (the subset is kept as their separating set).
 3. Background knowledge (`Knowledge`): forbidden arcs (the spec's randomized variables get
@@ -14,6 +15,14 @@
 5. Meek's rules R1-R4 propagate orientations; then params' `orient` list directs what is
    left, and the rules run again.
 
+0. Deterministic children first: a node that is a function of another in the training data
+   (every state of X seen with a single state of Y, e.g. contCurvature of contType in
+   simulation) breaks faithfulness (Y is independent of everything given X, and X of
+   everything given Y), and the blanket tests would drop it or its partner at random. Such a
+   Y is left out of steps 1-5 and becomes a child of X (origin `deterministic`). Y must not be
+   randomized or the outcome; of a one-to-one pair the randomized one, else the earlier in
+   node order, stays the parent.
+
 Every test is `g_test` on a marginal of one joint count table (`Marginals`).
 """
 
@@ -21,6 +30,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from itertools import combinations
+
+import numpy as np
 
 from pipeline.causal.citest import g_test
 from pipeline.causal.counts import Marginals
@@ -65,6 +76,8 @@ class Structure:
     # Edges the data showed but background knowledge removed (both directions forbidden).
     removed: list[tuple[str, str]] = field(default_factory=list)
     markov_blankets: dict[str, list[str]] = field(default_factory=dict)
+    # Child -> parent of the nodes that are functions of another (step 0).
+    deterministic: dict[str, str] = field(default_factory=dict)
     # `orient` entries that did nothing, with the reason.
     orient_unused: list[str] = field(default_factory=list)
     n_tests: int = 0
@@ -94,29 +107,77 @@ class _Tester:
         return self.p(x, y, z) > self.alpha
 
 
-def markov_blanket(t: _Tester, x: str, nodes: list[str]) -> list[str]:
-    """Grow-Shrink Markov blanket of x."""
-    mb: list[str] = []
-    changed = True
-    while changed:
-        changed = False
-        for y in nodes:
-            if y == x or y in mb:
-                continue
+def markov_blanket(t: _Tester, x: str, nodes: list[str], whitelisted: list[str] = ()) -> list[str]:
+    """Grow-Shrink Markov blanket of x, in bnlearn's order: grow by scanning the candidates
+    and restarting the scan after each addition; shrink likewise after each removal.
+    Whitelisted nodes (ends of required arcs) are in the blanket from the start and stay."""
+    mb = [y for y in whitelisted if y != x]
+    candidates = [y for y in nodes if y != x and y not in mb]
+    while True:
+        for y in candidates:
             if not t.independent(x, y, mb):
                 mb.append(y)
-                changed = True
-    for y in list(mb):
-        rest = [z for z in mb if z != y]
-        if t.independent(x, y, rest):
-            mb = rest
+                candidates.remove(y)
+                break
+        else:
+            break
+    removable = [y for y in mb if y not in whitelisted]
+    while True:
+        for y in removable:
+            rest = [z for z in mb if z != y]
+            if t.independent(x, y, rest):
+                mb = rest
+                removable.remove(y)
+                break
+        else:
+            break
     return mb
+
+
+# A functional relation counts only with at least this many rows per cell of the pair's table.
+MIN_ROWS_PER_CELL = 10
+
+
+def deterministic_children(marginals: Marginals, nodes: list[str], knowledge: Knowledge) -> dict[str, str]:
+    """Child -> parent for every node that is a function of another (step 0)."""
+    out: dict[str, str] = {}
+    roots = set(knowledge.roots)
+
+    def functional(x: str, y: str) -> bool:
+        t = marginals.of([x, y])
+        if marginals.n < MIN_ROWS_PER_CELL * t.size or np.count_nonzero(t.sum(axis=0)) < 2:
+            return False
+        return bool(np.all(np.count_nonzero(t, axis=1) <= 1))
+
+    for y in nodes:
+        if y in roots or y == knowledge.sink:
+            continue
+        for x in nodes:
+            if x == y or x == knowledge.sink or x in out:
+                continue
+            if functional(x, y):
+                if functional(y, x) and x not in roots and nodes.index(x) > nodes.index(y):
+                    continue  # one-to-one: the earlier node is the parent
+                out[y] = x
+                break
+    return out
 
 
 def grow_shrink(marginals: Marginals, nodes: list[str], knowledge: Knowledge, alpha: float = 0.05) -> Structure:
     """Learn the structure over `nodes` from the counts in `marginals` (see module docstring)."""
+    det = deterministic_children(marginals, nodes, knowledge)
+    if det:
+        s = grow_shrink(marginals, [n for n in nodes if n not in det], knowledge, alpha)
+        s.nodes = list(nodes)
+        for y, x in det.items():
+            s.arcs[(x, y)] = "deterministic"
+            s.markov_blankets[y] = [x]
+        s.deterministic = dict(det)
+        return s
     t = _Tester(marginals, alpha)
-    mbs = {x: markov_blanket(t, x, nodes) for x in nodes}
+    required = {frozenset(a) for a in knowledge.required}
+    white = {x: [y for y in nodes if frozenset((x, y)) in required] for x in nodes}
+    mbs = {x: markov_blanket(t, x, nodes, white[x]) for x in nodes}
     for x in nodes:  # symmetry
         mbs[x] = [y for y in mbs[x] if x in mbs[y]]
     adjacent: set[frozenset] = set()

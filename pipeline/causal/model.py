@@ -9,7 +9,7 @@ Load API (what explain, sim2real and review use)::
     m.spec: TaskSpec; m.outcome: str; m.nodes: list[str] (outcome last)
     m.edges: list[(parent, child)]; m.parents(node) -> list[str]
     m.hand_oriented: list[(a, b)]           # arcs directed by the `orient` param
-    m.arc_origin: {(a, b): how}             # v-structure | meek | knowledge | required | orient
+    m.arc_origin: {(a, b): how}             # v-structure | meek | knowledge | required | orient | deterministic
     m.states(var) -> list[str]              # interval labels ("x1".."x5"), categories, or
                                             # "False"/"True" for the outcome, in order
     m.intervals: {var: Intervals}           # continuous vars: .edges (metres, k+1), .labels,
@@ -436,6 +436,7 @@ def fit_encoded(enc: Encoded, spec: TaskSpec, params: LearnParams) -> CausalMode
         "markov_blankets": s.markov_blankets,
         "removed_by_knowledge": [list(e) for e in s.removed],
         "orient_unused": s.orient_unused,
+        "deterministic_children": s.deterministic,
     }
     return CausalModel(
         spec=spec,

@@ -1,6 +1,6 @@
 """The DAG as a PNG (matplotlib, headless): nodes in layers by depth, the outcome at the
 bottom; arcs coloured by how they were oriented (blue: by hand, the `orient` param, as the
-paper's blue edges; grey: background knowledge of the spec; black: the data)."""
+paper's blue edges; grey: background knowledge of the spec; purple: a deterministic child; black: the data)."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-COLOURS = {"orient": "tab:blue", "knowledge": "0.45", "required": "tab:green", "v-structure": "black", "meek": "black"}
-LEGEND = {"orient": "directed by hand (orient)", "knowledge": "directed by task knowledge", "required": "required (params)", "v-structure": "directed by the data", "meek": "directed by the data"}
+COLOURS = {"orient": "tab:blue", "knowledge": "0.45", "required": "tab:green", "deterministic": "tab:purple", "v-structure": "black", "meek": "black"}
+LEGEND = {"orient": "directed by hand (orient)", "knowledge": "directed by task knowledge", "required": "required (params)", "deterministic": "a function of its parent", "v-structure": "directed by the data", "meek": "directed by the data"}
 
 
 def _layers(nodes: list[str], edges: list[tuple[str, str]], outcome: str) -> dict[str, int]:
