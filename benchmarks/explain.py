@@ -14,8 +14,9 @@ node is obtained:
 - baseline: pgmpy's VariableElimination on the mutilated network at every node
   (pipeline.causal.bn.mutilated_query), no caching.
 Without --model, a sphere model is fitted on the planted sphere table of the tests
-(tests/planted.py). Per-failure latency is wall time of one explanation record; throughput
-is failures per second in one process.
+(tests/planted.py). Per-failure latency is the wall time (and the process CPU time, which a
+busy shared machine does not inflate) of one explanation record with its search tree;
+throughput is failures per second in one process. Both searches must give identical records.
 """
 
 from __future__ import annotations
@@ -76,22 +77,25 @@ def failure_values(m: CausalModel, df: pd.DataFrame, n: int) -> list[dict]:
     return [rows[i % len(rows)] for i in range(n)]
 
 
-def run(ex: Explainer, values: list[dict]) -> tuple[np.ndarray, float, list[dict]]:
+def run(ex: Explainer, values: list[dict]) -> tuple[np.ndarray, np.ndarray, float, list[dict]]:
+    """Wall and CPU time (ms) per explanation record (tree included), total wall time (s)."""
     lat = np.empty(len(values))
+    cpu = np.empty(len(values))
     recs = []
     t0 = time.perf_counter()
     for i, v in enumerate(values):
-        t = time.perf_counter()
-        recs.append(explanation_record(ex, v, with_tree=False))
-        lat[i] = time.perf_counter() - t
-    return lat * 1000.0, time.perf_counter() - t0, recs
+        t, c = time.perf_counter(), time.process_time()
+        recs.append(explanation_record(ex, v))
+        lat[i], cpu[i] = time.perf_counter() - t, time.process_time() - c
+    return lat * 1000.0, cpu * 1000.0, time.perf_counter() - t0, recs
 
 
-def show(name: str, lat: np.ndarray, total: float) -> float:
+def show(name: str, lat: np.ndarray, cpu: np.ndarray, total: float) -> float:
     rate = len(lat) / total
     print(
-        f"{name:<14} {len(lat):>6} failures  median {np.median(lat):8.3f} ms  p99 {np.percentile(lat, 99):8.3f} ms"
-        f"  max {lat.max():8.2f} ms  {rate:10.0f} failures/s  ({total:.2f} s)"
+        f"{name:<14} {len(lat):>6} failures  wall median {np.median(lat):8.3f} ms  p99 {np.percentile(lat, 99):8.3f} ms"
+        f"  (cpu p99 {np.percentile(cpu, 99):8.3f} ms)  {rate:8.0f} failures/s  ({total:.2f} s wall, "
+        f"{cpu.sum() / 1000:.2f} s cpu)"
     )
     return rate
 
@@ -124,19 +128,19 @@ def main() -> int:
     print(f"settings: epsilon {settings.epsilon}, min_support {settings.min_support}, priority {list(settings.priority)}")
 
     ours = Explainer(m, settings, remember=False)
-    lat, total, recs = run(ours, values)
-    rate_ours = show("ours", lat, total)
+    lat, cpu, total, recs = run(ours, values)
+    rate_ours = show("ours", lat, cpu, total)
     reuse = Explainer(m, settings)
-    lat_r, total_r, _ = run(reuse, values)
-    show("ours + reuse", lat_r, total_r)
+    lat_r, cpu_r, total_r, _ = run(reuse, values)
+    show("ours + reuse", lat_r, cpu_r, total_r)
 
     nb = min(args.baseline_failures, len(values))
     base = Explainer(VariableEliminationModel(m), settings, cache=False)
-    lat_b, total_b, recs_b = run(base, values[:nb])
-    rate_base = show("baseline (VE)", lat_b, total_b)
+    lat_b, cpu_b, total_b, recs_b = run(base, values[:nb])
+    rate_base = show("baseline (VE)", lat_b, cpu_b, total_b)
 
     same = all(
-        a["found"] == b["found"] and a["solution_intervals"] == b["solution_intervals"]
+        a["found"] == b["found"] and a["solution_intervals"] == b["solution_intervals"] and a["tree"] == b["tree"]
         and abs(a["p_now"] - b["p_now"]) < 1e-9 and (a["p_solution"] is None or abs(a["p_solution"] - b["p_solution"]) < 1e-9)
         for a, b in zip(recs[:nb], recs_b)
     )
@@ -145,8 +149,9 @@ def main() -> int:
         f"ratio (baseline / ours): median latency {np.median(lat_b) / np.median(lat[:nb]):.0f}x, "
         f"p99 latency {np.percentile(lat_b, 99) / np.percentile(lat, 99):.0f}x, throughput {rate_ours / rate_base:.0f}x"
     )
-    print(f"10,000 failures, ours: {10000 / rate_ours:.2f} s in one process (goal < 10 s); "
-          f"p99 {np.percentile(lat, 99):.3f} ms (goal < 5 ms)")
+    print(f"10,000 failures, ours: {10000 / rate_ours:.2f} s wall, {cpu.sum() / 1000 * 10000 / len(cpu):.2f} s cpu "
+          f"in one process (goal < 10 s); "
+          f"p99 {np.percentile(lat, 99):.3f} ms wall, {np.percentile(cpu, 99):.3f} ms cpu (goal < 5 ms)")
     return 0
 
 
