@@ -8,6 +8,7 @@ the builders in pipeline.sim2real) and writes every figure of one task.
 
 from __future__ import annotations
 
+import logging
 import math
 import textwrap
 from dataclasses import dataclass, field
@@ -21,6 +22,8 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Rectangle
 
 from pipeline.atomic import atomic_path
+
+log = logging.getLogger(__name__)
 
 CMAP = "viridis"
 # Cells with no data behind them (unsupported parent configurations) are drawn in this beige.
@@ -275,6 +278,11 @@ def write_task_figures(model, result, out_dir: str | Path, axes: Sequence[str], 
     out_dir = Path(out_dir)
     task = result.task
     written = []
+    missing = [v for v in axes if v not in model.nodes]
+    if missing:
+        log.warning("%s: heatmap axes %s are not nodes of the model; CPT and sim-vs-real figures skipped "
+                    "(params sim2real.axes)", task, missing)
+        return written + [_write_dag(model, out_dir, task)]
     x_label, y_label = (sim2real.axis_label(model, v) for v in axes)
     panel_vars = sim2real.cpt_panel_variables(model, axes, cpt_panels)
     panels = [_heatmap(model, t, g, axes) for t, g in sim2real.cpt_panels(model, axes, panel_vars)]
@@ -309,12 +317,16 @@ def write_task_figures(model, result, out_dir: str | Path, axes: Sequence[str], 
             head = (f"{task}, {robot}: model vs real, sim2real accuracy {acc['value']:.2f} "
                     f"[{acc['ci_low']:.2f}, {acc['ci_high']:.2f}]")
             written.append(plot_sim_vs_real(out_dir / f"sim2real_{task}_{robot}.png", rows, x_label, y_label, head))
-    # The DAG is drawn by the learn stage's own drawer (hand-directed arcs in blue).
+    written.append(_write_dag(model, out_dir, task))
+    return written
+
+
+def _write_dag(model, out_dir: Path, task: str) -> Path:
+    """dag_<task>.png, drawn by the learn stage's own drawer (hand-directed arcs in blue)."""
     from pipeline.causal.plot import write_dag_png
 
     dag = out_dir / f"dag_{task}.png"
     with atomic_path(dag, suffix=".png") as tmp:
         write_dag_png(tmp, list(model.nodes), list(model.edges), dict(model.arc_origin), model.outcome,
                       f"{task}: learned DAG")
-    written.append(dag)
-    return written
+    return dag

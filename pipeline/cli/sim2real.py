@@ -168,10 +168,7 @@ def run(args: argparse.Namespace, params: Params) -> int:
             what = "fresh simulated" if params.sim_reference == "resimulate" else "the table's simulated"
             print(f"{task}: model vs {what} trials at the points {fig['value']:.3f} "
                   f"[{fig['ci_low']:.3f}, {fig['ci_high']:.3f}]")
-    args.out.mkdir(parents=True, exist_ok=True)
-    for model, result in results:
-        with atomic_path(args.out / f"sim2real_{result.task}.csv", suffix=".csv") as tmp:
-            sim2real.points_csv_frame(result).to_csv(tmp, index=False, float_format="%.6g")
+    # Figures first: should one fail, no metrics file claims a finished run.
     if args.plots is not None:
         from pipeline.plots import write_task_figures
 
@@ -180,6 +177,10 @@ def run(args: argparse.Namespace, params: Params) -> int:
             panels = params.cpt_panels.get(result.task)
             for path in write_task_figures(model, result, args.plots, params.axes, panels):
                 print(f"wrote {path}")
+    args.out.mkdir(parents=True, exist_ok=True)
+    for model, result in results:
+        with atomic_path(args.out / f"sim2real_{result.task}.csv", suffix=".csv") as tmp:
+            sim2real.points_csv_frame(result).to_csv(tmp, index=False, float_format="%.6g")
     write_text(args.out / METRICS_FILE, json.dumps(metrics, indent=2, sort_keys=False) + "\n")
     print(f"wrote {args.out / METRICS_FILE}")
     return 0
