@@ -1,14 +1,15 @@
 """Learn from counts vs pgmpy, side by side, on an 800k-row, 8-variable sphere-shaped table.
 
-    .venv/bin/python benchmarks/learn.py [--rows 800000] [--baseline-folds 10] [--rss]
+    .venv/bin/python -u benchmarks/learn.py [--rows 800000] [--baseline-folds 1] [--rss]
 
 Prints, for the same data and the same folds:
 - structure: Grow-Shrink from the joint count table vs pgmpy's PC (chi_square);
 - parameters: MLE from counts vs pgmpy's DiscreteMLE (same DAG);
 - 10-fold CV: ours (structure + parameters + pred/logl per fold, from counts) vs pgmpy
   (DiscreteMLE fit on the training rows + predict of the outcome on the held-out rows; the
-  structure is not re-learned there). `--baseline-folds N` runs only N of pgmpy's folds and
-  scales the time by 10/N (printed as such);
+  structure is not re-learned there). pgmpy's predict takes over a minute per fold here, so
+  by default only `--baseline-folds 1` of its folds runs and the time is scaled by 10/N
+  (printed as such);
 - p_goal latency (the explain workload); the one-pass read+discretize+count time;
 - with --rss: peak RSS of `whyfail learn` in a subprocess at 800k and 8M rows.
 The table is the planted sphere network of the tests (tests/planted.py), written to Parquet.
@@ -93,7 +94,7 @@ def peak_rss_mb(path: Path, out: Path) -> tuple[float, float]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rows", type=int, default=800_000)
-    ap.add_argument("--baseline-folds", type=int, default=10, help="pgmpy CV folds to run (time scaled to 10)")
+    ap.add_argument("--baseline-folds", type=int, default=1, help="pgmpy CV folds to run (time scaled to all folds)")
     ap.add_argument("--rss", action="store_true", help="also measure peak RSS at 800k and 8M rows")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:

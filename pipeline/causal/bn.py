@@ -95,7 +95,11 @@ def mle_fit(df: pd.DataFrame, edges: list[tuple[str, str]], nodes: list[str], st
 
 def predict(bn, df: pd.DataFrame) -> pd.DataFrame:
     """pgmpy's MAP prediction of the variables of `bn` missing from `df`, one process (benchmark baseline)."""
-    return bn.predict(df, n_jobs=1)
+    import contextlib
+    import io
+
+    with contextlib.redirect_stderr(io.StringIO()):  # pgmpy's predict always draws a progress bar
+        return bn.predict(df, n_jobs=1)
 
 
 def mutilated_query(bn, target: str, evidence: dict[str, str], do: dict[str, str]) -> dict[str, float]:
