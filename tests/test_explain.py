@@ -463,3 +463,21 @@ def test_stage_explains_every_failure_deterministically(cube_model_dir, tmp_path
     a = [dict(r, search_ms=0) for r in read_explanations_jsonl(outs[0].with_suffix(".jsonl"))]
     b = [dict(r, search_ms=0) for r in read_explanations_jsonl(outs[1].with_suffix(".jsonl"))]
     assert a == b and len(a) == len(t)
+
+
+def test_stage_keeps_a_record_for_a_failure_it_cannot_explain(cube_model_dir):
+    from pipeline.causal.model import CausalModel
+    from pipeline.explain.batch import explain_failures, failed_trials
+
+    m = CausalModel.load(cube_model_dir)
+    df = planted_cube_trials(n=40, seed=3)
+    df["onTop"] = False
+    df["colorUp"] = df["colorUp"].astype(object)
+    df.loc[0, "dropOff"] = np.nan
+    df.loc[1, "colorUp"] = "Pink"
+    recs = list(explain_failures(Explainer(m, SearchSettings()), failed_trials(df, "onTop", (True,))))
+    assert len(recs) == 40 and all(tuple(r) == FIELDS for r in recs)
+    by_id = {r["trial_id"]: r for r in recs}
+    r0, r1 = by_id[df.loc[0, "trial_id"]], by_id[df.loc[1, "trial_id"]]
+    assert not r0["found"] and r0["sentence"].startswith("Not explained: the trial has no value for dropOff")
+    assert not r1["found"] and "Pink" in r1["sentence"]

@@ -8,6 +8,7 @@ from typing import Any, Iterator, Mapping
 
 import pandas as pd
 
+from pipeline.errors import QueryError
 from pipeline.explain.records import FIELDS, explanation_record
 from pipeline.explain.search import Explainer
 
@@ -71,4 +72,8 @@ def explain_failures(explainer: Explainer, failed: pd.DataFrame, trees: str = "r
         keep = trees == "all" or (
             trees == "reviewable" and (meta["source"] == "real" or bool(_value(row.get("has_trajectory"))))
         )
-        yield explanation_record(explainer, values, with_tree=keep, **meta)
+        try:
+            yield explanation_record(explainer, values, with_tree=keep, **meta)
+        except QueryError as e:
+            log.warning("trial %s: %s; not explained", meta["trial_id"], e)
+            yield unexplained_record(spec, meta, values, f"Not explained: {e}.")
