@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import math
+import re
 import textwrap
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -164,7 +165,8 @@ def _limits(ax, x: np.ndarray, y: np.ndarray, base: tuple[float, float, float, f
     widened, with a pad, on each side where a point lies beyond it."""
 
     def side(lo: float, hi: float, vals: np.ndarray, fixed: tuple[float, float] | None):
-        pad = 0.12 * ((fixed[1] - fixed[0]) if fixed else (vals.max() - vals.min()) or 1.0 / 0.12)
+        # 12 % of the points' span on their own; 4 % of the model's range beyond its cells.
+        pad = 0.04 * (fixed[1] - fixed[0]) if fixed else 0.12 * ((vals.max() - vals.min()) or 1.0 / 0.12)
         if fixed is None:
             return vals.min() - pad, vals.max() + pad
         return (fixed[0] if vals.min() >= fixed[0] else vals.min() - pad,
@@ -316,7 +318,8 @@ def write_task_figures(model, result, out_dir: str | Path, axes: Sequence[str], 
             acc = result.summary["accuracy"][robot]
             head = (f"{task}, {robot}: model vs real, sim2real accuracy {acc['value']:.2f} "
                     f"[{acc['ci_low']:.2f}, {acc['ci_high']:.2f}]")
-            written.append(plot_sim_vs_real(out_dir / f"sim2real_{task}_{robot}.png", rows, x_label, y_label, head))
+            safe = re.sub(r"[^A-Za-z0-9_.-]", "_", str(robot))  # a robot name is not a path
+            written.append(plot_sim_vs_real(out_dir / f"sim2real_{task}_{safe}.png", rows, x_label, y_label, head))
     written.append(_write_dag(model, out_dir, task))
     return written
 
