@@ -25,6 +25,7 @@ import functools
 import json
 import math
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -869,37 +870,79 @@ def _analytics_off_env(config_home: Path) -> dict[str, str]:
     return env
 
 
-def serve_web(rrd_path, bind: str, web_port: int, grpc_port: int, config_home) -> subprocess.Popen:
+def rerun_executable() -> str:
+    """The rerun CLI binary shipped in the rerun-sdk wheel (run directly, not through its Python
+    wrapper, so that stopping it stops the server)."""
+    import rerun_cli
+
+    exe = Path(rerun_cli.__file__).with_name("rerun.exe" if os.name == "nt" else "rerun")
+    if not exe.exists():
+        raise ReviewError(f"the rerun CLI is not installed at {exe} (reinstall rerun-sdk)")
+    return str(exe)
+
+
+@dataclass
+class WebServer:
+    """A running `rerun --serve-web` process and where it logs."""
+
+    proc: subprocess.Popen
+    log_path: Path
+    url: str
+
+
+def serve_web(rrd_path, bind: str, web_port: int, grpc_port: int, workdir) -> WebServer:
     """Start the rerun CLI serving the web viewer on bind:web_port and the recording `rrd_path`
-    over gRPC on bind:grpc_port, analytics off. The caller stops the returned process."""
+    over gRPC on bind:grpc_port, analytics off (config under `workdir`), logging to
+    workdir/rerun.log, in a process group of its own. Stop it with `stop_server`."""
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
     cmd = [
-        sys.executable, "-m", "rerun_cli", "--serve-web", "--bind", bind,
+        rerun_executable(), "--serve-web", "--bind", bind,
         "--port", str(grpc_port), "--web-viewer-port", str(web_port), str(rrd_path),
     ]
-    return subprocess.Popen(
-        cmd,
-        env=_analytics_off_env(Path(config_home)),
-        stdin=subprocess.DEVNULL,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    log_path = workdir / "rerun.log"
+    with open(log_path, "w") as log:
+        proc = subprocess.Popen(
+            cmd,
+            env=_analytics_off_env(workdir / "config"),
+            stdin=subprocess.DEVNULL,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
+    return WebServer(proc, log_path, viewer_url(bind, web_port, grpc_port))
 
 
-def wait_listening(proc: subprocess.Popen, bind: str, ports: Sequence[int], timeout_s: float = 20.0) -> None:
+def stop_server(server: WebServer, timeout_s: float = 5.0) -> None:
+    """Stop a server started by `serve_web` (its whole process group), waiting for it."""
+    proc = server.proc
+    if proc.poll() is None:
+        try:
+            os.killpg(proc.pid, signal.SIGTERM)
+        except ProcessLookupError:
+            pass
+        try:
+            proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+
+
+def wait_listening(server: WebServer, bind: str, ports: Sequence[int], timeout_s: float = 20.0) -> None:
     """Return once every port accepts TCP connections; ReviewError if the server exits first or
     does not listen within `timeout_s`."""
     host = "127.0.0.1" if bind in ("0.0.0.0", "::", "") else bind
     deadline = time.monotonic() + timeout_s
     pending = list(ports)
     while pending:
-        if proc.poll() is not None:
-            err = (proc.stderr.read() if proc.stderr else "") or ""
-            raise ReviewError(f"the rerun web viewer exited ({proc.returncode}): {err.strip()[-500:]}")
+        if server.proc.poll() is not None:
+            err = server.log_path.read_text(errors="replace")[-500:] if server.log_path.exists() else ""
+            raise ReviewError(f"the rerun web viewer exited ({server.proc.returncode}): {err.strip()}")
         try:
             with socket.create_connection((host, pending[0]), timeout=0.5):
                 pending.pop(0)
         except OSError:
             if time.monotonic() > deadline:
+                stop_server(server)
                 raise ReviewError(f"the rerun web viewer did not listen on {host}:{pending[0]} within {timeout_s:g} s")
             time.sleep(0.1)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -374,18 +375,19 @@ def _free_port() -> int:
 def test_serve_web_on_loopback(cube_review, tmp_path):
     path = cube_review[0]
     web, grpc = _free_port(), _free_port()
-    proc = rv.serve_web(path, "127.0.0.1", web, grpc, tmp_path / "cfg")
+    server = rv.serve_web(path, "127.0.0.1", web, grpc, tmp_path / "srv")
     try:
-        rv.wait_listening(proc, "127.0.0.1", [grpc, web], timeout_s=30)
-        url = rv.viewer_url("127.0.0.1", web, grpc)
-        assert url == f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy"
+        rv.wait_listening(server, "127.0.0.1", [grpc, web], timeout_s=30)
+        assert server.url == f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy"
         with urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=10) as r:
             assert r.status == 200 and b"rerun" in r.read().lower()
-        cfg = json.loads((tmp_path / "cfg" / "rerun" / "analytics.json").read_text())
+        cfg = json.loads((tmp_path / "srv" / "config" / "rerun" / "analytics.json").read_text())
         assert cfg["analytics_enabled"] is False
     finally:
-        proc.terminate()
-        proc.wait(timeout=10)
+        rv.stop_server(server)
+    assert server.proc.returncode is not None
+    with pytest.raises(OSError):  # nothing listens any more
+        socket.create_connection(("127.0.0.1", web), timeout=1).close()
 
 
 # --- the command, end to end: simulate, tabulate, learn, explain, review ------------------
@@ -437,3 +439,22 @@ def test_review_command_end_to_end(cube_data, tmp_path, capsys):
     assert whyfail(["review", str(models), "--data", str(root / "data"), "--explanations", str(jsonl),
                     "--trial", "no-such-trial", "--save", str(bad)]) == 2
     assert "no-such-trial" in capsys.readouterr().err and not bad.exists()
+    # --serve: the command prints the loopback address, serves, and stops its server on SIGINT.
+    web, grpc = _free_port(), _free_port()
+    cmd = [str(Path(sys.executable).with_name("whyfail")), "review", str(models), "--data", str(root / "data"),
+           "--explanations", str(jsonl), "--failures", "2", "--serve", "--web-port", str(web), "--grpc-port", str(grpc)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, start_new_session=True)
+    try:
+        line = proc.stdout.readline()
+        assert line.strip() == (f"serving 2 trial(s) at http://127.0.0.1:{web}/"
+                                f"?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy")
+        with urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=10) as r:
+            assert r.status == 200
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=30) == 0
+        with pytest.raises(OSError):
+            socket.create_connection(("127.0.0.1", web), timeout=1).close()
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()

@@ -129,19 +129,13 @@ def _serve(rv, review, args: argparse.Namespace, params: Params) -> int:
         else:
             rrd = Path(tmpdir) / f"{review.spec.name}.rrd"
             rv.save_review(rrd, review)
-        proc = rv.serve_web(rrd, args.bind, web, grpc, Path(tmpdir) / "config")
+        server = rv.serve_web(rrd, args.bind, web, grpc, Path(tmpdir) / "server")
         try:
-            rv.wait_listening(proc, args.bind, [grpc, web], params.serve_timeout_s)
-            print(f"serving {len(review.trials)} trial(s) at {rv.viewer_url(args.bind, web, grpc)}", flush=True)
+            rv.wait_listening(server, args.bind, [grpc, web], params.serve_timeout_s)
+            print(f"serving {len(review.trials)} trial(s) at {server.url}", flush=True)
             print("press Ctrl-C to stop", file=sys.stderr, flush=True)
-            return proc.wait()
+            return server.proc.wait()
         except KeyboardInterrupt:
             return 0
         finally:
-            if proc.poll() is None:
-                proc.terminate()
-                try:
-                    proc.wait(timeout=5)
-                except Exception:
-                    proc.kill()
-                    proc.wait()
+            rv.stop_server(server)
