@@ -20,7 +20,7 @@ from pydantic import Field, field_validator
 
 from pipeline import schema
 from pipeline.atomic import write_text
-from pipeline.errors import ParamsError, QueryError, TableError
+from pipeline.errors import ModelError, ParamsError, QueryError, TableError
 from pipeline.params import StrictModel
 from pipeline.tasks import list_tasks
 
@@ -140,6 +140,10 @@ def model_dir(place: str) -> Path:
     """A model folder, or models/<task> for a task name."""
     if place in list_tasks() and not Path(place).is_dir():
         return Path(MODELS_DIR) / place
+    if not Path(place).is_dir():
+        raise ModelError(
+            f"{place}: neither a model folder nor a task name (tasks: {', '.join(list_tasks())})"
+        )
     return Path(place)
 
 
