@@ -286,7 +286,8 @@ def test_records_round_trip_parquet_and_jsonl(tmp_path):
         explanation_record(ex, {"xOff": 0.015, "yOff": 0.0, "dropOff": 0.05}, trial_id="a", source="sim"),
         explanation_record(ex, {"xOff": 0.0, "yOff": 0.02, "dropOff": 0.08}, trial_id="b", source="real", robot="ur3"),
     ]
-    write_explanations(spec, recs, tmp_path / "e.parquet", tmp_path / "e.jsonl")
+    summary = write_explanations(spec, iter(recs), tmp_path / "e.parquet", tmp_path / "e.jsonl", batch_rows=1)
+    assert [s["trial_id"] for s in summary] == ["a", "b"] and summary[0]["changed"] == ["dropOff"]
     t = pq.read_table(tmp_path / "e.parquet")
     assert t.column_names == list(FIELDS) and t.num_rows == 2
     row = t.to_pylist()[1]

@@ -261,14 +261,13 @@ def run_stage(args: argparse.Namespace, params: Params, places: list[str]) -> in
                 raise TableError(f"{trials_path}: no column {col!r}")
         failed = failed_trials(df, m.outcome, spec.outcome.goal)
         ex = Explainer(m, search_settings(params, spec))
-        records = list(explain_failures(ex, failed, params.trees))
         if args.out:
             out_parquet = Path(args.out)
             out_jsonl = out_parquet.with_suffix(".jsonl")
         else:
             p, j = explanation_paths(spec.name)
             out_parquet, out_jsonl = Path(p), Path(j)
-        write_explanations(spec, records, out_parquet, out_jsonl)
+        records = write_explanations(spec, explain_failures(ex, failed, params.trees), out_parquet, out_jsonl)
         found = sum(r["found"] for r in records)
         ms = sorted(r["search_ms"] for r in records)
         log.info(
@@ -280,8 +279,8 @@ def run_stage(args: argparse.Namespace, params: Params, places: list[str]) -> in
         task_metrics: dict[str, Any] = {"failures": len(records), "explained": found}
         cl = params.closed_loop
         if not args.no_closed_loop and cl.sample_size > 0:
-            sim_rows = df[df["source"] == "sim"].to_dict("records")
             sim_failed = failed[failed["source"] == "sim"]
+            sim_rows = sim_failed.to_dict("records")
             loops: dict[str, Any] = {}
             for eps in dict.fromkeys([params.epsilon, *([cl.epsilon] if cl.epsilon else [])]):
                 if eps == params.epsilon:

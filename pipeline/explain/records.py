@@ -28,7 +28,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from typing import Any, Mapping, Sequence
+from typing import Any, Iterable, Mapping
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -193,14 +193,39 @@ def record_json(record: Mapping[str, Any]) -> str:
     return json.dumps(clean, default=_json_default, separators=(",", ":"))
 
 
-def write_explanations(spec: TaskSpec, records: Sequence[Mapping[str, Any]], parquet_path, jsonl_path) -> None:
-    """Write `records` to both files atomically (neither is left half-written)."""
-    table = pa.Table.from_pylist([{k: r[k] for k in FIELDS} for r in records], schema=explanations_schema(spec))
+# Fields of a record kept in memory after it is written (for counts and the closed loop).
+SUMMARY_FIELDS = ("trial_id", "source", "found", "solution_intervals", "changed", "search_ms")
+
+
+def write_explanations(
+    spec: TaskSpec,
+    records: Iterable[Mapping[str, Any]],
+    parquet_path,
+    jsonl_path,
+    batch_rows: int = 5000,
+) -> list[dict[str, Any]]:
+    """Stream `records` to both files atomically (neither is left half-written), in batches
+    of `batch_rows`; returns each record's SUMMARY_FIELDS."""
+    schema = explanations_schema(spec)
+    summary: list[dict[str, Any]] = []
     with atomic_path(parquet_path, ".parquet") as tp, atomic_path(jsonl_path, ".jsonl") as tj:
-        pq.write_table(table, tp)
-        with open(tj, "w") as f:
+        with pq.ParquetWriter(tp, schema) as writer, open(tj, "w") as f:
+            batch: list[dict[str, Any]] = []
+
+            def flush() -> None:
+                writer.write_table(pa.Table.from_pylist(batch, schema=schema))
+                batch.clear()
+
             for r in records:
-                f.write(record_json(r) + "\n")
+                row = {k: r[k] for k in FIELDS}
+                f.write(record_json(row) + "\n")
+                batch.append(row)
+                summary.append({k: r[k] for k in SUMMARY_FIELDS})
+                if len(batch) >= batch_rows:
+                    flush()
+            if batch or not summary:
+                flush()
+    return summary
 
 
 def read_explanations_jsonl(path) -> list[dict[str, Any]]:
