@@ -631,18 +631,61 @@ def trial_root(trial_id: str) -> str:
 
 
 def _shape_archetype(shape: Shape, color: tuple[int, ...], ghost: bool = False):
-    c = (*color[:3], GHOST_ALPHA if ghost else 255)
+    """The archetype drawing `shape`: solid and opaque, or for a ghost a wireframe in a
+    translucent colour (the viewer does not blend solid surfaces reliably, lines read as a
+    ghost in any case)."""
     if shape.kind == "mesh":
-        return rr.Mesh3D(vertex_positions=shape.vertices, triangle_indices=shape.triangles, albedo_factor=c)
-    return _solid(shape.kind, tuple(shape.half_size), c)
+        if ghost:
+            return rr.LineStrips3D(mesh_wireframe(shape.vertices), colors=[(*color[:3], 200)], radii=[0.0008])
+        return rr.Mesh3D(
+            vertex_positions=shape.vertices,
+            triangle_indices=shape.triangles,
+            vertex_normals=vertex_normals(shape.vertices, shape.triangles),
+            albedo_factor=(*color[:3], 255),
+        )
+    return _solid(shape.kind, tuple(shape.half_size), (*color[:3], GHOST_ALPHA if ghost else 255), ghost)
 
 
 @functools.lru_cache(maxsize=256)
-def _solid(kind: str, half_size: tuple[float, float, float], rgba: tuple[int, int, int, int]):
+def _solid(kind: str, half_size: tuple[float, float, float], rgba: tuple[int, int, int, int], ghost: bool):
     # Building an archetype costs ~1 ms; the few distinct boxes and spheres are made once.
+    fill = "densewireframe" if ghost else "solid"
+    line = [0.0008] if ghost else None  # metres
     if kind == "box":
-        return rr.Boxes3D(half_sizes=[half_size], colors=[rgba], fill_mode="solid")
-    return rr.Ellipsoids3D(half_sizes=[half_size], colors=[rgba], fill_mode="solid")
+        return rr.Boxes3D(half_sizes=[half_size], colors=[rgba], fill_mode=fill, radii=line)
+    return rr.Ellipsoids3D(half_sizes=[half_size], colors=[rgba], fill_mode=fill, line_radii=line)
+
+
+def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Unit vertex normals of a triangle mesh: the area-weighted mean of the faces' normals."""
+    v = np.asarray(vertices, dtype=np.float64)
+    t = np.asarray(triangles, dtype=np.int64)
+    face = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
+    n = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(n, t[:, k], face)
+    norm = np.linalg.norm(n, axis=1, keepdims=True)
+    return (n / np.where(norm > 0, norm, 1.0)).astype(np.float32)
+
+
+def mesh_wireframe(vertices: np.ndarray, rings: int = 4, meridians: int = 8) -> list[np.ndarray]:
+    """Line strips outlining a surface of revolution about +z: its widest (rim) circle and a few
+    lower circles, and `meridians` profile lines from the axis to the rim."""
+    v = np.asarray(vertices, dtype=np.float64)
+    r = np.hypot(v[:, 0], v[:, 1])
+    rim_r = float(r.max())
+    strips = []
+    theta = np.linspace(0.0, 2 * math.pi, 49)
+    # Profile: the highest vertex at each radius (the inner surface), from the axis out.
+    radii = np.unique(np.round(r, 6))
+    prof = np.array([[x, v[np.isclose(r, x, atol=1e-6), 2].max()] for x in radii])
+    for frac in np.linspace(1.0, 0.25, rings):
+        rad = frac * rim_r
+        z = float(np.interp(rad, prof[:, 0], prof[:, 1]))
+        strips.append(np.column_stack([rad * np.cos(theta), rad * np.sin(theta), np.full_like(theta, z)]))
+    for a in np.linspace(0.0, 2 * math.pi, meridians, endpoint=False):
+        strips.append(np.column_stack([prof[:, 0] * math.cos(a), prof[:, 0] * math.sin(a), prof[:, 1]]))
+    return [s.astype(np.float32) for s in strips]
 
 
 def log_scene(rec: rr.RecordingStream) -> None:

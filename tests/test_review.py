@@ -217,6 +217,7 @@ def test_ghost_at_the_solution_midpoint(cube_review):
     assert (x, y) == pytest.approx((rec["values"]["xOff"], rec["values"]["yOff"]), abs=1e-6)
     alpha = column(ghost, "Boxes3D:colors")[0][0] & 255
     assert alpha < 128  # translucent
+    assert column(ghost, "Boxes3D:fill_mode")[0] == [2]  # a dense wireframe
     # Nothing else moves, so cube_down has no ghost; no solution, no ghost.
     assert "/" + rv.trial_root(rec["trial_id"]) + "/world/ghost/cube_down" not in ents
     assert not any(k.startswith("/" + rv.trial_root(records[1]["trial_id"]) + "/world/ghost") for k in ents)
@@ -287,8 +288,12 @@ def test_sphere_setup_mesh_and_ghost(tmp_path):
     assert column(ents[f"{root}/world/sphere"], "Ellipsoids3D:half_sizes")[0] == [[pytest.approx(0.033)] * 3]
     verts = np.array(column(ents[f"{root}/world/container"], "Mesh3D:vertex_positions")[0])
     assert 2 * np.hypot(verts[:, 0], verts[:, 1]).max() == pytest.approx(size, rel=1e-5)
-    ghost = np.array(column(ents[f"{root}/world/ghost/container"], "Mesh3D:vertex_positions")[0])
-    assert 2 * np.hypot(ghost[:, 0], ghost[:, 1]).max() == pytest.approx(0.225, rel=1e-5)
+    normals = np.array(column(ents[f"{root}/world/container"], "Mesh3D:vertex_normals")[0])
+    assert normals.shape == verts.shape and np.allclose(np.linalg.norm(normals, axis=1), 1, atol=1e-5)
+    # The ghost container: a wireframe whose rim circle has the solution's contSize.
+    strips = column(ents[f"{root}/world/ghost/container"], "LineStrips3D:strips")[0]
+    rim = np.array(strips[0])
+    assert np.hypot(rim[:, 0], rim[:, 1]) * 2 == pytest.approx(np.full(len(rim), 0.225), rel=1e-5)
     assert f"{root}/world/ghost/sphere" not in ents  # the sphere's release did not change
     sphere_z = column(ents[f"{root}/world/sphere"], "Transform3D:translation")[0][0][2]
     assert sphere_z == pytest.approx(scene.DROP_HEIGHT + scene.RADIUS)
