@@ -158,7 +158,10 @@ class CausalModel:
 
     # --- probabilities ------------------------------------------------------------------
     def p_goal(self, evidence: dict[str, str] | None = None, do: dict[str, str] | None = None) -> float:
-        """P(outcome in X_goal | evidence, do(do)); states as in `states(var)`."""
+        """P(outcome in X_goal | evidence, do(do)); states as in `states(var)`.
+
+        A parent configuration of the outcome never seen in training contributes its uniform
+        CPT column (0.5): check `supported(config=...)` before trusting such a value."""
         evidence, do = dict(evidence or {}), dict(do or {})
         both = set(evidence) & set(do)
         if both:
