@@ -13,7 +13,7 @@ import pandas as pd
 import pytest
 
 from pipeline.explain.records import explanation_record
-from pipeline.explain.search import Explainer, SearchSettings
+from pipeline.explain.search import Explainer
 from pipeline.explain.words import contrast_sentence, no_solution_sentence
 from pipeline.tasks import load_task
 
