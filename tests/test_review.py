@@ -8,7 +8,9 @@ import signal
 import socket
 import subprocess
 import sys
+import time
 import urllib.request
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +34,14 @@ SPHERE = load_task("sphere_dropping")
 def read_rrd(path) -> dict[str, list[dict]]:
     """entity path -> every row logged to it (static and temporal), as dicts."""
     out: dict[str, list[dict]] = {}
-    for chunk in RrdReader(str(path)).store().stream():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "no footer": expected of a file a server is writing
+        reader = RrdReader(str(path))
+    try:
+        chunks = reader.store().stream()
+    except RuntimeError:  # a file still being written by a server has no footer yet
+        chunks = reader.stream()
+    for chunk in chunks:
         rows = chunk.to_record_batch().to_pylist()
         for r in rows:
             r["_static"] = chunk.is_static
@@ -122,7 +131,9 @@ def test_rrd_verifies_and_holds_a_blueprint(cube_review):
     path = cube_review[0]
     out = subprocess.run([sys.executable, "-m", "rerun_cli", "rrd", "verify", str(path)], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
-    reader = RrdReader(str(path))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "no footer": expected of a file a server is writing
+        reader = RrdReader(str(path))
     assert [r.application_id for r in reader.recordings()] == ["whyfail"]
     assert len(reader.blueprints()) == 1
 
@@ -463,3 +474,31 @@ def test_review_command_end_to_end(cube_data, tmp_path, capsys):
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
+
+
+def test_connect_streams_to_a_running_server(cube_review, tmp_path):
+    """--connect: the review streamed to a rerun gRPC server (here one that saves what it gets)."""
+    _, review, records, *_ = cube_review
+    grpc = _free_port()
+    got = tmp_path / "got.rrd"
+    proc = subprocess.Popen([rv.rerun_executable(), "--serve-grpc", "--bind", "127.0.0.1", "--port", str(grpc), "--save", str(got)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    server = rv.WebServer(proc, tmp_path / "none.log", "")
+    try:
+        rv.wait_listening(server, "127.0.0.1", [grpc], timeout_s=30)
+        rv.connect_review(f"rerun+http://127.0.0.1:{grpc}/proxy", review)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:  # the server writes what it received as it comes
+            try:
+                ents = read_rrd(got)
+                if "/" + rv.trial_root(records[0]["trial_id"]) + "/explanation" in ents:
+                    break
+            except Exception:
+                pass
+            time.sleep(0.2)
+    finally:
+        rv.stop_server(server)
+    ents = read_rrd(got)
+    text = column(ents["/" + rv.trial_root(records[0]["trial_id"]) + "/explanation"], "TextDocument:text")[0][0]
+    assert records[0]["sentence"] in text
+    assert sum(1 for k in ents if k.endswith("/tree")) == sum(1 for t in review.trials if (t.explanation or {}).get("tree"))
