@@ -407,12 +407,20 @@ def test_serve_web_on_loopback(cube_review, tmp_path):
 
 
 # --- the command, end to end: simulate, tabulate, learn, explain, review ------------------
-def test_review_command_end_to_end(cube_data, tmp_path, capsys):
+@pytest.fixture(scope="module")
+def cube_model(cube_data):
+    """A model learned by the learn command from the simulated trials."""
+    root, _, _ = cube_data
+    models = root / "models" / "cube_stacking"
+    assert whyfail(["learn", str(root / "data" / "trials.parquet"), "--out", str(models)]) == 0
+    return models
+
+
+def test_review_command_end_to_end(cube_data, cube_model, tmp_path, capsys):
     import yaml
 
     root, trials, _ = cube_data
-    models = tmp_path / "models" / "cube_stacking"
-    assert whyfail(["learn", str(root / "data" / "trials.parquet"), "--out", str(models)]) == 0
+    models = cube_model
     params = tmp_path / "params.yaml"
     params.write_text(yaml.safe_dump({
         "explain": {"epsilon": 0.5, "min_support": 1, "trees": "all"},
@@ -502,3 +510,32 @@ def test_connect_streams_to_a_running_server(cube_review, tmp_path):
     text = column(ents["/" + rv.trial_root(records[0]["trial_id"]) + "/explanation"], "TextDocument:text")[0][0]
     assert records[0]["sentence"] in text
     assert sum(1 for k in ents if k.endswith("/tree")) == sum(1 for t in review.trials if (t.explanation or {}).get("tree"))
+
+
+def test_real_trials_with_and_without_a_bag(cube_model, tmp_path, capsys):
+    """Real trials (the shipped operator sheet, ingested with its ROS 2 bags): a trial with a bag
+    replays its recorded trajectory, one without shows its setup."""
+    sheet = Path(__file__).resolve().parents[1] / "recordings" / "real" / "cube_stacking" / "tiago.csv"
+    if not sheet.exists():
+        pytest.skip("no shipped real cube sheet")
+    assert whyfail(["ingest", str(sheet), "--out", str(tmp_path / "rec")]) == 0
+    assert whyfail(["tabulate", str(tmp_path / "rec"), "--out", str(tmp_path / "data")]) == 0
+    trials = pd.read_parquet(tmp_path / "data" / "trials.parquet")
+    traj = pd.read_parquet(tmp_path / "data" / "trajectories.parquet")
+    with_bag = trials[trials["has_trajectory"]].iloc[0]
+    without = trials[~trials["has_trajectory"]].iloc[0]
+    empty = tmp_path / "none.jsonl"
+    empty.write_text("")
+    out = tmp_path / "real.rrd"
+    assert whyfail(["review", str(cube_model), "--data", str(tmp_path / "data"), "--explanations", str(empty),
+                    "--trial", with_bag["trial_id"], "--trial", without["trial_id"], "--save", str(out)]) == 0
+    ents = read_rrd(out)
+    bag = "/" + rv.trial_root(with_bag["trial_id"])
+    rows = [r for r in ents[f"{bag}/world/cube_up"] if not r["_static"]]
+    n = int(((traj["trial_id"] == with_bag["trial_id"]) & (traj["body"] == "cube_up")).sum())
+    assert len(rows) == n > 1
+    text = column(ents[f"{bag}/explanation"], "TextDocument:text")[0][0]
+    assert f"(real, robot {with_bag['robot']})" in text and "No recorded trajectory" not in text
+    setup = "/" + rv.trial_root(without["trial_id"])
+    assert [r for r in ents[f"{setup}/world/cube_up"] if not r["_static"]] == []
+    assert column(ents[f"{setup}/world/cube_up"], "Transform3D:translation")[0][0][0] == pytest.approx(without["xOff"], abs=1e-6)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
 import sys
 import tempfile
 from pathlib import Path
@@ -114,9 +113,6 @@ def run(args: argparse.Namespace, params: Params) -> int:
 def _save(rv, review, path: Path) -> None:
     with atomic_path(path, ".rrd") as tmp:
         rv.save_review(tmp, review)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # the temporary file was private
 
 
 def _serve(rv, review, args: argparse.Namespace, params: Params) -> int:
