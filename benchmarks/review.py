@@ -19,7 +19,6 @@ from pathlib import Path
 
 os.environ.setdefault("RERUN_ANALYTICS", "0")
 
-import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 from pipeline import review as rv  # noqa: E402

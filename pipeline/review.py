@@ -6,8 +6,8 @@ One recording holds every reviewed trial, each under its own entity `trials/<tri
   trials/<id>/world/<body>           the body's shape (static) and its pose over `sim_time`
                                      (seconds since release; from the recorded trajectory, or
                                      the trial's setup when it has none)
-  trials/<id>/world/ghost/<body>     translucent bodies at the closest successful
-                                     parametrization (the solution intervals' midpoints)
+  trials/<id>/world/ghost/<body>     translucent wireframes of the bodies the closest successful
+                                     parametrization moves (solution intervals' midpoints)
   trials/<id>/explanation            the explanation as markdown
   trials/<id>/tree                   the breadth-first search tree (GraphNodes, GraphEdges)
   model/cpt, model/cpt_image         P(outcome in X_goal | parents) as a tensor and a heat map
@@ -28,7 +28,6 @@ import os
 import signal
 import socket
 import subprocess
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -119,7 +118,6 @@ class TrialReview:
     # Values at the closest solution (changed variables at their intervals' midpoints).
     solution_values: Mapping[str, Any] | None = None
     outcome: bool | None = None
-    extra: Mapping[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -294,8 +292,8 @@ def build_review(
     cpt: OutcomeCPT | None = None,
     rate_hz: float | None = None,
 ) -> Review:
-    """Join the trials table rows (a DataFrame indexed by nothing in particular, with a
-    trial_id column), their trajectories and explanation records into a Review.
+    """Join the reviewed trials' rows (a DataFrame of trials.parquet rows), their trajectories
+    and explanation records into a Review, in the order of `trial_ids`.
 
     ReviewError names a requested trial found neither in the trials table nor the explanations.
     """
