@@ -104,3 +104,5 @@ review:
   web_port: 9090
   grpc_port: 9876
   serve_timeout_s: 20.0
+  # Most search-tree nodes drawn per trial (breadth-first, plus each solution's path); null: all.
+  max_tree_nodes: 300

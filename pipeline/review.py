@@ -129,6 +129,8 @@ class Review:
     trials: tuple[TrialReview, ...]
     cpt: OutcomeCPT | None = None
     intervals: Mapping[str, Any] = field(default_factory=dict)
+    # Most search-tree nodes drawn per trial (None: all).
+    max_tree_nodes: int | None = None
 
 
 # --- scenes ---------------------------------------------------------------------------------
@@ -291,6 +293,7 @@ def build_review(
     intervals: Mapping[str, Any] | None = None,
     cpt: OutcomeCPT | None = None,
     rate_hz: float | None = None,
+    max_tree_nodes: int | None = None,
 ) -> Review:
     """Join the reviewed trials' rows (a DataFrame of trials.parquet rows), their trajectories
     and explanation records into a Review, in the order of `trial_ids`.
@@ -324,7 +327,7 @@ def build_review(
                 outcome=None if outcome is None else bool(outcome),
             )
         )
-    return Review(spec=spec, trials=tuple(out), cpt=cpt, intervals=dict(intervals or {}))
+    return Review(spec=spec, trials=tuple(out), cpt=cpt, intervals=dict(intervals or {}), max_tree_nodes=max_tree_nodes)
 
 
 def _present(v: Any) -> bool:
@@ -471,8 +474,11 @@ def explanation_markdown(spec: TaskSpec, trial: TrialReview, intervals: Mapping[
     ]
     if e.get("nodes_expanded") is not None:
         ms = e.get("search_ms")
+        tree = e.get("tree") or []
         lines.append(
-            f"- search: {e['nodes_expanded']} nodes expanded" + (f" in {float(ms):.2f} ms" if ms is not None else "")
+            f"- search: {e['nodes_expanded']} nodes expanded"
+            + (f" in {float(ms):.2f} ms" if ms is not None else "")
+            + (f", {len(tree)} in the tree" if tree else "")
         )
     others = e.get("other_solutions") or []
     lines += ["", f"## Other minimal solutions ({len(others)})", ""]
@@ -551,10 +557,33 @@ def closest_solution_node(explanation: Mapping[str, Any]) -> str | None:
     return next((str(n["id"]) for n in tree if n.get("solution")), None)
 
 
-def tree_graph(spec: TaskSpec, explanation: Mapping[str, Any]) -> tuple[rr.GraphNodes, rr.GraphEdges] | None:
+def prune_tree(tree: Sequence[Mapping[str, Any]], max_nodes: int | None) -> list[Mapping[str, Any]]:
+    """At most `max_nodes` nodes of a search tree for drawing: the first ones in breadth-first
+    (id) order, plus every solution node and its ancestors, so the path to each solution stays."""
+    tree = list(tree)
+    if max_nodes is None or len(tree) <= max_nodes:
+        return tree
+    by_id = {str(n["id"]): n for n in tree}
+    keep = {str(n["id"]) for n in tree[:max_nodes]}
+    for n in tree:
+        if not n.get("solution"):
+            continue
+        cur: Mapping[str, Any] | None = n
+        # A parent's id is below its children's (breadth-first), so a kept node's path is kept.
+        while cur is not None and str(cur["id"]) not in keep:
+            keep.add(str(cur["id"]))
+            parent = cur.get("parent")
+            cur = by_id.get(str(parent)) if parent is not None else None
+    return [n for n in tree if str(n["id"]) in keep]
+
+
+def tree_graph(
+    spec: TaskSpec, explanation: Mapping[str, Any], max_nodes: int | None = None
+) -> tuple[rr.GraphNodes, rr.GraphEdges] | None:
     """The BFS tree as rerun graph archetypes: the failure (red), expanded nodes with their P
-    (blue; grey when unsupported by data), solutions (pale green), the closest one (green)."""
-    tree = list(explanation.get("tree") or [])
+    (blue; grey when unsupported by data), solutions (pale green), the closest one (green).
+    Trees larger than `max_nodes` are pruned by `prune_tree`."""
+    tree = prune_tree(explanation.get("tree") or [], max_nodes)
     if not tree:
         return None
     ids = [str(n["id"]) for n in tree]
@@ -736,6 +765,7 @@ def log_trial(
     trial: TrialReview,
     intervals: Mapping[str, Any] | None = None,
     per_pose: bool = False,
+    max_tree_nodes: int | None = None,
 ) -> None:
     """Log one trial under trials/<trial_id>/: bodies, their poses over sim_time (or the setup),
     the ghost of the closest solution, the explanation and the search tree."""
@@ -770,7 +800,7 @@ def log_trial(
         rr.TextDocument(explanation_markdown(spec, trial, intervals), media_type=rr.MediaType.MARKDOWN),
         static=True,
     )
-    graph = tree_graph(spec, trial.explanation or {})
+    graph = tree_graph(spec, trial.explanation or {}, max_tree_nodes)
     if graph is not None:
         rec.log(f"{root}/tree", *graph, static=True)
 
@@ -847,7 +877,7 @@ def log_review(rec: rr.RecordingStream, review: Review, per_pose: bool = False) 
         static=True,
     )
     for t in review.trials:
-        log_trial(rec, review.spec, t, review.intervals, per_pose=per_pose)
+        log_trial(rec, review.spec, t, review.intervals, per_pose=per_pose, max_tree_nodes=review.max_tree_nodes)
 
 
 def new_recording(spec: TaskSpec, recording_id: str | None = None) -> rr.RecordingStream:

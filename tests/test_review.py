@@ -319,6 +319,14 @@ def test_tree_layout_by_depth():
     assert pos["3"] == (0.0, 240.0)
 
 
+def test_prune_tree_keeps_the_paths_to_solutions():
+    # 0 -> 1..4; 2 -> 5, 6; 6 -> 7 (a solution deep in the tree).
+    parents = {0: None, 1: 0, 2: 0, 3: 0, 4: 0, 5: 2, 6: 2, 7: 6}
+    tree = [{"id": i, "parent": p, "solution": i == 7} for i, p in parents.items()]
+    assert [n["id"] for n in rv.prune_tree(tree, 3)] == [0, 1, 2, 6, 7]
+    assert len(rv.prune_tree(tree, None)) == len(rv.prune_tree(tree, 8)) == 8
+
+
 def test_outcome_cpt_from_a_model():
     class CPT:
         support = np.array([5, 0, 9])

@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Literal
 
 import pyarrow.parquet as pq
-from pydantic import Field, NonNegativeInt, PositiveFloat
+from pydantic import Field, NonNegativeInt, PositiveFloat, PositiveInt
 
 from pipeline.atomic import atomic_path
 from pipeline.errors import TableError
@@ -33,6 +33,9 @@ class Params(StrictModel):
     # Ports of --serve: the web viewer (HTTP) and the gRPC server it reads from.
     web_port: int = Field(9090, ge=1, le=65535)
     grpc_port: int = Field(9876, ge=1, le=65535)
+    # Most search-tree nodes drawn per trial (the first in breadth-first order, plus every
+    # solution's path); null draws them all.
+    max_tree_nodes: PositiveInt | None = 300
     # Seconds --serve waits for the viewer to listen.
     serve_timeout_s: PositiveFloat = 20.0
 
@@ -93,6 +96,7 @@ def run(args: argparse.Namespace, params: Params) -> int:
     review = rv.build_review(
         spec, ids, trials, trajectories, explanations,
         intervals=dict(model.intervals), cpt=rv.outcome_cpt(model), rate_hz=params.rate_hz,
+        max_tree_nodes=params.max_tree_nodes,
     )
     with_traj = sum(t.trajectory is not None for t in review.trials)
     log.info("%d trial(s) under review, %d with a trajectory", len(review.trials), with_traj)
