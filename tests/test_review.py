@@ -471,6 +471,8 @@ def test_review_command_end_to_end(cube_data, cube_model, tmp_path, capsys):
     assert whyfail(["review", str(models), "--data", str(root / "data"), "--explanations", str(jsonl),
                     "--trial", "no-such-trial", "--save", str(bad)]) == 2
     assert "no-such-trial" in capsys.readouterr().err and not bad.exists()
+    assert whyfail(["review", str(models), "--failures", "-1", "--save", str(bad)]) == 2
+    assert "--failures must be 0 or more" in capsys.readouterr().err and not bad.exists()
     # --serve: the command prints the loopback address, serves, and stops its server on SIGINT.
     web, grpc = _free_port(), _free_port()
     cmd = [str(Path(sys.executable).with_name("whyfail")), "review", str(models), "--data", str(root / "data"),

@@ -13,7 +13,7 @@ import pyarrow.parquet as pq
 from pydantic import Field, NonNegativeInt, PositiveFloat, PositiveInt
 
 from pipeline.atomic import atomic_path
-from pipeline.errors import TableError
+from pipeline.errors import ParamsError, TableError
 from pipeline.params import StrictModel
 from pipeline.schema import TRAJECTORIES_FILE, TRIALS_FILE
 
@@ -81,6 +81,12 @@ def run(args: argparse.Namespace, params: Params) -> int:
     from pipeline import review as rv
     from pipeline.causal.model import CausalModel
 
+    if args.failures is not None and args.failures < 0:
+        raise ParamsError(f"--failures must be 0 or more, got {args.failures}")
+    for name in ("web_port", "grpc_port"):
+        port = getattr(args, name)
+        if port is not None and not 1 <= port <= 65535:
+            raise ParamsError(f"--{name.replace('_', '-')} must be a port in 1..65535, got {port}")
     model = CausalModel.load(args.model)
     spec = model.spec
     data = Path(args.data or f"data/{spec.name}")
