@@ -272,14 +272,13 @@ def select_trials(
     sources: Sequence[str] | None = None,
 ) -> list[str]:
     """Trial ids to review: the given ids in their order, else the first `failures` explained
-    failures (in the explanations' order) whose source is in `sources`."""
+    failures whose source is in `sources`: those that kept their search tree first (the explain
+    stage keeps it for real trials and trials with a trajectory), each group in file order."""
     if trial_ids:
         return list(dict.fromkeys(str(t) for t in trial_ids))
-    picked = [
-        str(e["trial_id"])
-        for e in explanations
-        if e.get("trial_id") is not None and (not sources or e.get("source") in sources)
-    ]
+    ok = [e for e in explanations if e.get("trial_id") is not None and (not sources or e.get("source") in sources)]
+    ok.sort(key=lambda e: not e.get("tree"))  # stable: file order within each group
+    picked = [str(e["trial_id"]) for e in ok]
     picked = list(dict.fromkeys(picked))
     return picked if failures is None else picked[: max(failures, 0)]
 

@@ -368,6 +368,8 @@ def test_select_trials():
     assert rv.select_trials(recs, failures=2) == ["a", "b"]
     assert rv.select_trials(recs, failures=5, sources=["sim"]) == ["a", "c"]
     assert rv.select_trials(recs, trial_ids=["c", "c", "z"]) == ["c", "z"]
+    recs[2]["tree"] = [{"id": 0, "parent": None}]
+    assert rv.select_trials(recs, failures=2) == ["c", "a"]  # a trial with a tree first
 
 
 # --- bad input ------------------------------------------------------------------------------
