@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import chi2
+from scipy.special import chdtrc  # chi-square survival function, a plain ufunc (fast)
 
 
 @dataclass(frozen=True)
@@ -34,4 +34,4 @@ def g_test(table: np.ndarray) -> TestResult:
     g = 2.0 * float(np.sum(t[nz] * np.log(ratio[nz])))
     g = max(g, 0.0)
     dof = (rx - 1) * (ry - 1) * qz
-    return TestResult(statistic=g, dof=dof, p_value=float(chi2.sf(g, dof)))
+    return TestResult(statistic=g, dof=dof, p_value=float(chdtrc(dof, g)))

@@ -46,13 +46,18 @@ class Marginals:
         self.n = int(self.table.sum())
 
     def of(self, names: list[str] | tuple[str, ...]) -> np.ndarray:
-        """Counts over `names`, axes in the order given."""
+        """Counts over `names`, axes in the order given (summed from the smallest cached
+        marginal that holds them, not from the whole table)."""
         axes = [self.axis[n] for n in names]
         key = tuple(sorted(axes))
         m = self._cache.get(key)
         if m is None:
-            drop = tuple(i for i in range(self.table.ndim) if i not in key)
-            m = self.table.sum(axis=drop) if drop else self.table
+            src_key, src = tuple(range(self.table.ndim)), self.table
+            for k, v in self._cache.items():
+                if v.size < src.size and set(key) <= set(k):
+                    src_key, src = k, v
+            drop = tuple(i for i, a in enumerate(src_key) if a not in key)
+            m = src.sum(axis=drop) if drop else src
             self._cache[key] = m
         order = [key.index(a) for a in axes]
         return np.transpose(m, order) if order != sorted(order) else m
