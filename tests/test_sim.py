@@ -203,3 +203,27 @@ def test_bad_trial_values_are_rejected_before_simulating(cube_sim, sphere_sim):
         sphere_sim.run_trial(sphere_values(0.0, 0.0, "Bowl", float("nan")), trial_rng(12, 0))
     with pytest.raises(SpecError, match="unknown contType 'Cup'"):
         sphere_scene.scaling_for_size("Cup", 0.1)
+
+
+def test_sphere_outcome_same_whether_the_container_is_reused_or_new():
+    # Consecutive trials on the same mesh reuse the container body; others create one.
+    physics = resolve_profile("default", "sphere_dropping")
+    values = {}
+    for k in range(8):
+        rng = trial_rng(13, k)
+        values[k] = {**sample_values(SPHERE, rng), "contType": "Bowl", "scalingFactor": (0.5, 0.8)[k % 2]}
+
+    def run(order):
+        out = {}
+        with Simulator(SPHERE, physics) as sim:
+            for k in order:
+                rng = trial_rng(13, k)
+                sample_values(SPHERE, rng)
+                out[k] = sim.run_trial(values[k], rng)
+        return out
+
+    grouped = run([0, 2, 4, 6, 1, 3, 5, 7])
+    alternating = run(range(8))
+    for k in range(8):
+        assert grouped[k].outcome == alternating[k].outcome
+        np.testing.assert_array_equal(grouped[k].trajectory.positions, alternating[k].trajectory.positions)

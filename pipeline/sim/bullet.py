@@ -104,6 +104,32 @@ class World:
     def remove_body(self, body: int) -> None:
         p.removeBody(body, physicsClientId=self.client)
 
+    def never_sleep(self, body: int) -> None:
+        """Keep a dynamic body awake (Bullet deactivates bodies resting for 2 s otherwise)."""
+        p.changeDynamics(body, -1, activationState=p.ACTIVATION_STATE_DISABLE_SLEEPING, physicsClientId=self.client)
+
+    def place(self, body: int, position, orientation=(0.0, 0.0, 0.0, 1.0)) -> None:
+        """Teleport a body to a pose and stop it."""
+        c = self.client
+        p.resetBasePositionAndOrientation(body, position, orientation, physicsClientId=c)
+        p.resetBaseVelocity(body, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), physicsClientId=c)
+
+    def forget_contacts(self, parking: dict[int, tuple[float, float, float]]) -> None:
+        """Leave no trace of the previous trial on the given bodies: move each to its parking
+        position (far from everything else), take one step there, which drops the pairs and
+        contact points (warm-start impulses) that no longer touch and overwrites the bodies'
+        per-step state, then park them again at rest.
+
+        pybullet leaks ~0.9 KB per created body, so scenes reuse their bodies across trials
+        and call this between trials. (Collision detection alone left differences of 1e-15 m
+        in later trials; the step removes them: trials are bit-identical in any order.)
+        """
+        for body, pos in parking.items():
+            self.place(body, pos)
+        p.stepSimulation(physicsClientId=self.client)
+        for body, pos in parking.items():
+            self.place(body, pos)
+
     def set_material(
         self,
         body: int,

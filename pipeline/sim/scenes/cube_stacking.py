@@ -29,6 +29,8 @@ from pipeline.sim.scenes import Setup
 # Cube edge length (m).
 EDGE = 0.05
 _HALF = EDGE / 2
+# Where the cubes wait between trials: far from each other and 1 m above the table.
+_PARKING = ((-10.0, -2.0, 1.0), (-10.0, 2.0, 1.0))
 # The 8 vertices of a cube centred at the origin, body frame.
 _VERTICES = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * _HALF
 
@@ -49,21 +51,21 @@ class Scene:
     def __init__(self, world: World, physics: PhysicsProfile):
         self.world = world
         self.physics = physics
-        self.shape = world.box_shape((_HALF, _HALF, _HALF))
-        world.set_material(world.plane, physics.table_friction, physics.table_restitution)
-        self.down: int | None = None
-        self.up: int | None = None
-
-    def _clear(self) -> None:
-        # New bodies every trial: no contact cache survives from the previous trial.
-        for b in (self.up, self.down):
-            if b is not None:
-                self.world.remove_body(b)
-        self.up = self.down = None
+        ph, w = physics, world
+        shape = world.box_shape((_HALF, _HALF, _HALF))
+        w.set_material(w.plane, ph.table_friction, ph.table_restitution)
+        self.down = w.add_body(shape, ph.support_mass, _PARKING[0])
+        w.set_material(self.down, ph.support_friction, ph.support_restitution)
+        self.up = w.add_body(shape, ph.body_mass, _PARKING[1])
+        w.set_material(self.up, ph.friction, ph.restitution, ph.rolling_friction, ph.spinning_friction)
+        for b in (self.down, self.up):
+            w.set_damping(b, ph.linear_damping, ph.angular_damping)
+            w.never_sleep(b)
 
     def reset(self, values: dict, rng: np.random.Generator) -> Setup:
         ph, w = self.physics, self.world
-        self._clear()
+        # The same two bodies every trial, with no contact cache left from the previous one.
+        w.forget_contacts({self.down: _PARKING[0], self.up: _PARKING[1]})
         n = rng.standard_normal(6)
         roll, pitch = np.radians(ph.tilt_std_deg * n[0:2])
         yaw = math.radians(ph.yaw_std_deg * n[2])
@@ -72,14 +74,8 @@ class Scene:
         q = quaternion_from_euler(float(roll), float(pitch), yaw)
         z = EDGE + float(values["dropOff"]) + _lowest_vertex_offset(q)
 
-        self.down = w.add_body(self.shape, ph.support_mass, (0.0, 0.0, _HALF))
-        w.set_material(self.down, ph.support_friction, ph.support_restitution)
-        w.set_damping(self.down, ph.linear_damping, ph.angular_damping)
-        self.up = w.add_body(self.shape, ph.body_mass, (float(values["xOff"]), float(values["yOff"]), z), q)
-        w.set_material(
-            self.up, ph.friction, ph.restitution, ph.rolling_friction, ph.spinning_friction
-        )
-        w.set_damping(self.up, ph.linear_damping, ph.angular_damping)
+        w.place(self.down, (0.0, 0.0, _HALF))
+        w.place(self.up, (float(values["xOff"]), float(values["yOff"]), z), q)
         # The spin is about the tilt axis (the gripper fingers letting go unevenly).
         axis = np.array([n[0], n[1], 0.0])
         norm = float(np.linalg.norm(axis)) or 1.0

@@ -160,55 +160,66 @@ def measure_container(vertices: np.ndarray) -> tuple[float, float]:
     return float(2 * np.hypot(vertices[:, 0], vertices[:, 1]).max()), float(vertices[:, 2].max())
 
 
+# Where the sphere waits between trials, and where its container is parked meanwhile.
+_SPHERE_PARKING = (-10.0, 0.0, 1.0)
+_CONTAINER_PARKING = (10.0, 0.0, 0.0)
+
+
 class Scene:
-    """A sphere over one container on a table; one World reused across trials."""
+    """A sphere over one container on a table; one World reused across trials.
+
+    pybullet never frees a mesh shape and leaks ~0.9 KB per body created, and every body in
+    the world costs time at every step. So the scene keeps one sphere body for good, caches
+    the container meshes by (contType, quantised scale) (at most 301 per type over
+    U[0.4, 1]), and keeps the current container's body while consecutive trials use the same
+    mesh: trials sorted by (contType, scalingFactor) create few bodies. Outcomes do not depend
+    on the order either way.
+    """
 
     def __init__(self, world: World, physics: PhysicsProfile):
         self.world = world
         self.physics = physics
-        self.sphere_shape = world.sphere_shape(RADIUS)
-        world.set_material(world.plane, physics.table_friction, physics.table_restitution)
-        # (contType, quantised scale) -> (shape id, contSize, contHeight)
+        ph, w = physics, world
+        w.set_material(w.plane, ph.table_friction, ph.table_restitution)
+        self.sphere = w.add_body(w.sphere_shape(RADIUS), ph.body_mass, _SPHERE_PARKING)
+        w.set_material(self.sphere, ph.friction, ph.restitution, ph.rolling_friction, ph.spinning_friction)
+        w.set_damping(self.sphere, ph.linear_damping, ph.angular_damping)
+        w.never_sleep(self.sphere)
+        # (contType, quantised scale) -> (mesh shape id, contSize, contHeight)
         self._shapes: dict[tuple[str, int], tuple[int, float, float]] = {}
-        self.sphere: int | None = None
+        self._key: tuple[str, int] | None = None
         self.container: int | None = None
         self._rim_radius = 0.0
         self._height = 0.0
         self._floor = 0.0
 
-    def _container_shape(self, cont_type: str, scale: float) -> tuple[int, float, float]:
-        key = (cont_type, int(round(scale / SCALE_STEP)))
+    def _container_shape(self, key: tuple[str, int]) -> tuple[int, float, float]:
         if key not in self._shapes:
-            verts, tris = container_mesh(cont_type, key[1] * SCALE_STEP)
+            verts, tris = container_mesh(key[0], key[1] * SCALE_STEP)
             size, height = measure_container(verts)
             self._shapes[key] = (self.world.mesh_shape(verts, tris), size, height)
         return self._shapes[key]
 
-    def _clear(self) -> None:
-        # New bodies every trial: no contact cache survives from the previous trial.
-        for b in (self.sphere, self.container):
-            if b is not None:
-                self.world.remove_body(b)
-        self.sphere = self.container = None
-
     def reset(self, values: dict, rng: np.random.Generator) -> Setup:
         ph, w = self.physics, self.world
-        self._clear()
         n = rng.standard_normal(5)
         cont_type = str(values["contType"])
         dims = _check_type(cont_type)
-        scale = float(values["scalingFactor"])
-        shape, size, height = self._container_shape(cont_type, scale)
+        key = (cont_type, int(round(float(values["scalingFactor"]) / SCALE_STEP)))
+        shape, size, height = self._container_shape(key)
+        if key != self._key:
+            if self.container is not None:
+                w.remove_body(self.container)
+            self.container = w.add_body(shape, 0.0, _CONTAINER_PARKING)
+            w.set_material(self.container, ph.support_friction, ph.support_restitution)
+            self._key = key
+        # Park the sphere and the container; no contact cache survives the previous trial.
+        w.forget_contacts({self.sphere: _SPHERE_PARKING, self.container: _CONTAINER_PARKING})
+        w.place(self.container, (0.0, 0.0, 0.0))
         self._rim_radius, self._height = size / 2, height
-        self._floor = dims.floor * round(scale / SCALE_STEP) * SCALE_STEP
+        self._floor = dims.floor * key[1] * SCALE_STEP
 
-        self.container = w.add_body(shape, 0.0, (0.0, 0.0, 0.0))
-        w.set_material(self.container, ph.support_friction, ph.support_restitution)
-        self.sphere = w.add_body(
-            self.sphere_shape, ph.body_mass, (float(values["xOff"]), float(values["yOff"]), DROP_HEIGHT + RADIUS)
-        )
-        w.set_material(self.sphere, ph.friction, ph.restitution, ph.rolling_friction, ph.spinning_friction)
-        w.set_damping(self.sphere, ph.linear_damping, ph.angular_damping)
+        w.place(self.sphere, (float(values["xOff"]), float(values["yOff"]), DROP_HEIGHT + RADIUS))
         v = ph.lateral_speed_std * n[0:2]
         spin = ph.spin_std * n[2:5]
         w.set_velocity(self.sphere, (float(v[0]), float(v[1]), 0.0), tuple(float(a) for a in spin))
