@@ -155,10 +155,13 @@ def main() -> None:
             print(f"\nrest detection + early exit vs 8 s full runs, {n} trials: outcomes agree on {agree:.3f}; "
                   f"mean steps {quick.steps.mean():.0f} vs {full.steps.mean():.0f}")
         if args.speed_trials:
-            n = args.speed_trials
-            _, bare = run_random(spec, physics, n, args.seed + 7, record=False)
-            _, rec = run_random(spec, physics, n, args.seed + 7, record=True)
-            print(f"\nspeed, {n} trials, one process: no recording {bare:.0f} trials/s, "
+            # Alternate bare and recording runs three times; medians (the host is shared).
+            n, rates = args.speed_trials, {False: [], True: []}
+            for _ in range(3):
+                for rec in (False, True):
+                    rates[rec].append(run_random(spec, physics, n, args.seed + 7, record=rec)[1])
+            bare, rec = float(np.median(rates[False])), float(np.median(rates[True]))
+            print(f"\nspeed, {n} trials x 3, one process, per CPU-second: no recording {bare:.0f} trials/s, "
                   f"recording 30 Hz {rec:.0f} trials/s, ratio {rec / bare:.2f}")
 
 

@@ -85,11 +85,22 @@ class Simulator:
         speed2, spin2 = ph.rest_speed**2, ph.rest_spin**2
         need = ph.rest_checks
 
-        samples: list[list] = []
+        # One flat tuple per sample: (x, y, z, qx, qy, qz, qw) for each body in turn.
+        pose = w.pose
+        bodies = setup.bodies
+        samples: list[tuple] = []
         times: list[int] = []
+
+        def sample() -> tuple:
+            out: tuple = ()
+            for b in bodies:
+                position, orientation = pose(b)
+                out += position + orientation
+            return out
+
         if record:
             times.append(0)
-            samples.append([w.pose(b) for b in setup.bodies])
+            samples.append(sample())
 
         streak = 0
         outcome: bool | None = None
@@ -100,7 +111,7 @@ class Simulator:
             n += 1
             if record and n >= next_sample:
                 times.append(n)
-                samples.append([w.pose(b) for b in setup.bodies])
+                samples.append(sample())
                 k_sample += 1
                 next_sample = math.ceil(k_sample * per_sample - 1e-9)
             if n % check_every == 0:
@@ -128,7 +139,7 @@ class Simulator:
         if record:
             if times[-1] != n:
                 times.append(n)
-                samples.append([w.pose(b) for b in setup.bodies])
+                samples.append(sample())
             trajectory = _trajectory(self.spec.bodies, times, samples, ph.time_step)
         out_values = dict(values)
         out_values.update(setup.measured)
@@ -175,13 +186,12 @@ def check_values(spec: TaskSpec, values: dict) -> None:
             )
 
 
-def _trajectory(bodies, times: list[int], samples: list[list], dt: float) -> Trajectory:
-    """Pack per-sample [(position, quaternion) per body] into a Trajectory."""
-    arr_p = np.array([[s[0] for s in row] for row in samples], dtype=np.float64)  # (n, B, 3)
-    arr_q = np.array([[s[1] for s in row] for row in samples], dtype=np.float64)  # (n, B, 4)
+def _trajectory(bodies, times: list[int], samples: list[tuple], dt: float) -> Trajectory:
+    """Pack flat per-sample tuples (7 numbers per body: position, quaternion) into a Trajectory."""
+    arr = np.array(samples, dtype=np.float64).reshape(len(samples), len(bodies), 7).transpose(1, 0, 2)
     return Trajectory(
         bodies=tuple(bodies),
         t=np.asarray(times, dtype=np.float64) * dt,
-        positions=np.ascontiguousarray(arr_p.transpose(1, 0, 2)),
-        quaternions=np.ascontiguousarray(arr_q.transpose(1, 0, 2)),
+        positions=np.ascontiguousarray(arr[:, :, :3]),
+        quaternions=np.ascontiguousarray(arr[:, :, 3:]),
     )
