@@ -11,6 +11,7 @@ round of each is compared. Then the stage on every core (trials/s, the paper pro
 time estimate: 20,000 cubes, 800,000 spheres) and peak RSS at growing trial counts.
 
     .venv/bin/python benchmarks/simulate.py [--cube 2000] [--sphere 1000] [--rounds 3]
+        [--trajectories all|failures|fraction|none]
         [--parallel-cube 8000] [--parallel-sphere 4000] [--rss 10000,100000]
 """
 
@@ -35,15 +36,15 @@ from pipeline.tasks import sample_values, trial_rng
 PAPER = {"cube_stacking": 20_000, "sphere_dropping": 800_000}
 
 
-def plan_for(task: str, trials: int, chunk_size: int = 1000):
-    """The plan params.yaml's defaults give this task."""
+def plan_for(task: str, trials: int, chunk_size: int = 1000, trajectories: str | None = None):
+    """The plan the params defaults give this task (optionally another trajectory mode)."""
     p = Params()
     fraction = p.trajectory_fraction
     if isinstance(fraction, dict):
         fraction = fraction.get(task, 1.0)
     return make_plan(
         task, trials, seed=p.seed, profile=p.profile, chunk_size=chunk_size, record_hz=p.record_hz,
-        trajectories=p.trajectories, trajectory_fraction=fraction,
+        trajectories=trajectories or p.trajectories, trajectory_fraction=fraction,
     )
 
 
@@ -76,8 +77,8 @@ def bare_round(plan, steps: list[int]) -> float:
         sim.close()
 
 
-def per_core(task: str, trials: int, rounds: int, prov) -> dict:
-    plan = plan_for(task, trials)
+def per_core(task: str, trials: int, rounds: int, prov, trajectories: str | None = None) -> dict:
+    plan = plan_for(task, trials, trajectories=trajectories)
     stage_s, bare_s = [], []
     steps: list[int] = []
     for _ in range(rounds):
@@ -132,6 +133,8 @@ def main() -> None:
     ap.add_argument("--cube", type=int, default=2000, help="cube trials per round (one core)")
     ap.add_argument("--sphere", type=int, default=1000, help="sphere trials per round (one core)")
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--trajectories", choices=["all", "failures", "fraction", "none"],
+                    help="trajectory mode of the one-core rounds (default: the params default)")
     ap.add_argument("--parallel-cube", type=int, default=8000, help="cube trials on all cores (0: skip)")
     ap.add_argument("--parallel-sphere", type=int, default=4000, help="sphere trials on all cores (0: skip)")
     ap.add_argument("--rss", default="10000,100000", help="cube trial counts for peak RSS ('' to skip)")
@@ -140,12 +143,12 @@ def main() -> None:
     cores = default_workers()
 
     print(f"load average {os.getloadavg()[0]:.1f} on {cores} cores; rates below use CPU time")
-    print(f"one core, best of {args.rounds} alternating rounds")
+    print(f"one core, best of {args.rounds} alternating rounds, trajectories: {args.trajectories or 'params default'}")
     print(f"{'task':16} {'trials':>7} {'steps':>6} {'stage/s':>8} {'bare/s':>8} {'ratio':>6}")
     for task, n in (("cube_stacking", args.cube), ("sphere_dropping", args.sphere)):
         if n <= 0:
             continue
-        r = per_core(task, n, args.rounds, prov)
+        r = per_core(task, n, args.rounds, prov, args.trajectories)
         print(f"{task:16} {n:7d} {r['mean_steps']:6.0f} {r['stage_per_s']:8.0f} {r['bare_per_s']:8.0f} "
               f"{r['ratio']:6.2f}   rounds stage {r['stage_rounds_s']} s, bare {r['bare_rounds_s']} s")
 
