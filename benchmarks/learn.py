@@ -1,15 +1,15 @@
 """Learn from counts vs pgmpy, side by side, on an 800k-row, 8-variable sphere-shaped table.
 
-    .venv/bin/python -u benchmarks/learn.py [--rows 800000] [--baseline-folds 1] [--rss]
+    .venv/bin/python -u benchmarks/learn.py [--rows 800000] [--predict-rows 1000] [--rss]
 
 Prints, for the same data and the same folds:
 - structure: Grow-Shrink from the joint count table vs pgmpy's PC (chi_square);
 - parameters: MLE from counts vs pgmpy's DiscreteMLE (same DAG);
 - 10-fold CV: ours (structure + parameters + pred/logl per fold, from counts) vs pgmpy
-  (DiscreteMLE fit on the training rows + predict of the outcome on the held-out rows; the
-  structure is not re-learned there). pgmpy's predict takes over a minute per fold here, so
-  by default only `--baseline-folds 1` of its folds runs and the time is scaled by 10/N
-  (printed as such);
+  (DiscreteMLE fit on each fold's training rows + predict of the outcome on the held-out
+  rows; the structure is not re-learned there). pgmpy's predict grows faster than linearly
+  with the rows, so it runs on `--predict-rows` held-out rows and is scaled linearly: the
+  printed pgmpy time is a lower bound;
 - p_goal latency (the explain workload); the one-pass read+discretize+count time;
 - with --rss: peak RSS of `whyfail learn` in a subprocess at 800k and 8M rows.
 The table is the planted sphere network of the tests (tests/planted.py), written to Parquet.
@@ -94,7 +94,7 @@ def peak_rss_mb(path: Path, out: Path) -> tuple[float, float]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rows", type=int, default=800_000)
-    ap.add_argument("--baseline-folds", type=int, default=1, help="pgmpy CV folds to run (time scaled to all folds)")
+    ap.add_argument("--predict-rows", type=int, default=1000, help="held-out rows pgmpy predicts (time scaled to all)")
     ap.add_argument("--rss", action="store_true", help="also measure peak RSS at 800k and 8M rows")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
@@ -126,18 +126,23 @@ def main() -> None:
         t_cv, report = best_of(lambda: cross_validate(enc, SPEC, params, model), 1)
         folds = fold_column(enc, params, len(df))
         k = enc.counts.shape[0]
-        runs = min(args.baseline_folds, k)
-        errs, t0 = [], time.perf_counter()
-        for f in range(runs):
-            train, test = df[folds != f], df[folds == f]
-            net = bnlib.mle_fit(train, model.edges, nodes, model.state_names)
-            pred = bnlib.predict(net, test.drop(columns=[model.outcome]))
-            errs.append(float((pred[model.outcome].astype(str).to_numpy() != test[model.outcome].to_numpy()).mean()))
-        t_pcv = (time.perf_counter() - t0) * k / runs
-        scaled = "" if runs == k else f" (measured on {runs} folds, x{k / runs:g})"
-        ours = report["loss"]["pred"]["per_fold"][:runs]
-        print(f"{k}-fold CV  from counts    {t_cv * 1e3:8.1f} ms | pgmpy fit+predict {t_pcv * 1e3:9.1f} ms{scaled} | ratio {t_pcv / t_cv:6.1f}x")
-        print(f"           pred loss ours {np.round(ours, 5).tolist()} vs pgmpy {np.round(errs, 5).tolist()}")
+        t0 = time.perf_counter()
+        nets = [bnlib.mle_fit(df[folds != f], model.edges, nodes, model.state_names) for f in range(k)]
+        t_fits = time.perf_counter() - t0
+        # pgmpy's predict grows faster than linearly with the rows (500 rows 6.4 s, 2000 rows
+        # 44 s here; an 80k-row fold did not finish in 15 min), so it runs on a sample of one
+        # fold and is scaled linearly to every held-out row: a lower bound of its time.
+        test = df[folds == 0].iloc[: args.predict_rows]
+        t0 = time.perf_counter()
+        pred = bnlib.predict(nets[0], test.drop(columns=[model.outcome]))
+        t_pred = time.perf_counter() - t0
+        err = float((pred[model.outcome].astype(str).to_numpy() != test[model.outcome].to_numpy()).mean())
+        t_pcv = t_fits + t_pred * len(df) / len(test)
+        print(
+            f"{k}-fold CV  from counts    {t_cv * 1e3:8.1f} ms | pgmpy >= {t_pcv:9.1f} s ({k} DiscreteMLE fits {t_fits:.1f} s + predict "
+            f"{len(test)} rows {t_pred:.1f} s scaled to {len(df)} rows) | ratio >= {t_pcv / t_cv:6.0f}x"
+        )
+        print(f"           pred loss fold 1: ours {report['loss']['pred']['per_fold'][0]:.5f}, pgmpy on its {len(test)} rows {err:.5f}")
 
         rng = np.random.default_rng(0)
         lat = []
