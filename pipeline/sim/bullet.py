@@ -28,6 +28,11 @@ def quaternion_from_euler(roll: float, pitch: float, yaw: float) -> tuple[float,
     return tuple(p.getQuaternionFromEuler((roll, pitch, yaw)))
 
 
+# Two bodies touch when a contact point's separation is at most this (m); resting contacts
+# sit at about -1e-4.
+TOUCH_DISTANCE = 1e-3
+
+
 @dataclass(frozen=True)
 class Contact:
     """One contact point: the position on body B (world frame, metres) and the normal force (N)."""
@@ -176,12 +181,15 @@ class World:
         return p.getBaseVelocity(body, physicsClientId=self.client)
 
     def contacts(self, a: int, b: int) -> list[Contact]:
-        """Contact points between bodies a and b after the last step."""
+        """Contact points between bodies a and b after the last step, separated by at most
+        TOUCH_DISTANCE (Bullet also reports points up to its breaking threshold apart)."""
         pts = p.getContactPoints(a, b, physicsClientId=self.client)
-        return [Contact(tuple(pt[6]), float(pt[9])) for pt in pts]
+        return [Contact(tuple(pt[6]), float(pt[9])) for pt in pts if pt[8] <= TOUCH_DISTANCE]
 
     def touching(self, a: int, b: int) -> bool:
-        return len(p.getContactPoints(a, b, physicsClientId=self.client)) > 0
+        """Bodies a and b have a contact point separated by at most TOUCH_DISTANCE."""
+        pts = p.getContactPoints(a, b, physicsClientId=self.client)
+        return any(pt[8] <= TOUCH_DISTANCE for pt in pts)
 
     def close(self) -> None:
         if self.client is not None and p.isConnected(self.client):
