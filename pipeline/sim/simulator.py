@@ -54,7 +54,7 @@ class Simulator:
         self, spec: TaskSpec, physics: PhysicsProfile, record_hz: float = 30.0, early_exit: bool = True
     ):
         if record_hz <= 0:
-            raise ValueError(f"record_hz must be positive, got {record_hz}")
+            raise ParamsError(f"record_hz must be positive, got {record_hz}")
         self.spec = spec
         self.physics = physics
         self.record_hz = record_hz
@@ -75,6 +75,11 @@ class Simulator:
         ph, w, scene = self.physics, self.world, self.scene
         early_exit = self.early_exit
         setup = scene.reset(values, rng)
+        if len(setup.bodies) != len(self.spec.bodies):
+            raise SpecError(
+                f"scene {self.spec.scene!r} built {len(setup.bodies)} bodies; "
+                f"task {self.spec.name!r} names {len(self.spec.bodies)}: {', '.join(self.spec.bodies)}"
+            )
         step = w.step_function()
         velocity = w.velocity
         moving = setup.moving
