@@ -48,11 +48,18 @@ class World:
     (see `box_shape`, `sphere_shape`, `mesh_shape`) and reuse them.
     """
 
-    def __init__(self, time_step: float, solver_iterations: int, gravity: float = 9.81):
+    def __init__(
+        self,
+        time_step: float,
+        solver_iterations: int,
+        gravity: float = 9.81,
+        restitution_threshold: float = 0.2,
+    ):
         self.client = p.connect(p.DIRECT)
         self.time_step = time_step
         self.solver_iterations = solver_iterations
         self.gravity = gravity
+        self.restitution_threshold = restitution_threshold
         self._configure()
         self.plane = self._make_plane()
 
@@ -64,6 +71,7 @@ class World:
             numSolverIterations=self.solver_iterations,
             numSubSteps=0,
             deterministicOverlappingPairs=1,
+            restitutionVelocityThreshold=self.restitution_threshold,
             physicsClientId=c,
         )
 

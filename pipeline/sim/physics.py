@@ -43,6 +43,9 @@ class PhysicsProfile(StrictModel):
     restitution: NonNegativeFloat = 0.0
     support_restitution: NonNegativeFloat = 0.0
     table_restitution: NonNegativeFloat = 0.0
+    # Impacts slower than this (m/s, normal relative speed) do not bounce: real materials are
+    # nearly inelastic at low speed. Bullet's default is 0.2.
+    restitution_threshold: NonNegativeFloat = 0.2
     # Velocity damping of moving bodies (1/s, Bullet's defaults are 0.04).
     linear_damping: NonNegativeFloat = 0.04
     angular_damping: NonNegativeFloat = 0.04

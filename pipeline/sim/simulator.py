@@ -60,7 +60,9 @@ class Simulator:
         self.record_hz = record_hz
         self.early_exit = early_exit
         scene_module = load_scene_module(spec.scene)
-        self.world = World(physics.time_step, physics.solver_iterations, physics.gravity)
+        self.world = World(
+            physics.time_step, physics.solver_iterations, physics.gravity, physics.restitution_threshold
+        )
         self.scene = scene_module.Scene(self.world, physics)
         dt = physics.time_step
         self._check_every = max(1, round(1.0 / (physics.check_hz * dt)))
