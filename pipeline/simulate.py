@@ -566,7 +566,8 @@ def _iter_ray(plan: RunPlan, todo: list[int], provenance: dict[str, str], worker
         if os.environ.get("RAY_ADDRESS"):
             ray.init(log_to_driver=False)  # joins the cluster RAY_ADDRESS names
         else:
-            ray.init(include_dashboard=False, log_to_driver=False)  # a local instance
+            # a new local instance (not a cluster `ray start` may have left on this machine)
+            ray.init(address="local", include_dashboard=False, log_to_driver=False)
         started = True
     try:
         task = ray.remote(num_cpus=1)(simulate_chunk)

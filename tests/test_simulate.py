@@ -140,7 +140,7 @@ def _wait_for_chunk(proc: subprocess.Popen, out: Path, timeout: float = 60.0) ->
 
 def test_resume_after_kill(tmp_path, prov):
     out = tmp_path / "run"
-    args = ["simulate", "cube_stacking", "--trials", "300", "--chunk-size", "20", "--seed", "5",
+    args = ["simulate", "cube_stacking", "--trials", "1000", "--chunk-size", "20", "--seed", "5",
             "--workers", "1", "--out", str(out)]
     env = {**os.environ, "CI": "true"}
     proc = subprocess.Popen([sys.executable, "-c", CLI, *args], env=env,
@@ -150,7 +150,7 @@ def test_resume_after_kill(tmp_path, prov):
     proc.wait(timeout=30)
     assert proc.returncode == -signal.SIGKILL
     landed = sorted(out.glob(schema.CHUNK_GLOB))
-    assert 1 <= len(landed) < 15
+    assert 1 <= len(landed) < 50
     # what a crash can leave besides: a temporary file, and a damaged chunk (cut short)
     (out / ".chunk-000099.mcap.abc.tmp").write_bytes(b"partial")
     damaged = landed[0]
@@ -159,8 +159,8 @@ def test_resume_after_kill(tmp_path, prov):
     assert main(args) == 0
     assert not list(out.glob(".chunk-*.tmp"))
     trials, _ = read_folder(out)
-    plan = make_plan("cube_stacking", 300, seed=5, chunk_size=20)
-    assert sorted(trials) == [plan.trial_id(k) for k in range(300)]
+    plan = make_plan("cube_stacking", 1000, seed=5, chunk_size=20)
+    assert sorted(trials) == [plan.trial_id(k) for k in range(1000)]
     # exactly the trials of an uninterrupted run (first two chunks' worth compared)
     ref = tmp_path / "ref"
     run_simulation(make_plan("cube_stacking", 40, seed=5, chunk_size=20), ref, prov, workers=1)
@@ -282,15 +282,16 @@ def test_ray_missing_is_a_clear_error(monkeypatch):
         run_simulation(make_plan("cube_stacking", 1), "unused", {}, executor="ray")
 
 
-def test_ray_executor_gives_the_same_trials(reference, tmp_path, prov):
+def test_ray_executor_gives_the_same_trials(reference, tmp_path, prov, monkeypatch):
+    """Without RAY_ADDRESS the stage starts a local Ray, runs the chunks as tasks, shuts it down."""
     ray = pytest.importorskip("ray")
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
     plan, out, _ = reference
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
-    try:
-        run_simulation(make_plan("cube_stacking", 16, seed=3, chunk_size=8, trajectories="all"), tmp_path, prov,
-                       executor="ray")
-    finally:
-        ray.shutdown()
-    got, _ = read_folder(tmp_path)
-    want, _ = read_folder(out)
-    assert got == {k: want[k] for k in got} and len(got) == 16
+    run_simulation(make_plan("cube_stacking", 16, seed=3, chunk_size=8, trajectories="all"), tmp_path, prov,
+                   executor="ray", workers=2)
+    assert not ray.is_initialized()
+    got, got_traj = read_folder(tmp_path)
+    want, want_traj = read_folder(out)
+    assert len(got) == 16 and got == {k: want[k] for k in got}
+    for tid, tr in got_traj.items():
+        np.testing.assert_array_equal(tr.positions, want_traj[tid].positions)
