@@ -248,6 +248,10 @@ def _params_file(tmp_path: Path, section: dict) -> str:
         (["simulate", "cube_stacking", "--trials", "5"], {"physics": {"default": {"cube_stacking": {"friction": -1}}}},
          "friction"),
         (["simulate", "cube_stacking", "--trials", "5"], {"physics": {"lunar": {}}}, "unknown physics profile 'lunar'"),
+        (["simulate", "cube_stacking", "--trials", "5"], {"trials": {"cube_stackin": 5}},
+         "simulate.trials: unknown task 'cube_stackin'"),
+        (["simulate", "cube_stacking", "--trials", "5"], {"trajectory_fraction": {"cube_stacking": 1.5}},
+         "trajectory_fraction must lie in [0, 1]"),
     ],
 )
 def test_bad_input_exits_2_before_simulating(tmp_path, capsys, argv, section, message):

@@ -105,7 +105,17 @@ def _show_progress() -> bool:
     return sys.stderr.isatty() and os.environ.get("CI", "").lower() not in ("1", "true", "yes")
 
 
+def _check_task_keys(params: Params) -> None:
+    """Per-task params must name known tasks (a typo would otherwise be ignored)."""
+    known = list_tasks()
+    for key, value in (("trials", params.trials), ("trajectory_fraction", params.trajectory_fraction)):
+        for t in value if isinstance(value, dict) else {}:
+            if t not in known:
+                raise ParamsError(f"simulate.{key}: unknown task {t!r}; valid tasks: {', '.join(known)}")
+
+
 def run(args: argparse.Namespace, params: Params) -> int:
+    _check_task_keys(params)
     task = args.task
     trials = args.trials
     if trials is None:
