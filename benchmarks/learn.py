@@ -82,9 +82,10 @@ def discrete_frame(path: Path, model) -> pd.DataFrame:
 
 
 def peak_rss_mb(path: Path, out: Path) -> tuple[float, float]:
+    # VmHWM (peak RSS of this process image); ru_maxrss would carry the parent's peak over exec.
     code = (
-        "import resource, sys; from pipeline.cli import main; rc = main(['learn', sys.argv[1], '--out', sys.argv[2]]);"
-        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)"
+        "import sys; from pipeline.cli import main; rc = main(['learn', sys.argv[1], '--out', sys.argv[2]]);"
+        "print([l.split()[1] for l in open('/proc/self/status') if l.startswith('VmHWM')][0])"
     )
     t = time.perf_counter()
     res = subprocess.run([sys.executable, "-c", code, str(path), str(out)], capture_output=True, text=True, check=True)
