@@ -75,6 +75,11 @@ def run(args: argparse.Namespace, params: Params) -> int:
     for iv in model.intervals.values():
         log.info("%s (%s): %s", iv.name, iv.printed_unit, iv.describe())
     if report:
-        pred, logl = report["loss"]["pred"], report["loss"]["logl"]
-        log.info("%d-fold CV: pred %.5f (sd %s), logl %s nats/row", report["folds"], pred["mean"], pred["sd"], logl["mean"])
+        pred, logl, bdeu = (report["loss"][k] for k in ("pred", "logl", "logl_bdeu"))
+        log.info(
+            "%d-fold CV: pred %.5f (sd %.5f); logl %s nats/row (BDeu %.4f)%s",
+            report["folds"], pred["mean"], pred["sd"] or 0.0,
+            "infinite in some folds" if logl["mean"] is None else f"{logl['mean']:.4f}", bdeu["mean"],
+            f"; {report['fold_arbitrary_orientations']} fold arc(s) oriented as the model" if report["fold_arbitrary_orientations"] else "",
+        )
     return 0
