@@ -1,7 +1,8 @@
 # One top-level key per stage; dvc.yaml lists exactly the keys each stage reads.
 simulate:
-  # Trials per task (the paper's counts); `whyfail simulate --trials N` overrides.
-  trials: {cube_stacking: 20000, sphere_dropping: 800000}
+  # Trials per task: a small default that runs the whole mission in minutes. The paper's
+  # counts (20,000 cubes, 800,000 spheres) are the `paper` run in the README.
+  trials: {cube_stacking: 10000, sphere_dropping: 20000}
   # Trial k draws all its randomness from SeedSequence(seed, spawn_key=(k,)).
   seed: 0
   # Physics profile: default | reality-gap (a stand-in for a real robot).
