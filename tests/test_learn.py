@@ -203,7 +203,7 @@ def test_learn_command_writes_the_artifact_deterministically(tmp_path):
         outs.append(out)
     names = {"network.xmlbif", "model.json", "intervals.json", "support.json", "params.json", "dag.txt", "dag.png", "cv.json", "p_by_category.json"}
     assert {p.name for p in outs[0].iterdir()} == names
-    for n in names - {"dag.png"}:
+    for n in names:
         assert (outs[0] / n).read_bytes() == (outs[1] / n).read_bytes(), n
     assert (outs[0] / "dag.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     m = CausalModel.load(outs[0])
