@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from typing import IO, Any
 
+import orjson
 from mcap.writer import CompressionType, Writer
 
 from pipeline import schema
@@ -74,7 +75,7 @@ class TrialWriter:
             log_time=start,
             publish_time=start,
             sequence=self._count,
-            data=json.dumps(record, separators=(",", ":")).encode(),
+            data=orjson.dumps(record, option=orjson.OPT_SERIALIZE_NUMPY),
         )
         if trajectory is not None:
             self._write_trajectory(trajectory, start, self._count)
@@ -105,7 +106,9 @@ class TrialWriter:
                 log_time=ns,
                 publish_time=ns,
                 sequence=sequence,
-                data=json.dumps({"transforms": transforms}, separators=(",", ":")).encode(),
+                # orjson: exact shortest float repr like json.dumps, ~8x faster (a cube trial's
+                # trajectory encoding was a third of its cost)
+                data=orjson.dumps({"transforms": transforms}),
             )
 
     def add_metadata(self, name: str, data: dict[str, Any]) -> None:
