@@ -116,6 +116,9 @@ def main() -> None:
         df = discrete_frame(path, model)
         t_pc, pc_edges = best_of(lambda: bnlib.pc_structure(df, params.alpha), 1)
         print(f"structure  GS from counts {t_gs * 1e3:8.1f} ms ({s.n_tests} tests) | pgmpy PC chi_square {t_pc * 1e3:8.1f} ms | ratio {t_pc / t_gs:6.1f}x")
+        pc_params = params.model_copy(update={"algorithm": "pc"})
+        t_ourpc, s_pc = best_of(lambda: learn_structure(Marginals(marg_total, nodes), nodes, SPEC, pc_params))
+        print(f"           (PC-stable from counts, algorithm: pc: {t_ourpc * 1e3:.1f} ms, {s_pc.n_tests} tests, same arcs as GS: {s_pc.arcs.keys() == s.arcs.keys()})")
         print(f"           GS arcs: {sorted(s.arcs)}")
         print(f"           PC edges: {sorted(pc_edges)}")
 

@@ -161,3 +161,9 @@ def test_a_function_of_a_randomized_variable_becomes_its_deterministic_child():
     assert {("contType", "contSize"), ("contType", "contHeight")} <= set(m.edges)
     p = m.p_by_category()
     assert p["contCurvature"]["High"] == pytest.approx(p["contType"]["Bowl"], abs=1e-12)
+
+
+@pytest.mark.parametrize("make,task,truth", [(cube_frame, "cube_stacking", CUBE_TRUTH), (sphere_frame, "sphere_dropping", SPHERE_TRUTH)])
+def test_pc_stable_from_the_same_counts_recovers_the_planted_graphs(make, task, truth):
+    m = fit_model(make(100_000, seed=3), load_task(task), LearnParams(algorithm="pc"))
+    assert set(m.edges) == truth

@@ -90,7 +90,9 @@ class Structure:
         return [a for a, b in self.edges if b == node]
 
 
-class _Tester:
+class CITester:
+    """G tests on marginals of one count table, cached by (pair, conditioning set)."""
+
     def __init__(self, marginals: Marginals, alpha: float) -> None:
         self.m, self.alpha = marginals, alpha
         self.cache: dict[tuple, float] = {}
@@ -107,7 +109,7 @@ class _Tester:
         return self.p(x, y, z) > self.alpha
 
 
-def markov_blanket(t: _Tester, x: str, nodes: list[str], whitelisted: list[str] = ()) -> list[str]:
+def markov_blanket(t: CITester, x: str, nodes: list[str], whitelisted: list[str] = ()) -> list[str]:
     """Grow-Shrink Markov blanket of x, in bnlearn's order: grow by scanning the candidates
     and restarting the scan after each addition; shrink likewise after each removal.
     Whitelisted nodes (ends of required arcs) are in the blanket from the start and stay."""
@@ -174,7 +176,7 @@ def grow_shrink(marginals: Marginals, nodes: list[str], knowledge: Knowledge, al
             s.markov_blankets[y] = [x]
         s.deterministic = dict(det)
         return s
-    t = _Tester(marginals, alpha)
+    t = CITester(marginals, alpha)
     required = {frozenset(a) for a in knowledge.required}
     white = {x: [y for y in nodes if frozenset((x, y)) in required] for x in nodes}
     mbs = {x: markov_blanket(t, x, nodes, white[x]) for x in nodes}
@@ -200,7 +202,7 @@ def grow_shrink(marginals: Marginals, nodes: list[str], knowledge: Knowledge, al
     return s
 
 
-def _separating_set(t: _Tester, x: str, y: str, cand: list[str]) -> list[str] | None:
+def _separating_set(t: CITester, x: str, y: str, cand: list[str]) -> list[str] | None:
     for size in range(len(cand) + 1):
         for sub in combinations(cand, size):
             if t.independent(x, y, sub):

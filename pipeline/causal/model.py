@@ -406,8 +406,12 @@ def knowledge_of(spec: TaskSpec, params: LearnParams) -> Knowledge:
 
 
 def learn_structure(marginals: Marginals, nodes: list[str], spec: TaskSpec, params: LearnParams) -> Structure:
-    """Grow-Shrink with the task's background knowledge (undirected arcs are left in
-    `Structure.undirected` for the caller to judge)."""
+    """Grow-Shrink (or PC-stable, `algorithm: pc`) with the task's background knowledge
+    (undirected arcs are left in `Structure.undirected` for the caller to judge)."""
+    if params.algorithm == "pc":
+        from pipeline.causal.pc import pc_stable
+
+        return pc_stable(marginals, nodes, knowledge_of(spec, params), params.alpha)
     return grow_shrink(marginals, nodes, knowledge_of(spec, params), params.alpha)
 
 

@@ -35,8 +35,9 @@ class LearnParams(StrictModel):
     # Interval label prefix per continuous variable (paper: dropOff z, contSize s,
     # contHeight h); default: the name's first letter, lower case.
     labels: dict[str, str] = Field(default_factory=dict)
-    # Structure learning: gs (Grow-Shrink); pgmpy's PC is in benchmarks/learn.py for comparison.
-    algorithm: Literal["gs"] = "gs"
+    # Structure learning: gs (Grow-Shrink, bnlearn's gs: the paper's) or pc (PC-stable, from
+    # the same counts, for comparison).
+    algorithm: Literal["gs", "pc"] = "gs"
     # Significance level of the conditional-independence tests.
     alpha: float = 0.05
     # Arcs the data cannot orient, directed by hand: [[from, to], ...].

@@ -1,0 +1,49 @@
+"""PC-stable structure learning from counts (Spirtes & Glymour; Colombo & Maathuis' order-
+independent variant), offered beside Grow-Shrink (`algorithm: pc`) for comparison.
+
+Skeleton: start from the complete graph; at level l = 0, 1, ... remove x - y when some
+subset S of size l of x's neighbours (as they were at the start of the level) separates
+them, keeping S as their separating set. Then the same background knowledge, v-structures
+and Meek's rules as Grow-Shrink (`gs.orient`), and the same deterministic-children step.
+"""
+
+from __future__ import annotations
+
+from itertools import combinations
+
+from pipeline.causal.counts import Marginals
+from pipeline.causal.gs import Knowledge, Structure, CITester, deterministic_children, orient
+
+
+def pc_stable(marginals: Marginals, nodes: list[str], knowledge: Knowledge, alpha: float = 0.05) -> Structure:
+    """Learn the structure over `nodes` with PC-stable (see module docstring)."""
+    det = deterministic_children(marginals, nodes, knowledge)
+    if det:
+        s = pc_stable(marginals, [n for n in nodes if n not in det], knowledge, alpha)
+        s.nodes = list(nodes)
+        for y, x in det.items():
+            s.arcs[(x, y)] = "deterministic"
+        s.deterministic = dict(det)
+        return s
+    t = CITester(marginals, alpha)
+    adj = {x: [y for y in nodes if y != x] for x in nodes}
+    sepset: dict[frozenset, set[str]] = {}
+    level = 0
+    while any(len(adj[x]) - 1 >= level for x in nodes):
+        frozen = {x: list(adj[x]) for x in nodes}
+        for x in nodes:
+            for y in frozen[x]:
+                if y not in adj[x]:
+                    continue
+                cand = [z for z in frozen[x] if z != y]
+                for sub in combinations(cand, level):
+                    if t.independent(x, y, sub):
+                        adj[x].remove(y)
+                        adj[y].remove(x)
+                        sepset[frozenset((x, y))] = set(sub)
+                        break
+        level += 1
+    edges = {frozenset((x, y)) for x in nodes for y in adj[x]}
+    s = orient(nodes, edges, sepset, knowledge)
+    s.n_tests = len(t.cache)
+    return s
