@@ -278,3 +278,14 @@ def test_table_of_another_task(tmp_path, capsys):
     path = _write(tmp_path, sphere_frame(500), SPHERE)
     rc = main(["learn", str(path), "--task", "cube_stacking", "--out", str(tmp_path / "o")])
     assert rc == 2 and "contType" in capsys.readouterr().err
+
+
+def test_trained_range_of_a_sampled_variable_is_its_sampling_range(sphere):
+    # xOff ~ U[-0.06, 0.06]: the end edges are the range's, so its edge values are inside
+    assert sphere.intervals["xOff"].edges[0] == -0.06 and sphere.intervals["xOff"].edges[-1] == 0.06
+    states, outside = sphere.to_states({"xOff": 0.06, "yOff": -0.06})
+    assert states == {"xOff": "x5", "yOff": "y1"} and outside == []
+    # a measured variable keeps the span observed
+    size = sphere.intervals["contSize"]
+    _, out = size.index(size.edges[-1] + 1e-4)
+    assert out

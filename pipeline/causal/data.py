@@ -24,7 +24,7 @@ from pipeline.causal.counts import bincount_cells, check_size, fold_of_rows
 from pipeline.causal.discretize import Intervals, StreamingQuantiles, make_intervals
 from pipeline.causal.params import LearnParams
 from pipeline.errors import TableError
-from pipeline.tasks import TaskSpec
+from pipeline.tasks import TaskSpec, Variable
 
 BatchSource = Callable[[], Iterator[pa.RecordBatch]]
 
@@ -186,6 +186,22 @@ def _read(source: BatchSource, cols: list[_Column], missing_policy: str, where: 
         yield decoded, ~any_missing
 
 
+def _trained_range(breaks: np.ndarray, var: Variable) -> np.ndarray:
+    """Breaks whose end edges cover the variable's sampling range, if it is drawn uniformly.
+
+    The trained range of a variable the experiment draws from U[lo, hi] is [lo, hi], not the
+    span of the values drawn: a value at the range's edge (the paper's 6 cm sphere offsets)
+    is not outside it. A measured variable's trained range is the span observed.
+    """
+    rng = var.sample_range
+    if rng is None:
+        return breaks
+    out = np.array(breaks, dtype=float)
+    out[0] = min(out[0], rng[0])
+    out[-1] = max(out[-1], rng[1])
+    return out
+
+
 def encode_table(source: BatchSource, spec: TaskSpec, params: LearnParams, where: str = "trials table") -> Encoded:
     """Validate the sim rows of `source`, discretize, and count them (see module docstring)."""
     params.check_against(spec)
@@ -236,7 +252,10 @@ def encode_table(source: BatchSource, spec: TaskSpec, params: LearnParams, where
             for c in cont:
                 sketches[c.name].observe_refine(decoded[c.name][0][keep])
     intervals = {
-        c.name: make_intervals(c.name, sketches[c.name].breaks(), params.label_of(c.name), spec.variable(c.name).unit or "m")
+        c.name: make_intervals(
+            c.name, _trained_range(sketches[c.name].breaks(), spec.variable(c.name)), params.label_of(c.name),
+            spec.variable(c.name).unit or "m",
+        )
         for c in cont
     }
     states = {c.name: list(intervals[c.name].labels) if c.kind == "continuous" else c.states for c in cols}
