@@ -165,16 +165,25 @@ def deterministic_children(marginals: Marginals, nodes: list[str], knowledge: Kn
     return out
 
 
+def with_deterministic_children(learner, marginals: Marginals, nodes: list[str], knowledge: Knowledge, alpha: float) -> Structure | None:
+    """Run `learner` without the deterministic children among `nodes` and attach each to the
+    node it is a function of; None if there are none (then the caller learns as usual)."""
+    det = deterministic_children(marginals, nodes, knowledge)
+    if not det:
+        return None
+    s = learner(marginals, [n for n in nodes if n not in det], knowledge, alpha)
+    s.nodes = list(nodes)
+    for y, x in det.items():
+        s.arcs[(x, y)] = "deterministic"
+        s.markov_blankets[y] = [x]
+    s.deterministic = dict(det)
+    return s
+
+
 def grow_shrink(marginals: Marginals, nodes: list[str], knowledge: Knowledge, alpha: float = 0.05) -> Structure:
     """Learn the structure over `nodes` from the counts in `marginals` (see module docstring)."""
-    det = deterministic_children(marginals, nodes, knowledge)
-    if det:
-        s = grow_shrink(marginals, [n for n in nodes if n not in det], knowledge, alpha)
-        s.nodes = list(nodes)
-        for y, x in det.items():
-            s.arcs[(x, y)] = "deterministic"
-            s.markov_blankets[y] = [x]
-        s.deterministic = dict(det)
+    s = with_deterministic_children(grow_shrink, marginals, nodes, knowledge, alpha)
+    if s is not None:
         return s
     t = CITester(marginals, alpha)
     required = {frozenset(a) for a in knowledge.required}

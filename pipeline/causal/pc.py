@@ -12,18 +12,13 @@ from __future__ import annotations
 from itertools import combinations
 
 from pipeline.causal.counts import Marginals
-from pipeline.causal.gs import Knowledge, Structure, CITester, deterministic_children, orient
+from pipeline.causal.gs import Knowledge, Structure, CITester, orient, with_deterministic_children
 
 
 def pc_stable(marginals: Marginals, nodes: list[str], knowledge: Knowledge, alpha: float = 0.05) -> Structure:
     """Learn the structure over `nodes` with PC-stable (see module docstring)."""
-    det = deterministic_children(marginals, nodes, knowledge)
-    if det:
-        s = pc_stable(marginals, [n for n in nodes if n not in det], knowledge, alpha)
-        s.nodes = list(nodes)
-        for y, x in det.items():
-            s.arcs[(x, y)] = "deterministic"
-        s.deterministic = dict(det)
+    s = with_deterministic_children(pc_stable, marginals, nodes, knowledge, alpha)
+    if s is not None:
         return s
     t = CITester(marginals, alpha)
     adj = {x: [y for y in nodes if y != x] for x in nodes}
