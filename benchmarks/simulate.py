@@ -67,11 +67,21 @@ def bare_round(plan, steps: list[int]) -> float:
     try:
         scene, step = sim.scene, sim.world.step_function()
         t0 = time.process_time()
-        for k, n in enumerate(steps):
-            rng = trial_rng(plan.seed, k)
-            scene.reset(sample_values(plan.spec, rng), rng)
-            for _ in range(n):
-                step()
+        # the same per-chunk order as the stage (by container mesh for spheres): the limit
+        # gets the same body reuse
+        for ks in (plan.chunk_trials(i) for i in range(plan.n_chunks)):
+            draws = {}
+            for k in ks:
+                rng = trial_rng(plan.seed, k)
+                draws[k] = (rng, sample_values(plan.spec, rng))
+            order = list(ks)
+            if sim.order_key(draws[ks.start][1]) is not None:
+                order.sort(key=lambda k: sim.order_key(draws[k][1]))
+            for k in order:
+                rng, values = draws[k]
+                scene.reset(values, rng)
+                for _ in range(steps[k]):
+                    step()
         return time.process_time() - t0
     finally:
         sim.close()

@@ -324,17 +324,30 @@ def simulate_chunk(plan: RunPlan, index: int, provenance: dict[str, str]) -> Chu
     writer = TrialWriter(buf, spec, run_metadata_for(plan, provenance))
     ks = plan.chunk_trials(index)
     successes = capped = steps = 0
+    # Trials are simulated in the scene's preferred order (sphere: by container mesh, which
+    # saves building a container body per trial) and written in trial order; each trial's
+    # outcome depends on its own (seed, k) alone, whatever the order (tested).
+    draws = {}
     for k in ks:
         rng = trial_rng(plan.seed, k)
-        values = sample_values(spec, rng)
+        draws[k] = (rng, sample_values(spec, rng))
+    order = list(ks)
+    if sim.order_key(draws[ks.start][1]) is not None:
+        order.sort(key=lambda k: sim.order_key(draws[k][1]))
+    results = {}
+    for k in order:
+        rng, values = draws.pop(k)
         record = _records(plan, k)
         res = sim.run_trial(values, rng, record=record)
         ok = bool(res.outcome) in goal
         keep = record and not (plan.trajectories == "failures" and ok)
-        writer.write_trial(trial_message(plan, spec, k, res), res.trajectory if keep else None)
+        results[k] = (res, keep)
         successes += ok
         capped += bool(res.capped)
         steps += int(res.steps)
+    for k in ks:
+        res, keep = results.pop(k)
+        writer.write_trial(trial_message(plan, spec, k, res), res.trajectory if keep else None)
     writer.add_metadata(
         schema.CHUNK_METADATA,
         {

@@ -159,6 +159,12 @@ class Simulator:
             trajectory=trajectory,
         )
 
+    def order_key(self, values: dict):
+        """A sort key under which a batch of trials runs fastest (the scene's `order_key`, e.g.
+        the container mesh), or None if order does not matter. Outcomes never depend on it."""
+        key = getattr(self.scene, "order_key", None)
+        return key(values) if key is not None else None
+
     def close(self) -> None:
         """Disconnect the pybullet client."""
         self.world.close()

@@ -200,12 +200,19 @@ class Scene:
             self._shapes[key] = (self.world.mesh_shape(verts, tris), size, height)
         return self._shapes[key]
 
+    @staticmethod
+    def order_key(values: dict) -> tuple[str, int]:
+        """The container mesh a trial needs: trials run in this order reuse the container body
+        (each new body costs time and ~0.7 KB pybullet never frees); outcomes do not depend on
+        the order."""
+        return (str(values["contType"]), int(round(float(values["scalingFactor"]) / SCALE_STEP)))
+
     def reset(self, values: dict, rng: np.random.Generator) -> Setup:
         ph, w = self.physics, self.world
         n = rng.standard_normal(5)
         cont_type = str(values["contType"])
         dims = _check_type(cont_type)
-        key = (cont_type, int(round(float(values["scalingFactor"]) / SCALE_STEP)))
+        key = self.order_key(values)
         shape, size, height = self._container_shape(key)
         if key != self._key:
             if self.container is not None:
