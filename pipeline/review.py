@@ -201,33 +201,6 @@ def scene_bodies(spec: TaskSpec, values: Mapping[str, Any]) -> list[BodyView]:
 
 
 # --- inputs -----------------------------------------------------------------------------
-def read_explanation_records(path, task: str | None = None) -> list[dict[str, Any]]:
-    """The records of an explanations .jsonl file, checked: ReviewError naming the file and
-    line of a line that is not a JSON object with a trial_id, or of another task's record."""
-    records = []
-    try:
-        f = open(path, encoding="utf-8")
-    except FileNotFoundError:
-        raise ReviewError(f"{path}: explanations file not found (run `whyfail explain` first)") from None
-    with f:
-        for n, line in enumerate(f, 1):
-            if not line.strip():
-                continue
-            try:
-                rec = json.loads(line)
-            except json.JSONDecodeError as e:
-                raise ReviewError(f"{path}, line {n}: not valid JSON ({e.msg})") from None
-            if not isinstance(rec, dict) or "trial_id" not in rec:
-                raise ReviewError(f"{path}, line {n}: an explanation record must be an object with a trial_id")
-            if task and rec.get("task") not in (None, task):
-                raise ReviewError(f"{path}, line {n}: record of task {rec.get('task')!r}, expected {task!r}")
-            for key in ("tree", "other_solutions", "changed"):
-                if rec.get(key) is not None and not isinstance(rec[key], list):
-                    raise ReviewError(f"{path}, line {n}: {key!r} must be a list")
-            records.append(rec)
-    return records
-
-
 def trajectories_from_frame(df, bodies: Sequence[str] | None = None) -> dict[str, Trajectory]:
     """Trajectories by trial id from rows of the trajectories table (TRAJECTORIES_SCHEMA).
 

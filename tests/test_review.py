@@ -376,13 +376,16 @@ def test_select_trials():
 def test_bad_explanations_file_names_the_line(tmp_path):
     p = tmp_path / "e.jsonl"
     p.write_text('{"trial_id": "a", "task": "cube_stacking"}\n{"trial_id": "b", \n')
-    with pytest.raises(rv.ReviewError, match=r"e\.jsonl, line 2: not valid JSON"):
-        rv.read_explanation_records(p, "cube_stacking")
+    from pipeline.errors import TableError
+    from pipeline.explain.records import read_explanations_jsonl
+
+    with pytest.raises(TableError, match=r"e\.jsonl, line 2: not valid JSON"):
+        read_explanations_jsonl(p, "cube_stacking")
     p.write_text('{"trial_id": "a", "task": "sphere_dropping"}\n')
-    with pytest.raises(rv.ReviewError, match=r"line 1: record of task 'sphere_dropping'"):
-        rv.read_explanation_records(p, "cube_stacking")
-    with pytest.raises(rv.ReviewError, match="not found"):
-        rv.read_explanation_records(tmp_path / "missing.jsonl")
+    with pytest.raises(TableError, match=r"line 1: record of task 'sphere_dropping'"):
+        read_explanations_jsonl(p, "cube_stacking")
+    with pytest.raises(TableError, match="not found"):
+        read_explanations_jsonl(tmp_path / "missing.jsonl")
 
 
 def test_unknown_trial_is_named(cube_data):

@@ -14,6 +14,7 @@ from pydantic import Field, NonNegativeInt, PositiveFloat, PositiveInt
 
 from pipeline.atomic import atomic_path
 from pipeline.errors import ParamsError, TableError
+from pipeline.explain.records import read_explanations_jsonl
 from pipeline.params import StrictModel
 from pipeline.schema import TRAJECTORIES_FILE, TRIALS_FILE
 
@@ -91,7 +92,7 @@ def run(args: argparse.Namespace, params: Params) -> int:
     spec = model.spec
     data = Path(args.data or f"data/{spec.name}")
     expl_path = Path(args.explanations or f"explanations/{spec.name}.jsonl")
-    explanations = rv.read_explanation_records(expl_path, spec.name)
+    explanations = read_explanations_jsonl(expl_path, spec.name)
     failures = params.failures if args.failures is None else args.failures
     ids = rv.select_trials(explanations, args.trial, failures, params.sources)
     if not ids:

@@ -34,6 +34,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from pipeline.atomic import atomic_path
+from pipeline.errors import TableError
 from pipeline.explain.search import Explainer, SearchResult, Solution
 from pipeline.explain.words import contrast_sentence, no_solution_sentence, success_sentence
 from pipeline.tasks import TaskSpec
@@ -228,7 +229,28 @@ def write_explanations(
     return summary
 
 
-def read_explanations_jsonl(path) -> list[dict[str, Any]]:
-    """The records of an explanations .jsonl file."""
-    with open(path) as f:
-        return [json.loads(line) for line in f if line.strip()]
+def read_explanations_jsonl(path, task: str | None = None) -> list[dict[str, Any]]:
+    """The records of an explanations .jsonl file, checked: TableError naming the file and
+    line of a line that is not a JSON object with a trial_id, or of another task's record."""
+    records = []
+    try:
+        f = open(path, encoding="utf-8")
+    except FileNotFoundError:
+        raise TableError(f"{path}: explanations file not found (run `whyfail explain` first)") from None
+    with f:
+        for n, line in enumerate(f, 1):
+            if not line.strip():
+                continue
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError as e:
+                raise TableError(f"{path}, line {n}: not valid JSON ({e.msg})") from None
+            if not isinstance(rec, dict) or "trial_id" not in rec:
+                raise TableError(f"{path}, line {n}: an explanation record must be an object with a trial_id")
+            if task and rec.get("task") not in (None, task):
+                raise TableError(f"{path}, line {n}: record of task {rec.get('task')!r}, expected {task!r}")
+            for key in ("tree", "other_solutions", "changed"):
+                if rec.get(key) is not None and not isinstance(rec[key], list):
+                    raise TableError(f"{path}, line {n}: {key!r} must be a list")
+            records.append(rec)
+    return records
