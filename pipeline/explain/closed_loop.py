@@ -129,6 +129,7 @@ class LoopTrial:
 
 def _physics_for(row: Mapping[str, Any], task: str):
     """The physics the trial ran with: its recording's run params, else its named profile."""
+    from pipeline.errors import RecordingError
     from pipeline.recording.reader import read_metadata
     from pipeline.sim import PhysicsProfile, resolve_profile
 
@@ -140,7 +141,7 @@ def _physics_for(row: Mapping[str, Any], task: str):
             params = json.loads(params) if isinstance(params, str) else params
             if params and "physics" in params:
                 return PhysicsProfile(**params["physics"])
-        except Exception as e:  # fall back to the named profile, said in the log
+        except (RecordingError, ValueError, TypeError) as e:  # fall back to the named profile, said in the log
             log.warning("%s: cannot read its physics (%s); using profile %r", rec, e, row.get("profile"))
     return resolve_profile(str(row.get("profile") or "default"), task)
 
