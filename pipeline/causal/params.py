@@ -39,7 +39,7 @@ class LearnParams(StrictModel):
     # the same counts, for comparison).
     algorithm: Literal["gs", "pc"] = "gs"
     # Significance level of the conditional-independence tests.
-    alpha: float = 0.05
+    alpha: float = Field(0.05, gt=0, lt=1)
     # Arcs the data cannot orient, directed by hand: [[from, to], ...].
     orient: list[Arc] = Field(default_factory=list)
     # Arcs that must be in the network.
@@ -49,26 +49,14 @@ class LearnParams(StrictModel):
     # Parameter estimator: mle (maximum likelihood) or bdeu (Bayesian, BDeu prior).
     estimator: Literal["mle", "bdeu"] = "mle"
     # Equivalent sample size of the BDeu prior.
-    ess: float = 1.0
+    ess: float = Field(1.0, gt=0)
     cv: CVParams = Field(default_factory=CVParams)
     # Rows with a missing model value: fail (default) or drop them and report the count.
     missing: Literal["fail", "drop"] = "fail"
     # Rows per Parquet batch read.
     batch_size: int = 262_144
 
-    @field_validator("alpha")
-    @classmethod
-    def _alpha(cls, v: float) -> float:
-        if not 0 < v < 1:
-            raise ValueError("alpha must lie in (0, 1)")
-        return v
 
-    @field_validator("ess")
-    @classmethod
-    def _ess(cls, v: float) -> float:
-        if not v > 0:
-            raise ValueError("ess must be positive")
-        return v
 
     @field_validator("bins")
     @classmethod

@@ -38,21 +38,14 @@ class ClosedLoopParams(StrictModel):
     # Seed of the sample and of the values drawn inside solution intervals.
     seed: int = Field(5, ge=0)
     # Also re-simulate the solutions of a stricter search (None: only explain's epsilon).
-    epsilon: float | None = 0.9
-
-    @field_validator("epsilon")
-    @classmethod
-    def _epsilon(cls, v: float | None) -> float | None:
-        if v is not None and not 0.0 < v < 1.0:
-            raise ValueError("closed_loop.epsilon must lie in (0, 1)")
-        return v
+    epsilon: float | None = Field(0.9, gt=0, lt=1)
 
 
 class Params(StrictModel):
     """The `explain` section of params.yaml (also read by `whyfail predict`)."""
 
     # Success threshold: a solution has P(outcome in X_goal | do(solution)) > epsilon.
-    epsilon: float = 0.8
+    epsilon: float = Field(0.8, gt=0, lt=1)
     # A solution's outcome-parent configuration needs at least this many training rows.
     min_support: int = Field(20, ge=0)
     # Search limit: most single-interval steps from the failure, and most nodes generated.
@@ -70,13 +63,6 @@ class Params(StrictModel):
     # with a recorded trajectory) | none.
     trees: str = "reviewable"
     closed_loop: ClosedLoopParams = Field(default_factory=ClosedLoopParams)
-
-    @field_validator("epsilon")
-    @classmethod
-    def _epsilon(cls, v: float) -> float:
-        if not 0.0 < v < 1.0:
-            raise ValueError("epsilon must lie in (0, 1)")
-        return v
 
     @field_validator("trees")
     @classmethod

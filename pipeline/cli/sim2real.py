@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Literal
 
 import pandas as pd
-from pydantic import field_validator
+from pydantic import Field
 
 from pipeline import sim2real
 from pipeline.atomic import atomic_path, write_text
@@ -23,11 +23,11 @@ log = logging.getLogger("whyfail.sim2real")
 
 class Params(StrictModel):
     # Bootstrap resamples behind every interval.
-    resamples: int = 2000
+    resamples: int = Field(2000, ge=100)
     # Seed of the bootstrap and of the re-simulated reference trials.
     seed: int = 0
     # Level of the bootstrap intervals (and of the per-point Wilson intervals).
-    level: float = 0.95
+    level: float = Field(0.95, gt=0, lt=1)
     # Variables whose values identify an evaluation point, per task; a task not listed uses
     # every model variable its real trials record.
     point_variables: dict[str, list[str]] = {
@@ -47,30 +47,9 @@ class Params(StrictModel):
     # point's intervals ("table", in-sample), or none.
     sim_reference: Literal["resimulate", "table", "none"] = "resimulate"
     # Fresh simulated trials per evaluation point (sim_reference: resimulate).
-    sim_trials_per_point: int = 40
+    sim_trials_per_point: int = Field(40, ge=1)
     # Physics profile of the re-simulation (the one the model was learned from).
     sim_profile: str = "default"
-
-    @field_validator("resamples")
-    @classmethod
-    def _resamples(cls, v: int) -> int:
-        if v < 100:
-            raise ValueError(f"need at least 100 bootstrap resamples, got {v}")
-        return v
-
-    @field_validator("level")
-    @classmethod
-    def _level(cls, v: float) -> float:
-        if not 0.0 < v < 1.0:
-            raise ValueError(f"level must lie in (0, 1), got {v}")
-        return v
-
-    @field_validator("sim_trials_per_point")
-    @classmethod
-    def _sim_trials(cls, v: int) -> int:
-        if v < 1:
-            raise ValueError(f"sim_trials_per_point must be positive, got {v}")
-        return v
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
