@@ -4,7 +4,8 @@ A sheet is accepted whole or rejected whole: every problem is collected with its
 and column and raised together as one SheetError. Lengths are in metres; a value outside the
 variable's `physical_range` (typically centimetres typed as metres) is a problem. A variable
 the operator did not record (column absent or cell empty) is stored as missing (null), never
-derived or invented (contCurvature is not filled in from contType, for instance).
+derived or invented (a measured class is not filled in from the category it follows, for
+instance).
 """
 
 from __future__ import annotations

@@ -58,11 +58,8 @@ COLORS = {
 NEUTRAL = (170, 170, 170)
 GHOST_ALPHA = 70
 TABLE_COLOR = (205, 190, 160)
-# Where the 3D view's camera starts, per scene: (eye position, look target), metres.
-EYES = {
-    "cube_stacking": ((0.16, -0.24, 0.17), (0.0, 0.0, 0.06)),
-    "sphere_dropping": ((0.45, -0.75, 0.5), (0.0, 0.0, 0.18)),
-}
+# Where the 3D view's camera starts when the task's geometry sets no `EYE`: (eye, target), m.
+DEFAULT_EYE = ((0.5, -0.7, 0.5), (0.0, 0.0, 0.1))
 
 
 class ReviewError(WhyfailError):
@@ -146,57 +143,30 @@ def _num(values: Mapping[str, Any], var: str) -> float | None:
     return None if math.isnan(f) else f
 
 
-def _cube_stacking_bodies(values: Mapping[str, Any]) -> list[BodyView]:
-    from pipeline.sim.scenes import cube_stacking as scene
+def _eye(spec: TaskSpec):
+    """The task geometry's camera start (eye, look target), else DEFAULT_EYE."""
+    from pipeline.errors import SpecError
+    from pipeline.tasks import get_task
 
-    h = scene.EDGE / 2
-    box = Shape("box", half_size=(h, h, h))
-    # dropOff: the gap between CubeUp's bottom face and CubeDown's top face (untilted release).
-    up_z = scene.EDGE + (_num(values, "dropOff") or 0.0) + h
-    up_xy = (_num(values, "xOff") or 0.0, _num(values, "yOff") or 0.0)
-    return [
-        BodyView("cube_down", box, _color(values, "colorDown"), (0.0, 0.0, h)),
-        BodyView("cube_up", box, _color(values, "colorUp"), (*up_xy, up_z)),
-    ]
+    try:
+        return getattr(get_task(spec.name).geometry(), "EYE", DEFAULT_EYE)
+    except SpecError:
+        return DEFAULT_EYE
 
 
-def _sphere_dropping_bodies(values: Mapping[str, Any]) -> list[BodyView]:
-    from pipeline.sim.scenes import sphere_dropping as scene
-
-    cont_type = str(values.get("contType"))
-    if cont_type not in scene.BASE_DIMENSIONS:
-        cont_type = "Bowl"  # not recorded: drawn as a bowl of the recorded size
-    scale = _num(values, "scalingFactor")
-    if scale is None and _num(values, "contSize") is not None:
-        scale = scene.scaling_for_size(cont_type, _num(values, "contSize"))
-    if scale is None and _num(values, "contHeight") is not None:
-        scale = scene.scaling_for_height(cont_type, _num(values, "contHeight"))
-    verts, tris = scene.container_mesh(cont_type, scale if scale is not None else 1.0)
-    r = scene.RADIUS
-    # DROP_HEIGHT is the sphere's lowest point above the table at release.
-    centre = (_num(values, "xOff") or 0.0, _num(values, "yOff") or 0.0, scene.DROP_HEIGHT + r)
-    return [
-        BodyView("sphere", Shape("sphere", half_size=(r, r, r)), (200, 210, 60), centre),
-        BodyView(
-            "container",
-            Shape("mesh", vertices=np.asarray(verts, dtype=np.float32), triangles=np.asarray(tris, dtype=np.uint32)),
-            _color(values, "contColor"),
-            (0.0, 0.0, 0.0),
-        ),
-    ]
-
-
-# Review geometry per scene (the spec's `scene` key); shapes and constants come from the
-# scene modules of pipeline.sim so the viewer draws what was simulated.
-SCENES = {"cube_stacking": _cube_stacking_bodies, "sphere_dropping": _sphere_dropping_bodies}
+# Public names for the task folders' geometry modules (`pipeline/tasks/<task>/geometry.py`).
+body_color, number = _color, _num
 
 
 def scene_bodies(spec: TaskSpec, values: Mapping[str, Any]) -> list[BodyView]:
     """The bodies of `spec`'s scene at the setup given by `values` (missing values: neutral)."""
+    from pipeline.errors import SpecError
+    from pipeline.tasks import get_task
+
     try:
-        make = SCENES[spec.scene]
-    except KeyError:
-        raise ReviewError(f"task {spec.name!r}: no review geometry for scene {spec.scene!r}") from None
+        make = get_task(spec.name).geometry().bodies
+    except SpecError as e:
+        raise ReviewError(f"task {spec.name!r}: no review geometry ({e})") from None
     return make(values)
 
 
@@ -393,7 +363,7 @@ def solution_values(
         else:
             out[var] = str(label)
     # Measured variables follow from the setup: when the solution changes one, the cause the
-    # experiment drew (e.g. scalingFactor) and the other measured values no longer hold.
+    # experiment drew (a sampled knob) and the other measured values no longer hold.
     if any(spec.variable(v).is_measured for v in e["changed"]):
         for v in spec.variables:
             if v.name not in e["changed"] and (v.is_measured or not v.model):
@@ -814,7 +784,7 @@ def review_blueprint(review: Review) -> rrb.Blueprint:
             )
         )
     tabs: list[Any] = [rrb.Horizontal(*index_views, name="Index")]
-    eye, target = EYES.get(review.spec.scene, ((0.5, -0.7, 0.5), (0.0, 0.0, 0.1)))
+    eye, target = _eye(review.spec)
     for t in review.trials:
         root = trial_root(t.trial_id)
         view3d = rrb.Spatial3DView(

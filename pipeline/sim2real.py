@@ -225,8 +225,8 @@ def point_settings(trials: pd.DataFrame, spec: TaskSpec, point_vars: Sequence[st
     """Per point id, the variables' values every real trial at the point recorded alike.
 
     These are what a re-simulation at the point can set: sampled variables directly (the
-    point's own values, and others such as a constant scalingFactor), measured ones (the
-    sphere's contSize) through the scene knob they derive from (see `measured_knobs`).
+    point's own values, and others such as a constant knob), measured ones through the scene
+    knob they derive from (see `measured_knobs`).
     Variables left out are drawn from the task's sampling.
     """
     real = trials[trials["source"] == "real"]
@@ -442,14 +442,14 @@ def display_factor(model, var: str) -> tuple[float, str]:
 
 
 def axis_label(model, var: str) -> str:
-    """`xOff (cm)` for a continuous variable, the name alone otherwise."""
+    """`<name> (cm)` for a continuous variable, the name alone otherwise."""
     if var in model.intervals:
         return f"{var} ({display_factor(model, var)[1]})"
     return var
 
 
 def state_title(model, var: str, state: str) -> str:
-    """A state as a panel title: `dropOff z2: (1.8, 3.2] cm`, or `contType = Bowl`."""
+    """A state as a panel title: `<name> z2: (1.8, 3.2] cm`, or `<name> = Bowl`."""
     if var not in model.intervals:
         return f"{var} = {state}"
     iv = model.intervals[var]
@@ -506,7 +506,7 @@ def cpt_panels(model, axes: Sequence[str], panel_vars: Sequence[str]) -> list[tu
 
 def point_panels(points: pd.DataFrame, point_vars: Sequence[str], axes: Sequence[str]) -> list[pd.DataFrame]:
     """The points of one robot split by the values of the point variables other than the axes
-    (cube: one panel per dropOff value; sphere: one per container), in point order."""
+    (e.g. one panel per drop height, or per container), in point order."""
     others = [v for v in point_vars if v not in axes]
     if not others:
         return [points]
@@ -516,7 +516,7 @@ def point_panels(points: pd.DataFrame, point_vars: Sequence[str], axes: Sequence
 
 
 def panel_title(model, panel: pd.DataFrame, point_vars: Sequence[str], axes: Sequence[str]) -> str:
-    """`dropOff = 2.0 cm (z2)` / `contType = Bowl, contSize = 14.2 cm (s3), ...`."""
+    """`<name> = 2.0 cm (z2)` / `<name> = Bowl, <name> = 14.2 cm (s3), ...`."""
     parts = []
     first = panel.iloc[0]
     for v in point_vars:
@@ -556,7 +556,7 @@ def simulate_points(
     the point's sampled `settings` (and, given the task's `scene_module`, the knobs of its
     measured ones) and draws every other sampled variable from the task's sampling with a
     generator seeded by (seed, task, the point's settings, i), so results do not depend on
-    point order. A trial whose measured point variables (e.g. a container's contSize)
+    point order. A trial whose measured point variables (e.g. a container's size)
     fall in other intervals than the point's is discarded and counted.
     """
     from pipeline.tasks import sample_values
@@ -588,14 +588,12 @@ def simulate_points(
 
 
 def measured_knobs(spec: TaskSpec, scene_module, fixed: dict[str, Any]) -> dict[str, float]:
-    """Sampled knobs that reproduce the measured values in `fixed` (the sphere's contSize =
-    scalingFactor x the type's base size), through the inverses the scene module provides
-    (the same table the closed loop uses). A knob already in `fixed` is left alone; the
-    first measured variable listed wins when two derive from one knob."""
-    from pipeline.explain.closed_loop import MEASURED_KNOBS
-
+    """Sampled knobs that reproduce the measured values in `fixed`, through the inverses the
+    scene module provides (the spec's `knob`s, as the closed loop uses them). A knob already
+    in `fixed` is left alone; the first measured variable listed wins when two derive from
+    one knob."""
     out: dict[str, float] = {}
-    for name, (knob, selector, inverse) in MEASURED_KNOBS.items():
+    for name, (knob, selector, inverse) in spec.measured_knobs.items():
         if name in fixed and knob not in fixed and knob not in out and selector in fixed and knob in spec.variable_names:
             out[knob] = float(getattr(scene_module, inverse)(fixed[selector], float(fixed[name])))
     return out

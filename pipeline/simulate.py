@@ -7,7 +7,7 @@ Trial k of a run depends on (task, physics profile, seed, k) alone: its randomne
 trial messages is the same whatever the number of workers or the chunk size.
 
 Trial ids are ``f"{task}-{profile}-s{seed}-{k:07d}"`` (k from 0), e.g.
-``cube_stacking-default-s0-0000042``.
+``<task>-default-s0-0000042``.
 """
 
 from __future__ import annotations
@@ -155,8 +155,9 @@ def make_plan(
     [min, max]} and replaces that uniform variable's sampling range. Raises SpecError
     (unknown task or variable) or ParamsError (anything else), naming the bad key.
     """
-    from pipeline.sim import DEFAULT_PROFILES, PhysicsProfile
+    from pipeline.sim import PhysicsProfile, default_profiles
 
+    DEFAULT_PROFILES = default_profiles()
     spec = load_task(task)
     if isinstance(trials, bool) or not isinstance(trials, (int, np.integer)) or trials <= 0:
         raise ParamsError(f"trials must be a positive integer, got {trials!r}")

@@ -11,7 +11,7 @@ from pipeline.explain.closed_loop import prevention_metrics, realize, run_closed
 from pipeline.tasks import load_task, sample_values, trial_rng
 
 def scene():
-    from pipeline.sim.scenes import sphere_dropping
+    from pipeline.tasks.sphere_dropping import scene as sphere_dropping
 
     return sphere_dropping
 

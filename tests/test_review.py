@@ -279,7 +279,7 @@ def test_same_review_same_data(cube_review, tmp_path):
 
 # --- sphere: the container mesh, a ghost container ----------------------------------------
 def test_sphere_setup_mesh_and_ghost(tmp_path):
-    from pipeline.sim.scenes import sphere_dropping as scene
+    from pipeline.tasks.sphere_dropping import scene as scene
 
     size = 2 * scene.BASE_DIMENSIONS["Glass"].rim_radius * 0.5
     values = {"xOff": 0.04, "yOff": 0.0, "contType": "Glass", "scalingFactor": 0.5, "contSize": size,

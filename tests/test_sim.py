@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from pipeline.errors import ParamsError, SpecError
-from pipeline.sim import DEFAULT_PROFILES, PhysicsProfile, Simulator, resolve_profile
-from pipeline.sim.scenes import sphere_dropping as sphere_scene
+from pipeline.sim import PhysicsProfile, Simulator, default_profiles, resolve_profile
+from pipeline.tasks.sphere_dropping import scene as sphere_scene
 from pipeline.tasks import load_task, sample_values, trial_rng
 
 CUBE = load_task("cube_stacking")
@@ -161,8 +161,8 @@ def test_time_cap_flags_the_trial():
 
 
 def test_profiles_resolve_and_reject_unknown_names_and_keys():
-    assert set(DEFAULT_PROFILES) == {"default", "reality-gap"}
-    for name in DEFAULT_PROFILES:
+    assert set(default_profiles()) == {"default", "reality-gap"}
+    for name in default_profiles():
         for task in ("cube_stacking", "sphere_dropping"):
             assert isinstance(resolve_profile(name, task), PhysicsProfile)
     assert resolve_profile("reality-gap", "cube_stacking") != resolve_profile("default", "cube_stacking")

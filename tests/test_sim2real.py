@@ -329,7 +329,7 @@ def test_bootstrap_covers_expected_figure_at_five_trials():
 @pytest.fixture(scope="module")
 def sphere_model():
     from pipeline.causal.params import LearnParams
-    from pipeline.sim.scenes import sphere_dropping as scene
+    from pipeline.tasks.sphere_dropping import scene as scene
 
     spec = load_task("sphere_dropping")
     rng = np.random.default_rng(0)

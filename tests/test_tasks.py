@@ -40,7 +40,7 @@ def test_unknown_variable_lists_valid_names():
 def _raw(name="cube_stacking"):
     from importlib import resources
 
-    return yaml.safe_load(resources.files("pipeline.tasks").joinpath(f"{name}.yaml").read_text())
+    return yaml.safe_load(resources.files(f"pipeline.tasks.{name}").joinpath("task.yaml").read_text())
 
 
 def test_range_with_min_above_max_is_rejected():

@@ -16,8 +16,8 @@
    left, and the rules run again.
 
 0. Deterministic children first: a node that is a function of another in the training data
-   (every state of X seen with a single state of Y, e.g. contCurvature of contType in
-   simulation) breaks faithfulness (Y is independent of everything given X, and X of
+   (every state of X seen with a single state of Y, e.g. a curvature class of a container
+   type in simulation) breaks faithfulness (Y is independent of everything given X, and X of
    everything given Y), and the blanket tests would drop it or its partner at random. Such a
    Y is left out of steps 1-5 and becomes a child of X (origin `deterministic`). Y must not be
    randomized or the outcome; of a one-to-one pair the randomized one, else the earlier in

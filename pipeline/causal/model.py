@@ -128,7 +128,7 @@ class CausalModel:
     def to_states(self, values: dict) -> tuple[dict[str, str], list[str]]:
         """Raw values (metres, categories, outcome bools) -> state names, and the variables
         whose value lies outside the trained range (mapped to the end interval). Variables of
-        the spec that are not model nodes (e.g. scalingFactor) are ignored."""
+        the spec that are not model nodes (experiment-only knobs) are ignored."""
         out: dict[str, str] = {}
         outside: list[str] = []
         spec_vars = set(self.spec.variable_names)

@@ -32,8 +32,8 @@ class LearnParams(StrictModel):
 
     # Equal-frequency intervals per continuous variable; default: the spec's `bins`.
     bins: dict[str, int] = Field(default_factory=dict)
-    # Interval label prefix per continuous variable (paper: dropOff z, contSize s,
-    # contHeight h); default: the name's first letter, lower case.
+    # Interval label prefix per continuous variable (the paper: z for the drop height, s for
+    # the container size, h for its height); default: the name's first letter, lower case.
     labels: dict[str, str] = Field(default_factory=dict)
     # Structure learning: gs (Grow-Shrink, bnlearn's gs: the paper's) or pc (PC-stable, from
     # the same counts, for comparison).

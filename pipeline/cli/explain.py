@@ -1,7 +1,7 @@
 """`whyfail explain`: why did a trial fail, and what would have worked?
 
-One query:   whyfail explain models/cube_stacking xOff=0.015 yOff=0 dropOff=0.05 [--json]
-The stage:   whyfail explain cube_stacking [sphere_dropping ...]  (python stages/explain.py ...)
+One query:   whyfail explain models/<task> NAME=VALUE ... [--json]
+The stage:   whyfail explain TASK [TASK ...]  (python stages/explain.py ...)
              models/<task> + data/<task>/trials.parquet -> explanations/<task>.parquet, .jsonl,
              and the closed-loop re-simulation -> metrics/prevention.json
 """
@@ -22,7 +22,7 @@ from pipeline import schema
 from pipeline.atomic import write_text
 from pipeline.errors import ModelError, ParamsError, QueryError, TableError
 from pipeline.params import StrictModel
-from pipeline.tasks import list_tasks
+from pipeline.tasks import list_tasks, task_defaults
 
 HELP = "explain failures: the closest successful parametrization and a sentence (one query, or every failed trial)"
 log = logging.getLogger("whyfail.explain")
@@ -52,13 +52,9 @@ class Params(StrictModel):
     max_changes: int = Field(8, ge=1)
     max_nodes: int = Field(20000, ge=1)
     # Variables tried first, per task (the others follow in spec order): decides which of
-    # several minimal solutions is "the" closest one (Table I, Example 2).
-    priority: dict[str, list[str]] = Field(
-        default_factory=lambda: {
-            "cube_stacking": ["dropOff", "xOff", "yOff", "colorUp", "colorDown"],
-            "sphere_dropping": ["contSize", "contHeight", "xOff", "yOff", "contType", "contColor"],
-        }
-    )
+    # several minimal solutions is "the" closest one (Table I, Example 2). Default: each task
+    # folder's `defaults.explain.priority`.
+    priority: dict[str, list[str]] = Field(default_factory=lambda: task_defaults("explain", "priority"))
     # Which records keep their search tree: all | reviewable (real trials and simulated trials
     # with a recorded trajectory) | none.
     trees: str = "reviewable"

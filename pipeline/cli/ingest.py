@@ -24,7 +24,7 @@ class Params(StrictModel):
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("sheets", nargs="+", help="operator sheets (CSV), one row a trial")
-    parser.add_argument("--out", required=True, help="output folder, e.g. recordings/real/cube_stacking/")
+    parser.add_argument("--out", required=True, help="output folder, e.g. recordings/real/<task>/")
 
 
 def run(args: argparse.Namespace, params: Params) -> int:

@@ -32,10 +32,10 @@ class Params(StrictModel):
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("trials", help="trials table, e.g. data/sphere_dropping/trials.parquet")
+    parser.add_argument("trials", help="trials table, e.g. data/<task>/trials.parquet")
     parser.add_argument("--task", help="task name (default: the table's task metadata)")
-    parser.add_argument("--out", required=True, help="model folder, e.g. models/sphere_dropping/")
-    parser.add_argument("--metrics", help="also write the CV metrics JSON here, e.g. metrics/learn_sphere_dropping.json")
+    parser.add_argument("--out", required=True, help="model folder, e.g. models/<task>/")
+    parser.add_argument("--metrics", help="also write the CV metrics JSON here, e.g. metrics/learn_<task>.json")
 
 
 def _task_of(path: Path) -> str:

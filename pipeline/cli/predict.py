@@ -27,7 +27,7 @@ def run(args: argparse.Namespace, params: Params) -> int:
     places, items = split_targets(args.targets)
     if len(places) != 1 or not items:
         raise QueryError("predict takes one model folder (or task) and NAME=VALUE items, e.g. "
-                         "whyfail predict models/cube_stacking xOff=0.01 yOff=0 dropOff=0.03")
+                         "whyfail predict models/<task> NAME=VALUE ...")
     m, rec = query_record(places[0], items, params)
     ok = rec["p_now"] > params.epsilon
     if args.json:

@@ -42,7 +42,7 @@ class Params(StrictModel):
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("model", metavar="MODEL_DIR", help="the learned model, e.g. models/cube_stacking")
+    parser.add_argument("model", metavar="MODEL_DIR", help="the learned model, e.g. models/<task>")
     parser.add_argument("--data", metavar="DIR", help="folder of trials.parquet and trajectories.parquet (default: data/TASK)")
     parser.add_argument("--explanations", metavar="FILE", help="explanation records (default: explanations/TASK.jsonl)")
     which = parser.add_mutually_exclusive_group()

@@ -15,6 +15,7 @@ from pipeline import sim2real
 from pipeline.atomic import atomic_path, write_text
 from pipeline.errors import ParamsError, TableError
 from pipeline.params import StrictModel
+from pipeline.tasks import task_defaults
 
 HELP = "Measure the model's sim2real accuracy on the real trials; write metrics and the paper's plots."
 METRICS_FILE = "sim2real.json"
@@ -29,19 +30,14 @@ class Params(StrictModel):
     # Level of the bootstrap intervals (and of the per-point Wilson intervals).
     level: float = Field(0.95, gt=0, lt=1)
     # Variables whose values identify an evaluation point, per task; a task not listed uses
-    # every model variable its real trials record.
-    point_variables: dict[str, list[str]] = {
-        "cube_stacking": ["xOff", "yOff", "dropOff"],
-        "sphere_dropping": ["contType", "contSize", "contHeight", "xOff", "yOff"],
-    }
-    # The two axes of every heatmap.
-    axes: tuple[str, str] = ("xOff", "yOff")
+    # every model variable its real trials record. Default: the task folders' `defaults.sim2real`.
+    point_variables: dict[str, list[str]] = Field(default_factory=lambda: task_defaults("sim2real", "point_variables"))
+    # The two axes of every heatmap: one pair for every task, or per task (a task not listed:
+    # its first two continuous point variables).
+    axes: tuple[str, str] | dict[str, tuple[str, str]] = Field(default_factory=lambda: task_defaults("sim2real", "axes"))
     # Variables given one CPT panel per state, per task (a task not listed: the outcome's
     # parents other than the axes, at most two). The paper's Fig. 6 and 9.
-    cpt_panels: dict[str, list[str]] = {
-        "cube_stacking": ["dropOff"],
-        "sphere_dropping": ["contSize", "contHeight"],
-    }
+    cpt_panels: dict[str, list[str]] = Field(default_factory=lambda: task_defaults("sim2real", "cpt_panels"))
     # The simulated reference at the evaluation points: fresh trials simulated there
     # ("resimulate", held out by construction), the table's own simulated trials in the
     # point's intervals ("table", in-sample), or none.
@@ -59,6 +55,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--out", required=True, type=Path, help="metrics folder: sim2real.json, sim2real_<task>.csv")
     parser.add_argument("--plots", type=Path, help="write the PNG figures into this folder")
+
+
+def axes_of(params: Params, spec) -> tuple[str, str]:
+    """The heatmap axes of task `spec`: params' pair or its entry, else the first two
+    continuous model variables (ParamsError if it has fewer)."""
+    if isinstance(params.axes, tuple):
+        return params.axes
+    if spec.name in params.axes:
+        return tuple(params.axes[spec.name])
+    cont = [v.name for v in spec.model_variables if v.is_continuous]
+    if len(cont) < 2:
+        raise ParamsError(f"sim2real.axes.{spec.name}: not set, and the task has fewer than two continuous variables")
+    return (cont[0], cont[1])
 
 
 def _read_trials(path: Path, task: str) -> pd.DataFrame:
@@ -154,7 +163,7 @@ def run(args: argparse.Namespace, params: Params) -> int:
         args.plots.mkdir(parents=True, exist_ok=True)
         for model, result in results:
             panels = params.cpt_panels.get(result.task)
-            for path in write_task_figures(model, result, args.plots, params.axes, panels):
+            for path in write_task_figures(model, result, args.plots, axes_of(params, model.spec), panels):
                 print(f"wrote {path}")
     args.out.mkdir(parents=True, exist_ok=True)
     for model, result in results:

@@ -18,7 +18,7 @@ from pipeline import __version__
 from pipeline.errors import ParamsError
 from pipeline.params import StrictModel
 from pipeline.simulate import EXECUTORS, TRAJECTORY_MODES, make_plan, run_simulation
-from pipeline.tasks import list_tasks
+from pipeline.tasks import list_tasks, task_defaults
 
 HELP = "simulate trials of a task in pybullet and record them to MCAP (chunked, resumable, parallel)"
 
@@ -26,8 +26,8 @@ HELP = "simulate trials of a task in pybullet and record them to MCAP (chunked, 
 class Params(StrictModel):
     """The `simulate` section of params.yaml."""
 
-    # Trials per task (the paper's counts); --trials overrides.
-    trials: dict[str, PositiveInt] = {"cube_stacking": 20_000, "sphere_dropping": 800_000}
+    # Trials per task (default: each task folder's `defaults.simulate.trials`); --trials overrides.
+    trials: dict[str, PositiveInt] = Field(default_factory=lambda: task_defaults("simulate", "trials"))
     # Seed of the run: trial k draws from SeedSequence(seed, spawn_key=(k,)).
     seed: NonNegativeInt = 0
     # Physics profile: default | reality-gap.
@@ -44,7 +44,7 @@ class Params(StrictModel):
     trajectories: Literal["all", "failures", "fraction", "none"] = "failures"
     # Share kept of the trials the mode selects, one number or per task (bounds 800k-trial runs).
     trajectory_fraction: float | dict[str, float] = Field(
-        default_factory=lambda: {"cube_stacking": 1.0, "sphere_dropping": 0.02}
+        default_factory=lambda: task_defaults("simulate", "trajectory_fraction")
     )
     # Physics overrides: profile -> task -> {PhysicsProfile field: value}.
     physics: dict[str, dict[str, dict[str, Any]]] = {}

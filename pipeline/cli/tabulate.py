@@ -26,7 +26,7 @@ class Params(StrictModel):
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("recordings", nargs="+", help="MCAP files or folders of them (their *.mcap)")
-    parser.add_argument("--out", required=True, help="output folder, e.g. data/cube_stacking/")
+    parser.add_argument("--out", required=True, help="output folder, e.g. data/<task>/")
     parser.add_argument("--task", help="expected task (default: the task of the first trial)")
     parser.add_argument(
         "--salvage",

@@ -8,12 +8,12 @@ stage does). Two placements of a changed continuous variable are tried: the inte
 midpoint, and a value drawn uniformly inside it (per-trial stream of the closed loop's seed).
 A replay of the unchanged trial checks that the re-simulation reproduces the failure.
 
-Measured variables are set through the sampled knob the scene derives them from
-(`MEASURED_KNOBS`): for the sphere task contSize = s * base size of the type and contHeight =
-s * base height, so a target interval of either is an interval of scalingFactor s, and both
-together are the intersection. When that is empty for the container type (a glass cannot
-be both that wide and that low) and the type is actionable, the other types are tried in
-spec order: the paper's reading of "too small and too high" as "take a bowl instead".
+Measured variables are set through the sampled knob the scene derives them from (the spec's
+`knob` of each measured variable, `TaskSpec.measured_knobs`): the scene's inverse maps a
+target interval of a measured variable to an interval of the knob, and several measured
+variables of one knob to the intersection. When that is empty for the selector's category
+and the selector is actionable, its other categories are tried in spec order (the paper's
+reading of "too small and too high" as "take a bowl instead").
 """
 
 from __future__ import annotations
@@ -32,12 +32,6 @@ from pipeline.tasks import TaskSpec, sample_values, trial_rng
 
 log = logging.getLogger(__name__)
 
-# Measured variable -> (sampled knob, variable selecting the inverse, inverse function of the
-# scene module: (selector value, target) -> knob value, increasing in the target).
-MEASURED_KNOBS: dict[str, tuple[str, str, str]] = {
-    "contSize": ("scalingFactor", "contType", "scaling_for_size"),
-    "contHeight": ("scalingFactor", "contType", "scaling_for_height"),
-}
 PLACEMENTS = ("midpoint", "draw")
 # Second spawn-key element of the closed loop's per-trial stream (value draws inside intervals).
 _DRAW_STREAM = 5
@@ -92,11 +86,14 @@ def realize(
             out[name] = (lo + hi) / 2 if placement == "midpoint" else float(rng.uniform(lo, hi))
     if not measured:
         return out
-    knobs = {MEASURED_KNOBS[n][0] for n in measured if n in MEASURED_KNOBS}
-    if len(knobs) != 1 or any(n not in MEASURED_KNOBS for n in measured):
+    # Measured variable -> (sampled knob, variable selecting the inverse, inverse function of
+    # the scene module: (selector value, target) -> knob value, increasing in the target).
+    table = spec.measured_knobs
+    knobs = {table[n][0] for n in measured if n in table}
+    if len(knobs) != 1 or any(n not in table for n in measured):
         return None
     knob = knobs.pop()
-    selector = MEASURED_KNOBS[next(iter(measured))][1]
+    selector = table[next(iter(measured))][1]
     sel_var = spec.variable(selector)
     first = out[selector]
     choices = [first]
@@ -106,7 +103,7 @@ def realize(
     for sel in choices:
         lo, hi = knob_range
         for name, (a, b) in measured.items():
-            inverse = getattr(scene_module, MEASURED_KNOBS[name][2])
+            inverse = getattr(scene_module, table[name][2])
             lo = max(lo, inverse(sel, a))
             hi = min(hi, inverse(sel, b))
         if lo < hi:

@@ -10,7 +10,7 @@ from pipeline.tasks import TaskSpec
 
 
 def parse_assignments(spec: TaskSpec, items: Iterable[str]) -> dict[str, Any]:
-    """`["xOff=0.015", "colorUp=Red"]` -> {"xOff": 0.015, "colorUp": "Red"}, validated.
+    """`["a=0.015", "b=Red"]` -> {"a": 0.015, "b": "Red"} for variables a, b of `spec`, validated.
 
     Continuous values are numbers in the spec's unit (metres); categories are spelled as in
     the spec. QueryError lists the valid names or values on any mistake.

@@ -10,13 +10,14 @@ the order of `priority`, then in spec order for those it does not list.
 Probability of a node: P(outcome in X_goal | do(set), evidence). The changed variables
 (those whose state differs from the failure's) are intervened on; so are the given
 variables that the robot can act on and that a changed variable causes: "everything else
-unchanged" means the robot holds them (a contSize change keeps the contHeight it was given,
-so a fix needing both reads "too small and too high", as in Table I). Given variables that a
-changed variable causes and the robot cannot set (contCurvature under a contType change) are
-released and marginalized. Every other given state is evidence. Consequence for derived
-variables: with contSize and contHeight given, contType is d-separated from inCont, so a
-type change alone cannot fix a failure; when the sizes are not given, do(contType) acts
-through them (marginalized), and a type change can be the fix ("a bowl would have worked").
+unchanged" means the robot holds them (a change of the container's size keeps the height it
+was given, so a fix needing both reads "too small and too high", as in Table I). Given
+variables that a changed variable causes and the robot cannot set (a curvature class under a
+change of the container type) are released and marginalized. Every other given state is
+evidence. Consequence for derived variables: with the measured sizes given, the type is
+d-separated from the outcome, so a type change alone cannot fix a failure; when the sizes are
+not given, do(type) acts through them (marginalized), and a type change can be the fix ("a
+bowl would have worked"). docs/explain.md works these cases through for the shipped tasks.
 """
 
 from __future__ import annotations

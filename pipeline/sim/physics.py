@@ -1,6 +1,7 @@
 """Physics profiles: every knob of the simulated world, typed and frozen.
 
-A profile is a name ("default", "reality-gap") mapping each task to a `PhysicsProfile`.
+A profile is a name ("default", "reality-gap") mapping each task to a `PhysicsProfile`; each
+task folder's `physics.py` holds its own (`PROFILES`), collected by `default_profiles()`.
 The simulate stage picks one with `resolve_profile(name, task)`; its fields can be
 overridden from params.yaml (`PhysicsProfile.model_copy(update=...)` after validation).
 
@@ -70,75 +71,24 @@ class PhysicsProfile(StrictModel):
     time_cap_s: PositiveFloat = 4.0
 
 
-_CUBE_DEFAULT = PhysicsProfile(
-    body_mass=0.025,
-    support_mass=0.025,
-    friction=0.4,
-    support_friction=0.4,
-    table_friction=0.6,
-    restitution=0.5,
-    support_restitution=0.5,
-    table_restitution=0.5,
-    tilt_std_deg=4.0,
-    yaw_std_deg=1.0,
-    lateral_speed_std=0.01,
-    spin_std=0.1,
-    time_cap_s=3.0,
-)
+def default_profiles() -> dict[str, dict[str, PhysicsProfile]]:
+    """Profile name -> task -> physics, from the `PROFILES` of every registered task folder."""
+    from pipeline.tasks import registry
 
-_SPHERE_DEFAULT = PhysicsProfile(
-    body_mass=0.058,
-    friction=0.6,
-    support_friction=0.5,
-    table_friction=0.6,
-    rolling_friction=0.003,
-    spinning_friction=0.001,
-    restitution=0.8,
-    support_restitution=0.55,
-    table_restitution=0.5,
-    lateral_speed_std=0.02,
-    spin_std=1.0,
-    time_cap_s=5.0,
-)
-
-# A stand-in for a real robot: stiffer, bouncier PLA on PLA, a sloppier gripper, lighter parts.
-_CUBE_REALITY_GAP = _CUBE_DEFAULT.model_copy(
-    update=dict(
-        body_mass=0.022,
-        friction=0.3,
-        support_friction=0.3,
-        restitution=0.6,
-        support_restitution=0.6,
-        tilt_std_deg=5.0,
-        yaw_std_deg=2.0,
-        lateral_speed_std=0.02,
-        spin_std=0.3,
-    )
-)
-
-_SPHERE_REALITY_GAP = _SPHERE_DEFAULT.model_copy(
-    update=dict(
-        body_mass=0.056,
-        friction=0.5,
-        support_friction=0.4,
-        rolling_friction=0.002,
-        restitution=0.85,
-        support_restitution=0.6,
-        lateral_speed_std=0.04,
-        spin_std=2.0,
-    )
-)
-
-DEFAULT_PROFILES: dict[str, dict[str, PhysicsProfile]] = {
-    "default": {"cube_stacking": _CUBE_DEFAULT, "sphere_dropping": _SPHERE_DEFAULT},
-    "reality-gap": {"cube_stacking": _CUBE_REALITY_GAP, "sphere_dropping": _SPHERE_REALITY_GAP},
-}
+    out: dict[str, dict[str, PhysicsProfile]] = {}
+    for name, task in registry().items():
+        for profile, physics in task.profiles().items():
+            out.setdefault(profile, {})[name] = physics
+    return out
 
 
 def resolve_profile(
-    name: str, task: str, profiles: dict[str, dict[str, PhysicsProfile]] = DEFAULT_PROFILES
+    name: str, task: str, profiles: dict[str, dict[str, PhysicsProfile]] | None = None
 ) -> PhysicsProfile:
-    """The physics of `task` in profile `name`; ParamsError listing the valid names otherwise."""
+    """The physics of `task` in profile `name` (from the task folders' profiles unless
+    `profiles` is given); ParamsError listing the valid names otherwise."""
+    if profiles is None:
+        profiles = default_profiles()
     if name not in profiles:
         raise ParamsError(f"unknown physics profile {name!r}; valid profiles: {', '.join(sorted(profiles))}")
     by_task = profiles[name]

@@ -21,7 +21,7 @@ class TrialResult:
 
     # Every task variable: the sampled ones as given plus the measured ones (SI units).
     values: dict
-    # The task's outcome (onTop, inCont), measured from the physics at rest.
+    # The task's outcome, measured from the physics at rest.
     outcome: bool
     # Physics steps taken and the simulated time they cover (s).
     steps: int
@@ -33,12 +33,13 @@ class TrialResult:
 
 
 def load_scene_module(scene: str):
-    """The module pipeline.sim.scenes.<scene>; SpecError if there is none."""
+    """The scene module `scene` (a spec's `scene`, e.g. "<task package>.scene"); SpecError if
+    there is none."""
     try:
-        return importlib.import_module(f"pipeline.sim.scenes.{scene}")
+        return importlib.import_module(scene)
     except ModuleNotFoundError as e:
-        if e.name == f"pipeline.sim.scenes.{scene}":
-            raise SpecError(f"no scene module pipeline/sim/scenes/{scene}.py for scene {scene!r}") from None
+        if e.name and scene.startswith(e.name):
+            raise SpecError(f"no scene module {scene!r}") from None
         raise
 
 

@@ -1,12 +1,26 @@
-"""Declarative task specs: the single source of every variable's name, kind, unit, sampling,
-whether the robot can act on it, the outcome and its goal values, and explanation words.
+"""Tasks: the registry of task folders and their declarative specs.
 
-A task is one YAML file beside this module (``<name>.yaml``) plus a scene module
-``pipeline.sim.scenes.<scene>``. Nothing else in the pipeline names a task's variables.
+A task is one folder (a Python package), found through `registry()` like Gymnasium finds its
+environments:
+
+  <package>/task.yaml    the spec: every variable's name, kind, unit, sampling, whether the
+                         robot can act on it, the action it belongs to, the outcome and its goal
+                         values, explanation words, measured-variable knobs, and `defaults`
+                         (per stage: trial count, explain priority, sim2real points, ...)
+  <package>/scene.py     the pybullet scene (`Scene(world, physics)`, see pipeline.sim.scene)
+  <package>/physics.py   its physics profiles (`PROFILES`: profile name -> PhysicsProfile)
+  <package>/geometry.py  how the review draws its bodies (`bodies(values)`, `EYE`)
+
+The folders under this package are registered by themselves; a lab's own task can live in
+its own package and register through the entry point group ``whyfail.tasks`` (name = task
+name, value = the package, e.g. ``pouring = "mylab.pouring"``) or by calling `register`.
+Nothing outside the task folders names a task or its variables.
 """
 
 from __future__ import annotations
 
+import functools
+import importlib
 from dataclasses import dataclass, field
 from importlib import resources
 from typing import Any
@@ -50,7 +64,8 @@ class Variable:
     randomized: bool = False
     # The robot (or operator) can set it before acting.
     actionable: bool = False
-    # Part of the causal model (False for experiment-only knobs like scalingFactor).
+    # Part of the causal model (False for experiment-only knobs, such as a scale drawn to
+    # build a container whose sizes are then measured).
     model: bool = True
     # Default number of equal-frequency intervals (continuous variables).
     bins: int | None = None
@@ -59,6 +74,11 @@ class Variable:
     # Ordered states of an ordinal or categorical variable.
     categories: tuple[str, ...] = ()
     words: Words = field(default_factory=Words)
+    # The action (1, 2, ...) of a multi-action task this variable belongs to; None: the task's.
+    action: int | None = None
+    # A measured variable set through a sampled knob: (knob variable, variable selecting the
+    # scene's inverse, name of the inverse function in the scene module), else None.
+    knob: tuple[str, str, str] | None = None
 
     @property
     def is_continuous(self) -> bool:
@@ -85,13 +105,44 @@ class Outcome:
 
 
 @dataclass(frozen=True)
+class Action:
+    """One action of a multi-action task: its index (1, 2, ...) and its own outcome variable."""
+
+    index: int
+    # A categorical variable of the spec with states `ACTION_STATES`.
+    outcome: str
+    # Noun phrase naming the action's body in sentences ("the third cube").
+    words: str = ""
+
+
+# States of an action's outcome variable: an action after a failed one is not attempted.
+ACTION_SUCCESS, ACTION_FAILURE, NOT_ATTEMPTED = "success", "failure", "not_attempted"
+ACTION_STATES = (ACTION_SUCCESS, ACTION_FAILURE, NOT_ATTEMPTED)
+
+
+@dataclass(frozen=True)
 class TaskSpec:
     name: str
     description: str
+    # The scene module, importable (e.g. "<package>.scene").
     scene: str
     bodies: tuple[str, ...]
     outcome: Outcome
     variables: tuple[Variable, ...]
+    # The actions of a multi-action task, in time order (empty: one action).
+    actions: tuple[Action, ...] = ()
+
+    def action_of(self, name: str) -> int | None:
+        """The action index of variable `name` (None: not tied to an action; the task's
+        outcome comes after every action)."""
+        if name == self.outcome.name:
+            return None
+        return self.variable(name).action
+
+    @property
+    def measured_knobs(self) -> dict[str, tuple[str, str, str]]:
+        """Measured variable -> (sampled knob, selector variable, inverse function name)."""
+        return {v.name: v.knob for v in self.variables if v.knob is not None}
 
     def variable(self, name: str) -> Variable:
         for v in self.variables:
@@ -141,11 +192,14 @@ def _parse_variable(task: str, raw: dict[str, Any]) -> Variable:
     words = raw.get("words") or {}
     unknown = set(raw) - {
         "name", "kind", "unit", "sample", "randomized", "actionable", "model", "bins",
-        "physical_range", "categories", "words",
+        "physical_range", "categories", "words", "action", "knob",
     }
     if unknown:
         raise SpecError(f"task {task!r}, variable {name!r}: unknown keys {sorted(unknown)}")
     pr = raw.get("physical_range")
+    knob = raw.get("knob")
+    if knob is not None and set(knob) != {"variable", "selector", "inverse"}:
+        raise SpecError(f"task {task!r}, variable {name!r}: knob needs exactly variable, selector, inverse")
     return Variable(
         name=name,
         kind=kind,
@@ -164,18 +218,24 @@ def _parse_variable(task: str, raw: dict[str, Any]) -> Variable:
             relation=words.get("relation", ""),
             names={str(k): str(v) for k, v in (words.get("names") or {}).items()},
         ),
+        action=int(raw["action"]) if raw.get("action") is not None else None,
+        knob=(str(knob["variable"]), str(knob["selector"]), str(knob["inverse"])) if knob else None,
     )
 
 
-def parse_task(raw: dict[str, Any]) -> TaskSpec:
-    """Build a TaskSpec from its YAML mapping."""
+def parse_task(raw: dict[str, Any], package: str | None = None) -> TaskSpec:
+    """Build a TaskSpec from its YAML mapping; `scene` is a module of `package` if given."""
     name = raw.get("name", "?")
     try:
         out = raw["outcome"]
+        actions = tuple(
+            Action(index=int(a["index"]), outcome=str(a["outcome"]), words=str(a.get("words", "")))
+            for a in raw.get("actions") or ()
+        )
         spec = TaskSpec(
             name=name,
             description=raw.get("description", ""),
-            scene=raw["scene"],
+            scene=f"{package}.{raw['scene']}" if package else raw["scene"],
             bodies=tuple(raw["bodies"]),
             outcome=Outcome(
                 name=out["name"],
@@ -183,27 +243,140 @@ def parse_task(raw: dict[str, Any]) -> TaskSpec:
                 success_words=out.get("success_words", ""),
             ),
             variables=tuple(_parse_variable(name, v) for v in raw["variables"]),
+            actions=actions,
         )
     except KeyError as e:
         raise SpecError(f"task {name!r}: missing key {e.args[0]!r}") from None
     names = spec.variable_names
     if len(set(names)) != len(names):
         raise SpecError(f"task {name!r}: duplicate variable names in {names}")
+    _check_actions(spec)
     return spec
 
 
+def _check_actions(spec: TaskSpec) -> None:
+    """SpecError unless actions are numbered 1..n, each with a categorical outcome variable of
+    `ACTION_STATES` in its own action, and every variable's action is one of them."""
+    if [a.index for a in spec.actions] != list(range(1, len(spec.actions) + 1)):
+        raise SpecError(f"task {spec.name!r}: actions must be numbered 1, 2, ... in order")
+    indices = {a.index for a in spec.actions}
+    for v in spec.variables:
+        if v.action is not None and v.action not in indices:
+            raise SpecError(f"task {spec.name!r}, variable {v.name!r}: action {v.action} is not declared")
+    for a in spec.actions:
+        v = spec.variable(a.outcome)
+        if v.action != a.index or tuple(v.categories) != ACTION_STATES:
+            raise SpecError(
+                f"task {spec.name!r}: outcome {a.outcome!r} of action {a.index} must be a variable of "
+                f"action {a.index} with categories {list(ACTION_STATES)}"
+            )
+
+
+# --- the registry -------------------------------------------------------------------------
+ENTRY_POINT_GROUP = "whyfail.tasks"
+SPEC_FILE = "task.yaml"
+
+
+@dataclass(frozen=True)
+class Task:
+    """A registered task folder: a package holding task.yaml, scene.py, physics.py, geometry.py."""
+
+    name: str
+    package: str
+
+    def _raw(self) -> dict[str, Any]:
+        return _read_spec(self.package)
+
+    def spec(self) -> TaskSpec:
+        """The task's spec (its `scene` resolved to the folder's module)."""
+        spec = parse_task(self._raw(), self.package)
+        if spec.name != self.name:
+            raise SpecError(f"{self.package}/{SPEC_FILE}: names task {spec.name!r}, registered as {self.name!r}")
+        return spec
+
+    def defaults(self, stage: str) -> dict[str, Any]:
+        """The folder's defaults for `stage` (task.yaml `defaults.<stage>`), {} if none."""
+        return dict((self._raw().get("defaults") or {}).get(stage) or {})
+
+    def module(self, name: str):
+        """The folder's module `name` (scene, physics, geometry); SpecError if it has none."""
+        full = f"{self.package}.{name}"
+        try:
+            return importlib.import_module(full)
+        except ModuleNotFoundError as e:
+            if e.name == full:
+                raise SpecError(f"task {self.name!r}: its folder {self.package} has no module {name}.py") from None
+            raise
+
+    def profiles(self) -> dict[str, Any]:
+        """Physics profile name -> PhysicsProfile (the folder's physics.PROFILES)."""
+        return dict(self.module("physics").PROFILES)
+
+    def geometry(self):
+        """The folder's review geometry module (`bodies(values)`, `EYE`)."""
+        return self.module("geometry")
+
+
+@functools.lru_cache(maxsize=None)
+def _read_spec(package: str) -> dict[str, Any]:
+    try:
+        text = resources.files(package).joinpath(SPEC_FILE).read_text()
+    except (ModuleNotFoundError, FileNotFoundError) as e:
+        raise SpecError(f"task package {package!r}: no {SPEC_FILE} ({e})") from None
+    return yaml.safe_load(text)
+
+
+_REGISTERED: dict[str, str] = {}
+
+
+def register(name: str, package: str) -> None:
+    """Register the task folder `package` (an importable package with task.yaml) as `name`."""
+    _REGISTERED[name] = package
+    registry.cache_clear()
+
+
+@functools.lru_cache(maxsize=None)
+def registry() -> dict[str, Task]:
+    """Every task, by name (sorted): the folders of this package holding task.yaml, the
+    ``whyfail.tasks`` entry points, and the `register` calls."""
+    found: dict[str, str] = {}
+    for entry in resources.files(__package__).iterdir():
+        if entry.is_dir() and entry.joinpath(SPEC_FILE).is_file():
+            found[entry.name] = f"{__package__}.{entry.name}"
+    from importlib.metadata import entry_points
+
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        found[ep.name] = ep.value
+    found.update(_REGISTERED)
+    return {name: Task(name, found[name]) for name in sorted(found)}
+
+
+def get_task(name: str) -> Task:
+    """The registered task `name`; SpecError listing the valid names if it is unknown."""
+    tasks = registry()
+    if name not in tasks:
+        raise SpecError(f"unknown task {name!r}; valid tasks: {', '.join(tasks)}")
+    return tasks[name]
+
+
 def list_tasks() -> list[str]:
-    """Names of the tasks that ship with whyfail."""
-    files = resources.files(__package__).iterdir()
-    return sorted(f.name[: -len(".yaml")] for f in files if f.name.endswith(".yaml"))
+    """Names of the registered tasks."""
+    return list(registry())
 
 
 def load_task(name: str) -> TaskSpec:
     """The spec of task `name`; SpecError listing the valid names if it is unknown."""
-    if name not in list_tasks():
-        raise SpecError(f"unknown task {name!r}; valid tasks: {', '.join(list_tasks())}")
-    text = resources.files(__package__).joinpath(f"{name}.yaml").read_text()
-    return parse_task(yaml.safe_load(text))
+    return get_task(name).spec()
+
+
+def task_defaults(stage: str, key: str) -> dict[str, Any]:
+    """Task name -> its folder's `defaults.<stage>.<key>`, for the tasks that set it."""
+    out = {}
+    for name, task in registry().items():
+        d = task.defaults(stage)
+        if key in d:
+            out[name] = d[key]
+    return out
 
 
 def sample_values(spec: TaskSpec, rng: np.random.Generator) -> dict[str, Any]:

@@ -1,6 +1,5 @@
-"""One module per scene, named by a task spec's `scene` key.
-
-A scene module defines `Scene(world, physics)` with:
+"""The scene protocol. A task folder's scene module (the spec's `scene` key, e.g. `scene` for
+`pipeline/tasks/<task>/scene.py`) defines `Scene(world, physics)` with:
   reset(values, rng) -> Setup   remove the previous trial's bodies, build this trial's bodies
                                 (release perturbation drawn from `rng` only) and measure the
                                 measured variables;
@@ -25,5 +24,5 @@ class Setup:
     moving: tuple[int, ...]
     # Rest is not checked before this much simulated time (s): the free fall.
     settle_after_s: float
-    # Measured task variables (e.g. contSize), SI units.
+    # Measured task variables, SI units.
     measured: dict = field(default_factory=dict)

@@ -24,7 +24,7 @@ import numpy as np
 
 from pipeline.sim.bullet import World, quaternion_from_euler
 from pipeline.sim.physics import PhysicsProfile
-from pipeline.sim.scenes import Setup
+from pipeline.sim.scene import Setup
 
 # Cube edge length (m).
 EDGE = 0.05

@@ -3,7 +3,12 @@
 # CubeDown's centre at release.
 name: cube_stacking
 description: Stack CubeUp on top of CubeDown by releasing it above the lower cube.
-scene: cube_stacking
+scene: scene
+# Defaults per stage (params.yaml overrides them).
+defaults:
+  simulate: {trials: 20000, trajectory_fraction: 1.0}
+  explain: {priority: [dropOff, xOff, yOff, colorUp, colorDown]}
+  sim2real: {point_variables: [xOff, yOff, dropOff], cpt_panels: [dropOff], axes: [xOff, yOff]}
 bodies: [cube_down, cube_up]
 outcome:
   name: onTop

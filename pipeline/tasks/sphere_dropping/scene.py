@@ -34,7 +34,7 @@ import numpy as np
 from pipeline.errors import SpecError
 from pipeline.sim.bullet import World
 from pipeline.sim.physics import PhysicsProfile
-from pipeline.sim.scenes import Setup
+from pipeline.sim.scene import Setup
 
 # Sphere diameter 6.6 cm (a tennis ball).
 RADIUS = 0.033

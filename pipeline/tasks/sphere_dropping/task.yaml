@@ -3,7 +3,12 @@
 # container's axis at release, 0.4 m above the table.
 name: sphere_dropping
 description: Drop a sphere from 0.4 m into a container (glass, plate or bowl).
-scene: sphere_dropping
+scene: scene
+# Defaults per stage (params.yaml overrides them).
+defaults:
+  simulate: {trials: 800000, trajectory_fraction: 0.02}
+  explain: {priority: [contSize, contHeight, xOff, yOff, contType, contColor]}
+  sim2real: {point_variables: [contType, contSize, contHeight, xOff, yOff], cpt_panels: [contSize, contHeight], axes: [xOff, yOff]}
 bodies: [sphere, container]
 outcome:
   name: inCont
@@ -49,6 +54,8 @@ variables:
     kind: continuous
     unit: m
     sample: {measured: diameter of the scaled container's rim}
+    # Set through scalingFactor: the scene's inverse for the container type.
+    knob: {variable: scalingFactor, selector: contType, inverse: scaling_for_size}
     actionable: true
     bins: 5
     physical_range: [0.01, 1.0]
@@ -57,6 +64,7 @@ variables:
     kind: continuous
     unit: m
     sample: {measured: height of the scaled container}
+    knob: {variable: scalingFactor, selector: contType, inverse: scaling_for_height}
     actionable: true
     bins: 5
     physical_range: [0.001, 1.0]
