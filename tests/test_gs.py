@@ -167,3 +167,106 @@ def test_a_function_of_a_randomized_variable_becomes_its_deterministic_child():
 def test_pc_stable_from_the_same_counts_recovers_the_planted_graphs(make, task, truth):
     m = fit_model(make(100_000, seed=3), load_task(task), LearnParams(algorithm="pc"))
     assert set(m.edges) == truth
+
+
+# --- bnlearn's gs rules (R/backend-indep.R: neighbour, vstruct.detect, vstruct.apply) -------
+class ScriptedTester:
+    """A CITester whose independences are given by hand: (x, y, conditioning set) -> p."""
+
+    def __init__(self, independent: dict, alpha: float = 0.05) -> None:
+        self.alpha = alpha
+        self.ind = {(frozenset(k[:2]), frozenset(k[2])): p for k, p in independent.items()}
+        self.cache: dict = {}
+
+    def p(self, x, y, z) -> float:
+        key = (frozenset((x, y)), frozenset(z))
+        self.cache[key] = p = self.ind.get(key, 0.001)
+        return p
+
+    def independent(self, x, y, z) -> bool:
+        return self.p(x, y, z) > self.alpha
+
+
+def test_neighbourhood_tie_tests_both_blankets():
+    # MB(x) - {y} = {a}, MB(y) - {x} = {b}: same size. Only {b} separates x and y.
+    from pipeline.causal.gs import neighbourhood, symmetric
+
+    mbs = {"x": ["y", "a"], "y": ["x", "b"], "a": ["x"], "b": ["y"]}
+    t = ScriptedTester({("x", "y", ("b",)): 0.6})
+    nb = {n: neighbourhood(t, n, mbs, [], set()) for n in mbs}
+    # x's pass tests MB(y) - {x} (bnlearn's smaller() returns its second argument on a tie)
+    assert "y" not in nb["x"] and "x" in nb["y"]
+    assert "y" not in symmetric(nb, list(mbs))["x"]  # filter AND: either pass removes it
+    # with {a} as the separator instead, y's pass removes it
+    t = ScriptedTester({("x", "y", ("a",)): 0.6})
+    nb = {n: neighbourhood(t, n, mbs, [], set()) for n in mbs}
+    assert "y" in nb["x"] and "x" not in nb["y"]
+
+
+def test_neighbourhood_of_a_single_candidate_is_kept_untested_and_forbidden_pairs_dropped():
+    from pipeline.causal.gs import neighbourhood
+
+    t = ScriptedTester({("x", "y", ()): 0.9})
+    assert neighbourhood(t, "x", {"x": ["y"], "y": ["x"]}, [], set()) == ["y"]
+    mbs = {"x": ["y", "a"], "y": ["x"], "a": ["x"]}
+    assert neighbourhood(ScriptedTester({}), "x", mbs, [], {("x", "a"), ("a", "x")}) == ["y"]
+
+
+def test_vstructure_conditions_on_the_middle_node_and_takes_the_second_blanket_on_a_tie():
+    from pipeline.causal.gs import vstructure_test
+
+    # x - z - y; MB(x) - {z, y} = {a}, MB(y) - {z, x} = {b}
+    mbs = {"x": ["z", "y", "a"], "y": ["z", "x", "b"]}
+    # dependent given {z} and {z, b}; independent given {z, a}: bnlearn tests {b}: v-structure
+    is_v, p = vstructure_test(ScriptedTester({("x", "y", ("z", "a")): 0.5}), mbs)("x", "z", "y")
+    assert is_v and p == pytest.approx(0.001)
+    is_v, _ = vstructure_test(ScriptedTester({("x", "y", ("z", "b")): 0.5}), mbs)("x", "z", "y")
+    assert not is_v
+    # x independent of y given z alone: no v-structure, whatever the blankets
+    assert not vstructure_test(ScriptedTester({("x", "y", ("z",)): 0.3}), mbs)("x", "z", "y")[0]
+    # x, y marginally independent does not make a v-structure: z is always in the set
+    assert vstructure_test(ScriptedTester({("x", "y", ()): 0.9}), mbs)("x", "z", "y")[0]
+
+
+def test_conflicting_vstructures_apply_by_increasing_p_value():
+    # a - b - c - d: a -> b <- c and b -> c <- d disagree on b - c; the lower p wins.
+    adj = {frozenset(e) for e in [("a", "b"), ("b", "c"), ("c", "d")]}
+    for p_abc, p_bcd, winner in [(0.001, 0.01, ("c", "b")), (0.01, 0.001, ("b", "c"))]:
+        ps = {("a", "b", "c"): p_abc, ("b", "c", "d"): p_bcd}
+        s = orient(["a", "b", "c", "d"], adj, {}, Knowledge(), detect=lambda x, z, y: ((x, z, y) in ps, ps.get((x, z, y), 1.0)))
+        assert s.arcs[winner] == "v-structure" and winner[::-1] not in s.arcs
+    # the last one: b -> c <- d applied, a -> b <- c skipped (c -> b is no longer possible)
+    assert s.arcs == {("b", "c"): "v-structure", ("d", "c"): "v-structure"} and s.undirected == [("a", "b")]
+
+
+def test_pure_data_run_recovers_the_planted_sphere_cpdag_where_the_old_rule_did_not():
+    # Knowledge off: only the data. The planted graph's equivalence class has the four
+    # arcs into inCont (v-structures: xOff, yOff, contSize, contHeight pairwise unshielded)
+    # and contType's three edges undirected. The rule that only tested pairs in each other's
+    # Markov blanket turned inCont -> contHeight and pointed arcs into contType (randomized).
+    from pipeline.causal.counts import Marginals
+    from pipeline.causal.data import encode_table, frame_source
+    from pipeline.causal.model import knowledge_of
+
+    spec = load_task("sphere_dropping")
+    params = LearnParams(knowledge=False, cv={"folds": 0})
+    df = sphere_frame(30_000, seed=0)
+    cols = ["trial_id", "source", *spec.model_nodes]
+    enc = encode_table(frame_source(df[cols], params.batch_size), spec, params, "planted")
+    k = knowledge_of(spec, params)
+    assert k.sink is None and k.roots == ()
+    s = grow_shrink(Marginals(enc.total, enc.nodes), enc.nodes, k, 0.05)
+    assert set(s.arcs) == {(v, "inCont") for v in ("xOff", "yOff", "contSize", "contHeight")}
+    assert set(s.arcs.values()) == {"v-structure"}
+    assert set(s.undirected) == {("contType", "contSize"), ("contType", "contHeight"), ("contType", "contCurvature")}
+
+
+def test_knowledge_false_is_a_learn_param_and_defaults_on():
+    assert LearnParams().knowledge is True
+    spec = load_task("sphere_dropping")
+    from pipeline.causal.model import knowledge_of
+
+    k = knowledge_of(spec, LearnParams(forbidden=[("xOff", "yOff")]))
+    assert k.sink == "inCont" and "xOff" in k.roots
+    k = knowledge_of(spec, LearnParams(knowledge=False, forbidden=[("xOff", "yOff")]))
+    assert k.sink is None and k.roots == () and k.forbidden == (("xOff", "yOff"),)

@@ -1,19 +1,39 @@
 """Grow-Shrink structure learning (Margaritis & Thrun) from counts, as bnlearn's `gs`.
 
-1. Markov blanket of each node: grow (add every node dependent on it given the blanket so
-   far, until nothing changes), then shrink (remove every member independent of it given the
-   rest), scanning in the order of the nodes as bnlearn's `gs.markov.blanket` does. Blankets
-   are made symmetric (a pair stays only if each is in the other's blanket).
-2. Neighbours: y in MB(x) is a neighbour of x unless some subset S of the smaller of
-   MB(x) - {y}, MB(y) - {x} separates them (the subset is kept as their separating set).
-3. Background knowledge (`Knowledge`): forbidden arcs (the spec's randomized variables get
-   no parents, the outcome no children, plus params' `forbidden`) orient or remove edges;
-   required arcs are added.
-4. V-structures: x - z - y with x, y not adjacent, x and y in each other's blanket and z not
-   in their separating set becomes x -> z <- y (skipped where it contradicts knowledge or an
-   earlier orientation).
-5. Meek's rules R1-R4 propagate orientations; then params' `orient` list directs what is
-   left, and the rules run again.
+Each step follows the named function of bnlearn 5.2 (R/grow-shrink.R, R/backend-indep.R,
+R/utils-misc.R, src/learning/rinterface/bn.recovery.c, src/tests/rinterface/allsubs.test.c,
+src/graphs/rinterface/cpdag.c). Background knowledge plays bnlearn's blacklist and
+whitelist: the spec's randomized variables get no parents, the outcome no children, plus
+params' `forbidden` (the blacklist) and `required` (the whitelist; as `build.blacklist`
+does, the reverse of a required arc is forbidden).
+
+1. Markov blanket of each node (`gs.markov.blanket`): whitelisted partners first; grow by
+   scanning the other nodes in node order, adding the first one dependent on the target
+   given the blanket so far and restarting the scan; then shrink likewise, removing the
+   first member independent given the rest (whitelisted members stay).
+   Blankets made symmetric (`bn.recovery(mb = TRUE)`, filter AND: a pair stays only if each
+   is in the other's blanket).
+2. Neighbours (`neighbour`): the candidates of x are MB(x), less the nodes with both arcs
+   forbidden, plus the whitelisted ones; with at most one candidate, it is the
+   neighbourhood. Otherwise each candidate y (not whitelisted) is dropped if some subset of
+   `smaller(MB(x) - {y}, MB(y) - {x})` (sizes 0, 1, ...) separates them; `smaller` returns
+   its second argument on a tie, so x's own pass tests MB(y) - {x} and y's pass MB(x) - {y}.
+   Neighbourhoods made symmetric (`bn.recovery`, filter AND): an edge stays only if both
+   passes keep it, so on a tie a separating subset of either blanket removes it.
+3. Arcs (`learn.arc.directions`): every edge in both directions, less the forbidden ones;
+   an edge left with one direction is directed by knowledge (origin `knowledge`, or
+   `required`).
+4. V-structures (`vstruct.detect`, the branch without stored separating sets, which is the
+   one `gs` takes): for every node z in node order and every pair x, y (node order) of nodes
+   with an arc into z (undirected or directed towards z), x and y not adjacent: x -> z <- y
+   if x and y are dependent given {z} and given {z} plus every subset of
+   `smaller(MB(x) - {z, y}, MB(y) - {z, x})` (`allsubs.test(fixed = z)`; on a tie MB(y)).
+   Then (`vstruct.apply`) the v-structures are applied by increasing largest p-value of
+   their tests (stable), each skipped if an arc of it is already directed the other way or
+   if it would close a directed cycle.
+5. Propagation (`cpdag.backend(fix = TRUE)`: the directed arcs are kept, then step 3 of
+   cpdag.c, Meek's rules): Meek's rules R1-R4 direct what they imply; then params' `orient`
+   list directs what is left, and the rules run again.
 
 0. Deterministic children first: a node that is a function of another in the training data
    (every state of X seen with a single state of Y, e.g. contCurvature of contType in
@@ -21,9 +41,9 @@
    everything given Y), and the blanket tests would drop it or its partner at random. Such a
    Y is left out of steps 1-5 and becomes a child of X (origin `deterministic`). Y must not be
    randomized or the outcome; of a one-to-one pair the randomized one, else the earlier in
-   node order, stays the parent.
+   node order, stays the parent. (Not in bnlearn.)
 
-Every test is `g_test` on a marginal of one joint count table (`Marginals`).
+Every test is `g_test` (bnlearn's `mi`) on a marginal of one joint count table (`Marginals`).
 """
 
 from __future__ import annotations
@@ -186,41 +206,93 @@ def grow_shrink(marginals: Marginals, nodes: list[str], knowledge: Knowledge, al
     if s is not None:
         return s
     t = CITester(marginals, alpha)
+    forbidden = knowledge.forbidden_arcs(nodes)
     required = {frozenset(a) for a in knowledge.required}
     white = {x: [y for y in nodes if frozenset((x, y)) in required] for x in nodes}
-    mbs = {x: markov_blanket(t, x, nodes, white[x]) for x in nodes}
-    for x in nodes:  # symmetry
-        mbs[x] = [y for y in mbs[x] if x in mbs[y]]
-    adjacent: set[frozenset] = set()
-    sepset: dict[frozenset, set[str]] = {}
-    for i, x in enumerate(nodes):
-        for y in nodes[i + 1 :]:
-            if y not in mbs[x]:
-                continue
-            a = [z for z in mbs[x] if z != y]
-            b = [z for z in mbs[y] if z != x]
-            cand = a if len(a) <= len(b) else b
-            sep = _separating_set(t, x, y, cand)
-            if sep is None:
-                adjacent.add(frozenset((x, y)))
-            else:
-                sepset[frozenset((x, y))] = set(sep)
-    s = orient(nodes, adjacent, sepset, knowledge)
+    mbs = symmetric({x: markov_blanket(t, x, nodes, white[x]) for x in nodes}, nodes)
+    nbrs = symmetric({x: neighbourhood(t, x, mbs, white[x], forbidden) for x in nodes}, nodes)
+    adjacent = {frozenset((x, y)) for x in nodes for y in nbrs[x]}
+    s = orient(nodes, adjacent, {}, knowledge, detect=vstructure_test(t, mbs))
+    s.removed = [
+        (x, y) for i, x in enumerate(nodes) for y in nodes[i + 1 :]
+        if y in mbs[x] and (x, y) in forbidden and (y, x) in forbidden and frozenset((x, y)) not in required
+    ]
     s.markov_blankets = mbs
     s.n_tests = len(t.cache)
     return s
 
 
-def _separating_set(t: CITester, x: str, y: str, cand: list[str]) -> list[str] | None:
+def symmetric(sets: dict[str, list[str]], nodes: list[str]) -> dict[str, list[str]]:
+    """bnlearn's `bn.recovery` with filter AND: y stays in x's set only if x is in y's."""
+    return {x: [y for y in sets[x] if x in sets[y]] for x in nodes}
+
+
+def smaller(a: list[str], b: list[str]) -> list[str]:
+    """bnlearn's `smaller`: the shorter list, the second one on a tie."""
+    return a if len(a) < len(b) else b
+
+
+def all_subsets_test(t: CITester, x: str, y: str, cand: list[str], fixed: tuple[str, ...] = ()) -> tuple[bool, float]:
+    """bnlearn's `allsubs.test`: x vs y given `fixed` plus each subset of `cand` (sizes 0, 1,
+    ... in order), stopping at the first independence. (independent found, largest p seen)."""
+    max_p = 0.0
     for size in range(len(cand) + 1):
         for sub in combinations(cand, size):
-            if t.independent(x, y, sub):
-                return list(sub)
-    return None
+            p = t.p(x, y, (*fixed, *sub))
+            max_p = max(max_p, p)
+            if p > t.alpha:
+                return True, max_p
+    return False, max_p
 
 
-def orient(nodes: list[str], adjacent: set[frozenset], sepset: dict[frozenset, set[str]], knowledge: Knowledge) -> Structure:
-    """Steps 3-5 of the module docstring on a skeleton with separating sets."""
+def neighbourhood(t: CITester, x: str, mbs: dict[str, list[str]], whitelisted: list[str], forbidden: set[Arc]) -> list[str]:
+    """bnlearn's `neighbour`: the nodes of MB(x) that no subset of the smaller blanket separates
+    from x (both-ways forbidden ones dropped and whitelisted ones kept untested)."""
+    cand = [y for y in mbs[x] if not ((x, y) in forbidden and (y, x) in forbidden)]
+    cand += [y for y in whitelisted if y not in cand]
+    if len(cand) <= 1:
+        return cand
+    out = list(cand)
+    for y in [c for c in cand if c not in whitelisted]:
+        dsep = smaller([z for z in mbs[x] if z != y], [z for z in mbs[y] if z != x])
+        if all_subsets_test(t, x, y, dsep)[0]:
+            out.remove(y)
+    return out
+
+
+def vstructure_test(t: CITester, mbs: dict[str, list[str]]):
+    """bnlearn's `vstruct.detect` without separating sets: is x -> z <- y, and the largest
+    p-value of its tests (x, y given z plus each subset of the smaller blanket)."""
+
+    def detect(x: str, z: str, y: str) -> tuple[bool, float]:
+        sx = smaller([n for n in mbs[x] if n not in (z, y)], [n for n in mbs[y] if n not in (z, x)])
+        independent, max_p = all_subsets_test(t, x, y, sx, fixed=(z,))
+        return not independent, max_p
+
+    return detect
+
+
+def sepset_test(sepset: dict[frozenset, set[str]], p_values: dict[frozenset, float] | None = None):
+    """`vstruct.detect` from stored separating sets (PC): x -> z <- y if x and y have one and
+    z is not in it; ordered by the p-value of the separating test (`p_values`, default 0)."""
+
+    def detect(x: str, z: str, y: str) -> tuple[bool, float]:
+        e = frozenset((x, y))
+        return e in sepset and z not in sepset[e], (p_values or {}).get(e, 0.0)
+
+    return detect
+
+
+def orient(
+    nodes: list[str],
+    adjacent: set[frozenset],
+    sepset: dict[frozenset, set[str]],
+    knowledge: Knowledge,
+    detect=None,
+) -> Structure:
+    """Steps 3-5 of the module docstring on a skeleton. `detect(x, z, y) -> (is a v-structure,
+    p)` decides each unshielded triple; default: the separating sets `sepset` (`sepset_test`)."""
+    detect = detect or sepset_test(sepset)
     forbidden = knowledge.forbidden_arcs(nodes)
     order = {n: i for i, n in enumerate(nodes)}
     s = Structure(nodes=list(nodes))
@@ -252,18 +324,28 @@ def orient(nodes: list[str], adjacent: set[frozenset], sepset: dict[frozenset, s
             return True
         return False
 
-    # V-structures.
+    def into(x: str, z: str) -> bool:  # an arc x -> z is listed (undirected or directed so)
+        return (x, z) in s.arcs or frozenset((x, z)) in und
+
+    # V-structures: detect on every unshielded triple, then apply by increasing p.
+    found = []
     for z in nodes:
-        nbrs = [n for n in nodes if n != z and adj(n, z)]
-        for x, y in combinations(nbrs, 2):
-            e = frozenset((x, y))
-            if adj(x, y) or e not in sepset or z in sepset[e]:
+        tos = [n for n in nodes if n != z and into(n, z)]
+        for x, y in combinations(tos, 2):
+            if adj(x, y):
                 continue
-            ok_x = (x, z) in s.arcs or (frozenset((x, z)) in und and (x, z) not in forbidden)
-            ok_y = (y, z) in s.arcs or (frozenset((y, z)) in und and (y, z) not in forbidden)
-            if ok_x and ok_y:
-                direct(x, z, "v-structure")
-                direct(y, z, "v-structure")
+            is_v, p = detect(x, z, y)
+            if is_v:
+                found.append((p, x, z, y))
+    found.sort(key=lambda v: v[0])  # stable, as R's order()
+    for _, x, z, y in found:
+        if not (into(x, z) and into(y, z)):
+            continue  # an arc of it is already directed the other way
+        new = [a for a in ((x, z), (y, z)) if a not in s.arcs]
+        if _has_cycle(nodes, [*s.arcs, *new]):
+            continue
+        for a, b in new:
+            direct(a, b, "v-structure")
     _meek(nodes, und, s, direct, adj)
     for a, b in knowledge.orient:
         if (a, b) in s.arcs:
@@ -281,6 +363,14 @@ def orient(nodes: list[str], adjacent: set[frozenset], sepset: dict[frozenset, s
             _meek(nodes, und, s, direct, adj)
     s.undirected = [tuple(sorted(e, key=order.get)) for e in sorted(und, key=lambda e: sorted(order[n] for n in e))]
     return s
+
+
+def _has_cycle(nodes: list[str], arcs) -> bool:
+    try:
+        check_acyclic(nodes, arcs)
+    except ModelError:
+        return True
+    return False
 
 
 def _meek(nodes, und, s: Structure, direct, adj) -> None:

@@ -394,11 +394,11 @@ def _read_json(path: Path):
 
 # --- learning -----------------------------------------------------------------------------
 def knowledge_of(spec: TaskSpec, params: LearnParams) -> Knowledge:
-    """Background knowledge: the spec's outcome is a sink and its randomized variables roots,
-    plus the params' required, forbidden and orient arcs."""
+    """Background knowledge: the spec's outcome is a sink and its randomized variables roots
+    (unless `params.knowledge` is false), plus the params' required, forbidden and orient arcs."""
     return Knowledge(
-        sink=spec.outcome.name,
-        roots=tuple(v.name for v in spec.model_variables if v.randomized),
+        sink=spec.outcome.name if params.knowledge else None,
+        roots=tuple(v.name for v in spec.model_variables if v.randomized) if params.knowledge else (),
         required=tuple(tuple(a) for a in params.required),
         forbidden=tuple(tuple(a) for a in params.forbidden),
         orient=tuple(tuple(a) for a in params.orient),

@@ -40,6 +40,10 @@ class LearnParams(StrictModel):
     algorithm: Literal["gs", "pc"] = "gs"
     # Significance level of the conditional-independence tests.
     alpha: float = Field(0.05, gt=0, lt=1)
+    # Background knowledge from the task spec (the outcome has no children, randomized
+    # variables no parents); false: a pure data run (params' required/forbidden/orient
+    # still apply when given).
+    knowledge: bool = True
     # Arcs the data cannot orient, directed by hand: [[from, to], ...].
     orient: list[Arc] = Field(default_factory=list)
     # Arcs that must be in the network.

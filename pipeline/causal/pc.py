@@ -3,8 +3,11 @@ independent variant), offered beside Grow-Shrink (`algorithm: pc`) for compariso
 
 Skeleton: start from the complete graph; at level l = 0, 1, ... remove x - y when some
 subset S of size l of x's neighbours (as they were at the start of the level) separates
-them, keeping S as their separating set. Then the same background knowledge, v-structures
-and Meek's rules as Grow-Shrink (`gs.orient`), and the same deterministic-children step.
+them, keeping S as their separating set (and its p-value). Then the same background
+knowledge and Meek's rules as Grow-Shrink (`gs.orient`), v-structures from the separating
+sets as bnlearn's `vstruct.detect` does for pc.stable (x -> z <- y when z is not in the
+separating set of x and y; applied by increasing p-value), and the same deterministic-
+children step.
 """
 
 from __future__ import annotations
@@ -12,7 +15,7 @@ from __future__ import annotations
 from itertools import combinations
 
 from pipeline.causal.counts import Marginals
-from pipeline.causal.gs import Knowledge, Structure, CITester, orient, with_deterministic_children
+from pipeline.causal.gs import Knowledge, Structure, CITester, orient, sepset_test, with_deterministic_children
 
 
 def pc_stable(marginals: Marginals, nodes: list[str], knowledge: Knowledge, alpha: float = 0.05) -> Structure:
@@ -23,6 +26,7 @@ def pc_stable(marginals: Marginals, nodes: list[str], knowledge: Knowledge, alph
     t = CITester(marginals, alpha)
     adj = {x: [y for y in nodes if y != x] for x in nodes}
     sepset: dict[frozenset, set[str]] = {}
+    sep_p: dict[frozenset, float] = {}
     level = 0
     while any(len(adj[x]) - 1 >= level for x in nodes):
         frozen = {x: list(adj[x]) for x in nodes}
@@ -36,9 +40,10 @@ def pc_stable(marginals: Marginals, nodes: list[str], knowledge: Knowledge, alph
                         adj[x].remove(y)
                         adj[y].remove(x)
                         sepset[frozenset((x, y))] = set(sub)
+                        sep_p[frozenset((x, y))] = t.p(x, y, sub)
                         break
         level += 1
     edges = {frozenset((x, y)) for x in nodes for y in adj[x]}
-    s = orient(nodes, edges, sepset, knowledge)
+    s = orient(nodes, edges, sepset, knowledge, detect=sepset_test(sepset, sep_p))
     s.n_tests = len(t.cache)
     return s
