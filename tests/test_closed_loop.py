@@ -122,6 +122,27 @@ def test_closed_loop_on_real_physics_cube():
     metrics, done = run_closed_loop(spec, m.intervals, rows, records, sample_size=12, seed=7)
     # The unchanged trial replays to the same failure: the same trial stream, advanced alike.
     assert metrics["sampled"] == 12 and metrics["replay_reproduces_failure"] == 1.0
-    assert metrics["prevented_midpoint"] >= 0.5
+    # The rate, worked independently: each sampled failure simulated again by hand with its
+    # changed variables at the midpoints of the solution's intervals (cube variables are all
+    # set directly), on the same trial stream; the share of successes is prevented_midpoint.
+    from pipeline.sim import Simulator, resolve_profile
+
+    by_id = {r["trial_id"]: r for r in records}
+    outcomes = []
+    with Simulator(spec, resolve_profile("default", spec.name)) as sim:
+        for t in done:
+            row, rec = df.set_index("trial_id").loc[t.trial_id], by_id[t.trial_id]
+            values = {v.name: row[v.name] for v in spec.sampled_variables}
+            for var in rec["changed"]:
+                iv = m.intervals[var]
+                lo, hi = iv.bounds(list(iv.labels).index(rec["solution_intervals"][var]))
+                values[var] = (lo + hi) / 2
+            rng = trial_rng(3, trial_number(t.trial_id))
+            sample_values(spec, rng)
+            outcomes.append(bool(sim.run_trial(values, rng, record=False).outcome))
+    assert [t.success["midpoint"] for t in done] == outcomes
+    assert metrics["prevented_midpoint"] == sum(outcomes) / 12 and metrics["unrealizable_midpoint"] == 0
+    # And the fixes work far more often than the failures they replace (all 12 failed).
+    assert sum(outcomes) >= 6
     again, _ = run_closed_loop(spec, m.intervals, rows, records, sample_size=12, seed=7)
     assert again == metrics

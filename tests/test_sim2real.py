@@ -254,7 +254,12 @@ def test_cli_end_to_end(cube_case, capsys):
     # The re-simulated reference: pybullet trials at every point.
     assert task["reference"] == "resimulate"
     assert (table["sim_trials"] + table["sim_discarded"] == 2).all()
-    assert 0.0 <= task["model_vs_sim"]["value"] <= 1.0
+    # model_vs_sim: 1 - mean over the points |P_model - P_sim|, P_sim = the fresh trials' rate.
+    ref = table.drop_duplicates("point")
+    ref = ref[ref["sim_trials"] > 0]
+    assert len(ref) == 19
+    p_sim = ref["sim_successes"] / ref["sim_trials"]
+    assert task["model_vs_sim"]["value"] == pytest.approx(1 - np.mean(np.abs(ref["p_model"] - p_sim)), abs=1e-5)
     pngs = sorted(p.name for p in (root / "plots").iterdir())
     assert pngs == ["cpt_cube_stacking.png", "dag_cube_stacking.png", "sim2real_cube_stacking_tiago.png",
                     "sim2real_cube_stacking_ur3.png"]
@@ -389,7 +394,12 @@ def test_sphere_points_resimulated_and_impossible_point(sphere_model):
     assert (bowl["sim_discarded"] == 0).all() and (bowl["sim_trials"] == 2).all()
     plate = pts[pts["contType"] == "Plate"].iloc[0]
     assert plate["query"] == "do" and "probability 0" in plate["note"]
-    assert 0.0 <= plate["p_model"] <= 1.0
+    # Read as do(every point variable): the outcome's CPT entry at the point's parent intervals.
+    parents, cpt = model.outcome_cpt()
+    entry = cpt[tuple(model.states(v).index(plate[f"{v}_interval"]) for v in parents)]
+    assert plate["p_model"] == pytest.approx(float(entry), abs=1e-12)
+    do = {v: plate[f"{v}_interval"] for v in ["contType", "contSize", "contHeight", "xOff", "yOff"]}
+    assert plate["p_model"] == pytest.approx(model.p_goal({}, do=do), abs=1e-12)
     # In the CPT figure that combination is a cell without data.
     grid = sim2real.cpt_grid(model, "xOff", "yOff", {"contSize": plate["contSize_interval"], "contType": "Plate",
                                                      "contHeight": plate["contHeight_interval"]})
