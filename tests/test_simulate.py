@@ -178,6 +178,8 @@ def test_dvc_stage_entry_reads_params_yaml(tmp_path, capsys):
                           capture_output=True, text=True, env={**os.environ, "CI": "true"}, timeout=120)
     assert done.returncode == 0, done.stderr
     assert "6 trials (6 simulated, 0 resumed)" in done.stdout and "2 worker(s)" in done.stdout
+    # neither the stage nor its two spawned workers print pybullet's banner
+    assert "pybullet build time" not in done.stdout + done.stderr
     trials, _ = read_folder(tmp_path / "rec")
     assert sorted(trials) == [f"cube_stacking-default-s9-{k:07d}" for k in range(6)]
     capsys.readouterr()

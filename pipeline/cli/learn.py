@@ -77,9 +77,10 @@ def run(args: argparse.Namespace, params: Params) -> int:
     if report:
         pred, logl, bdeu = (report["loss"][k] for k in ("pred", "logl", "logl_bdeu"))
         log.info(
-            "%d-fold CV: pred %.5f (sd %.5f); logl %s nats/row (BDeu %.4f)%s",
+            "%d-fold CV: pred loss %.5f (sd %.5f); %s%s.",
             report["folds"], pred["mean"], pred["sd"] or 0.0,
-            "infinite in some folds" if logl["mean"] is None else f"{logl['mean']:.4f}", bdeu["mean"],
+            f"the MLE log loss is infinite in some folds (a held-out trial had probability 0), the BDeu log loss is {bdeu['mean']:.4f} nats/row"
+            if logl["mean"] is None else f"log loss {logl['mean']:.4f} nats/row (BDeu {bdeu['mean']:.4f})",
             f"; {report['fold_arbitrary_orientations']} fold arc(s) oriented as the model" if report["fold_arbitrary_orientations"] else "",
         )
     return 0

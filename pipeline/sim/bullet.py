@@ -7,10 +7,53 @@ Quaternions are x, y, z, w (pybullet's order).
 from __future__ import annotations
 
 import functools
+import os
+import sys
 from dataclasses import dataclass
 
 import numpy as np
-import pybullet as p
+
+
+def _import_pybullet_quietly():
+    """Import pybullet with file descriptors 1 and 2 pointed at /dev/null.
+
+    Its C extension prints "pybullet build time: ..." when it loads (to stderr in the 3.2.7
+    wheel, to stdout in other builds), once in every process and pool worker. Python's own
+    streams are flushed first and C's buffers before the descriptors are restored, so nothing
+    else is lost or reordered; an import error is raised as usual.
+    """
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (AttributeError, OSError, ValueError):
+            pass
+    try:
+        saved = (os.dup(1), os.dup(2))
+    except OSError:  # a descriptor is closed: nothing to protect
+        import pybullet
+
+        return pybullet
+    null = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(null, 1)
+        os.dup2(null, 2)
+        import pybullet
+
+        try:
+            import ctypes
+
+            ctypes.CDLL(None).fflush(None)  # C stdio buffers go to /dev/null too
+        except (OSError, AttributeError):  # pragma: no cover - no libc symbol table
+            pass
+        return pybullet
+    finally:
+        os.dup2(saved[0], 1)
+        os.dup2(saved[1], 2)
+        for fd in (*saved, null):
+            os.close(fd)
+
+
+p = _import_pybullet_quietly()
 
 
 def pybullet_version() -> str:
