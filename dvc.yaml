@@ -27,26 +27,26 @@ stages:
 
   ingest:
     cmd: >-
-      python stages/ingest.py recordings/real/cube_stacking/tiago.csv recordings/real/cube_stacking/ur3.csv
+      python stages/ingest.py recordings/real/cube_stacking/tiago-2026-11-30.csv recordings/real/cube_stacking/ur3-2026-11-30.csv
       --out recordings/real/cube_stacking/ &&
-      python stages/ingest.py recordings/real/sphere_dropping/tiago.csv --out recordings/real/sphere_dropping/
+      python stages/ingest.py recordings/real/sphere_dropping/tiago-2026-11-30.csv --out recordings/real/sphere_dropping/
     deps:
       - stages/ingest.py
       - pipeline/ingest.py
       - pipeline/rosbag.py
       - pipeline/cli/ingest.py
       - pipeline/recording/writer.py
-      - recordings/real/cube_stacking/tiago.csv
-      - recordings/real/cube_stacking/ur3.csv
+      - recordings/real/cube_stacking/tiago-2026-11-30.csv
+      - recordings/real/cube_stacking/ur3-2026-11-30.csv
       - recordings/real/cube_stacking/bags
-      - recordings/real/sphere_dropping/tiago.csv
+      - recordings/real/sphere_dropping/tiago-2026-11-30.csv
       - recordings/real/sphere_dropping/bags
     params:
       - ingest
     outs:
-      - recordings/real/cube_stacking/tiago.mcap
-      - recordings/real/cube_stacking/ur3.mcap
-      - recordings/real/sphere_dropping/tiago.mcap
+      - recordings/real/cube_stacking/tiago-2026-11-30.mcap
+      - recordings/real/cube_stacking/ur3-2026-11-30.mcap
+      - recordings/real/sphere_dropping/tiago-2026-11-30.mcap
 
   tabulate:
     foreach: [cube_stacking, sphere_dropping]

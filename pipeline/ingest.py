@@ -2,9 +2,12 @@
 
 A sheet is accepted whole or rejected whole: every problem is collected with its line number
 and column and raised together as one SheetError. Lengths are in metres; a value outside the
-variable's `physical_range` (typically centimetres typed as metres) is a problem. A variable
-the operator did not record (column absent or cell empty) is stored as missing (null), never
-derived or invented (contCurvature is not filled in from contType, for instance).
+variable's `physical_range` (typically centimetres typed as metres) is a problem. A sheet without
+a column for a variable of the task's model is refused, naming it, unless the operator says it
+was not recorded (`allow_missing`); an empty cell, or an allowed absent column, is stored as
+missing (null), never derived or invented (contCurvature is not filled in from contType, for
+instance). A category contradicting a fixed relation of the spec (`determined_by`) is a
+warning listing the rows, not an error: the sheet says what was seen.
 """
 
 from __future__ import annotations
@@ -54,6 +57,8 @@ class Sheet:
     spec: TaskSpec
     trials: tuple[RealTrial, ...]
     sha256: str
+    # Accepted but suspicious: rows that contradict a fixed relation of the spec.
+    warnings: tuple[str, ...] = ()
 
     @property
     def output_name(self) -> str:
@@ -96,10 +101,12 @@ def parse_sheet(
     path: str | Path,
     frames: dict[str, dict[str, str]] | None = None,
     world_frame: str = "world",
+    allow_missing: tuple[str, ...] | list[str] = (),
 ) -> Sheet:
     """Read and validate one operator sheet; SheetError listing every problem otherwise.
 
     frames: per task, body -> TF frame id in the bags (bodies not listed: their own name).
+    allow_missing: model variables the sheet may lack a column for (stored as missing).
     """
     path = Path(path)
     problems: list[tuple[int, str, str]] = []
@@ -144,6 +151,7 @@ def parse_sheet(
     for name in [*REQUIRED_COLUMNS, outcome]:
         if name not in col:
             problems.append((header_line, name, "missing required column"))
+    problems += _missing_model_columns(spec, header, header_line, allow_missing)
     seen_names = set()
     for name in header:
         if name in seen_names:
@@ -237,7 +245,42 @@ def parse_sheet(
         trials.append(RealTrial(line=ln, trial=trial, trajectory=trajectory, bag=bag))
     if problems:
         raise SheetError(path, problems)
-    return Sheet(path=path, spec=spec, trials=tuple(trials), sha256=hashlib.sha256(raw).hexdigest())
+    return Sheet(path=path, spec=spec, trials=tuple(trials), sha256=hashlib.sha256(raw).hexdigest(),
+                 warnings=relation_warnings(spec, trials))
+
+
+def _missing_model_columns(
+    spec: TaskSpec, header: list[str], header_line: int, allow_missing
+) -> list[tuple[int, str, str]]:
+    """Problems for model variables without a column (unless allowed) and bad allow_missing names."""
+    out = []
+    for name in allow_missing:
+        if name not in spec.variable_names:
+            out.append((header_line, "", f"--allow-missing {name}: not a variable of {spec.name} ({', '.join(spec.variable_names)})"))
+    for v in spec.model_variables:
+        if v.name not in header and v.name not in allow_missing:
+            out.append((header_line, v.name, f"no column for {v.name}, a variable of the {spec.name} model; add the column "
+                        f"(empty cells are missing values), or pass --allow-missing {v.name} if it was not recorded"))
+    return out
+
+
+def relation_warnings(spec: TaskSpec, trials) -> tuple[str, ...]:
+    """One warning per `determined_by` relation of the spec that some rows contradict, listing them."""
+    out = []
+    for v in spec.variables:
+        if v.determined_by is None:
+            continue
+        parent, mapping = v.determined_by
+        rows = [
+            f"line {rt.line} ({parent} {rt.trial[parent]}, {v.name} {rt.trial[v.name]})"
+            for rt in trials
+            if rt.trial[v.name] is not None and rt.trial[parent] is not None and mapping[rt.trial[parent]] != rt.trial[v.name]
+        ]
+        if rows:
+            fixed = ", ".join(f"{a} has {b}" for a, b in mapping.items())
+            out.append(f"{len(rows)} row(s) contradict the spec's fixed relation of {v.name} to {parent} "
+                       f"({fixed}); kept as written: " + "; ".join(rows))
+    return tuple(out)
 
 
 def _numbered_rows(text: str) -> list[tuple[int, list[str]]]:
@@ -290,12 +333,44 @@ def check_against_ingested(sheet: Sheet, ingested: dict[str, tuple[bool, str]]) 
         raise SheetError(sheet.path, problems)
 
 
-def write_sheet(stream, sheet: Sheet) -> None:
-    """Write the sheet's trials (and trajectories) to an open binary stream as one MCAP file."""
+def check_output(sheet: Sheet, sheet_ref: str, existing: dict[str, str] | None, existing_trials: set[str]) -> None:
+    """SheetError if the output this sheet would replace was written from another sheet.
+
+    sheet_ref: the sheet's path relative to the output folder (as `write_sheet` records it);
+    existing: the `whyfail.run` metadata of the output file (None: there is none yet);
+    existing_trials: its trial ids. The same content may always be re-ingested; the sheet at
+    the same path, edited, may replace its own output if it keeps at least one of its trials.
+    A sheet from another path, or at the same path but sharing no trial (a new sheet saved over
+    an old one), is another sheet: refused, naming both.
+    """
+    if existing is None or existing.get("sheet_sha256") == sheet.sha256:
+        return
+    old = existing.get("sheet")
+    out = sheet.output_name
+    common = {rt.trial["trial_id"] for rt in sheet.trials} & existing_trials
+    if old == sheet_ref and common:
+        return
+    if old is None:
+        why = "it was not written by ingest from a sheet"
+    elif old != sheet_ref:
+        why = f"it was written from another sheet, {old} (SHA-256 {existing.get('sheet_sha256', '?')[:12]}…)"
+    else:
+        why = (f"it holds {len(existing_trials)} trials of an earlier sheet at this path (SHA-256 "
+               f"{existing.get('sheet_sha256', '?')[:12]}…), none of which this sheet has")
+    raise SheetError(sheet.path, [(0, "", f"would replace {out}, but {why}; name sheets <robot>-<date>.csv "
+                                          f"so they cannot collide, or pass --overwrite to replace it")])
+
+
+def write_sheet(stream, sheet: Sheet, sheet_ref: str | None = None) -> None:
+    """Write the sheet's trials (and trajectories) to an open binary stream as one MCAP file.
+
+    sheet_ref: how the metadata names the sheet, its path relative to the output folder
+    (default: its file name, i.e. a sheet beside its output).
+    """
     meta = {
         "source": "real",
         "task": sheet.spec.name,
-        "sheet": sheet.path.name,
+        "sheet": sheet_ref or sheet.path.name,
         "sheet_sha256": sheet.sha256,
         "whyfail_version": __version__,
         "bags": {rt.trial["trial_id"]: rt.bag for rt in sheet.trials if rt.bag},
@@ -308,5 +383,5 @@ def write_sheet(stream, sheet: Sheet) -> None:
 
 __all__ = [
     "OUTCOME_LABELS", "REQUIRED_COLUMNS", "OPTIONAL_COLUMNS", "RealTrial", "Sheet",
-    "parse_sheet", "ingested_outcomes", "check_against_ingested", "write_sheet",
+    "parse_sheet", "relation_warnings", "ingested_outcomes", "check_against_ingested", "check_output", "write_sheet",
 ]

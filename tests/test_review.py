@@ -530,7 +530,7 @@ def test_connect_streams_to_a_running_server(cube_review, tmp_path):
 def test_real_trials_with_and_without_a_bag(cube_model, tmp_path, capsys):
     """Real trials (the shipped operator sheet, ingested with its ROS 2 bags): a trial with a bag
     replays its recorded trajectory, one without shows its setup."""
-    sheet = Path(__file__).resolve().parents[1] / "recordings" / "real" / "cube_stacking" / "tiago.csv"
+    sheet = Path(__file__).resolve().parents[1] / "recordings" / "real" / "cube_stacking" / "tiago-2026-11-30.csv"
     if not sheet.exists():
         pytest.skip("no shipped real cube sheet")
     assert whyfail(["ingest", str(sheet), "--out", str(tmp_path / "rec")]) == 0

@@ -222,7 +222,7 @@ def test_sim_and_real_mixed(tmp_path, sim, monkeypatch):
         "u2,cube_stacking,ur3,eve,2026-12-01T10:01:00Z,0,0,0.005,yes\n"
     )
     monkeypatch.chdir(tmp_path)
-    assert main(["ingest", "ur3.csv", "--out", "real"]) == 0
+    assert main(["ingest", "ur3.csv", "--out", "real", "--allow-missing", "colorUp,colorDown"]) == 0
     assert main(["tabulate", str(_files(sim)[1]), "real", "--out", "data"]) == 0
     trials = pd.read_parquet(tmp_path / "data" / schema.TRIALS_FILE)
     assert trials.source.value_counts().to_dict() == {"sim": 60, "real": 2}

@@ -59,6 +59,9 @@ class Variable:
     # Ordered states of an ordinal or categorical variable.
     categories: tuple[str, ...] = ()
     words: Words = field(default_factory=Words)
+    # A fixed relation to another categorical variable: (parent, {parent category: this
+    # variable's category}), e.g. a container type that always has one curvature.
+    determined_by: tuple[str, dict[str, str]] | None = None
 
     @property
     def is_continuous(self) -> bool:
@@ -141,11 +144,17 @@ def _parse_variable(task: str, raw: dict[str, Any]) -> Variable:
     words = raw.get("words") or {}
     unknown = set(raw) - {
         "name", "kind", "unit", "sample", "randomized", "actionable", "model", "bins",
-        "physical_range", "categories", "words",
+        "physical_range", "categories", "words", "determined_by",
     }
     if unknown:
         raise SpecError(f"task {task!r}, variable {name!r}: unknown keys {sorted(unknown)}")
     pr = raw.get("physical_range")
+    det = raw.get("determined_by")
+    if det is not None:
+        if not isinstance(det, dict) or len(det) != 1 or not isinstance(next(iter(det.values())), dict):
+            raise SpecError(f"task {task!r}, variable {name!r}: determined_by must be {{parent: {{parent category: category}}}}")
+        parent, mapping = next(iter(det.items()))
+        det = (str(parent), {str(k): str(v) for k, v in mapping.items()})
     return Variable(
         name=name,
         kind=kind,
@@ -164,7 +173,23 @@ def _parse_variable(task: str, raw: dict[str, Any]) -> Variable:
             relation=words.get("relation", ""),
             names={str(k): str(v) for k, v in (words.get("names") or {}).items()},
         ),
+        determined_by=det,
     )
+
+
+def _check_determined(spec: TaskSpec) -> None:
+    """A determined_by relation maps every category of a categorical parent to one of ours."""
+    for v in spec.variables:
+        if v.determined_by is None:
+            continue
+        parent, mapping = v.determined_by
+        where = f"task {spec.name!r}, variable {v.name!r}: determined_by"
+        if parent not in spec.variable_names or spec.variable(parent).is_continuous or v.is_continuous:
+            raise SpecError(f"{where}: {parent!r} must be a categorical variable of the task, and so must {v.name!r}")
+        if set(mapping) != set(spec.variable(parent).categories):
+            raise SpecError(f"{where}: must map each of {parent}'s categories {list(spec.variable(parent).categories)}, got {list(mapping)}")
+        if bad := sorted(set(mapping.values()) - set(v.categories)):
+            raise SpecError(f"{where}: {bad} are not categories of {v.name!r} {list(v.categories)}")
 
 
 def parse_task(raw: dict[str, Any]) -> TaskSpec:
@@ -189,6 +214,7 @@ def parse_task(raw: dict[str, Any]) -> TaskSpec:
     names = spec.variable_names
     if len(set(names)) != len(names):
         raise SpecError(f"task {name!r}: duplicate variable names in {names}")
+    _check_determined(spec)
     return spec
 
 

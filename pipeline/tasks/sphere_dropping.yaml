@@ -66,6 +66,9 @@ variables:
     categories: [None, Low, High]
     sample: {measured: curvature class of the container's inner profile}
     actionable: false
+    # Each container type has one inner profile, so one curvature class (ingest warns about
+    # sheet rows that contradict it).
+    determined_by: {contType: {Glass: None, Plate: Low, Bowl: High}}
     words: {subject: The container's curvature was, names: {None: none, Low: low, High: high}}
   - name: contColor
     kind: categorical

@@ -91,8 +91,10 @@ def make_sheet(task: str, robot: str, seed: int, setups) -> None:
             w.writerow([row[c] for c in columns])
             k += 1
     sim.close()
-    write_text(out / f"{robot}.csv", buf.getvalue())
-    print(f"{out / (robot + '.csv')}: {k} trials")
+    # <robot>-<date>.csv: a sheet per robot and day, so a new sheet never replaces another.
+    sheet = out / f"{robot}-{START.date().isoformat()}.csv"
+    write_text(sheet, buf.getvalue())
+    print(f"{sheet}: {k} trials")
 
 
 def main() -> None:
