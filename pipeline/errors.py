@@ -38,3 +38,7 @@ class ModelError(WhyfailError):
 
 class QueryError(WhyfailError):
     """A query (explain, predict) names unknown variables or values."""
+
+
+class MetricsError(WhyfailError):
+    """A metrics file is unreadable or not JSON."""

@@ -31,6 +31,7 @@ COMMANDS = {
     "predict": "P(success) of a planned parametrization, and a correction below epsilon",
     "sim2real": "sim2real accuracy of a model against real trials, and the paper's plots",
     "review": "review failures in the rerun viewer",
+    "report": "the key results per task as one compact table, from the metrics files",
 }
 # The params section of a command is its name, except predict, which shares explain's.
 PARAMS_SECTION = {"predict": "explain"}

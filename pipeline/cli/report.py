@@ -1,0 +1,49 @@
+"""`whyfail report [--metrics metrics/] [--markdown]`: the key results per task, one compact table."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from pipeline.errors import MetricsError
+from pipeline.params import StrictModel
+from pipeline.report import collect, format_markdown, format_text, tasks_in
+from pipeline.tasks import list_tasks
+
+HELP = ("print the key results per task (CV losses, sim2real accuracies, prevention rates) "
+        "as one table read from the metrics files")
+
+
+class Params(StrictModel):
+    """The report has no params: it reads what the metrics files hold."""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--metrics", type=Path, default=Path("metrics"), metavar="DIR",
+                        help="folder of the metrics files (default: metrics)")
+    parser.add_argument("--markdown", action="store_true", help="a markdown table (the README's Results block)")
+    parser.add_argument("--task", action="append", metavar="TASK", help="only this task (repeatable)")
+
+
+def read_metrics(folder: Path) -> dict[str, object]:
+    """{file name: parsed JSON} of every *.json file in `folder` (none: an empty dict)."""
+    files: dict[str, object] = {}
+    for path in sorted(folder.glob("*.json")) if folder.is_dir() else []:
+        try:
+            files[path.name] = json.loads(path.read_text())
+        except (OSError, UnicodeDecodeError) as e:
+            raise MetricsError(f"{path}: cannot read the metrics file: {e}") from None
+        except json.JSONDecodeError as e:
+            raise MetricsError(f"{path}: not JSON: {e.msg} at line {e.lineno}, column {e.colno}") from None
+    return files
+
+
+def run(args: argparse.Namespace, params: Params) -> int:
+    if not args.metrics.is_dir():
+        raise MetricsError(f"{args.metrics}: no such metrics folder (run the pipeline first: dvc repro)")
+    files = read_metrics(args.metrics)
+    tasks = args.task or tasks_in(files, list_tasks())
+    lines = collect(files, tasks)
+    print((format_markdown if args.markdown else format_text)(lines, tasks), end="")
+    return 0
