@@ -1,4 +1,4 @@
-"""Sentences from the task spec's words (pipeline/tasks/*.yaml `words`), as in Table I.
+"""Sentences from the task spec's words (pipeline/tasks/<task>/task.yaml `words`), as in Table I.
 
 An ordered variable whose failed interval lies above the solution's reads with its `up`
 phrase ("too high": the value was higher than what would have worked), below with `down`.

@@ -79,6 +79,9 @@ class Variable:
     # A measured variable set through a sampled knob: (knob variable, variable selecting the
     # scene's inverse, name of the inverse function in the scene module), else None.
     knob: tuple[str, str, str] | None = None
+    # A fixed relation to another categorical variable: (parent, {parent category: this
+    # variable's category}), e.g. a container type that always has one curvature.
+    determined_by: tuple[str, dict[str, str]] | None = None
 
     @property
     def is_continuous(self) -> bool:
@@ -192,7 +195,7 @@ def _parse_variable(task: str, raw: dict[str, Any]) -> Variable:
     words = raw.get("words") or {}
     unknown = set(raw) - {
         "name", "kind", "unit", "sample", "randomized", "actionable", "model", "bins",
-        "physical_range", "categories", "words", "action", "knob",
+        "physical_range", "categories", "words", "action", "knob", "determined_by",
     }
     if unknown:
         raise SpecError(f"task {task!r}, variable {name!r}: unknown keys {sorted(unknown)}")
@@ -200,6 +203,12 @@ def _parse_variable(task: str, raw: dict[str, Any]) -> Variable:
     knob = raw.get("knob")
     if knob is not None and set(knob) != {"variable", "selector", "inverse"}:
         raise SpecError(f"task {task!r}, variable {name!r}: knob needs exactly variable, selector, inverse")
+    det = raw.get("determined_by")
+    if det is not None:
+        if not isinstance(det, dict) or len(det) != 1 or not isinstance(next(iter(det.values())), dict):
+            raise SpecError(f"task {task!r}, variable {name!r}: determined_by must be {{parent: {{parent category: category}}}}")
+        parent, mapping = next(iter(det.items()))
+        det = (str(parent), {str(k): str(v) for k, v in mapping.items()})
     return Variable(
         name=name,
         kind=kind,
@@ -220,7 +229,23 @@ def _parse_variable(task: str, raw: dict[str, Any]) -> Variable:
         ),
         action=int(raw["action"]) if raw.get("action") is not None else None,
         knob=(str(knob["variable"]), str(knob["selector"]), str(knob["inverse"])) if knob else None,
+        determined_by=det,
     )
+
+
+def _check_determined(spec: TaskSpec) -> None:
+    """A determined_by relation maps every category of a categorical parent to one of ours."""
+    for v in spec.variables:
+        if v.determined_by is None:
+            continue
+        parent, mapping = v.determined_by
+        where = f"task {spec.name!r}, variable {v.name!r}: determined_by"
+        if parent not in spec.variable_names or spec.variable(parent).is_continuous or v.is_continuous:
+            raise SpecError(f"{where}: {parent!r} must be a categorical variable of the task, and so must {v.name!r}")
+        if set(mapping) != set(spec.variable(parent).categories):
+            raise SpecError(f"{where}: must map each of {parent}'s categories {list(spec.variable(parent).categories)}, got {list(mapping)}")
+        if bad := sorted(set(mapping.values()) - set(v.categories)):
+            raise SpecError(f"{where}: {bad} are not categories of {v.name!r} {list(v.categories)}")
 
 
 def parse_task(raw: dict[str, Any], package: str | None = None) -> TaskSpec:
@@ -251,6 +276,7 @@ def parse_task(raw: dict[str, Any], package: str | None = None) -> TaskSpec:
     if len(set(names)) != len(names):
         raise SpecError(f"task {name!r}: duplicate variable names in {names}")
     _check_actions(spec)
+    _check_determined(spec)
     return spec
 
 
