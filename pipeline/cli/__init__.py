@@ -28,12 +28,14 @@ COMMANDS = {
     "tabulate": "turn MCAP recordings into trials.parquet and trajectories.parquet",
     "learn": "learn the causal Bayesian network (discretize, Grow-Shrink, MLE, CV)",
     "explain": "explain failures: the closest successful parametrization, in words",
-    "predict": "P(success) of a planned parametrization, and a correction below epsilon",
+    "predict": "P(success) of a planned action, and the corrected plan below epsilon",
+    "serve": "serve the advisor as JSON over HTTP (POST /advise) on 127.0.0.1",
+    "prevent": "failures prevented by consulting the advisor (plans vs advised plans, same random numbers)",
     "sim2real": "sim2real accuracy of a model against real trials, and the paper's plots",
     "review": "review failures in the rerun viewer",
 }
-# The params section of a command is its name, except predict, which shares explain's.
-PARAMS_SECTION = {"predict": "explain"}
+# The params section of a command is its name, except predict and serve, which read `advise`.
+PARAMS_SECTION = {"predict": "advise", "serve": "advise"}
 
 
 def _load(name: str):

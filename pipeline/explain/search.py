@@ -61,6 +61,9 @@ class SearchSettings:
     max_nodes: int = 20000
     # Variables tried first, in this order; the others follow in spec order.
     priority: tuple[str, ...] = ()
+    # Variables never changed, whatever the spec says (held as evidence): e.g. the history
+    # of earlier actions when advising the next one.
+    fixed: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -351,7 +354,7 @@ class Explainer:
         for v, st in start.items():
             if v not in self._index or st not in self._index[v]:
                 raise KeyError(f"{v}={st!r} is not a state of the model")
-        order = tuple(searchable_variables(self.model, list(start), s.priority))
+        order = tuple(v for v in searchable_variables(self.model, list(start), s.priority) if v not in s.fixed)
         frame = _Frame(start, order, tuple(tuple(self._states[v]) for v in order))
         pos = {v: i for i, v in enumerate(order)}
         x0 = tuple(self._index[v][start[v]] for v in order)

@@ -1,0 +1,272 @@
+"""Predict before acting, and correct (Diehl & Ramirez-Amaro, RAS 2023): the Advisor.
+
+A robot about to execute an action asks for P(success) of its plan given what it has
+observed (the history: the values of earlier actions); when P is not above epsilon it gets
+the closest successful parametrization (the explain search, `pipeline.explain.search`) as
+concrete values to execute.
+
+Which variables the robot can change now is derived from the spec alone:
+  * a variable's action is `Variable.action` when the spec gives one (a multi-action task:
+    0 for the first action, 1 for the next, ...), else 0 (a single-action task);
+  * the current action is the action of the plan's variables (all of the plan belongs to
+    one action); history variables must belong to earlier actions and are evidence: the
+    search holds them (`SearchSettings.fixed`), so advice never changes them;
+  * of the plan, only variables the spec marks `actionable` can change (the search's rule).
+
+Concrete values: a changed continuous variable gets the point of the solution's interval
+nearest to the planned value, moved inside by `margin` times the interval's width (so a
+value already inside stays where it is unless it is closer than the margin to an edge);
+`margin` 0.5 is the midpoint. A changed categorical or ordinal variable gets the solution's
+category. A plan rated above epsilon comes back unchanged; a plan exactly at epsilon is
+not above it and is searched, as the explain search treats a tie.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+from pipeline.errors import QueryError
+from pipeline.explain.query import check_complete, parse_assignments
+from pipeline.explain.records import explain_states
+from pipeline.explain.search import Explainer, SearchSettings
+from pipeline.tasks import TaskSpec
+
+
+def action_of(spec: TaskSpec) -> dict[str, int]:
+    """Model variable -> index of the action it belongs to (0 when the spec names none)."""
+    out = {}
+    for v in spec.model_variables:
+        a = getattr(v, "action", None)
+        out[v.name] = int(a) if a is not None else 0
+    return out
+
+
+def nearest_inside(x: float, lo: float, hi: float, margin: float) -> float:
+    """The point of [lo, hi] nearest to `x`, at least margin * (hi - lo) from both edges."""
+    if not 0.0 < margin <= 0.5:
+        raise ValueError(f"margin must be in (0, 0.5], got {margin}")
+    d = margin * (hi - lo)
+    return min(max(float(x), lo + d), hi - d)
+
+
+def values_from_json(spec: TaskSpec, raw: Any, where: str) -> dict[str, Any]:
+    """A JSON object {name: value} checked exactly as `whyfail predict NAME=VALUE` items are
+    (same messages): numbers in metres, categories by name."""
+    if raw is None:
+        return {}
+    if not isinstance(raw, Mapping):
+        raise QueryError(f"{where}: expected an object {{name: value}}, got {type(raw).__name__}")
+    items = []
+    for k, v in raw.items():
+        if not isinstance(k, str) or "=" in k:
+            raise QueryError(f"{where}: {k!r} is not a variable name")
+        if isinstance(v, bool) or not isinstance(v, (int, float, str)):
+            raise QueryError(f"{where}: {k}={json_repr(v)} is not a number or a category name")
+        items.append(f"{k}={v!r}" if isinstance(v, float) else f"{k}={v}")
+    return parse_assignments(spec, items)
+
+
+def json_repr(v: Any) -> str:
+    import json
+
+    try:
+        return json.dumps(v)
+    except (TypeError, ValueError):
+        return repr(v)
+
+
+@dataclass(frozen=True)
+class Advice:
+    """The Advisor's answer for one planned action."""
+
+    task: str
+    # Index of the action advised (0 for a single-action task).
+    action: int
+    # P(outcome in X_goal | plan, history) and the threshold.
+    p_success: float
+    epsilon: float
+    # Whether the plan needed a correction (P not above epsilon), and whether one was found.
+    correct: bool
+    found: bool
+    # Values as given (SI units, categories), and their intervals.
+    plan: dict[str, Any]
+    history: dict[str, Any]
+    intervals: dict[str, str]
+    outside_range: list[str]
+    # Training rows of the plan's outcome-parent configuration (None if not all are given).
+    support: int | None
+    # What to execute: the plan with the changed variables moved (the plan itself when
+    # nothing is changed), its intervals, P there, and its support.
+    advised: dict[str, Any]
+    advised_intervals: dict[str, str]
+    changed: list[str]
+    p_advised: float
+    support_advised: int | None
+    sentence: str
+    # Variables the advice was allowed to change (actionable, of the current action).
+    changeable: list[str]
+    nodes_expanded: int = 0
+    stop_reason: str = ""
+    other_solutions: list[dict[str, Any]] = field(default_factory=list)
+
+    def to_json(self) -> dict[str, Any]:
+        """A plain dict (JSON-ready; floats exact)."""
+        return asdict(self)
+
+
+class Advisor:
+    """P(success) before acting, and the closest correction, from a learned model.
+
+    `model` is a model folder (models/<task>) or a loaded CausalModel (anything with the
+    search's model protocol, `to_states` and `intervals`). Parameters as explain's, plus
+    `margin` (fraction of an interval's width kept from its edges).
+    """
+
+    def __init__(
+        self,
+        model: str | Path | Any,
+        epsilon: float = 0.8,
+        min_support: int = 20,
+        margin: float = 0.1,
+        max_changes: int = 8,
+        max_nodes: int = 20000,
+        priority: tuple[str, ...] | list[str] = (),
+    ):
+        if not 0.0 < epsilon < 1.0:
+            raise ValueError(f"epsilon must be in (0, 1), got {epsilon}")
+        if not 0.0 < margin <= 0.5:
+            raise ValueError(f"margin must be in (0, 0.5], got {margin}")
+        if isinstance(model, (str, Path)):
+            from pipeline.causal.model import CausalModel
+
+            model = CausalModel.load(model)
+        self.model_ = model
+        self.spec_: TaskSpec = model.spec
+        self.epsilon = epsilon
+        self.min_support = min_support
+        self.margin = margin
+        self.settings_ = SearchSettings(
+            epsilon=epsilon, min_support=min_support, max_changes=max_changes, max_nodes=max_nodes,
+            priority=tuple(priority),
+        )
+        self.actions_ = action_of(self.spec_)
+        self._explainers: dict[tuple[str, ...], Explainer] = {}
+        self._parents = list(model.parents(model.outcome))
+
+    def explainer(self, fixed: tuple[str, ...]) -> Explainer:
+        """The (cached) explainer that never changes `fixed`."""
+        ex = self._explainers.get(fixed)
+        if ex is None:
+            from dataclasses import replace
+
+            ex = Explainer(self.model_, replace(self.settings_, fixed=fixed))
+            self._explainers[fixed] = ex
+        return ex
+
+    def current_action(self, plan: Mapping[str, Any], history: Mapping[str, Any]) -> int:
+        """The action of the plan's variables; QueryError if the plan spans several actions or
+        the history holds a variable of this action or a later one."""
+        acts = sorted({self.actions_[v] for v in plan})
+        if len(acts) != 1:
+            raise QueryError(
+                "plan: all planned variables must belong to one action; got "
+                + ", ".join(f"{v} (action {self.actions_[v]})" for v in plan)
+            )
+        late = [v for v in history if self.actions_[v] >= acts[0]]
+        if late:
+            raise QueryError(
+                f"history: {', '.join(late)} belong(s) to action {acts[0]} or later; the history holds "
+                f"values of earlier actions only (the plan is action {acts[0]})"
+            )
+        return acts[0]
+
+    def advise(self, plan: Mapping[str, Any], history: Mapping[str, Any] | None = None) -> Advice:
+        """Advice for executing `plan` (model variable -> value, SI units or category) after
+        `history` (values of earlier actions, evidence). Values are checked as in
+        `parse_assignments` (QueryError naming the variable)."""
+        spec, m = self.spec_, self.model_
+        plan = values_from_json(spec, plan, "plan")
+        history = values_from_json(spec, history, "history")
+        both = sorted(set(plan) & set(history))
+        if both:
+            raise QueryError(f"{', '.join(both)} given in both the plan and the history")
+        if not plan:
+            raise QueryError("plan: no variables given")
+        action = self.current_action(plan, history)
+        given = {**history, **plan}
+        # Parents of the outcome up to the current action must be known; later ones are
+        # marginalized (not planned yet).
+        required = [p for p in self._parents if self.actions_.get(p, 0) <= action]
+        check_complete(spec, given, required, where="plan")
+        states, outside = m.to_states(given)
+        fixed = tuple(sorted(v for v in states if v not in plan or self.actions_[v] != action))
+        ex = self.explainer(fixed)
+        start = {v: s for v, s in states.items() if v in ex.relevant}
+        result, sentence = explain_states(ex, start)
+        support = self._support(states)
+        changeable = list(result.searchable)
+        correct = not (result.p_now > self.epsilon)
+        advised = dict(plan)
+        adv_states = dict(states)
+        changed: list[str] = []
+        p_adv = result.p_now
+        others: list[dict[str, Any]] = []
+        if correct and result.found:
+            sol = result.solution
+            changed = list(sol.changed)
+            for v in changed:
+                target = sol.states[v]
+                adv_states[v] = target
+                if v in m.intervals:
+                    iv = m.intervals[v]
+                    lo, hi = iv.bounds(list(iv.labels).index(target))
+                    advised[v] = nearest_inside(plan[v], lo, hi, self.margin)
+                else:
+                    advised[v] = target
+            p_adv = sol.p
+            check, _ = m.to_states({v: advised[v] for v in changed})
+            if any(check[v] != adv_states[v] for v in changed):  # pragma: no cover - an invariant
+                raise AssertionError(f"advised values {advised} leave the solution's intervals {sol.states}")
+            others = [{"intervals": {v: o.states[v] for v in o.changed}, "p": o.p, "changed": list(o.changed)}
+                      for o in result.others]
+        return Advice(
+            task=spec.name,
+            action=action,
+            p_success=result.p_now,
+            epsilon=self.epsilon,
+            correct=correct,
+            found=bool(correct and result.found),
+            plan=dict(plan),
+            history=dict(history),
+            intervals={v: states[v] for v in plan if v in states},
+            outside_range=[v for v in plan if v in set(outside)],
+            support=support,
+            advised=advised,
+            advised_intervals={v: adv_states[v] for v in plan if v in adv_states},
+            changed=changed,
+            p_advised=p_adv,
+            support_advised=self._support(adv_states),
+            sentence=sentence,
+            changeable=changeable,
+            nodes_expanded=result.nodes_expanded,
+            stop_reason=result.stop_reason,
+            other_solutions=others,
+        )
+
+    def _support(self, states: Mapping[str, str]) -> int | None:
+        if any(p not in states for p in self._parents):
+            return None
+        return int(self.model_.support(self.model_.outcome, {p: states[p] for p in self._parents}))
+
+
+def change_size(advice: Advice) -> dict[str, float]:
+    """|advised - planned| per changed continuous variable (SI units)."""
+    out = {}
+    for v in advice.changed:
+        a, b = advice.advised[v], advice.plan[v]
+        if isinstance(a, float) and isinstance(b, float) and math.isfinite(a - b):
+            out[v] = abs(a - b)
+    return out
