@@ -6,7 +6,6 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TypeVar
 
-import yaml
 from pydantic import BaseModel, ConfigDict, ValidationError
 
 from pipeline.errors import ParamsError
@@ -15,7 +14,9 @@ from pipeline.errors import ParamsError
 class StrictModel(BaseModel):
     """Base of every params model: frozen, unknown keys rejected."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # defer_build: the validators are built on first use, not at import (`whyfail STAGE --help`
+    # defines every model of the stage and validates none).
+    model_config = ConfigDict(extra="forbid", frozen=True, defer_build=True)
 
 
 M = TypeVar("M", bound=StrictModel)
@@ -34,6 +35,8 @@ def parse_params(model: type[M], raw: dict | None, where: str) -> M:
 
 def load_section(path: str | Path, section: str, model: type[M]) -> M:
     """Read top-level key `section` of the YAML file `path` as `model`."""
+    import yaml  # here: `whyfail STAGE --help` reads no params file
+
     path = Path(path)
     try:
         raw = yaml.safe_load(path.read_text()) or {}

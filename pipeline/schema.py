@@ -3,9 +3,12 @@ rerun entity paths. Stages and modules import these; nothing else spells them ou
 
 from __future__ import annotations
 
-import pyarrow as pa
+from typing import TYPE_CHECKING
 
-from pipeline.tasks import TaskSpec
+if TYPE_CHECKING:  # pyarrow is imported on first use: `whyfail STAGE --help` needs none of it
+    import pyarrow as pa
+
+    from pipeline.tasks import TaskSpec
 
 # --- MCAP -----------------------------------------------------------------------------
 # One JSON message per trial: its setup, measured variables and outcome.
@@ -101,53 +104,74 @@ FRAME_TRANSFORMS_JSON_SCHEMA = {
 # --- Parquet ----------------------------------------------------------------------------
 TRIALS_FILE = "trials.parquet"
 TRAJECTORIES_FILE = "trajectories.parquet"
+SALVAGE_REPORT_FILE = "salvage.json"  # what tabulate --salvage lost, beside the tables
 
-# Columns of trials.parquet before the task's variables; then each variable (continuous:
-# float64 metres; categorical/ordinal: dictionary-encoded string), then the outcome (bool),
-# then RECORDING_COLUMN.
-TRIAL_BASE_COLUMNS = [
-    ("trial_id", pa.string()),
-    ("task", pa.string()),
-    ("source", pa.string()),
-    ("robot", pa.string()),
-    ("operator", pa.string()),
-    ("seed", pa.int64()),
-    ("profile", pa.string()),
-    ("timestamp", pa.string()),
-    ("notes", pa.string()),
-    ("steps", pa.int64()),
-    ("sim_seconds", pa.float64()),
-    ("capped", pa.bool_()),
-    ("has_trajectory", pa.bool_()),
-]
-RECORDING_COLUMN = ("recording", pa.string())
+# TRIAL_BASE_COLUMNS, RECORDING_COLUMN and TRAJECTORIES_SCHEMA are Arrow types, built on
+# first access (module __getattr__) so that importing this module does not import pyarrow.
+_ARROW_NAMES = ("TRIAL_BASE_COLUMNS", "RECORDING_COLUMN", "TRAJECTORIES_SCHEMA")
+
+
+def _arrow_names() -> dict:
+    import pyarrow as pa
+
+    # Columns of trials.parquet before the task's variables; then each variable (continuous:
+    # float64 metres; categorical/ordinal: dictionary-encoded string), then the outcome (bool),
+    # then RECORDING_COLUMN.
+    TRIAL_BASE_COLUMNS = [
+        ("trial_id", pa.string()),
+        ("task", pa.string()),
+        ("source", pa.string()),
+        ("robot", pa.string()),
+        ("operator", pa.string()),
+        ("seed", pa.int64()),
+        ("profile", pa.string()),
+        ("timestamp", pa.string()),
+        ("notes", pa.string()),
+        ("steps", pa.int64()),
+        ("sim_seconds", pa.float64()),
+        ("capped", pa.bool_()),
+        ("has_trajectory", pa.bool_()),
+    ]
+    RECORDING_COLUMN = ("recording", pa.string())
+
+    TRAJECTORIES_SCHEMA = pa.schema(
+        [
+            ("trial_id", pa.string()),
+            ("t", pa.float64()),  # seconds since the trial's release
+            ("body", pa.dictionary(pa.int32(), pa.string())),
+            ("x", pa.float64()),  # metres, world frame
+            ("y", pa.float64()),
+            ("z", pa.float64()),
+            ("qx", pa.float64()),  # orientation quaternion, world frame
+            ("qy", pa.float64()),
+            ("qz", pa.float64()),
+            ("qw", pa.float64()),
+        ]
+    )
+    return {"TRIAL_BASE_COLUMNS": TRIAL_BASE_COLUMNS, "RECORDING_COLUMN": RECORDING_COLUMN,
+            "TRAJECTORIES_SCHEMA": TRAJECTORIES_SCHEMA}
+
+
+def __getattr__(name: str):
+    if name in _ARROW_NAMES:
+        if name not in globals():
+            globals().update(_arrow_names())
+        return globals()[name]
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def trials_schema(spec: TaskSpec) -> pa.Schema:
     """Arrow schema of trials.parquet for task `spec`."""
-    fields = [pa.field(n, t) for n, t in TRIAL_BASE_COLUMNS]
+    import pyarrow as pa
+
+    fields = [pa.field(n, t) for n, t in __getattr__("TRIAL_BASE_COLUMNS")]
     for v in spec.variables:
         t = pa.float64() if v.is_continuous else pa.dictionary(pa.int32(), pa.string())
         fields.append(pa.field(v.name, t, metadata={"unit": v.unit, "kind": v.kind}))
     fields.append(pa.field(spec.outcome.name, pa.bool_()))
-    fields.append(pa.field(*RECORDING_COLUMN))
+    fields.append(pa.field(*__getattr__("RECORDING_COLUMN")))
     return pa.schema(fields, metadata={"task": spec.name})
 
-
-TRAJECTORIES_SCHEMA = pa.schema(
-    [
-        ("trial_id", pa.string()),
-        ("t", pa.float64()),  # seconds since the trial's release
-        ("body", pa.dictionary(pa.int32(), pa.string())),
-        ("x", pa.float64()),  # metres, world frame
-        ("y", pa.float64()),
-        ("z", pa.float64()),
-        ("qx", pa.float64()),  # orientation quaternion, world frame
-        ("qy", pa.float64()),
-        ("qz", pa.float64()),
-        ("qw", pa.float64()),
-    ]
-)
 
 # --- rerun ------------------------------------------------------------------------------
 RERUN_APP_ID = "whyfail"

@@ -31,7 +31,7 @@ from pipeline.tasks import TaskSpec, load_task
 log = logging.getLogger(__name__)
 
 # Salvage report written beside the tables by `tabulate --salvage`.
-SALVAGE_REPORT_FILE = "salvage.json"
+SALVAGE_REPORT_FILE = schema.SALVAGE_REPORT_FILE
 
 _TOPICS = [schema.TRIAL_TOPIC, schema.TRAJECTORY_TOPIC]
 _VEC = pa.struct([(k, pa.float64()) for k in "xyz"])

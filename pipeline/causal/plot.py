@@ -6,10 +6,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
+# The Agg canvas and a bare Figure: no pyplot (its import costs seconds and its global
+# figure state is not needed to write one PNG), no GUI backend.
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
 
 COLOURS = {"orient": "tab:blue", "knowledge": "0.45", "required": "tab:green", "deterministic": "tab:purple", "v-structure": "black", "meek": "black"}
 LEGEND = {"orient": "directed by hand (orient)", "knowledge": "directed by task knowledge", "required": "required (params)", "deterministic": "a function of its parent", "v-structure": "directed by the data", "meek": "directed by the data"}
@@ -35,7 +35,9 @@ def write_dag_png(path: str | Path, nodes: list[str], edges: list[tuple[str, str
     for d, ns in rows.items():
         for i, n in enumerate(ns):
             pos[n] = ((i + 1) / (len(ns) + 1), 1.0 - d / (max(rows) + 1))
-    fig, ax = plt.subplots(figsize=(8, 5), dpi=100)
+    fig = Figure(figsize=(8, 5), dpi=100)
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
     ax.set_axis_off()
     used = {}
     for a, b in edges:
@@ -55,4 +57,3 @@ def write_dag_png(path: str | Path, nodes: list[str], edges: list[tuple[str, str
     if title:
         ax.set_title(title)
     fig.savefig(path, format="png")
-    plt.close(fig)

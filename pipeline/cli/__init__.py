@@ -18,7 +18,6 @@ import sys
 
 from pipeline import __version__
 from pipeline.errors import WhyfailError
-from pipeline.params import load_section
 
 # Order and one-line summary shown in `whyfail --help`; only the chosen command's module is
 # imported (the stages import pybullet, pgmpy, rerun: loading them all costs seconds).
@@ -83,6 +82,8 @@ def main(argv: list[str] | None = None) -> int:
         format="%(levelname)s %(name)s: %(message)s",
     )
     mod = args._module
+    from pipeline.params import load_section  # pydantic and yaml: not needed for --help
+
     try:
         if args.params:
             params = load_section(args.params, args._section, mod.Params)

@@ -8,7 +8,6 @@ from pathlib import Path
 
 from pipeline.atomic import atomic_path
 from pipeline.errors import SheetError, WhyfailError
-from pipeline.ingest import check_against_ingested, ingested_outcomes, parse_sheet, write_sheet
 from pipeline.params import StrictModel
 
 HELP = "validate operator sheets of real trials (and their ROS 2 bags) and write them as MCAP recordings"
@@ -28,6 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace, params: Params) -> int:
+    from pipeline.ingest import check_against_ingested, ingested_outcomes, parse_sheet, write_sheet
+
     out = Path(args.out)
     ingested = ingested_outcomes(out)
     sheets, errors = [], []

@@ -8,16 +8,10 @@ import json
 import logging
 from pathlib import Path
 
-import pyarrow.parquet as pq
 from pydantic import Field
 
-from pipeline import schema
 from pipeline.atomic import atomic_dir, write_text
-from pipeline.causal.cv import cross_validate, cv_metrics
-from pipeline.causal.data import check_columns, encode_table, parquet_source
-from pipeline.causal.model import CV_FILE, DAG_PNG_FILE, fit_encoded
 from pipeline.causal.params import LearnParams
-from pipeline.causal.plot import write_dag_png
 from pipeline.errors import TableError
 from pipeline.params import StrictModel
 from pipeline.tasks import load_task
@@ -39,6 +33,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _task_of(path: Path) -> str:
+    import pyarrow.parquet as pq
+
     try:
         meta = pq.read_schema(path).metadata or {}
     except FileNotFoundError:
@@ -52,6 +48,13 @@ def _task_of(path: Path) -> str:
 
 
 def run(args: argparse.Namespace, params: Params) -> int:
+    # Imported here, after the arguments are parsed: numpy, pyarrow, scipy and matplotlib
+    # cost seconds, and `whyfail learn --help` needs none of them.
+    from pipeline.causal.cv import cross_validate, cv_metrics
+    from pipeline.causal.data import check_columns, encode_table, parquet_source
+    from pipeline.causal.model import CV_FILE, DAG_PNG_FILE, fit_encoded
+    from pipeline.causal.plot import write_dag_png
+
     path = Path(args.trials)
     spec = load_task(args.task or _task_of(path))
     p = params.tasks.get(spec.name, LearnParams())

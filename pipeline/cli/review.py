@@ -9,12 +9,10 @@ import tempfile
 from pathlib import Path
 from typing import Literal
 
-import pyarrow.parquet as pq
 from pydantic import Field, NonNegativeInt, PositiveFloat, PositiveInt
 
 from pipeline.atomic import atomic_path
 from pipeline.errors import ParamsError, TableError
-from pipeline.explain.records import read_explanations_jsonl
 from pipeline.params import StrictModel
 from pipeline.schema import TRAJECTORIES_FILE, TRIALS_FILE
 
@@ -61,6 +59,8 @@ def _read_trials(data: Path, ids: list[str]):
     path = data / TRIALS_FILE
     if not path.exists():
         raise TableError(f"{path}: trials table not found (run `whyfail tabulate` first, or pass --data)")
+    import pyarrow.parquet as pq
+
     try:
         return pq.read_table(path, filters=[("trial_id", "in", ids)] if ids else None).to_pandas()
     except Exception as e:  # pyarrow raises several types for damaged or foreign files
@@ -72,6 +72,8 @@ def _read_trajectories(data: Path, ids: list[str]):
     if not path.exists():
         log.warning("%s not found: showing every trial's setup", path)
         return None
+    import pyarrow.parquet as pq
+
     try:
         return pq.read_table(path, filters=[("trial_id", "in", ids)]).to_pandas()
     except Exception as e:
@@ -81,6 +83,7 @@ def _read_trajectories(data: Path, ids: list[str]):
 def run(args: argparse.Namespace, params: Params) -> int:
     from pipeline import review as rv
     from pipeline.causal.model import CausalModel
+    from pipeline.explain.records import read_explanations_jsonl
 
     if args.failures is not None and args.failures < 0:
         raise ParamsError(f"--failures must be 0 or more, got {args.failures}")

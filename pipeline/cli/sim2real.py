@@ -8,10 +8,8 @@ import logging
 from pathlib import Path
 from typing import Literal
 
-import pandas as pd
 from pydantic import Field
 
-from pipeline import sim2real
 from pipeline.atomic import atomic_path, write_text
 from pipeline.errors import ParamsError, TableError
 from pipeline.params import StrictModel
@@ -61,7 +59,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--plots", type=Path, help="write the PNG figures into this folder")
 
 
-def _read_trials(path: Path, task: str) -> pd.DataFrame:
+def _read_trials(path: Path, task: str) -> "pd.DataFrame":
+    import pandas as pd
+
     try:
         trials = pd.read_parquet(path)
     except FileNotFoundError:
@@ -92,6 +92,7 @@ def _run_trial_for(spec, profile: str):
 
 
 def run(args: argparse.Namespace, params: Params) -> int:
+    from pipeline import sim2real
     from pipeline.causal.model import CausalModel
 
     if len(args.inputs) % 2:

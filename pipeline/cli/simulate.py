@@ -10,14 +10,13 @@ import subprocess
 import sys
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 from pydantic import Field, NonNegativeInt, PositiveFloat, PositiveInt
 
 from pipeline import __version__
 from pipeline.errors import ParamsError
 from pipeline.params import StrictModel
-from pipeline.simulate import EXECUTORS, TRAJECTORY_MODES, make_plan, run_simulation
 from pipeline.tasks import list_tasks
 
 HELP = "simulate trials of a task in pybullet and record them to MCAP (chunked, resumable, parallel)"
@@ -60,8 +59,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, metavar="W", help="worker processes (0 = all cores)")
     parser.add_argument("--chunk-size", type=int, metavar="C", help="trials per MCAP file")
     parser.add_argument("--profile", metavar="NAME", help="physics profile (default, reality-gap)")
-    parser.add_argument("--executor", choices=EXECUTORS, help="process pool (default) or Ray tasks")
-    parser.add_argument("--trajectories", choices=TRAJECTORY_MODES, help="which trials keep a trajectory")
+    parser.add_argument("--executor", choices=get_args(Params.model_fields["executor"].annotation), help="process pool (default) or Ray tasks")
+    parser.add_argument("--trajectories", choices=get_args(Params.model_fields["trajectories"].annotation), help="which trials keep a trajectory")
     parser.add_argument(
         "--overwrite",
         action="store_true",
@@ -115,6 +114,8 @@ def _check_task_keys(params: Params) -> None:
 
 
 def run(args: argparse.Namespace, params: Params) -> int:
+    from pipeline.simulate import make_plan, run_simulation  # numpy, mcap: not needed for --help
+
     _check_task_keys(params)
     task = args.task
     trials = args.trials

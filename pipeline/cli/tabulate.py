@@ -13,7 +13,6 @@ from pipeline import schema
 from pipeline.atomic import atomic_path, write_text
 from pipeline.errors import RecordingError
 from pipeline.params import StrictModel
-from pipeline.tables import SALVAGE_REPORT_FILE, ParquetSink, find_recordings, tabulate
 
 HELP = "turn MCAP recordings (sim and real, one task) into trials.parquet and trajectories.parquet"
 log = logging.getLogger("whyfail.tabulate")
@@ -31,11 +30,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--salvage",
         action="store_true",
-        help=f"keep the intact chunks of damaged files and write {SALVAGE_REPORT_FILE} saying what was lost",
+        help=f"keep the intact chunks of damaged files and write {schema.SALVAGE_REPORT_FILE} saying what was lost",
     )
 
 
 def run(args: argparse.Namespace, params: Params) -> int:
+    from pipeline.tables import SALVAGE_REPORT_FILE, ParquetSink, find_recordings, tabulate
+
     sources = find_recordings(args.recordings)
     out = Path(args.out)
     with atomic_path(out / schema.TRIALS_FILE) as trials_tmp, atomic_path(out / schema.TRAJECTORIES_FILE) as traj_tmp:

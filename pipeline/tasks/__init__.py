@@ -9,12 +9,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from importlib import resources
-from typing import Any
-
-import numpy as np
-import yaml
+from typing import TYPE_CHECKING, Any
 
 from pipeline.errors import SpecError
+
+if TYPE_CHECKING:  # numpy and yaml are imported where used: listing the tasks needs neither
+    import numpy as np
 
 KINDS = ("continuous", "ordinal", "categorical")
 
@@ -202,6 +202,8 @@ def load_task(name: str) -> TaskSpec:
     """The spec of task `name`; SpecError listing the valid names if it is unknown."""
     if name not in list_tasks():
         raise SpecError(f"unknown task {name!r}; valid tasks: {', '.join(list_tasks())}")
+    import yaml
+
     text = resources.files(__package__).joinpath(f"{name}.yaml").read_text()
     return parse_task(yaml.safe_load(text))
 
@@ -221,4 +223,6 @@ def sample_values(spec: TaskSpec, rng: np.random.Generator) -> dict[str, Any]:
 
 def trial_rng(seed: int, trial_id: int) -> np.random.Generator:
     """The random generator of trial `trial_id` of a run seeded `seed`: depends on both alone."""
+    import numpy as np
+
     return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(trial_id,)))
