@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from pipeline.causal.discretize import Intervals, StreamingQuantiles, equal_frequency_breaks, make_intervals
+from pipeline.causal.discretize import Intervals, equal_frequency_breaks, exact_breaks, make_intervals
 from pipeline.errors import ModelError
 
 
@@ -44,22 +44,28 @@ def test_equal_frequency_puts_equal_counts_in_each_interval():
     assert np.bincount(iv.codes(v)[0]).tolist() == [2000] * 5
 
 
-@pytest.mark.parametrize("batch", [1, 7, 1000, 100_000])
-def test_streaming_quantiles_equal_numpy_whatever_the_batches(batch):
-    rng = np.random.default_rng(batch)
-    v = np.concatenate([rng.uniform(-1, 1, 20_000), np.full(500, 0.25), rng.exponential(1.0, 3_001)])
+@pytest.mark.parametrize("n", [1, 2, 7, 23_501])
+def test_exact_breaks_are_r_type7_quantiles(n):
+    rng = np.random.default_rng(n)
+    v = np.concatenate([rng.uniform(-1, 1, n), np.full(n // 40, 0.25), rng.exponential(1.0, n // 7)])
     rng.shuffle(v)
-    s = StreamingQuantiles("v", 7)
-    parts = [v[i : i + batch] for i in range(0, len(v), batch)] if batch < len(v) else [v]
-    for p in parts:
-        s.observe_range(p)
-    s.start_histogram()
-    for p in parts:
-        s.observe_histogram(p)
-    s.start_refine()
-    for p in parts:
-        s.observe_refine(p)
-    np.testing.assert_allclose(s.breaks(), equal_frequency_breaks(v, 7), rtol=0, atol=1e-15)
+    got = exact_breaks(v, 7)
+    np.testing.assert_allclose(got, equal_frequency_breaks(v, 7), rtol=0, atol=1e-15)
+    # R's type 7 by hand: h = (n - 1) p, x[floor h] + (h - floor h) (x[floor h + 1] - x[floor h]).
+    x = np.sort(v)
+    for i, p in enumerate(np.linspace(0, 1, 8)):
+        h = (len(x) - 1) * p
+        lo = int(np.floor(h))
+        assert got[i] == x[lo] + (h - lo) * (x[min(lo + 1, len(x) - 1)] - x[lo])
+
+
+def test_exact_breaks_by_hand():
+    # n = 5, k = 2: h = 0, 2, 4 -> the minimum, the median, the maximum; k = 4: h = 1 at p = 1/4.
+    v = np.array([4.0, 0.0, 10.0, 2.0, 1.0])
+    assert exact_breaks(v, 2).tolist() == [0.0, 2.0, 10.0]
+    assert exact_breaks(v, 4).tolist() == [0.0, 1.0, 2.0, 4.0, 10.0]
+    # n = 4, k = 3: h = 0, 1, 2, 3 ... n = 6, k = 4: h = 1.25 -> x1 + 0.25 (x2 - x1).
+    assert exact_breaks(np.array([0.0, 1.0, 3.0, 7.0, 8.0, 9.0]), 4)[1] == 1.0 + 0.25 * 2.0
 
 
 def test_coinciding_breaks_name_the_column():

@@ -1,10 +1,13 @@
-"""From a trials table to the joint count table of the model nodes, in batches.
+"""From a trials table to the joint count table of the model nodes, in one pass.
 
 The table is the one tabulate writes (`pipeline.schema.trials_schema(spec)`); only rows with
 `source == "sim"` are learned from. A `BatchSource` is a function returning a fresh iterator
-of Arrow record batches, so the table can be read several times without being held in
-memory: pass 1 validates and finds each continuous column's range, passes 2 and 3 find the
-exact equal-frequency breaks, pass 4 discretizes and counts (with the CV fold as an axis).
+of Arrow record batches of the model columns. They are read once: each batch is validated
+and decoded (continuous values as float64, categories and the outcome as small state codes)
+and kept; then the exact equal-frequency breaks come from the values (`np.partition`), and
+one `np.bincount` over the cells, with the CV fold as the first axis, makes the joint count
+table. Memory: 8 bytes per continuous value and 1 per category of the training rows (about
+45 MB at 800,000 sphere rows), plus the count table.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ import pyarrow.parquet as pq
 
 from pipeline import schema
 from pipeline.causal.counts import bincount_cells, check_size, fold_of_rows
-from pipeline.causal.discretize import Intervals, StreamingQuantiles, make_intervals
+from pipeline.causal.discretize import Intervals, exact_breaks, make_intervals
 from pipeline.causal.params import LearnParams
 from pipeline.errors import TableError
 from pipeline.tasks import TaskSpec, Variable
@@ -38,7 +41,11 @@ def frame_source(df: pd.DataFrame, batch_size: int = 262_144) -> BatchSource:
 
 
 def parquet_source(path: str | Path, columns: list[str], batch_size: int = 262_144) -> tuple[BatchSource, list[str]]:
-    """Batches of `columns` of the Parquet file `path`, and the file's column names."""
+    """Batches of `columns` of the Parquet file `path`, and the file's column names.
+
+    The `source` column is read dictionary-encoded (comparing it to "sim" is then one compare
+    per distinct value); read no `trial_id` column for speed and pass `trial_id_reader(path)`
+    to `encode_table`, which reads it only to name a bad row."""
     path = Path(path)
     try:
         pf = pq.ParquetFile(path)
@@ -52,10 +59,21 @@ def parquet_source(path: str | Path, columns: list[str], batch_size: int = 262_1
     def batches() -> Iterator[pa.RecordBatch]:
         # Streamed reads, one thread: without pre-buffering whole row groups the peak RSS at
         # 8M rows fell from 537 to 205 MB here, and the pass got faster (1.05 s vs 2.4 s).
-        pf = pq.ParquetFile(path, pre_buffer=False, buffer_size=1 << 20)
+        pf = pq.ParquetFile(path, pre_buffer=False, buffer_size=1 << 20, read_dictionary=["source"])
         return pf.iter_batches(batch_size=batch_size, columns=cols, use_threads=False)
 
     return batches, names
+
+
+def trial_id_reader(path: str | Path) -> Callable[[int], str]:
+    """`row -> trial_id` of the Parquet file `path` (reads the column when first asked)."""
+
+    def trial_at(row: int) -> str:
+        if "trial_id" not in pq.read_schema(path).names:
+            return f"at row {row}"
+        return str(pq.read_table(path, columns=["trial_id"]).column("trial_id")[row].as_py())
+
+    return trial_at
 
 
 def check_columns(spec: TaskSpec, names: list[str], where: str) -> None:
@@ -117,11 +135,11 @@ def _columns(spec: TaskSpec) -> list[_Column]:
     return cols
 
 
-def _sim_rows(batch: pa.RecordBatch) -> pa.RecordBatch:
+def _sim_mask(batch: pa.RecordBatch) -> np.ndarray | None:
+    """Which rows of `batch` are simulated (None: every row, the frame has no source column)."""
     if "source" not in batch.schema.names:  # an in-memory frame of sim rows only
-        return batch
-    mask = pc.equal(batch.column("source"), SIM)
-    return batch.filter(pc.fill_null(mask, False))
+        return None
+    return pc.fill_null(pc.equal(batch.column("source"), SIM), False).to_numpy(zero_copy_only=False)
 
 
 def _category_codes(arr: pa.Array, states: list[str]) -> tuple[np.ndarray, np.ndarray, list[str]]:
@@ -138,9 +156,8 @@ def _category_codes(arr: pa.Array, states: list[str]) -> tuple[np.ndarray, np.nd
     return codes, null, unknown
 
 
-def _decode(batch: pa.RecordBatch, col: _Column, where: str) -> tuple[np.ndarray, np.ndarray]:
-    """(values or codes, missing mask) of one column of a sim batch."""
-    arr = batch.column(col.name)
+def _decode(arr: pa.Array, col: _Column, where: str, trial_at: Callable[[int], str]) -> tuple[np.ndarray, np.ndarray]:
+    """(values or codes, missing mask) of one column's sim rows; `trial_at(i)` names row i."""
     if col.kind == "continuous":
         if not (pa.types.is_floating(arr.type) or pa.types.is_integer(arr.type)):
             raise TableError(f"{where}: column {col.name!r} should be float64 (metres), is {arr.type}")
@@ -148,39 +165,55 @@ def _decode(batch: pa.RecordBatch, col: _Column, where: str) -> tuple[np.ndarray
         missing = np.isnan(v)
         bad = np.isinf(v)
         if bad.any():
-            tid = batch.column("trial_id")[int(np.flatnonzero(bad)[0])].as_py() if "trial_id" in batch.schema.names else "?"
-            raise TableError(f"{where}: column {col.name!r}: {int(bad.sum())} infinite value(s), first in trial {tid}")
+            raise TableError(f"{where}: column {col.name!r}: {int(bad.sum())} infinite value(s), first in trial {trial_at(int(np.flatnonzero(bad)[0]))}")
         return v, missing
     if col.kind == "outcome":
         if not pa.types.is_boolean(arr.type):
             raise TableError(f"{where}: outcome column {col.name!r} should be bool, is {arr.type}")
         missing = arr.is_null().to_numpy(zero_copy_only=False)
-        v = arr.fill_null(False).to_numpy(zero_copy_only=False).astype(np.int64)
+        v = arr.fill_null(False).to_numpy(zero_copy_only=False).astype(np.int8)
         return v, missing
     codes, missing, unknown = _category_codes(arr, col.states)
     if unknown:
         raise TableError(
             f"{where}: column {col.name!r} has value(s) {unknown} not among its categories {col.states}"
         )
-    return codes, missing
+    return codes.astype(np.int8 if len(col.states) < 128 else np.int64), missing
 
 
-def _read(source: BatchSource, cols: list[_Column], missing_policy: str, where: str):
-    """Yield (decoded values per column, kept mask) for every sim batch."""
+def _read(source: BatchSource, cols: list[_Column], missing_policy: str, where: str, trial_id_at: Callable[[int], str] | None):
+    """Yield (decoded values per column, kept mask) of the sim rows of every batch."""
+    offset = 0
     for batch in source():
-        batch = _sim_rows(batch)
+        sim = _sim_mask(batch)
+        rows = np.flatnonzero(sim) if sim is not None else None
+        first, offset = offset, offset + batch.num_rows
+        if rows is not None and len(rows) == 0:
+            continue
         if batch.num_rows == 0:
             continue
-        decoded = {c.name: _decode(batch, c, where) for c in cols}
-        any_missing = np.zeros(batch.num_rows, dtype=bool)
+
+        def trial_at(i: int, batch=batch, rows=rows, first=first) -> str:
+            j = int(rows[i]) if rows is not None else i  # row of the batch
+            if "trial_id" in batch.schema.names:
+                return str(batch.column("trial_id")[j].as_py())
+            return trial_id_at(first + j) if trial_id_at is not None else f"at row {first + j}"
+
+        all_rows = rows is None or len(rows) == batch.num_rows
+        decoded = {}
+        for c in cols:
+            arr = batch.column(c.name)
+            decoded[c.name] = _decode(arr if all_rows else arr.take(rows), c, where, trial_at)
+        n = len(next(iter(decoded.values()))[0])
+        any_missing = np.zeros(n, dtype=bool)
         for c in cols:
             any_missing |= decoded[c.name][1]
         if any_missing.any() and missing_policy == "fail":
             c = next(c for c in cols if decoded[c.name][1].any())
-            n = int(decoded[c.name][1].sum())
-            tid = batch.column("trial_id")[int(np.flatnonzero(decoded[c.name][1])[0])].as_py() if "trial_id" in batch.schema.names else "?"
+            n_miss = int(decoded[c.name][1].sum())
+            tid = trial_at(int(np.flatnonzero(decoded[c.name][1])[0]))
             raise TableError(
-                f"{where}: column {c.name!r} has {n} missing value(s) in a batch (first: trial {tid}); "
+                f"{where}: column {c.name!r} has {n_miss} missing value(s) in a batch (first: trial {tid}); "
                 f"set learn.tasks.<task>.missing: drop to drop such rows (they are counted in the report)"
             )
         yield decoded, ~any_missing
@@ -202,59 +235,55 @@ def _trained_range(breaks: np.ndarray, var: Variable) -> np.ndarray:
     return out
 
 
-def encode_table(source: BatchSource, spec: TaskSpec, params: LearnParams, where: str = "trials table") -> Encoded:
-    """Validate the sim rows of `source`, discretize, and count them (see module docstring)."""
+def encode_table(
+    source: BatchSource, spec: TaskSpec, params: LearnParams, where: str = "trials table",
+    trial_id_at: Callable[[int], str] | None = None,
+) -> Encoded:
+    """Validate the sim rows of `source`, discretize, and count them (see module docstring).
+
+    `trial_id_at(row)` names the trial at a row of the source in error messages, when the
+    batches do not carry a trial_id column (`parquet_source` reads it only then)."""
     params.check_against(spec)
     cols = _columns(spec)
     cont = [c for c in cols if c.kind == "continuous"]
-    sketches = {c.name: StreamingQuantiles(c.name, params.bins_of(spec, c.name)) for c in cont}
-    # Pass 1: validate, count, ranges, observed states.
+    # The one pass: validate and decode every sim batch; keep the values (continuous) and the
+    # state codes (the others) of the complete rows.
     n_sim = n_rows = n_dropped = 0
     dropped = {c.name: 0 for c in cols}
-    seen = {c.name: np.zeros(len(c.states), dtype=np.int64) for c in cols if c.kind != "continuous"}
-    for decoded, keep in _read(source, cols, params.missing, where):
+    parts: dict[str, list[np.ndarray]] = {c.name: [] for c in cols}
+    for decoded, keep in _read(source, cols, params.missing, where, trial_id_at):
         n_sim += len(keep)
-        n_rows += int(keep.sum())
-        n_dropped += int((~keep).sum())
+        k = int(keep.sum())
+        n_rows += k
+        n_dropped += len(keep) - k
         for c in cols:
             v, miss = decoded[c.name]
             dropped[c.name] += int(miss.sum())
-            if c.kind == "continuous":
-                sketches[c.name].observe_range(v[keep])
-            else:
-                seen[c.name] += np.bincount(v[keep], minlength=len(c.states))
+            parts[c.name].append(v if k == len(keep) else v[keep])
     if n_sim == 0:
         raise TableError(f"{where}: no rows with source == {SIM!r}: nothing to learn from")
     if n_rows == 0:
         raise TableError(f"{where}: every one of the {n_sim} sim rows has a missing value: nothing to learn from")
+    values = {c.name: np.concatenate(parts.pop(c.name)) for c in cols}
+    seen = {c.name: np.bincount(values[c.name], minlength=len(c.states)) for c in cols if c.kind != "continuous"}
     outcome = spec.outcome.name
     if np.count_nonzero(seen[outcome]) < 2:
         only = cols[-1].states[int(np.argmax(seen[outcome]))]
         raise TableError(f"{where}: outcome column {outcome!r} has a single class ({only}) in all {n_rows} rows: nothing to learn")
     for c in cols:
         if c.kind == "continuous":
-            s = sketches[c.name]
-            if s.lo == s.hi:
-                raise TableError(f"{where}: column {c.name!r} is constant ({s.lo}) in all {n_rows} rows: it cannot be discretized or learned")
+            v = values[c.name]
+            lo, hi = float(v.min()), float(v.max())
+            if lo == hi:
+                raise TableError(f"{where}: column {c.name!r} is constant ({lo}) in all {n_rows} rows: it cannot be discretized or learned")
         elif c.kind == "categorical" and np.count_nonzero(seen[c.name]) < 2:
             only = c.states[int(np.argmax(seen[c.name]))]
             raise TableError(f"{where}: column {c.name!r} is constant ({only}) in all {n_rows} rows: it carries no information")
-    # Passes 2 and 3: exact equal-frequency breaks.
-    if cont:
-        for s in sketches.values():
-            s.start_histogram()
-        for decoded, keep in _read(source, cols, params.missing, where):
-            for c in cont:
-                sketches[c.name].observe_histogram(decoded[c.name][0][keep])
-        for s in sketches.values():
-            s.start_refine()
-        for decoded, keep in _read(source, cols, params.missing, where):
-            for c in cont:
-                sketches[c.name].observe_refine(decoded[c.name][0][keep])
+    # Exact equal-frequency breaks from the values in memory.
     intervals = {
         c.name: make_intervals(
-            c.name, _trained_range(sketches[c.name].breaks(), spec.variable(c.name)), params.label_of(c.name),
-            spec.variable(c.name).unit or "m",
+            c.name, _trained_range(exact_breaks(values[c.name], params.bins_of(spec, c.name)), spec.variable(c.name)),
+            params.label_of(c.name), spec.variable(c.name).unit or "m",
         )
         for c in cont
     }
@@ -262,18 +291,12 @@ def encode_table(source: BatchSource, spec: TaskSpec, params: LearnParams, where
     folds = params.cv.folds or 1
     shape = (folds, *(len(states[c.name]) for c in cols))
     check_size(shape)
-    counts = np.zeros(shape, dtype=np.int64)
-    # Pass 4: discretize and count.
-    row = 0
-    for decoded, keep in _read(source, cols, params.missing, where):
-        n = int(keep.sum())
-        fold = fold_of_rows(params.cv.seed, folds, row, n) if folds > 1 else np.zeros(n, dtype=np.int64)
-        row += n
-        codes = [fold]
-        for c in cols:
-            v = decoded[c.name][0][keep]
-            codes.append(intervals[c.name].codes(v)[0] if c.kind == "continuous" else v)
-        counts += bincount_cells(codes, shape)
+    # Discretize and count: one bincount over the cells, the CV fold as the first axis.
+    fold = fold_of_rows(params.cv.seed, folds, 0, n_rows) if folds > 1 else np.zeros(n_rows, dtype=np.int8)
+    codes = [fold]
+    for c in cols:
+        codes.append(intervals[c.name].codes(values.pop(c.name))[0] if c.kind == "continuous" else values.pop(c.name))
+    counts = bincount_cells(codes, shape)
     return Encoded(
         nodes=[c.name for c in cols],
         states=states,

@@ -10,9 +10,8 @@ Edges are kept in metres (the spec's unit); `describe()` prints them in cm like 
 "z1: [0.4, 1.8], z2: (1.8, 3.2], ...". A value below the first edge or above the last maps
 to the end interval and is flagged as outside the trained range.
 
-The exact quantiles of a column too large for memory come from `StreamingQuantiles`: three
-passes (count/min/max, a fine histogram, then only the values in the histogram bins that
-hold the wanted order statistics), so memory does not grow with the row count.
+`exact_breaks` computes the type-7 breaks from the few order statistics they need
+(`np.partition` of the column's values, read once), with R's interpolation formula.
 """
 
 from __future__ import annotations
@@ -146,66 +145,13 @@ def _type7_ranks(n: int, k: int) -> list[tuple[int, int, float]]:
     return out
 
 
-class StreamingQuantiles:
-    """Exact type-7 quantile breaks of one column seen in batches, in three passes.
-
-    Pass 1 `observe_range`; then `start_histogram()`, pass 2 `observe_histogram`; then
-    `start_refine()`, pass 3 `observe_refine`; then `breaks()`. Memory: the histogram plus the
-    values inside the few bins that hold a wanted order statistic.
-    """
-
-    N_BINS = 1 << 14
-
-    def __init__(self, name: str, k: int) -> None:
-        self.name, self.k = name, k
-        self.n = 0
-        self.lo, self.hi = np.inf, -np.inf
-        self._hist: np.ndarray | None = None
-        self._wanted: dict[int, list[int]] = {}  # bin -> order statistics (0-based) it holds
-        self._below: dict[int, int] = {}  # bin -> number of values in lower bins
-        self._kept: dict[int, list[np.ndarray]] = {}
-
-    def observe_range(self, v: np.ndarray) -> None:
-        if len(v):
-            self.n += len(v)
-            self.lo = min(self.lo, float(v.min()))
-            self.hi = max(self.hi, float(v.max()))
-
-    def _bin(self, v: np.ndarray) -> np.ndarray:
-        span = self.hi - self.lo
-        if span <= 0:
-            return np.zeros(len(v), dtype=np.int64)
-        b = ((v - self.lo) / span * self.N_BINS).astype(np.int64)
-        return np.clip(b, 0, self.N_BINS - 1)
-
-    def start_histogram(self) -> None:
-        self._hist = np.zeros(self.N_BINS, dtype=np.int64)
-
-    def observe_histogram(self, v: np.ndarray) -> None:
-        self._hist += np.bincount(self._bin(v), minlength=self.N_BINS)
-
-    def start_refine(self) -> None:
-        cum = np.cumsum(self._hist)
-        for lo, hi, _ in _type7_ranks(self.n, self.k):
-            for r in (lo, hi):
-                b = int(np.searchsorted(cum, r, side="right"))
-                self._wanted.setdefault(b, []).append(r)
-                self._below[b] = int(cum[b - 1]) if b > 0 else 0
-        self._kept = {b: [] for b in self._wanted}
-
-    def observe_refine(self, v: np.ndarray) -> None:
-        bins = self._bin(v)
-        for b in self._kept:
-            sel = v[bins == b]
-            if len(sel):
-                self._kept[b].append(sel)
-
-    def breaks(self) -> np.ndarray:
-        if self.n == 0:
-            raise ModelError(f"column {self.name!r}: no values to discretize")
-        order: dict[int, float] = {}
-        for b, ranks in self._wanted.items():
-            vals = np.sort(np.concatenate(self._kept[b])) if self._kept[b] else np.empty(0)
-            for r in ranks:
-                order[r] = float(vals[r - self._below[b]])
-        return np.array([order[lo] + w * (order[hi] - order[lo]) for lo, hi, w in _type7_ranks(self.n, self.k)])
+def exact_breaks(values: np.ndarray, k: int) -> np.ndarray:
+    """k + 1 equal-frequency breaks of `values` (R quantile type 7), from the order statistics
+    they need (`np.partition`, no full sort): bnlearn's `discretize(method = "quantile")`."""
+    v = np.asarray(values, dtype=np.float64)
+    if len(v) == 0:
+        raise ModelError("no values to discretize")
+    ranks = _type7_ranks(len(v), k)
+    part = np.partition(v, sorted({r for lo, hi, _ in ranks for r in (lo, hi)}))
+    order = {r: float(part[r]) for lo, hi, _ in ranks for r in (lo, hi)}
+    return np.array([order[lo] + w * (order[hi] - order[lo]) for lo, hi, w in ranks])

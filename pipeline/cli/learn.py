@@ -51,7 +51,7 @@ def run(args: argparse.Namespace, params: Params) -> int:
     # Imported here, after the arguments are parsed: numpy, pyarrow, scipy and matplotlib
     # cost seconds, and `whyfail learn --help` needs none of them.
     from pipeline.causal.cv import cross_validate, cv_metrics
-    from pipeline.causal.data import check_columns, encode_table, parquet_source
+    from pipeline.causal.data import check_columns, encode_table, parquet_source, trial_id_reader
     from pipeline.causal.model import CV_FILE, DAG_PNG_FILE, fit_encoded
     from pipeline.causal.plot import write_dag_png
 
@@ -59,10 +59,9 @@ def run(args: argparse.Namespace, params: Params) -> int:
     spec = load_task(args.task or _task_of(path))
     p = params.tasks.get(spec.name, LearnParams())
     p.check_against(spec, f"learn.tasks.{spec.name}")
-    columns = ["trial_id", "source", *spec.model_nodes]
-    source, names = parquet_source(path, columns, p.batch_size)
+    source, names = parquet_source(path, ["source", *spec.model_nodes], p.batch_size)
     check_columns(spec, names, str(path))
-    enc = encode_table(source, spec, p, str(path))
+    enc = encode_table(source, spec, p, str(path), trial_id_at=trial_id_reader(path))
     model = fit_encoded(enc, spec, p)
     report = cross_validate(enc, spec, p, model) if p.cv.folds else None
     with atomic_dir(args.out) as tmp:
