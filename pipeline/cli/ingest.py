@@ -10,9 +10,7 @@ from pathlib import Path
 from pipeline import schema
 from pipeline.atomic import atomic_path
 from pipeline.errors import SheetError, WhyfailError
-from pipeline.ingest import check_against_ingested, check_output, ingested_outcomes, parse_sheet, write_sheet
 from pipeline.params import StrictModel
-from pipeline.recording.reader import read_metadata
 
 HELP = "validate operator sheets of real trials (and their ROS 2 bags) and write them as MCAP recordings"
 log = logging.getLogger("whyfail.ingest")
@@ -42,6 +40,9 @@ def _sheet_ref(sheet_path: str | Path, out: Path) -> str:
 
 
 def run(args: argparse.Namespace, params: Params) -> int:
+    from pipeline.ingest import check_against_ingested, check_output, ingested_outcomes, parse_sheet, write_sheet
+    from pipeline.recording.reader import read_metadata
+
     out = Path(args.out)
     allow = tuple(v.strip() for item in args.allow_missing for v in item.split(",") if v.strip())
     ingested = ingested_outcomes(out)

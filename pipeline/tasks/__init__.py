@@ -23,12 +23,12 @@ import functools
 import importlib
 from dataclasses import dataclass, field
 from importlib import resources
-from typing import Any
-
-import numpy as np
-import yaml
+from typing import TYPE_CHECKING, Any
 
 from pipeline.errors import SpecError
+
+if TYPE_CHECKING:  # numpy and yaml are imported where used: listing the tasks needs neither
+    import numpy as np
 
 KINDS = ("continuous", "ordinal", "categorical")
 
@@ -349,6 +349,8 @@ def _read_spec(package: str) -> dict[str, Any]:
         text = resources.files(package).joinpath(SPEC_FILE).read_text()
     except (ModuleNotFoundError, FileNotFoundError) as e:
         raise SpecError(f"task package {package!r}: no {SPEC_FILE} ({e})") from None
+    import yaml
+
     return yaml.safe_load(text)
 
 
@@ -420,4 +422,6 @@ def sample_values(spec: TaskSpec, rng: np.random.Generator) -> dict[str, Any]:
 
 def trial_rng(seed: int, trial_id: int) -> np.random.Generator:
     """The random generator of trial `trial_id` of a run seeded `seed`: depends on both alone."""
+    import numpy as np
+
     return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(trial_id,)))
