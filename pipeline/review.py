@@ -2,33 +2,44 @@
 
 One recording holds every reviewed trial, each under its own entity `trials/<trial_id>/`:
 
-  world/table                        the table top (static), z = 0
+  world/table, world/axes, world/robot  the table top (z = 0) and labelled axis arrows (static)
   trials/<id>/world/<body>           the body's shape (static) and its pose over `sim_time`
-                                     (seconds since release; from the recorded trajectory, or
-                                     the trial's setup when it has none)
-  trials/<id>/world/ghost/<body>     translucent wireframes of the bodies the closest successful
-                                     parametrization moves (solution intervals' midpoints)
-  trials/<id>/explanation            the explanation as markdown
-  trials/<id>/tree                   the breadth-first search tree (GraphNodes, GraphEdges)
-  model/cpt, model/cpt_image         P(outcome in X_goal | parents) as a tensor and a heat map
+                                     (seconds since release): the trial re-simulated to rest
+                                     (`with_replays`), else the recorded trajectory, else the setup
+  trials/<id>/world/ghost/<body>     the fix: translucent magenta bodies the closest solution
+                                     moves, replaying the corrected re-simulation, labelled
+                                     "fix: x3 y3, P = 0.86"; world/fix_arrow from the release
+                                     pose to the corrected one
+  trials/<id>/series/height/*        the moving body's height (cm): this trial, the fix, the
+                                     moment it failed; series/outcome/*: the outcome over time
+  trials/<id>/explanation            the explanation as markdown (sentence first)
+  trials/<id>/tree/*                 the search tree drawn in 2D: edges, the path to the fix,
+                                     nodes labelled with their configuration and P, a legend
+  model/cpt                          P(outcome in X_goal | parents) as a tensor
+  model/cpt_map/*                    its heat map (viridis) with axes and colour scale;
+                                     cells/<id>: a trial's cell and its fix's
   model/legend, index                markdown: the CPT's axes; the list of reviewed trials
 
-The default blueprint has one tab per trial (3D view, explanation, search tree, CPT), after an
-index tab: moving between trials is clicking a tab. Everything but the poses is static.
+The default blueprint has an index tab and one tab per trial, each with views of its own.
+Everything but the poses, the series and the event log is static.
 
 Frame: world, metres, +x the robot's right, +y away from the robot, +z up; quaternions xyzw.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import math
 import os
+import re
 import signal
 import socket
 import subprocess
+import sys
 import time
+import urllib.request
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -58,10 +69,11 @@ COLORS = {
 NEUTRAL = (170, 170, 170)
 GHOST_ALPHA = 70
 TABLE_COLOR = (205, 190, 160)
-# Where the 3D view's camera starts, per scene: (eye position, look target), metres.
+# Where the 3D view's camera starts, per scene: (eye position, look target), metres. The eye
+# stands on the robot's side (-y) looking along +y, so +x reads right and +y away ("front").
 EYES = {
-    "cube_stacking": ((0.16, -0.24, 0.17), (0.0, 0.0, 0.06)),
-    "sphere_dropping": ((0.45, -0.75, 0.5), (0.0, 0.0, 0.18)),
+    "cube_stacking": ((0.0, -0.30, 0.20), (0.0, 0.0, 0.05)),
+    "sphere_dropping": ((0.0, -0.85, 0.65), (0.0, 0.0, 0.15)),
 }
 
 
@@ -118,6 +130,12 @@ class TrialReview:
     # Values at the closest solution (changed variables at their intervals' midpoints).
     solution_values: Mapping[str, Any] | None = None
     outcome: bool | None = None
+    # The trial's row of the trials table (seed, profile, recording, sim_seconds...).
+    row: Mapping[str, Any] | None = None
+    # Re-simulation (`with_replays`): the trial to rest, and the corrected trial (the closest
+    # solution realized with the same random stream), each with its outcome.
+    replay: "Replay | None" = None
+    fix: "Replay | None" = None
 
 
 @dataclass(frozen=True)
@@ -201,29 +219,58 @@ def scene_bodies(spec: TaskSpec, values: Mapping[str, Any]) -> list[BodyView]:
 
 
 # --- inputs -----------------------------------------------------------------------------
+def _columns(table) -> dict[str, np.ndarray]:
+    """Columns of a pyarrow Table or pandas DataFrame as numpy arrays."""
+    if hasattr(table, "column_names"):  # pyarrow
+        return {c: table.column(c).to_numpy(zero_copy_only=False) for c in table.column_names}
+    return {c: table[c].to_numpy() for c in table.columns}
+
+
+def _records(table) -> list[dict[str, Any]]:
+    """Rows of a pyarrow Table, a pandas DataFrame or a list of dicts, as dicts."""
+    if table is None:
+        return []
+    if hasattr(table, "to_pylist"):
+        return table.to_pylist()
+    if hasattr(table, "to_dict"):
+        return table.to_dict("records") if len(table) else []
+    return [dict(r) for r in table]
+
+
 def trajectories_from_frame(df, bodies: Sequence[str] | None = None) -> dict[str, Trajectory]:
-    """Trajectories by trial id from rows of the trajectories table (TRAJECTORIES_SCHEMA).
+    """Trajectories by trial id from rows of the trajectories table (TRAJECTORIES_SCHEMA), a
+    pyarrow Table or a pandas DataFrame.
 
     Bodies are ordered as `bodies` (the task spec's) when given; a body sampled at other times
     than the others is held at its last pose on the union of the sample times.
     """
     out: dict[str, Trajectory] = {}
-    if len(df) == 0:
+    if df is None or len(df) == 0:
         return out
-    df = df.assign(body=df["body"].astype(str)).sort_values(["trial_id", "body", "t"], kind="stable")
-    for tid, g in df.groupby("trial_id", sort=False):
-        names = [b for b in (bodies or []) if b in set(g["body"])]
-        names += sorted(set(g["body"]) - set(names))
-        t = np.unique(g["t"].to_numpy(dtype=float))
+    cols = _columns(df)
+    tid_all = cols["trial_id"].astype(str)
+    body_all = cols["body"].astype(str)
+    t_all = cols["t"].astype(float)
+    xyz = np.column_stack([cols[c].astype(float) for c in ("x", "y", "z")])
+    q = np.column_stack([cols[c].astype(float) for c in ("qx", "qy", "qz", "qw")])
+    order = np.lexsort((t_all, body_all, tid_all))
+    tids = tid_all[order]
+    starts = np.flatnonzero(np.r_[True, tids[1:] != tids[:-1]])
+    for s, e in zip(starts, np.r_[starts[1:], len(order)]):
+        idx = order[s:e]
+        present = set(body_all[idx])
+        names = [b for b in (bodies or []) if b in present]
+        names += sorted(present - set(names))
+        t = np.unique(t_all[idx])
         pos = np.empty((len(names), len(t), 3))
         quat = np.empty((len(names), len(t), 4))
         for i, b in enumerate(names):
-            gb = g[g["body"] == b]
-            tb = gb["t"].to_numpy(dtype=float)
+            ib = idx[body_all[idx] == b]
+            tb = t_all[ib]
             k = np.clip(np.searchsorted(tb, t, side="right") - 1, 0, len(tb) - 1)
-            pos[i] = gb[["x", "y", "z"]].to_numpy(dtype=float)[k]
-            quat[i] = gb[["qx", "qy", "qz", "qw"]].to_numpy(dtype=float)[k]
-        out[str(tid)] = Trajectory(tuple(names), t, pos, quat)
+            pos[i] = xyz[ib][k]
+            quat[i] = q[ib][k]
+        out[str(tids[s])] = Trajectory(tuple(names), t, pos, quat)
     return out
 
 
@@ -246,7 +293,9 @@ def select_trials(
 ) -> list[str]:
     """Trial ids to review: the given ids in their order, else the first `failures` explained
     failures whose source is in `sources`: those that kept their search tree first (the explain
-    stage keeps it for real trials and trials with a trajectory), each group in file order."""
+    stage keeps it for real trials and trials with a trajectory), each group in file order.
+
+    A record's `tree` may be the tree itself or just its node count."""
     if trial_ids:
         return list(dict.fromkeys(str(t) for t in trial_ids))
     ok = [e for e in explanations if e.get("trial_id") is not None and (not sources or e.get("source") in sources)]
@@ -254,6 +303,23 @@ def select_trials(
     picked = [str(e["trial_id"]) for e in ok]
     picked = list(dict.fromkeys(picked))
     return picked if failures is None else picked[: max(failures, 0)]
+
+
+def clean_record(record: Mapping[str, Any]) -> dict[str, Any]:
+    """An explanation record read from Parquet made like its JSON line: the variables a struct
+    leaves null (not in that record) dropped from `values`, `intervals`, the solution's, the
+    other solutions' and the tree nodes' intervals."""
+
+    def drop_none(d):
+        return None if d is None else {k: v for k, v in d.items() if v is not None}
+
+    out = dict(record)
+    for key in ("values", "intervals", "solution_intervals"):
+        if isinstance(out.get(key), Mapping):
+            out[key] = drop_none(out[key])
+    out["other_solutions"] = [{**o, "intervals": drop_none(o.get("intervals"))} for o in out.get("other_solutions") or []]
+    out["tree"] = [{**n, "intervals": drop_none(n.get("intervals"))} for n in out.get("tree") or []]
+    return out
 
 
 def build_review(
@@ -267,13 +333,14 @@ def build_review(
     rate_hz: float | None = None,
     max_tree_nodes: int | None = None,
 ) -> Review:
-    """Join the reviewed trials' rows (a DataFrame of trials.parquet rows), their trajectories
-    and explanation records into a Review, in the order of `trial_ids`.
+    """Join the reviewed trials' rows (trials.parquet rows: a pyarrow Table, a DataFrame or
+    dicts), their trajectories and explanation records into a Review, in the order of
+    `trial_ids`.
 
     ReviewError names a requested trial found neither in the trials table nor the explanations.
     """
     by_id = {str(e["trial_id"]): e for e in explanations if e.get("trial_id") is not None}
-    rows = {str(r["trial_id"]): r for r in trials.to_dict("records")} if len(trials) else {}
+    rows = {str(r["trial_id"]): r for r in _records(trials)}
     names = [v.name for v in spec.variables]
     out = []
     for tid in trial_ids:
@@ -297,6 +364,7 @@ def build_review(
                 explanation=e,
                 solution_values=solution_values(spec, values, e, intervals),
                 outcome=None if outcome is None else bool(outcome),
+                row=row,
             )
         )
     return Review(spec=spec, trials=tuple(out), cpt=cpt, intervals=dict(intervals or {}), max_tree_nodes=max_tree_nodes)
@@ -323,6 +391,109 @@ def outcome_cpt(model: Any) -> OutcomeCPT:
         if sup is not None and np.shape(sup) == shape:
             support = np.asarray(sup)
     return OutcomeCPT(spec.outcome.name, parents, pstates, p_goal, support)
+
+
+# --- replay: the reviewed trials re-simulated to rest ---------------------------------------
+@dataclass(frozen=True)
+class Replay:
+    """A trial re-simulated to rest (no early decision) at a fixed recording rate."""
+
+    trajectory: Trajectory
+    outcome: bool
+    # The sampled values it ran with (for the corrected trial: the solution realized).
+    values: Mapping[str, Any]
+    # When the simulate stage decided the outcome (s since release; the recorded sim_seconds).
+    decided_s: float | None = None
+    # Whether the outcome equals the recorded one (None: nothing recorded to compare with).
+    matches: bool | None = None
+
+
+def trial_number(trial_id: str) -> int | None:
+    """k of a simulated trial id ``<task>-<profile>-s<seed>-<k:07d>`` (None if it has none)."""
+    from pipeline.explain.closed_loop import trial_number as number
+
+    try:
+        return number(trial_id)
+    except ValueError:
+        return None
+
+
+def with_replays(review: Review, rate_hz: float, physics_for=None) -> Review:
+    """The review with every simulated trial re-simulated in pybullet to rest, recording at
+    `rate_hz`, from its row (sampled values, seed, physics of its recording or profile): the
+    trial as run (its outcome checked against the recorded one) and, when the explanation has a
+    solution, the corrected trial (the changed variables at their solution intervals' midpoints,
+    measured ones through their knobs, as the closed loop does) with the same random stream.
+
+    Deterministic: the same inputs give the same poses. Real trials and trials without a
+    row, seed or trial number are left as they are. `physics_for(row, task)` defaults to the
+    closed loop's (the run's physics from the recording, else the named profile).
+    """
+    from pipeline.explain import closed_loop
+    from pipeline.sim import Simulator
+    from pipeline.sim.simulator import load_scene_module
+    from pipeline.tasks import sample_values, trial_rng
+
+    spec = review.spec
+    physics_for = physics_for or closed_loop._physics_for
+    scene_module = None
+    sims: dict[str, Any] = {}
+    out = []
+    try:
+        for t in review.trials:
+            row, k = t.row, trial_number(t.trial_id)
+            if t.source != "sim" or row is None or k is None or not _present(row.get("seed")):
+                out.append(t)
+                continue
+            if any(v.name not in row or not _present(row[v.name]) for v in spec.sampled_variables):
+                out.append(t)
+                continue
+            physics = physics_for(row, spec.name)
+            key = physics.model_dump_json()
+            if key not in sims:
+                sims[key] = Simulator(spec, physics, record_hz=rate_hz, early_exit=False)
+            sim = sims[key]
+            seed = int(row["seed"])
+
+            def run(values: Mapping[str, Any]):
+                rng = trial_rng(seed, k)
+                sample_values(spec, rng)  # past the value draws, as the simulate stage
+                return sim.run_trial(dict(values), rng, record=True)
+
+            sampled = {v.name: row[v.name] for v in spec.sampled_variables}
+            res = run(sampled)
+            recorded = row.get(spec.outcome.name)
+            decided = float(row["sim_seconds"]) if _present(row.get("sim_seconds")) else None
+            replay = Replay(
+                res.trajectory, bool(res.outcome), sampled, decided,
+                None if recorded is None else bool(res.outcome) == bool(recorded),
+            )
+            fix = None
+            e = t.explanation or {}
+            if e.get("found") and e.get("changed") and e.get("solution_intervals"):
+                if scene_module is None:
+                    scene_module = load_scene_module(spec.scene)
+                try:
+                    new = closed_loop.realize(
+                        spec, review.intervals, row, e["solution_intervals"], e["changed"], "midpoint",
+                        np.random.default_rng(0), scene_module,
+                    )
+                except (KeyError, ValueError):  # an interval the model does not know
+                    new = None
+                if new is not None:
+                    fr = run(new)
+                    fix = Replay(fr.trajectory, bool(fr.outcome), new)
+            out.append(dataclasses.replace(t, replay=replay, fix=fix))
+    finally:
+        for s in sims.values():
+            s.close()
+    return dataclasses.replace(review, trials=tuple(out))
+
+
+def moving_body(traj: Trajectory) -> int:
+    """Index of the body that moves most (largest range of height) in a trajectory."""
+    z = np.asarray(traj.positions)[:, :, 2]
+    return int(np.argmax(z.max(axis=1) - z.min(axis=1))) if len(traj) else 0
 
 
 # --- text ---------------------------------------------------------------------------------
@@ -401,27 +572,116 @@ def solution_values(
     return out
 
 
+def short_id(trial_id: str) -> str:
+    """The short name of a trial: its number (`0000007` of `cube_stacking-default-s0-0000007`),
+    else the id's last 12 characters."""
+    m = re.search(r"(\d+)$", str(trial_id))
+    return m.group(1) if m else str(trial_id)[-12:]
+
+
+def tab_name(trial: TrialReview) -> str:
+    """A tab's title: `#0000007 P0.43` (the trial's number and P(success) now), short enough
+    for 20 tabs in a row."""
+    p = (trial.explanation or {}).get("p_now")
+    return f"#{short_id(trial.trial_id)}" + (f" P{float(p):.2f}" if p is not None else "")
+
+
+def configuration(states: Mapping[str, Any], order: Sequence[str] | None = None) -> str:
+    """A configuration as its states in a row: `x3 y3` (in `order`, then the rest)."""
+    keys = [k for k in (order or []) if k in states] + [k for k in states if k not in set(order or [])]
+    return " ".join(str(states[k]) for k in keys if states.get(k) is not None)
+
+
+def _relevant(spec: TaskSpec, e: Mapping[str, Any]) -> list[str]:
+    """The variables a record's search moved over (its tree root's), in spec order."""
+    tree = e.get("tree") or []
+    keys = set((tree[0].get("intervals") or {}) if tree else (e.get("changed") or []))
+    return [v.name for v in spec.model_variables if v.name in keys] or list(e.get("changed") or [])
+
+
+def fix_label(spec: TaskSpec, e: Mapping[str, Any]) -> str | None:
+    """The ghost's label: `fix: x3 y3, P = 0.86` (the closest solution's configuration of the
+    variables the search moved, and its P(success)); None without a solution."""
+    if not e.get("found") or not e.get("solution_intervals"):
+        return None
+    sol = e["solution_intervals"]
+    names = _relevant(spec, e)
+    return f"fix: {configuration({k: sol.get(k) for k in names}, names)}, P = {float(e.get('p_solution') or 0):.2f}"
+
+
+def outcome_text(spec: TaskSpec, trial: TrialReview) -> str:
+    """What the outcome was, in words: the goal, whether it was reached, when it was decided and
+    where the moving body came to rest (from the re-simulation)."""
+    o = spec.outcome
+    goal = " or ".join(str(g) for g in o.goal)
+    words = getattr(o, "success_words", None) or f"{o.name} = {goal}"
+    if trial.outcome is None:
+        text = f"Outcome not recorded (the goal is {o.name} = {goal}: {words})."
+    elif bool(trial.outcome) in set(o.goal):
+        text = f"**Succeeded**: {words} ({o.name} = {trial.outcome})."
+    else:
+        text = f"**Failed**: {o.name} = {trial.outcome}; the goal was {o.name} = {goal}, i.e. *{words}*, and it did not happen."
+    r = trial.replay
+    if r is not None:
+        if r.decided_s is not None and trial.outcome is not None:
+            text += f" The simulation decided it {r.decided_s:.2f} s after release."
+        b = moving_body(r.trajectory)
+        z0, z1 = r.trajectory.positions[b, 0, 2], r.trajectory.positions[b, -1, 2]
+        text += (
+            f" Re-simulated to rest ({r.trajectory.duration:.2f} s): {r.trajectory.bodies[b]} fell from "
+            f"{z0 * 100:.1f} cm to {z1 * 100:.1f} cm above the table"
+        )
+        text += (
+            "; the same outcome as recorded." if r.matches
+            else ("." if r.matches is None else f"; **outcome {r.outcome} differs from the recorded one**.")
+        )
+    return text
+
+
 def explanation_markdown(spec: TaskSpec, trial: TrialReview, intervals: Mapping[str, Any] | None = None) -> str:
-    """The explanation of one trial as markdown: values, intervals, P now and at the solution,
-    the sentence, and the other minimal solutions."""
+    """The explanation of one trial as markdown, most important first: the sentence (a
+    heading), P(success) now and at the solution, the other minimal solutions, the outcome
+    in words; then the values and intervals and the search statistics."""
     e = trial.explanation or {}
-    lines = [f"# Trial `{trial.trial_id}`", ""]
     who = f"{trial.source}" + (f", robot {trial.robot}" if trial.robot else "")
     outcome = {True: "succeeded", False: "failed", None: "outcome unknown"}[trial.outcome]
-    lines += [f"**{spec.name}** ({who}): {outcome}.", ""]
-    if trial.trajectory is None:
+    sentence = e.get("sentence") or ""
+    if not sentence and e and not e.get("found", True):
+        sentence = f"No parametrization reaches epsilon; the best P(success) found was {_fmt_p(e.get('best_p'))}."
+    lines = [f"# {sentence}" if sentence else f"# Trial {short_id(trial.trial_id)} {outcome}", ""]
+    if e:
+        changed = list(e.get("changed") or [])
+        sol = e.get("solution_intervals") or {}
+        ivals = e.get("intervals") or {}
+        if e.get("found") and changed:
+            moves = ", ".join(f"**{v}** {ivals.get(v, '–')} → {sol.get(v, '–')}" for v in changed)
+            lines += [f"**P(success) {_fmt_p(e.get('p_now'))} → {_fmt_p(e.get('p_solution'))}** by moving {moves}.", ""]
+        else:
+            lines += [f"**P(success) now {_fmt_p(e.get('p_now'))}**; no solution.", ""]
+        lines += [
+            f"- P(success) now: **{_fmt_p(e.get('p_now'))}**",
+            f"- P(success) at the closest solution: **{_fmt_p(e.get('p_solution'))}**",
+        ]
+        if trial.fix is not None:
+            lines.append(
+                f"- The fix re-simulated (same release, the changed variables at their intervals' midpoints): "
+                f"**{'succeeded' if bool(trial.fix.outcome) in set(spec.outcome.goal) else 'failed'}** (the ghost)."
+            )
+        others = e.get("other_solutions") or []
+        lines += ["", f"**Other minimal solutions ({len(others)})**" + (":" if others else ": none"), ""]
+        for o in others:
+            ch = ", ".join(
+                f"{v} → {_fmt_interval(v, (o.get('intervals') or {}).get(v), intervals)}" for v in (o.get("changed") or [])
+            )
+            lines.append(f"- P = {_fmt_p(o.get('p'))}: {ch}. {o.get('sentence') or ''}".rstrip())
+        lines.append("")
+    lines += [outcome_text(spec, trial), ""]
+    if trial.trajectory is None and trial.replay is None:
         lines += ["_No recorded trajectory: the 3D view shows the setup._", ""]
+    lines += [f"Trial `{trial.trial_id}` ({who}): **{spec.name}**, {outcome}.", ""]
     if not e:
         lines += ["_No explanation record for this trial._"]
         return "\n".join(lines) + "\n"
-    sentence = e.get("sentence") or ""
-    if sentence:
-        lines += [f"> {sentence}", ""]
-    elif not e.get("found", True):
-        lines += [
-            f"> No parametrization reaches epsilon; the best P(success) found was {_fmt_p(e.get('best_p'))}.",
-            "",
-        ]
     values = e.get("values") or trial.values
     ivals = e.get("intervals") or {}
     sol = e.get("solution_intervals") or {}
@@ -439,81 +699,94 @@ def explanation_markdown(spec: TaskSpec, trial: TrialReview, intervals: Mapping[
         if var in changed:
             now, then = f"**{now}**", f"**{then}** (changed)"
         lines.append(f"| {var} | {val} | {now} | {then} |")
-    lines += [
-        "",
-        f"- P(success) now: **{_fmt_p(e.get('p_now'))}**",
-        f"- P(success) at the closest solution: **{_fmt_p(e.get('p_solution'))}**",
-    ]
     if e.get("nodes_expanded") is not None:
         ms = e.get("search_ms")
         tree = e.get("tree") or []
-        lines.append(
-            f"- search: {e['nodes_expanded']} nodes expanded"
+        lines += [
+            "",
+            f"Search: {e['nodes_expanded']} nodes expanded"
             + (f" in {float(ms):.2f} ms" if ms is not None else "")
             + (f", {len(tree)} in the tree" if tree else "")
-        )
-    others = e.get("other_solutions") or []
-    lines += ["", f"## Other minimal solutions ({len(others)})", ""]
-    if not others:
-        lines.append("none")
-    for o in others:
-        ch = ", ".join(
-            f"{v} → {_fmt_interval(v, (o.get('intervals') or {}).get(v), intervals)}" for v in (o.get("changed") or [])
-        )
-        lines.append(f"- P = {_fmt_p(o.get('p'))}: {ch}. {o.get('sentence') or ''}".rstrip())
+            + ".",
+        ]
     return "\n".join(lines) + "\n"
 
 
 def index_markdown(spec: TaskSpec, trials: Sequence[TrialReview]) -> str:
-    """A table of the reviewed trials: one tab each in the viewer."""
+    """The reviewed trials, one full sentence each, their ids linking to their entities."""
     lines = [
         f"# {spec.name}: {len(trials)} trial(s) under review",
         "",
-        "Each trial has its own tab (and entity `trials/<trial_id>/`); scrub `sim_time` to replay it.",
+        "Each trial has its own tab (named by its number and P(success) now); the ids below select "
+        "the trial's entities. Press play on the timeline (`sim_time`) to replay a trial.",
         "",
-        "| trial | source | P now | P solution | explanation |",
-        "|---|---|---|---|---|",
     ]
     for t in trials:
         e = t.explanation or {}
-        lines.append(
-            f"| {t.trial_id} | {t.source} | {_fmt_p(e.get('p_now'))} | {_fmt_p(e.get('p_solution'))} | "
-            f"{(e.get('sentence') or '').replace('|', '/')} |"
-        )
+        link = f"[#{short_id(t.trial_id)}](recording://{trial_root(t.trial_id)})"
+        p = f"P {_fmt_p(e.get('p_now'))} → {_fmt_p(e.get('p_solution'))}" if e.get("found") else f"P {_fmt_p(e.get('p_now'))}"
+        lines.append(f"- {link} ({t.source}, `{t.trial_id}`), {p}: {e.get('sentence') or 'no explanation record.'}")
     return "\n".join(lines) + "\n"
 
 
 # --- the search tree ------------------------------------------------------------------------
-def _node_label(spec: TaskSpec, node: Mapping[str, Any], root: bool) -> str:
-    p = _fmt_p(node.get("p"))
-    if root:
-        return f"failure\nP={p}"
-    var = node.get("changed_var") or "?"
-    iv = (node.get("intervals") or {}).get(var)
-    return f"{var}={_fmt_interval(var, iv)}\nP={p}"
+# Okabe-Ito colours (told apart with every common colour-vision deficiency).
+TREE_COLORS = {
+    "failure": (213, 94, 0),
+    "path": (230, 159, 0),
+    "fix": (0, 158, 115),
+    "solution": (86, 180, 233),
+    "expanded": (0, 114, 178),
+    "unsupported": (160, 160, 160),
+}
+TREE_LEGEND = (
+    ("failure", "the failure (root)"),
+    ("path", "on the path to the fix"),
+    ("fix", "closest solution (the fix)"),
+    ("solution", "other solution"),
+    ("expanded", "expanded"),
+    ("unsupported", "too little training data"),
+)
+# Tree drawing units: horizontal distance of neighbouring leaves, vertical of depths.
+TREE_DX, TREE_DY = 150.0, 80.0
 
 
 def tree_layout(tree: Sequence[Mapping[str, Any]]) -> dict[str, tuple[float, float]]:
-    """Positions of a tree's nodes drawn top-down: depth on y (down), siblings side by side."""
+    """A tidy top-down layout: depth on y (down, TREE_DY a level); leaves side by side
+    TREE_DX apart in depth-first order; a parent centred over its first and last child, so
+    children sit under their parent and no edges cross."""
     ids = [str(n["id"]) for n in tree]
-    parent = {str(n["id"]): (None if n.get("parent") is None else str(n["parent"])) for n in tree}
-    depth: dict[str, int] = {}
-    for i in ids:
-        d, cur, seen = 0, parent.get(i), {i}
-        while cur is not None and cur in parent and cur not in seen:
-            seen.add(cur)
-            d += 1
-            cur = parent[cur]
-        depth[i] = d
-    by_depth: dict[int, list[str]] = {}
-    for i in ids:
-        by_depth.setdefault(depth[i], []).append(i)
-    pos = {}
-    for d, row in by_depth.items():
-        w = len(row)
-        for k, i in enumerate(row):
-            pos[i] = ((k - (w - 1) / 2) * 160.0, d * 120.0)
-    return pos
+    known = set(ids)
+    children: dict[str, list[str]] = {i: [] for i in ids}
+    roots = []
+    for n in tree:
+        p = None if n.get("parent") is None else str(n["parent"])
+        if p is None or p not in known or p == str(n["id"]):
+            roots.append(str(n["id"]))
+        else:
+            children[p].append(str(n["id"]))
+    pos: dict[str, tuple[float, float]] = {}
+    next_leaf = 0
+
+    def place(i: str, depth: int) -> float:
+        nonlocal next_leaf
+        kids = [c for c in children[i] if c not in pos]
+        pos[i] = (0.0, depth * TREE_DY)  # claimed: guards against cycles
+        if not kids:
+            x = next_leaf * TREE_DX
+            next_leaf += 1
+        else:
+            xs = [place(c, depth + 1) for c in kids]
+            x = (xs[0] + xs[-1]) / 2
+        pos[i] = (x, depth * TREE_DY)
+        return x
+
+    for r in roots:
+        place(r, 0)
+    for i in ids:  # unreachable nodes (a cycle without a root): a row of their own
+        if i not in pos:
+            place(i, 0)
+    return {i: pos[i] for i in ids}
 
 
 def closest_solution_node(explanation: Mapping[str, Any]) -> str | None:
@@ -527,6 +800,18 @@ def closest_solution_node(explanation: Mapping[str, Any]) -> str | None:
         if n.get("solution") and changed and all(str(states.get(v)) == str(sol.get(v)) for v in changed):
             return str(n["id"])
     return next((str(n["id"]) for n in tree if n.get("solution")), None)
+
+
+def path_to(tree: Sequence[Mapping[str, Any]], node: str | None) -> list[str]:
+    """Ids from the root to `node` (empty if it is not in the tree)."""
+    by_id = {str(n["id"]): n for n in tree}
+    path: list[str] = []
+    cur = by_id.get(str(node)) if node is not None else None
+    while cur is not None and str(cur["id"]) not in path:
+        path.append(str(cur["id"]))
+        p = cur.get("parent")
+        cur = by_id.get(str(p)) if p is not None else None
+    return path[::-1]
 
 
 def prune_tree(tree: Sequence[Mapping[str, Any]], max_nodes: int | None) -> list[Mapping[str, Any]]:
@@ -549,64 +834,208 @@ def prune_tree(tree: Sequence[Mapping[str, Any]], max_nodes: int | None) -> list
     return [n for n in tree if str(n["id"]) in keep]
 
 
-def tree_graph(
-    spec: TaskSpec, explanation: Mapping[str, Any], max_nodes: int | None = None
-) -> tuple[rr.GraphNodes, rr.GraphEdges] | None:
-    """The BFS tree as rerun graph archetypes: the failure (red), expanded nodes with their P
-    (blue; grey when unsupported by data), solutions (pale green), the closest one (green).
-    Trees larger than `max_nodes` are pruned by `prune_tree`."""
+@dataclass(frozen=True)
+class TreeDrawing:
+    """A search tree ready to draw in 2D: nodes, edges, the path to the fix, bounds."""
+
+    ids: list[str]
+    positions: list[tuple[float, float]]
+    labels: list[str]
+    kinds: list[str]  # keys of TREE_COLORS
+    edges: list[tuple[str, str]]
+    path: list[str]  # root .. closest solution
+    x_range: tuple[float, float]
+    y_range: tuple[float, float]
+
+
+def tree_drawing(spec: TaskSpec, explanation: Mapping[str, Any], max_nodes: int | None = None) -> TreeDrawing | None:
+    """The tree of a record laid out (`tree_layout`), each node labelled with its full
+    configuration and P, coloured by its kind, with the path from the failure to the closest
+    solution; bounds that fit the tree and its legend. None without a tree."""
     tree = prune_tree(explanation.get("tree") or [], max_nodes)
     if not tree:
         return None
     ids = [str(n["id"]) for n in tree]
     known = set(ids)
-    first_solution = closest_solution_node(explanation)
+    fix = closest_solution_node(explanation)
+    path = path_to(tree, fix)
+    on_path = set(path)
+    names = _relevant(spec, explanation)
     pos = tree_layout(tree)
-    labels, colors, radii = [], [], []
+    labels, kinds = [], []
     for n in tree:
         i = str(n["id"])
-        root = n.get("parent") is None
-        labels.append(_node_label(spec, n, root))
+        root = n.get("parent") is None or str(n.get("parent")) not in known
+        conf = configuration(n.get("intervals") or {}, names)
+        labels.append(f"{'failure ' if root else ('fix ' if i == fix else '')}{conf}\nP {_fmt_p(n.get('p'))[:4]}")
         if root:
-            colors.append((214, 39, 40)), radii.append(14.0)
-        elif i == first_solution:
-            colors.append((20, 170, 60)), radii.append(16.0)
+            kinds.append("failure")
+        elif i == fix:
+            kinds.append("fix")
+        elif i in on_path:
+            kinds.append("path")
         elif n.get("solution"):
-            colors.append((150, 220, 150)), radii.append(12.0)
+            kinds.append("solution")
         elif n.get("supported") is False:
-            colors.append((160, 160, 160)), radii.append(8.0)
+            kinds.append("unsupported")
         else:
-            colors.append((31, 119, 180)), radii.append(10.0)
+            kinds.append("expanded")
     edges = [(str(n["parent"]), str(n["id"])) for n in tree if n.get("parent") is not None and str(n["parent"]) in known]
-    nodes = rr.GraphNodes(
-        ids,
-        labels=labels,
-        colors=colors,
-        radii=radii,
-        positions=[pos[i] for i in ids],
-        show_labels=True,
+    xs = [p[0] for p in pos.values()]
+    ys = [p[1] for p in pos.values()]
+    legend_x = max(xs) + TREE_DX
+    x_range = (min(xs) - 0.75 * TREE_DX, legend_x + 1.6 * TREE_DX)
+    y_range = (min(ys) - 0.6 * TREE_DY, max(max(ys), (len(TREE_LEGEND) - 1) * TREE_DY * 0.45) + 0.7 * TREE_DY)
+    return TreeDrawing(ids, [pos[i] for i in ids], labels, kinds, edges, path, x_range, y_range)
+
+
+def log_tree(rec: rr.RecordingStream, root: str, drawing: TreeDrawing) -> None:
+    """A tree drawing under `root` (a 2D space, y down): edges, the path, nodes, the legend."""
+    pos = dict(zip(drawing.ids, drawing.positions))
+    rec.log(
+        f"{root}/edges",
+        rr.LineStrips2D([[pos[a], pos[b]] for a, b in drawing.edges] or [[(0, 0), (0, 0)]],
+                        colors=[(150, 150, 150)], radii=[1.2], draw_order=1.0),
+        static=True,
     )
-    return nodes, rr.GraphEdges(edges, graph_type="directed")
+    steps = list(zip(drawing.path[:-1], drawing.path[1:]))
+    if steps:
+        rec.log(
+            f"{root}/path",
+            rr.LineStrips2D([[pos[a], pos[b]] for a, b in steps], colors=[TREE_COLORS["path"]], radii=[4.0], draw_order=2.0),
+            static=True,
+        )
+    radius = {"failure": 11.0, "fix": 12.0, "path": 9.0, "solution": 9.0, "expanded": 7.0, "unsupported": 6.0}
+    rec.log(
+        f"{root}/nodes",
+        rr.Points2D(
+            drawing.positions,
+            radii=[radius[k] for k in drawing.kinds],
+            colors=[TREE_COLORS[k] for k in drawing.kinds],
+            labels=drawing.labels,
+            show_labels=True,
+            draw_order=3.0,
+        ),
+        static=True,
+    )
+    x0 = drawing.x_range[1] - 1.45 * TREE_DX
+    rec.log(
+        f"{root}/legend",
+        rr.Points2D(
+            [(x0, k * TREE_DY * 0.45) for k in range(len(TREE_LEGEND))],
+            radii=[7.0],
+            colors=[TREE_COLORS[k] for k, _ in TREE_LEGEND],
+            labels=[text for _, text in TREE_LEGEND],
+            show_labels=True,
+            draw_order=3.0,
+        ),
+        static=True,
+    )
 
 
 # --- CPT ----------------------------------------------------------------------------------
-def cpt_heatmap(cpt: OutcomeCPT, cell: int = 24) -> np.ndarray:
-    """An RGB image of P(goal | parents): rows are the configurations of all parents but the
-    last, columns the last parent's states; red = 0, yellow = 0.5, green = 1."""
+# matplotlib's viridis at 11 even steps (colour-blind safe, monotone in lightness).
+VIRIDIS = np.array(
+    [(68, 1, 84), (72, 36, 117), (65, 68, 135), (53, 95, 141), (42, 120, 142), (33, 145, 140),
+     (34, 168, 132), (68, 191, 112), (122, 209, 81), (189, 223, 38), (253, 231, 37)],
+    dtype=float,
+)
+CPT_CELL = 24  # pixels a cell of the heat map
+
+
+def viridis(p: np.ndarray) -> np.ndarray:
+    """RGB (uint8) of values in [0, 1] on the viridis map (linear between its 11 anchors)."""
+    p = np.clip(np.nan_to_num(np.asarray(p, dtype=float), nan=0.0), 0.0, 1.0)
+    x = np.linspace(0.0, 1.0, len(VIRIDIS))
+    rgb = np.stack([np.interp(p, x, VIRIDIS[:, c]) for c in range(3)], axis=-1)
+    return np.rint(rgb).astype(np.uint8)
+
+
+def _cpt_grid(cpt: OutcomeCPT) -> tuple[np.ndarray, np.ndarray]:
+    """P and 'unseen' as 2D grids: rows the configurations of all parents but the last (first
+    parent slowest), columns the last parent's states."""
     p = np.asarray(cpt.p_goal, dtype=float)
-    if p.ndim == 0:
-        p2 = p.reshape(1, 1)
-    else:
-        p2 = p.reshape(-1, p.shape[-1])
+    p2 = p.reshape(1, 1) if p.ndim == 0 else p.reshape(-1, p.shape[-1])
     unseen = np.isnan(p2)
     if cpt.support is not None:
         unseen |= np.asarray(cpt.support).reshape(p2.shape) == 0
-    p2 = np.nan_to_num(p2, nan=0.0).clip(0.0, 1.0)
-    r = np.where(p2 < 0.5, 1.0, 2 * (1 - p2))
-    g = np.where(p2 < 0.5, 2 * p2, 1.0)
-    rgb = np.rint(np.stack([r, g, np.zeros_like(p2)], axis=-1) * 220).astype(np.uint8)
+    return p2, unseen
+
+
+def cpt_heatmap(cpt: OutcomeCPT, cell: int = CPT_CELL) -> np.ndarray:
+    """An RGB image of P(goal | parents) (`_cpt_grid`'s rows and columns, `cell` pixels each)
+    on the viridis map; configurations never seen in training grey."""
+    p2, unseen = _cpt_grid(cpt)
+    rgb = viridis(p2)
     rgb[unseen] = NEUTRAL
     return np.repeat(np.repeat(rgb, cell, axis=0), cell, axis=1)
+
+
+def cpt_cell(cpt: OutcomeCPT, states: Mapping[str, Any]) -> tuple[int, int] | None:
+    """(row, column) of the heat map holding the parents' `states` (None if one is unknown)."""
+    if not cpt.parents:
+        return (0, 0)
+    idx = []
+    for par, sts in zip(cpt.parents, cpt.parent_states):
+        s = states.get(par)
+        if s is None or str(s) not in sts:
+            return None
+        idx.append(sts.index(str(s)))
+    row = 0
+    for i, sts in zip(idx[:-1], cpt.parent_states[:-1]):
+        row = row * len(sts) + i
+    return row, idx[-1]
+
+
+def _row_labels(cpt: OutcomeCPT) -> list[str]:
+    import itertools
+
+    if len(cpt.parents) <= 1:
+        return [cpt.outcome if not cpt.parents else ""]
+    return [" ".join(c) for c in itertools.product(*cpt.parent_states[:-1])]
+
+
+def cpt_bounds(cpt: OutcomeCPT, cell: int = CPT_CELL) -> tuple[tuple[float, float], tuple[float, float]]:
+    """2D bounds (x, y) that fit the heat map, its axis labels and the colour scale."""
+    p2, _ = _cpt_grid(cpt)
+    rows, cols = p2.shape
+    return (-3.4 * cell, (cols + 4.2) * cell), (-2.0 * cell, max(rows, 3) * cell + 1.6 * cell)
+
+
+def log_cpt(rec: rr.RecordingStream, root: str, cpt: OutcomeCPT, cell: int = CPT_CELL) -> None:
+    """The heat map with its axes (the parents' states), a colour scale and the grey
+    'no data' swatch, under `root` (a 2D space, pixels, y down)."""
+    p2, _ = _cpt_grid(cpt)
+    rows, cols = p2.shape
+    img = cpt_heatmap(cpt, cell)
+    rec.log(f"{root}/image", rr.Image(img), static=True)
+    # Colour scale: a bar one cell wide, 1 at the top, 0 at the bottom, then the grey swatch.
+    h = max(rows, 3) * cell
+    bar = viridis(np.linspace(1.0, 0.0, h))[:, None, :].repeat(cell // 2, axis=1)
+    bx = (cols + 1) * cell
+    rec.log(f"{root}/scale", rr.Image(bar), rr.Transform3D(translation=(bx, 0.0, 0.0)), static=True)
+    rec.log(
+        f"{root}/no_data",
+        rr.Boxes2D(mins=[(bx, h + 0.3 * cell)], sizes=[(cell // 2, cell * 0.6)], colors=[NEUTRAL], labels=["no data"]),
+        static=True,
+    )
+    texts, points = [], []
+    last = cpt.parents[-1] if cpt.parents else cpt.outcome
+    for c, s in enumerate(cpt.parent_states[-1] if cpt.parents else [""]):
+        texts.append(s), points.append(((c + 0.5) * cell, -0.45 * cell))
+    texts.append(f"{last} →"), points.append((cols * cell / 2, -1.35 * cell))
+    for r, s in enumerate(_row_labels(cpt)):
+        texts.append(s), points.append((-0.9 * cell, (r + 0.5) * cell))
+    if len(cpt.parents) > 1:
+        texts.append(" ".join(cpt.parents[:-1]) + " ↓"), points.append((-2.4 * cell, -0.45 * cell))
+    for v in (1.0, 0.5, 0.0):
+        texts.append(f"{v:.1f}"), points.append((bx + 1.4 * cell, (1 - v) * h))
+    texts.append(f"P({cpt.outcome})"), points.append((bx + 0.25 * cell, -0.45 * cell))
+    rec.log(
+        f"{root}/labels",
+        rr.Points2D(points, radii=[0.01], colors=[(230, 230, 230)], labels=texts, show_labels=True),
+        static=True,
+    )
 
 
 def cpt_legend(cpt: OutcomeCPT) -> str:
@@ -615,7 +1044,8 @@ def cpt_legend(cpt: OutcomeCPT) -> str:
     if cpt.parents:
         lines.append(
             "Heat map: one column per state of the last parent, one row per configuration of the "
-            "others (first parent slowest); red 0, yellow 0.5, green 1; grey: never seen in training."
+            "others (first parent slowest); viridis from 0 (dark purple) to 1 (yellow); grey: never "
+            "seen in training. In a trial's tab the white box is the trial's cell, the green one the fix's."
         )
         lines.append("")
     for par, states in zip(cpt.parents, cpt.parent_states):
@@ -624,35 +1054,48 @@ def cpt_legend(cpt: OutcomeCPT) -> str:
 
 
 # --- logging ------------------------------------------------------------------------------
+GHOST_COLOR = (204, 0, 204)  # magenta: unlike any body colour (red, blue, green, orange, table)
+GHOST_SOLID_ALPHA = 90
+CPT_ROOT = f"{MODEL_ROOT}/cpt_map"
+
+
 def trial_root(trial_id: str) -> str:
     """Entity path of one trial: trials/<trial_id> (the id escaped as one path part)."""
     return f"{RERUN_TRIALS}/{rr.escape_entity_path_part(str(trial_id))}"
 
 
-def _shape_archetype(shape: Shape, color: tuple[int, ...], ghost: bool = False):
-    """The archetype drawing `shape`: solid and opaque, or for a ghost a wireframe in a
-    translucent colour (the viewer does not blend solid surfaces reliably, lines read as a
-    ghost in any case)."""
+def _shape_archetype(shape: Shape, color: tuple[int, ...], ghost: bool = False, label: str | None = None):
+    """The archetype drawing `shape`: solid and opaque, or for a ghost translucent (its outline
+    is drawn by `_ghost_outline`)."""
     if shape.kind == "mesh":
         if ghost:
-            return rr.LineStrips3D(mesh_wireframe(shape.vertices), colors=[(*color[:3], 200)], radii=[0.0008])
+            return rr.LineStrips3D(mesh_wireframe(shape.vertices), colors=[(*color[:3], 220)], radii=[0.0012],
+                                   labels=[label] if label else None, show_labels=bool(label))
         return rr.Mesh3D(
             vertex_positions=shape.vertices,
             triangle_indices=shape.triangles,
             vertex_normals=vertex_normals(shape.vertices, shape.triangles),
             albedo_factor=(*color[:3], 255),
         )
-    return _solid(shape.kind, tuple(shape.half_size), (*color[:3], GHOST_ALPHA if ghost else 255), ghost)
+    return _solid(shape.kind, tuple(shape.half_size), (*color[:3], GHOST_SOLID_ALPHA if ghost else 255), ghost, label)
+
+
+def _ghost_outline(shape: Shape, color: tuple[int, ...]):
+    """A ghost box's or sphere's edges (a wireframe over the translucent solid)."""
+    if shape.kind == "box":
+        return rr.Boxes3D(half_sizes=[shape.half_size], colors=[(*color[:3], 230)], fill_mode="majorwireframe", radii=[0.0009])
+    if shape.kind == "sphere":
+        return rr.Ellipsoids3D(half_sizes=[shape.half_size], colors=[(*color[:3], 200)], fill_mode="majorwireframe", line_radii=[0.0007])
+    return None
 
 
 @functools.lru_cache(maxsize=256)
-def _solid(kind: str, half_size: tuple[float, float, float], rgba: tuple[int, int, int, int], ghost: bool):
+def _solid(kind: str, half_size: tuple[float, float, float], rgba: tuple[int, int, int, int], ghost: bool, label: str | None = None):
     # Building an archetype costs ~1 ms; the few distinct boxes and spheres are made once.
-    fill = "densewireframe" if ghost else "solid"
-    line = [0.0008] if ghost else None  # metres
+    labels = [label] if label else None
     if kind == "box":
-        return rr.Boxes3D(half_sizes=[half_size], colors=[rgba], fill_mode=fill, radii=line)
-    return rr.Ellipsoids3D(half_sizes=[half_size], colors=[rgba], fill_mode=fill, line_radii=line)
+        return rr.Boxes3D(half_sizes=[half_size], colors=[rgba], fill_mode="solid", labels=labels, show_labels=bool(label))
+    return rr.Ellipsoids3D(half_sizes=[half_size], colors=[rgba], fill_mode="solid", labels=labels, show_labels=bool(label))
 
 
 def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
@@ -688,7 +1131,7 @@ def mesh_wireframe(vertices: np.ndarray, rings: int = 4, meridians: int = 8) -> 
 
 
 def log_scene(rec: rr.RecordingStream) -> None:
-    """The static world: axes convention and the table top."""
+    """The static world: axes convention, the table top and labelled axis arrows on it."""
     rec.log("/", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     rec.log(
         f"{RERUN_WORLD}/table",
@@ -700,12 +1143,35 @@ def log_scene(rec: rr.RecordingStream) -> None:
         ),
         static=True,
     )
+    h = TABLE_HALF_SIZE[0]
+    o = (-0.45 * h, -0.45 * h, 0.0005)
+    n = 0.25 * h
+    rec.log(
+        f"{RERUN_WORLD}/axes",
+        rr.Arrows3D(
+            origins=[o, o, o],
+            vectors=[(n, 0, 0), (0, n, 0), (0, 0, n)],
+            colors=[(213, 94, 0), (0, 158, 115), (0, 114, 178)],
+            radii=[0.0015],
+            labels=["+x right", "+y front (away from the robot)", "+z up"],
+            show_labels=True,
+        ),
+        static=True,
+    )
+    rec.log(
+        f"{RERUN_WORLD}/robot",
+        rr.Points3D([(0.0, -0.95 * h, 0.002)], radii=[0.003], colors=[(90, 90, 90)], labels=["robot side"], show_labels=True),
+        static=True,
+    )
 
 
-def log_trajectory_columns(rec: rr.RecordingStream, root: str, traj: Trajectory) -> None:
-    """All poses of a trajectory with one send_columns call per body (sim_time in seconds)."""
+def log_trajectory_columns(rec: rr.RecordingStream, root: str, traj: Trajectory, bodies: Sequence[str] | None = None) -> None:
+    """All poses of a trajectory with one send_columns call per body (sim_time in seconds);
+    only `bodies` when given."""
     t = np.asarray(traj.t, dtype=float)
     for b, body in enumerate(traj.bodies):
+        if bodies is not None and body not in bodies:
+            continue
         rec.send_columns(
             f"{root}/{rr.escape_entity_path_part(body)}",
             indexes=[rr.TimeColumn(RERUN_TIMELINE, duration=t)],
@@ -731,6 +1197,48 @@ def log_trajectory_rows(rec: rr.RecordingStream, root: str, traj: Trajectory) ->
     rec.reset_time()
 
 
+def _scalars(rec: rr.RecordingStream, path: str, t: np.ndarray, v: np.ndarray) -> None:
+    rec.send_columns(path, indexes=[rr.TimeColumn(RERUN_TIMELINE, duration=np.asarray(t, dtype=float))],
+                     columns=rr.Scalars.columns(scalars=np.asarray(v, dtype=float)))
+
+
+def log_series(rec: rr.RecordingStream, spec: TaskSpec, trial: TrialReview, root: str) -> None:
+    """Time series of the trial: the moving body's height (cm) as run and for the fix, and
+    the outcome (1 while the goal can still be reached, 0 once it failed) with a marker at
+    the moment it failed."""
+    traj = trial.replay.trajectory if trial.replay is not None else trial.trajectory
+    if traj is None or len(traj) == 0:
+        return
+    b = moving_body(traj)
+    body = traj.bodies[b]
+    t = np.asarray(traj.t, dtype=float)
+    z = traj.positions[b, :, 2] * 100.0
+    rec.log(f"{root}/series/height/actual", rr.SeriesLines(colors=[(0, 114, 178)], names=[f"{body} (this trial)"], widths=[2.0]), static=True)
+    _scalars(rec, f"{root}/series/height/actual", t, z)
+    if trial.fix is not None and body in trial.fix.trajectory.bodies:
+        f = trial.fix.trajectory
+        rec.log(f"{root}/series/height/fix", rr.SeriesLines(colors=[GHOST_COLOR], names=[f"{body} (the fix)"], widths=[2.0]), static=True)
+        _scalars(rec, f"{root}/series/height/fix", f.t, f.positions[f.bodies.index(body), :, 2] * 100.0)
+    name = spec.outcome.name
+    failed = trial.outcome is not None and bool(trial.outcome) not in set(spec.outcome.goal)
+    decided = trial.replay.decided_s if trial.replay is not None else None
+    if decided is None:
+        decided = float(t[-1])
+    decided = min(max(decided, float(t[0])), float(t[-1]))
+    ok = np.where(t < decided, 1.0, 0.0) if failed else np.ones_like(t)
+    rec.log(f"{root}/series/outcome/{name}", rr.SeriesLines(colors=[(213, 94, 0)], names=[f"{name} still reachable"], widths=[2.0]), static=True)
+    _scalars(rec, f"{root}/series/outcome/{name}", t, ok)
+    if failed:
+        k = int(np.searchsorted(t, decided))
+        k = min(k, len(t) - 1)
+        for path, value in ((f"{root}/series/height/failed", z[k]), (f"{root}/series/outcome/failed", 0.0)):
+            rec.log(path, rr.SeriesPoints(colors=[(213, 94, 0)], markers=["cross"], marker_sizes=[8.0], names=[f"failed ({t[k]:.2f} s)"]), static=True)
+            _scalars(rec, path, t[k : k + 1], np.array([value]))
+        rec.set_time(RERUN_TIMELINE, duration=float(t[k]))
+        rec.log(f"{root}/events", rr.TextLog(f"{name} failed at {t[k]:.2f} s", level=rr.TextLogLevel.WARN))
+        rec.reset_time()
+
+
 def log_trial(
     rec: rr.RecordingStream,
     spec: TaskSpec,
@@ -738,13 +1246,17 @@ def log_trial(
     intervals: Mapping[str, Any] | None = None,
     per_pose: bool = False,
     max_tree_nodes: int | None = None,
+    cpt: OutcomeCPT | None = None,
 ) -> None:
-    """Log one trial under trials/<trial_id>/: bodies, their poses over sim_time (or the setup),
-    the ghost of the closest solution, the explanation and the search tree."""
+    """Log one trial under trials/<trial_id>/: bodies, their poses over sim_time (re-simulated
+    to rest, or recorded, or the setup), the ghost of the fix with its own trajectory and an
+    arrow from the release pose to the corrected one, time series, the explanation, the search
+    tree and the trial's cells of the CPT."""
     root = trial_root(trial.trial_id)
     world = f"{root}/{RERUN_WORLD}"
     bodies = scene_bodies(spec, trial.values)
-    moving = set(trial.trajectory.bodies) if trial.trajectory is not None else set()
+    traj = trial.replay.trajectory if trial.replay is not None else trial.trajectory
+    moving = set(traj.bodies) if traj is not None else set()
     for body in bodies:
         path = f"{world}/{rr.escape_entity_path_part(body.name)}"
         rec.log(path, _shape_archetype(body.shape, body.color), static=True)
@@ -754,27 +1266,73 @@ def log_trial(
                 rr.Transform3D(translation=body.position, quaternion=rr.Quaternion(xyzw=body.quaternion)),
                 static=True,
             )
-    if trial.trajectory is not None:
-        (log_trajectory_rows if per_pose else log_trajectory_columns)(rec, world, trial.trajectory)
-    if trial.solution_values is not None:
-        for body, ghost in zip(bodies, scene_bodies(spec, trial.solution_values)):
+    if traj is not None:
+        (log_trajectory_rows if per_pose else log_trajectory_columns)(rec, world, traj)
+    e = trial.explanation or {}
+    ghost_values = trial.fix.values if trial.fix is not None else trial.solution_values
+    if ghost_values is not None:
+        label = fix_label(spec, e)
+        fix_traj = trial.fix.trajectory if trial.fix is not None else None
+        start = {b: (traj.positions[traj.bodies.index(b), 0] if traj is not None and b in traj.bodies else None) for b in spec.bodies}
+        arrows_o, arrows_v = [], []
+        first = True
+        for body, ghost in zip(bodies, scene_bodies(spec, ghost_values)):
             if _same_setup(body, ghost):
                 continue
             path = f"{world}/ghost/{rr.escape_entity_path_part(ghost.name)}"
-            rec.log(path, _shape_archetype(ghost.shape, ghost.color, ghost=True), static=True)
+            rec.log(path, _shape_archetype(ghost.shape, GHOST_COLOR, ghost=True, label=label if first else None), static=True)
+            outline = _ghost_outline(ghost.shape, GHOST_COLOR)
+            if outline is not None:
+                rec.log(f"{path}/outline", outline, static=True)
+            first = False
+            g0 = np.asarray(ghost.position, dtype=float)
+            if fix_traj is not None and ghost.name in fix_traj.bodies:
+                g0 = fix_traj.positions[fix_traj.bodies.index(ghost.name), 0]
+                log_trajectory_columns(rec, f"{world}/ghost", fix_traj, bodies=[ghost.name])
+            else:
+                rec.log(path, rr.Transform3D(translation=ghost.position, quaternion=rr.Quaternion(xyzw=ghost.quaternion)), static=True)
+            a0 = start.get(ghost.name)
+            a0 = np.asarray(body.position, dtype=float) if a0 is None else np.asarray(a0, dtype=float)
+            if np.linalg.norm(g0 - a0) > 1e-4:
+                arrows_o.append(a0), arrows_v.append(g0 - a0)
+        if arrows_o:
             rec.log(
-                path,
-                rr.Transform3D(translation=ghost.position, quaternion=rr.Quaternion(xyzw=ghost.quaternion)),
+                f"{world}/fix_arrow",
+                rr.Arrows3D(origins=arrows_o, vectors=arrows_v, colors=[GHOST_COLOR], radii=[0.0015]),
                 static=True,
             )
+    log_series(rec, spec, trial, root)
     rec.log(
         f"{root}/explanation",
         rr.TextDocument(explanation_markdown(spec, trial, intervals), media_type=rr.MediaType.MARKDOWN),
         static=True,
     )
-    graph = tree_graph(spec, trial.explanation or {}, max_tree_nodes)
-    if graph is not None:
-        rec.log(f"{root}/tree", *graph, static=True)
+    drawing = tree_drawing(spec, e, max_tree_nodes)
+    if drawing is not None:
+        log_tree(rec, f"{root}/tree", drawing)
+    if cpt is not None:
+        cells = []
+        for states, color, text in (
+            (e.get("intervals") or {}, (255, 255, 255), f"this trial, P {_fmt_p(e.get('p_now'))[:4]}"),
+            (e.get("solution_intervals") or {}, TREE_COLORS["fix"], f"fix, P {_fmt_p(e.get('p_solution'))[:4]}"),
+        ):
+            cell = cpt_cell(cpt, states) if states else None
+            if cell is not None:
+                cells.append((cell, color, text))
+        if cells:
+            rec.log(
+                f"{CPT_ROOT}/cells/{rr.escape_entity_path_part(str(trial.trial_id))}",
+                rr.Boxes2D(
+                    mins=[(c * CPT_CELL, r * CPT_CELL) for (r, c), _, _ in cells],
+                    sizes=[(CPT_CELL, CPT_CELL)] * len(cells),
+                    colors=[col for _, col, _ in cells],
+                    radii=[1.5],
+                    labels=[text for _, _, text in cells],
+                    show_labels=True,
+                    draw_order=10.0,
+                ),
+                static=True,
+            )
 
 
 def _same_setup(a: BodyView, b: BodyView) -> bool:
@@ -788,7 +1346,8 @@ def _same_setup(a: BodyView, b: BodyView) -> bool:
 
 
 def log_model(rec: rr.RecordingStream, cpt: OutcomeCPT | None) -> None:
-    """The outcome's CPT as a tensor (one axis per parent) and a heat map, with a legend."""
+    """The outcome's CPT as a tensor (one axis per parent), a heat map with axes and colour
+    scale, and a legend."""
     if cpt is None:
         return
     p = np.asarray(cpt.p_goal, dtype=np.float32)
@@ -796,40 +1355,69 @@ def log_model(rec: rr.RecordingStream, cpt: OutcomeCPT | None) -> None:
     if p.ndim == 0:  # no parents: P(goal) alone
         p, names = p.reshape(1), [cpt.outcome]
     rec.log(f"{MODEL_ROOT}/cpt", rr.Tensor(p, dim_names=names, value_range=(0.0, 1.0)), static=True)
-    rec.log(f"{MODEL_ROOT}/cpt_image", rr.Image(cpt_heatmap(cpt)), static=True)
+    log_cpt(rec, CPT_ROOT, cpt)
     rec.log(f"{MODEL_ROOT}/legend", rr.TextDocument(cpt_legend(cpt), media_type=rr.MediaType.MARKDOWN), static=True)
 
 
+def _cpt_view(review: Review, name: str, trial_id: str | None = None) -> rrb.Spatial2DView:
+    x, y = cpt_bounds(review.cpt)
+    contents = [f"+ /{CPT_ROOT}/image", f"+ /{CPT_ROOT}/scale", f"+ /{CPT_ROOT}/no_data", f"+ /{CPT_ROOT}/labels"]
+    if trial_id is not None:
+        contents.append(f"+ /{CPT_ROOT}/cells/{rr.escape_entity_path_part(str(trial_id))}")
+    return rrb.Spatial2DView(origin=f"/{CPT_ROOT}", contents=contents, name=name,
+                             visual_bounds=rrb.VisualBounds2D(x_range=x, y_range=y))
+
+
 def review_blueprint(review: Review) -> rrb.Blueprint:
-    """One tab per trial (3D replay, explanation, search tree, CPT) after an index tab; the
-    first trial's tab is open and the time panel shows `sim_time`."""
+    """One tab per trial after an index tab; every tab has views of its own (a view is never
+    placed in two containers): the 3D replay with the height and outcome time series under it;
+    the explanation, the search tree and the CPT beside it. The first trial's tab is open and
+    the time panel shows `sim_time`."""
     with_cpt = review.cpt is not None
-    side_model = [rrb.TensorView(origin=f"{MODEL_ROOT}/cpt", name="CPT")] if with_cpt else []
     index_views: list[Any] = [rrb.TextDocumentView(origin=INDEX_ENTITY, name="Trials")]
     if with_cpt:
         index_views.append(
             rrb.Vertical(
-                rrb.Spatial2DView(origin=f"{MODEL_ROOT}/cpt_image", name="P(success | parents)"),
+                _cpt_view(review, "P(success | parents)"),
                 rrb.TextDocumentView(origin=f"{MODEL_ROOT}/legend", name="CPT axes"),
+                row_shares=[3, 2],
             )
         )
-    tabs: list[Any] = [rrb.Horizontal(*index_views, name="Index")]
-    eye, target = EYES.get(review.spec.scene, ((0.5, -0.7, 0.5), (0.0, 0.0, 0.1)))
+    tabs: list[Any] = [rrb.Horizontal(*index_views, column_shares=[3, 2] if with_cpt else None, name="Index")]
+    eye, target = EYES.get(review.spec.scene, ((0.0, -0.7, 0.5), (0.0, 0.0, 0.1)))
     for t in review.trials:
         root = trial_root(t.trial_id)
-        view3d = rrb.Spatial3DView(
-            origin="/",
-            contents=[f"+ /{RERUN_WORLD}/**", f"+ /{root}/{RERUN_WORLD}/**"],
-            name=f"{t.trial_id}: replay",
-            eye_controls=rrb.EyeControls3D(position=eye, look_target=target),
+        name = tab_name(t)
+        drawing = tree_drawing(review.spec, t.explanation or {}, review.max_tree_nodes)
+        tree_kw = {} if drawing is None else {"visual_bounds": rrb.VisualBounds2D(x_range=drawing.x_range, y_range=drawing.y_range)}
+        left = rrb.Vertical(
+            rrb.Spatial3DView(
+                origin="/",
+                contents=[f"+ /{RERUN_WORLD}/**", f"+ /{root}/{RERUN_WORLD}/**"],
+                name=f"{name}: replay (magenta: the fix)",
+                eye_controls=rrb.EyeControls3D(position=eye, look_target=target, eye_up=(0.0, 0.0, 1.0)),
+            ),
+            rrb.Horizontal(
+                rrb.TimeSeriesView(origin=f"/{root}/series/height", name="height (cm)"),
+                rrb.TimeSeriesView(origin=f"/{root}/series/outcome", name="outcome",
+                                   axis_y=rrb.ScalarAxis(range=(-0.1, 1.1))),
+            ),
+            row_shares=[3, 1],
         )
-        right = rrb.Vertical(
-            rrb.TextDocumentView(origin=f"{root}/explanation", name="Explanation"),
-            rrb.GraphView(origin=f"{root}/tree", name="Search tree"),
-            *side_model,
-            row_shares=[3, 3, 2] if with_cpt else [1, 1],
+        right = [
+            rrb.TextDocumentView(origin=f"/{root}/explanation", name="Explanation"),
+            rrb.Spatial2DView(origin=f"/{root}/tree", name="Search tree", **tree_kw),
+        ]
+        if with_cpt:
+            right.append(_cpt_view(review, "P(success | parents)", t.trial_id))
+        tabs.append(
+            rrb.Horizontal(
+                left,
+                rrb.Vertical(*right, row_shares=[4, 3, 2] if with_cpt else [1, 1]),
+                column_shares=[3, 2],
+                name=name,
+            )
         )
-        tabs.append(rrb.Horizontal(view3d, right, column_shares=[3, 2], name=str(t.trial_id)))
     return rrb.Blueprint(
         rrb.Tabs(*tabs, active_tab=1 if review.trials else 0),
         rrb.BlueprintPanel(state="collapsed"),
@@ -849,7 +1437,7 @@ def log_review(rec: rr.RecordingStream, review: Review, per_pose: bool = False) 
         static=True,
     )
     for t in review.trials:
-        log_trial(rec, review.spec, t, review.intervals, per_pose=per_pose, max_tree_nodes=review.max_tree_nodes)
+        log_trial(rec, review.spec, t, review.intervals, per_pose=per_pose, max_tree_nodes=review.max_tree_nodes, cpt=review.cpt)
 
 
 def new_recording(spec: TaskSpec, recording_id: str | None = None) -> rr.RecordingStream:
@@ -882,7 +1470,19 @@ def connect_review(url: str, review: Review) -> None:
     rec.disconnect()
 
 
-# --- serving ------------------------------------------------------------------------------
+# --- serving: the web viewer's files behind a Content-Security-Policy -----------------------
+# The files of rerun's web viewer (embedded in the rerun CLI of the rerun-sdk wheel) that the
+# page loads: path -> (file name, content type).
+VIEWER_FILES = {
+    "/": ("index.html", "text/html; charset=utf-8"),
+    "/index.html": ("index.html", "text/html; charset=utf-8"),
+    "/re_viewer.js": ("re_viewer.js", "text/javascript"),
+    "/re_viewer_bg.wasm": ("re_viewer_bg.wasm", "application/wasm"),
+    "/favicon.ico": ("favicon.ico", "image/x-icon"),
+}
+LOOPBACK = ("127.0.0.1", "localhost", "::1")
+
+
 def viewer_url(bind: str, web_port: int, grpc_port: int) -> str:
     """The address a browser opens to see a review served by `serve_web`."""
     host = "127.0.0.1" if bind in ("0.0.0.0", "::", "") else bind
@@ -909,6 +1509,7 @@ def _analytics_off_env(config_home: Path) -> dict[str, str]:
     )
     env = dict(os.environ)
     env["XDG_CONFIG_HOME"] = str(config_home)
+    env["RERUN_ANALYTICS"] = "0"
     env.pop("FORCE_RERUN_ANALYTICS", None)
     return env
 
@@ -924,41 +1525,51 @@ def rerun_executable() -> str:
     return str(exe)
 
 
-@dataclass
-class WebServer:
-    """A running `rerun --serve-web` process and where it logs."""
-
-    proc: subprocess.Popen
-    log_path: Path
-    url: str
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port nothing listens on now."""
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
 
 
-def serve_web(rrd_path, bind: str, web_port: int, grpc_port: int, workdir) -> WebServer:
-    """Start the rerun CLI serving the web viewer on bind:web_port and the recording `rrd_path`
-    over gRPC on bind:grpc_port, analytics off (config under `workdir`), logging to
-    workdir/rerun.log, in a process group of its own. Stop it with `stop_server`."""
-    workdir = Path(workdir)
+def _die_with_parent() -> None:  # runs in the child between fork and exec
+    if _PRCTL is not None:
+        _PRCTL(1, signal.SIGTERM)  # PR_SET_PDEATHSIG: SIGTERM when whyfail dies, even by SIGKILL
+
+
+def _prctl():
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        import ctypes
+
+        return ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+
+
+_PRCTL = _prctl()
+
+
+def _start_rerun(args: Sequence[str], workdir: Path, log_name: str) -> tuple[subprocess.Popen, Path]:
+    """The rerun CLI with `args`, analytics off, logging to workdir/log_name, in a process group
+    of its own and (Linux) told to stop when whyfail dies."""
     workdir.mkdir(parents=True, exist_ok=True)
-    cmd = [
-        rerun_executable(), "--serve-web", "--bind", bind,
-        "--port", str(grpc_port), "--web-viewer-port", str(web_port), str(rrd_path),
-    ]
-    log_path = workdir / "rerun.log"
+    log_path = workdir / log_name
     with open(log_path, "w") as log:
         proc = subprocess.Popen(
-            cmd,
+            [rerun_executable(), *args],
             env=_analytics_off_env(workdir / "config"),
             stdin=subprocess.DEVNULL,
             stdout=log,
             stderr=subprocess.STDOUT,
             start_new_session=True,
+            preexec_fn=_die_with_parent if _PRCTL is not None else None,
         )
-    return WebServer(proc, log_path, viewer_url(bind, web_port, grpc_port))
+    return proc, log_path
 
 
-def stop_server(server: WebServer, timeout_s: float = 5.0) -> None:
-    """Stop a server started by `serve_web` (its whole process group), waiting for it."""
-    proc = server.proc
+def _stop_process(proc: subprocess.Popen, timeout_s: float = 5.0) -> None:
     if proc.poll() is None:
         try:
             os.killpg(proc.pid, signal.SIGTERM)
@@ -971,6 +1582,179 @@ def stop_server(server: WebServer, timeout_s: float = 5.0) -> None:
             proc.wait()
 
 
+def fetch_viewer_assets(dest, timeout_s: float = 30.0) -> Path:
+    """Copy rerun's web viewer files (VIEWER_FILES) into the folder `dest`: the rerun CLI embeds
+    them, so it is run once, briefly, serving them on a free loopback port; nothing else is
+    contacted. Returns `dest`."""
+    dest = Path(dest)
+    dest.mkdir(parents=True, exist_ok=True)
+    web, grpc = free_port(), free_port()
+    proc, log_path = _start_rerun(
+        ["--serve-web", "--bind", "127.0.0.1", "--port", str(grpc), "--web-viewer-port", str(web)], dest, "assets.log"
+    )
+    server = WebServer(proc, log_path, "")
+    try:
+        wait_listening(server, "127.0.0.1", [web], timeout_s)
+        for name in sorted({f for f, _ in VIEWER_FILES.values()}):
+            with urllib.request.urlopen(f"http://127.0.0.1:{web}/{name}", timeout=timeout_s) as r:
+                (dest / name).write_bytes(r.read())
+    finally:
+        _stop_process(proc)
+    return dest
+
+
+def guard_script(grpc_port: int) -> str:
+    """JavaScript run before the viewer: refuses (without touching the network) any fetch,
+    XMLHttpRequest, beacon or WebSocket to another origin than the page's and the gRPC
+    port on the page's host. The viewer's analytics, update check and fonts have no switch
+    in the web build; this stops them before they are sent."""
+    return (
+        "<script>(function(){"
+        f"var ok=[location.origin,location.protocol+'//'+location.host.replace(/:\\d+$/,'')+':{int(grpc_port)}'];"
+        "function allowed(u){try{return ok.indexOf(new URL(String(u),location.href).origin)>=0}catch(e){return false}}"
+        "function refuse(u){return new TypeError('whyfail review: request to '+u+' refused: the review stays on this machine')}"
+        "var f=window.fetch.bind(window);"
+        "window.fetch=function(i,o){var u=(i&&i.url)?i.url:String(i);return allowed(u)?f(i,o):Promise.reject(refuse(u))};"
+        "var op=XMLHttpRequest.prototype.open;"
+        "XMLHttpRequest.prototype.open=function(m,u){if(!allowed(u))throw refuse(u);return op.apply(this,arguments)};"
+        "if(navigator.sendBeacon){navigator.sendBeacon=function(u){return false}}"
+        "var WS=window.WebSocket;if(WS){window.WebSocket=function(u,p){var h=new URL(String(u),location.href);"
+        "if(['127.0.0.1','localhost','[::1]',location.hostname].indexOf(h.hostname)<0)throw refuse(u);return new WS(u,p)}}"
+        "})();</script>"
+    )
+
+
+def viewer_page(index_html: bytes, grpc_port: int) -> bytes:
+    """rerun's index.html for an offline review: links to other hosts (web fonts) removed,
+    `guard_script` first in the head."""
+    html = index_html.decode("utf-8")
+    html = re.sub(r"<link\b[^>]*\bhref=\"https?://[^\"]*\"[^>]*>", "", html, flags=re.S)
+    i = html.find("<head>")
+    at = i + len("<head>") if i >= 0 else 0
+    return (html[:at] + guard_script(grpc_port) + html[at:]).encode("utf-8")
+
+
+def content_security_policy(host: str, grpc_port: int) -> str:
+    """The page's CSP: scripts, styles, images and connections only from the page's origin and
+    the gRPC port on the same host (`host` as the browser named it, e.g. 127.0.0.1:9090)."""
+    name = host.rsplit(":", 1)[0] if host and not host.endswith("]") else host
+    name = name or "127.0.0.1"
+    return (
+        "default-src 'none'; "
+        "script-src 'self' 'unsafe-inline' 'wasm-unsafe-eval'; "
+        "style-src 'self' 'unsafe-inline'; "
+        "img-src 'self' data: blob:; font-src 'self' data:; media-src 'self' blob:; "
+        "worker-src 'self' blob:; "
+        f"connect-src 'self' http://{name}:{int(grpc_port)}; "
+        "base-uri 'none'; form-action 'none'; frame-ancestors 'self'"
+    )
+
+
+def viewer_http_server(assets_dir, bind: str, web_port: int, grpc_port: int):
+    """An HTTP server (not started) serving the viewer's files from `assets_dir` at
+    VIEWER_FILES' paths, every response with `content_security_policy`; 404 otherwise."""
+    from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+    assets_dir = Path(assets_dir)
+    files: dict[str, tuple[bytes, str]] = {}
+    for path, (name, ctype) in VIEWER_FILES.items():
+        data = (assets_dir / name).read_bytes()
+        files[path] = (viewer_page(data, grpc_port) if name == "index.html" else data, ctype)
+
+    class Handler(BaseHTTPRequestHandler):
+        server_version = "whyfail-review"
+        sys_version = ""
+
+        def _send(self, body: bool) -> None:
+            path = self.path.split("?", 1)[0].split("#", 1)[0]
+            entry = files.get(path)
+            csp = content_security_policy(self.headers.get("Host", ""), grpc_port)
+            if entry is None:
+                self.send_response(404)
+                payload, ctype = b"not found\n", "text/plain"
+            else:
+                self.send_response(200)
+                payload, ctype = entry
+            self.send_header("Content-Type", ctype)
+            self.send_header("Content-Length", str(len(payload)))
+            self.send_header("rerun-final-length", str(len(payload)))  # the viewer's progress bar
+            self.send_header("Content-Security-Policy", csp)
+            self.send_header("X-Content-Type-Options", "nosniff")
+            self.send_header("Referrer-Policy", "no-referrer")
+            self.send_header("Cache-Control", "no-store")
+            self.end_headers()
+            if body:
+                try:
+                    self.wfile.write(payload)
+                except (BrokenPipeError, ConnectionResetError):
+                    pass
+
+        def do_GET(self):  # noqa: N802 (http.server's names)
+            self._send(True)
+
+        def do_HEAD(self):  # noqa: N802
+            self._send(False)
+
+        def log_message(self, *args):  # quiet
+            pass
+
+    family = socket.AF_INET6 if ":" in bind else socket.AF_INET
+
+    class Server(ThreadingHTTPServer):
+        address_family = family
+        daemon_threads = True
+
+    return Server((bind, web_port), Handler)
+
+
+@dataclass
+class WebServer:
+    """A running review server: the rerun gRPC process serving the recording, the HTTP server
+    of the viewer's files (a thread of this process), where rerun logs, and the page's URL."""
+
+    proc: subprocess.Popen
+    log_path: Path
+    url: str
+    http: Any = None
+    thread: Any = None
+
+
+def serve_web(rrd_path, bind: str, web_port: int, grpc_port: int, workdir) -> WebServer:
+    """Serve the recording `rrd_path` to a browser: the rerun CLI serves it over gRPC on
+    bind:grpc_port (analytics off, config and logs under `workdir`, a process group of its own
+    that dies with this process), and this process serves rerun's web viewer files on
+    bind:web_port behind a Content-Security-Policy that lets the page reach only its own
+    origin and the gRPC port. Stop it with `stop_server`."""
+    import threading
+
+    workdir = Path(workdir)
+    assets = fetch_viewer_assets(workdir / "viewer")
+    hosts = ["127.0.0.1", "localhost", "[::1]"] if bind in LOOPBACK else ["*"]
+    cors = [a for h in hosts for a in ("--cors-allow-origin", f"http://{h}:{web_port}")]
+    proc, log_path = _start_rerun(
+        ["--serve-grpc", "--bind", bind, "--port", str(grpc_port), *cors, str(rrd_path)], workdir, "rerun.log"
+    )
+    server = WebServer(proc, log_path, viewer_url(bind, web_port, grpc_port))
+    try:
+        server.http = viewer_http_server(assets, bind, web_port, grpc_port)
+    except OSError as e:
+        _stop_process(proc)
+        raise ReviewError(f"cannot serve the web viewer on {bind}:{web_port}: {e}") from None
+    server.thread = threading.Thread(target=server.http.serve_forever, kwargs={"poll_interval": 0.2}, daemon=True)
+    server.thread.start()
+    return server
+
+
+def stop_server(server: WebServer, timeout_s: float = 5.0) -> None:
+    """Stop a server started by `serve_web`: the HTTP server and the rerun process group,
+    waiting for both."""
+    if server.http is not None:
+        server.http.shutdown()
+        server.http.server_close()
+        server.http = None
+    _stop_process(server.proc, timeout_s)
+
+
 def wait_listening(server: WebServer, bind: str, ports: Sequence[int], timeout_s: float = 20.0) -> None:
     """Return once every port accepts TCP connections; ReviewError if the server exits first or
     does not listen within `timeout_s`."""
@@ -980,12 +1764,12 @@ def wait_listening(server: WebServer, bind: str, ports: Sequence[int], timeout_s
     while pending:
         if server.proc.poll() is not None:
             err = server.log_path.read_text(errors="replace")[-500:] if server.log_path.exists() else ""
-            raise ReviewError(f"the rerun web viewer exited ({server.proc.returncode}): {err.strip()}")
+            raise ReviewError(f"the rerun server exited ({server.proc.returncode}): {err.strip()}")
         try:
             with socket.create_connection((host, pending[0]), timeout=0.5):
                 pending.pop(0)
         except OSError:
             if time.monotonic() > deadline:
                 stop_server(server)
-                raise ReviewError(f"the rerun web viewer did not listen on {host}:{pending[0]} within {timeout_s:g} s")
+                raise ReviewError(f"the rerun server did not listen on {host}:{pending[0]} within {timeout_s:g} s")
             time.sleep(0.1)

@@ -1,20 +1,27 @@
-"""`whyfail review models/<task>`: review failures in the rerun viewer (save, serve or stream)."""
+"""`whyfail review models/<task>`: review failures in the rerun viewer (save, serve or stream).
+
+Imports only what a review needs (rerun, pyarrow, pybullet for the replay; not pgmpy, SciPy
+or pandas) and reads only the reviewed records: the explanations' Parquet file with a
+`trial_id` filter (or the .jsonl), the trials and trajectories with the same filter, and
+the model's files directly (model.json, intervals.json, support.json and the outcome's table
+of network.xmlbif).
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
+import signal
 import sys
 import tempfile
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
-import pyarrow.parquet as pq
 from pydantic import Field, NonNegativeInt, PositiveFloat, PositiveInt
 
 from pipeline.atomic import atomic_path
-from pipeline.errors import ParamsError, TableError
-from pipeline.explain.records import read_explanations_jsonl
+from pipeline.errors import ModelError, ParamsError, TableError
 from pipeline.params import StrictModel
 from pipeline.schema import TRAJECTORIES_FILE, TRIALS_FILE
 
@@ -31,12 +38,15 @@ class Params(StrictModel):
     sources: list[Literal["sim", "real"]] = ["sim", "real"]
     # Trajectory rate shown in the viewer (Hz); null keeps every recorded pose.
     rate_hz: PositiveFloat | None = None
+    # Reviewed simulated trials are re-simulated to rest at this rate (Hz), with the fix as a
+    # ghost trajectory; null shows the recorded trajectory (cut where the outcome was decided).
+    replay_hz: PositiveFloat | None = 240.0
     # Ports of --serve: the web viewer (HTTP) and the gRPC server it reads from.
     web_port: int = Field(9090, ge=1, le=65535)
     grpc_port: int = Field(9876, ge=1, le=65535)
     # Most search-tree nodes drawn per trial (the first in breadth-first order, plus every
     # solution's path); null draws them all.
-    max_tree_nodes: PositiveInt | None = 300
+    max_tree_nodes: PositiveInt | None = 60
     # Seconds --serve waits for the viewer to listen.
     serve_timeout_s: PositiveFloat = 20.0
 
@@ -44,7 +54,10 @@ class Params(StrictModel):
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("model", metavar="MODEL_DIR", help="the learned model, e.g. models/cube_stacking")
     parser.add_argument("--data", metavar="DIR", help="folder of trials.parquet and trajectories.parquet (default: data/TASK)")
-    parser.add_argument("--explanations", metavar="FILE", help="explanation records (default: explanations/TASK.jsonl)")
+    parser.add_argument(
+        "--explanations", metavar="FILE",
+        help="explanation records, .parquet or .jsonl (default: explanations/TASK.parquet, else .jsonl)",
+    )
     which = parser.add_mutually_exclusive_group()
     which.add_argument("--trial", action="append", metavar="ID", help="review this trial (repeatable)")
     which.add_argument("--failures", type=int, metavar="N", help="review the first N failures (default: params failures)")
@@ -57,14 +70,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--grpc-port", type=int, metavar="PORT", help="gRPC port of --serve (default: params grpc_port)")
 
 
+# --- reading ------------------------------------------------------------------------------
+def _read_parquet(path: Path, what: str, ids: list[str] | None, columns: list[str] | None = None):
+    import pyarrow.parquet as pq
+
+    try:
+        return pq.read_table(path, columns=columns, filters=[("trial_id", "in", ids)] if ids else None)
+    except Exception as e:  # pyarrow raises several types for damaged or foreign files
+        raise TableError(f"{path}: cannot read the {what}: {e}") from None
+
+
 def _read_trials(data: Path, ids: list[str]):
     path = data / TRIALS_FILE
     if not path.exists():
         raise TableError(f"{path}: trials table not found (run `whyfail tabulate` first, or pass --data)")
-    try:
-        return pq.read_table(path, filters=[("trial_id", "in", ids)] if ids else None).to_pandas()
-    except Exception as e:  # pyarrow raises several types for damaged or foreign files
-        raise TableError(f"{path}: cannot read the trials table: {e}") from None
+    return _read_parquet(path, "trials table", ids) if ids else []
 
 
 def _read_trajectories(data: Path, ids: list[str]):
@@ -72,15 +92,131 @@ def _read_trajectories(data: Path, ids: list[str]):
     if not path.exists():
         log.warning("%s not found: showing every trial's setup", path)
         return None
+    return _read_parquet(path, "trajectories table", ids)
+
+
+def _explanations_path(arg: str | None, task: str) -> Path:
+    if arg:
+        return Path(arg)
+    parquet = Path(f"explanations/{task}.parquet")
+    return parquet if parquet.exists() else parquet.with_suffix(".jsonl")
+
+
+def read_selection(path: Path, task: str) -> list[dict[str, Any]]:
+    """What selecting the reviewed failures needs of every record (trial_id, source, the
+    tree's node count), from the explanations' Parquet file without reading the trees."""
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    if not path.exists():
+        raise TableError(f"{path}: explanations file not found (run `whyfail explain` first)")
     try:
-        return pq.read_table(path, filters=[("trial_id", "in", ids)]).to_pandas()
+        pf = pq.ParquetFile(path)
+        meta_task = (pf.schema_arrow.metadata or {}).get(b"task")
+        if meta_task is not None and meta_task.decode() != task:
+            raise TableError(f"{path}: explanations of task {meta_task.decode()!r}, expected {task!r}")
+        try:  # a nested column alone: the node ids, not the trees' intervals
+            t = pq.read_table(path, columns=["trial_id", "source", "tree.list.element.id"])
+        except Exception:
+            t = pq.read_table(path, columns=["trial_id", "source", "tree"])
+    except TableError:
+        raise
     except Exception as e:
-        raise TableError(f"{path}: cannot read the trajectories table: {e}") from None
+        raise TableError(f"{path}: cannot read the explanations: {e}") from None
+    n = pc.fill_null(pc.list_value_length(t.column("tree")), 0).to_pylist()
+    return [{"trial_id": i, "source": s, "tree": k} for i, s, k in zip(t.column("trial_id").to_pylist(), t.column("source").to_pylist(), n)]
 
 
+def read_records(path: Path, task: str, ids: list[str] | None = None, select_only: bool = False) -> list[dict[str, Any]]:
+    """Explanation records of `ids` (all when None) from a .parquet or .jsonl file;
+    `select_only` reads just what `select_trials` needs."""
+    from pipeline import review as rv
+
+    if path.suffix == ".parquet":
+        if select_only:
+            return read_selection(path, task)
+        if ids is not None and not ids:
+            return []
+        if not path.exists():
+            raise TableError(f"{path}: explanations file not found (run `whyfail explain` first)")
+        return [rv.clean_record(r) for r in _read_parquet(path, "explanations", ids).to_pylist()]
+    from pipeline.explain.records import read_explanations_jsonl
+
+    records = read_explanations_jsonl(path, task)
+    return records if ids is None or select_only else [r for r in records if str(r["trial_id"]) in set(ids)]
+
+
+def _json(path: Path):
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ModelError(f"{path}: missing from the model folder") from None
+    except json.JSONDecodeError as e:
+        raise ModelError(f"{path}: not valid JSON: {e}") from None
+
+
+def outcome_table_xmlbif(path: Path, outcome: str):
+    """(parents, table of shape (states of the outcome, *states of the parents)) of `outcome`'s
+    CPT in an XMLBIF file (the XMLBIF order: one distribution of the outcome per parent
+    configuration, the last parent fastest)."""
+    import xml.etree.ElementTree as ET
+
+    import numpy as np
+
+    try:
+        root = ET.parse(path).getroot()
+    except FileNotFoundError:
+        raise ModelError(f"{path}: network file not found") from None
+    except ET.ParseError as e:
+        raise ModelError(f"{path}: not a readable XMLBIF network: {e}") from None
+    states = {v.findtext("NAME", "").strip(): [o.text.strip() for o in v.findall("OUTCOME")] for v in root.iter("VARIABLE")}
+    for d in root.iter("DEFINITION"):
+        if d.findtext("FOR", "").strip() != outcome:
+            continue
+        parents = [g.text.strip() for g in d.findall("GIVEN")]
+        try:
+            values = np.array([float(x) for x in d.findtext("TABLE", "").split()])
+            shape = [len(states[p]) for p in parents] + [len(states[outcome])]
+            table = values.reshape(shape)
+        except (KeyError, ValueError) as e:
+            raise ModelError(f"{path}: the table of {outcome!r} does not fit its variables: {e}") from None
+        return parents, np.moveaxis(table, -1, 0), states
+    raise ModelError(f"{path}: no CPT for {outcome!r}")
+
+
+def read_review_model(directory) -> tuple[Any, dict[str, Any], Any]:
+    """(task spec, intervals, outcome CPT) of a saved model, read from its files without
+    building the network (the same numbers `CausalModel.load` gives)."""
+    import numpy as np
+
+    from pipeline import review as rv
+    from pipeline.causal.discretize import Intervals
+    from pipeline.tasks import load_task
+
+    d = Path(directory)
+    meta = _json(d / "model.json")
+    if meta.get("format_version") != 1:
+        raise ModelError(f"{d / 'model.json'}: format_version {meta.get('format_version')!r}, expected 1")
+    spec = load_task(meta["task"])
+    intervals = {v: Intervals.from_json(raw) for v, raw in _json(d / "intervals.json").items()}
+    outcome = spec.outcome.name
+    parents, table, states = outcome_table_xmlbif(d / "network.xmlbif", outcome)
+    names = [str(s) for s in meta["states"][outcome]]
+    if [str(s) for s in states[outcome]] != names:
+        raise ModelError(f"{d}: states of {outcome!r} differ between network and model.json")
+    goal = [names.index(str(g)) for g in spec.outcome.goal if str(g) in names]
+    p_goal = table[goal].sum(axis=0)
+    pstates = tuple(tuple(str(s) for s in meta["states"][p]) for p in parents)
+    sup = _json(d / "support.json").get(outcome) or {}
+    support = None
+    if sup.get("parents") == parents:
+        support = np.asarray(sup["support"], dtype=np.int64).reshape(sup["shape"])
+    return spec, intervals, rv.OutcomeCPT(outcome, tuple(parents), pstates, p_goal, support)
+
+
+# --- the command ----------------------------------------------------------------------------
 def run(args: argparse.Namespace, params: Params) -> int:
     from pipeline import review as rv
-    from pipeline.causal.model import CausalModel
 
     if args.failures is not None and args.failures < 0:
         raise ParamsError(f"--failures must be 0 or more, got {args.failures}")
@@ -88,25 +224,35 @@ def run(args: argparse.Namespace, params: Params) -> int:
         port = getattr(args, name)
         if port is not None and not 1 <= port <= 65535:
             raise ParamsError(f"--{name.replace('_', '-')} must be a port in 1..65535, got {port}")
-    model = CausalModel.load(args.model)
-    spec = model.spec
+    spec, intervals, cpt = read_review_model(args.model)
     data = Path(args.data or f"data/{spec.name}")
-    expl_path = Path(args.explanations or f"explanations/{spec.name}.jsonl")
-    explanations = read_explanations_jsonl(expl_path, spec.name)
+    expl_path = _explanations_path(args.explanations, spec.name)
     failures = params.failures if args.failures is None else args.failures
-    ids = rv.select_trials(explanations, args.trial, failures, params.sources)
+    if args.trial:
+        ids = rv.select_trials([], args.trial)
+    else:
+        ids = rv.select_trials(read_records(expl_path, spec.name, select_only=True), None, failures, params.sources)
     if not ids:
         log.warning("no failures to review in %s", expl_path)
+    explanations = read_records(expl_path, spec.name, ids) if expl_path.exists() or not args.trial else []
     trials = _read_trials(data, ids)
-    frame = _read_trajectories(data, ids) if ids else None
+    replayable = set()
+    if params.replay_hz and ids:
+        replayable = {str(r["trial_id"]) for r in rv._records(trials) if r.get("source") == "sim" and rv.trial_number(r["trial_id"]) is not None}
+    need_traj = [i for i in ids if i not in replayable]
+    frame = _read_trajectories(data, need_traj) if need_traj else None
     trajectories = rv.trajectories_from_frame(frame, spec.bodies) if frame is not None else {}
     review = rv.build_review(
         spec, ids, trials, trajectories, explanations,
-        intervals=dict(model.intervals), cpt=rv.outcome_cpt(model), rate_hz=params.rate_hz,
-        max_tree_nodes=params.max_tree_nodes,
+        intervals=intervals, cpt=cpt, rate_hz=params.rate_hz, max_tree_nodes=params.max_tree_nodes,
     )
-    with_traj = sum(t.trajectory is not None for t in review.trials)
-    log.info("%d trial(s) under review, %d with a trajectory", len(review.trials), with_traj)
+    if params.replay_hz:
+        review = rv.with_replays(review, params.replay_hz)
+        for t in review.trials:
+            if t.replay is not None and t.replay.matches is False:
+                log.warning("trial %s: the re-simulation gives outcome %s, not the recorded one", t.trial_id, t.replay.outcome)
+    shown = sum(t.trajectory is not None or t.replay is not None for t in review.trials)
+    log.info("%d trial(s) under review, %d with a trajectory", len(review.trials), shown)
 
     if args.connect:
         rv.connect_review(args.connect, review)
@@ -126,23 +272,41 @@ def _save(rv, review, path: Path) -> None:
         rv.save_review(tmp, review)
 
 
+class _Stop(BaseException):
+    """Raised by the signal handlers of --serve, so that its clean-up runs."""
+
+
+def _stop_on(signum, frame):  # noqa: ARG001 (signal handler)
+    raise _Stop(signum)
+
+
 def _serve(rv, review, args: argparse.Namespace, params: Params) -> int:
     web = args.web_port or params.web_port
     grpc = args.grpc_port or params.grpc_port
-    with tempfile.TemporaryDirectory(prefix="whyfail-review-") as tmpdir:
-        if args.save:
-            rrd = Path(args.save)
-            _save(rv, review, rrd)
-        else:
-            rrd = Path(tmpdir) / f"{review.spec.name}.rrd"
-            rv.save_review(rrd, review)
-        server = rv.serve_web(rrd, args.bind, web, grpc, Path(tmpdir) / "server")
-        try:
-            rv.wait_listening(server, args.bind, [grpc, web], params.serve_timeout_s)
-            print(f"serving {len(review.trials)} trial(s) at {server.url}", flush=True)
-            print("press Ctrl-C to stop", file=sys.stderr, flush=True)
-            return server.proc.wait()
-        except KeyboardInterrupt:
-            return 0
-        finally:
-            rv.stop_server(server)
+    # SIGTERM and SIGHUP stop the review like Ctrl-C: the server stopped, the folder removed.
+    previous = {s: signal.signal(s, _stop_on) for s in (signal.SIGTERM, signal.SIGHUP)}
+    server = None
+    try:
+        with tempfile.TemporaryDirectory(prefix="whyfail-review-") as tmpdir:
+            try:
+                if args.save:
+                    rrd = Path(args.save)
+                    _save(rv, review, rrd)
+                else:
+                    rrd = Path(tmpdir) / f"{review.spec.name}.rrd"
+                    rv.save_review(rrd, review)
+                server = rv.serve_web(rrd, args.bind, web, grpc, Path(tmpdir) / "server")
+                rv.wait_listening(server, args.bind, [grpc, web], params.serve_timeout_s)
+                print(f"serving {len(review.trials)} trial(s) at {server.url}", flush=True)
+                print("press Ctrl-C to stop", file=sys.stderr, flush=True)
+                rc = server.proc.wait()
+                log.error("the rerun server stopped by itself (exit %s); see %s", rc, server.log_path)
+                return 1
+            except (KeyboardInterrupt, _Stop):
+                return 0
+            finally:
+                if server is not None:
+                    rv.stop_server(server)
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
