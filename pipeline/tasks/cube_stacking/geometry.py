@@ -8,7 +8,7 @@ from pipeline.review import BodyView, Shape, body_color, number
 from pipeline.tasks.cube_stacking import scene
 
 # Where the 3D view's camera starts: (eye position, look target), metres.
-EYE = ((0.16, -0.24, 0.17), (0.0, 0.0, 0.06))
+EYE = ((0.0, -0.30, 0.20), (0.0, 0.0, 0.05))
 
 
 def bodies(values: Mapping[str, Any]) -> list[BodyView]:

@@ -10,7 +10,7 @@ from pipeline.review import BodyView, Shape, body_color, number
 from pipeline.tasks.sphere_dropping import scene
 
 # Where the 3D view's camera starts: (eye position, look target), metres.
-EYE = ((0.45, -0.75, 0.5), (0.0, 0.0, 0.18))
+EYE = ((0.0, -0.85, 0.65), (0.0, 0.0, 0.15))
 
 
 def bodies(values: Mapping[str, Any]) -> list[BodyView]:
