@@ -62,6 +62,28 @@ class Sheet:
         return f"{self.path.stem}.mcap"
 
 
+def action_problems(spec: TaskSpec, values: dict[str, Any]) -> list[tuple[str, str]]:
+    """(column, message) for each value a multi-action trial cannot have: any value of an
+    action after one that failed or was not attempted (it was not attempted: its outcome is
+    `not_attempted` or empty, its variables empty)."""
+    from pipeline.tasks import ACTION_SUCCESS, NOT_ATTEMPTED
+
+    out = []
+    stopped = None  # (action index, its outcome column, its state) of the first one that did not succeed
+    for a in spec.actions:
+        state = values.get(a.outcome)
+        if stopped is not None:
+            i, col, was = stopped
+            for v in spec.variables:
+                if v.action == a.index and values.get(v.name) is not None and not (v.name == a.outcome and state == NOT_ATTEMPTED):
+                    out.append((v.name, f"{values[v.name]!r} given for action {a.index}, but action {i} did not succeed "
+                                        f"({col} = {was}): an action after a failed one is not attempted; leave it empty"
+                                        f"{' or ' + NOT_ATTEMPTED if v.name == a.outcome else ''}"))
+        elif state is not None and state != ACTION_SUCCESS:
+            stopped = (a.index, a.outcome, state)
+    return out
+
+
 def _frames(spec: TaskSpec, frames: dict[str, dict[str, str]]) -> dict[str, str]:
     mapping = dict(frames.get(spec.name, {}))
     unknown = set(mapping) - set(spec.bodies)
@@ -205,6 +227,8 @@ def parse_sheet(
             if msg:
                 bad(v.name, msg)
             values[v.name] = value
+        for column, msg in action_problems(spec, values):
+            bad(column, msg)
         trajectory = None
         bag = cell.get("recording") or None
         if bag:

@@ -298,7 +298,8 @@ def trial_message(plan: RunPlan, spec: TaskSpec, k: int, result: Any) -> dict[st
         if v.name not in result.values:
             raise RecordingError(f"trial {msg['trial_id']}: the simulator returned no value for {v.name!r}")
         x = result.values[v.name]
-        msg[v.name] = float(x) if v.is_continuous else str(x)
+        # None: not recorded (e.g. an action that was not attempted).
+        msg[v.name] = None if x is None else float(x) if v.is_continuous else str(x)
     msg[spec.outcome.name] = bool(result.outcome)
     return msg
 

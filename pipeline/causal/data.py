@@ -24,7 +24,7 @@ from pipeline.causal.counts import bincount_cells, check_size, fold_of_rows
 from pipeline.causal.discretize import Intervals, StreamingQuantiles, make_intervals
 from pipeline.causal.params import LearnParams
 from pipeline.errors import TableError
-from pipeline.tasks import TaskSpec, Variable
+from pipeline.tasks import ABSENT, TaskSpec, Variable
 
 BatchSource = Callable[[], Iterator[pa.RecordBatch]]
 
@@ -104,17 +104,30 @@ class _Column:
     name: str
     kind: str  # continuous | categorical | outcome
     states: list[str]
+    # (action outcome column, its states) under which a null is the state ABSENT, not missing
+    # (a multi-action task's variable of an action that was not attempted).
+    absent_when: tuple[str, tuple[str, ...]] | None = None
 
 
 def _columns(spec: TaskSpec) -> list[_Column]:
     cols = []
     for v in spec.model_variables:
         if v.is_continuous:
-            cols.append(_Column(v.name, "continuous", []))
+            cols.append(_Column(v.name, "continuous", [], spec.absent_when(v.name)))
         else:
             cols.append(_Column(v.name, "categorical", list(v.categories)))
     cols.append(_Column(spec.outcome.name, "outcome", ["False", "True"]))
     return cols
+
+
+def _mark_absent(decoded: dict, cols: list[_Column]) -> None:
+    """A null of a column with `absent_when` is not missing: the value stays NaN and counts as
+    the state ABSENT (the action was not attempted; the sim rows learned from come from the
+    scene, which leaves exactly those values null)."""
+    for c in cols:
+        if c.absent_when is not None:
+            v, missing = decoded[c.name]
+            decoded[c.name] = (v, np.zeros_like(missing))
 
 
 def _sim_rows(batch: pa.RecordBatch) -> pa.RecordBatch:
@@ -172,6 +185,7 @@ def _read(source: BatchSource, cols: list[_Column], missing_policy: str, where: 
         if batch.num_rows == 0:
             continue
         decoded = {c.name: _decode(batch, c, where) for c in cols}
+        _mark_absent(decoded, cols)
         any_missing = np.zeros(batch.num_rows, dtype=bool)
         for c in cols:
             any_missing |= decoded[c.name][1]
@@ -184,6 +198,12 @@ def _read(source: BatchSource, cols: list[_Column], missing_policy: str, where: 
                 f"set learn.tasks.<task>.missing: drop to drop such rows (they are counted in the report)"
             )
         yield decoded, ~any_missing
+
+
+def _present(v: np.ndarray, keep: np.ndarray, c: _Column) -> np.ndarray:
+    """The kept values of a continuous column, without its ABSENT (NaN) ones."""
+    v = v[keep]
+    return v if c.absent_when is None else v[~np.isnan(v)]
 
 
 def _trained_range(breaks: np.ndarray, var: Variable) -> np.ndarray:
@@ -220,7 +240,7 @@ def encode_table(source: BatchSource, spec: TaskSpec, params: LearnParams, where
             v, miss = decoded[c.name]
             dropped[c.name] += int(miss.sum())
             if c.kind == "continuous":
-                sketches[c.name].observe_range(v[keep])
+                sketches[c.name].observe_range(_present(v, keep, c))
             else:
                 seen[c.name] += np.bincount(v[keep], minlength=len(c.states))
     if n_sim == 0:
@@ -245,12 +265,12 @@ def encode_table(source: BatchSource, spec: TaskSpec, params: LearnParams, where
             s.start_histogram()
         for decoded, keep in _read(source, cols, params.missing, where):
             for c in cont:
-                sketches[c.name].observe_histogram(decoded[c.name][0][keep])
+                sketches[c.name].observe_histogram(_present(decoded[c.name][0], keep, c))
         for s in sketches.values():
             s.start_refine()
         for decoded, keep in _read(source, cols, params.missing, where):
             for c in cont:
-                sketches[c.name].observe_refine(decoded[c.name][0][keep])
+                sketches[c.name].observe_refine(_present(decoded[c.name][0], keep, c))
     intervals = {
         c.name: make_intervals(
             c.name, _trained_range(sketches[c.name].breaks(), spec.variable(c.name)), params.label_of(c.name),
@@ -259,6 +279,9 @@ def encode_table(source: BatchSource, spec: TaskSpec, params: LearnParams, where
         for c in cont
     }
     states = {c.name: list(intervals[c.name].labels) if c.kind == "continuous" else c.states for c in cols}
+    for c in cont:
+        if c.absent_when is not None:
+            states[c.name].append(ABSENT)
     folds = params.cv.folds or 1
     shape = (folds, *(len(states[c.name]) for c in cols))
     check_size(shape)
@@ -272,7 +295,12 @@ def encode_table(source: BatchSource, spec: TaskSpec, params: LearnParams, where
         codes = [fold]
         for c in cols:
             v = decoded[c.name][0][keep]
-            codes.append(intervals[c.name].codes(v)[0] if c.kind == "continuous" else v)
+            if c.kind == "continuous" and c.absent_when is not None:
+                absent = np.isnan(v)
+                code = intervals[c.name].codes(np.where(absent, intervals[c.name].edges[0], v))[0]
+                codes.append(np.where(absent, len(intervals[c.name].labels), code))
+            else:
+                codes.append(intervals[c.name].codes(v)[0] if c.kind == "continuous" else v)
         counts += bincount_cells(codes, shape)
     return Encoded(
         nodes=[c.name for c in cols],

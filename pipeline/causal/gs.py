@@ -144,6 +144,7 @@ def deterministic_children(marginals: Marginals, nodes: list[str], knowledge: Kn
     """Child -> parent for every node that is a function of another (step 0)."""
     out: dict[str, str] = {}
     roots = set(knowledge.roots)
+    forbidden = knowledge.forbidden_arcs(nodes)
 
     def functional(x: str, y: str) -> bool:
         t = marginals.of([x, y])
@@ -155,7 +156,7 @@ def deterministic_children(marginals: Marginals, nodes: list[str], knowledge: Kn
         if y in roots or y == knowledge.sink:
             continue
         for x in nodes:
-            if x == y or x == knowledge.sink or x in out:
+            if x == y or x == knowledge.sink or x in out or (x, y) in forbidden:
                 continue
             if functional(x, y):
                 if functional(y, x) and x not in roots and nodes.index(x) > nodes.index(y):

@@ -395,14 +395,46 @@ def _read_json(path: Path):
 # --- learning -----------------------------------------------------------------------------
 def knowledge_of(spec: TaskSpec, params: LearnParams) -> Knowledge:
     """Background knowledge: the spec's outcome is a sink and its randomized variables roots,
-    plus the params' required, forbidden and orient arcs."""
+    plus, for a multi-action task, its temporal tiers (`temporal_arcs`), plus the params'
+    required, forbidden and orient arcs."""
+    required, forbidden = temporal_arcs(spec)
     return Knowledge(
         sink=spec.outcome.name,
-        roots=tuple(v.name for v in spec.model_variables if v.randomized),
-        required=tuple(tuple(a) for a in params.required),
-        forbidden=tuple(tuple(a) for a in params.forbidden),
+        roots=tuple(v.name for v in spec.model_variables if v.randomized and spec.gate_of(v.name) is None),
+        required=tuple(required) + tuple(tuple(a) for a in params.required),
+        forbidden=tuple(forbidden) + tuple(tuple(a) for a in params.forbidden),
         orient=tuple(tuple(a) for a in params.orient),
     )
+
+
+def temporal_arcs(spec: TaskSpec) -> tuple[list[tuple[str, str]], list[tuple[str, str]]]:
+    """(required, forbidden) arcs of a multi-action task's temporal tiers, over model nodes:
+    nothing of a later action causes anything of an earlier one; an action's outcome causes
+    nothing of its own action (the next action may depend on it); a randomized variable of
+    action i > 1 is drawn at random when the action is attempted, so its only parents are
+    what decides whether it is (its `na` state): the previous action's outcome if that is a
+    model node (required), else variables of the previous action. Empty for a single-action
+    task."""
+    if not spec.actions:
+        return [], []
+    nodes = spec.model_nodes
+    outcomes = {a.outcome for a in spec.actions}
+    required, forbidden = [], []
+    for b in nodes:
+        gate = spec.gate_of(b) if b != spec.outcome.name else None
+        gated = gate is not None and spec.variable(b).randomized
+        if gated and gate in nodes:
+            required.append((gate, b))
+        for a in nodes:
+            if a == b:
+                continue
+            if spec.tier(a) > spec.tier(b):
+                forbidden.append((a, b))
+            elif a in outcomes and spec.tier(a) == spec.tier(b):
+                forbidden.append((a, b))
+            elif gated and (a != gate if gate in nodes else spec.tier(a) != spec.tier(b) - 1):
+                forbidden.append((a, b))
+    return required, forbidden
 
 
 def learn_structure(marginals: Marginals, nodes: list[str], spec: TaskSpec, params: LearnParams) -> Structure:

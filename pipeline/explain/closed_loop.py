@@ -39,6 +39,10 @@ _DRAW_STREAM = 5
 _TRIAL_NUMBER = re.compile(r"-(\d+)$")
 
 
+def _unrecorded(x: Any) -> bool:
+    return x is None or (isinstance(x, float) and x != x)
+
+
 def trial_number(trial_id: str) -> int:
     """k of a simulated trial id ``<task>-<profile>-s<seed>-<k:07d>``."""
     m = _TRIAL_NUMBER.search(str(trial_id))
@@ -184,8 +188,9 @@ def run_closed_loop(
 
             def simulate(values: Mapping[str, Any]) -> bool:
                 trng = trial_rng(run_seed, k)
-                sample_values(spec, trng)  # advance past the value draws, as the simulate stage
-                res = sim.run_trial(dict(values), trng, record=False)
+                plan = sample_values(spec, trng)  # advance past the value draws, as the simulate stage
+                # A value not recorded (an action that was not attempted) is the trial's own draw.
+                res = sim.run_trial({n: plan[n] if _unrecorded(x) else x for n, x in values.items()}, trng, record=False)
                 return bool(res.outcome) in set(spec.outcome.goal)
 
             sampled = {v.name: row[v.name] for v in spec.sampled_variables}

@@ -52,11 +52,37 @@ def parse_assignments(spec: TaskSpec, items: Iterable[str]) -> dict[str, Any]:
 
 
 def check_complete(spec: TaskSpec, values: Mapping[str, Any], required: Sequence[str], where: str = "query") -> None:
-    """QueryError if a variable the outcome depends on directly (`required`) is missing."""
+    """QueryError if a variable the outcome depends on directly (`required`) is missing, or,
+    in a multi-action task, if an action's values are given without an earlier action's
+    (`check_action_order`); there the outcome's parents that are results of the actions
+    (their outcomes and measured states) are not required: they are inferred."""
+    if spec.actions:
+        check_action_order(spec, values, where)
+        required = [v for v in required if not spec.variable(v).is_measured]
     missing = [v for v in required if v not in values]
     if missing:
         optional = [v.name for v in spec.model_variables if v.name not in required]
         raise QueryError(
             f"{where}: missing {', '.join(missing)}; required (the parents of {spec.outcome.name} "
             f"in the model): {', '.join(required)}; optional: {', '.join(optional) or 'none'}"
+        )
+
+
+def check_action_order(spec: TaskSpec, values: Mapping[str, Any], where: str = "query") -> None:
+    """QueryError naming what is missing when values of a later action are given but a
+    sampled model variable of an earlier action is not (a tower's third cube stands on the
+    first two: their placement must be known)."""
+    given = [spec.variable(v).action for v in values if v in spec.variable_names and spec.variable(v).action]
+    if not given:
+        return
+    last = max(given)
+    missing = [
+        v.name for v in spec.model_variables
+        if v.action is not None and v.action < last and not v.is_measured and v.name not in values
+    ]
+    if missing:
+        later = [v for v in values if v in spec.variable_names and spec.variable(v).action == last]
+        raise QueryError(
+            f"{where}: values of action {last} are given ({', '.join(later)}) but not those of the actions "
+            f"before it: missing {', '.join(missing)}"
         )

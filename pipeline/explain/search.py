@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from typing import Mapping, Protocol, Sequence
 
 from pipeline.errors import QueryError
-from pipeline.tasks import TaskSpec
+from pipeline.tasks import ABSENT, TaskSpec
 
 
 class ExplainModel(Protocol):
@@ -292,6 +292,9 @@ class Explainer:
 
     def _neighbour_indices(self, var: str, i: int) -> list[int]:
         n = len(self._states[var])
+        # ABSENT (an action not attempted) is a state of the data, never a correction.
+        if ABSENT in self._states[var]:
+            n = self._states[var].index(ABSENT)
         if self._ordered.get(var, False):
             return [j for j in (i - 1, i + 1) if 0 <= j < n]
         return [j for j in range(n) if j != i]

@@ -1,4 +1,4 @@
-"""Sentences from the task spec's words (pipeline/tasks/*.yaml `words`), as in Table I.
+"""Sentences from the task spec's words (pipeline/tasks/<task>/task.yaml `words`), as in Table I.
 
 An ordered variable whose failed interval lies above the solution's reads with its `up`
 phrase ("too high": the value was higher than what would have worked), below with `down`.
@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from typing import Mapping, Sequence
 
-from pipeline.tasks import TaskSpec, Variable
+from pipeline.tasks import ACTION_FAILURE, TaskSpec, Variable
 
 
 def _join(phrases: Sequence[str]) -> str:
@@ -75,7 +75,28 @@ def contrast_sentence(
                 f"{subject} {_name(var, failure[name])}; {_name(var, solution[name])} would have worked."
             )
     flush()
-    return " ".join(sentences)
+    return _failed_action_prefix(spec, failure, " ".join(sentences))
+
+
+def _failed_action_prefix(spec: TaskSpec, failure: Mapping[str, str], text: str) -> str:
+    """In a multi-action task, name the action that failed: "The third cube fell because the
+    first cube was stacked too far to the right of the base cube." (the action's `words`).
+    The failed action is the first whose outcome state is a failure, else the last action
+    with a given variable (later ones were not attempted, so their values are not given)."""
+    if not spec.actions or not text:
+        return text
+    failed = [a for a in spec.actions if failure.get(a.outcome) == ACTION_FAILURE]
+    if failed:
+        action = failed[0]
+    else:
+        given = [spec.variable(v).action for v in failure if v in spec.variable_names and spec.variable(v).action]
+        if not given:
+            return text
+        action = spec.action(max(given))
+    if not action.words:
+        return text
+    who = action.words
+    return f"{who[0].upper()}{who[1:]} fell because {text[0].lower()}{text[1:]}"
 
 
 def no_solution_sentence(epsilon: float, best_p: float, max_changes: int, reason: str = "") -> str:

@@ -114,6 +114,9 @@ class Simulator:
         outcome: bool | None = None
         n = 0
         capped = False
+        # A multi-action scene (`actions` > 1) ends each action with next_action(early), which
+        # releases the next one (a new Setup: rest is checked afresh) or ends the trial.
+        multi = getattr(scene, "actions", 1) > 1
         while True:
             step()
             n += 1
@@ -126,6 +129,9 @@ class Simulator:
                 early = scene.early_outcome() if early_exit else None
                 if early is not None:
                     outcome = early
+                    if multi and self._next_action(early):
+                        outcome, streak, moving, settle_steps = None, 0, self._setup.moving, n + self._settle
+                        continue
                     break
                 if n >= settle_steps:
                     still = True
@@ -136,11 +142,16 @@ class Simulator:
                             break
                     streak = streak + 1 if still else 0
                     if streak >= need:
+                        if multi and self._next_action(None):
+                            streak, moving, settle_steps = 0, self._setup.moving, n + self._settle
+                            continue
                         break
             if n >= self._cap_steps:
                 capped = True
+                if multi:
+                    self._next_action(False)
                 break
-        if outcome is None:
+        if outcome is None or multi:
             outcome = scene.final_outcome()
 
         trajectory = None
@@ -159,6 +170,16 @@ class Simulator:
             capped=capped,
             trajectory=trajectory,
         )
+
+    def _next_action(self, early: bool | None) -> bool:
+        """End a multi-action scene's current action; True if it released another one (kept
+        in self._setup, with its settling time in steps in self._settle)."""
+        nxt = self.scene.next_action(early)
+        if nxt is None:
+            return False
+        self._setup = nxt
+        self._settle = math.ceil(nxt.settle_after_s / self.physics.time_step)
+        return True
 
     def order_key(self, values: dict):
         """A sort key under which a batch of trials runs fastest (the scene's `order_key`, e.g.

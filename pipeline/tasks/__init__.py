@@ -118,6 +118,9 @@ class Action:
 # States of an action's outcome variable: an action after a failed one is not attempted.
 ACTION_SUCCESS, ACTION_FAILURE, NOT_ATTEMPTED = "success", "failure", "not_attempted"
 ACTION_STATES = (ACTION_SUCCESS, ACTION_FAILURE, NOT_ATTEMPTED)
+# Model state of an action's continuous variable that was not recorded because the action was
+# not attempted (sampled variables) or did not leave a standing result (measured ones).
+ABSENT = "na"
 
 
 @dataclass(frozen=True)
@@ -138,6 +141,34 @@ class TaskSpec:
         if name == self.outcome.name:
             return None
         return self.variable(name).action
+
+    def action(self, index: int) -> Action:
+        return self.actions[index - 1]
+
+    def tier(self, name: str) -> int:
+        """Time order of a variable for learning: 0 before any action, i for action i, and
+        after every action for the task's outcome."""
+        if name == self.outcome.name:
+            return len(self.actions) + 1
+        a = self.variable(name).action
+        return 0 if a is None else a
+
+    def absent_when(self, name: str) -> tuple[str, tuple[str, ...]] | None:
+        """(action outcome variable, its states) under which variable `name` is legitimately
+        null: a variable of action i > 1 (sampled or measured) when action i was not
+        attempted. None if it must always be recorded."""
+        var = self.variable(name)
+        if var.action is None or var.action < 2 or name == self.action(var.action).outcome:
+            return None
+        return self.action(var.action).outcome, (NOT_ATTEMPTED,)
+
+    def gate_of(self, name: str) -> str | None:
+        """The previous action's outcome for a sampled variable of action i > 1 (whether the
+        action happens at all depends on it), else None."""
+        var = self.variable(name)
+        if var.action is None or var.action < 2 or var.is_measured or name == self.action(var.action).outcome:
+            return None
+        return self.action(var.action - 1).outcome
 
     @property
     def measured_knobs(self) -> dict[str, tuple[str, str, str]]:

@@ -45,6 +45,36 @@ def _lowest_vertex_offset(q: tuple[float, float, float, float]) -> float:
     return float(_HALF * (abs(r20) + abs(r21) + abs(r22)))
 
 
+# Standard normals one release draws from the trial's rng (tilt x, tilt y, yaw, vx, vy, spin).
+RELEASE_DRAWS = 6
+
+
+def release(
+    w: World, ph: PhysicsProfile, body: int, n: np.ndarray, x: float, y: float, top_z: float, drop: float
+) -> float:
+    """Release cube `body` with its centre at (x, y) and its lowest corner `drop` above the
+    height `top_z`, perturbed by the six normals `n` (see the module docstring); returns the
+    free-fall time (s). Shared by every scene that releases a cube this way."""
+    roll, pitch = np.radians(ph.tilt_std_deg * n[0:2])
+    yaw = math.radians(ph.yaw_std_deg * n[2])
+    vx, vy = ph.lateral_speed_std * n[3:5]
+    spin = ph.spin_std * n[5]
+    q = quaternion_from_euler(float(roll), float(pitch), yaw)
+    z = top_z + drop + _lowest_vertex_offset(q)
+    w.place(body, (x, y, z), q)
+    # The spin is about the tilt axis (the gripper fingers letting go unevenly).
+    axis = np.array([n[0], n[1], 0.0])
+    norm = float(np.linalg.norm(axis)) or 1.0
+    w.set_velocity(body, (float(vx), float(vy), 0.0), tuple(float(a) for a in spin * axis / norm))
+    return math.sqrt(2 * max(drop, 0.0) / ph.gravity)
+
+
+def lowest_vertex_offset(q: tuple[float, float, float, float]) -> float:
+    """How far below its centre the lowest vertex of a cube with orientation q lies (m); by
+    symmetry also how far above it the highest lies."""
+    return _lowest_vertex_offset(q)
+
+
 class Scene:
     """Two cubes on a table; one World reused across trials."""
 
@@ -66,21 +96,9 @@ class Scene:
         ph, w = self.physics, self.world
         # The same two bodies every trial, with no contact cache left from the previous one.
         w.forget_contacts({self.down: _PARKING[0], self.up: _PARKING[1]})
-        n = rng.standard_normal(6)
-        roll, pitch = np.radians(ph.tilt_std_deg * n[0:2])
-        yaw = math.radians(ph.yaw_std_deg * n[2])
-        vx, vy = ph.lateral_speed_std * n[3:5]
-        spin = ph.spin_std * n[5]
-        q = quaternion_from_euler(float(roll), float(pitch), yaw)
-        z = EDGE + float(values["dropOff"]) + _lowest_vertex_offset(q)
-
+        n = rng.standard_normal(RELEASE_DRAWS)
         w.place(self.down, (0.0, 0.0, _HALF))
-        w.place(self.up, (float(values["xOff"]), float(values["yOff"]), z), q)
-        # The spin is about the tilt axis (the gripper fingers letting go unevenly).
-        axis = np.array([n[0], n[1], 0.0])
-        norm = float(np.linalg.norm(axis)) or 1.0
-        w.set_velocity(self.up, (float(vx), float(vy), 0.0), tuple(float(a) for a in spin * axis / norm))
-        fall = math.sqrt(2 * max(float(values["dropOff"]), 0.0) / ph.gravity)
+        fall = release(w, ph, self.up, n, float(values["xOff"]), float(values["yOff"]), EDGE, float(values["dropOff"]))
         return Setup(bodies=(self.down, self.up), moving=(self.down, self.up), settle_after_s=fall + 0.02)
 
     def early_outcome(self) -> bool | None:
