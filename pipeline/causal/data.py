@@ -27,7 +27,7 @@ from pipeline.causal.counts import bincount_cells, check_size, fold_of_rows
 from pipeline.causal.discretize import Intervals, exact_breaks, make_intervals
 from pipeline.causal.params import LearnParams
 from pipeline.errors import TableError
-from pipeline.tasks import TaskSpec, Variable
+from pipeline.tasks import ABSENT, TaskSpec, Variable
 
 BatchSource = Callable[[], Iterator[pa.RecordBatch]]
 
@@ -122,17 +122,35 @@ class _Column:
     name: str
     kind: str  # continuous | categorical | outcome
     states: list[str]
+    # (action outcome column, its states) under which a null is the state ABSENT, not missing
+    # (a multi-action task's variable of an action that was not attempted).
+    absent_when: tuple[str, tuple[str, ...]] | None = None
 
 
 def _columns(spec: TaskSpec) -> list[_Column]:
     cols = []
     for v in spec.model_variables:
         if v.is_continuous:
-            cols.append(_Column(v.name, "continuous", []))
+            cols.append(_Column(v.name, "continuous", [], spec.absent_when(v.name)))
         else:
             cols.append(_Column(v.name, "categorical", list(v.categories)))
     cols.append(_Column(spec.outcome.name, "outcome", ["False", "True"]))
     return cols
+
+
+def _mark_absent(decoded: dict, cols: list[_Column]) -> None:
+    """A null of a column with `absent_when` is not missing: the value stays NaN and counts as
+    the state ABSENT (the action was not attempted; the sim rows learned from come from the
+    scene, which leaves exactly those values null)."""
+    for c in cols:
+        if c.absent_when is not None:
+            v, missing = decoded[c.name]
+            decoded[c.name] = (v, np.zeros_like(missing))
+
+
+def _present(v: np.ndarray, c: _Column) -> np.ndarray:
+    """The values of a continuous column without its ABSENT (NaN) ones."""
+    return v if c.absent_when is None else v[~np.isnan(v)]
 
 
 def _sim_mask(batch: pa.RecordBatch) -> np.ndarray | None:
@@ -204,6 +222,7 @@ def _read(source: BatchSource, cols: list[_Column], missing_policy: str, where: 
         for c in cols:
             arr = batch.column(c.name)
             decoded[c.name] = _decode(arr if all_rows else arr.take(rows), c, where, trial_at)
+        _mark_absent(decoded, cols)
         n = len(next(iter(decoded.values()))[0])
         any_missing = np.zeros(n, dtype=bool)
         for c in cols:
@@ -272,8 +291,8 @@ def encode_table(
         raise TableError(f"{where}: outcome column {outcome!r} has a single class ({only}) in all {n_rows} rows: nothing to learn")
     for c in cols:
         if c.kind == "continuous":
-            v = values[c.name]
-            lo, hi = float(v.min()), float(v.max())
+            v = _present(values[c.name], c)
+            lo, hi = (float(v.min()), float(v.max())) if len(v) else (0.0, 0.0)
             if lo == hi:
                 raise TableError(f"{where}: column {c.name!r} is constant ({lo}) in all {n_rows} rows: it cannot be discretized or learned")
         elif c.kind == "categorical" and np.count_nonzero(seen[c.name]) < 2:
@@ -282,12 +301,15 @@ def encode_table(
     # Exact equal-frequency breaks from the values in memory.
     intervals = {
         c.name: make_intervals(
-            c.name, _trained_range(exact_breaks(values[c.name], params.bins_of(spec, c.name)), spec.variable(c.name)),
+            c.name, _trained_range(exact_breaks(_present(values[c.name], c), params.bins_of(spec, c.name)), spec.variable(c.name)),
             params.label_of(c.name), spec.variable(c.name).unit or "m",
         )
         for c in cont
     }
     states = {c.name: list(intervals[c.name].labels) if c.kind == "continuous" else c.states for c in cols}
+    for c in cont:
+        if c.absent_when is not None:
+            states[c.name].append(ABSENT)
     folds = params.cv.folds or 1
     shape = (folds, *(len(states[c.name]) for c in cols))
     check_size(shape)
@@ -295,7 +317,13 @@ def encode_table(
     fold = fold_of_rows(params.cv.seed, folds, 0, n_rows) if folds > 1 else np.zeros(n_rows, dtype=np.int8)
     codes = [fold]
     for c in cols:
-        codes.append(intervals[c.name].codes(values.pop(c.name))[0] if c.kind == "continuous" else values.pop(c.name))
+        v = values.pop(c.name)
+        if c.kind == "continuous" and c.absent_when is not None:
+            absent = np.isnan(v)
+            code = intervals[c.name].codes(np.where(absent, intervals[c.name].edges[0], v))[0]
+            codes.append(np.where(absent, len(intervals[c.name].labels), code))
+        else:
+            codes.append(intervals[c.name].codes(v)[0] if c.kind == "continuous" else v)
     counts = bincount_cells(codes, shape)
     return Encoded(
         nodes=[c.name for c in cols],
