@@ -59,7 +59,7 @@ def test_round_trip_identical_cpds_states_and_probabilities(sphere, saved):
 def test_pgmpy_reads_the_network_file_with_the_same_cpds(sphere, saved):
     from pgmpy.models import DiscreteBayesianNetwork
 
-    net = DiscreteBayesianNetwork.load(str(saved / "network.xmlbif"), filetype="xmlbif")
+    net = DiscreteBayesianNetwork.load(str(saved / "network.bifxml"), filetype="xmlbif")
     assert set(net.edges()) == set(sphere.edges)
     for v in sphere.nodes:
         cpd = net.get_cpds(v)
@@ -201,7 +201,7 @@ def test_learn_command_writes_the_artifact_deterministically(tmp_path):
         rc = main(["learn", str(path), "--params", str(params), "--out", str(out), "--metrics", str(tmp_path / f"m{run}.json")])
         assert rc == 0
         outs.append(out)
-    names = {"network.xmlbif", "model.json", "intervals.json", "support.json", "params.json", "dag.txt", "dag.png", "cv.json", "p_by_category.json"}
+    names = {"network.bifxml", "network.bif", "model.json", "intervals.json", "support.json", "params.json", "dag.txt", "dag.png", "cv.json", "p_by_category.json"}
     assert {p.name for p in outs[0].iterdir()} == names
     for n in names:
         assert (outs[0] / n).read_bytes() == (outs[1] / n).read_bytes(), n

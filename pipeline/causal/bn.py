@@ -1,5 +1,11 @@
-"""The one module that imports pgmpy: networks to and from pgmpy and XMLBIF, and pgmpy
-baselines for the benchmark (PC structure, DiscreteMLE, predict)."""
+"""The one module that imports pgmpy: networks to and from pgmpy, XMLBIF and BIF, and pgmpy
+baselines for the benchmark (PC structure, DiscreteMLE, predict).
+
+XMLBIF is pgmpy's writer, BIF `bif_text` (pgmpy's layout): floats as Python's repr (up to
+17 significant digits, so read back bit for bit), state names as given. Which tool reads which (tested with pgmpy and
+pyAgrum): XMLBIF under the suffix `.bifxml`, the one pyAgrum's `loadBN` knows for it
+(`.xmlbif` is not in `pyagrum.availableBNExts()`); BIF as `.bif` (pgmpy, pyAgrum, bnlearn's
+`read.bif`)."""
 
 from __future__ import annotations
 
@@ -49,6 +55,33 @@ def to_pgmpy(nodes: list[str], states: dict[str, list[str]], cpts: dict) -> "obj
 def save_xmlbif(bn, path: str | Path) -> None:
     """Write `bn` as XMLBIF to `path`."""
     bn.save(str(path), filetype="xmlbif")
+
+
+def bif_text(nodes: list[str], states: dict[str, list[str]], cpts: dict, name: str = "unknown") -> str:
+    """The network as BIF text, laid out as pgmpy's writer does (nodes sorted by name,
+    parent configurations in C order, the last parent fastest; floats as repr), written
+    here because pgmpy's writer takes ~0.7 CPU-s for a six-node network."""
+    out = [f"network {name} {{", "}"]
+    for v in sorted(nodes):
+        out += [f"variable {v} {{", f"    type discrete [ {len(states[v])} ] {{ {', '.join(states[v])} }};", "}"]
+    for v in sorted(nodes):
+        c = cpts[v]
+        r = len(states[v])
+        if not c.parents:
+            out += [f"probability ( {v} ) {{", f"    table {', '.join(map(repr, map(float, c.table.reshape(-1))))} ;", "}"]
+            continue
+        out.append(f"probability ( {v} | {', '.join(c.parents)} ) {{")
+        cols = c.table.reshape(r, -1)
+        for j, cfg in enumerate(np.ndindex(*c.table.shape[1:])):
+            labels = ", ".join(states[p][i] for p, i in zip(c.parents, cfg))
+            out.append(f"    ( {labels} ) {', '.join(repr(float(x)) for x in cols[:, j])};")
+        out += ["", "}"]
+    return "\n".join(out) + "\n"
+
+
+def save_bif(nodes: list[str], states: dict[str, list[str]], cpts: dict, path: str | Path, name: str = "unknown") -> None:
+    """Write the network (node -> CPT with .parents, .table (r, *r_parents)) as BIF to `path`."""
+    Path(path).write_text(bif_text(nodes, states, cpts, name))
 
 
 def load_xmlbif(path: str | Path) -> tuple[dict[str, list[str]], dict[str, tuple[list[str], np.ndarray]], object]:

@@ -31,8 +31,9 @@ product of the CPTs of the non-intervened nodes, cached per set of intervened va
 a query is an index and a sum (tens of microseconds); for joints above `MAX_JOINT_CELLS` it
 falls back to pgmpy's variable elimination on the mutilated network.
 
-Files of a saved model (`save`): network.xmlbif (the CPTs; unsupported parent
-configurations hold the uniform distribution), model.json (task, nodes, states, arcs and
+Files of a saved model (`save`): network.bifxml (XMLBIF) and network.bif (BIF), the same
+network (the CPTs; unsupported parent configurations hold the uniform distribution; `load`
+reads the XMLBIF, pgmpy parses it ~1000x faster than BIF), model.json (task, nodes, states, arcs and
 how each was oriented, training summary), intervals.json, support.json (rows per parent
 configuration, and the unsupported ones), params.json, dag.txt, p_by_category.json.
 """
@@ -58,9 +59,11 @@ from pipeline.causal.params import LearnParams
 from pipeline.errors import ModelError, QueryError, TableError
 from pipeline.tasks import TaskSpec, load_task
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: network.bifxml + network.bif (1: network.xmlbif)
 MAX_JOINT_CELLS = 4_000_000
-NETWORK_FILE = "network.xmlbif"
+# XMLBIF under the suffix pyAgrum knows; BIF for bnlearn's read.bif (and pgmpy, pyAgrum).
+NETWORK_FILE = "network.bifxml"
+BIF_FILE = "network.bif"
 MODEL_FILE = "model.json"
 INTERVALS_FILE = "intervals.json"
 SUPPORT_FILE = "support.json"
@@ -316,6 +319,7 @@ class CausalModel:
         """Write the model files into `directory` (replaced atomically)."""
         with atomic_dir(directory) as tmp:
             bnlib.save_xmlbif(self.bn, tmp / NETWORK_FILE)
+            bnlib.save_bif(self.nodes, self.state_names, self.cpts, tmp / BIF_FILE, self.spec.name)
             meta = {
                 "format_version": FORMAT_VERSION,
                 "task": self.spec.name,
