@@ -12,6 +12,8 @@ simulate:
   # Worker processes (0 = all cores); process (local pool) | ray (RAY_ADDRESS, else local).
   workers: 0
   executor: process
+  # Retries of a chunk whose worker process died (SIGKILL, a crash in the physics engine).
+  retries: 2
   # Trajectories: sample rate (Hz); which trials keep one: all | failures | fraction | none;
   # the share kept of the trials the mode selects, per task (bounds 800k-trial runs).
   record_hz: 30.0

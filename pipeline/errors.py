@@ -42,3 +42,11 @@ class QueryError(WhyfailError):
 
 class MetricsError(WhyfailError):
     """A metrics file is unreadable or not JSON."""
+
+
+class SimulationError(WhyfailError):
+    """A simulation could not complete (a chunk's worker died more times than allowed)."""
+
+
+class FolderLockedError(WhyfailError):
+    """Another run holds the output folder's lock."""

@@ -12,17 +12,23 @@ Trial ids are ``f"{task}-{profile}-s{seed}-{k:07d}"`` (k from 0), e.g.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import fcntl
 import hashlib
 import io
 import json
 import logging
 import os
 import re
+import signal
+import socket
 import struct
 import time
 from collections.abc import Callable, Iterable, Iterator
+from collections import deque
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
@@ -35,7 +41,7 @@ from mcap.stream_reader import StreamReader
 
 from pipeline import schema
 from pipeline.atomic import atomic_path
-from pipeline.errors import ParamsError, RecordingError
+from pipeline.errors import FolderLockedError, ParamsError, RecordingError, SimulationError
 from pipeline.params import parse_params
 from pipeline.recording.reader import read_metadata
 from pipeline.recording.writer import TrialWriter
@@ -537,29 +543,115 @@ def _iter_inprocess(plan: RunPlan, todo: list[int], provenance: dict[str, str]) 
         close_simulator()
 
 
-def _iter_pool(
-    plan: RunPlan, todo: list[int], provenance: dict[str, str], workers: int
-) -> Iterator[ChunkResult]:
-    # spawn: workers start without the parent's state (no pybullet client, no threads).
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-        pending = iter(todo)
-        running: set = set()
+def _chunk_range(plan: RunPlan, index: int) -> str:
+    ks = plan.chunk_trials(index)
+    return f"chunk {index} (trials {ks.start}-{ks.stop - 1}, {plan.trial_id(ks.start)} to {plan.trial_id(ks.stop - 1)})"
+
+
+def _exit_words(code: int | None) -> str:
+    """" (SIGKILL)" for a process killed by a signal, " (exit code 3)" for an exit, else ""."""
+    if code is None or code == 0:
+        return ""
+    if code < 0:
         try:
-            # At most two chunks per worker in flight: memory stays flat with the trial count.
-            for index in pending:
-                running.add(pool.submit(simulate_chunk, plan, index, provenance))
-                if len(running) >= 2 * workers:
-                    break
-            while running:
-                done, running = wait(running, return_when=FIRST_COMPLETED)
-                for fut in done:
-                    for index in pending:
-                        running.add(pool.submit(simulate_chunk, plan, index, provenance))
+            return f" ({signal.Signals(-code).name})"
+        except ValueError:
+            return f" (signal {-code})"
+    return f" (exit code {code})"
+
+
+# Set in each pool worker by _init_worker: where the worker says which chunk it starts.
+_started_events: Any = None
+
+
+def _init_worker(events) -> None:
+    global _started_events
+    _started_events = events
+
+
+def _pool_chunk(plan: RunPlan, index: int, provenance: dict[str, str]) -> ChunkResult:
+    """simulate_chunk in a pool worker, telling the parent first which chunk this process runs."""
+    if _started_events is not None:
+        _started_events.put((index, os.getpid()))
+    return simulate_chunk(plan, index, provenance)
+
+
+def _iter_pool(
+    plan: RunPlan, todo: list[int], provenance: dict[str, str], workers: int, retries: int = 2
+) -> Iterator[ChunkResult]:
+    """Run chunks on a process pool, yielding each finished chunk.
+
+    A worker that dies (SIGKILL, a segfault in the physics engine) breaks the pool: the pool is
+    rebuilt and the chunks it was running are retried. The death counts against the chunks a
+    worker had started (every chunk in flight if none had started); a chunk with a death runs
+    alone until it completes, so a chunk that kills its worker again is known for sure. After
+    `retries` retries of one chunk, SimulationError names it and its trial range; chunks
+    already yielded stay written.
+    """
+    # spawn: workers start without the parent's state (no pybullet client, no threads).
+    ctx = get_context("spawn")
+    queue = deque(todo)
+    deaths: dict[int, int] = {}  # chunk -> times its worker died
+    while queue:
+        # A new queue per pool: a worker killed while writing to one may leave its lock held.
+        events = ctx.SimpleQueue()
+        started: dict[int, int] = {}  # chunk -> pid of the worker that started it
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker, initargs=(events,))
+        running: dict[Any, int] = {}
+        broken = False
+        processes: dict[int, Any] = {}
+        try:
+            while (queue or running) and not broken:
+                # At most two chunks per worker in flight (memory stays flat with the trial
+                # count); a chunk on probation (its worker died) runs alone.
+                while queue and len(running) < 2 * workers:
+                    if running and (deaths.get(queue[0]) or any(deaths.get(i) for i in running.values())):
                         break
-                    yield fut.result()
+                    index = queue.popleft()
+                    running[pool.submit(_pool_chunk, plan, index, provenance)] = index
+                done, _ = wait(running, return_when=FIRST_COMPLETED)
+                while not events.empty():
+                    index, pid = events.get()
+                    started[index] = pid
+                for fut in done:
+                    try:
+                        result = fut.result()
+                    except BrokenProcessPool:
+                        broken = True
+                        # the workers (a private attribute; without it every started chunk is blamed)
+                        processes = dict(getattr(pool, "_processes", None) or {})
+                        continue
+                    running.pop(fut)
+                    yield result
         finally:
-            for fut in running:
-                fut.cancel()
+            pool.shutdown(wait=True, cancel_futures=True)
+        if not broken:
+            continue
+        while not events.empty():
+            index, pid = events.get()
+            started[index] = pid
+        lost = sorted(running.values())
+        # The pool SIGTERMs the other workers once one has died: the dead are the others.
+        exits = {pid: p.exitcode for pid, p in processes.items()}
+        died = {pid for pid, code in exits.items() if code not in (None, 0, -signal.SIGTERM)}
+        blamed = ([i for i in lost if started.get(i) in died] or [i for i in lost if i in started] or lost)
+        for i in blamed:
+            deaths[i] = deaths.get(i, 0) + 1
+        for i in blamed:
+            if deaths[i] > retries:
+                raise SimulationError(
+                    f"{plan.task}: {_chunk_range(plan, i)}: the worker process simulating it died "
+                    f"{deaths[i]} times (killed, or crashed in the physics engine); gave up after "
+                    f"{retries} retr{'y' if retries == 1 else 'ies'} (simulate.retries). The complete "
+                    f"chunks in the folder are kept; a re-run resumes from them"
+                )
+        for i in blamed:
+            who = f"worker pid {started[i]}{_exit_words(exits.get(started[i]))}" if i in started else "a worker"
+            log.warning(
+                "%s: %s died while simulating %s; rebuilding the pool, retry %d of %d",
+                plan.task, who, _chunk_range(plan, i), deaths[i], retries,
+            )
+        queue.extendleft(reversed(lost))
 
 
 def _import_ray():
@@ -572,7 +664,10 @@ def _import_ray():
     return ray
 
 
-def _iter_ray(plan: RunPlan, todo: list[int], provenance: dict[str, str], workers: int) -> Iterator[ChunkResult]:
+def _iter_ray(
+    plan: RunPlan, todo: list[int], provenance: dict[str, str], workers: int, retries: int = 2
+) -> Iterator[ChunkResult]:
+    """Run chunks as Ray tasks; Ray retries a chunk whose worker died `retries` times."""
     ray = _import_ray()
     started = False
     if not ray.is_initialized():
@@ -583,19 +678,87 @@ def _iter_ray(plan: RunPlan, todo: list[int], provenance: dict[str, str], worker
             ray.init(address="local", include_dashboard=False, log_to_driver=False)
         started = True
     try:
-        task = ray.remote(num_cpus=1)(simulate_chunk)
+        # max_retries: re-run on a worker or node death only (retry_exceptions stays off, so a
+        # Python error in a chunk is raised at once).
+        task = ray.remote(num_cpus=1, max_retries=retries)(simulate_chunk)
         window = max(2 * workers, 2 * int(ray.cluster_resources().get("CPU", 1)))
         pending = iter(todo)
-        running = [task.remote(plan, index, provenance) for index, _ in zip(pending, range(window))]
+        running = {task.remote(plan, index, provenance): index for index, _ in zip(pending, range(window))}
         while running:
-            done, running = ray.wait(running, num_returns=1)
-            for index in pending:
-                running.append(task.remote(plan, index, provenance))
+            done, _ = ray.wait(list(running), num_returns=1)
+            index = running.pop(done[0])
+            for nxt in pending:
+                running[task.remote(plan, nxt, provenance)] = nxt
                 break
-            yield ray.get(done[0])
+            try:
+                result = ray.get(done[0])
+            except (ray.exceptions.WorkerCrashedError, ray.exceptions.NodeDiedError, ray.exceptions.ObjectLostError) as e:
+                raise SimulationError(
+                    f"{plan.task}: {_chunk_range(plan, index)}: its Ray worker died {retries + 1} times "
+                    f"({type(e).__name__}); gave up after {retries} retries (simulate.retries). The complete "
+                    f"chunks in the folder are kept; a re-run resumes from them"
+                ) from None
+            yield result
     finally:
         if started:
             ray.shutdown()
+
+
+# Lock file of a folder a simulate run is writing: JSON {"pid", "host"} of the owner, held with
+# flock(2) for the run, so the kernel releases it when the owner dies, however it dies.
+LOCK_FILE = ".whyfail-simulate.lock"
+
+
+def _lock_owner(fd: int) -> str:
+    """"pid N on host H" from an open lock file ("" if it is empty or unreadable)."""
+    try:
+        owner = json.loads(os.pread(fd, 4096, 0) or b"null")
+        return f"pid {int(owner['pid'])} on host {owner['host']}"
+    except (OSError, ValueError, TypeError, KeyError):
+        return ""
+
+
+@contextlib.contextmanager
+def folder_lock(folder: Path) -> Iterator[None]:
+    """Hold `folder`'s simulate lock for the block; FolderLockedError if another run holds it.
+
+    The lock file names the owner's pid and host. One left by a run that died (its flock
+    released by the kernel) is taken over with a warning naming the dead owner.
+    """
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / LOCK_FILE
+    for _ in range(20):
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            owner = _lock_owner(fd) or "another process"
+            os.close(fd)
+            raise FolderLockedError(
+                f"{folder}: another whyfail simulate ({owner}) is writing to this folder (lock file "
+                f"{path}); wait for it to finish, or use another output folder"
+            ) from None
+        try:
+            current = os.stat(path).st_ino == os.fstat(fd).st_ino
+        except FileNotFoundError:
+            current = False
+        if current:  # not a file its owner unlinked between our open and flock
+            break
+        os.close(fd)
+    else:  # pragma: no cover - twenty runs racing for one folder
+        raise FolderLockedError(f"{folder}: could not take the lock {path}: other runs keep replacing it")
+    try:
+        if stale := _lock_owner(fd):
+            log.warning("%s: took over the stale lock of a run that no longer holds it (%s)", folder, stale)
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, json.dumps({"pid": os.getpid(), "host": socket.gethostname()}).encode(), 0)
+        yield
+    finally:
+        try:
+            os.unlink(path)
+        except FileNotFoundError:  # pragma: no cover - removed by hand
+            pass
+        os.close(fd)  # releases the flock
 
 
 def default_workers() -> int:
@@ -614,20 +777,39 @@ def run_simulation(
     executor: str = "process",
     overwrite: bool = False,
     progress: Callable[[int], None] | None = None,
+    retries: int = 2,
 ) -> RunSummary:
     """Simulate every chunk of `plan` that `out_dir` does not already hold complete.
 
     Each chunk is written to a temporary name and renamed when complete. `workers` = 0 means
     all cores; 1 runs in this process. `progress(n)` is called with each finished chunk's
-    trial count (resumed chunks included, before any simulation starts).
+    trial count (resumed chunks included, before any simulation starts). A chunk whose worker
+    dies is retried up to `retries` times (process pool and Ray). The folder is locked for the
+    run (`folder_lock`): a second run on it raises FolderLockedError.
     """
     if executor not in EXECUTORS:
         raise ParamsError(f"executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
     if workers < 0:
         raise ParamsError(f"workers must be >= 0 (0 = all cores), got {workers}")
+    if retries < 0:
+        raise ParamsError(f"retries must be >= 0, got {retries}")
     if executor == "ray":
         _import_ray()
     out_dir = Path(out_dir)
+    with folder_lock(out_dir):
+        return _run_in_locked_folder(plan, out_dir, provenance, workers, executor, overwrite, progress, retries)
+
+
+def _run_in_locked_folder(
+    plan: RunPlan,
+    out_dir: Path,
+    provenance: dict[str, str],
+    workers: int,
+    executor: str,
+    overwrite: bool,
+    progress: Callable[[int], None] | None,
+    retries: int,
+) -> RunSummary:
     checks = check_folder(out_dir, plan, overwrite=overwrite)
     out_dir.mkdir(parents=True, exist_ok=True)
     if n := remove_leftovers(out_dir):
@@ -657,11 +839,11 @@ def run_simulation(
     if not todo:
         results: Iterable[ChunkResult] = ()
     elif executor == "ray":
-        results = _iter_ray(plan, todo, provenance, workers)
+        results = _iter_ray(plan, todo, provenance, workers, retries)
     elif workers == 1:
         results = _iter_inprocess(plan, todo, provenance)
     else:
-        results = _iter_pool(plan, todo, provenance, workers)
+        results = _iter_pool(plan, todo, provenance, workers, retries)
     for res in results:
         with atomic_path(out_dir / schema.chunk_name(res.index)) as tmp:
             tmp.write_bytes(res.data)

@@ -3,11 +3,15 @@ resume after a real kill, refusal to mix runs, bad input. Real pybullet, real MC
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import re
 import signal
+import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -18,9 +22,10 @@ import yaml
 from pipeline import schema
 from pipeline.cli import main
 from pipeline.cli.simulate import provenance
-from pipeline.errors import ParamsError, RecordingError, SpecError
+from pipeline.errors import FolderLockedError, ParamsError, RecordingError, SimulationError, SpecError
 from pipeline.recording.reader import read_metadata, read_recording
-from pipeline.simulate import check_folder, make_plan, run_simulation
+from pipeline.simulate import (LOCK_FILE, check_folder, close_simulator, folder_lock, make_plan, run_simulation,
+                               simulate_chunk)
 
 CLI = "import sys; from pipeline.cli import main; sys.exit(main(sys.argv[1:]))"
 # Fields that depend on where a trial sits in its file, not on the trial.
@@ -301,3 +306,158 @@ def test_ray_executor_gives_the_same_trials(reference, tmp_path, prov, monkeypat
     assert len(got) == 16 and got == {k: want[k] for k in got}
     for tid, tr in got_traj.items():
         np.testing.assert_array_equal(tr.positions, want_traj[tid].positions)
+
+
+# --- a worker that dies, two runs on one folder ---------------------------------------------
+
+
+def _pool_workers(pid: int) -> list[int]:
+    """The multiprocessing workers (spawned) among the children of process `pid`."""
+    try:
+        children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+    except OSError:
+        return []
+    out = []
+    for c in children:
+        try:
+            if b"spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes():
+                out.append(int(c))
+        except OSError:
+            pass
+    return out
+
+
+def _start(args: list[str]) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-c", CLI, *args], env={**os.environ, "CI": "true"},
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def test_a_killed_worker_is_replaced_and_its_chunk_retried(tmp_path, prov):
+    out = tmp_path / "run"
+    args = ["simulate", "cube_stacking", "--trials", "600", "--chunk-size", "75", "--seed", "8",
+            "--workers", "2", "--out", str(out)]
+    proc = _start(args)
+    _wait_for_chunk(proc, out, timeout=120)
+    workers = _pool_workers(proc.pid)
+    assert len(workers) == 2, workers
+    os.kill(workers[0], signal.SIGKILL)  # a real pybullet worker, in the middle of a chunk
+    stdout, stderr = proc.communicate(timeout=300)
+    assert proc.returncode == 0, stderr
+    assert "600 trials (600 simulated, 0 resumed)" in stdout
+    m = re.search(r"worker pid (\d+) \(SIG\w+\) died while simulating chunk (\d+) \(trials (\d+)-(\d+), "
+                  r"cube_stacking-default-s8-\d{7} to cube_stacking-default-s8-\d{7}\); rebuilding the pool, retry 1 of 2", stderr)
+    assert m, stderr
+    index = int(m.group(2))
+    assert (int(m.group(3)), int(m.group(4))) == (75 * index, 75 * index + 74)
+    trials, _ = read_folder(out)
+    plan = make_plan("cube_stacking", 600, seed=8, chunk_size=75)
+    assert sorted(trials) == [plan.trial_id(k) for k in range(600)]
+    # the retried chunk holds exactly what an undisturbed run writes
+    ref = tmp_path / "ref"
+    ref.mkdir()
+    (ref / schema.chunk_name(index)).write_bytes(simulate_chunk(plan, index, prov).data)
+    close_simulator()
+    want, _ = read_folder(ref)
+    assert {k: trials[k] for k in want} == want and len(want) == 75
+    assert not (out / LOCK_FILE).exists()
+
+
+def test_a_chunk_whose_worker_keeps_dying_is_an_error_naming_it(tmp_path):
+    out = tmp_path / "run"
+    args = ["simulate", "cube_stacking", "--trials", "600", "--chunk-size", "75", "--seed", "8",
+            "--workers", "2", "--retries", "1", "--out", str(out)]
+    proc = _start(args)
+    _wait_for_chunk(proc, out, timeout=120)
+    killed: set[int] = set()
+    deadline = time.monotonic() + 240
+    while proc.poll() is None and time.monotonic() < deadline:
+        for w in _pool_workers(proc.pid):  # every worker, as soon as it appears
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(w, signal.SIGKILL)
+            killed.add(w)
+        time.sleep(0.02)
+    stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 2, (stdout, stderr)
+    m = re.search(r"error: cube_stacking: chunk (\d+) \(trials (\d+)-(\d+), [^)]*\): the worker process simulating it "
+                  r"died 2 times \(killed, or crashed in the physics engine\); gave up after 1 retry \(simulate\.retries\)\. "
+                  r"The complete chunks in the folder are kept", stderr)
+    assert m, stderr
+    index = int(m.group(1))
+    assert (int(m.group(2)), int(m.group(3))) == (75 * index, 75 * index + 74)
+    # the complete chunks are kept, whole; no temporary file or lock is left behind
+    checks = check_folder(out, make_plan("cube_stacking", 600, seed=8, chunk_size=75))
+    assert checks and all(c.status == "complete" for c in checks) and index not in {c.index for c in checks}
+    assert not list(out.glob(".*.tmp")) and not (out / LOCK_FILE).exists()
+    # no worker outlives the run
+    time.sleep(0.5)
+    assert len(killed) >= 2 and not [w for w in killed if Path(f"/proc/{w}").exists()
+                                     and " Z " not in Path(f"/proc/{w}/stat").read_text()]
+
+
+def test_a_second_run_on_a_folder_refuses_and_a_dead_runs_lock_is_taken_over(tmp_path, capsys, caplog):
+    out = tmp_path / "run"
+    args = ["simulate", "cube_stacking", "--trials", "400", "--chunk-size", "20", "--seed", "4",
+            "--workers", "1", "--out", str(out)]
+    first = _start(args)
+    deadline = time.monotonic() + 120
+    while not (out / LOCK_FILE).exists():
+        assert first.poll() is None and time.monotonic() < deadline, first.communicate()
+        time.sleep(0.002)
+    # a second run on the folder: refused at once, naming the owner; it touches nothing
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert f"{out}: another whyfail simulate (pid {first.pid} on host {socket.gethostname()}) is writing to this folder" in err
+    assert first.poll() is None, "the first run ended before it could be killed"
+    first.send_signal(signal.SIGKILL)
+    first.wait(timeout=30)
+    assert json.loads((out / LOCK_FILE).read_text()) == {"pid": first.pid, "host": socket.gethostname()}
+    # the dead run's lock is taken over with a message; the run resumes and completes
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="pipeline.simulate"):
+        assert main(args) == 0
+    assert any(f"took over the stale lock of a run that no longer holds it (pid {first.pid} on host" in r.getMessage()
+               for r in caplog.records)
+    trials, _ = read_folder(out)
+    assert len(trials) == 400 and not (out / LOCK_FILE).exists()
+
+
+def test_the_lock_is_released_when_the_run_fails(tmp_path, prov):
+    run_simulation(make_plan("cube_stacking", 4, seed=2, chunk_size=4), tmp_path, prov, workers=1)
+    with pytest.raises(RecordingError, match="made with other params"):
+        run_simulation(make_plan("cube_stacking", 4, seed=3, chunk_size=4), tmp_path, prov, workers=1)
+    assert not (tmp_path / LOCK_FILE).exists()
+    with folder_lock(tmp_path):
+        with pytest.raises(FolderLockedError, match=rf"pid {os.getpid()} on host"):
+            run_simulation(make_plan("cube_stacking", 4, seed=2, chunk_size=4), tmp_path, prov, workers=1)
+    with pytest.raises(ParamsError, match="retries must be >= 0"):
+        run_simulation(make_plan("cube_stacking", 4), tmp_path, prov, retries=-1)
+
+
+def test_ray_retries_are_simulate_retries(tmp_path, prov, monkeypatch):
+    """With retries 0, a Ray worker killed mid-chunk is an error naming the chunk (Ray's own
+    default would retry it three times)."""
+    pytest.importorskip("ray")
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    killed = []
+
+    def kill_a_ray_worker():
+        deadline = time.monotonic() + 120
+        while not killed and time.monotonic() < deadline:
+            for p in Path("/proc").iterdir():
+                try:
+                    if p.name.isdigit() and (p / "cmdline").read_bytes().startswith(b"ray::simulate_chunk"):
+                        os.kill(int(p.name), signal.SIGKILL)
+                        killed.append(int(p.name))
+                        return
+                except OSError:
+                    continue
+            time.sleep(0.01)
+
+    killer = threading.Thread(target=kill_a_ray_worker, daemon=True)
+    killer.start()
+    with pytest.raises(SimulationError, match=r"cube_stacking: chunk \d+ \(trials \d+-\d+, .*\): its Ray worker died 1 times "
+                                              r"\(WorkerCrashedError\); gave up after 0 retries"):
+        run_simulation(make_plan("cube_stacking", 4000, seed=3, chunk_size=500), tmp_path, prov,
+                       executor="ray", workers=2, retries=0)
+    killer.join(timeout=5)
+    assert killed

@@ -38,6 +38,8 @@ class Params(StrictModel):
     workers: NonNegativeInt = 0
     # process (a local pool) or ray (RAY_ADDRESS, else a local Ray).
     executor: Literal["process", "ray"] = "process"
+    # Times a chunk is retried after its worker process died (killed, a physics-engine crash).
+    retries: NonNegativeInt = 2
     # Trajectory sample rate (Hz).
     record_hz: PositiveFloat = 30.0
     # Which trials keep a trajectory: all | failures | fraction | none.
@@ -61,6 +63,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--chunk-size", type=int, metavar="C", help="trials per MCAP file")
     parser.add_argument("--profile", metavar="NAME", help="physics profile (default, reality-gap)")
     parser.add_argument("--executor", choices=EXECUTORS, help="process pool (default) or Ray tasks")
+    parser.add_argument("--retries", type=int, metavar="R", help="retries of a chunk whose worker died (default 2)")
     parser.add_argument("--trajectories", choices=TRAJECTORY_MODES, help="which trials keep a trajectory")
     parser.add_argument(
         "--overwrite",
@@ -157,6 +160,7 @@ def run(args: argparse.Namespace, params: Params) -> int:
             executor=_pick(args.executor, params.executor),
             overwrite=args.overwrite,
             progress=bar.update if bar is not None else None,
+            retries=_pick(args.retries, params.retries),
         )
     finally:
         if bar is not None:
