@@ -25,8 +25,8 @@ import signal
 import socket
 import struct
 import time
-from collections.abc import Callable, Iterable, Iterator
 from collections import deque
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
@@ -631,7 +631,8 @@ def _iter_pool(
             index, pid = events.get()
             started[index] = pid
         lost = sorted(running.values())
-        # The pool SIGTERMs the other workers once one has died: the dead are the others.
+        # Once one worker has died the pool SIGTERMs the others: the one that died by itself
+        # has another exit code (SIGKILL, SIGSEGV, an exit status).
         exits = {pid: p.exitcode for pid, p in processes.items()}
         died = {pid for pid, code in exits.items() if code not in (None, 0, -signal.SIGTERM)}
         blamed = ([i for i in lost if started.get(i) in died] or [i for i in lost if i in started] or lost)
