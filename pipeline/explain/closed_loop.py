@@ -39,6 +39,9 @@ MEASURED_KNOBS: dict[str, tuple[str, str, str]] = {
     "contHeight": ("scalingFactor", "contType", "scaling_for_height"),
 }
 PLACEMENTS = ("midpoint", "draw")
+# realize() also takes "nearest": the point nearest to the trial's value, `margin` inside
+# (the Advisor's rule, pipeline.advise.nearest_inside); not one of the closed loop's PLACEMENTS.
+_ALL_PLACEMENTS = (*PLACEMENTS, "nearest")
 # Second spawn-key element of the closed loop's per-trial stream (value draws inside intervals).
 _DRAW_STREAM = 5
 
@@ -64,16 +67,25 @@ def realize(
     solution: Mapping[str, str],
     changed: Sequence[str],
     placement: str,
-    rng: np.random.Generator,
+    rng: np.random.Generator | None,
     scene_module: Any = None,
+    margin: float = 0.1,
 ) -> dict[str, Any] | None:
     """The sampled values of the trial with `changed` moved into the solution's states.
 
     Returns None when the solution cannot be realized in the scene (no knob value puts every
     changed measured variable in its interval for any allowed type).
     """
-    if placement not in PLACEMENTS:
-        raise ValueError(f"placement {placement!r} not in {PLACEMENTS}")
+    if placement not in _ALL_PLACEMENTS:
+        raise ValueError(f"placement {placement!r} not in {_ALL_PLACEMENTS}")
+
+    def place(lo: float, hi: float, x: float) -> float:
+        if placement == "nearest":
+            from pipeline.advise import nearest_inside
+
+            return nearest_inside(x, lo, hi, margin)
+        return (lo + hi) / 2 if placement == "midpoint" else float(rng.uniform(lo, hi))
+
     out = {v.name: values[v.name] for v in spec.sampled_variables}
     measured: dict[str, tuple[float, float]] = {}
     for name in changed:
@@ -89,7 +101,7 @@ def realize(
         if var.is_measured:
             measured[name] = (lo, hi)
         else:
-            out[name] = (lo + hi) / 2 if placement == "midpoint" else float(rng.uniform(lo, hi))
+            out[name] = place(lo, hi, float(values[name]))
     if not measured:
         return out
     knobs = {MEASURED_KNOBS[n][0] for n in measured if n in MEASURED_KNOBS}
@@ -111,7 +123,7 @@ def realize(
             hi = min(hi, inverse(sel, b))
         if lo < hi:
             out[selector] = sel
-            out[knob] = (lo + hi) / 2 if placement == "midpoint" else float(rng.uniform(lo, hi))
+            out[knob] = place(lo, hi, float(values[knob]))
             return out
     return None
 

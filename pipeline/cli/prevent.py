@@ -1,0 +1,112 @@
+"""`whyfail prevent [TASK|MODEL ...] [--out metrics/prevention.json]`: failures prevented by
+consulting the Advisor before acting (pipeline/prevent.py), per task, in the physics the
+model was learned in (`default`) and in `reality-gap`. Reads the `prevent` params and the
+Advisor's (`advise`) from the same params file."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+from pydantic import Field
+
+from pipeline.params import StrictModel
+
+HELP = "failures prevented by the advisor: plans vs advised plans, same random numbers, per physics profile"
+log = logging.getLogger("whyfail.prevent")
+
+METRICS_FILE = "metrics/prevention.json"
+
+
+class Params(StrictModel):
+    """The `prevent` section of params.yaml."""
+
+    # Episodes per task (plans drawn from the task's sampling ranges); sized for a 95 %
+    # interval of about +-2 % on the error reduction (docs in the README).
+    episodes: dict[str, int] = Field(default_factory=lambda: {"cube_stacking": 1000, "sphere_dropping": 2000})
+    # Episode k draws its plan and perturbation from SeedSequence(seed, spawn_key=(k,));
+    # not the simulate stage's seed, so that no episode repeats a training trial.
+    seed: int = Field(1000, ge=0)
+    # Physics profiles the episodes run in (the model is the one learned in `default`).
+    profiles: list[str] = Field(default_factory=lambda: ["default", "reality-gap"])
+    # Bootstrap resamples of the error reduction's interval, their seed, the level.
+    resamples: int = Field(2000, ge=0)
+    bootstrap_seed: int = Field(0, ge=0)
+    level: float = Field(0.95, gt=0, lt=1)
+    # A corrected plan whose outcome-parent cell had fewer training rows counts as thin support.
+    thin_support: int = Field(100, ge=0)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from pipeline.tasks import list_tasks
+
+    parser.add_argument("targets", nargs="*", metavar="TASK|MODEL",
+                        help=f"model folders or task names (models/TASK; default: {', '.join(list_tasks())})")
+    parser.add_argument("--out", default=METRICS_FILE,
+                        help=f"metrics file (default {METRICS_FILE}); other tasks' entries in it are kept")
+    parser.add_argument("--episodes", type=int, help="episodes per task (overrides the params)")
+
+
+def _merge(path: Path, metrics: dict[str, Any]) -> dict[str, Any]:
+    """This run's tasks replace theirs in an existing metrics file; the others stay."""
+    if not path.exists():
+        return metrics
+    try:
+        old = json.loads(path.read_text())
+    except (OSError, ValueError):
+        log.warning("%s: not readable JSON; replaced", path)
+        return metrics
+    if not isinstance(old, dict):
+        return metrics
+    return {**old, **metrics}
+
+
+def run(args: argparse.Namespace, params: Params) -> int:
+    from pipeline.atomic import write_text
+    from pipeline.cli.explain import load_model
+    from pipeline.cli.predict import Params as AdviseParams, make_advisor
+    from pipeline.errors import ParamsError
+    from pipeline.params import load_section
+    from pipeline.prevent import prevention_metrics, run_episodes
+    from pipeline.sim import resolve_profile
+    from pipeline.tasks import list_tasks
+
+    adv_params = load_section(args.params, "advise", AdviseParams) if args.params else AdviseParams()
+    if args.episodes is not None and args.episodes < 1:
+        raise ParamsError(f"--episodes {args.episodes}: must be at least 1")
+    metrics: dict[str, Any] = {}
+    for place in args.targets or list_tasks():
+        m = load_model(place)
+        spec = m.spec
+        n = args.episodes if args.episodes is not None else params.episodes.get(spec.name)
+        if n is None:
+            raise ParamsError(f"prevent.episodes has no entry for task {spec.name!r}")
+        advisor = make_advisor(m, adv_params)
+        out: dict[str, Any] = {"advisor": {"epsilon": adv_params.epsilon, "margin": adv_params.margin,
+                                           "min_support": adv_params.min_support}, "seed": params.seed}
+        for profile in params.profiles:
+            physics = resolve_profile(profile, spec.name)
+            t0 = time.perf_counter()
+            eps = run_episodes(spec, advisor, physics, range(n), params.seed)
+            fig = prevention_metrics(eps, params.thin_support, params.resamples, params.bootstrap_seed, params.level)
+            out[profile] = fig
+            lo, hi = fig["error_reduction_interval"]
+            log.info(
+                "%s, %s physics: %d episodes, failures %d planned -> %d advised, error reduction %s [%s, %s], "
+                "%.1f %% changed, left alone succeed %.1f %% (%.1f s)",
+                spec.name, profile, n, fig["failures_planned"], fig["failures_advised"], _pct(fig["error_reduction"]),
+                _pct(lo), _pct(hi), 100 * (fig["changed_share"] or 0), 100 * (fig["success_rate_left_alone"] or 0),
+                time.perf_counter() - t0,
+            )
+        metrics[spec.name] = out
+    path = Path(args.out)
+    write_text(path, json.dumps(_merge(path, metrics), indent=2, sort_keys=True) + "\n")
+    return 0
+
+
+def _pct(x: float | None) -> str:
+    return "n/a" if x is None else f"{100 * x:.1f} %"
