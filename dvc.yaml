@@ -84,12 +84,11 @@ stages:
             cache: false
 
   explain:
-    cmd: python stages/explain.py cube_stacking sphere_dropping
+    cmd: python stages/explain.py cube_stacking sphere_dropping --metrics metrics
     deps:
       - stages/explain.py
       - pipeline/explain
       - pipeline/cli/explain.py
-      - pipeline/sim
       - models/cube_stacking
       - models/sphere_dropping
       - data/cube_stacking/trials.parquet
@@ -101,6 +100,28 @@ stages:
       - explanations/cube_stacking.jsonl
       - explanations/sphere_dropping.parquet
       - explanations/sphere_dropping.jsonl
+    metrics:
+      - metrics/explain_cube_stacking.json:
+          cache: false
+      - metrics/explain_sphere_dropping.json:
+          cache: false
+
+  prevent:
+    cmd: python stages/prevent.py cube_stacking sphere_dropping --out metrics/prevention.json
+    deps:
+      - stages/prevent.py
+      - pipeline/prevent.py
+      - pipeline/advise.py
+      - pipeline/cli/prevent.py
+      - pipeline/cli/predict.py
+      - pipeline/explain
+      - pipeline/sim
+      - pipeline/tasks
+      - models/cube_stacking
+      - models/sphere_dropping
+    params:
+      - prevent
+      - advise
     metrics:
       - metrics/prevention.json:
           cache: false

@@ -68,12 +68,32 @@ explain:
     sphere_dropping: [contSize, contHeight, xOff, yOff, contType, contColor]
   # Search trees kept in the outputs: all | reviewable (real, or with a trajectory) | none.
   trees: reviewable
-  closed_loop:
-    # Failed sim trials re-simulated per task with the solution applied (0: off).
-    sample_size: 300
-    seed: 5
-    # Also re-simulate the solutions of a stricter search at this epsilon (null: off).
-    epsilon: 0.9
+advise:
+  # The Advisor (whyfail predict, whyfail serve, the prevent stage): a plan is executed as it
+  # is when P(success | plan, history) > epsilon; else the closest correction whose
+  # outcome-parent cell has at least min_support training rows, each changed value placed
+  # margin x (interval width) inside the solution's interval (0.5: the midpoint). Defaults
+  # measured by benchmarks/advise_sweep.py (README, Results).
+  epsilon: 0.95
+  min_support: 20
+  margin: 0.5
+  max_changes: 8
+  max_nodes: 20000
+prevent:
+  # Episodes per task (plans drawn from the task's sampling ranges): about +-2 % on the
+  # error reduction at the default model (README).
+  episodes: {cube_stacking: 1000, sphere_dropping: 2000}
+  # Episode k: plan and release perturbation from SeedSequence(seed, spawn_key=(k,)); not
+  # simulate.seed, so no episode repeats a training trial.
+  seed: 1000
+  # Physics the episodes run in; the model is the one learned in simulate.profile.
+  profiles: [default, reality-gap]
+  # Bootstrap of the error reduction's interval.
+  resamples: 2000
+  bootstrap_seed: 0
+  level: 0.95
+  # Corrections into cells with fewer training rows count as thin support.
+  thin_support: 100
 sim2real:
   # Bootstrap resamples behind every interval, their seed (also of the re-simulated
   # reference trials) and the interval level.

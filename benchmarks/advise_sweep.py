@@ -2,7 +2,8 @@
 
 The planned episodes are simulated once and shared by every setting (common random numbers);
 each setting re-simulates only the episodes it changes. Prints a table and ends with one JSON
-line: per setting the error reduction, its interval, the share changed, and the best setting.
+line: per setting the error reduction, its interval, the share changed, and the best setting
+(among the settings not measurably worse than the top one, the one changing the fewest plans).
 
     python benchmarks/advise_sweep.py --model models/cube_stacking --episodes 600 \
         --epsilon 0.8 0.9 0.95 --margin 0.1 0.25 0.5 [--profile default]
@@ -58,7 +59,11 @@ def main() -> None:
                       f"[{100 * r['interval'][0]:.1f}, {100 * r['interval'][1]:.1f}]  failures {r['failures_planned']} -> "
                       f"{r['failures_advised']}  changed {100 * r['changed_share']:.1f} %  left alone ok "
                       f"{100 * (r['success_rate_left_alone'] or 0):.1f} %  {r['remaining']}", flush=True)
-    best = max(rows, key=lambda r: (r["error_reduction"], -r["changed_share"]))
+    # Best: among the settings whose reduction lies inside the top one's interval (not
+    # measurably worse), the one that changes the fewest plans, then the higher reduction.
+    top = max(rows, key=lambda r: r["error_reduction"])
+    near = [r for r in rows if r["error_reduction"] >= top["interval"][0]]
+    best = min(near, key=lambda r: (r["changed_share"], -r["error_reduction"]))
     print(json.dumps({"model": args.model, "profile": args.profile, "episodes": args.episodes,
                       "planned_cpu_s": round(t_plan, 2), "settings": rows,
                       "best": {"epsilon": best["epsilon"], "margin": best["margin"],

@@ -48,7 +48,9 @@ def _tiny_params(path: Path) -> None:
     p["simulate"]["workers"] = 2
     for t in p["learn"]["tasks"].values():
         t["cv"]["folds"] = 3
-    p["explain"]["closed_loop"]["sample_size"] = 20
+    p["prevent"]["episodes"] = {"cube_stacking": 40, "sphere_dropping": 40}
+    p["prevent"]["resamples"] = 100
+    p["advise"]["min_support"] = 3
     # 1,200 cubes put ~7 rows in each of the 175 outcome-parent configurations
     p["explain"]["min_support"] = 3
     p["sim2real"]["sim_trials_per_point"] = 4
@@ -79,7 +81,7 @@ def pipeline_run(tmp_path_factory):
 def test_every_stage_ran(pipeline_run):
     work, log = pipeline_run
     for stage in ["simulate@cube_stacking", "simulate@sphere_dropping", "ingest", "tabulate@cube_stacking",
-                  "learn@sphere_dropping", "explain", "sim2real", "review@sphere_dropping"]:
+                  "learn@sphere_dropping", "explain", "prevent", "sim2real", "review@sphere_dropping"]:
         assert f"Running stage '{stage}'" in log
 
 
@@ -120,10 +122,15 @@ def test_explanations_metrics_plots_review(pipeline_run):
     work, _ = pipeline_run
     prevention = json.loads((work / "metrics/prevention.json").read_text())
     for task in TASKS:
+        counts = json.loads((work / "metrics" / f"explain_{task}.json").read_text())
         lines = (work / "explanations" / f"{task}.jsonl").read_text().splitlines()
         records = [json.loads(line) for line in lines]
-        assert len(records) == prevention[task]["failures"] > 0
-        assert sum(r["found"] for r in records) == prevention[task]["explained"] > 0
+        assert len(records) == counts["failures"] > 0
+        assert sum(r["found"] for r in records) == counts["explained"] > 0
+        for profile in ("default", "reality-gap"):
+            fig = prevention[task][profile]
+            assert fig["episodes"] == 40 and fig["failures_planned"] > 0
+            assert fig["failures_advised"] < fig["failures_planned"]
         table = pd.read_parquet(work / "explanations" / f"{task}.parquet")
         assert len(table) == len(records)
         assert all(r["p_now"] <= 1 and r["task"] == task for r in records)
@@ -150,7 +157,7 @@ def test_second_repro_does_nothing_and_learn_param_reruns_downstream_only(pipeli
     (work / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     out = _run(["dvc", "repro"], work)
     # the model folder records the params it was learned with, so what reads it runs again
-    for rerun in ["learn@cube_stacking", "explain", "sim2real", "review@cube_stacking"]:
+    for rerun in ["learn@cube_stacking", "explain", "prevent", "sim2real", "review@cube_stacking"]:
         assert f"Running stage '{rerun}'" in out
     for untouched in ["simulate@cube_stacking", "tabulate@cube_stacking", "ingest", "learn@sphere_dropping"]:
         assert f"Running stage '{untouched}'" not in out

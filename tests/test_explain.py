@@ -431,8 +431,8 @@ def test_cli_predict(cube_model_dir, capsys):
     assert code == 0 and "go ahead" in out
     code, out, _ = run_cli(["predict", str(cube_model_dir), "xOff=0", "yOff=0", "dropOff=0.2", "--json"], capsys)
     res = json.loads(out)
-    assert res["outside_range"] == ["dropOff"] and not res["above_epsilon"]
-    assert res["correction"]["changed"] == ["dropOff"]
+    assert res["outside_range"] == ["dropOff"] and res["correct"]
+    assert res["changed"] == ["dropOff"]
 
 
 def test_stage_explains_every_failure_deterministically(cube_model_dir, tmp_path, capsys):

@@ -1,9 +1,10 @@
 """`whyfail explain`: why did a trial fail, and what would have worked?
 
 One query:   whyfail explain models/cube_stacking xOff=0.015 yOff=0 dropOff=0.05 [--json]
-The stage:   whyfail explain cube_stacking [sphere_dropping ...]  (python stages/explain.py ...)
+The stage:   whyfail explain cube_stacking [sphere_dropping ...] [--metrics DIR]  (python stages/explain.py ...)
              models/<task> + data/<task>/trials.parquet -> explanations/<task>.parquet, .jsonl,
-             and the closed-loop re-simulation -> metrics/prevention.json
+             and, only with --metrics, DIR/explain_<task>.json (failures, explained)
+(Whether advice prevents failures is the prevent stage's question: whyfail prevent.)
 """
 
 from __future__ import annotations
@@ -29,16 +30,7 @@ log = logging.getLogger("whyfail.explain")
 
 MODELS_DIR = "models"
 DATA_DIR = "data"
-METRICS_FILE = "metrics/prevention.json"
-
-
-class ClosedLoopParams(StrictModel):
-    # Failed simulated trials re-simulated per task (0 turns the closed loop off).
-    sample_size: int = Field(300, ge=0)
-    # Seed of the sample and of the values drawn inside solution intervals.
-    seed: int = Field(5, ge=0)
-    # Also re-simulate the solutions of a stricter search (None: only explain's epsilon).
-    epsilon: float | None = Field(0.9, gt=0, lt=1)
+METRICS_NAME = "explain_{task}.json"
 
 
 class Params(StrictModel):
@@ -62,7 +54,6 @@ class Params(StrictModel):
     # Which records keep their search tree: all | reviewable (real trials and simulated trials
     # with a recorded trajectory) | none.
     trees: str = "reviewable"
-    closed_loop: ClosedLoopParams = Field(default_factory=ClosedLoopParams)
 
     @field_validator("trees")
     @classmethod
@@ -110,8 +101,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_query_arguments(parser)
     parser.add_argument("--trials", metavar="FILE", help="trials table (default: data/TASK/trials.parquet)")
     parser.add_argument("--out", metavar="FILE", help="output .parquet (default: explanations/TASK.parquet; .jsonl beside it)")
-    parser.add_argument("--prevention", metavar="FILE", default=METRICS_FILE, help=f"closed-loop metrics (default {METRICS_FILE})")
-    parser.add_argument("--no-closed-loop", action="store_true", help="skip the closed-loop re-simulation")
+    parser.add_argument("--metrics", metavar="DIR", help=f"also write DIR/{METRICS_NAME} per task (failures, explained); default: none")
+    # Accepted for older scripts; explain no longer re-simulates (see whyfail prevent).
+    parser.add_argument("--no-closed-loop", action="store_true", help=argparse.SUPPRESS)
 
 
 # -- shared by explain and predict ------------------------------------------------------
@@ -224,17 +216,15 @@ def run(args: argparse.Namespace, params: Params) -> int:
 
 
 def run_stage(args: argparse.Namespace, params: Params, places: list[str]) -> int:
-    """Explain every failed trial of each task; closed loop on a sample of the sim failures."""
+    """Explain every failed trial of each task; write only the outputs named (or defaulted)."""
     import pandas as pd
 
     from pipeline.explain.batch import explain_failures, failed_trials
-    from pipeline.explain.closed_loop import run_closed_loop
     from pipeline.explain.records import explanation_paths, write_explanations
     from pipeline.explain.search import Explainer
 
     if (args.trials or args.out) and len(places) != 1:
         raise ParamsError("--trials and --out name the files of one task; give one model folder or task")
-    metrics: dict[str, Any] = {}
     for place in places:
         m = load_model(place)
         spec = m.spec
@@ -261,31 +251,8 @@ def run_stage(args: argparse.Namespace, params: Params, places: list[str]) -> in
             spec.name, len(records), len(df), found, params.epsilon, len(records) - found,
             ms[len(ms) // 2] if ms else 0.0, out_parquet,
         )
-        # Deterministic numbers only (a DVC metric): no timings.
-        task_metrics: dict[str, Any] = {"failures": len(records), "explained": found}
-        cl = params.closed_loop
-        if not args.no_closed_loop and cl.sample_size > 0:
-            sim_failed = failed[failed["source"] == "sim"]
-            sim_rows = sim_failed.to_dict("records")
-            loops: dict[str, Any] = {}
-            for eps in dict.fromkeys([params.epsilon, *([cl.epsilon] if cl.epsilon else [])]):
-                if eps == params.epsilon:
-                    recs = records
-                else:
-                    strict = Explainer(m, search_settings(params.model_copy(update={"epsilon": eps}), spec))
-                    recs = list(explain_failures(strict, sim_failed, "none"))
-                loop, _ = run_closed_loop(spec, m.intervals, sim_rows, recs, cl.sample_size, cl.seed)
-                loops[f"epsilon_{eps:g}"] = loop
-                log.info(
-                    "%s closed loop, epsilon %g: %s of %s re-simulated failures prevented (midpoint), %s (drawn value)",
-                    spec.name, eps, _pct(loop["prevented_midpoint"]), loop["sampled"], _pct(loop["prevented_draw"]),
-                )
-            task_metrics["closed_loop"] = loops
-        metrics[spec.name] = task_metrics
-    if not args.no_closed_loop:
-        write_text(args.prevention, json.dumps(metrics, indent=2, sort_keys=True) + "\n")
+        if args.metrics:
+            # Deterministic numbers only (a DVC metric): no timings. One file per task.
+            path = Path(args.metrics) / METRICS_NAME.format(task=spec.name)
+            write_text(path, json.dumps({"failures": len(records), "explained": found}, indent=2, sort_keys=True) + "\n")
     return 0
-
-
-def _pct(x: float | None) -> str:
-    return "n/a" if x is None else f"{100 * x:.1f} %"

@@ -28,12 +28,13 @@ class Params(StrictModel):
     """The `advise` section of params.yaml: the Advisor's settings."""
 
     # A plan is executed as it is when P(outcome in X_goal | plan, history) > epsilon.
-    epsilon: float = Field(0.8, gt=0, lt=1)
+    # Defaults: the best of benchmarks/advise_sweep.py (README, Results).
+    epsilon: float = Field(0.95, gt=0, lt=1)
     # A correction's outcome-parent configuration needs at least this many training rows.
     min_support: int = Field(20, ge=0)
     # A corrected value lies at least margin * (interval width) inside the solution's
     # interval (0.5: the midpoint).
-    margin: float = Field(0.1, gt=0, le=0.5)
+    margin: float = Field(0.5, gt=0, le=0.5)
     # Search limits, as explain's.
     max_changes: int = Field(8, ge=1)
     max_nodes: int = Field(20000, ge=1)
