@@ -9,6 +9,7 @@ defaults:
   simulate: {trials: 20000, trajectory_fraction: 1.0}
   explain: {priority: [dropOff, xOff, yOff, colorUp, colorDown]}
   sim2real: {point_variables: [xOff, yOff, dropOff], cpt_panels: [dropOff], axes: [xOff, yOff]}
+  prevent: {episodes: 1000}
 bodies: [cube_down, cube_up]
 outcome:
   name: onTop

@@ -9,6 +9,7 @@ defaults:
   simulate: {trials: 800000, trajectory_fraction: 0.02}
   explain: {priority: [contSize, contHeight, xOff, yOff, contType, contColor]}
   sim2real: {point_variables: [contType, contSize, contHeight, xOff, yOff], cpt_panels: [contSize, contHeight], axes: [xOff, yOff]}
+  prevent: {episodes: 2000}
 bodies: [sphere, container]
 outcome:
   name: inCont
