@@ -69,6 +69,8 @@ DAG_TEXT_FILE = "dag.txt"
 DAG_PNG_FILE = "dag.png"
 CV_FILE = "cv.json"
 P_BY_CATEGORY_FILE = "p_by_category.json"
+# model.json keys of an adapted model (pipeline/adapt.py).
+ADAPTATION_KEYS = ("adapted_from", "robot", "trial_ids", "adaptation")
 
 
 def outcome_state(value: bool) -> str:
@@ -90,6 +92,9 @@ class CausalModel:
     training: dict = field(default_factory=dict)
     # The LearnParams used, as a dict.
     params: dict = field(default_factory=dict)
+    # Set on a model adapted to one robot (pipeline/adapt.py): adapted_from, robot,
+    # trial_ids, adaptation; written into model.json as top-level keys.
+    adaptation: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self._axis = {n: i for i, n in enumerate(self.nodes)}
@@ -327,6 +332,7 @@ class CausalModel:
                 "hand_oriented": [list(a) for a in self.hand_oriented],
                 "training": self.training,
             }
+            meta.update(self.adaptation)
             _dump(tmp / MODEL_FILE, meta)
             _dump(tmp / INTERVALS_FILE, {v: iv.to_json() for v, iv in self.intervals.items()})
             _dump(tmp / SUPPORT_FILE, self.support_json())
@@ -374,6 +380,7 @@ class CausalModel:
             arc_origin=arc_origin,
             training=meta.get("training", {}),
             params=_read_json(d / PARAMS_FILE),
+            adaptation={k: meta[k] for k in ADAPTATION_KEYS if k in meta},
         )
         m.__dict__["bn"] = bn
         return m
