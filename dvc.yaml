@@ -114,6 +114,8 @@ stages:
       - pipeline/sim2real.py
       - pipeline/plots.py
       - pipeline/cli/sim2real.py
+      - pipeline/adapt.py
+      - pipeline/cli/adapt.py
       - pipeline/sim
       - models/cube_stacking
       - models/sphere_dropping
@@ -121,10 +123,15 @@ stages:
       - data/sphere_dropping/trials.parquet
     params:
       - sim2real
+      - adapt
     outs:
       - metrics/sim2real_cube_stacking.csv:
           cache: false
       - metrics/sim2real_sphere_dropping.csv:
+          cache: false
+      - metrics/adapt_curve_cube_stacking.csv:
+          cache: false
+      - metrics/adapt_curve_sphere_dropping.csv:
           cache: false
     metrics:
       - metrics/sim2real.json:
@@ -144,6 +151,32 @@ stages:
           cache: false
       - plots/dag_sphere_dropping.png:
           cache: false
+      - plots/adapt_curve_cube_stacking.png:
+          cache: false
+      - plots/adapt_curve_sphere_dropping.png:
+          cache: false
+
+  # One model per task and robot: the simulation model adapted with that robot's real trials
+  # (its ingested recording holds only its trials).
+  adapt:
+    foreach:
+      cube_stacking-tiago: {task: cube_stacking, robot: tiago}
+      cube_stacking-ur3: {task: cube_stacking, robot: ur3}
+      sphere_dropping-tiago: {task: sphere_dropping, robot: tiago}
+    do:
+      cmd: >-
+        python stages/adapt.py models/${item.task} recordings/real/${item.task}/${item.robot}.mcap
+        --robot ${item.robot} --out models/${item.task}@${item.robot}
+      deps:
+        - stages/adapt.py
+        - pipeline/adapt.py
+        - pipeline/cli/adapt.py
+        - models/${item.task}
+        - recordings/real/${item.task}/${item.robot}.mcap
+      params:
+        - adapt
+      outs:
+        - models/${item.task}@${item.robot}
 
   review:
     foreach: [cube_stacking, sphere_dropping]

@@ -94,6 +94,13 @@ sim2real:
   sim_reference: resimulate
   sim_trials_per_point: 40
   sim_profile: default
+  # The model adapted to each robot (params `adapt`), scored on real trials it never saw:
+  # leave one point out, split by iteration (the first split_trials trials of every point
+  # adapt, the rest are scored) and the learning curve (curve_repeats seeded draws of the
+  # points adapted on, for 1, 2, 4, ... and all but one point).
+  adapted: true
+  split_trials: 3
+  curve_repeats: 10
 review:
   # Failures reviewed (explanations' order) when neither --trial nor --failures is given.
   failures: 20
@@ -107,3 +114,27 @@ review:
   serve_timeout_s: 20.0
   # Most search-tree nodes drawn per trial (breadth-first, plus each solution's path); null: all.
   max_tree_nodes: 300
+adapt:
+  # The simulation model is the prior of each robot's model: only P(outcome | parents)
+  # changes. Dirichlet prior strengths tried (trials per parent configuration; null = the
+  # recalibrated simulation as is) and L2 penalties of the logistic recalibration tried
+  # (null = none); chosen by cross-validation on the robot's trials (one-standard-error rule).
+  ess_grid: [1, 3, 10, 30, 100, null]
+  l2_grid: [0.3, 3, 30, null]
+  # Used when the trials cover fewer than min_cv_points parent configurations.
+  default_ess: 10
+  default_l2: null
+  min_cv_points: 3
+  # A robot needs at least this many real trials.
+  min_trials: 10
+  # Significance level of the tests of the structure on the real trials (warnings only).
+  alpha: 0.05
+  # Loss of the choice of l2 (leave one configuration out): deviance | abs.
+  cv_loss: deviance
+suggest:
+  # Real trials per suggested evaluation point (rows of the sheet).
+  trials_per_point: 5
+  # Grid a robot can reproduce, per continuous variable: step in SI units (metres); a
+  # variable not listed uses default_step. Points lie on multiples of the step within the ranges.
+  grid: {}
+  default_step: 0.005

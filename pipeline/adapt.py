@@ -27,8 +27,8 @@ fastest):
 
 `ess` and `l2` are chosen by cross-validation on the real trials given (and only those):
 `l2` by leave-one-configuration-out (what the recalibration is for: configurations without
-trials), scored by the mean |P - k/n| over the held-out configurations (the sim2real
-figure); then `ess` by leave-one-trial-out with that recalibration, scored by the Brier
+trials), scored by the binomial deviance of the held-out configurations' trials (a proper
+score; `cv_loss: abs`, the mean |P - k/n| of the sim2real figure, is the alternative); then `ess` by leave-one-trial-out with that recalibration, scored by the Brier
 score. Each picks by the one-standard-error rule: the strongest prior (the largest `l2`,
 the largest `ess`) whose CV error is within one standard error of the best one's; the grids
 include "off" (the simulation's values), so adaptation that does not clearly help is not
@@ -73,6 +73,9 @@ class AdaptSettings:
     min_trials: int = 10
     # Significance level of the structure tests.
     alpha: float = 0.05
+    # Loss of the leave-one-configuration-out choice of l2: deviance (the binomial
+    # negative log-likelihood per trial) or abs (|P - k/n|).
+    cv_loss: str = "deviance"
 
 
 @dataclass(frozen=True)
@@ -166,8 +169,9 @@ def prior_of(model) -> Prior:
 
 
 def _rows_named(frame: pd.DataFrame, mask: np.ndarray, limit: int = 10) -> str:
-    ids = frame["trial_id"].astype(str).to_numpy()[mask] if "trial_id" in frame else np.array([])
-    rows = np.nonzero(mask)[0]
+    """`row N (trial_id)`, N counting from 1 over the rows of the input (column `_row`)."""
+    ids = frame["trial_id"].astype(str).to_numpy()[mask]
+    rows = frame["_row"].to_numpy()[mask]
     shown = [f"row {r + 1} ({t})" for r, t in zip(rows[:limit], ids[:limit])]
     more = f" and {len(rows) - limit} more" if len(rows) > limit else ""
     return ", ".join(shown) + more
@@ -180,7 +184,8 @@ def check_real_trials(model, trials: pd.DataFrame, robot: str, min_trials: int, 
     for col in ("trial_id", "task", "source", "robot", model.outcome):
         if col not in trials:
             raise TableError(f"{where}: no column {col!r}; is this a trials table or a real recording?")
-    real = trials[trials["source"].astype(str) == "real"].reset_index(drop=True)
+    real = trials.assign(_row=np.arange(len(trials)))
+    real = real[real["source"].astype(str) == "real"].reset_index(drop=True)
     bad_task = (real["task"].astype(str) != task).to_numpy()
     if bad_task.any():
         others = sorted(set(real["task"].astype(str)[bad_task]))
@@ -196,7 +201,7 @@ def check_real_trials(model, trials: pd.DataFrame, robot: str, min_trials: int, 
     if len(real) < min_trials:
         raise TableError(f"{where}: {len(real)} real trial(s) of {robot!r} on {task}; adapting needs at least "
                          f"{min_trials} (params adapt.min_trials)")
-    return real
+    return real.drop(columns="_row")
 
 
 def real_counts(model, real: pd.DataFrame) -> RealCounts:
@@ -311,7 +316,11 @@ def select_settings(prior: Prior, counts: RealCounts, settings: AdaptSettings) -
             kk[g] = nn[g] = 0.0
             theta = None if l2 is None else fit_recalibration(design, kk, nn, float(l2), start=full)
             p = prior.p_sim[g] if theta is None else float(_expit(design[g] @ theta))
-            errs[i] = abs(p - k[g] / n[g])
+            if settings.cv_loss == "deviance":
+                pc = min(max(p, 1e-6), 1 - 1e-6)
+                errs[i] = -(k[g] * math.log(pc) + (n[g] - k[g]) * math.log(1 - pc)) / n[g]
+            else:
+                errs[i] = abs(p - k[g] / n[g])
         losses.append(errs)
     best_l2, l2_err = _one_se(l2s, losses)
     p_recal = recalibrated(prior, _theta(prior, k, n, best_l2))
@@ -321,7 +330,7 @@ def select_settings(prior: Prior, counts: RealCounts, settings: AdaptSettings) -
     esss = sorted(settings.ess_grid, key=lambda v: math.inf if v is None else -v)
     best_ess, ess_err = _one_se(esss, [(dirichlet(p_recal[c], k[c] - y, n[c] - 1.0, e) - y) ** 2 for e in esss])
     return {"ess": best_ess, "l2": best_l2, "chosen_by": "cross-validation on the real trials (one-standard-error rule)",
-            "cv": {"l2_lopo_mean_abs_error": l2_err, "ess_loto_brier": ess_err}}
+            "cv": {f"l2_leave_one_configuration_out_{settings.cv_loss}": l2_err, "ess_leave_one_trial_out_brier": ess_err}}
 
 
 def _one_se(candidates: list, losses: list[np.ndarray]) -> tuple[Any, dict[str, float]]:

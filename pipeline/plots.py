@@ -333,3 +333,25 @@ def _write_dag(model, out_dir: Path, task: str) -> Path:
         write_dag_png(tmp, list(model.nodes), list(model.edges), dict(model.arc_origin), model.outcome,
                       f"{task}: learned DAG")
     return dag
+
+
+def plot_learning_curve(curve, task: str, path: str | Path) -> Path:
+    """Held-out sim2real accuracy against the number of real points adapted on, per robot:
+    the adapted model (mean over the repeats, with each repeat as a dot) and the
+    simulation-only model on the same held-out points (dashed)."""
+    fig = Figure(figsize=(6.4, 4.0), layout="constrained")
+    ax = fig.add_subplot()
+    colors = ["tab:blue", "tab:orange", "tab:green", "tab:red"]
+    for i, (robot, g) in enumerate(sorted(curve.groupby("robot"), key=lambda kv: kv[0])):
+        c = colors[i % len(colors)]
+        m = g.groupby("points_adapted")[["accuracy_adapted", "accuracy_sim"]].mean()
+        ax.scatter(g["points_adapted"], g["accuracy_adapted"], s=8, color=c, alpha=0.35)
+        ax.plot(m.index, m["accuracy_adapted"], "-o", color=c, label=f"{robot}: adapted")
+        ax.plot(m.index, m["accuracy_sim"], "--", color=c, label=f"{robot}: simulation only")
+    ax.set_xscale("log", base=2)
+    ax.set_xlabel("real evaluation points adapted on")
+    ax.set_ylabel("sim2real accuracy on the other points")
+    ax.set_title(f"{task}: learning curve (held-out points)")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    return _save(fig, path)

@@ -31,6 +31,8 @@ COMMANDS = {
     "predict": "P(success) of a planned parametrization, and a correction below epsilon",
     "sim2real": "sim2real accuracy of a model against real trials, and the paper's plots",
     "review": "review failures in the rerun viewer",
+    "adapt": "adapt a simulation model to one robot with its real trials",
+    "suggest": "the next real trials worth running, as a pre-filled operator sheet",
 }
 # The params section of a command is its name, except predict, which shares explain's.
 PARAMS_SECTION = {"predict": "explain"}

@@ -18,6 +18,8 @@ from pipeline.params import StrictModel
 
 HELP = "Measure the model's sim2real accuracy on the real trials; write metrics and the paper's plots."
 METRICS_FILE = "sim2real.json"
+CURVE_CSV = "adapt_curve_{task}.csv"
+CURVE_PNG = "adapt_curve_{task}.png"
 log = logging.getLogger("whyfail.sim2real")
 
 
@@ -50,6 +52,13 @@ class Params(StrictModel):
     sim_trials_per_point: int = Field(40, ge=1)
     # Physics profile of the re-simulation (the one the model was learned from).
     sim_profile: str = "default"
+    # Score the model adapted to each robot (params `adapt`) on real trials it never saw:
+    # leave one point out, split by iteration, learning curve.
+    adapted: bool = True
+    # Split by iteration: the first k trials of every point adapt, the rest are scored.
+    split_trials: int = Field(3, ge=1)
+    # Learning curve: seeded draws of the points adapted on, per number of points.
+    curve_repeats: int = Field(10, ge=0)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -75,6 +84,38 @@ def _read_trials(path: Path, task: str) -> pd.DataFrame:
     if other:
         raise TableError(f"{path}: holds trials of {other}, but the model is of task {task!r}")
     return trials
+
+
+def _adapt_params(args: argparse.Namespace):
+    """The `adapt` section of the params file given with --params (its defaults without)."""
+    from pipeline.cli.adapt import Params as AdaptParams
+    from pipeline.params import load_section
+
+    import yaml
+
+    path = getattr(args, "params", None)
+    if not path:
+        return AdaptParams()
+    try:
+        has = "adapt" in (yaml.safe_load(Path(path).read_text()) or {})
+    except (OSError, yaml.YAMLError):
+        has = True  # let load_section name the problem
+    return load_section(path, "adapt", AdaptParams) if has else AdaptParams()
+
+
+def _flag_in_sample(model, real: pd.DataFrame, result) -> None:
+    """An adapted model scored on its robot's trials: count (and warn about) the scored trials
+    it was adapted on; those figures are in-sample."""
+    used = set(model.adaptation.get("trial_ids", []))
+    robot = model.adaptation.get("robot")
+    n = int(real["trial_id"].astype(str).isin(used).sum())
+    if robot in result.summary["accuracy"]:
+        result.summary["accuracy"][robot]["in_sample_trials"] = n
+    if n:
+        result.warnings.append(
+            f"{model.spec.name}: the model is adapted to {robot!r} on {n} of the trials scored here: its accuracy "
+            f"on them is in-sample; the held-out figures come from sim2real on the simulation model"
+        )
 
 
 def _run_trial_for(spec, profile: str):
@@ -105,6 +146,8 @@ def run(args: argparse.Namespace, params: Params) -> int:
         "tasks": {},
     }
     results = []
+    adapted_scores: list = []
+    adapt_params = _adapt_params(args)
     for model_dir, trials_path in pairs:
         model = CausalModel.load(model_dir)
         task = model.spec.name
@@ -129,6 +172,26 @@ def run(args: argparse.Namespace, params: Params) -> int:
             )
         finally:
             close()
+        scores = None
+        if model.adaptation:
+            _flag_in_sample(model, real, result)
+        elif params.adapted:
+            scores = sim2real.evaluate_adapted(
+                model, trials, result.points, point_vars, adapt_params.settings(), params.seed, params.resamples,
+                params.level, params.split_trials, params.curve_repeats,
+            )
+            result.summary["adapted"] = scores.summary
+            adapted_scores.append(scores)
+            for robot, e in scores.summary.items():
+                lo = e.get("leave_one_point_out")
+                if lo:
+                    print(f"{task} {robot}: adapted, leave one point out {lo['value']:.3f} [{lo['ci_low']:.3f}, "
+                          f"{lo['ci_high']:.3f}] (simulation only {lo['sim_only']:.3f}, noise ceiling {lo['noise_ceiling']:.3f})")
+                sp = e.get("split_by_iteration")
+                if sp:
+                    print(f"{task} {robot}: adapted, split by iteration (first {params.split_trials} adapt) "
+                          f"{sp['value']:.3f} [{sp['ci_low']:.3f}, {sp['ci_high']:.3f}] (simulation only "
+                          f"{sp['sim_only']['value']:.3f} on the same trials)")
         for w in result.warnings:
             log.warning(w)
         entry = dict(result.summary)
@@ -156,10 +219,23 @@ def run(args: argparse.Namespace, params: Params) -> int:
             panels = params.cpt_panels.get(result.task)
             for path in write_task_figures(model, result, args.plots, params.axes, panels):
                 print(f"wrote {path}")
+        from pipeline.plots import plot_learning_curve
+
+        for sc in adapted_scores:
+            if len(sc.curve):
+                print(f"wrote {plot_learning_curve(sc.curve, sc.task, args.plots / CURVE_PNG.format(task=sc.task))}")
     args.out.mkdir(parents=True, exist_ok=True)
+    lopo = {sc.task: sc.lopo for sc in adapted_scores}
     for model, result in results:
+        frame = sim2real.points_csv_frame(result)
+        if result.task in lopo:
+            frame = frame.merge(lopo[result.task].rename(columns={"p_adapted": "p_adapted_lopo"}),
+                                on=["task", "robot", "point"], how="left")
         with atomic_path(args.out / f"sim2real_{result.task}.csv", suffix=".csv") as tmp:
-            sim2real.points_csv_frame(result).to_csv(tmp, index=False, float_format="%.6g")
+            frame.to_csv(tmp, index=False, float_format="%.6g")
+    for sc in adapted_scores:
+        with atomic_path(args.out / CURVE_CSV.format(task=sc.task), suffix=".csv") as tmp:
+            sc.curve.to_csv(tmp, index=False, float_format="%.6g")
     write_text(args.out / METRICS_FILE, json.dumps(metrics, indent=2, sort_keys=False) + "\n")
     print(f"wrote {args.out / METRICS_FILE}")
     return 0

@@ -1,0 +1,5 @@
+import sys
+
+from pipeline.cli import stage_main
+
+sys.exit(stage_main("adapt"))

@@ -1,0 +1,172 @@
+"""suggest: the grid, the score, the pre-filled sheet through ingest, and the closed loop with
+the reality-gap profile standing in for the robot (real pybullet)."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from pipeline import adapt, suggest
+from pipeline.causal.model import CausalModel, fit_model
+from pipeline.cli import main
+from pipeline.errors import SheetError
+from pipeline.ingest import parse_sheet
+from pipeline.tasks import load_task, sample_values, trial_rng
+from test_adapt import frame, sim_rows
+
+CUBE = load_task("cube_stacking")
+
+
+@pytest.fixture(scope="module")
+def planted(tmp_path_factory):
+    root = tmp_path_factory.mktemp("suggest")
+    fit_model(sim_rows(6000, 4), CUBE).save(root / "model")
+    return root
+
+
+def test_grid_is_multiples_of_the_step_inside_the_range(planted):
+    m = CausalModel.load(planted / "model")
+    # xOff ~ U[-3, 3] cm: 1 cm steps give -3..3 cm; dropOff ~ U[0.4, 10] cm: 0.5..10 cm.
+    assert suggest.grid_values(m, "xOff", 0.01) == pytest.approx([-0.03, -0.02, -0.01, 0.0, 0.01, 0.02, 0.03])
+    d = suggest.grid_values(m, "dropOff", 0.005)
+    assert d[0] == pytest.approx(0.005) and d[-1] == pytest.approx(0.1) and len(d) == 20
+    # Each candidate's value lies in its interval, nearest the interval's midpoint.
+    cands = suggest.candidates(m, {"xOff": 0.005, "yOff": 0.005, "dropOff": 0.005})
+    assert len(cands) == 5 * 5 * 7
+    for c in cands[:20]:
+        for v, x in c.values.items():
+            states, off = m.to_states({v: x})
+            assert states[v] == c.states[v] and not off
+    x3 = next(c for c in cands if c.states["xOff"] == "x3")
+    assert x3.values["xOff"] == pytest.approx(0.0)
+
+
+def test_plan_weights_are_the_parents_marginal(planted):
+    m = CausalModel.load(planted / "model")
+    w = suggest.plan_weights(m)
+    parents, table = m.outcome_cpt()
+    assert w.sum() == pytest.approx(1.0)
+    # Independent roots: P(c) = product of the parents' own CPTs (C order, last fastest).
+    idx = np.unravel_index(37, table.shape)
+    want = np.prod([m.cpt(p).table[i] for p, i in zip(parents, idx)])
+    assert w[37] == pytest.approx(want)
+
+
+def test_score_prefers_uncertain_configurations_without_trials(planted):
+    m = CausalModel.load(planted / "model")
+    pts = suggest.suggest_points(m, 5, {"xOff": 0.005, "yOff": 0.005, "dropOff": 0.005}, 5, 10.0)
+    assert len(pts) == 5 and list(pts["score"]) == sorted(pts["score"], reverse=True)
+    # Hand-worked score of the best: w * P(1-P) * (1/(a+1) - 1/(a+6)), a = 10.
+    r = pts.iloc[0]
+    assert r["score"] == pytest.approx(r["plan_weight"] * r["p"] * (1 - r["p"]) * (1 / 11 - 1 / 16))
+    # The configurations near P = 0.5 win over the near-certain ones.
+    assert (np.abs(pts["p"] - 0.5) < 0.2).all()
+    # Real trials already at a configuration lower its score: adapt there, then suggest again.
+    best = {v: r[f"{v}_interval"] for v in ("xOff", "yOff", "dropOff")}
+    rows = frame({"trial_id": [f"t{i}" for i in range(30)], "task": "cube_stacking", "source": "real",
+                  "robot": "tiago", "xOff": r["xOff"], "yOff": r["yOff"], "dropOff": r["dropOff"],
+                  "onTop": [i % 2 == 0 for i in range(30)]})
+    res = adapt.adapt(m, rows, "tiago", adapt.AdaptSettings(), "rows")
+    again = suggest.suggest_points(res.model, 5, {"xOff": 0.005, "yOff": 0.005, "dropOff": 0.005}, 5, 10.0)
+    assert best not in [{v: a[f"{v}_interval"] for v in ("xOff", "yOff", "dropOff")} for _, a in again.iterrows()]
+
+
+def test_sheet_is_refused_while_outcomes_are_empty_and_accepted_when_filled(planted, tmp_path, capsys):
+    sheet = tmp_path / "next.csv"
+    assert main(["suggest", str(planted / "model"), "--robot", "tiago", "--budget", "3", "--grid",
+                 "xOff=0.01,yOff=0.01,dropOff=0.005", "--start", "2027-01-04T09:00:00Z", "--out", str(sheet)]) == 0
+    rows = list(csv.DictReader(sheet.open()))
+    assert len(rows) == 15 and {r["robot"] for r in rows} == {"tiago"} and {r["onTop"] for r in rows} == {""}
+    assert rows[1]["timestamp"] == "2027-01-04T09:01:30Z"
+    # The planned values are on the grid (multiples of 1 cm, of 5 mm).
+    for r in rows:
+        assert float(r["xOff"]) / 0.01 == pytest.approx(round(float(r["xOff"]) / 0.01), abs=1e-6)
+        assert float(r["dropOff"]) / 0.005 == pytest.approx(round(float(r["dropOff"]) / 0.005), abs=1e-6)
+    with pytest.raises(SheetError) as e:
+        parse_sheet(sheet)
+    assert [(ln, col) for ln, col, _ in e.value.problems] == [(i, "onTop") for i in range(2, 17)]
+    capsys.readouterr()
+    assert main(["ingest", str(sheet), "--out", str(tmp_path / "real")]) == 2
+    assert "line 2, column 'onTop'" in capsys.readouterr().err
+    # Filled in, the same sheet is accepted.
+    table = pd.read_csv(sheet, dtype=str, keep_default_na=False)
+    table["onTop"] = ["success" if j % 2 else "failure" for j in range(len(table))]
+    table.to_csv(sheet, index=False)
+    parsed = parse_sheet(sheet)
+    assert len(parsed.trials) == 15
+    assert main(["ingest", str(sheet), "--out", str(tmp_path / "real")]) == 0
+
+
+def test_bad_grid_and_other_robot_refused(planted, tmp_path, capsys):
+    out = tmp_path / "s.csv"
+    assert main(["suggest", str(planted / "model"), "--robot", "tiago", "--budget", "2", "--grid", "colorUp=1",
+                 "--out", str(out)]) == 2
+    assert "colorUp" in capsys.readouterr().err and not out.exists()
+    assert main(["suggest", str(planted / "model"), "--robot", "tiago", "--budget", "2", "--grid", "xOff=-1",
+                 "--out", str(out)]) == 2
+    assert main(["suggest", str(planted / "model"), "--robot", "tiago", "--budget", "0", "--out", str(out)]) == 2
+
+
+# --- the closed loop, real pybullet ---------------------------------------------------------------
+
+STEPS = {"xOff": 0.005, "yOff": 0.005, "dropOff": 0.005}
+
+
+def _run(sim, point: dict, n: int, seed: int) -> list[bool]:
+    out = []
+    for i in range(n):
+        rng = trial_rng(seed, i)
+        values = {**sample_values(CUBE, rng), **point}
+        out.append(bool(sim.run_trial(values, rng, record=False).outcome))
+    return out
+
+
+def test_suggested_points_teach_the_model_more_than_random_points(tmp_path):
+    from pipeline.sim import Simulator, resolve_profile
+
+    default = Simulator(CUBE, resolve_profile("default", "cube_stacking"))
+    robot = Simulator(CUBE, resolve_profile("reality-gap", "cube_stacking"))
+    try:
+        # The simulation model: 3000 default-profile trials.
+        rows = []
+        for k in range(3000):
+            rng = trial_rng(11, k)
+            r = default.run_trial(sample_values(CUBE, rng), rng, record=False)
+            rows.append({**r.values, "onTop": bool(r.outcome), "trial_id": f"sim-{k}"})
+        model = fit_model(frame(pd.DataFrame(rows).assign(task="cube_stacking", source="sim").to_dict("records")), CUBE)
+        model.save(tmp_path / "model")
+        cands = suggest.candidates(model, STEPS)
+        # A fixed held-out set: 16 grid points drawn the way plans are (uniform over the
+        # configurations here), 20 robot trials each.
+        held = [cands[i] for i in np.random.default_rng(5).choice(len(cands), 16, replace=False)]
+        truth = [np.mean(_run(robot, c.values, 20, 1000 + j)) for j, c in enumerate(held)]
+
+        def error(points: list[dict]) -> float:
+            real = []
+            for j, pt in enumerate(points):
+                for i, ok in enumerate(_run(robot, pt, 5, 2000 + j)):
+                    real.append({"trial_id": f"r{j}-{i}", **pt, "onTop": ok})
+            df = frame(pd.DataFrame(real).assign(task="cube_stacking", source="real", robot="gap").to_dict("records"))
+            m = adapt.adapt(model, df, "gap", adapt.AdaptSettings(), "loop").model
+            return float(np.mean([abs(m.p_goal(c.states) - t) for c, t in zip(held, truth)]))
+
+        budget = 8
+        sheet = tmp_path / "next.csv"
+        assert main(["suggest", str(tmp_path / "model"), "--robot", "gap", "--budget", str(budget), "--grid",
+                     "xOff=0.005,yOff=0.005,dropOff=0.005", "--start", "2027-01-04T09:00:00Z", "--out", str(sheet)]) == 0
+        planned = pd.read_csv(sheet).drop_duplicates(["xOff", "yOff", "dropOff"])
+        chosen = [dict(r) for r in planned[["xOff", "yOff", "dropOff"]].to_dict("records")]
+        assert len(chosen) == budget
+        err_suggest = error(chosen)
+        rng = np.random.default_rng(7)
+        err_random = [error([cands[i].values for i in rng.choice(len(cands), budget, replace=False)]) for _ in range(3)]
+        err_sim = float(np.mean([abs(model.p_goal(c.states) - t) for c, t in zip(held, truth)]))
+        print(f"held-out error: simulation {err_sim:.3f}, suggested {err_suggest:.3f}, random {np.round(err_random, 3)}")
+        assert err_suggest < np.mean(err_random)
+        assert err_suggest < err_sim
+    finally:
+        default.close()
+        robot.close()
