@@ -28,8 +28,9 @@ fastest):
 `ess` and `l2` are chosen by cross-validation on the real trials given (and only those):
 `l2` by leave-one-configuration-out (what the recalibration is for: configurations without
 trials), scored by the binomial deviance of the held-out configurations' trials (a proper
-score; `cv_loss: abs`, the mean |P - k/n| of the sim2real figure, is the alternative); then `ess` by leave-one-trial-out with that recalibration, scored by the Brier
-score. Each picks by the one-standard-error rule: the strongest prior (the largest `l2`,
+score; `cv_loss: abs`, the mean |P - k/n| of the sim2real figure, is the alternative);
+then `ess` by leave-one-trial-out with that recalibration, scored by the Brier score (the
+recalibration is fitted once on all the given trials for this step). Each picks by the one-standard-error rule: the strongest prior (the largest `l2`,
 the largest `ess`) whose CV error is within one standard error of the best one's; the grids
 include "off" (the simulation's values), so adaptation that does not clearly help is not
 chosen.
