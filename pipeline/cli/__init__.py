@@ -33,6 +33,8 @@ COMMANDS = {
     "sim2real": "sim2real accuracy of a model against real trials, and the paper's plots",
     "review": "review failures in the rerun viewer",
     "report": "the key results per task as one compact table, from the metrics files",
+    "adapt": "adapt a simulation model to one robot with its real trials",
+    "suggest": "the next real trials worth running, as a pre-filled operator sheet",
 }
 # The params section of a command is its name, except predict and serve, which read `advise`.
 PARAMS_SECTION = {"predict": "advise", "serve": "advise"}
