@@ -3,7 +3,7 @@ the robot's adapted model most.
 
 Candidates lie on a grid a robot can reproduce: for each parent of the outcome, a continuous
 variable takes the multiples of its step (i * step, in metres) inside its range (the task's sampling range; for a
-measured variable such as contSize, the model's trained range), a categorical one its
+measured variable, the model's trained range), a categorical one its
 categories. Each interval of the model is represented by the grid value nearest its
 midpoint, so a candidate is one parent configuration c of the outcome, at that grid point.
 

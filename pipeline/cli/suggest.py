@@ -30,7 +30,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("model", type=Path, help="the robot's adapted model (models/<task>@<robot>) or a simulation model")
     parser.add_argument("--robot", required=True, help="the robot that will run the trials")
     parser.add_argument("--budget", required=True, type=int, help="number of evaluation points to suggest")
-    parser.add_argument("--grid", help="grid steps, e.g. xOff=0.01,yOff=0.01,dropOff=0.005 (metres)")
+    parser.add_argument("--grid", help="grid steps, e.g. VAR=0.01,VAR2=0.005 (metres)")
     parser.add_argument("--trials-per-point", type=int, help="real trials per point (default: params)")
     parser.add_argument("--operator", default="operator", help="pre-filled operator column")
     parser.add_argument("--start", help="planned time of the first trial, ISO 8601 (default: today 09:00 UTC)")
@@ -40,7 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def parse_grid(text: str | None) -> dict[str, float]:
-    """`xOff=0.01,dropOff=0.005` -> {"xOff": 0.01, "dropOff": 0.005}."""
+    """`a=0.01,b=0.005` -> {"a": 0.01, "b": 0.005}."""
     out: dict[str, float] = {}
     for part in (text or "").split(","):
         if not part.strip():
