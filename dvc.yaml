@@ -2,7 +2,7 @@
 # `params` lists exactly the keys a stage reads, so a change re-runs that stage and what follows.
 stages:
   simulate:
-    foreach: [cube_stacking, sphere_dropping]
+    foreach: [cube_stacking, sphere_dropping, cube_tower]
     do:
       cmd: python stages/simulate.py ${item} --out recordings/sim/${item}
       deps:
@@ -11,7 +11,7 @@ stages:
         - pipeline/cli/simulate.py
         - pipeline/sim
         - pipeline/recording/writer.py
-        - pipeline/tasks/${item}.yaml
+        - pipeline/tasks
       params:
         - simulate.trials.${item}
         - simulate.seed
@@ -29,7 +29,8 @@ stages:
     cmd: >-
       python stages/ingest.py recordings/real/cube_stacking/tiago.csv recordings/real/cube_stacking/ur3.csv
       --out recordings/real/cube_stacking/ &&
-      python stages/ingest.py recordings/real/sphere_dropping/tiago.csv --out recordings/real/sphere_dropping/
+      python stages/ingest.py recordings/real/sphere_dropping/tiago.csv --out recordings/real/sphere_dropping/ &&
+      python stages/ingest.py recordings/real/cube_tower/tiago.csv --out recordings/real/cube_tower/
     deps:
       - stages/ingest.py
       - pipeline/ingest.py
@@ -41,15 +42,18 @@ stages:
       - recordings/real/cube_stacking/bags
       - recordings/real/sphere_dropping/tiago.csv
       - recordings/real/sphere_dropping/bags
+      - recordings/real/cube_tower/tiago.csv
+      - recordings/real/cube_tower/bags
     params:
       - ingest
     outs:
       - recordings/real/cube_stacking/tiago.mcap
       - recordings/real/cube_stacking/ur3.mcap
       - recordings/real/sphere_dropping/tiago.mcap
+      - recordings/real/cube_tower/tiago.mcap
 
   tabulate:
-    foreach: [cube_stacking, sphere_dropping]
+    foreach: [cube_stacking, sphere_dropping, cube_tower]
     do:
       cmd: python stages/tabulate.py recordings/sim/${item} recordings/real/${item} --task ${item} --out data/${item}
       deps:
@@ -67,13 +71,14 @@ stages:
         - data/${item}/trajectories.parquet
 
   learn:
-    foreach: [cube_stacking, sphere_dropping]
+    foreach: [cube_stacking, sphere_dropping, cube_tower]
     do:
       cmd: python stages/learn.py data/${item}/trials.parquet --task ${item} --out models/${item} --metrics metrics/learn_${item}.json
       deps:
         - stages/learn.py
         - pipeline/causal
         - pipeline/cli/learn.py
+        - pipeline/tasks/${item}/task.yaml
         - data/${item}/trials.parquet
       params:
         - learn.tasks.${item}
@@ -84,16 +89,19 @@ stages:
             cache: false
 
   explain:
-    cmd: python stages/explain.py cube_stacking sphere_dropping
+    cmd: python stages/explain.py cube_stacking sphere_dropping cube_tower
     deps:
       - stages/explain.py
       - pipeline/explain
       - pipeline/cli/explain.py
       - pipeline/sim
+      - pipeline/tasks
       - models/cube_stacking
       - models/sphere_dropping
+      - models/cube_tower
       - data/cube_stacking/trials.parquet
       - data/sphere_dropping/trials.parquet
+      - data/cube_tower/trials.parquet
     params:
       - explain
     outs:
@@ -101,6 +109,8 @@ stages:
       - explanations/cube_stacking.jsonl
       - explanations/sphere_dropping.parquet
       - explanations/sphere_dropping.jsonl
+      - explanations/cube_tower.parquet
+      - explanations/cube_tower.jsonl
     metrics:
       - metrics/prevention.json:
           cache: false
@@ -108,23 +118,29 @@ stages:
   sim2real:
     cmd: >-
       python stages/sim2real.py models/cube_stacking data/cube_stacking/trials.parquet
-      models/sphere_dropping data/sphere_dropping/trials.parquet --out metrics --plots plots
+      models/sphere_dropping data/sphere_dropping/trials.parquet
+      models/cube_tower data/cube_tower/trials.parquet --out metrics --plots plots
     deps:
       - stages/sim2real.py
       - pipeline/sim2real.py
       - pipeline/plots.py
       - pipeline/cli/sim2real.py
       - pipeline/sim
+      - pipeline/tasks
       - models/cube_stacking
       - models/sphere_dropping
+      - models/cube_tower
       - data/cube_stacking/trials.parquet
       - data/sphere_dropping/trials.parquet
+      - data/cube_tower/trials.parquet
     params:
       - sim2real
     outs:
       - metrics/sim2real_cube_stacking.csv:
           cache: false
       - metrics/sim2real_sphere_dropping.csv:
+          cache: false
+      - metrics/sim2real_cube_tower.csv:
           cache: false
     metrics:
       - metrics/sim2real.json:
@@ -144,15 +160,22 @@ stages:
           cache: false
       - plots/dag_sphere_dropping.png:
           cache: false
+      - plots/cpt_cube_tower.png:
+          cache: false
+      - plots/sim2real_cube_tower_tiago.png:
+          cache: false
+      - plots/dag_cube_tower.png:
+          cache: false
 
   review:
-    foreach: [cube_stacking, sphere_dropping]
+    foreach: [cube_stacking, sphere_dropping, cube_tower]
     do:
       cmd: python stages/review.py models/${item} --save review/${item}.rrd
       deps:
         - stages/review.py
         - pipeline/review.py
         - pipeline/cli/review.py
+        - pipeline/tasks
         - models/${item}
         - data/${item}/trials.parquet
         - data/${item}/trajectories.parquet

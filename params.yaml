@@ -2,7 +2,7 @@
 simulate:
   # Trials per task: a small default that runs the whole mission in minutes. The paper's
   # counts (20,000 cubes, 800,000 spheres) are the `paper` run in the README.
-  trials: {cube_stacking: 10000, sphere_dropping: 20000}
+  trials: {cube_stacking: 10000, sphere_dropping: 20000, cube_tower: 10000}
   # Trial k draws all its randomness from SeedSequence(seed, spawn_key=(k,)).
   seed: 0
   # Physics profile: default | reality-gap (a stand-in for a real robot).
@@ -16,7 +16,7 @@ simulate:
   # the share kept of the trials the mode selects, per task (bounds 800k-trial runs).
   record_hz: 30.0
   trajectories: failures
-  trajectory_fraction: {cube_stacking: 1.0, sphere_dropping: 0.02}
+  trajectory_fraction: {cube_stacking: 1.0, sphere_dropping: 0.02, cube_tower: 0.05}
   # Physics overrides, profile -> task -> {PhysicsProfile field: value}, e.g.
   # {default: {cube_stacking: {friction: 0.5}}}.
   physics: {}
@@ -29,6 +29,7 @@ ingest:
   frames:
     cube_stacking: {cube_down: cube_down, cube_up: cube_up}
     sphere_dropping: {sphere: sphere, container: container}
+    cube_tower: {cube_base: cube_base, cube_1: cube_1, cube_2: cube_2, cube_3: cube_3}
 tabulate:
   # Rows buffered per Parquet row group: bounds memory whatever the number of trials.
   batch_rows: 65536
@@ -53,6 +54,15 @@ learn:
       estimator: mle
       cv: {folds: 10, seed: 1}
       missing: fail
+    cube_tower:
+      # Temporal tiers come from the spec's actions (docs/tower.md); null values of actions
+      # that were not attempted are the state na, not missing.
+      bins: {xOff_1: 5, xOff_2: 5, xOff_3: 5, towerX_1: 5, towerX_2: 5}
+      labels: {xOff_1: x, xOff_2: x, xOff_3: x, towerX_1: t, towerX_2: t}
+      alpha: 0.05
+      estimator: mle
+      cv: {folds: 10, seed: 1}
+      missing: fail
 explain:
   # Success threshold: a solution has P(outcome in X_goal | do(solution)) > epsilon.
   epsilon: 0.8
@@ -66,6 +76,7 @@ explain:
   priority:
     cube_stacking: [dropOff, xOff, yOff, colorUp, colorDown]
     sphere_dropping: [contSize, contHeight, xOff, yOff, contType, contColor]
+    cube_tower: [xOff_1, xOff_2, xOff_3]
   # Search trees kept in the outputs: all | reviewable (real, or with a trajectory) | none.
   trees: reviewable
   closed_loop:
@@ -84,11 +95,13 @@ sim2real:
   point_variables:
     cube_stacking: [xOff, yOff, dropOff]
     sphere_dropping: [contType, contSize, contHeight, xOff, yOff]
-  # Heatmap axes, and the variables with one CPT panel per interval (Fig. 6 and 9).
-  axes: [xOff, yOff]
+    cube_tower: [xOff_1, xOff_2]
+  # Heatmap axes per task, and the variables with one CPT panel per interval (Fig. 6 and 9).
+  axes: {cube_stacking: [xOff, yOff], sphere_dropping: [xOff, yOff], cube_tower: [xOff_1, xOff_2]}
   cpt_panels:
     cube_stacking: [dropOff]
     sphere_dropping: [contSize, contHeight]
+    cube_tower: [xOff_3]
   # Simulated reference at the points: resimulate (fresh pybullet trials, held out by
   # construction) | table (the table's own sim trials in the point's intervals) | none.
   sim_reference: resimulate

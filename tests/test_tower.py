@@ -138,3 +138,39 @@ def test_tower_trials_are_deterministic(sim):
     assert a.values == b.values and a.steps == b.steps
     assert not any(isinstance(x, float) and math.isnan(x) for x in a.values.values())
     assert np.isfinite(a.sim_seconds)
+
+
+def test_tower_stage_mcap_determinism_resume_and_ray(tmp_path, monkeypatch):
+    """The simulate stage on the tower: the same trial messages whatever the workers, chunk
+    size or executor (Ray, last: it needs a local Ray to start), and a resumed run ends with
+    exactly the same trials."""
+    from pipeline import schema
+    from pipeline.cli.simulate import provenance
+    from pipeline.recording.reader import read_recording
+    from pipeline.simulate import make_plan, run_simulation
+
+    def trials(folder):
+        out = {}
+        for path in sorted(folder.glob(schema.CHUNK_GLOB)):
+            for t in read_recording(path).trials:
+                out[t["trial_id"]] = {k: v for k, v in t.items() if k not in ("t_start_ns", "t_end_ns")}
+        return out
+
+    prov = provenance()
+    run_simulation(make_plan("cube_tower", 8, seed=2, chunk_size=3, trajectories="all"), tmp_path / "a", prov, workers=1)
+    run_simulation(make_plan("cube_tower", 8, seed=2, chunk_size=4, trajectories="all"), tmp_path / "b", prov, workers=2)
+    a, b = trials(tmp_path / "a"), trials(tmp_path / "b")
+    assert a == b and len(a) == 8
+    # Null (not attempted) values survive the MCAP round trip; every onTop_i is a state.
+    assert all(t["onTop_3"] in ("success", "failure", "not_attempted") for t in a.values())
+    stopped = [t for t in a.values() if t["onTop_2"] == "not_attempted"]
+    assert all(t["xOff_2"] is None and t["xOff_3"] is None for t in stopped)
+    # Resume: a removed chunk is simulated again, the others are kept.
+    (tmp_path / "a" / schema.chunk_name(1)).unlink()
+    summary = run_simulation(make_plan("cube_tower", 8, seed=2, chunk_size=3, trajectories="all"), tmp_path / "a", prov, workers=1)
+    assert (summary.chunks_resumed, summary.simulated) == (2, 3) and trials(tmp_path / "a") == a
+    ray = pytest.importorskip("ray")
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    run_simulation(make_plan("cube_tower", 8, seed=2, chunk_size=4, trajectories="all"), tmp_path / "r", prov,
+                   executor="ray", workers=2)
+    assert not ray.is_initialized() and trials(tmp_path / "r") == a

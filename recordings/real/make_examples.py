@@ -46,10 +46,22 @@ def sphere_setups():
         yield {"xOff": x * CM, "yOff": y * CM, "contType": cont, "scalingFactor": scale[cont]}
 
 
+def tower_setups():
+    """xOff_1 in {0, 0.5, 1} cm x xOff_2 in {0, 1, 2} cm, the third cube centred, y centred,
+    every cube released 0.5 cm above the one below."""
+    for x1, x2 in itertools.product((0, 0.5, 1), (0, 1, 2)):
+        setup = {"xOff_1": x1 * CM, "xOff_2": x2 * CM, "xOff_3": 0.0}
+        for i in (1, 2, 3):
+            setup.update({f"yOff_{i}": 0.0, f"dropOff_{i}": 0.5 * CM})
+        yield setup
+
+
 # What the operator writes down: the setup and the measured container, not scalingFactor.
 SHEET_VARIABLES = {
     "cube_stacking": ["xOff", "yOff", "dropOff", "colorUp", "colorDown"],
     "sphere_dropping": ["xOff", "yOff", "contType", "contSize", "contHeight", "contCurvature", "contColor"],
+    # Each action's placement and outcome; an action not attempted is left empty.
+    "cube_tower": [f"{n}_{i}" for i in (1, 2, 3) for n in ("xOff", "yOff", "dropOff", "onTop")],
 }
 
 
@@ -87,7 +99,7 @@ def make_sheet(task: str, robot: str, seed: int, setups) -> None:
             }
             for name in SHEET_VARIABLES[task]:
                 v = result.values[name]
-                row[name] = f"{v:.4f}" if isinstance(v, float) else v
+                row[name] = f"{v:.4f}" if isinstance(v, float) else "" if v is None else v
             w.writerow([row[c] for c in columns])
             k += 1
     sim.close()
@@ -95,10 +107,11 @@ def make_sheet(task: str, robot: str, seed: int, setups) -> None:
     print(f"{out / (robot + '.csv')}: {k} trials")
 
 
-def main() -> None:
+def main(tasks=None) -> None:
     make_sheet("cube_stacking", "tiago", 101, list(cube_setups()))
     make_sheet("cube_stacking", "ur3", 102, list(cube_setups()))
     make_sheet("sphere_dropping", "tiago", 103, list(sphere_setups()))
+    make_sheet("cube_tower", "tiago", 104, list(tower_setups()))
 
 
 if __name__ == "__main__":
