@@ -12,7 +12,11 @@ time estimate: 20,000 cubes, 800,000 spheres) and peak RSS at growing trial coun
 
     .venv/bin/python benchmarks/simulate.py [--cube 2000] [--sphere 1000] [--rounds 3]
         [--trajectories all|failures|fraction|none]
-        [--parallel-cube 8000] [--parallel-sphere 4000] [--rss 10000,100000]
+        [--parallel-cube 8000] [--parallel-sphere 4000] [--rss 10000,100000] [--tower 300]
+
+The tower (`--tower`, a multi-action task) has its own bare loop: the same trials, each
+stepped as many steps as the stage took, split evenly over the actions the stage attempted,
+with the scene's own next_action releasing the next cube between them.
 """
 
 from __future__ import annotations
@@ -138,6 +142,50 @@ def all_cores(task: str, trials: int) -> dict:
     return {"task": task, "trials": trials, **json.loads(out.stdout.strip().splitlines()[-1])}
 
 
+TOWER = "cube_tower"
+
+
+def tower_bare_round(plan, steps: list[int], actions: list[int]) -> float:
+    """Seconds to reset each tower trial and step it steps[k] times in all, releasing the next
+    cube (the scene's next_action) after each of actions[k] equal shares of the steps."""
+    sim = Simulator(plan.spec, plan.physics, record_hz=plan.record_hz)
+    try:
+        scene, step = sim.scene, sim.world.step_function()
+        t0 = time.process_time()
+        for k in range(plan.trials):
+            rng = trial_rng(plan.seed, k)
+            scene.reset(sample_values(plan.spec, rng), rng)
+            share = max(1, steps[k] // actions[k])
+            for n in range(1, steps[k] + 1):
+                step()
+                if n % share == 0 and n < steps[k]:
+                    scene.next_action(None)
+        return time.process_time() - t0
+    finally:
+        sim.close()
+
+
+def tower_per_core(trials: int, rounds: int, prov) -> dict:
+    """The stage and the tower's bare loop on one core, best of `rounds` alternating rounds."""
+    plan = plan_for(TOWER, trials)
+    stage_s, bare_s = [], []
+    for _ in range(rounds):
+        with tempfile.TemporaryDirectory(prefix="whyfail-bench-") as d:
+            t0 = time.process_time()
+            run_simulation(plan, d, prov, workers=1)
+            stage_s.append(time.process_time() - t0)
+            rows = {t["trial_id"]: t for path in sorted(Path(d).glob(schema.CHUNK_GLOB))
+                    for t in read_recording(path, trajectories=False).trials}
+        ts = [rows[plan.trial_id(k)] for k in range(trials)]
+        steps = [t["steps"] for t in ts]
+        actions = [sum(t[f"onTop_{i}"] != "not_attempted" for i in (1, 2, 3)) for t in ts]
+        bare_s.append(tower_bare_round(plan, steps, actions))
+    stage, bare = trials / min(stage_s), trials / min(bare_s)
+    return {"task": TOWER, "trials": trials, "mean_steps": sum(steps) / trials, "stage_per_s": stage,
+            "bare_per_s": bare, "ratio": stage / bare, "stage_rounds_s": [round(x, 3) for x in stage_s],
+            "bare_rounds_s": [round(x, 3) for x in bare_s]}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cube", type=int, default=2000, help="cube trials per round (one core)")
@@ -148,6 +196,7 @@ def main() -> None:
     ap.add_argument("--parallel-cube", type=int, default=8000, help="cube trials on all cores (0: skip)")
     ap.add_argument("--parallel-sphere", type=int, default=4000, help="sphere trials on all cores (0: skip)")
     ap.add_argument("--rss", default="10000,100000", help="cube trial counts for peak RSS ('' to skip)")
+    ap.add_argument("--tower", type=int, default=300, help="tower trials per round (one core; 0: skip)")
     args = ap.parse_args()
     prov = provenance()
     cores = default_workers()
@@ -161,6 +210,12 @@ def main() -> None:
         r = per_core(task, n, args.rounds, prov, args.trajectories)
         print(f"{task:16} {n:7d} {r['mean_steps']:6.0f} {r['stage_per_s']:8.0f} {r['bare_per_s']:8.0f} "
               f"{r['ratio']:6.2f}   rounds stage {r['stage_rounds_s']} s, bare {r['bare_rounds_s']} s")
+
+    if args.tower > 0:
+        r = tower_per_core(args.tower, args.rounds, prov)
+        print(f"{TOWER:16} {args.tower:7d} {r['mean_steps']:6.0f} {r['stage_per_s']:8.0f} {r['bare_per_s']:8.0f} "
+              f"{r['ratio']:6.2f}   rounds stage {r['stage_rounds_s']} s, bare {r['bare_rounds_s']} s")
+        print(json.dumps({"benchmark": "simulate_tower_per_core", **r, "goal": "tower trials/s per core next to the bare loop"}))
 
     print(f"\nall {cores} cores (fresh process, pool of {cores})")
     for task, n in (("cube_stacking", args.parallel_cube), ("sphere_dropping", args.parallel_sphere)):

@@ -55,7 +55,8 @@ def explain_failures(explainer: Explainer, failed: pd.DataFrame, trees: str = "r
     m = explainer.model
     spec = m.spec
     names = [v.name for v in spec.model_variables if v.name in m.nodes]
-    required = m.parents(m.outcome)
+    # A variable of an action that was not attempted has no value by design: it is inferred.
+    required = [p for p in m.parents(m.outcome) if spec.absent_when(p) is None]
     for row in failed.to_dict("records"):
         meta = {k: _value(row.get(k)) for k in ("trial_id", "source", "robot")}
         values = {n: _value(row.get(n)) for n in names}
