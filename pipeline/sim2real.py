@@ -450,7 +450,7 @@ def axis_label(model, var: str) -> str:
 
 def state_title(model, var: str, state: str) -> str:
     """A state as a panel title: `<name> z2: (1.8, 3.2] cm`, or `<name> = Bowl`."""
-    if var not in model.intervals:
+    if var not in model.intervals or state not in model.intervals[var].labels:  # a category, or na
         return f"{var} = {state}"
     iv = model.intervals[var]
     i = iv.labels.index(state)
@@ -463,7 +463,8 @@ def state_title(model, var: str, state: str) -> str:
 def cpt_grid(model, x_var: str, y_var: str, evidence: dict[str, str]) -> np.ndarray:
     """P(goal | x interval i, y interval j, evidence) as grid[j, i]; NaN where the model has
     no data behind the cell (an unsupported configuration of the outcome's parents)."""
-    xs, ys = model.states(x_var), model.states(y_var)
+    # The axes' intervals only (a not-attempted action's na state has no cell on an axis).
+    xs, ys = (list(model.intervals[v].labels) if v in model.intervals else model.states(v) for v in (x_var, y_var))
     parents = set(model.parents(model.outcome))
     grid = np.empty((len(ys), len(xs)))
     for j, ys_ in enumerate(ys):

@@ -38,7 +38,7 @@ variables:
     sample: {uniform: [-0.03, 0.03]}
     randomized: true
     actionable: true
-    bins: 5
+    bins: 3
     physical_range: [-0.15, 0.15]
     words: {subject: The first cube was stacked, up: too far to the right, down: too far to the left, relation: of the base cube}
   - name: yOff_1
@@ -73,7 +73,7 @@ variables:
     unit: m
     action: 1
     sample: {measured: x of cube 1's resting centre relative to the base cube's}
-    bins: 5
+    bins: 3
     physical_range: [-0.3, 0.3]
     words: {subject: The tower was, up: leaning to the right, down: leaning to the left}
   - name: towerY_1
@@ -98,7 +98,7 @@ variables:
     sample: {uniform: [-0.03, 0.03]}
     randomized: true
     actionable: true
-    bins: 5
+    bins: 3
     physical_range: [-0.15, 0.15]
     words: {subject: The second cube was stacked, up: too far to the right, down: too far to the left, relation: of the first cube}
   - name: yOff_2
@@ -133,7 +133,7 @@ variables:
     unit: m
     action: 2
     sample: {measured: x of cube 2's resting centre relative to the base cube's}
-    bins: 5
+    bins: 3
     physical_range: [-0.3, 0.3]
     words: {subject: The tower was, up: leaning to the right, down: leaning to the left}
   - name: towerY_2
@@ -158,7 +158,7 @@ variables:
     sample: {uniform: [-0.03, 0.03]}
     randomized: true
     actionable: true
-    bins: 5
+    bins: 3
     physical_range: [-0.15, 0.15]
     words: {subject: The third cube was stacked, up: too far to the right, down: too far to the left, relation: of the second cube}
   - name: yOff_3
