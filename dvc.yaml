@@ -148,10 +148,13 @@ stages:
   review:
     foreach: [cube_stacking, sphere_dropping]
     do:
-      cmd: python stages/review.py models/${item} --save review/${item}.rrd
+      # rerun stamps fresh ids into every .rrd, so DVC tracks its content digest (the same
+      # for the same data) and the .rrd beside it is the viewer's file, git-ignored.
+      cmd: python stages/review.py models/${item} --save review/${item}.rrd && python -m pipeline.rrd_digest review/${item}.rrd
       deps:
         - stages/review.py
         - pipeline/review.py
+        - pipeline/rrd_digest.py
         - pipeline/cli/review.py
         - models/${item}
         - data/${item}/trials.parquet
@@ -163,4 +166,4 @@ stages:
         - review.rate_hz
         - review.max_tree_nodes
       outs:
-        - review/${item}.rrd
+        - review/${item}.rrd.digest.json

@@ -141,6 +141,61 @@ def test_explanations_metrics_plots_review(pipeline_run):
     assert all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs)
 
 
+@pytest.fixture(scope="module")
+def second_clone(pipeline_run, tmp_path_factory):
+    """Another fresh copy at another path, committed with another message (so another HEAD),
+    and its own `dvc repro` of the same params."""
+    first, _ = pipeline_run
+    work = tmp_path_factory.mktemp("clone2") / "whyfail"
+    files = subprocess.run(["git", "ls-files", "-z"], cwd=REPO, capture_output=True, check=True).stdout
+    for rel in filter(None, files.decode().split("\0")):
+        src = REPO / rel
+        if src.is_file():
+            (work / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src, work / rel)
+    shutil.copy2(first / "params.yaml", work / "params.yaml")
+    _run(["git", "init", "-q"], work)
+    _run(["git", "add", "-A"], work)
+    _run(["git", "commit", "-qm", "the same tiny params, another commit"], work)
+    heads = [_run(["git", "rev-parse", "HEAD"], w).strip() for w in (first, work)]
+    assert heads[0] != heads[1]
+    _run(["dvc", "repro"], work)
+    return first, work
+
+
+# Runs before the next test, which changes a param in the first clone.
+def test_two_fresh_clones_write_the_same_dvc_lock(second_clone):
+    first, second = second_clone
+    a, b = ((w / "dvc.lock").read_text() for w in (first, second))
+    assert a == b, "dvc.lock differs between two clones: " + "; ".join(
+        f"{x.strip()} != {y.strip()}" for x, y in zip(a.splitlines(), b.splitlines()) if x != y
+    )[:2000]
+    # nothing else in the tree changed: provenance went to git-ignored side logs
+    status = _run(["git", "status", "--porcelain"], second).split("\n")
+    assert [line for line in status if line.strip()] == [" M dvc.lock"]
+    for w in (first, second):
+        side = json.loads((w / "recordings/sim/cube_stacking.provenance.json").read_text())
+        assert side["stage"] == "simulate" and side["git_commit"] and side["created_utc"] and side["seconds"] >= 0
+        assert "search_ms" in json.loads((w / "explanations/cube_stacking.provenance.json").read_text())
+
+
+def test_review_rrd_content_is_the_same_in_both_clones(second_clone):
+    from pipeline.rrd_digest import rrd_content
+
+    first, second = second_clone
+    for task in TASKS:
+        a, b = (w / "review" / f"{task}.rrd" for w in (first, second))
+        ca = rrd_content(a)
+        assert ca == rrd_content(b) and ca["rows"] > 0 and ca["blueprint_rows"] > 0
+        digest = json.loads((first / "review" / f"{task}.rrd.digest.json").read_text())
+        assert digest["sha256"] == ca["sha256"]
+        # rerun's own comparison of the decoded data agrees
+        r = subprocess.run(["rerun", "rrd", "compare", "--unordered", str(a), str(b)], env=_env(), capture_output=True, text=True)
+        assert r.returncode == 0, r.stdout + r.stderr
+    other = rrd_content(first / "review/sphere_dropping.rrd")
+    assert other["sha256"] != rrd_content(first / "review/cube_stacking.rrd")["sha256"]
+
+
 def test_second_repro_does_nothing_and_learn_param_reruns_downstream_only(pipeline_run):
     work, _ = pipeline_run
     out = _run(["dvc", "repro"], work)

@@ -464,6 +464,12 @@ def test_stage_explains_every_failure_deterministically(cube_model_dir, tmp_path
     a = [dict(r, search_ms=0) for r in read_explanations_jsonl(outs[0].with_suffix(".jsonl"))]
     b = [dict(r, search_ms=0) for r in read_explanations_jsonl(outs[1].with_suffix(".jsonl"))]
     assert a == b and len(a) == len(t)
+    # the files are the same bytes in both runs: no wall time in them (it is in the side log)
+    assert "search_ms" not in read_explanations_jsonl(outs[0].with_suffix(".jsonl"))[0] and "search_ms" not in t.columns
+    for suffix in (".parquet", ".jsonl"):
+        assert outs[0].with_suffix(suffix).read_bytes() == outs[1].with_suffix(suffix).read_bytes()
+    side = json.loads((outs[0].parent / "cube_stacking.provenance.json").read_text())
+    assert side["stage"] == "explain" and side["failures"] == len(t) and side["search_ms"]["max"] >= side["search_ms"]["median"] >= 0
 
 
 def test_stage_keeps_a_record_for_a_failure_it_cannot_explain(cube_model_dir):

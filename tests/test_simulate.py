@@ -77,8 +77,11 @@ def test_chunks_hold_exactly_n_trials_with_crcs(reference):
     run = meta[schema.RUN_METADATA]
     assert json.loads(run["params"])["seed"] == 3
     assert run["fingerprint"] == plan.fingerprint()
-    for key in ("git_commit", "pybullet_version", "whyfail_version", "python_version", "created_utc"):
+    for key in ("pybullet_version", "whyfail_version"):
         assert run[key]
+    # what differs between two runs of one commit goes to the side log, not the file
+    for key in ("git_commit", "python_version", "created_utc", "host"):
+        assert key not in run
     chunk = meta[schema.CHUNK_METADATA]
     assert (chunk["index"], chunk["trials"], chunk["first_trial_id"]) == ("0", "8", plan.trial_id(0))
     assert read_metadata(files[-1])[schema.CHUNK_METADATA]["trials"] == "6"

@@ -213,12 +213,16 @@ def grow_shrink(marginals: Marginals, nodes: list[str], knowledge: Knowledge, al
     nbrs = symmetric({x: neighbourhood(t, x, mbs, white[x], forbidden) for x in nodes}, nodes)
     adjacent = {frozenset((x, y)) for x in nodes for y in nbrs[x]}
     s = orient(nodes, adjacent, {}, knowledge, detect=vstructure_test(t, mbs))
-    s.removed = [
-        (x, y) for i, x in enumerate(nodes) for y in nodes[i + 1 :]
-        if y in mbs[x] and (x, y) in forbidden and (y, x) in forbidden and frozenset((x, y)) not in required
-    ]
     s.markov_blankets = mbs
     s.n_tests = len(t.cache)
+    # Reported only (bnlearn never tests them): pairs with both arcs forbidden that the
+    # neighbour test would have kept, i.e. edges the data shows and knowledge removed.
+    s.removed = [
+        (x, y) for i, x in enumerate(nodes) for y in nodes[i + 1 :]
+        if y in mbs[x] and (x, y) in forbidden and (y, x) in forbidden
+        and not any(all_subsets_test(t, a, b, smaller([z for z in mbs[a] if z != b], [z for z in mbs[b] if z != a]))[0]
+                    for a, b in ((x, y), (y, x)))
+    ]
     return s
 
 

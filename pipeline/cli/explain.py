@@ -231,6 +231,7 @@ def run_stage(args: argparse.Namespace, params: Params, places: list[str]) -> in
     from pipeline.explain.closed_loop import run_closed_loop
     from pipeline.explain.records import explanation_paths, write_explanations
     from pipeline.explain.search import Explainer
+    from pipeline.provenance import write_provenance
 
     if (args.trials or args.out) and len(places) != 1:
         raise ParamsError("--trials and --out name the files of one task; give one model folder or task")
@@ -256,6 +257,15 @@ def run_stage(args: argparse.Namespace, params: Params, places: list[str]) -> in
         records = write_explanations(spec, explain_failures(ex, failed, params.trees), out_parquet, out_jsonl)
         found = sum(r["found"] for r in records)
         ms = sorted(r["search_ms"] for r in records)
+        write_provenance(out_parquet.with_suffix(""), "explain", {
+            "failures": len(records),
+            "search_ms": {
+                "total": round(sum(ms), 3),
+                "median": ms[len(ms) // 2] if ms else None,
+                "p99": ms[min(len(ms) - 1, int(0.99 * len(ms)))] if ms else None,
+                "max": ms[-1] if ms else None,
+            },
+        })
         log.info(
             "%s: %d failed trials of %d, %d explained (P > %g), %d without a solution, median search %.3f ms -> %s",
             spec.name, len(records), len(df), found, params.epsilon, len(records) - found,

@@ -4,11 +4,8 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import shutil
-import subprocess
 import sys
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Literal
 
@@ -17,6 +14,7 @@ from pydantic import Field, NonNegativeInt, PositiveFloat, PositiveInt
 from pipeline import __version__
 from pipeline.errors import ParamsError
 from pipeline.params import StrictModel
+from pipeline.provenance import write_provenance
 from pipeline.simulate import EXECUTORS, TRAJECTORY_MODES, make_plan, run_simulation
 from pipeline.tasks import list_tasks
 
@@ -73,31 +71,14 @@ def _pick(cli: Any, param: Any) -> Any:
     return param if cli is None else cli
 
 
-def git_commit() -> str:
-    """The git commit of the checkout holding this package, or "unknown"."""
-    try:
-        out = subprocess.run(
-            ["git", "rev-parse", "HEAD"],
-            cwd=Path(__file__).resolve().parent,
-            capture_output=True,
-            text=True,
-            timeout=10,
-        )
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-    return out.stdout.strip() if out.returncode == 0 and out.stdout.strip() else "unknown"
-
-
 def provenance() -> dict[str, str]:
-    """Code versions and the wall time, for the MCAP metadata only."""
+    """The code versions that can change results, for the MCAP metadata (the same in every
+    clone of a commit; host, wall time, git commit and Python go to the side log)."""
     from pipeline.sim.bullet import pybullet_version
 
     return {
         "whyfail_version": __version__,
-        "git_commit": git_commit(),
         "pybullet_version": pybullet_version(),
-        "python_version": platform.python_version(),
-        "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
     }
 
 
@@ -161,5 +142,9 @@ def run(args: argparse.Namespace, params: Params) -> int:
     finally:
         if bar is not None:
             bar.close()
+    write_provenance(out, "simulate", {
+        "trials": summary.trials, "simulated": summary.simulated, "chunks_written": summary.chunks_written,
+        "chunks_resumed": summary.chunks_resumed, "workers": summary.workers, "seconds": round(summary.seconds, 3),
+    })
     print(f"{summary.line()} -> {out}")
     return 0

@@ -15,8 +15,10 @@ Fields, in order:
   other_solutions                     [{intervals, p, changed, sentence}]: the other
                                       solutions at the same minimal depth, most probable first
   best_p                              highest P among supported nodes visited
-  nodes_expanded, search_ms           search statistics (search_ms is wall time: the only
-                                      field that differs between two runs)
+  nodes_expanded                      search statistics (in memory also search_ms, the wall
+                                      time: not written to the files, which are the same
+                                      bytes in every run; the stage logs the times in
+                                      `<out>.provenance.json`)
   tree                                [{id, parent, intervals, changed_var, p, supported,
                                       solution}]: every node generated; id 0 is the failure;
                                       its intervals hold the variables connected to the
@@ -46,6 +48,8 @@ FIELDS = (
     "found", "solution_intervals", "p_solution", "changed", "sentence", "other_solutions",
     "best_p", "nodes_expanded", "search_ms", "tree",
 )
+# Fields written to the files: all but the wall time, so a re-run writes the same bytes.
+WRITTEN_FIELDS = tuple(f for f in FIELDS if f != "search_ms")
 
 
 def explanation_paths(task: str, root: str = EXPLANATIONS_DIR) -> tuple[str, str]:
@@ -175,7 +179,6 @@ def explanations_schema(spec: TaskSpec) -> pa.Schema:
             ("other_solutions", pa.list_(other_t)),
             ("best_p", pa.float64()),
             ("nodes_expanded", pa.int64()),
-            ("search_ms", pa.float64()),
             ("tree", pa.list_(node_t)),
         ],
         metadata={"task": spec.name},
@@ -218,7 +221,7 @@ def write_explanations(
                 batch.clear()
 
             for r in records:
-                row = {k: r[k] for k in FIELDS}
+                row = {k: r[k] for k in WRITTEN_FIELDS}
                 f.write(record_json(row) + "\n")
                 batch.append(row)
                 summary.append({k: r[k] for k in SUMMARY_FIELDS})
