@@ -30,8 +30,9 @@ class RrdError(WhyfailError):
     """An .rrd file that cannot be read."""
 
 
-# Columns that hold ids rerun generates per run (row ids, log time, blueprint UUID links).
-_RUN_COLUMNS = {ROW_ID, "log_time", "log_tick", "ContainerBlueprint:contents", "ContainerBlueprint:active_tab",
+# Columns that hold what rerun stamps per run (row ids, log time, the recording's start
+# time, blueprint UUID links).
+_RUN_COLUMNS = {ROW_ID, "log_time", "log_tick", "RecordingInfo:start_time", "ContainerBlueprint:contents", "ContainerBlueprint:active_tab",
                 "ViewportBlueprint:root_container", "ViewportBlueprint:maximized"}
 
 
@@ -57,6 +58,8 @@ def rrd_content(path: str | Path) -> dict[str, Any]:
     it happened to batch rows into chunks changes it)."""
     from rerun.chunk import RrdReader
 
+    if not Path(path).is_file():
+        raise RrdError(f"{path}: .rrd file not found")
     try:
         reader = RrdReader(str(path))
         stores = [("recording", e) for e in reader.recordings()] + [("blueprint", e) for e in reader.blueprints()]
@@ -78,8 +81,6 @@ def rrd_content(path: str | Path) -> dict[str, Any]:
                 out["rows"] += len(rows)
             else:
                 out["blueprint_rows"] += len(rows)
-    except FileNotFoundError:
-        raise RrdError(f"{path}: .rrd file not found") from None
     except (OSError, ValueError, RuntimeError) as e:  # rerun's decoding errors
         raise RrdError(f"{path}: not a readable .rrd file: {e}") from None
     out["entities"] = len(entities)
