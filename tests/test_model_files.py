@@ -88,6 +88,21 @@ def test_pyagrum_reads_the_same_cpds_and_state_names(models, task, name):
             assert total == pytest.approx(1.0, abs=1e-12 if name == NETWORK_FILE else 1e-6)
 
 
+def test_pyagrum_reads_xmlbif_under_any_name_with_load_bifxml(models, tmp_path):
+    import shutil
+
+    import pyagrum as gum
+
+    m, d = models["cube_stacking"]
+    other = tmp_path / "network.xmlbif"
+    shutil.copy(d / NETWORK_FILE, other)
+    with pytest.raises(Exception, match="xmlbif unknown"):
+        gum.loadBN(str(other))
+    bn = gum.BayesNet()
+    bn.loadBIFXML(str(other))
+    assert bn.cpt("onTop")[{"onTop": "True", **{p: m.states(p)[0] for p in m.parents("onTop")}}] == float(m.cpt("onTop").table[(1,) + (0,) * len(m.parents("onTop"))])
+
+
 def test_both_files_hold_the_same_network_as_the_model_loads(models):
     m, d = models["sphere_dropping"]
     back = CausalModel.load(d)
