@@ -33,7 +33,7 @@ tabulate:
   # Rows buffered per Parquet row group: bounds memory whatever the number of trials.
   batch_rows: 65536
 learn:
-  # Per task; keys (all optional): bins, labels, algorithm (gs|pc), alpha, orient, required,
+  # Per task; keys (all optional): bins, labels, algorithm (gs|pc), alpha, knowledge, orient, required,
   # forbidden, estimator (mle|bdeu), ess, cv {folds, seed}, missing (fail|drop), batch_size.
   tasks:
     cube_stacking:

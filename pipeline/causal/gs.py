@@ -32,8 +32,12 @@ does, the reverse of a required arc is forbidden).
    their tests (stable), each skipped if an arc of it is already directed the other way or
    if it would close a directed cycle.
 5. Propagation (`cpdag.backend(fix = TRUE)`: the directed arcs are kept, then step 3 of
-   cpdag.c, Meek's rules): Meek's rules R1-R4 direct what they imply; then params' `orient`
-   list directs what is left, and the rules run again.
+   cpdag.c, Meek's rules: prevent_additional_vstructures R1, prevent_cycles R2,
+   prevent_conflicts R3, prevent_chains R4): here the textbook R1-R4 direct what they imply
+   (cpdag.c adds guards that leave an arc undirected where a rule would close a cycle or
+   both directions would make a new collider, which a PDAG from steps 1-4 should not
+   reach; not ported). Then params' `orient` list directs what is left, and the rules
+   run again.
 
 0. Deterministic children first: a node that is a function of another in the training data
    (every state of X seen with a single state of Y, e.g. contCurvature of contType in
