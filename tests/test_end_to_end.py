@@ -170,9 +170,12 @@ def test_two_fresh_clones_write_the_same_dvc_lock(second_clone):
     assert a == b, "dvc.lock differs between two clones: " + "; ".join(
         f"{x.strip()} != {y.strip()}" for x, y in zip(a.splitlines(), b.splitlines()) if x != y
     )[:2000]
-    # nothing else in the tree changed: provenance went to git-ignored side logs
-    status = _run(["git", "status", "--porcelain"], second).split("\n")
-    assert [line for line in status if line.strip()] == [" M dvc.lock"]
+    # no new file shows in git: provenance went to git-ignored side logs; what changed is
+    # the lock and the committed metrics and plots (other params than the committed run's)
+    status = [line for line in _run(["git", "status", "--porcelain"], second).split("\n") if line.strip()]
+    assert " M dvc.lock" in status
+    assert all(line.startswith(" M ") and (line[3:] == "dvc.lock" or line[3:].startswith(("metrics/", "plots/")))
+               for line in status), status
     for w in (first, second):
         side = json.loads((w / "recordings/sim/cube_stacking.provenance.json").read_text())
         assert side["stage"] == "simulate" and side["git_commit"] and side["created_utc"] and side["seconds"] >= 0
