@@ -32,8 +32,12 @@ does, the reverse of a required arc is forbidden).
    their tests (stable), each skipped if an arc of it is already directed the other way or
    if it would close a directed cycle.
 5. Propagation (`cpdag.backend(fix = TRUE)`: the directed arcs are kept, then step 3 of
-   cpdag.c, Meek's rules): Meek's rules R1-R4 direct what they imply; then params' `orient`
-   list directs what is left, and the rules run again.
+   cpdag.c, Meek's rules: prevent_additional_vstructures R1, prevent_cycles R2,
+   prevent_conflicts R3, prevent_chains R4): here the textbook R1-R4 direct what they imply
+   (cpdag.c adds guards that leave an arc undirected where a rule would close a cycle or
+   both directions would make a new collider, which a PDAG from steps 1-4 should not
+   reach; not ported). Then params' `orient` list directs what is left, and the rules
+   run again.
 
 0. Deterministic children first: a node that is a function of another in the training data
    (every state of X seen with a single state of Y, e.g. a curvature class of a container
@@ -214,12 +218,16 @@ def grow_shrink(marginals: Marginals, nodes: list[str], knowledge: Knowledge, al
     nbrs = symmetric({x: neighbourhood(t, x, mbs, white[x], forbidden) for x in nodes}, nodes)
     adjacent = {frozenset((x, y)) for x in nodes for y in nbrs[x]}
     s = orient(nodes, adjacent, {}, knowledge, detect=vstructure_test(t, mbs))
-    s.removed = [
-        (x, y) for i, x in enumerate(nodes) for y in nodes[i + 1 :]
-        if y in mbs[x] and (x, y) in forbidden and (y, x) in forbidden and frozenset((x, y)) not in required
-    ]
     s.markov_blankets = mbs
     s.n_tests = len(t.cache)
+    # Reported only (bnlearn never tests them): pairs with both arcs forbidden that the
+    # neighbour test would have kept, i.e. edges the data shows and knowledge removed.
+    s.removed = [
+        (x, y) for i, x in enumerate(nodes) for y in nodes[i + 1 :]
+        if y in mbs[x] and (x, y) in forbidden and (y, x) in forbidden
+        and not any(all_subsets_test(t, a, b, smaller([z for z in mbs[a] if z != b], [z for z in mbs[b] if z != a]))[0]
+                    for a, b in ((x, y), (y, x)))
+    ]
     return s
 
 
