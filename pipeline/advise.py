@@ -134,6 +134,7 @@ class Advisor:
         max_changes: int = 8,
         max_nodes: int = 20000,
         priority: tuple[str, ...] | list[str] = (),
+        cache: bool = True,
     ):
         if not 0.0 < epsilon < 1.0:
             raise ValueError(f"epsilon must be in (0, 1), got {epsilon}")
@@ -153,6 +154,8 @@ class Advisor:
             priority=tuple(priority),
         )
         self.actions_ = action_of(self.spec_)
+        # cache=False asks the model at every search node (a baseline for benchmarks).
+        self.cache = cache
         self._explainers: dict[tuple[str, ...], Explainer] = {}
         self._parents = list(model.parents(model.outcome))
 
@@ -162,7 +165,7 @@ class Advisor:
         if ex is None:
             from dataclasses import replace
 
-            ex = Explainer(self.model_, replace(self.settings_, fixed=fixed))
+            ex = Explainer(self.model_, replace(self.settings_, fixed=fixed), cache=self.cache)
             self._explainers[fixed] = ex
         return ex
 

@@ -42,11 +42,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def make_handler(service):
-    import json
-
     class Handler(BaseHTTPRequestHandler):
         protocol_version = "HTTP/1.1"
         server_version = "whyfail-serve"
+        # Headers and body are two writes: without TCP_NODELAY the second waits for the
+        # client's delayed ACK (~40 ms a request on keep-alive connections).
+        disable_nagle_algorithm = True
 
         def _send(self, status: int, obj: dict, close: bool = False) -> None:
             from pipeline.explain.records import record_json
@@ -87,7 +88,6 @@ def make_handler(service):
         def log_message(self, fmt: str, *args) -> None:  # per-request lines only with -v
             log.debug("%s " + fmt, self.address_string(), *args)
 
-    _ = json
     return Handler
 
 
