@@ -66,29 +66,50 @@ def run_planned(sim, k: int, seed: int):
 
 
 def run_advised(sim, advisor, k: int, seed: int, planned, ok_plan: bool, scene_module: Any) -> Episode:
-    """Episode k with the advisor consulted on the planned episode's values; the advised plan is
-    simulated with the planned episode's stream when it changed anything."""
+    """Episode k with the advisor consulted before each action, in action order.
+
+    Before action a the history is the values of the earlier actions' variables and the plan
+    the values of action a's, both read from the latest run of the episode (measured ones
+    included); a change is realized in the scene and the episode re-run with its own stream,
+    so what precedes action a is the same in every run (time orders the causes). A
+    single-action task is consulted once. Episode fields: P and decision of the first
+    action, the variables changed over all actions, P and support of the last change."""
     from pipeline.advise import change_size
     from pipeline.explain.closed_loop import realize
 
     spec = sim.spec
-    model_values = {v.name: planned.values[v.name] for v in spec.model_variables if v.name in planned.values}
-    a = advisor.advise(model_values)
-    ok_adv, realizable = ok_plan, True
-    if a.changed:
-        new = realize(
-            spec, advisor.model_.intervals, planned.values, a.advised_intervals, a.changed, "nearest", None,
-            scene_module, margin=advisor.margin,
-        )
-        if new is None:
+    goal = set(spec.outcome.goal)
+    names = [v.name for v in spec.model_variables]
+    res, ok = planned, ok_plan
+    first = None
+    changed: list[str] = []
+    change: dict[str, float] = {}
+    realizable = True
+    last = None
+    for action in sorted(set(advisor.actions_.values())):
+        hist = {v: res.values[v] for v in names if advisor.actions_[v] < action and v in res.values}
+        plan = {v: res.values[v] for v in names if advisor.actions_[v] == action and v in res.values}
+        if not plan:
+            continue
+        a = advisor.advise(plan, hist)
+        first = first or a
+        if not a.changed:
+            continue
+        changed += [v for v in a.changed if v not in changed]
+        last = a
+        new = realize(spec, advisor.model_.intervals, res.values, a.advised_intervals, a.changed, "nearest", None,
+                      scene_module, margin=advisor.margin)
+        if new is None:  # the action is executed as planned
             realizable = False
-        else:
-            _, rng2 = plan_of(spec, seed, k)
-            ok_adv = bool(sim.run_trial(new, rng2, record=False).outcome) in set(spec.outcome.goal)
+            continue
+        _, rng = plan_of(spec, seed, k)
+        res = sim.run_trial(new, rng, record=False)
+        ok = bool(res.outcome) in goal
+        change.update(change_size(a))
     return Episode(
-        k=k, success_planned=ok_plan, success_advised=ok_adv, p_planned=a.p_success, correct=a.correct,
-        found=a.found, realizable=realizable, changed=tuple(a.changed), p_advised=a.p_advised,
-        support_advised=a.support_advised, change=change_size(a),
+        k=k, success_planned=ok_plan, success_advised=ok, p_planned=first.p_success, correct=first.correct,
+        found=first.found, realizable=realizable, changed=tuple(changed), p_advised=(last or first).p_advised,
+        support_advised=(last or first).support_advised, change=change,
     )
 
 

@@ -155,3 +155,37 @@ def test_cli_prevent_writes_only_its_out_file_and_keeps_other_tasks(cube_model_d
     assert set(cube) == {"advisor", "seed", "default"} and cube["default"]["episodes"] == 30
     assert cube["advisor"] == {"epsilon": 0.8, "margin": 0.5, "min_support": 5}
     assert sorted(p.name for p in tmp_path.rglob("*") if p.is_file()) == ["params.yaml", "prevention.json"]
+
+
+class Recording:
+    """An Advisor proxy that records every consultation."""
+
+    def __init__(self, advisor):
+        self.a, self.calls = advisor, []
+        self.actions_, self.model_, self.margin = advisor.actions_, advisor.model_, advisor.margin
+
+    def advise(self, plan, history=None):
+        out = self.a.advise(plan, history)
+        self.calls.append((dict(plan), dict(history or {}), out))
+        return out
+
+
+def test_a_multi_action_task_is_advised_action_by_action_with_the_measured_history(cube_model_dir):
+    from pipeline.causal.model import CausalModel
+    from pipeline.cli.predict import Params, make_advisor
+    from pipeline.prevent import run_episodes
+    from pipeline.sim import resolve_profile
+    from tests.test_advise import two_action_spec
+
+    spec = two_action_spec()  # xOff is action 0; yOff, dropOff and the colours action 1
+    # Epsilon 0.3: P(onTop | xOff) marginalizes the later action (about 0.45 at the centre).
+    adv = Recording(make_advisor(CausalModel.load(cube_model_dir, spec=spec), Params(epsilon=0.3, min_support=5)))
+    eps = run_episodes(spec, adv, resolve_profile("default", spec.name), range(16), 1000)
+    assert len(adv.calls) == 32
+    for (p0, h0, a0), (p1, h1, a1), e in zip(adv.calls[::2], adv.calls[1::2], eps):
+        assert set(p0) == {"xOff"} and h0 == {}
+        assert set(p1) == {"yOff", "dropOff", "colorUp", "colorDown"}
+        # The history of action 1 is what action 0 executed: its advice (or its plan).
+        assert h1 == {"xOff": a0.advised["xOff"]} and "xOff" not in a1.changed
+        assert set(e.changed) == set(a0.changed) | set(a1.changed)
+    assert any(a.changed for _, _, a in adv.calls[::2]) and any(a.changed for _, _, a in adv.calls[1::2])
