@@ -189,3 +189,18 @@ def test_a_multi_action_task_is_advised_action_by_action_with_the_measured_histo
         assert h1 == {"xOff": a0.advised["xOff"]} and "xOff" not in a1.changed
         assert set(e.changed) == set(a0.changed) | set(a1.changed)
     assert any(a.changed for _, _, a in adv.calls[::2]) and any(a.changed for _, _, a in adv.calls[1::2])
+
+
+def test_cli_prevent_is_the_same_whatever_the_workers(cube_model_dir, tmp_path, capsys):
+    from pipeline.cli import main
+
+    params = tmp_path / "params.yaml"
+    params.write_text("prevent:\n  episodes: {cube_stacking: 15}\n  resamples: 50\nadvise:\n  min_support: 5\n")
+    outs = []
+    for w in (1, 2):
+        out = tmp_path / f"w{w}.json"
+        assert main(["prevent", str(cube_model_dir), "--out", str(out), "--params", str(params), "--workers", str(w)]) == 0
+        outs.append(out.read_bytes())
+    assert outs[0] == outs[1]
+    got = json.loads(outs[0])["cube_stacking"]
+    assert set(got) == {"advisor", "seed", "default", "reality-gap"}

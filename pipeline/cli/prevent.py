@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import time
 from pathlib import Path
 from typing import Any
@@ -49,6 +50,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default=METRICS_FILE,
                         help=f"metrics file (default {METRICS_FILE}); other tasks' entries in it are kept")
     parser.add_argument("--episodes", type=int, help="episodes per task (overrides the params)")
+    parser.add_argument("--workers", type=int, default=0,
+                        help="processes running (task, profile) jobs in parallel (0: all cores); results do not depend on it")
 
 
 def _merge(path: Path, metrics: dict[str, Any]) -> dict[str, Any]:
@@ -67,45 +70,67 @@ def _merge(path: Path, metrics: dict[str, Any]) -> dict[str, Any]:
 
 def run(args: argparse.Namespace, params: Params) -> int:
     from pipeline.atomic import write_text
-    from pipeline.cli.explain import load_model
+    from pipeline.cli.explain import load_model, model_dir
     from pipeline.cli.predict import Params as AdviseParams, make_advisor
     from pipeline.errors import ParamsError
     from pipeline.params import load_section
-    from pipeline.prevent import prevention_metrics, run_episodes
     from pipeline.sim import resolve_profile
     from pipeline.tasks import list_tasks
 
     adv_params = load_section(args.params, "advise", AdviseParams) if args.params else AdviseParams()
     if args.episodes is not None and args.episodes < 1:
         raise ParamsError(f"--episodes {args.episodes}: must be at least 1")
+    if args.workers < 0:
+        raise ParamsError(f"--workers {args.workers}: must be 0 (all cores) or more")
     metrics: dict[str, Any] = {}
+    jobs = []
     for place in args.targets or list_tasks():
         m = load_model(place)
         spec = m.spec
         n = args.episodes if args.episodes is not None else params.episodes.get(spec.name)
         if n is None:
             raise ParamsError(f"prevent.episodes has no entry for task {spec.name!r}")
-        advisor = make_advisor(m, adv_params)
-        out: dict[str, Any] = {"advisor": {"epsilon": adv_params.epsilon, "margin": adv_params.margin,
-                                           "min_support": adv_params.min_support}, "seed": params.seed}
+        make_advisor(m, adv_params)  # checks the params against the spec before any work
+        metrics[spec.name] = {"advisor": {"epsilon": adv_params.epsilon, "margin": adv_params.margin,
+                                          "min_support": adv_params.min_support}, "seed": params.seed}
         for profile in params.profiles:
-            physics = resolve_profile(profile, spec.name)
-            t0 = time.perf_counter()
-            eps = run_episodes(spec, advisor, physics, range(n), params.seed)
-            fig = prevention_metrics(eps, params.thin_support, params.resamples, params.bootstrap_seed, params.level)
-            out[profile] = fig
-            lo, hi = fig["error_reduction_interval"]
-            log.info(
-                "%s, %s physics: %d episodes, failures %d planned -> %d advised, error reduction %s [%s, %s], "
-                "%.1f %% changed, left alone succeed %.1f %% (%.1f s)",
-                spec.name, profile, n, fig["failures_planned"], fig["failures_advised"], _pct(fig["error_reduction"]),
-                _pct(lo), _pct(hi), 100 * (fig["changed_share"] or 0), 100 * (fig["success_rate_left_alone"] or 0),
-                time.perf_counter() - t0,
-            )
-        metrics[spec.name] = out
+            resolve_profile(profile, spec.name)  # unknown profile: an error now
+            jobs.append((str(model_dir(place)), spec.name, profile, n))
+    workers = min(len(jobs), args.workers or os.cpu_count() or 1)
+    t0 = time.perf_counter()
+    if workers <= 1:
+        results = [_job(j, adv_params, params) for j in jobs]
+    else:
+        import concurrent.futures as cf
+        import multiprocessing as mp
+
+        with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+            results = list(pool.map(_job, jobs, [adv_params] * len(jobs), [params] * len(jobs)))
+    for (_, task, profile, n), fig in zip(jobs, results):
+        metrics[task][profile] = fig
+        lo, hi = fig["error_reduction_interval"]
+        log.info(
+            "%s, %s physics: %d episodes, failures %d planned -> %d advised, error reduction %s [%s, %s], "
+            "%.1f %% changed, left alone succeed %.1f %%",
+            task, profile, n, fig["failures_planned"], fig["failures_advised"], _pct(fig["error_reduction"]),
+            _pct(lo), _pct(hi), 100 * (fig["changed_share"] or 0), 100 * (fig["success_rate_left_alone"] or 0),
+        )
+    log.info("%d jobs on %d worker(s) in %.1f s", len(jobs), workers, time.perf_counter() - t0)
     path = Path(args.out)
     write_text(path, json.dumps(_merge(path, metrics), indent=2, sort_keys=True) + "\n")
     return 0
+
+
+def _job(job: tuple[str, str, str, int], adv_params, params: Params) -> dict[str, Any]:
+    """One (model folder, task, profile, episodes) job: its figures (runs in a worker)."""
+    from pipeline.cli.predict import make_advisor
+    from pipeline.prevent import prevention_metrics, run_episodes
+    from pipeline.sim import resolve_profile
+
+    model, task, profile, n = job
+    advisor = make_advisor(model, adv_params)
+    episodes = run_episodes(advisor.spec_, advisor, resolve_profile(profile, task), range(n), params.seed)
+    return prevention_metrics(episodes, params.thin_support, params.resamples, params.bootstrap_seed, params.level)
 
 
 def _pct(x: float | None) -> str:
