@@ -30,8 +30,10 @@ fastest):
 trials), scored by the binomial deviance of the held-out configurations' trials (a proper
 score; `cv_loss: abs`, the mean |P - k/n| of the sim2real figure, is the alternative);
 then `ess` by leave-one-trial-out with that recalibration, scored by the Brier score (the
-recalibration is fitted once on all the given trials for this step). Each picks by the one-standard-error rule: the strongest prior (the largest `l2`,
-the largest `ess`) whose CV error is within one standard error of the best one's; the grids
+recalibration is fitted once on all the given trials for this step). Each picks by the
+one-standard-error rule: the strongest prior (the largest `l2`,
+the largest `ess`) whose CV loss exceeds the best one's by at most one standard error of
+the paired differences (per held-out configuration or trial); the grids
 include "off" (the simulation's values), so adaptation that does not clearly help is not
 chosen.
 With fewer than `min_cv_points` configurations the defaults are used.
@@ -335,12 +337,18 @@ def select_settings(prior: Prior, counts: RealCounts, settings: AdaptSettings) -
 
 
 def _one_se(candidates: list, losses: list[np.ndarray]) -> tuple[Any, dict[str, float]]:
-    """The first candidate (strongest prior first) whose mean loss is within one standard
-    error (of the best candidate's losses) of the best mean; and every mean, by label."""
+    """The first candidate (strongest prior first) whose mean loss exceeds the best mean by
+    at most one standard error of the paired differences (candidate - best, per held-out
+    unit); and every mean, by label."""
     means = [float(np.mean(x)) for x in losses]
     b = int(np.argmin(means))
-    se = float(np.std(losses[b], ddof=1) / math.sqrt(losses[b].size)) if losses[b].size > 1 else 0.0
-    pick = next(i for i, m in enumerate(means) if m <= means[b] + se + 1e-12)
+
+    def within(i: int) -> bool:
+        d = losses[i] - losses[b]
+        se = float(np.std(d, ddof=1) / math.sqrt(d.size)) if d.size > 1 else 0.0
+        return float(np.mean(d)) <= se + 1e-12
+
+    pick = next(i for i in range(len(means)) if within(i))
     return candidates[pick], {_label(c): round(m, 6) for c, m in zip(candidates, means)}
 
 

@@ -134,6 +134,10 @@ def test_one_standard_error_rule_prefers_the_stronger_prior():
     # Exactly one se worse still counts as within.
     pick, _ = adapt._one_se([None, 1.0], [np.array([0.25, 0.25]), np.array([0.15, 0.25])])
     assert pick is None
+    # The standard error is of the paired differences: better on every held-out unit wins,
+    # although the losses themselves spread widely.
+    pick, _ = adapt._one_se([None, 1.0], [np.array([0.5, 0.3]), np.array([0.45, 0.25])])
+    assert pick == 1.0
 
 
 def test_features_scale_the_trained_range_to_plus_minus_one(case):
@@ -153,6 +157,13 @@ def test_features_scale_the_trained_range_to_plus_minus_one(case):
 # --- planted truth ------------------------------------------------------------------------------
 
 
+def box_truth(model, states: dict) -> float:
+    """The planted robot's P averaged uniformly over a configuration's intervals."""
+    rng = np.random.default_rng(0)
+    draws = {v: rng.uniform(*model.intervals[v].bounds(model.states(v).index(s)), 4000) for v, s in states.items()}
+    return float(np.mean(p_real(draws["xOff"], draws["yOff"], draws["dropOff"])))
+
+
 def test_adaptation_recovers_the_planted_robot(case):
     model = CausalModel.load(case / "model")
     real = pd.read_parquet(case / "tiago.parquet")
@@ -160,22 +171,22 @@ def test_adaptation_recovers_the_planted_robot(case):
     m = res.model
     # The robot is worse with height: the recalibration's dropOff term is negative.
     assert res.report["recalibration"]["dropOff"] < -0.1
-    # At every real point the adapted P is closer to the planted robot than the simulation's.
+    # Over the configurations of the real points the adapted P is much closer to the planted
+    # robot (its P averaged over the configuration's box) than the simulation's.
     err_sim, err_adapted = [], []
     for x, y, d in POINTS:
         states, _ = model.to_states({"xOff": x, "yOff": y, "dropOff": d})
-        truth = float(p_real(x, y, d))
+        truth = box_truth(model, states)
         err_sim.append(abs(model.p_goal(states) - truth))
         err_adapted.append(abs(m.p_goal(states) - truth))
-    assert np.mean(err_adapted) < 0.7 * np.mean(err_sim)
+    assert np.mean(err_adapted) < 0.6 * np.mean(err_sim)
     # It carries to configurations without real trials (negative offsets were never run).
-    unseen = [(-0.02, -0.01, d * CM) for d in (2.0, 5.0, 8.0)]
     gain = []
-    for x, y, d in unseen:
+    for x, y, d in [(-0.02, -0.01, d * CM) for d in (2.0, 5.0, 8.0)]:
         states, _ = model.to_states({"xOff": x, "yOff": y, "dropOff": d})
-        truth = float(p_real(x, y, d))
+        truth = box_truth(model, states)
         gain.append(abs(model.p_goal(states) - truth) - abs(m.p_goal(states) - truth))
-    assert np.mean(gain) > 0
+    assert np.mean(gain) > 0.02
 
 
 def test_adapted_model_has_the_learned_format_and_loads(case, tmp_path, capsys):
@@ -267,12 +278,21 @@ def test_structure_warning_for_an_arc_the_real_data_contradicts(case):
     assert any("contradict the absence of colorUp -> onTop" in w for w in res.warnings)
     # The structure is not changed.
     assert res.model.edges == model.edges
-    # With the planted robot (colours without effect) no such warning.
+    # With the planted robot (colours without effect) the test is far from that.
     plain = adapt.adapt(model, pd.read_parquet(case / "tiago.parquet"), "tiago", adapt.AdaptSettings(), "sheet")
-    assert not any("colorUp" in w for w in plain.warnings)
+    tests = {t["arc"]: t for t in plain.model.adaptation["adaptation"]["structure_tests"]}
+    assert tests["colorUp -> onTop"]["p_value"] > 1e-3
+    # The arcs the planted robot has are shown by its trials (no warning about them).
+    assert tests["dropOff -> onTop"]["in_model"] and tests["dropOff -> onTop"]["p_value"] < 0.05
+    assert not any("dropOff -> onTop" in w for w in plain.warnings)
 
 
 # --- honest scoring in sim2real -------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def scores(case):
+    return _scores(case)
 
 
 def _scores(case, curve_repeats=2):
@@ -284,8 +304,8 @@ def _scores(case, curve_repeats=2):
                                                          0.95, 3, curve_repeats)
 
 
-def test_no_scored_trial_adapted_the_model_that_scored_it(case):
-    model, trials, res, sc = _scores(case)
+def test_no_scored_trial_adapted_the_model_that_scored_it(scores):
+    model, trials, res, sc = scores
     real = trials[trials["source"] == "real"]
     by_robot = {r: set(g["trial_id"]) for r, g in real.groupby("robot")}
     schemes = {f.scheme for f in sc.folds}
@@ -308,8 +328,8 @@ def test_no_scored_trial_adapted_the_model_that_scored_it(case):
         assert sorted(int(t.split("-")[1]) % 5 for t in f.adapt_trial_ids) == sorted([0, 1, 2] * len(POINTS))
 
 
-def test_adapted_scores_beat_simulation_on_the_planted_robot(case):
-    model, trials, res, sc = _scores(case)
+def test_adapted_scores_beat_simulation_on_the_planted_robot(scores):
+    model, trials, res, sc = scores
     for robot in ("tiago", "ur3"):
         lo = sc.summary[robot]["leave_one_point_out"]
         assert lo["sim_only"] == pytest.approx(res.summary["accuracy"][robot]["value"], abs=1e-6)
@@ -329,11 +349,11 @@ def test_adapted_scores_beat_simulation_on_the_planted_robot(case):
     assert got == pytest.approx(want)
 
 
-def test_learning_curve_sizes_and_rows(case):
+def test_learning_curve_sizes_and_rows(scores):
     assert sim2real.curve_sizes(36) == [1, 2, 4, 8, 16, 32, 35]
     assert sim2real.curve_sizes(3) == [1, 2]
     assert sim2real.curve_sizes(9) == [1, 2, 4, 8]
-    _, _, _, sc = _scores(case, curve_repeats=2)
+    _, _, _, sc = scores
     c = sc.curve
     assert sorted(set(c["points_adapted"])) == [1, 2, 4, 8, 16, 32, 35]
     assert (c.groupby(["robot", "points_adapted"]).size() == 2).all()
