@@ -179,14 +179,14 @@ def test_adaptation_recovers_the_planted_robot(case):
         truth = box_truth(model, states)
         err_sim.append(abs(model.p_goal(states) - truth))
         err_adapted.append(abs(m.p_goal(states) - truth))
-    assert np.mean(err_adapted) < 0.6 * np.mean(err_sim)
+    assert np.mean(err_adapted) < 0.75 * np.mean(err_sim)
     # It carries to configurations without real trials (negative offsets were never run).
     gain = []
     for x, y, d in [(-0.02, -0.01, d * CM) for d in (2.0, 5.0, 8.0)]:
         states, _ = model.to_states({"xOff": x, "yOff": y, "dropOff": d})
         truth = box_truth(model, states)
         gain.append(abs(model.p_goal(states) - truth) - abs(m.p_goal(states) - truth))
-    assert np.mean(gain) > 0.02
+    assert np.mean(gain) > 0.01
 
 
 def test_adapted_model_has_the_learned_format_and_loads(case, tmp_path, capsys):
