@@ -7,16 +7,22 @@ measured variable such as contSize, the model's trained range), a categorical on
 categories. Each interval of the model is represented by the grid value nearest its
 midpoint, so a candidate is one parent configuration c of the outcome, at that grid point.
 
-Score of c (the expected reduction of the posterior variance of P_real(c), weighted by how
-often plans land there):
+Score: the expected reduction, from m more trials, of the posterior variance of P_real
+weighted by how often plans land on each configuration (w(c) = P(parents = c) under the
+model's joint distribution, the simulation's distribution of plans). Two parts:
 
-    score(c) = w(c) * P(c)(1 - P(c)) * (1 / (a_c + 1) - 1 / (a_c + m + 1))
+- where the trials are run (the Dirichlet update): w(c) P(c)(1 - P(c)) (1/(a_c + 1) -
+  1/(a_c + m + 1)), with P(c) the model's P(goal | c) and a_c = ess + n_c the Beta
+  posterior's strength (n_c real trials already at c);
+- everywhere else, through the recalibration (pipeline/adapt.py): its Laplace posterior
+  has precision H = l2 I + sum_c n_c g_c x_c x_c^T (x_c the recalibration's design row,
+  g_c = P(c)(1 - P(c))), and the delta method gives Var P(c') ~ g_c'^2 x_c'^T H^-1 x_c'.
+  m trials at c add m g_c x_c x_c^T to H; the plan-weighted reduction is
+  m g_c sum_c' w(c') g_c'^2 (x_c'^T H^-1 x_c)^2 / (1 + m g_c x_c^T H^-1 x_c).
 
-with P(c) the adapted model's P(goal | c), a_c = ess + n_c the Beta posterior's strength
-(ess the adaptation's prior strength, n_c the real trials already at c), m the trials that
-will be run there, and w(c) = P(parents = c) under the model's joint distribution (the
-simulation's distribution of plans). The N highest-scoring configurations are suggested
-(ties: configuration order).
+Points are chosen greedily: the best configuration, then H and n_c are updated as if its
+trials were run, and so on, N times (ties: configuration order). So the points spread over
+the plans' range instead of piling up where P is nearest 0.5.
 
 Pure logic: a model in, a DataFrame of points and an operator sheet's rows out.
 """
@@ -124,26 +130,58 @@ def prior_strength(model, default_ess: float, ess_grid) -> float:
     return float(ad["ess"])
 
 
-def suggest_points(model, budget: int, steps: Mapping[str, float], trials_per_point: int, ess: float) -> pd.DataFrame:
-    """The `budget` best points: one row each with the config's states, grid values, P,
-    the posterior strength, plan weight and score, best first."""
+def prior_penalty(model, l2_grid) -> float:
+    """The recalibration's penalty behind the score: the adaptation's chosen l2; "off" (no
+    recalibration) counts as the largest finite grid value; a simulation model: the median
+    of the finite grid values."""
+    finite = sorted(float(v) for v in l2_grid if v is not None) or [3.0]
+    ad = (model.adaptation or {}).get("adaptation")
+    if not ad:
+        return finite[len(finite) // 2]
+    return finite[-1] if ad.get("l2") is None else float(ad["l2"])
+
+
+def suggest_points(model, budget: int, steps: Mapping[str, float], trials_per_point: int, ess: float,
+                   l2: float = 3.0) -> pd.DataFrame:
+    """The `budget` points chosen greedily (see the module docstring): one row each with the
+    config's states, grid values, P, real trials, posterior strength, plan weight and the
+    score when it was chosen, in the order chosen."""
+    from pipeline.adapt import prior_of
+
     if budget < 1:
         raise ParamsError(f"suggest: budget must be at least 1, got {budget}")
     parents, p_goal = model.outcome_cpt()
     p = np.asarray(p_goal, np.float64).reshape(-1)
     w = plan_weights(model)
     n = real_trials_per_config(model)
-    rows = []
-    for c in candidates(model, steps):
-        a = ess + n[c.config]
-        gain = p[c.config] * (1 - p[c.config]) * (1.0 / (a + 1.0) - 1.0 / (a + trials_per_point + 1.0))
-        rows.append({"config": c.config, **{f"{k}_interval": s for k, s in c.states.items()}, **c.values,
-                     "p": p[c.config], "real_trials": int(n[c.config]), "posterior_strength": a,
-                     "plan_weight": w[c.config], "score": w[c.config] * gain})
-    if not rows:
+    X = prior_of(model).design()
+    g = p * (1.0 - p)
+    H = l2 * np.eye(X.shape[1]) + (X * (n * g)[:, None]).T @ X
+    cands = candidates(model, steps)
+    if not cands:
         raise ParamsError("suggest: no grid point falls inside the model's intervals; use a finer --grid")
-    table = pd.DataFrame(rows).sort_values(["score", "config"], ascending=[False, True], kind="stable")
-    return table.head(budget).reset_index(drop=True)
+    idx = np.array([c.config for c in cands])
+    m = float(trials_per_point)
+    taken = np.zeros(len(cands), bool)
+    rows = []
+    for _ in range(min(budget, len(cands))):
+        Hinv = np.linalg.inv(H)
+        B = X @ Hinv @ X[idx].T  # (q, candidates): x_c'^T H^-1 x_c
+        s_c = m * g[idx]
+        spread = (w * g ** 2) @ (B ** 2)
+        global_gain = s_c * spread / (1.0 + s_c * B[idx, np.arange(idx.size)])
+        a = ess + n[idx]
+        local_gain = w[idx] * g[idx] * (1.0 / (a + 1.0) - 1.0 / (a + m + 1.0))
+        score = np.where(taken, -np.inf, global_gain + local_gain)
+        j = int(np.argmax(score))  # first maximum: configuration order
+        c = cands[j]
+        rows.append({"config": c.config, **{f"{k}_interval": st for k, st in c.states.items()}, **c.values,
+                     "p": p[c.config], "real_trials": int(n[c.config]), "posterior_strength": float(a[j]),
+                     "plan_weight": w[c.config], "score": float(score[j])})
+        taken[j] = True
+        H = H + s_c[j] * np.outer(X[c.config], X[c.config])
+        n[c.config] += m
+    return pd.DataFrame(rows)
 
 
 def sheet_rows(model, points: pd.DataFrame, robot: str, trials_per_point: int, operator: str,

@@ -55,22 +55,42 @@ def test_plan_weights_are_the_parents_marginal(planted):
     assert w[37] == pytest.approx(want)
 
 
-def test_score_prefers_uncertain_configurations_without_trials(planted):
+def test_score_is_the_expected_variance_reduction_greedy(planted):
     m = CausalModel.load(planted / "model")
-    pts = suggest.suggest_points(m, 5, {"xOff": 0.005, "yOff": 0.005, "dropOff": 0.005}, 5, 10.0)
-    assert len(pts) == 5 and list(pts["score"]) == sorted(pts["score"], reverse=True)
-    # Hand-worked score of the best: w * P(1-P) * (1/(a+1) - 1/(a+6)), a = 10.
+    steps = {"xOff": 0.005, "yOff": 0.005, "dropOff": 0.005}
+    pts = suggest.suggest_points(m, 5, steps, 5, 10.0, 3.0)
+    assert len(pts) == 5 and pts["config"].is_unique
+    # The first pick's score, recomputed by brute force: the plan-weighted delta-method
+    # variance before minus after adding 5 trials there, plus the Dirichlet part (a = 10).
+    parents, table = m.outcome_cpt()
+    p = table.reshape(-1)
+    g = p * (1 - p)
+    w = suggest.plan_weights(m)
+    X = adapt.prior_of(m).design()
+    H = 3.0 * np.eye(X.shape[1])
+
+    def plan_variance(H):
+        return float(np.sum(w * g ** 2 * np.einsum("ij,jk,ik->i", X, np.linalg.inv(H), X)))
+
     r = pts.iloc[0]
-    assert r["score"] == pytest.approx(r["plan_weight"] * r["p"] * (1 - r["p"]) * (1 / 11 - 1 / 16))
-    # The configurations near P = 0.5 win over the near-certain ones.
-    assert (np.abs(pts["p"] - 0.5) < 0.2).all()
+    c = int(r["config"])
+    after = H + 5 * g[c] * np.outer(X[c], X[c])
+    want = plan_variance(H) - plan_variance(after) + w[c] * g[c] * (1 / 11 - 1 / 16)
+    assert r["score"] == pytest.approx(want, rel=1e-6)
+    # No other candidate scores higher at the first step.
+    for cand in suggest.candidates(m, steps)[::7]:
+        k = cand.config
+        other = plan_variance(H) - plan_variance(H + 5 * g[k] * np.outer(X[k], X[k])) + w[k] * g[k] * (1 / 11 - 1 / 16)
+        assert other <= want + 1e-12
+    # Greedy: once a point is chosen, the scores that follow are lower.
+    assert list(pts["score"]) == sorted(pts["score"], reverse=True)
     # Real trials already at a configuration lower its score: adapt there, then suggest again.
     best = {v: r[f"{v}_interval"] for v in ("xOff", "yOff", "dropOff")}
     rows = frame({"trial_id": [f"t{i}" for i in range(30)], "task": "cube_stacking", "source": "real",
                   "robot": "tiago", "xOff": r["xOff"], "yOff": r["yOff"], "dropOff": r["dropOff"],
                   "onTop": [i % 2 == 0 for i in range(30)]})
     res = adapt.adapt(m, rows, "tiago", adapt.AdaptSettings(), "rows")
-    again = suggest.suggest_points(res.model, 5, {"xOff": 0.005, "yOff": 0.005, "dropOff": 0.005}, 5, 10.0)
+    again = suggest.suggest_points(res.model, 5, steps, 5, 10.0, 3.0)
     assert best not in [{v: a[f"{v}_interval"] for v in ("xOff", "yOff", "dropOff")} for _, a in again.iterrows()]
 
 

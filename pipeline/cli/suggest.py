@@ -75,7 +75,8 @@ def run(args: argparse.Namespace, params: Params) -> int:
     tpp = args.trials_per_point or params.trials_per_point
     adapt_params = AdaptParams()
     ess = suggest.prior_strength(model, adapt_params.default_ess or 10.0, adapt_params.ess_grid)
-    points = suggest.suggest_points(model, args.budget, steps, tpp, ess)
+    l2 = suggest.prior_penalty(model, adapt_params.l2_grid)
+    points = suggest.suggest_points(model, args.budget, steps, tpp, ess, l2)
     if args.start:
         try:
             start = datetime.fromisoformat(args.start.replace("Z", "+00:00"))
