@@ -87,6 +87,41 @@ def main() -> None:
             ours.append(timed([sys.executable, "-c", WHYFAIL, "adapt", a.model, a.real, "--robot", a.robot,
                                "--out", f"{tmp}/adapted-{i}"], env))
             base.append(timed([sys.executable, "-c", BASELINE, a.model, a.trials, a.robot, f"{tmp}/base-{i}.xmlbif"], env))
+    # The kernels in this process (imports and file reading excluded): the adaptation with its
+    # cross-validation vs pgmpy's fit of every CPT on the discretized rows.
+    sys.path.insert(0, str(ROOT))
+    import pandas as pd
+
+    from pipeline import adapt as adapt_mod
+    from pipeline.causal.model import CausalModel
+    from pipeline.cli.adapt import read_real_trials
+
+    model = CausalModel.load(a.model)
+    real = read_real_trials(Path(a.real), model.spec)
+    k_ours, k_base = [], []
+    ns: dict = {}
+    exec(BASELINE.split("import pgmpy")[0].replace("model = CausalModel.load(sys.argv[1])", "")
+         .replace("trials = pd.read_parquet(sys.argv[2])", "").replace("robot = sys.argv[3]", ""),
+         {"np": __import__("numpy"), "pd": pd, "model": model, "trials": pd.read_parquet(a.trials), "robot": a.robot,
+          "sys": sys, "CausalModel": CausalModel}, ns)
+    import pgmpy
+    from pgmpy.models import DiscreteBayesianNetwork
+    from pgmpy.parameter_estimator import DiscreteBayesianEstimator
+
+    pgmpy.config.set_show_progress(False)
+    states = {v: model.states(v) for v in model.nodes}
+    for _ in range(a.rounds):
+        t0 = time.process_time()
+        adapt_mod.adapt(model, real, a.robot, adapt_mod.AdaptSettings(), a.real, a.model)
+        k_ours.append(time.process_time() - t0)
+        t0 = time.process_time()
+        bn = DiscreteBayesianNetwork()
+        bn.add_nodes_from(model.nodes)
+        bn.add_edges_from(model.edges)
+        bn.fit(ns["df"], estimator=DiscreteBayesianEstimator(prior_type="BDeu", equivalent_sample_size=10, state_names=states))
+        k_base.append(time.process_time() - t0)
+    ko, kb = statistics.median(k_ours), statistics.median(k_base)
+    print(f"kernels, CPU: adapt (CV + fit + structure tests) {ko:.3f} s; pgmpy fit {kb:.3f} s; ratio {kb / ko:.2f}")
     med = lambda xs, j: statistics.median(x[j] for x in xs)  # noqa: E731
     ow, oc, bw, bc = med(ours, 0), med(ours, 1), med(base, 0), med(base, 1)
     print(f"whyfail adapt end to end: {ow:.2f} s wall, {oc:.2f} CPU-s (median of {a.rounds})")
@@ -95,7 +130,8 @@ def main() -> None:
     print(json.dumps({"benchmark": "adapt", "model": a.model, "robot": a.robot, "rounds": a.rounds,
                       "whyfail_wall_s": round(ow, 3), "whyfail_cpu_s": round(oc, 3),
                       "pgmpy_refit_wall_s": round(bw, 3), "pgmpy_refit_cpu_s": round(bc, 3),
-                      "ratio_cpu": round(bc / oc, 3), "goal": "seconds, no slower than a from-scratch refit"}))
+                      "ratio_cpu": round(bc / oc, 3), "kernel_adapt_cpu_s": round(ko, 4),
+                      "kernel_pgmpy_fit_cpu_s": round(kb, 4), "kernel_ratio": round(kb / ko, 3), "goal": "seconds, no slower than a from-scratch refit"}))
 
 
 if __name__ == "__main__":

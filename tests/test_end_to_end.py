@@ -53,6 +53,7 @@ def _tiny_params(path: Path) -> None:
     p["explain"]["min_support"] = 3
     p["sim2real"]["sim_trials_per_point"] = 4
     p["sim2real"]["resamples"] = 100
+    p["sim2real"]["curve_repeats"] = 2
     p["review"]["failures"] = 3
     path.write_text(yaml.safe_dump(p, sort_keys=False))
 
@@ -81,6 +82,20 @@ def test_every_stage_ran(pipeline_run):
     for stage in ["simulate@cube_stacking", "simulate@sphere_dropping", "ingest", "tabulate@cube_stacking",
                   "learn@sphere_dropping", "explain", "sim2real", "review@sphere_dropping"]:
         assert f"Running stage '{stage}'" in log
+
+
+def test_adapted_models_load_and_sim2real_scores_them_held_out(pipeline_run):
+    work, log = pipeline_run
+    for task, robot in [("cube_stacking", "tiago"), ("cube_stacking", "ur3"), ("sphere_dropping", "tiago")]:
+        assert f"Running stage 'adapt@{task}-{robot}'" in log
+        m = CausalModel.load(work / "models" / f"{task}@{robot}")
+        assert m.adaptation["robot"] == robot and m.adaptation["adapted_from"] == f"models/{task}"
+    s2r = json.loads((work / "metrics/sim2real.json").read_text())
+    for task in TASKS:
+        for robot, e in s2r["tasks"][task]["adapted"].items():
+            assert {"leave_one_point_out", "split_by_iteration", "learning_curve"} <= set(e)
+        assert (work / f"metrics/adapt_curve_{task}.csv").stat().st_size > 0
+        assert (work / f"plots/adapt_curve_{task}.png").read_bytes()[:4] == b"\x89PNG"
 
 
 def test_recordings_hold_every_trial(pipeline_run):

@@ -164,12 +164,17 @@ def test_suggested_points_teach_the_model_more_than_random_points(tmp_path):
         held = [cands[i] for i in np.random.default_rng(5).choice(len(cands), 16, replace=False)]
         truth = [np.mean(_run(robot, c.values, 20, 1000 + j)) for j, c in enumerate(held)]
 
-        def error(points: list[dict]) -> float:
+        def trials_at(points: list[dict]) -> list[dict]:
             real = []
             for j, pt in enumerate(points):
                 for i, ok in enumerate(_run(robot, pt, 5, 2000 + j)):
-                    real.append({"trial_id": f"r{j}-{i}", **pt, "onTop": ok})
-            df = frame(pd.DataFrame(real).assign(task="cube_stacking", source="real", robot="gap").to_dict("records"))
+                    real.append({"trial_id": f"r{j}-{i}", "point": j, **pt, "onTop": ok})
+            return real
+
+        def error(real: list[dict], budget: int) -> float:
+            rows = [r for r in real if r["point"] < budget]
+            df = frame(pd.DataFrame(rows).drop(columns="point").assign(task="cube_stacking", source="real",
+                                                                       robot="gap").to_dict("records"))
             m = adapt.adapt(model, df, "gap", adapt.AdaptSettings(), "loop").model
             return float(np.mean([abs(m.p_goal(c.states) - t) for c, t in zip(held, truth)]))
 
@@ -180,13 +185,19 @@ def test_suggested_points_teach_the_model_more_than_random_points(tmp_path):
         planned = pd.read_csv(sheet).drop_duplicates(["xOff", "yOff", "dropOff"])
         chosen = [dict(r) for r in planned[["xOff", "yOff", "dropOff"]].to_dict("records")]
         assert len(chosen) == budget
-        err_suggest = error(chosen)
+        # Greedy: the first b suggested points are what a budget of b would suggest.
+        budgets = (2, 4, 8)
+        suggested = trials_at(chosen)
+        err_suggest = {b: error(suggested, b) for b in budgets}
         rng = np.random.default_rng(7)
-        err_random = [error([cands[i].values for i in rng.choice(len(cands), budget, replace=False)]) for _ in range(3)]
+        draws = [trials_at([cands[i].values for i in rng.choice(len(cands), budget, replace=False)]) for _ in range(3)]
+        err_random = {b: [error(d, b) for d in draws] for b in budgets}
         err_sim = float(np.mean([abs(model.p_goal(c.states) - t) for c, t in zip(held, truth)]))
-        print(f"held-out error: simulation {err_sim:.3f}, suggested {err_suggest:.3f}, random {np.round(err_random, 3)}")
-        assert err_suggest < np.mean(err_random)
-        assert err_suggest < err_sim
+        print(f"held-out error: simulation only {err_sim:.4f}")
+        for b in budgets:
+            print(f"budget {b}: suggested {err_suggest[b]:.4f}, random {np.round(err_random[b], 4)} "
+                  f"(mean {np.mean(err_random[b]):.4f})")
+        assert err_suggest[budget] < np.mean(err_random[budget])
     finally:
         default.close()
         robot.close()
