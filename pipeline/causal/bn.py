@@ -6,8 +6,12 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import pandas as pd
+
+if TYPE_CHECKING:  # annotations only: pandas costs a second to import
+    import pandas as pd
 
 from pipeline.errors import ModelError
 

@@ -14,10 +14,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import TYPE_CHECKING, Callable, Iterator
 
 import numpy as np
-import pandas as pd
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
@@ -28,6 +27,9 @@ from pipeline.causal.discretize import Intervals, exact_breaks, make_intervals
 from pipeline.causal.params import LearnParams
 from pipeline.errors import TableError
 from pipeline.tasks import TaskSpec, Variable
+
+if TYPE_CHECKING:  # annotations only: pandas costs a second to import
+    import pandas as pd
 
 BatchSource = Callable[[], Iterator[pa.RecordBatch]]
 
@@ -135,33 +137,80 @@ def _columns(spec: TaskSpec) -> list[_Column]:
     return cols
 
 
+# Arrow arrays become numpy arrays through their buffers: pyarrow's own conversions
+# (Array.to_numpy, a Python scalar in a compute call such as pc.equal(col, "sim")) import
+# pandas, a second of start-up that `whyfail learn` does not otherwise need.
+_NUMPY_TYPES = {
+    pa.int8(): np.int8, pa.int16(): np.int16, pa.int32(): np.int32, pa.int64(): np.int64,
+    pa.uint8(): np.uint8, pa.uint16(): np.uint16, pa.uint32(): np.uint32, pa.uint64(): np.uint64,
+    pa.float32(): np.float32, pa.float64(): np.float64,
+}
+
+
+def _bits(buf: pa.Buffer, offset: int, n: int) -> np.ndarray:
+    return np.unpackbits(np.frombuffer(buf, dtype=np.uint8), bitorder="little")[offset : offset + n].astype(bool)
+
+
+def _to_numpy(arr: pa.Array) -> tuple[np.ndarray, np.ndarray]:
+    """(values, null mask) of a boolean or fixed-width numeric array (values at nulls: 0)."""
+    n, off = len(arr), arr.offset
+    validity, data = arr.buffers()[:2]
+    null = ~_bits(validity, off, n) if arr.null_count and validity is not None else np.zeros(n, dtype=bool)
+    if pa.types.is_boolean(arr.type):
+        values = _bits(data, off, n)
+    else:
+        values = np.frombuffer(data, dtype=_NUMPY_TYPES[arr.type], count=off + n)[off:]
+    if null.any():
+        values = np.where(null, values.dtype.type(0), values)
+    return values, null
+
+
 def _sim_mask(batch: pa.RecordBatch) -> np.ndarray | None:
     """Which rows of `batch` are simulated (None: every row, the frame has no source column)."""
     if "source" not in batch.schema.names:  # an in-memory frame of sim rows only
         return None
-    return pc.fill_null(pc.equal(batch.column("source"), SIM), False).to_numpy(zero_copy_only=False)
+    col = batch.column("source")
+    if not pa.types.is_dictionary(col.type):
+        col = pc.dictionary_encode(col)
+    # Compared once per distinct value, then looked up by the dictionary indices.
+    is_sim = np.array([d == SIM for d in col.dictionary.to_pylist()] + [False], dtype=bool)
+    return is_sim[_indices(col.indices, len(col.dictionary))]
 
 
-def _category_codes(arr: pa.Array, states: list[str]) -> tuple[np.ndarray, np.ndarray, list[str]]:
-    """Codes in `states` (-1 unknown), the null mask, and the unknown values seen."""
+def _indices(idx: pa.Array, null_code: int) -> np.ndarray:
+    """Dictionary indices as int64, nulls as `null_code`."""
+    raw, null = _to_numpy(idx)
+    raw = raw.astype(np.int64)
+    raw[null] = null_code
+    return raw
+
+
+def _category_codes(arr: pa.Array, states: list[str], rows: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """Codes in `states` (-1 unknown), the null mask, and the unknown values seen, of `rows`."""
     if not pa.types.is_dictionary(arr.type):
         arr = pc.dictionary_encode(arr.cast(pa.string()))
     dictionary = arr.dictionary.to_pylist()
     lookup = np.array([states.index(str(d)) if str(d) in states else -1 for d in dictionary] + [-1], dtype=np.int64)
-    idx = arr.indices
-    null = idx.is_null().to_numpy(zero_copy_only=False)
-    raw = idx.fill_null(len(dictionary)).to_numpy(zero_copy_only=False).astype(np.int64)
+    raw = _indices(arr.indices, len(dictionary))
+    if rows is not None:
+        raw = raw[rows]
+    null = raw == len(dictionary)
     codes = lookup[raw]
     unknown = sorted({str(dictionary[i]) for i in np.unique(raw[(codes < 0) & ~null])})
     return codes, null, unknown
 
 
-def _decode(arr: pa.Array, col: _Column, where: str, trial_at: Callable[[int], str]) -> tuple[np.ndarray, np.ndarray]:
-    """(values or codes, missing mask) of one column's sim rows; `trial_at(i)` names row i."""
+def _decode(arr: pa.Array, col: _Column, where: str, trial_at: Callable[[int], str], rows: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """(values or codes, missing mask) of one column at the sim rows `rows` of its batch (None:
+    all); `trial_at(i)` names the i-th of those rows."""
     if col.kind == "continuous":
         if not (pa.types.is_floating(arr.type) or pa.types.is_integer(arr.type)):
             raise TableError(f"{where}: column {col.name!r} should be float64 (metres), is {arr.type}")
-        v = arr.cast(pa.float64()).to_numpy(zero_copy_only=False)
+        v, null = _to_numpy(arr)
+        v = v.astype(np.float64)
+        v[null] = np.nan
+        if rows is not None:
+            v = v[rows]
         missing = np.isnan(v)
         bad = np.isinf(v)
         if bad.any():
@@ -170,10 +219,11 @@ def _decode(arr: pa.Array, col: _Column, where: str, trial_at: Callable[[int], s
     if col.kind == "outcome":
         if not pa.types.is_boolean(arr.type):
             raise TableError(f"{where}: outcome column {col.name!r} should be bool, is {arr.type}")
-        missing = arr.is_null().to_numpy(zero_copy_only=False)
-        v = arr.fill_null(False).to_numpy(zero_copy_only=False).astype(np.int8)
-        return v, missing
-    codes, missing, unknown = _category_codes(arr, col.states)
+        v, missing = _to_numpy(arr)
+        if rows is not None:
+            v, missing = v[rows], missing[rows]
+        return v.astype(np.int8), missing
+    codes, missing, unknown = _category_codes(arr, col.states, rows)
     if unknown:
         raise TableError(
             f"{where}: column {col.name!r} has value(s) {unknown} not among its categories {col.states}"
@@ -199,11 +249,8 @@ def _read(source: BatchSource, cols: list[_Column], missing_policy: str, where: 
                 return str(batch.column("trial_id")[j].as_py())
             return trial_id_at(first + j) if trial_id_at is not None else f"at row {first + j}"
 
-        all_rows = rows is None or len(rows) == batch.num_rows
-        decoded = {}
-        for c in cols:
-            arr = batch.column(c.name)
-            decoded[c.name] = _decode(arr if all_rows else arr.take(rows), c, where, trial_at)
+        select = None if rows is None or len(rows) == batch.num_rows else rows
+        decoded = {c.name: _decode(batch.column(c.name), c, where, trial_at, select) for c in cols}
         n = len(next(iter(decoded.values()))[0])
         any_missing = np.zeros(n, dtype=bool)
         for c in cols:

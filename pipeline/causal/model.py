@@ -44,8 +44,9 @@ from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import pandas as pd
 
 from pipeline.atomic import atomic_dir
 from pipeline.causal import bn as bnlib
@@ -55,8 +56,12 @@ from pipeline.causal.discretize import Intervals
 from pipeline.causal.gs import Knowledge, Structure, check_acyclic, grow_shrink
 from pipeline.causal.parameters import CPT, estimate_cpts
 from pipeline.causal.params import LearnParams
+from pipeline.causal.xmlbif import write_xmlbif
 from pipeline.errors import ModelError, QueryError, TableError
 from pipeline.tasks import TaskSpec, load_task
+
+if TYPE_CHECKING:  # annotations only: pandas costs a second to import
+    import pandas as pd
 
 FORMAT_VERSION = 1
 MAX_JOINT_CELLS = 4_000_000
@@ -315,7 +320,8 @@ class CausalModel:
     def save(self, directory: str | Path) -> None:
         """Write the model files into `directory` (replaced atomically)."""
         with atomic_dir(directory) as tmp:
-            bnlib.save_xmlbif(self.bn, tmp / NETWORK_FILE)
+            # Written without pgmpy (its import costs seconds); the same bytes as its writer.
+            write_xmlbif(tmp / NETWORK_FILE, self.nodes, self.state_names, self.cpts)
             meta = {
                 "format_version": FORMAT_VERSION,
                 "task": self.spec.name,

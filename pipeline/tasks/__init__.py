@@ -205,7 +205,8 @@ def load_task(name: str) -> TaskSpec:
     import yaml
 
     text = resources.files(__package__).joinpath(f"{name}.yaml").read_text()
-    return parse_task(yaml.safe_load(text))
+    # libyaml's safe loader when present (the same documents, ~10x faster than pure Python).
+    return parse_task(yaml.load(text, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader)))
 
 
 def sample_values(spec: TaskSpec, rng: np.random.Generator) -> dict[str, Any]:
