@@ -15,7 +15,7 @@ import logging
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Callable, Protocol
 
 import numpy as np
 import pyarrow as pa
@@ -344,13 +344,15 @@ def _first_task(sources: list[Source], salvage: bool) -> str:
 
 
 def tabulate(
-    sources: list[Source], sink: Sink, batch_rows: int = 65536, salvage: bool = False, task: str | None = None
+    sources: list[Source], sink: Sink, batch_rows: int = 65536, salvage: bool = False, task: str | None = None,
+    progress: Callable[[int], None] | None = None,
 ) -> TabulateResult:
     """Stream every trial and trajectory sample of `sources` into `sink`.
 
     Raises RecordingError on damage (unless `salvage`), on a trial of another task and on a
     trial_id that appears twice (naming both files). With `salvage`, intact chunks are kept and
     trials that touch a lost interval are dropped; the result records what was lost.
+    `progress(1)` is called as each source is done.
     """
     spec = load_task(task or _first_task(sources, salvage))
     sink.start(spec)
@@ -425,6 +427,8 @@ def tabulate(
         total_trials += rep.trials
         total_rows += rep.trajectory_rows
         reports.append(rep)
+        if progress:
+            progress(1)
     trials_buf.flush()
     traj_buf.flush()
     _check_duplicates(sources, hashes, owners, salvage)

@@ -58,8 +58,9 @@ def fold_losses(train: np.ndarray, test: np.ndarray, nodes: list[str], parents: 
     return pred_loss, float(-ll / n)
 
 
-def cross_validate(enc: Encoded, spec: TaskSpec, params: LearnParams, model: CausalModel) -> dict:
-    """The CV report of `params.cv.folds` folds (the fold axis of `enc.counts`)."""
+def cross_validate(enc: Encoded, spec: TaskSpec, params: LearnParams, model: CausalModel, progress=None) -> dict:
+    """The CV report of `params.cv.folds` folds (the fold axis of `enc.counts`); `progress(1)`
+    is called after each fold."""
     k = enc.counts.shape[0]
     if k < 2:
         raise ModelError("cross-validation needs counts with at least 2 folds")
@@ -91,6 +92,8 @@ def cross_validate(enc: Encoded, spec: TaskSpec, params: LearnParams, model: Cau
         preds.append(p)
         logls.append(ll)
         logls_bdeu.append(ll if params.estimator == "bdeu" else fold_losses(train, test, nodes, parents, outcome, "bdeu", params.ess)[1])
+        if progress:
+            progress(1)
     order = {n: i for i, n in enumerate(nodes)}
     return {
         "folds": k,

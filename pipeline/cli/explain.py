@@ -253,7 +253,10 @@ def run_stage(args: argparse.Namespace, params: Params, places: list[str]) -> in
         else:
             p, j = explanation_paths(spec.name)
             out_parquet, out_jsonl = Path(p), Path(j)
-        records = write_explanations(spec, explain_failures(ex, failed, params.trees), out_parquet, out_jsonl)
+        from pipeline.progress import track
+
+        batch = track(explain_failures(ex, failed, params.trees), len(failed), f"{spec.name}: explain", "failure")
+        records = write_explanations(spec, batch, out_parquet, out_jsonl)
         found = sum(r["found"] for r in records)
         ms = sorted(r["search_ms"] for r in records)
         log.info(

@@ -14,6 +14,7 @@ from pipeline.atomic import atomic_dir, write_text
 from pipeline.causal.params import LearnParams
 from pipeline.errors import TableError
 from pipeline.params import StrictModel
+from pipeline.progress import progress
 from pipeline.tasks import load_task
 
 HELP = "learn the causal Bayesian network of a task from its simulated trials"
@@ -47,6 +48,12 @@ def _task_of(path: Path) -> str:
     return task.decode()
 
 
+def _row_count(path: Path) -> int:
+    import pyarrow.parquet as pq
+
+    return pq.ParquetFile(path).metadata.num_rows
+
+
 def run(args: argparse.Namespace, params: Params) -> int:
     # Imported here, after the arguments are parsed: numpy, pyarrow, scipy and matplotlib
     # cost seconds, and `whyfail learn --help` needs none of them.
@@ -61,9 +68,19 @@ def run(args: argparse.Namespace, params: Params) -> int:
     p.check_against(spec, f"learn.tasks.{spec.name}")
     source, names = parquet_source(path, ["source", *spec.model_nodes], p.batch_size)
     check_columns(spec, names, str(path))
-    enc = encode_table(source, spec, p, str(path), trial_id_at=trial_id_reader(path))
+    rows = _row_count(path)
+    with progress(rows, f"{spec.name}: read", "row") as advance:
+        def counted():
+            for batch in source():
+                yield batch
+                advance(batch.num_rows)
+
+        enc = encode_table(counted, spec, p, str(path), trial_id_at=trial_id_reader(path))
     model = fit_encoded(enc, spec, p)
-    report = cross_validate(enc, spec, p, model) if p.cv.folds else None
+    report = None
+    if p.cv.folds:
+        with progress(p.cv.folds, f"{spec.name}: {p.cv.folds}-fold CV", "fold") as advance:
+            report = cross_validate(enc, spec, p, model, progress=advance)
     with atomic_dir(args.out) as tmp:
         model.save(tmp)
         write_dag_png(tmp / DAG_PNG_FILE, model.nodes, model.edges, model.arc_origin, model.outcome, f"{spec.name}: learned DAG")

@@ -3,11 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import os
 import platform
-import shutil
 import subprocess
-import sys
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Literal, get_args
@@ -17,6 +14,7 @@ from pydantic import Field, NonNegativeInt, PositiveFloat, PositiveInt
 from pipeline import __version__
 from pipeline.errors import ParamsError
 from pipeline.params import StrictModel
+from pipeline.progress import progress
 from pipeline.tasks import list_tasks
 
 HELP = "simulate trials of a task in pybullet and record them to MCAP (chunked, resumable, parallel)"
@@ -100,10 +98,6 @@ def provenance() -> dict[str, str]:
     }
 
 
-def _show_progress() -> bool:
-    return sys.stderr.isatty() and os.environ.get("CI", "").lower() not in ("1", "true", "yes")
-
-
 def _check_task_keys(params: Params) -> None:
     """Per-task params must name known tasks (a typo would otherwise be ignored)."""
     known = list_tasks()
@@ -141,15 +135,7 @@ def run(args: argparse.Namespace, params: Params) -> int:
         ranges=params.ranges,
     )
     out = Path(args.out or Path("recordings") / "sim" / plan.task)
-    bar = None
-    if _show_progress():
-        from tqdm import tqdm
-
-        # A pty without a size reports 0 x 0, and tqdm then draws nothing: fall back to 100 x 24.
-        size = shutil.get_terminal_size((100, 24))
-        bar = tqdm(total=plan.trials, unit="trial", desc=plan.task, smoothing=0.1, file=sys.stderr,
-                   ncols=size.columns if size.columns > 20 else 100, nrows=size.lines if size.lines > 2 else 24)
-    try:
+    with progress(plan.trials, plan.task, "trial") as advance:
         summary = run_simulation(
             plan,
             out,
@@ -157,10 +143,7 @@ def run(args: argparse.Namespace, params: Params) -> int:
             workers=_pick(args.workers, params.workers),
             executor=_pick(args.executor, params.executor),
             overwrite=args.overwrite,
-            progress=bar.update if bar is not None else None,
+            progress=advance,
         )
-    finally:
-        if bar is not None:
-            bar.close()
     print(f"{summary.line()} -> {out}")
     return 0

@@ -13,6 +13,7 @@ from pipeline import schema
 from pipeline.atomic import atomic_path, write_text
 from pipeline.errors import RecordingError
 from pipeline.params import StrictModel
+from pipeline.progress import progress
 
 HELP = "turn MCAP recordings (sim and real, one task) into trials.parquet and trajectories.parquet"
 log = logging.getLogger("whyfail.tabulate")
@@ -42,7 +43,8 @@ def run(args: argparse.Namespace, params: Params) -> int:
     with atomic_path(out / schema.TRIALS_FILE) as trials_tmp, atomic_path(out / schema.TRAJECTORIES_FILE) as traj_tmp:
         sink = ParquetSink(trials_tmp, traj_tmp)
         try:
-            result = tabulate(sources, sink, batch_rows=params.batch_rows, salvage=args.salvage, task=args.task)
+            with progress(len(sources), "tabulate", "file") as advance:
+                result = tabulate(sources, sink, batch_rows=params.batch_rows, salvage=args.salvage, task=args.task, progress=advance)
         except RecordingError as e:
             if "damaged MCAP" in str(e) and not args.salvage:
                 raise RecordingError(f"{e}\n(nothing was written; --salvage keeps the intact chunks' trials)") from None

@@ -1,0 +1,62 @@
+"""Progress bars for the stages: a tqdm bar on stderr when it is a terminal, nothing otherwise.
+
+A bar shows when stderr is a TTY and the environment is not CI (`CI` set to 1/true/yes, as
+GitHub Actions, GitLab and most CI services set it); `WHYFAIL_PROGRESS=1` forces it on and
+`WHYFAIL_PROGRESS=0` off. `dvc repro` runs a stage's command with the terminal's stderr, so
+the bars show there too. Nothing a bar prints goes to stdout or into an output file.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import sys
+from contextlib import contextmanager
+from typing import Callable, Iterable, Iterator, TypeVar
+
+T = TypeVar("T")
+_TRUE = ("1", "true", "yes", "on")
+
+
+def show_progress(stream=None) -> bool:
+    """Whether progress bars are drawn on `stream` (default: stderr)."""
+    forced = os.environ.get("WHYFAIL_PROGRESS", "").strip().lower()
+    if forced:
+        return forced in _TRUE
+    stream = sys.stderr if stream is None else stream
+    try:
+        tty = stream.isatty()
+    except (AttributeError, ValueError):
+        return False
+    return tty and os.environ.get("CI", "").strip().lower() not in _TRUE
+
+
+def _tqdm(total: int | None, desc: str, unit: str):
+    from tqdm import tqdm
+
+    # A pty without a size reports 0 x 0, and tqdm then draws nothing: fall back to 100 x 24.
+    size = shutil.get_terminal_size((100, 24))
+    return tqdm(total=total, desc=desc, unit=unit, smoothing=0.1, file=sys.stderr, dynamic_ncols=False,
+                ncols=size.columns if size.columns > 20 else 100, nrows=size.lines if size.lines > 2 else 24,
+                mininterval=0.2, leave=True)
+
+
+@contextmanager
+def progress(total: int | None, desc: str, unit: str = "it") -> Iterator[Callable[[int], None]]:
+    """A context giving `advance(n)`; draws a bar of `total` steps when `show_progress()`."""
+    if not show_progress():
+        yield lambda n=1: None
+        return
+    bar = _tqdm(total, desc, unit)
+    try:
+        yield bar.update
+    finally:
+        bar.close()
+
+
+def track(items: Iterable[T], total: int | None, desc: str, unit: str = "it") -> Iterator[T]:
+    """`items`, advancing a bar (when `show_progress()`) as each one is taken."""
+    with progress(total, desc, unit) as advance:
+        for item in items:
+            yield item
+            advance(1)
