@@ -3,8 +3,8 @@
 Every output a stage writes is a function of its inputs and params alone, so two runs (two
 clones, two machines) write the same bytes and `dvc.lock` does not change. What does differ
 between runs goes to a side log beside the output, `<output>.provenance.json` (e.g.
-`recordings/sim/cube_stacking.provenance.json` beside the chunk folder,
-`explanations/cube_stacking.provenance.json` beside the explanation files): not a DVC
+`recordings/sim/<task>.provenance.json` beside the chunk folder,
+`explanations/<task>.provenance.json` beside the explanation files): not a DVC
 output, not hashed, git-ignored (`*.provenance.json`). It is rewritten by each run.
 
 The code versions that can change results (whyfail, pybullet) stay in the outputs (MCAP

@@ -8,7 +8,6 @@ import logging
 from pathlib import Path
 from typing import Literal
 
-import pandas as pd
 from pydantic import Field
 
 from pipeline.atomic import atomic_dir
@@ -67,8 +66,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, type=Path, help="the adapted model folder (models/<task>@<robot>)")
 
 
-def read_real_trials(path: Path, spec) -> pd.DataFrame:
+def read_real_trials(path: Path, spec) -> "pd.DataFrame":
     """The trials of an ingested MCAP recording or a trials table, as a DataFrame."""
+    import pandas as pd
+
     if not path.exists():
         raise TableError(f"{path}: real trials not found")
     if path.suffix == ".mcap":

@@ -3,9 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import os
-import shutil
-import sys
 from pathlib import Path
 from typing import Any, Literal, get_args
 
@@ -14,6 +11,7 @@ from pydantic import Field, NonNegativeInt, PositiveFloat, PositiveInt
 from pipeline import __version__
 from pipeline.errors import ParamsError
 from pipeline.params import StrictModel
+from pipeline.progress import progress
 from pipeline.provenance import write_provenance
 from pipeline.tasks import list_tasks, task_defaults
 
@@ -84,10 +82,6 @@ def provenance() -> dict[str, str]:
     }
 
 
-def _show_progress() -> bool:
-    return sys.stderr.isatty() and os.environ.get("CI", "").lower() not in ("1", "true", "yes")
-
-
 def _check_task_keys(params: Params) -> None:
     """Per-task params must name known tasks (a typo would otherwise be ignored)."""
     known = list_tasks()
@@ -125,15 +119,7 @@ def run(args: argparse.Namespace, params: Params) -> int:
         ranges=params.ranges,
     )
     out = Path(args.out or Path("recordings") / "sim" / plan.task)
-    bar = None
-    if _show_progress():
-        from tqdm import tqdm
-
-        # A pty without a size reports 0 x 0, and tqdm then draws nothing: fall back to 100 x 24.
-        size = shutil.get_terminal_size((100, 24))
-        bar = tqdm(total=plan.trials, unit="trial", desc=plan.task, smoothing=0.1, file=sys.stderr,
-                   ncols=size.columns if size.columns > 20 else 100, nrows=size.lines if size.lines > 2 else 24)
-    try:
+    with progress(plan.trials, plan.task, "trial") as advance:
         summary = run_simulation(
             plan,
             out,
@@ -141,12 +127,9 @@ def run(args: argparse.Namespace, params: Params) -> int:
             workers=_pick(args.workers, params.workers),
             executor=_pick(args.executor, params.executor),
             overwrite=args.overwrite,
-            progress=bar.update if bar is not None else None,
+            progress=advance,
             retries=_pick(args.retries, params.retries),
         )
-    finally:
-        if bar is not None:
-            bar.close()
     write_provenance(out, "simulate", {
         "trials": summary.trials, "simulated": summary.simulated, "chunks_written": summary.chunks_written,
         "chunks_resumed": summary.chunks_resumed, "workers": summary.workers, "seconds": round(summary.seconds, 3),

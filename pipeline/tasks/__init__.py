@@ -382,7 +382,8 @@ def _read_spec(package: str) -> dict[str, Any]:
         raise SpecError(f"task package {package!r}: no {SPEC_FILE} ({e})") from None
     import yaml
 
-    return yaml.safe_load(text)
+    # libyaml's safe loader when present (the same documents, ~10x faster than pure Python).
+    return yaml.load(text, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
 
 
 _REGISTERED: dict[str, str] = {}
