@@ -23,10 +23,15 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass, field
-from typing import Mapping, Protocol, Sequence
+from functools import cached_property
+from typing import Mapping, NamedTuple, Protocol, Sequence
 
 from pipeline.errors import QueryError
 from pipeline.tasks import TaskSpec
+
+# Largest grid of searched-variable states precomputed for the fast path (above: nodes are
+# tuples, as in the general path).
+MAX_GRID = 20_000
 
 
 class ExplainModel(Protocol):
@@ -85,14 +90,14 @@ class _Frame:
 
     def states(self, values: tuple[int, ...]) -> dict[str, str]:
         out = dict(self.start)
-        for v, lab, i in zip(self.order, self.labels, values):
-            out[v] = lab[i]
+        out.update(zip(self.order, map(tuple.__getitem__, self.labels, values)))
         return out
 
 
-@dataclass(frozen=True)
-class TreeNode:
-    """A node of the search tree (for review): `parent` is None at the root (the failure)."""
+class TreeNode(NamedTuple):
+    """A node of the search tree (for review): `parent` is None at the root (the failure).
+
+    A named tuple: a search makes one per node, and it is the cheapest record to build."""
 
     id: int
     parent: int | None
@@ -101,12 +106,18 @@ class TreeNode:
     supported: bool
     solution: bool
     # State indices of the searched variables (frame.order); `states` spells them out.
-    values: tuple[int, ...] = field(repr=False)
-    frame: _Frame = field(repr=False, compare=False)
+    values: tuple[int, ...]
+    frame: _Frame
 
     @property
     def states(self) -> dict[str, str]:
         return self.frame.states(self.values)
+
+    def __repr__(self) -> str:
+        return (
+            f"TreeNode(id={self.id}, parent={self.parent}, changed_var={self.changed_var!r}, p={self.p}, "
+            f"supported={self.supported}, solution={self.solution})"
+        )
 
 
 @dataclass(frozen=True)
@@ -123,13 +134,22 @@ class SearchResult:
     # Highest P among supported nodes visited (the failure included).
     best_p: float
     nodes_expanded: int
-    tree: tuple[TreeNode, ...]
     # Variables the search could change (actionable ancestors of the outcome that were given).
     searchable: tuple[str, ...]
     # Why the search stopped without a solution: "", "exhausted", "max_changes", "max_nodes",
     # "unreachable" (no supported configuration of the outcome's parents reaches epsilon at
     # all: nothing is searched), "not_searched".
     stop_reason: str = ""
+    # The tree's nodes as (id, parent, changed_var, p, supported, solution, values) rows, and
+    # what they share; `tree` builds the TreeNodes when first asked for.
+    tree_rows: tuple[tuple, ...] = field(default=(), repr=False)
+    frame: _Frame | None = field(default=None, repr=False, compare=False)
+
+    @cached_property
+    def tree(self) -> tuple[TreeNode, ...]:
+        """The search tree in generation order (breadth first), the failure first."""
+        frame = self.frame
+        return tuple([TreeNode(*row, frame) for row in self.tree_rows])
 
 
 def ancestors(model: ExplainModel, node: str) -> set[str]:
@@ -230,6 +250,9 @@ class Explainer:
         self._cfg_cache: dict[tuple, tuple[float, int]] = {}
         self._best_cache: dict[tuple, float] = {}
         self._nbrs = {v: [self._neighbour_indices(v, i) for i in range(len(st))] for v, st in self._states.items()}
+        # Search grids per searched-variable order, and (P, support) per grid code.
+        self._grids: dict[tuple[str, ...], tuple | None] = {}
+        self._grid_cache: dict[tuple, list[tuple[float, int]]] = {}
         self.queries = 0  # model.p_goal calls (cache misses)
 
     # -- probabilities -------------------------------------------------------------------
@@ -339,6 +362,40 @@ class Explainer:
             self._best_cache[held] = best
         return best
 
+    def _grid(self, order: tuple[str, ...]):
+        """(digits, moves, strides) of the searched variables' state grid, or None if it is
+        larger than MAX_GRID: code = sum of state index * stride; digits[code] the state
+        indices; moves[code] the (variable, child code) pairs in the search's order."""
+        if order in self._grids:
+            return self._grids[order]
+        cards = [len(self._states[v]) for v in order]
+        size = 1
+        for c in cards:
+            size *= c
+        grid = None
+        if size <= MAX_GRID:
+            strides = [1] * len(order)
+            for i in range(len(order) - 2, -1, -1):
+                strides[i] = strides[i + 1] * cards[i + 1]
+            digits = list(itertools.product(*(range(c) for c in cards)))
+            nbrs = [self._nbrs[v] for v in order]
+            moves = [
+                [(var, code + (j - x[i]) * strides[i]) for i, var in enumerate(order) for j in nbrs[i][x[i]]]
+                for code, x in enumerate(digits)
+            ]
+            grid = (digits, moves, strides)
+        self._grids[order] = grid
+        return grid
+
+    def _grid_values(self, order, held, slots, digits) -> list[tuple[float, int]]:
+        """(P, support) of every code of the grid of `order`, the unsearched parents held."""
+        key = (order, held)
+        values = self._grid_cache.get(key)
+        if values is None:
+            values = [self._config_value(tuple(c if i is None else x[i] for i, c in slots)) for x in digits]
+            self._grid_cache[key] = values
+        return values
+
     def search(self, start: Mapping[str, str], expand: bool = True) -> SearchResult:
         """Breadth-first search from the failure's states `start` (model variable -> state).
 
@@ -384,8 +441,25 @@ class Explainer:
             if reachable <= s.epsilon:
                 expand, stop = False, "unreachable"
                 best_p = max(best_p, reachable)
-        seen = {x0}
-        level = [(0, x0)] if expand else []
+        grid = self._grid(order) if expand and fast else None
+        if grid is not None:
+            # Nodes as integer codes on the precomputed grid of the searched variables: the
+            # children of a code and (P, support) of every code are list lookups.
+            digits, moves, strides = grid
+            held = tuple(c if i is None else None for i, c in slots)
+            values = self._grid_values(order, held, slots, digits)
+            children = moves.__getitem__
+            evaluate = values.__getitem__  # noqa: F811
+            root = sum(a * b for a, b in zip(x0, strides))
+        else:
+            digits = None
+            root = x0
+
+            def children(x: tuple[int, ...]) -> list[tuple[str, tuple[int, ...]]]:
+                return [(var, x[:i] + (j,) + x[i + 1 :]) for i, var in enumerate(order) for j in nbrs[i][x[i]]]
+
+        seen = {root}
+        level = [(0, root)] if expand else []
         depth = 0
         eps, min_support, max_nodes = s.epsilon, s.min_support, s.max_nodes
         while level and not solutions:
@@ -396,39 +470,37 @@ class Explainer:
             nxt: list[tuple[int, tuple[int, ...]]] = []
             for node_id, x in level:
                 expanded += 1
-                for i, var in enumerate(order):
-                    for j in nbrs[i][x[i]]:
-                        y = x[:i] + (j,) + x[i + 1 :]
-                        if y in seen:
-                            continue
-                        if len(raw) >= max_nodes:
-                            stop = "max_nodes"
-                            break
-                        seen.add(y)
-                        p, n = evaluate(y)
-                        ok = n >= min_support
-                        is_sol = ok and p > eps
-                        cid = len(raw)
-                        raw.append((cid, node_id, var, p, ok, is_sol, y))
-                        if ok and p > best_p:
-                            best_p = p
-                        if is_sol:
-                            solutions.append((cid, y, p, depth))
-                        nxt.append((cid, y))
-                    if stop == "max_nodes":
+                for var, y in children(x):
+                    if y in seen:
+                        continue
+                    if len(raw) >= max_nodes:
+                        stop = "max_nodes"
                         break
+                    seen.add(y)
+                    p, n = evaluate(y)
+                    ok = n >= min_support
+                    is_sol = ok and p > eps
+                    cid = len(raw)
+                    raw.append((cid, node_id, var, p, ok, is_sol, y))
+                    if ok and p > best_p:
+                        best_p = p
+                    if is_sol:
+                        solutions.append((cid, y, p, depth))
+                    nxt.append((cid, y))
                 if stop == "max_nodes":
                     break
             if stop == "max_nodes":
                 break
             level = nxt
+        if digits is not None:
+            raw = [r if r[0] == 0 else r[:6] + (digits[r[6]],) for r in raw]
+            solutions = [(cid, digits[y], p, d) for cid, y, p, d in solutions]
         sols = [
             Solution(frame.states(y), p, tuple(v for v, a, b in zip(order, x0, y) if a != b), d, cid)
             for cid, y, p, d in solutions
         ]
         first = sols[0] if sols else None
         others = tuple(sorted(sols[1:], key=lambda x: -x.p))
-        tree = tuple(TreeNode(cid, par, var, p, ok, sol, y, frame) for cid, par, var, p, ok, sol, y in raw)
         return SearchResult(
             start=start,
             p_now=p0,
@@ -437,7 +509,8 @@ class Explainer:
             others=others,
             best_p=best_p if best_p != float("-inf") else p0,
             nodes_expanded=expanded,
-            tree=tree,
             searchable=order,
             stop_reason="" if first else stop,
+            tree_rows=tuple(raw),
+            frame=frame,
         )
