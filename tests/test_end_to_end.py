@@ -110,10 +110,18 @@ def test_models_load_and_answer(pipeline_run):
         m = CausalModel.load(work / "models" / task)
         assert m.outcome == m.spec.outcome.name
         assert m.parents(m.outcome), f"{task}: the outcome has no parents"
-        p = m.p_goal({})
-        assert 0.0 < p < 1.0
-        cv = json.loads((work / "metrics" / f"learn_{task}.json").read_text())
-        assert 0.0 <= cv["cv_pred_mean"] <= 0.5
+        # MLE: P(goal | every outcome parent) is the share of successes among the simulated
+        # trials in those intervals, for every supported configuration.
+        trials = pd.read_parquet(work / "data" / task / schema.TRIALS_FILE)
+        sim = trials[trials["source"] == "sim"]
+        parents = m.parents(m.outcome)
+        states = pd.DataFrame([m.to_states({v: r[v] for v in parents})[0] for r in sim[parents].to_dict("records")])
+        rate = sim[m.outcome].groupby([states[v].to_numpy() for v in parents]).mean()
+        for config, share in rate.items():
+            config = (config,) if len(parents) == 1 else config
+            assert m.p_goal(dict(zip(parents, config))) == pytest.approx(share, abs=1e-9), (task, config)
+        # The figures themselves (P(success), CV loss) are pinned in the README's tiny-run
+        # table: test_tiny_run_figures_are_the_readme_s.
 
 
 def test_explanations_metrics_plots_review(pipeline_run):
@@ -128,17 +136,71 @@ def test_explanations_metrics_plots_review(pipeline_run):
         assert len(table) == len(records)
         assert all(r["p_now"] <= 1 and r["task"] == task for r in records)
         assert any(r["found"] and r["sentence"].endswith(".") for r in records)
-        rrd = work / "review" / f"{task}.rrd"
-        assert rrd.stat().st_size > 1000
-        from rerun.chunk import RrdReader
-
-        paths = {c.entity_path for c in RrdReader(str(rrd)).store().stream()}
-        assert any(str(p).startswith(f"/{schema.RERUN_TRIALS}/") for p in paths)
+        # The review holds exactly the failures it was asked for: the first 3 (review.failures)
+        # in file order among those that kept their search tree.
+        assert _reviewed_trials(work, task) == [r["trial_id"] for r in records if r["tree"]][:3]
+    # sim2real accuracy = 1 - mean over points |P_model - P_real|, from the per-point table.
     s2r = json.loads((work / "metrics/sim2real.json").read_text())
-    assert 0.0 <= s2r["tasks"]["cube_stacking"]["accuracy"]["tiago"]["value"] <= 1.0
+    points = pd.read_csv(work / "metrics" / "sim2real_cube_stacking.csv", keep_default_na=False)
+    tiago = points[points["robot"] == "tiago"]
+    assert s2r["tasks"]["cube_stacking"]["accuracy"]["tiago"]["value"] == pytest.approx(
+        1 - (tiago["p_model"] - tiago["p_real"]).abs().mean(), abs=1e-5)
     pngs = sorted((work / "plots").glob("*.png"))
     assert len(pngs) == 7
     assert all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs)
+
+
+def _reviewed_trials(work: Path, task: str) -> list[str]:
+    """Trial ids under the review recording's trials/ entity, sorted."""
+    from rerun.chunk import RrdReader
+
+    paths = {str(c.entity_path) for c in RrdReader(str(work / "review" / f"{task}.rrd")).store().stream()}
+    prefix = f"/{schema.RERUN_TRIALS}/"
+    return sorted({p[len(prefix):].split("/")[0] for p in paths if p.startswith(prefix)})
+
+
+README_START = "<!-- tiny-run figures: checked by tests/test_end_to_end.py -->"
+README_END = "<!-- end of tiny-run figures -->"
+
+
+def _tiny_figures(work: Path) -> dict[str, dict[str, str]]:
+    """The tiny run's figures, formatted as the README's tiny-run table prints them."""
+    s2r = json.loads((work / "metrics/sim2real.json").read_text())["tasks"]
+    figs: dict[str, dict[str, str]] = {}
+
+    def put(name: str, task: str, value: str) -> None:
+        figs.setdefault(name, {})[task] = value
+
+    for task in TASKS:
+        m = CausalModel.load(work / "models" / task)
+        cv = json.loads((work / "metrics" / f"learn_{task}.json").read_text())
+        put("outcome parents", task, ", ".join(m.parents(m.outcome)))
+        put("P(success), the model's marginal", task, f"{m.p_goal({}):.3f}")
+        put("3-fold CV pred loss", task, f"{cv['cv_pred_mean']:.3f}")
+        records = [json.loads(line) for line in (work / "explanations" / f"{task}.jsonl").read_text().splitlines()]
+        put("failures explained", task, f"{sum(r['found'] for r in records)} of {len(records)}")
+        for robot in ("tiago", "ur3"):
+            acc = s2r[task]["accuracy"].get(robot)
+            put(f"sim2real accuracy, {robot}", task, f"{acc['value']:.3f}" if acc else "—")
+        put("model vs fresh simulated trials", task, f"{s2r[task]['model_vs_sim']['value']:.3f}")
+        put("trials in the review", task, str(len(_reviewed_trials(work, task))))
+    return figs
+
+
+def _figures_table(figs: dict[str, dict[str, str]]) -> str:
+    lines = [README_START, "| figure | " + " | ".join(TASKS) + " |", "|---|" + "---|" * len(TASKS)]
+    lines += [f"| {name} | " + " | ".join(row[t] for t in TASKS) + " |" for name, row in figs.items()]
+    return "\n".join([*lines, README_END])
+
+
+def test_tiny_run_figures_are_the_readme_s(pipeline_run):
+    # Same params and seeds, same figures: the README's tiny-run table is what this run gives,
+    # so the documented figures and the code cannot drift apart.
+    work, _ = pipeline_run
+    readme = (REPO / "README.md").read_text()
+    block = readme[readme.index(README_START) : readme.index(README_END) + len(README_END)]
+    expected = _figures_table(_tiny_figures(work))
+    assert block == expected, f"the README's tiny-run table differs from this run; the run gives:\n{expected}"
 
 
 def test_second_repro_does_nothing_and_learn_param_reruns_downstream_only(pipeline_run):
