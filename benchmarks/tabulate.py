@@ -1,20 +1,32 @@
-"""Benchmark: `whyfail tabulate` against the read limit, side by side in one run.
+"""Benchmark: `whyfail tabulate` against two read limits, side by side in one run.
 
-The read limit is a loop that only iterates the same MCAP files with the mcap reader
-(CRCs validated, as the stage does) and json-decodes every message. Both run as child
-processes, so their wall time and peak RSS are measured the same way.
+Every side runs as a child process over the same MCAP files, so wall time, CPU time and peak
+RSS are measured the same way:
+- limit 1, decompress: walk the records, zstd-decompress every chunk and check its CRC;
+  nothing is parsed (the floor for any reader of these files);
+- limit 2, decompress + Arrow JSON: the same, then split the chunk into messages and decode
+  each chunk's trial messages (and trajectory messages) with Arrow's JSON reader and the
+  stage's explicit schemas: the stage's decoding alone, without its checks, its table
+  building and the Parquet writing;
+- reference (not a limit): mcap's pure-Python reader with CRCs validated plus json.loads of
+  every message, a slower implementation of the same reading;
+- whyfail tabulate as a command (process start to Parquet files written), and
+  pipeline.tables.tabulate alone (without the CLI's start-up).
 
     .venv/bin/python benchmarks/tabulate.py                      # 100k and 800k trials
     .venv/bin/python benchmarks/tabulate.py --trials 100000 --traj-trials 5000
 
 Inputs are synthetic trials written with TrialWriter (10,000 trials a file, like simulate's
 chunks), cached under --work. Two sets: trials only (the ratio for trial rows) and trials
-that all carry a 30-sample, 2-body trajectory (the ratio for trajectory rows).
+that all carry a 30-sample, 2-body trajectory (the ratio for trajectory rows). Goal: the
+command within 1.5x of limit 2 (CPU) and 800,000 trials in under 60 s. Ends with one JSON
+line of the figures and goals.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shutil
 import subprocess
@@ -39,6 +51,93 @@ for d in sys.argv[1:]:
                 json.loads(m.data)
                 n += 1
 print(n)
+"""
+
+
+# Limit 1: every chunk's bytes read, decompressed and CRC-checked; nothing parsed.
+DECOMPRESS = r"""
+import struct, sys, zlib
+from pathlib import Path
+import zstandard
+dec = zstandard.ZstdDecompressor()
+n = 0
+for d in sys.argv[1:]:
+    for p in sorted(Path(d).glob("*.mcap")):
+        with open(p, "rb") as f:
+            f.seek(8)
+            while True:
+                head = f.read(9)
+                if len(head) < 9:
+                    break
+                op, ln = struct.unpack("<BQ", head)
+                if op == 0x0F:  # DataEnd
+                    break
+                body = f.read(ln)
+                if op == 0x06:  # Chunk: start, end, uncompressed size, CRC, compression, records
+                    _s, _e, size, crc, clen = struct.unpack_from("<QQQII", body, 0)
+                    raw = dec.decompress(body[32 + clen + 8 :], max_output_size=size)
+                    if zlib.crc32(raw) != crc:
+                        raise SystemExit(f"{p}: chunk CRC mismatch")
+                    n += 1
+print(n)
+"""
+
+# Limit 2: limit 1, then the messages split by channel and decoded by Arrow's JSON reader with
+# the stage's explicit schemas, one read per chunk and topic (no checks, no Parquet).
+ARROW_JSON = r"""
+import io, struct, sys, zlib
+from pathlib import Path
+import pyarrow.json as pj
+import zstandard
+from pipeline import schema
+from pipeline.tables import _TF_ARROW, _trial_arrow_schema
+from pipeline.tasks import load_task
+opts = {schema.TRIAL_TOPIC: pj.ParseOptions(explicit_schema=_trial_arrow_schema(load_task("cube_stacking")), unexpected_field_behavior="ignore"),
+        schema.TRAJECTORY_TOPIC: pj.ParseOptions(explicit_schema=_TF_ARROW, unexpected_field_behavior="ignore")}
+dec = zstandard.ZstdDecompressor()
+rows = 0
+def channel(buf, s):
+    cid, = struct.unpack_from("<H", buf, s)
+    n, = struct.unpack_from("<I", buf, s + 4)
+    return cid, bytes(buf[s + 8 : s + 8 + n]).decode()
+for d in sys.argv[1:]:
+    for p in sorted(Path(d).glob("*.mcap")):
+        topics = {}
+        with open(p, "rb") as f:
+            f.seek(8)
+            while True:
+                head = f.read(9)
+                if len(head) < 9:
+                    break
+                op, ln = struct.unpack("<BQ", head)
+                if op == 0x0F:
+                    break
+                body = f.read(ln)
+                if op == 0x04:
+                    cid, topic = channel(body, 0)
+                    topics[cid] = topic
+                if op != 0x06:
+                    continue
+                _s, _e, size, crc, clen = struct.unpack_from("<QQQII", body, 0)
+                raw = dec.decompress(body[32 + clen + 8 :], max_output_size=size)
+                if zlib.crc32(raw) != crc:
+                    raise SystemExit(f"{p}: chunk CRC mismatch")
+                by = {}
+                q, end = 0, len(raw)
+                while q < end:
+                    rop, rln = struct.unpack_from("<BQ", raw, q)
+                    s = q + 9
+                    if rop == 0x05:
+                        cid, = struct.unpack_from("<H", raw, s)
+                        by.setdefault(cid, []).append(raw[s + 22 : s + rln])
+                    elif rop == 0x04:
+                        cid, topic = channel(raw, s)
+                        topics[cid] = topic
+                    q = s + rln
+                for cid, datas in by.items():
+                    t = pj.read_json(io.BytesIO(b"\n".join(datas)), parse_options=opts[topics[cid]])
+                    rows += t.num_rows
+print(rows)
 """
 
 
@@ -115,6 +214,7 @@ def main() -> None:
     whyfail = [py, "-c", "import sys; from pipeline.cli import main; sys.exit(main())"]
     sets = [(f"trials-{n}", n, False) for n in args.trials] + [(f"traj-{args.traj_trials}", args.traj_trials, True)]
     rows = []
+    figures: list[dict] = []
     for name, n, with_traj in sets:
         folder = work / name
         t0 = time.perf_counter()
@@ -122,6 +222,8 @@ def main() -> None:
         print(f"{name}: inputs ready ({time.perf_counter() - t0:.1f} s; {sum(f.stat().st_size for f in folder.glob('*.mcap')) / 1e6:.1f} MB)", flush=True)
         params = work / "params.yaml"
         params.write_text(f"tabulate:\n  batch_rows: {args.batch_rows}\n")
+        lim1_s, lim1_cpu, lim1_mb, lim1_out = measure([py, "-c", DECOMPRESS, str(folder)])
+        lim2_s, lim2_cpu, lim2_mb, lim2_out = measure([py, "-c", ARROW_JSON, str(folder)])
         base_s, base_cpu, base_mb, base_out = measure([py, "-c", BASELINE, str(folder)])
         out = work / f"out-{name}"
         stage_s, stage_cpu, stage_mb, _ = measure([*whyfail, "tabulate", "--params", str(params), str(folder), "--out", str(out)])
@@ -133,20 +235,48 @@ def main() -> None:
         n_traj = pq.ParquetFile(out / "trajectories.parquet").metadata.num_rows
         unit, count = ("trajectory rows", n_traj) if with_traj else ("trial rows", n_trials)
         rows.append((name, unit, count, base_cpu, base_s, stage_s, base_mb, stage_mb, stage_cpu, bare_s, bare_cpu, bare_mb))
+        figures.append({
+            "set": name, "trials": n_trials, "rows": count, "unit": unit, "chunks": int(lim1_out),
+            "limit_decompress": {"wall_s": round(lim1_s, 3), "cpu_s": round(lim1_cpu, 3), "rss_mb": round(lim1_mb)},
+            "limit_arrow_json": {"wall_s": round(lim2_s, 3), "cpu_s": round(lim2_cpu, 3), "rss_mb": round(lim2_mb)},
+            "reference_mcap_json": {"wall_s": round(base_s, 3), "cpu_s": round(base_cpu, 3), "rss_mb": round(base_mb)},
+            "tabulate_command": {"wall_s": round(stage_s, 3), "cpu_s": round(stage_cpu, 3), "rss_mb": round(stage_mb)},
+            "tabulate_alone": {"wall_s": round(bare_s, 3), "cpu_s": round(bare_cpu, 3), "rss_mb": round(bare_mb)},
+            "ratio_cpu_command_vs_decompress": round(stage_cpu / lim1_cpu, 2),
+            "ratio_cpu_command_vs_arrow_json": round(stage_cpu / lim2_cpu, 2),
+            "ratio_cpu_alone_vs_arrow_json": round(bare_cpu / lim2_cpu, 2),
+        })
         print(
-            f"{name}: {count:,} {unit} ({n_trials:,} trials), {int(base_out):,} messages | read limit {base_s:.2f} s wall, "
+            f"{name}: limit 1 (decompress {int(lim1_out)} chunks) {lim1_s:.2f} s wall, {lim1_cpu:.2f} s CPU | "
+            f"limit 2 (+ Arrow JSON, {int(lim2_out):,} rows) {lim2_s:.2f} s wall, {lim2_cpu:.2f} s CPU | "
+            f"command / limit 1 CPU {stage_cpu / lim1_cpu:.2f}, / limit 2 CPU {stage_cpu / lim2_cpu:.2f}; "
+            f"alone / limit 2 CPU {bare_cpu / lim2_cpu:.2f}",
+            flush=True,
+        )
+        print(
+            f"{name}: {count:,} {unit} ({n_trials:,} trials), {int(base_out):,} messages | reference (mcap + json.loads) {base_s:.2f} s wall, "
             f"{base_cpu:.2f} s CPU, {base_mb:.0f} MB peak RSS | tabulate {stage_s:.2f} s wall, {stage_cpu:.2f} s CPU, "
-            f"{stage_mb:.0f} MB | ratio stage/limit wall {stage_s / base_s:.2f}, CPU {stage_cpu / base_cpu:.2f} | "
+            f"{stage_mb:.0f} MB | ratio stage/reference wall {stage_s / base_s:.2f}, CPU {stage_cpu / base_cpu:.2f} | "
             f"without the CLI start-up {bare_s:.2f} s wall, {bare_cpu:.2f} s CPU, {bare_mb:.0f} MB "
             f"(ratio wall {bare_s / base_s:.2f}, CPU {bare_cpu / base_cpu:.2f})",
             flush=True,
         )
         shutil.rmtree(out, ignore_errors=True)
-    print("\nset | rows | read limit wall/CPU s | whyfail tabulate wall/CPU s | ratio wall/CPU | "
+    print("\nset | rows | reference (mcap + json.loads) wall/CPU s | whyfail tabulate wall/CPU s | ratio wall/CPU | "
           "tables.tabulate alone wall/CPU s | ratio wall/CPU | peak RSS limit/CLI/alone MB")
     for name, unit, count, bc, b, s, bm, sm, sc, xs, xc, xm in rows:
         print(f"{name} | {count:,} {unit} | {b:.2f}/{bc:.2f} | {s:.2f}/{sc:.2f} | {s / b:.2f}/{sc / bc:.2f} | "
               f"{xs:.2f}/{xc:.2f} | {xs / b:.2f}/{xc / bc:.2f} | {bm:.0f}/{sm:.0f}/{xm:.0f}")
+    trial_sets = [f for f in figures if f["unit"] == "trial rows"]
+    worst = max((f["ratio_cpu_command_vs_arrow_json"] for f in trial_sets), default=None)
+    big = max(trial_sets, key=lambda f: f["trials"], default=None)
+    goals = {
+        "ratio_cpu_command_vs_arrow_json": {"goal": 1.5, "value": worst, "met": worst is not None and worst <= 1.5},
+        # Measured only when a set of 800,000 trials or more ran (None otherwise).
+        "trials_800000_wall_s": {"goal": 60.0, "value": big["tabulate_command"]["wall_s"] if big and big["trials"] >= 800_000 else None,
+                                 "met": bool(big) and big["trials"] >= 800_000 and big["tabulate_command"]["wall_s"] < 60.0},
+    }
+    print(json.dumps({"benchmark": "tabulate", "sets": figures, "goals": goals}))
 
 
 if __name__ == "__main__":

@@ -74,19 +74,9 @@ def explain_states(explainer: Explainer, start: Mapping[str, str]) -> tuple[Sear
 
 
 def tree_records(result: SearchResult) -> list[dict[str, Any]]:
-    """The search tree as plain dicts (the `tree` field)."""
-    return [
-        {
-            "id": n.id,
-            "parent": n.parent,
-            "intervals": dict(n.states),
-            "changed_var": n.changed_var,
-            "p": n.p,
-            "supported": n.supported,
-            "solution": n.solution,
-        }
-        for n in result.tree
-    ]
+    """The search tree as plain dicts (the `tree` field): id, parent, intervals, changed_var,
+    p, supported, solution."""
+    return result.tree_dicts()
 
 
 def explanation_record(

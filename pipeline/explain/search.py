@@ -145,6 +145,20 @@ class SearchResult:
     tree_rows: tuple[tuple, ...] = field(default=(), repr=False)
     frame: _Frame | None = field(default=None, repr=False, compare=False)
 
+    def tree_dicts(self) -> list[dict]:
+        """The tree as plain dicts: id, parent, intervals (the node's states), changed_var, p,
+        supported, solution (what `tree` holds, without building the TreeNodes)."""
+        f = self.frame
+        if f is None:
+            return []
+        start, order, labels, get = f.start, f.order, f.labels, tuple.__getitem__
+        out = []
+        for cid, par, var, p, ok, sol, values in self.tree_rows:
+            states = dict(start)
+            states.update(zip(order, map(get, labels, values)))
+            out.append({"id": cid, "parent": par, "intervals": states, "changed_var": var, "p": p, "supported": ok, "solution": sol})
+        return out
+
     @cached_property
     def tree(self) -> tuple[TreeNode, ...]:
         """The search tree in generation order (breadth first), the failure first."""
