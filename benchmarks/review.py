@@ -1,16 +1,27 @@
-"""Benchmark: the review of N failures written to .rrd with send_columns (the stage's way)
-against one log call per pose (the baseline), side by side in one run.
+"""Benchmark: the review of N failures, as a kernel and as a command.
 
-Real inputs: cube trials simulated in pybullet with trajectories at --record-hz, a model
-learned from them, and every failure's explanation record from the search.
+1. Kernel: `pipeline.review.save_review` of a built review to .rrd with send_columns (the
+   stage's way) against one log call per pose (the baseline), side by side in one run.
+2. Command: `whyfail review MODEL --data DIR --explanations FILE --failures N --save FILE.rrd`
+   as a child process, from process start to the .rrd written (start-up, model load, reading
+   the Parquet tables and the explanations, building, saving), wall and CPU time; no baseline,
+   measured against the goal of 1.5 s.
+
+Real inputs: cube trials simulated in pybullet with trajectories at --record-hz, written by
+TrialWriter and tabulated by `whyfail tabulate`, a model learned from them, and every
+failure's explanation record from the search, written as the explain stage writes them.
 
     .venv/bin/python benchmarks/review.py [--failures 100] [--record-hz 30] [--repeat 3]
+
+Ends with one JSON line of the figures and goals.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import subprocess
 import statistics
 import sys
 import tempfile
@@ -73,6 +84,7 @@ def main() -> int:
         f"prepared in {time.perf_counter() - t0:.1f} s"
     )
 
+    command = time_command(spec, trials, trajs, records, model, args.failures, args.repeat)
     times: dict[str, list[float]] = {"send_columns": [], "per-pose log": []}
     sizes: dict[str, int] = {}
     with tempfile.TemporaryDirectory() as d:
@@ -87,9 +99,56 @@ def main() -> int:
     print(f"{'way':<14}{'median s':>10}{'poses/s':>12}{'rrd MB':>9}")
     for k in times:
         print(f"{k:<14}{med[k]:>10.3f}{poses / med[k]:>12.0f}{sizes[k] / 1e6:>9.2f}")
-    print(f"ratio per-pose / send_columns: {med['per-pose log'] / med['send_columns']:.1f}x "
+    ratio = med['per-pose log'] / med['send_columns']
+    print(f"ratio per-pose / send_columns: {ratio:.1f}x "
           f"(medians of {args.repeat}; review of {len(review.trials)} failures)")
+    print(f"whyfail review as a command ({len(review.trials)} failures): median {command['wall_s']:.2f} s wall, "
+          f"{command['cpu_s']:.2f} s CPU (of {args.repeat}; goal <= 1.5 s: {'met' if command['wall_s'] <= 1.5 else 'missed'})")
+    print(json.dumps({
+        "benchmark": "review", "failures": len(review.trials), "poses": poses, "record_hz": args.record_hz,
+        "save_review_send_columns_s": round(med["send_columns"], 4), "save_review_per_pose_s": round(med["per-pose log"], 4),
+        "ratio_per_pose_vs_send_columns": round(ratio, 2), "command": command,
+        "goals": {"command_wall_s": {"goal": 1.5, "value": command["wall_s"], "met": command["wall_s"] <= 1.5}},
+    }))
     return 0
+
+
+def time_command(spec, trials, trajs, records, model, failures: int, repeat: int) -> dict:
+    """Median wall and CPU seconds of `whyfail review ... --save` over `repeat` runs, on the
+    inputs written as the pipeline writes them (MCAP -> tabulate; explanations .jsonl)."""
+    from pipeline import schema
+    from pipeline.explain.records import write_explanations
+    from pipeline.recording.writer import TrialWriter
+
+    py = sys.executable
+    cli = [py, "-c", "import sys; from pipeline.cli import main; sys.exit(main())"]
+    with tempfile.TemporaryDirectory() as d:
+        d = Path(d)
+        with open(d / "bench.mcap", "wb") as f:
+            w = TrialWriter(f, spec, {"benchmark": True})
+            for r in trials.to_dict("records"):
+                trial = {k: v for k, v in r.items() if k != "has_trajectory"}
+                w.write_trial({**trial, "task": spec.name}, trajs.get(r["trial_id"]))
+            w.finish()
+        subprocess.run([*cli, "tabulate", str(d / "bench.mcap"), "--out", str(d / "data")], check=True,
+                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        model.save(d / "model")
+        write_explanations(spec, iter(records), d / "e.parquet", d / "e.jsonl")
+        walls, cpus = [], []
+        for i in range(repeat):
+            out = d / f"r{i}.rrd"
+            cmd = [*cli, "review", str(d / "model"), "--data", str(d / "data"), "--explanations", str(d / "e.jsonl"),
+                   "--failures", str(failures), "--save", str(out)]
+            t0 = time.perf_counter()
+            p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env={**os.environ, "RERUN_ANALYTICS": "0"})
+            err = p.stderr.read()
+            _, status, ru = os.wait4(p.pid, 0)
+            walls.append(time.perf_counter() - t0)
+            cpus.append(ru.ru_utime + ru.ru_stime)
+            if os.waitstatus_to_exitcode(status) != 0 or not out.exists():
+                raise SystemExit(f"whyfail review failed: {err.decode()[-2000:]}")
+        assert (d / "data" / schema.TRIALS_FILE).exists()
+    return {"wall_s": round(statistics.median(walls), 3), "cpu_s": round(statistics.median(cpus), 3), "runs": repeat}
 
 
 if __name__ == "__main__":
