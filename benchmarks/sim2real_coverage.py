@@ -47,8 +47,8 @@ def main() -> None:
             nor += fig.low <= expected <= fig.high
         print(f"{n:>9} {off:>6.2f} {expected:>8.3f} {pct / reps:>10.2f} {nor / reps:>7.2f}")
         out.append({"trials_per_point": n, "offset": off, "expected": round(float(expected), 4),
-                    "coverage_percentile": round(pct / reps, 3), "coverage_normal": round(nor / reps, 3),
-                    "normal_meets_goal": nor / reps >= 0.90})
+                    "coverage_percentile": round(float(pct) / reps, 3), "coverage_normal": round(float(nor) / reps, 3),
+                    "normal_meets_goal": bool(nor / reps >= 0.90)})
     print(json.dumps({"benchmark": "sim2real_coverage", "points": 36, "reps": reps, "resamples": RESAMPLES,
                       "level": LEVEL, "designs": out,
                       "goals": {"coverage_normal_min": {"goal": 0.90, "value": min(d["coverage_normal"] for d in out),
