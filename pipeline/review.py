@@ -1055,7 +1055,7 @@ def cpt_legend(cpt: OutcomeCPT) -> str:
 
 # --- logging ------------------------------------------------------------------------------
 GHOST_COLOR = (204, 0, 204)  # magenta: unlike any body colour (red, blue, green, orange, table)
-GHOST_SOLID_ALPHA = 90
+GHOST_SOLID_ALPHA = 150  # of the transparent fill's edges; the fill itself is see-through
 CPT_ROOT = f"{MODEL_ROOT}/cpt_map"
 
 
@@ -1065,8 +1065,8 @@ def trial_root(trial_id: str) -> str:
 
 
 def _shape_archetype(shape: Shape, color: tuple[int, ...], ghost: bool = False, label: str | None = None):
-    """The archetype drawing `shape`: solid and opaque, or for a ghost translucent (its outline
-    is drawn by `_ghost_outline`)."""
+    """The archetype drawing `shape`: solid and opaque, or for a ghost a translucent fill with
+    its edges drawn (a mesh: its outline alone)."""
     if shape.kind == "mesh":
         if ghost:
             return rr.LineStrips3D(mesh_wireframe(shape.vertices), colors=[(*color[:3], 220)], radii=[0.0012],
@@ -1080,22 +1080,16 @@ def _shape_archetype(shape: Shape, color: tuple[int, ...], ghost: bool = False, 
     return _solid(shape.kind, tuple(shape.half_size), (*color[:3], GHOST_SOLID_ALPHA if ghost else 255), ghost, label)
 
 
-def _ghost_outline(shape: Shape, color: tuple[int, ...]):
-    """A ghost box's or sphere's edges (a wireframe over the translucent solid)."""
-    if shape.kind == "box":
-        return rr.Boxes3D(half_sizes=[shape.half_size], colors=[(*color[:3], 230)], fill_mode="majorwireframe", radii=[0.0009])
-    if shape.kind == "sphere":
-        return rr.Ellipsoids3D(half_sizes=[shape.half_size], colors=[(*color[:3], 200)], fill_mode="majorwireframe", line_radii=[0.0007])
-    return None
-
-
 @functools.lru_cache(maxsize=256)
 def _solid(kind: str, half_size: tuple[float, float, float], rgba: tuple[int, int, int, int], ghost: bool, label: str | None = None):
     # Building an archetype costs ~1 ms; the few distinct boxes and spheres are made once.
     labels = [label] if label else None
+    fill = "transparentfillmajorwireframe" if ghost else "solid"
     if kind == "box":
-        return rr.Boxes3D(half_sizes=[half_size], colors=[rgba], fill_mode="solid", labels=labels, show_labels=bool(label))
-    return rr.Ellipsoids3D(half_sizes=[half_size], colors=[rgba], fill_mode="solid", labels=labels, show_labels=bool(label))
+        return rr.Boxes3D(half_sizes=[half_size], colors=[rgba], fill_mode=fill, radii=[0.0009] if ghost else None,
+                          labels=labels, show_labels=bool(label))
+    return rr.Ellipsoids3D(half_sizes=[half_size], colors=[rgba], fill_mode=fill, line_radii=[0.0007] if ghost else None,
+                           labels=labels, show_labels=bool(label))
 
 
 def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
@@ -1234,9 +1228,11 @@ def log_series(rec: rr.RecordingStream, spec: TaskSpec, trial: TrialReview, root
         for path, value in ((f"{root}/series/height/failed", z[k]), (f"{root}/series/outcome/failed", 0.0)):
             rec.log(path, rr.SeriesPoints(colors=[(213, 94, 0)], markers=["cross"], marker_sizes=[8.0], names=[f"failed ({t[k]:.2f} s)"]), static=True)
             _scalars(rec, path, t[k : k + 1], np.array([value]))
-        rec.set_time(RERUN_TIMELINE, duration=float(t[k]))
-        rec.log(f"{root}/events", rr.TextLog(f"{name} failed at {t[k]:.2f} s", level=rr.TextLogLevel.WARN))
-        rec.reset_time()
+        rec.send_columns(  # (not `log`: that would stamp the row with the wall time)
+            f"{root}/events",
+            indexes=[rr.TimeColumn(RERUN_TIMELINE, duration=[float(t[k])])],
+            columns=rr.TextLog.columns(text=[f"{name} failed at {t[k]:.2f} s"], level=["WARN"]),
+        )
 
 
 def log_trial(
@@ -1281,9 +1277,6 @@ def log_trial(
                 continue
             path = f"{world}/ghost/{rr.escape_entity_path_part(ghost.name)}"
             rec.log(path, _shape_archetype(ghost.shape, GHOST_COLOR, ghost=True, label=label if first else None), static=True)
-            outline = _ghost_outline(ghost.shape, GHOST_COLOR)
-            if outline is not None:
-                rec.log(f"{path}/outline", outline, static=True)
             first = False
             g0 = np.asarray(ghost.position, dtype=float)
             if fix_traj is not None and ghost.name in fix_traj.bodies:
@@ -1488,7 +1481,9 @@ def viewer_url(bind: str, web_port: int, grpc_port: int) -> str:
     host = "127.0.0.1" if bind in ("0.0.0.0", "::", "") else bind
     host = f"[{host}]" if ":" in host else host
     proxy = quote(f"rerun+http://{host}:{grpc_port}/proxy", safe="")
-    return f"http://{host}:{web_port}/?url={proxy}"
+    # persist=0: no viewer state kept in the browser; hide_welcome_screen: no examples list
+    # (which the viewer would fetch from rerun's site).
+    return f"http://{host}:{web_port}/?url={proxy}&persist=0&notebook=0&hide_welcome_screen"
 
 
 def _analytics_off_env(config_home: Path) -> dict[str, str]:
@@ -1604,17 +1599,20 @@ def fetch_viewer_assets(dest, timeout_s: float = 30.0) -> Path:
 
 
 def guard_script(grpc_port: int) -> str:
-    """JavaScript run before the viewer: refuses (without touching the network) any fetch,
-    XMLHttpRequest, beacon or WebSocket to another origin than the page's and the gRPC
-    port on the page's host. The viewer's analytics, update check and fonts have no switch
-    in the web build; this stops them before they are sent."""
+    """JavaScript run before the viewer: answers any fetch to another origin than the page's
+    and the gRPC port on the page's host with a local 403 response (the network is never
+    touched), and refuses such XMLHttpRequests, beacons and WebSockets. The web viewer's
+    analytics (tel.rerun.io), update check (api.github.com) and examples list (app.rerun.io)
+    have no switch in the web build; this stops them before they are sent."""
     return (
         "<script>(function(){"
         f"var ok=[location.origin,location.protocol+'//'+location.host.replace(/:\\d+$/,'')+':{int(grpc_port)}'];"
         "function allowed(u){try{return ok.indexOf(new URL(String(u),location.href).origin)>=0}catch(e){return false}}"
         "function refuse(u){return new TypeError('whyfail review: request to '+u+' refused: the review stays on this machine')}"
         "var f=window.fetch.bind(window);"
-        "window.fetch=function(i,o){var u=(i&&i.url)?i.url:String(i);return allowed(u)?f(i,o):Promise.reject(refuse(u))};"
+        "window.fetch=function(i,o){var u=(i&&i.url)?i.url:String(i);if(allowed(u))return f(i,o);"
+        "console.info('whyfail review: not sent (offline): '+u);"
+        "return Promise.resolve(new Response('',{status:403,statusText:'offline review'}))};"
         "var op=XMLHttpRequest.prototype.open;"
         "XMLHttpRequest.prototype.open=function(m,u){if(!allowed(u))throw refuse(u);return op.apply(this,arguments)};"
         "if(navigator.sendBeacon){navigator.sendBeacon=function(u){return false}}"

@@ -25,6 +25,7 @@ from pipeline import review as rv  # noqa: E402
 from pipeline.causal.discretize import make_intervals  # noqa: E402
 from pipeline.cli import main as whyfail  # noqa: E402
 from pipeline.tasks import load_task  # noqa: E402
+from rerun import escape_entity_path_part as rr_escape  # noqa: E402
 
 CUBE = load_task("cube_stacking")
 SPHERE = load_task("sphere_dropping")
@@ -186,63 +187,119 @@ def test_explanation_markdown(cube_review):
     rec = records[0]
     text = column(ents["/" + rv.trial_root(rec["trial_id"]) + "/explanation"], "TextDocument:text")[0][0]
     assert column(ents["/" + rv.trial_root(rec["trial_id"]) + "/explanation"], "TextDocument:media_type")[0] == ["text/markdown"]
-    assert "> The upper cube was stacked too high." in text
+    assert text.startswith("# The upper cube was stacked too high.\n")  # the sentence first, as a heading
     assert "P(success) now: **0.310**" in text and "at the closest solution: **0.930**" in text
+    assert "**P(success) 0.310 → 0.930** by moving **dropOff**" in text
+    # Above the fold: the P values and other solutions come before the outcome and the table.
+    assert text.index("P(success) now") < text.index("Other minimal solutions") < text.index("**Failed**") < text.index("| variable |")
+    assert "the goal was onTop = True, i.e. *the upper cube stayed on top of the lower cube*" in text
     z_now, z_sol = rec["intervals"]["dropOff"], rec["solution_intervals"]["dropOff"]
     assert f"**{z_now} (" in text and f"**{z_sol} (" in text and "(changed)" in text
     assert f"{rec['values']['xOff'] * 100:.2f} cm" in text
     if rec["other_solutions"]:
-        assert "Other minimal solutions (1)" in text and "too far to the right" in text
+        assert "**Other minimal solutions (1)**" in text and "too far to the right" in text
     nf = records[1]
     text_nf = column(ents["/" + rv.trial_root(nf["trial_id"]) + "/explanation"], "TextDocument:text")[0][0]
-    assert "> No parametrization reaches epsilon = 0.8." in text_nf and "0.310" in text_nf
+    assert text_nf.startswith("# No parametrization reaches epsilon = 0.8.") and "0.310" in text_nf
 
 
-def test_search_tree_graph(cube_review):
+def _rgb(c: int) -> tuple[int, int, int]:
+    return ((c >> 24) & 255, (c >> 16) & 255, (c >> 8) & 255)
+
+
+def test_search_tree_drawing(cube_review):
     path, review, records, *_ = cube_review
     ents = read_rrd(path)
-    rows = ents["/" + rv.trial_root(records[0]["trial_id"]) + "/tree"]
-    ids = column(rows, "GraphNodes:node_ids")[0]
-    labels = column(rows, "GraphNodes:labels")[0]
-    colors = column(rows, "GraphNodes:colors")[0]
-    edges = column(rows, "GraphEdges:edges")[0]
-    assert ids == ["0", "1", "2", "3", "4"]
-    assert labels[0] == "failure\nP=0.310"
-    assert labels[2] == f"dropOff={records[0]['solution_intervals']['dropOff']}\nP=0.930"
-    # The closest solution (node 2, not the first solution node 1) is the bright green one.
-    rgba = [((c >> 24) & 255, (c >> 16) & 255, (c >> 8) & 255) for c in colors]
-    assert rgba[0] == (214, 39, 40) and rgba[2] == (20, 170, 60) and rgba[1] == (150, 220, 150)
-    assert rgba[3] == (160, 160, 160)  # unsupported
-    assert {(e["first"], e["second"]) for e in edges} == {("0", "1"), ("0", "2"), ("0", "3"), ("3", "4")}
+    base = "/" + rv.trial_root(records[0]["trial_id"]) + "/tree"
+    nodes = ents[f"{base}/nodes"]
+    labels = column(nodes, "Points2D:labels")[0]
+    colors = [_rgb(c) for c in column(nodes, "Points2D:colors")[0]]
+    xy = [tuple(p) for p in column(nodes, "Points2D:positions")[0]]
+    rec = records[0]
+    start, sol = rec["intervals"], rec["solution_intervals"]
+    conf = " ".join(str(start[v]) for v in ("xOff", "yOff", "dropOff", "colorUp", "colorDown"))
+    assert labels[0] == f"failure {conf}\nP 0.31"  # the full configuration and P
+    assert labels[2].startswith("fix ") and sol["dropOff"] in labels[2] and labels[2].endswith("P 0.93")
+    # Tidy: leaves 1, 2, 4 side by side, 3 over its child 4, the root over its first and last child.
+    dx, dy = rv.TREE_DX, rv.TREE_DY
+    assert xy == [(dx, 0), (0, dy), (dx, dy), (2 * dx, dy), (2 * dx, 2 * dy)]
+    c = rv.TREE_COLORS
+    assert colors == [c["failure"], c["solution"], c["fix"], c["unsupported"], c["expanded"]]
+    edges = column(ents[f"{base}/edges"], "LineStrips2D:strips")[0]
+    assert len(edges) == 4
+    # The path from the failure to the fix (node 2), drawn thick.
+    assert [[tuple(p) for p in s] for s in column(ents[f"{base}/path"], "LineStrips2D:strips")[0]] == [[(dx, 0), (dx, dy)]]
+    legend = column(ents[f"{base}/legend"], "Points2D:labels")[0]
+    assert legend == [text for _, text in rv.TREE_LEGEND]
+
+
+def test_tree_path_and_bounds():
+    tree = [{"id": 0, "parent": None}, {"id": 1, "parent": 0}, {"id": 2, "parent": 1, "solution": True},
+            {"id": 3, "parent": 0, "solution": True}]
+    e = {"tree": tree, "found": True, "changed": ["x"], "solution_intervals": {"x": "a"}}
+    assert rv.path_to(tree, "2") == ["0", "1", "2"]
+    d = rv.tree_drawing(CUBE, e)
+    assert d.path == ["0", "1", "2"]  # no solution node matches: the first in breadth-first order
+    assert d.kinds == ["failure", "path", "fix", "solution"]
+    xs = [p[0] for p in d.positions]
+    ys = [p[1] for p in d.positions]
+    assert d.x_range[0] < min(xs) and d.x_range[1] > max(xs) + rv.TREE_DX  # room for the legend
+    assert d.y_range[0] < min(ys) and d.y_range[1] > max(ys)
 
 
 def test_ghost_at_the_solution_midpoint(cube_review):
-    path, review, records, *_ = cube_review
+    path, review, records, trajectories, _ = cube_review
     ents = read_rrd(path)
     rec = records[0]
     ivs = cube_intervals()
     z_mid = ivs["dropOff"].midpoint(ivs["dropOff"].labels.index(rec["solution_intervals"]["dropOff"]))
-    ghost = ents["/" + rv.trial_root(rec["trial_id"]) + "/world/ghost/cube_up"]
+    root = "/" + rv.trial_root(rec["trial_id"])
+    ghost = ents[f"{root}/world/ghost/cube_up"]
     x, y, z = column(ghost, "Transform3D:translation")[0][0]
     assert z == pytest.approx(0.05 + z_mid + 0.025, abs=1e-6)
     assert (x, y) == pytest.approx((rec["values"]["xOff"], rec["values"]["yOff"]), abs=1e-6)
-    alpha = column(ghost, "Boxes3D:colors")[0][0] & 255
-    assert alpha < 128  # translucent
-    assert column(ghost, "Boxes3D:fill_mode")[0] == [2]  # a dense wireframe
+    rgba = column(ghost, "Boxes3D:colors")[0][0]
+    assert _rgb(rgba) == rv.GHOST_COLOR and (rgba & 255) < 255  # magenta, translucent
+    assert column(ghost, "Boxes3D:fill_mode")[0] == [4]  # a transparent fill with its edges
+    assert column(ghost, "Boxes3D:labels")[0] == [rv.fix_label(CUBE, rec)]
+    assert rv.fix_label(CUBE, rec).startswith("fix: ") and rv.fix_label(CUBE, rec).endswith(", P = 0.93")
+    # The arrow from the actual release pose (the trajectory's first) to the corrected one.
+    traj = trajectories[rec["trial_id"]]
+    a0 = traj.positions[traj.bodies.index("cube_up"), 0]
+    arrow = ents[f"{root}/world/fix_arrow"]
+    o = column(arrow, "Arrows3D:origins")[0][0]
+    v = column(arrow, "Arrows3D:vectors")[0][0]
+    np.testing.assert_allclose(o, a0, atol=1e-6)
+    np.testing.assert_allclose(np.add(o, v), (x, y, z), atol=1e-6)
     # Nothing else moves, so cube_down has no ghost; no solution, no ghost.
-    assert "/" + rv.trial_root(rec["trial_id"]) + "/world/ghost/cube_down" not in ents
+    assert f"{root}/world/ghost/cube_down" not in ents
     assert not any(k.startswith("/" + rv.trial_root(records[1]["trial_id"]) + "/world/ghost") for k in ents)
 
 
 def test_cpt_tensor_and_heatmap(cube_review):
     path = cube_review[0]
     ents = read_rrd(path)
-    assert "/model/cpt_image" in ents
+    assert "/model/cpt_map/image" in ents and "/model/cpt_map/scale" in ents
+    img = column(ents["/model/cpt_map/image"], "Image:format")[0][0]
+    assert (img["width"], img["height"]) == (7 * rv.CPT_CELL, 5 * rv.CPT_CELL)
+    axes = column(ents["/model/cpt_map/labels"], "Points2D:labels")[0]
+    assert {"z1", "z7", "x1", "x5", "dropOff →", "1.0", "0.5", "0.0", "P(onTop)"} <= set(axes)
     data = column(ents["/model/cpt"], "Tensor:data")[0][0]
     assert data["shape"] == [5, 7]
     assert data["names"] == ["xOff", "dropOff"]
     legend = column(ents["/model/legend"], "TextDocument:text")[0][0]
     assert "**dropOff**: z1, z2, z3, z4, z5, z6, z7" in legend
+    # Each trial's cell (white) and its fix's (green), in the trial's own entity.
+    rec = cube_review[2][0]
+    r, c = ("x1 x2 x3 x4 x5".split().index(rec["intervals"]["xOff"]), "z1 z2 z3 z4 z5 z6 z7".split().index(rec["intervals"]["dropOff"]))
+    cells = ents["/model/cpt_map/cells/" + rr_escape(rec["trial_id"])]
+    mins = column(cells, "Boxes2D:half_sizes")[0]
+    centers = column(cells, "Boxes2D:centers")[0]
+    k = rv.CPT_CELL
+    assert tuple(centers[0]) == ((c + 0.5) * k, (r + 0.5) * k) and tuple(mins[0]) == (k / 2, k / 2)
+    z_sol = "z1 z2 z3 z4 z5 z6 z7".split().index(rec["solution_intervals"]["dropOff"])
+    assert tuple(centers[1]) == ((z_sol + 0.5) * k, (r + 0.5) * k)
+    assert column(cells, "Boxes2D:labels")[0] == ["this trial, P 0.31", "fix, P 0.93"]
 
 
 def test_send_columns_and_per_pose_logging_agree(cube_review, tmp_path):
@@ -314,9 +371,10 @@ def test_sphere_setup_mesh_and_ghost(tmp_path):
 def test_tree_layout_by_depth():
     tree = [{"id": 0, "parent": None}, {"id": 1, "parent": 0}, {"id": 2, "parent": 0}, {"id": 3, "parent": 1}]
     pos = rv.tree_layout(tree)
-    assert pos["0"] == (0.0, 0.0)
-    assert pos["1"] == (-80.0, 120.0) and pos["2"] == (80.0, 120.0)
-    assert pos["3"] == (0.0, 240.0)
+    dx, dy = rv.TREE_DX, rv.TREE_DY
+    # Leaves 3 and 2 side by side (depth-first), 1 over its only child 3, 0 over 1 and 2.
+    assert pos["3"] == (0.0, 2 * dy) and pos["1"] == (0.0, dy) and pos["2"] == (dx, dy)
+    assert pos["0"] == (dx / 2, 0.0)
 
 
 def test_prune_tree_keeps_the_paths_to_solutions():
@@ -348,9 +406,10 @@ def test_outcome_cpt_from_a_model():
     np.testing.assert_allclose(cpt.p_goal, [0.1, 0.8, 0.4])
     img = rv.cpt_heatmap(cpt, cell=2)
     assert img.shape == (2, 6, 3)
-    # p 0.1 -> (220, 0.2 * 220, 0); p 0.4 -> (220, 0.8 * 220, 0); x2 was never seen: grey.
-    assert img[0, 0].tolist() == [220, 44, 0] and img[0, 4].tolist() == [220, 176, 0]
+    # viridis: p 0.1 and 0.4 are anchors 1 and 4; x2 was never seen: grey.
+    assert img[0, 0].tolist() == [72, 36, 117] and img[0, 4].tolist() == [42, 120, 142]
     assert img[0, 2].tolist() == list(rv.NEUTRAL)
+    assert rv.viridis(np.array([0.025])).tolist() == [[69, 10, 92]]  # a quarter of the way from anchor 0 to 1
 
 
 def test_downsample_keeps_the_last_pose():
@@ -402,21 +461,46 @@ def _free_port() -> int:
 
 
 def test_serve_web_on_loopback(cube_review, tmp_path):
+    """The viewer's files come from this process behind a CSP that allows only the page's origin
+    and the gRPC port; the page refuses other hosts before any request; rerun serves gRPC only."""
     path = cube_review[0]
     web, grpc = _free_port(), _free_port()
     server = rv.serve_web(path, "127.0.0.1", web, grpc, tmp_path / "srv")
     try:
         rv.wait_listening(server, "127.0.0.1", [grpc, web], timeout_s=30)
-        assert server.url == f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy"
-        with urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=10) as r:
-            assert r.status == 200 and b"rerun" in r.read().lower()
+        assert server.url == (f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy"
+                              "&persist=0&notebook=0&hide_welcome_screen")
+        with urllib.request.urlopen(f"http://127.0.0.1:{web}/?url=x", timeout=10) as r:
+            page = r.read().decode()
+            csp = r.headers["Content-Security-Policy"]
+        assert "default-src 'none'" in csp and f"connect-src 'self' http://127.0.0.1:{grpc};" in csp
+        assert "https://" not in csp and "*" not in csp
+        assert page.index("whyfail review: not sent (offline)") < page.index("re_viewer.js")  # the guard runs first
+        assert "fonts.googleapis.com" not in page and "<link" in page  # external links gone, local ones kept
+        with urllib.request.urlopen(f"http://127.0.0.1:{web}/re_viewer_bg.wasm", timeout=30) as r:
+            assert r.headers["Content-Type"] == "application/wasm" and r.read(4) == b"\0asm"
+        with pytest.raises(urllib.error.HTTPError, match="404"):
+            urllib.request.urlopen(f"http://127.0.0.1:{web}/sw.js", timeout=10)
+        cmd = Path(f"/proc/{server.proc.pid}/cmdline").read_bytes().split(b"\0")
+        assert b"--serve-grpc" in cmd and b"--serve-web" not in cmd and cmd[cmd.index(b"--bind") + 1] == b"127.0.0.1"
         cfg = json.loads((tmp_path / "srv" / "config" / "rerun" / "analytics.json").read_text())
         assert cfg["analytics_enabled"] is False
     finally:
         rv.stop_server(server)
     assert server.proc.returncode is not None
-    with pytest.raises(OSError):  # nothing listens any more
-        socket.create_connection(("127.0.0.1", web), timeout=1).close()
+    for port in (web, grpc):
+        with pytest.raises(OSError):  # nothing listens any more
+            socket.create_connection(("127.0.0.1", port), timeout=1).close()
+
+
+def test_guard_page_and_csp_unit():
+    page = rv.viewer_page(b'<html><head><link href="https://fonts.example/x.css" rel="stylesheet" />'
+                          b'<link rel="icon" href="favicon.ico" /></head></html>', 9876)
+    text = page.decode()
+    assert "fonts.example" not in text and 'href="favicon.ico"' in text
+    assert text.startswith("<html><head><script>") and "':9876'" in text
+    assert "connect-src 'self' http://[::1]:9876;" in rv.content_security_policy("[::1]:9090", 9876)
+    assert "connect-src 'self' http://192.168.1.5:1;" in rv.content_security_policy("192.168.1.5:9090", 1)
 
 
 # --- the command, end to end: simulate, tabulate, learn, explain, review ------------------
@@ -437,7 +521,7 @@ def test_review_command_end_to_end(cube_data, cube_model, tmp_path, capsys):
     params = tmp_path / "params.yaml"
     params.write_text(yaml.safe_dump({
         "explain": {"epsilon": 0.5, "min_support": 1, "trees": "all"},
-        "review": {"failures": 3, "rate_hz": 15},
+        "review": {"failures": 3, "rate_hz": 15, "replay_hz": None},
     }))
     expl = tmp_path / "explanations" / "cube_stacking.parquet"
     assert whyfail(["explain", str(models), "--trials", str(root / "data" / "trials.parquet"), "--out", str(expl),
@@ -455,8 +539,8 @@ def test_review_command_end_to_end(cube_data, cube_model, tmp_path, capsys):
         text = column(ents[f"{base}/explanation"], "TextDocument:text")[0][0]
         assert rec["sentence"] in text
         assert f"P(success) now: **{rec['p_now']:.3f}**" in text
-        nodes = column(ents[f"{base}/tree"], "GraphNodes:node_ids")[0]
-        assert nodes == [str(n["id"]) for n in rec["tree"]]
+        labels = column(ents[f"{base}/tree/nodes"], "Points2D:labels")[0]
+        assert len(labels) == len(rec["tree"]) and labels[0].startswith("failure ")
         # 15 Hz: at most one pose per 1/15 s, plus the last one.
         rows = [r for r in ents[f"{base}/world/cube_up"] if not r["_static"]]
         t = [r["sim_time"].total_seconds() for r in rows]
@@ -486,7 +570,7 @@ def test_review_command_end_to_end(cube_data, cube_model, tmp_path, capsys):
     try:
         line = proc.stdout.readline()
         assert line.strip() == (f"serving 2 trial(s) at http://127.0.0.1:{web}/"
-                                f"?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy")
+                                f"?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy&persist=0&notebook=0&hide_welcome_screen")
         with urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=10) as r:
             assert r.status == 200
         proc.send_signal(signal.SIGINT)
@@ -554,3 +638,153 @@ def test_real_trials_with_and_without_a_bag(cube_model, tmp_path, capsys):
     setup = "/" + rv.trial_root(without["trial_id"])
     assert [r for r in ents[f"{setup}/world/cube_up"] if not r["_static"]] == []
     assert column(ents[f"{setup}/world/cube_up"], "Transform3D:translation")[0][0][0] == pytest.approx(without["xOff"], abs=1e-6)
+
+
+# --- replay, model files, Parquet records, signals, the browser -----------------------------
+@pytest.fixture(scope="module")
+def cube_explained(cube_data, cube_model, tmp_path_factory):
+    """The explain command's records (Parquet and JSON lines) of the simulated failures."""
+    import yaml
+
+    root, _, _ = cube_data
+    out = tmp_path_factory.mktemp("expl")
+    params = out / "params.yaml"
+    params.write_text(yaml.safe_dump({"explain": {"epsilon": 0.5, "min_support": 1, "trees": "all"}}))
+    expl = out / "cube_stacking.parquet"
+    assert whyfail(["explain", str(cube_model), "--trials", str(root / "data" / "trials.parquet"), "--out", str(expl),
+                    "--no-closed-loop", "--params", str(params)]) == 0
+    return expl, expl.with_suffix(".jsonl")
+
+
+def test_model_files_read_without_pgmpy_match_the_model(cube_model):
+    from pipeline.causal.model import CausalModel
+    from pipeline.cli.review import read_review_model
+
+    spec, intervals, cpt = read_review_model(cube_model)
+    m = CausalModel.load(cube_model)
+    want = rv.outcome_cpt(m)
+    assert spec.name == "cube_stacking" and cpt.parents == want.parents and cpt.parent_states == want.parent_states
+    np.testing.assert_array_equal(cpt.p_goal, want.p_goal)  # the XMLBIF table in the right order
+    np.testing.assert_array_equal(cpt.support, want.support)
+    assert {v: iv.edges for v, iv in intervals.items()} == {v: iv.edges for v, iv in m.intervals.items()}
+
+
+def test_parquet_records_equal_the_json_lines(cube_explained):
+    from pipeline.cli.review import read_records
+
+    parquet, jsonl = cube_explained
+    lines = {r["trial_id"]: r for r in (json.loads(x) for x in jsonl.read_text().splitlines())}
+    sel = read_records(parquet, "cube_stacking", select_only=True)
+    assert [r["trial_id"] for r in sel] == list(lines)
+    assert [r["tree"] for r in sel] == [len(r["tree"]) for r in lines.values()]
+    ids = rv.select_trials(sel, None, 4)
+    assert ids == rv.select_trials(list(lines.values()), None, 4)
+    got = read_records(parquet, "cube_stacking", ids)
+    assert sorted(r["trial_id"] for r in got) == sorted(ids)
+    for r in got:
+        assert {k: v for k, v in r.items() if k != "search_ms"} == {k: v for k, v in lines[r["trial_id"]].items() if k != "search_ms"}
+
+
+def test_replay_to_rest_reproduces_the_recording(cube_data, cube_explained):
+    """The re-simulation at 240 Hz passes exactly through the recorded 30 Hz poses, has the
+    recorded outcome, runs past the moment it was decided to rest, and is deterministic; the
+    fix is re-simulated with the same release."""
+    from pipeline.cli.review import read_records, read_review_model
+
+    root, trials, traj = cube_data
+    parquet, _ = cube_explained
+    spec, intervals, cpt = read_review_model(root / "models" / "cube_stacking")
+    ids = rv.select_trials(read_records(parquet, spec.name, select_only=True), None, 3)
+    records = read_records(parquet, spec.name, ids)
+    recorded = rv.trajectories_from_frame(traj[traj["trial_id"].isin(ids)], spec.bodies)
+    review = rv.build_review(spec, ids, trials[trials["trial_id"].isin(ids)], recorded, records, intervals=intervals, cpt=cpt)
+    a = rv.with_replays(review, 240.0)
+    b = rv.with_replays(review, 240.0)
+    rows = trials.set_index("trial_id")
+    for ta, tb in zip(a.trials, b.trials):
+        r, rec = ta.replay, recorded[ta.trial_id]
+        assert r.matches is True and r.outcome == bool(rows.loc[ta.trial_id, "onTop"])
+        np.testing.assert_array_equal(r.trajectory.positions, tb.replay.trajectory.positions)  # deterministic
+        assert np.allclose(np.diff(r.trajectory.t[:-1]), 1 / 240)
+        k = np.rint(rec.t * 240).astype(int)
+        np.testing.assert_array_equal(r.trajectory.positions[:, k], rec.positions)  # bit for bit
+        assert r.trajectory.duration > r.decided_s == pytest.approx(rows.loc[ta.trial_id, "sim_seconds"])
+        if ta.explanation["found"]:
+            assert ta.fix is not None and ta.fix.trajectory.duration > 0
+            xy = ta.fix.trajectory.positions[ta.fix.trajectory.bodies.index("cube_up"), 0, :2]
+            moved = [v for v in ("xOff", "yOff") if v in ta.explanation["changed"]]
+            for i, v in enumerate(("xOff", "yOff")):
+                want = intervals[v].midpoint(intervals[v].labels.index(ta.explanation["solution_intervals"][v])) if v in moved else ta.values[v]
+                assert xy[i] == pytest.approx(want, abs=1e-9)
+    text = rv.explanation_markdown(spec, a.trials[0], intervals)
+    assert "the same outcome as recorded" in text and f"decided it {a.trials[0].replay.decided_s:.2f} s after release" in text
+
+
+def test_review_command_replays_and_reads_parquet(cube_data, cube_model, cube_explained, tmp_path, capsys):
+    root, trials, _ = cube_data
+    parquet, _ = cube_explained
+    out = tmp_path / "r.rrd"
+    assert whyfail(["review", str(cube_model), "--data", str(root / "data"), "--explanations", str(parquet),
+                    "--failures", "2", "--save", str(out)]) == 0
+    ents = read_rrd(out)
+    picked = rv.select_trials([json.loads(x) for x in parquet.with_suffix(".jsonl").read_text().splitlines()], None, 2)
+    for tid in picked:
+        base = "/" + rv.trial_root(tid)
+        t = sorted(r["sim_time"].total_seconds() for r in ents[f"{base}/world/cube_up"] if not r["_static"])
+        assert t[1] - t[0] == pytest.approx(1 / 240, abs=1e-6)  # the replay at 240 Hz
+        assert t[-1] > float(trials.set_index("trial_id").loc[tid, "sim_seconds"])  # to rest
+        h = ents[f"{base}/series/height/actual"]
+        assert len(h) == len(t)
+        assert any(k == f"{base}/series/outcome/failed" for k in ents)
+    # The index links each trial; tabs are short.
+    index = column(ents["/index"], "TextDocument:text")[0][0]
+    assert f"[#{rv.short_id(picked[0])}](recording://{rv.trial_root(picked[0])})" in index
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        out += [int(c) for c in (task / "children").read_text().split()]
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except FileNotFoundError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
+def test_serve_stops_its_server_on_signals(cube_data, cube_model, cube_explained, sig, tmp_path):
+    """A real signal to `whyfail review --serve`: the rerun server it started is gone, its port
+    closed, its temporary folder removed, the exit code 0."""
+    root, _, _ = cube_data
+    parquet, _ = cube_explained
+    web, grpc = _free_port(), _free_port()
+    env = {**os.environ, "TMPDIR": str(tmp_path)}
+    cmd = [str(Path(sys.executable).with_name("whyfail")), "review", str(cube_model), "--data", str(root / "data"),
+           "--explanations", str(parquet), "--failures", "1", "--serve", "--web-port", str(web), "--grpc-port", str(grpc)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env, start_new_session=True)
+    try:
+        assert proc.stdout.readline().startswith("serving 1 trial(s) at http://127.0.0.1:")
+        folders = list(tmp_path.glob("whyfail-review-*"))
+        assert len(folders) == 1
+        kids = _children(proc.pid)
+        rerun = [k for k in kids if b"--serve-grpc" in Path(f"/proc/{k}/cmdline").read_bytes()]
+        assert len(rerun) == 1
+        proc.send_signal(sig)
+        assert proc.wait(timeout=60) == 0
+        deadline = time.monotonic() + 10
+        while _alive(rerun[0]) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not _alive(rerun[0])
+        for port in (web, grpc):
+            with pytest.raises(OSError):
+                socket.create_connection(("127.0.0.1", port), timeout=1).close()
+        assert not folders[0].exists()
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
