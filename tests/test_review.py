@@ -608,7 +608,7 @@ def test_connect_streams_to_a_running_server(cube_review, tmp_path):
     ents = read_rrd(got)
     text = column(ents["/" + rv.trial_root(records[0]["trial_id"]) + "/explanation"], "TextDocument:text")[0][0]
     assert records[0]["sentence"] in text
-    assert sum(1 for k in ents if k.endswith("/tree")) == sum(1 for t in review.trials if (t.explanation or {}).get("tree"))
+    assert sum(1 for k in ents if k.endswith("/tree/nodes")) == sum(1 for t in review.trials if (t.explanation or {}).get("tree"))
 
 
 def test_real_trials_with_and_without_a_bag(cube_model, tmp_path, capsys):
@@ -733,7 +733,7 @@ def test_review_command_replays_and_reads_parquet(cube_data, cube_model, cube_ex
         t = sorted(r["sim_time"].total_seconds() for r in ents[f"{base}/world/cube_up"] if not r["_static"])
         assert t[1] - t[0] == pytest.approx(1 / 240, abs=1e-6)  # the replay at 240 Hz
         assert t[-1] > float(trials.set_index("trial_id").loc[tid, "sim_seconds"])  # to rest
-        h = ents[f"{base}/series/height/actual"]
+        h = [r for r in ents[f"{base}/series/height/actual"] if not r["_static"]]
         assert len(h) == len(t)
         assert any(k == f"{base}/series/outcome/failed" for k in ents)
     # The index links each trial; tabs are short.
