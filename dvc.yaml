@@ -156,11 +156,12 @@ stages:
         - models/${item}
         - data/${item}/trials.parquet
         - data/${item}/trajectories.parquet
-        - explanations/${item}.jsonl
+        - explanations/${item}.parquet
       params:
         - review.failures
         - review.sources
         - review.rate_hz
+        - review.replay_hz
         - review.max_tree_nodes
       outs:
         - review/${item}.rrd

@@ -788,3 +788,123 @@ def test_serve_stops_its_server_on_signals(cube_data, cube_model, cube_explained
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
+
+
+# --- the review in a real browser ---------------------------------------------------------
+def _png(path) -> np.ndarray:
+    from PIL import Image
+
+    return np.asarray(Image.open(path).convert("RGB")).astype(int)
+
+
+def _near(img: np.ndarray, rgb, tol: int = 28) -> int:
+    return int((np.abs(img - np.asarray(rgb)).max(axis=-1) <= tol).sum())
+
+
+def _regions_of_a_trial_tab(img: np.ndarray) -> dict[str, int]:
+    """Pixel counts that show each pane of a trial's tab drew its content (1600 x 1000 page:
+    the 3D view and the series on the left three fifths, explanation, tree and CPT on the right)."""
+    h, w, _ = img.shape
+    left, right = img[int(0.08 * h):int(0.7 * h), int(0.02 * w):int(0.58 * w)], img[:, int(0.61 * w):int(0.99 * w)]
+    expl, tree, cpt = right[int(0.08 * h):int(0.42 * h)], right[int(0.47 * h):int(0.74 * h)], right[int(0.77 * h):int(0.98 * h)]
+    r, g, b = left[..., 0], left[..., 1], left[..., 2]
+    table = int(((r - b > 25) & (r > 120) & (g > 100) & (b < 200) & (r < 240)).sum())
+    ghost = int(((r > 110) & (b > 110) & (g < 90)).sum())
+    med = np.median(expl.reshape(-1, 3), axis=0)
+    text = int((np.abs(expl - med).max(axis=-1) > 80).sum())
+    viridis = sum(_near(cpt, c, 18) for c in rv.VIRIDIS.astype(int))
+    return {
+        "3D view: table": table, "3D view: ghost": ghost, "explanation: text": text,
+        "tree: failure node": _near(tree, rv.TREE_COLORS["failure"]), "tree: fix node": _near(tree, rv.TREE_COLORS["fix"]),
+        "CPT: viridis cells": viridis,
+    }
+
+
+_MINIMA = {"3D view: table": 2000, "3D view: ghost": 30, "explanation: text": 400, "tree: failure node": 20,
+           "tree: fix node": 20, "CPT: viridis cells": 300}
+
+
+def _tab_centres(img: np.ndarray, y0: int = 34, y1: int = 64) -> list[float]:
+    """x centres of the tab titles in the tab bar (runs of text pixels split by gaps)."""
+    band = img[y0:y1]
+    med = np.median(band.reshape(-1, 3), axis=0)
+    cols = (np.abs(band - med).max(axis=-1) > 90).sum(axis=0) > 0
+    xs = np.flatnonzero(cols)
+    if not len(xs):
+        return []
+    groups, start, prev = [], xs[0], xs[0]
+    for x in xs[1:]:
+        if x - prev > 16:
+            groups.append((start, prev))
+            start = x
+        prev = x
+    groups.append((start, prev))
+    return [(a + b) / 2 for a, b in groups if b - a > 20]
+
+
+@pytest.mark.slow
+def test_review_in_headless_chromium(cube_data, cube_model, cube_explained, tmp_path):
+    """`whyfail review --serve` of 3 failures opened in headless Chromium over the DevTools
+    protocol: the viewer loads the recording, each trial's tab draws its 3D view (table and
+    ghost), explanation, tree and CPT, no console or blueprint error, and no request leaves
+    the loopback interface. Screenshots are kept under a temporary folder (paths printed)."""
+    from urllib.parse import urlsplit
+
+    from cdp import Browser, find_chromium
+
+    binary = find_chromium()
+    if binary is None:
+        pytest.skip("no Chromium or Chrome on this machine (Debian: apt-get install -y chromium; or set WHYFAIL_CHROMIUM)")
+    pytest.importorskip("websocket", reason="websocket-client (the test extra) is not installed")
+    root, _, _ = cube_data
+    parquet, _ = cube_explained
+    n = 3
+    web, grpc = _free_port(), _free_port()
+    cmd = [str(Path(sys.executable).with_name("whyfail")), "review", str(cube_model), "--data", str(root / "data"),
+           "--explanations", str(parquet), "--failures", str(n), "--serve", "--web-port", str(web), "--grpc-port", str(grpc)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, start_new_session=True)
+    shots = tmp_path / "screenshots"
+    shots.mkdir()
+    timeout_s = float(os.environ.get("WHYFAIL_BROWSER_TIMEOUT", "240"))
+    try:
+        line = proc.stdout.readline()
+        assert line.startswith("serving"), line
+        url = line.split(" at ", 1)[1].strip()
+        with Browser(binary) as b:
+            b.call("Page.navigate", url=url)
+            deadline = time.monotonic() + timeout_s
+            counts: dict[str, int] = {}
+            k = 0
+            while True:  # poll until the first trial's tab has drawn every pane
+                b.pump(8)
+                k += 1
+                img = _png(b.screenshot(shots / f"loading-{k:02d}.png"))
+                counts = _regions_of_a_trial_tab(img)
+                if all(counts[key] >= m for key, m in _MINIMA.items()) or time.monotonic() > deadline:
+                    break
+            print(f"screenshots: {shots}")
+            assert all(counts[key] >= m for key, m in _MINIMA.items()), f"first trial's tab after {timeout_s:g} s: {counts}"
+            centres = _tab_centres(img)
+            assert len(centres) >= n + 1, f"tab bar: {len(centres)} titles found, expected the index and {n} trials"
+            for i in range(1, n + 1):
+                b.click(centres[i], 49)
+                b.pump(6)
+                path = b.screenshot(shots / f"trial-{i}.png")
+                print(path)
+                c = _regions_of_a_trial_tab(_png(path))
+                assert all(c[key] >= m for key, m in _MINIMA.items()), f"tab {i}: {c} ({path})"
+            b.pump(2)
+            hosts = {urlsplit(u).hostname for u in b.requests() if urlsplit(u).scheme in ("http", "https", "ws", "wss")}
+            assert hosts <= {"127.0.0.1", "localhost", "::1"}, f"requests left the machine: {sorted(hosts)}"
+            errors = b.console(("error",))
+            assert errors == [], errors[:5]
+            blueprint = [m for m in b.console(("error", "warning", "warn", "info", "log")) if "blueprint" in m.lower()]
+            assert not [m for m in blueprint if "broken" in m.lower() or "error" in m.lower()], blueprint[:5]
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
