@@ -221,8 +221,8 @@ def scene_bodies(spec: TaskSpec, values: Mapping[str, Any]) -> list[BodyView]:
 # --- inputs -----------------------------------------------------------------------------
 def _columns(table) -> dict[str, np.ndarray]:
     """Columns of a pyarrow Table or pandas DataFrame as numpy arrays."""
-    if hasattr(table, "column_names"):  # pyarrow
-        return {c: table.column(c).to_numpy(zero_copy_only=False) for c in table.column_names}
+    if hasattr(table, "column_names"):  # pyarrow (via lists: its to_numpy imports pandas)
+        return {c: np.asarray(table.column(c).to_pylist()) for c in table.column_names}
     return {c: table[c].to_numpy() for c in table.columns}
 
 

@@ -863,8 +863,8 @@ def test_review_in_headless_chromium(cube_data, cube_model, cube_explained, tmp_
     cmd = [str(Path(sys.executable).with_name("whyfail")), "review", str(cube_model), "--data", str(root / "data"),
            "--explanations", str(parquet), "--failures", str(n), "--serve", "--web-port", str(web), "--grpc-port", str(grpc)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, start_new_session=True)
-    shots = tmp_path / "screenshots"
-    shots.mkdir()
+    shots = Path(os.environ.get("WHYFAIL_SCREENSHOTS") or tmp_path / "screenshots")
+    shots.mkdir(parents=True, exist_ok=True)
     timeout_s = float(os.environ.get("WHYFAIL_BROWSER_TIMEOUT", "240"))
     try:
         line = proc.stdout.readline()
@@ -882,7 +882,7 @@ def test_review_in_headless_chromium(cube_data, cube_model, cube_explained, tmp_
                 counts = _regions_of_a_trial_tab(img)
                 if all(counts[key] >= m for key, m in _MINIMA.items()) or time.monotonic() > deadline:
                     break
-            print(f"screenshots: {shots}")
+            print(f"screenshots: {shots}", flush=True)
             assert all(counts[key] >= m for key, m in _MINIMA.items()), f"first trial's tab after {timeout_s:g} s: {counts}"
             centres = _tab_centres(img)
             assert len(centres) >= n + 1, f"tab bar: {len(centres)} titles found, expected the index and {n} trials"

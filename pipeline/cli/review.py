@@ -72,10 +72,32 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 # --- reading ------------------------------------------------------------------------------
 def _read_parquet(path: Path, what: str, ids: list[str] | None, columns: list[str] | None = None):
+    """The rows of `ids` (all when None) of a Parquet file, read row group by row group: only
+    the groups holding a wanted trial_id are decoded (pyarrow.dataset, which pulls in pandas,
+    is not imported)."""
+    import pyarrow as pa
     import pyarrow.parquet as pq
 
     try:
-        return pq.read_table(path, columns=columns, filters=[("trial_id", "in", ids)] if ids else None)
+        pf = pq.ParquetFile(path)
+        if ids is None:
+            return pf.read(columns=columns)
+        wanted = set(ids)
+        parts = []
+        for rg in range(pf.num_row_groups):
+            keys = pf.read_row_group(rg, columns=["trial_id"]).column(0).to_pylist()
+            runs: list[list[int]] = []  # [start, stop) of consecutive wanted rows
+            for i, k in enumerate(keys):
+                if k in wanted:
+                    if runs and runs[-1][1] == i:
+                        runs[-1][1] = i + 1
+                    else:
+                        runs.append([i, i + 1])
+            if runs:
+                group = pf.read_row_group(rg, columns=columns)
+                # Slices, not take/filter: building an index array would import pandas.
+                parts += [group.slice(a, b - a) for a, b in runs]
+        return pa.concat_tables(parts) if parts else pf.schema_arrow.empty_table()
     except Exception as e:  # pyarrow raises several types for damaged or foreign files
         raise TableError(f"{path}: cannot read the {what}: {e}") from None
 
@@ -116,14 +138,14 @@ def read_selection(path: Path, task: str) -> list[dict[str, Any]]:
         if meta_task is not None and meta_task.decode() != task:
             raise TableError(f"{path}: explanations of task {meta_task.decode()!r}, expected {task!r}")
         try:  # a nested column alone: the node ids, not the trees' intervals
-            t = pq.read_table(path, columns=["trial_id", "source", "tree.list.element.id"])
+            t = pf.read(columns=["trial_id", "source", "tree.list.element.id"])
         except Exception:
-            t = pq.read_table(path, columns=["trial_id", "source", "tree"])
+            t = pf.read(columns=["trial_id", "source", "tree"])
     except TableError:
         raise
     except Exception as e:
         raise TableError(f"{path}: cannot read the explanations: {e}") from None
-    n = pc.fill_null(pc.list_value_length(t.column("tree")), 0).to_pylist()
+    n = [k or 0 for k in pc.list_value_length(t.column("tree")).to_pylist()]  # (pa.scalar would import pandas)
     return [{"trial_id": i, "source": s, "tree": k} for i, s, k in zip(t.column("trial_id").to_pylist(), t.column("source").to_pylist(), n)]
 
 
