@@ -135,6 +135,9 @@ def test_bad_requests_get_the_cli_message(server, model_dirs, capsys):
     assert request(port, "GET", "/nothing")[0] == 404
     status, body = request(port, "POST", "/advise", b"x" * 2001)
     assert status == 413 and "2001 bytes" in body["error"]
+    # Exactly at the limit is accepted (JSON padded with spaces to 2000 bytes).
+    ok = json.dumps({"model": "cube_stacking", "plan": {"xOff": 0.0, "yOff": 0.0, "dropOff": 0.01}}).encode()
+    assert request(port, "POST", "/advise", ok + b" " * (2000 - len(ok)))[0] == 200
     # The server still answers after all of that.
     assert request(port, "GET", "/health")[0] == 200
 
