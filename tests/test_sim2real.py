@@ -256,7 +256,7 @@ def test_cli_end_to_end(cube_case, capsys):
     assert (table["sim_trials"] + table["sim_discarded"] == 2).all()
     assert 0.0 <= task["model_vs_sim"]["value"] <= 1.0
     pngs = sorted(p.name for p in (root / "plots").iterdir())
-    assert pngs == ["cpt_cube_stacking.png", "dag_cube_stacking.png", "sim2real_cube_stacking_tiago.png",
+    assert pngs == ["adapt_curve_cube_stacking.png", "cpt_cube_stacking.png", "dag_cube_stacking.png", "sim2real_cube_stacking_tiago.png",
                     "sim2real_cube_stacking_ur3.png"]
     for p in pngs:
         assert (root / "plots" / p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
