@@ -261,7 +261,7 @@ def test_cli_end_to_end(cube_case, capsys):
     p_sim = ref["sim_successes"] / ref["sim_trials"]
     assert task["model_vs_sim"]["value"] == pytest.approx(1 - np.mean(np.abs(ref["p_model"] - p_sim)), abs=1e-5)
     pngs = sorted(p.name for p in (root / "plots").iterdir())
-    assert pngs == ["cpt_cube_stacking.png", "dag_cube_stacking.png", "sim2real_cube_stacking_tiago.png",
+    assert pngs == ["adapt_curve_cube_stacking.png", "cpt_cube_stacking.png", "dag_cube_stacking.png", "sim2real_cube_stacking_tiago.png",
                     "sim2real_cube_stacking_ur3.png"]
     for p in pngs:
         assert (root / "plots" / p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
