@@ -116,9 +116,9 @@ class Browser:
             raise RuntimeError(f"{expression}: {r['exceptionDetails'].get('text')}")
         return r.get("result", {}).get("value")
 
-    def screenshot(self, path) -> Path:
+    def screenshot(self, path, timeout_s: float = 180.0) -> Path:
         """A PNG of the page, written to `path`."""
-        data = self.call("Page.captureScreenshot", format="png")["data"]
+        data = self.call("Page.captureScreenshot", timeout_s=timeout_s, format="png")["data"]
         path = Path(path)
         path.write_bytes(base64.b64decode(data))
         return path

@@ -875,15 +875,19 @@ def test_review_in_headless_chromium(cube_data, cube_model, cube_explained, tmp_
             deadline = time.monotonic() + timeout_s
             counts: dict[str, int] = {}
             k = 0
+            img = None
             while True:  # poll until the first trial's tab has drawn every pane
                 b.pump(8)
                 k += 1
-                img = _png(b.screenshot(shots / f"loading-{k:02d}.png"))
-                counts = _regions_of_a_trial_tab(img)
-                if all(counts[key] >= m for key, m in _MINIMA.items()) or time.monotonic() > deadline:
+                try:  # a busy page (software GL, a loaded machine) may not answer in time: poll on
+                    img = _png(b.screenshot(shots / f"loading-{k:02d}.png", timeout_s=max(5.0, deadline - time.monotonic())))
+                    counts = _regions_of_a_trial_tab(img)
+                except Exception as e:  # the websocket's timeout
+                    counts = {"screenshot": repr(e)}
+                if all(counts.get(key, 0) >= m for key, m in _MINIMA.items()) or time.monotonic() > deadline:
                     break
             print(f"screenshots: {shots}", flush=True)
-            assert all(counts[key] >= m for key, m in _MINIMA.items()), f"first trial's tab after {timeout_s:g} s: {counts}"
+            assert all(counts.get(key, 0) >= m for key, m in _MINIMA.items()), f"first trial's tab after {timeout_s:g} s: {counts}"
             centres = _tab_centres(img)
             assert len(centres) >= n + 1, f"tab bar: {len(centres)} titles found, expected the index and {n} trials"
             for i in range(1, n + 1):
