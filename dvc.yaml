@@ -119,7 +119,7 @@ stages:
           cache: false
 
   prevent:
-    cmd: python stages/prevent.py cube_stacking sphere_dropping --out metrics/prevention.json
+    cmd: python stages/prevent.py cube_stacking sphere_dropping cube_tower --out metrics/prevention.json
     deps:
       - stages/prevent.py
       - pipeline/prevent.py
@@ -131,6 +131,7 @@ stages:
       - pipeline/tasks
       - models/cube_stacking
       - models/sphere_dropping
+      - models/cube_tower
     params:
       - prevent
       - advise

@@ -44,6 +44,13 @@ def action_of(spec: TaskSpec) -> dict[str, int]:
     return out
 
 
+def results_of_actions(spec: TaskSpec) -> set[str]:
+    """Model variables measured after their own action (a multi-action task's state that the
+    next action inherits): unknown while that action is planned, evidence for later ones. A
+    task without actions measures its setup before acting: none of its variables are results."""
+    return {v.name for v in spec.model_variables if getattr(v, "action", None) and v.is_measured}
+
+
 def nearest_inside(x: float, lo: float, hi: float, margin: float) -> float:
     """The point of [lo, hi] nearest to `x`, at least margin * (hi - lo) from both edges."""
     if not 0.0 < margin <= 0.5:
@@ -154,6 +161,7 @@ class Advisor:
             priority=tuple(priority),
         )
         self.actions_ = action_of(self.spec_)
+        self.results_ = results_of_actions(self.spec_)
         # cache=False asks the model at every search node (a baseline for benchmarks).
         self.cache = cache
         self._explainers: dict[tuple[str, ...], Explainer] = {}
@@ -199,10 +207,16 @@ class Advisor:
         if not plan:
             raise QueryError("plan: no variables given")
         action = self.current_action(plan, history)
+        if early := sorted(set(plan) & self.results_):
+            raise QueryError(
+                f"plan: {', '.join(early)} is measured after action {action}, not known before it; "
+                f"give it in the history of a later action"
+            )
         given = {**history, **plan}
         # Parents of the outcome up to the current action must be known; later ones are
         # marginalized (not planned yet).
-        required = [p for p in self._parents if self.actions_.get(p, 0) <= action]
+        required = [p for p in self._parents if self.actions_.get(p, 0) <= action and p not in self.results_
+                    or self.actions_.get(p, 0) < action]
         check_complete(spec, given, required, where="plan")
         states, outside = m.to_states(given)
         fixed = tuple(sorted(v for v in states if v not in plan or self.actions_[v] != action))

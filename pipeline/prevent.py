@@ -88,7 +88,9 @@ def run_advised(sim, advisor, k: int, seed: int, planned, ok_plan: bool, scene_m
     last = None
     for action in sorted(set(advisor.actions_.values())):
         hist = {v: res.values[v] for v in names if advisor.actions_[v] < action and v in res.values}
-        plan = {v: res.values[v] for v in names if advisor.actions_[v] == action and v in res.values}
+        # What action `action` produces (the tower state measured after it) is not known yet.
+        plan = {v: res.values[v] for v in names
+                if advisor.actions_[v] == action and res.values.get(v) is not None and v not in advisor.results_}
         if not plan:
             continue
         a = advisor.advise(plan, hist)

@@ -48,7 +48,7 @@ def _tiny_params(path: Path) -> None:
     p["simulate"]["workers"] = 2
     for t in p["learn"]["tasks"].values():
         t["cv"]["folds"] = 3
-    p["prevent"]["episodes"] = {"cube_stacking": 40, "sphere_dropping": 40}
+    p["prevent"]["episodes"] = {"cube_stacking": 40, "sphere_dropping": 40, "cube_tower": 40}
     p["prevent"]["resamples"] = 100
     p["advise"]["min_support"] = 3
     # 1,200 cubes put ~7 rows in each of the 175 outcome-parent configurations
