@@ -20,8 +20,8 @@ from pipeline.causal.model import CausalModel
 from pipeline.recording.reader import read_recording
 
 REPO = Path(__file__).resolve().parents[1]
-TASKS = ["cube_stacking", "sphere_dropping"]
-TRIALS = {"cube_stacking": 1200, "sphere_dropping": 2000}
+TASKS = ["cube_stacking", "sphere_dropping", "cube_tower"]
+TRIALS = {"cube_stacking": 1200, "sphere_dropping": 2000, "cube_tower": 1200}
 
 
 def _env() -> dict[str, str]:
@@ -94,7 +94,7 @@ def test_recordings_hold_every_trial(pipeline_run):
 
 def test_tables_mix_sim_and_real(pipeline_run):
     work, _ = pipeline_run
-    real = {"cube_stacking": 360, "sphere_dropping": 135}
+    real = {"cube_stacking": 360, "sphere_dropping": 135, "cube_tower": 45}
     for task in TASKS:
         trials = pd.read_parquet(work / "data" / task / schema.TRIALS_FILE)
         counts = trials["source"].value_counts().to_dict()
@@ -137,7 +137,7 @@ def test_explanations_metrics_plots_review(pipeline_run):
     s2r = json.loads((work / "metrics/sim2real.json").read_text())
     assert 0.0 <= s2r["tasks"]["cube_stacking"]["accuracy"]["tiago"]["value"] <= 1.0
     pngs = sorted((work / "plots").glob("*.png"))
-    assert len(pngs) == 7
+    assert len(pngs) == 10
     assert all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs)
 
 
