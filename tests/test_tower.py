@@ -83,7 +83,9 @@ def test_temporal_tiers_forbid_later_causes_and_gate_later_actions():
 
 
 def test_planted_tower_graph_is_recovered_with_the_tiers():
-    m = fit_model(tower_frame(60_000, seed=3), TOWER, LearnParams(cv={"folds": 0}))
+    # The planted network has 5 nominal bins per continuous node.
+    bins = {v: 5 for v in ("xOff_1", "xOff_2", "xOff_3", "towerX_1", "towerX_2")}
+    m = fit_model(tower_frame(60_000, seed=3), TOWER, LearnParams(bins=bins, cv={"folds": 0}))
     assert set(m.edges) == TOWER_TRUTH
     assert m.states("xOff_2")[-1] == ABSENT and len(m.states("xOff_2")) == 6
     assert ABSENT not in m.states("xOff_1")
