@@ -289,7 +289,8 @@ def test_records_round_trip_parquet_and_jsonl(tmp_path):
     summary = write_explanations(spec, iter(recs), tmp_path / "e.parquet", tmp_path / "e.jsonl", batch_rows=1)
     assert [s["trial_id"] for s in summary] == ["a", "b"] and summary[0]["changed"] == ["dropOff"]
     t = pq.read_table(tmp_path / "e.parquet")
-    assert t.column_names == list(FIELDS) and t.num_rows == 2
+    # every field but the wall time, which stays in memory (the files are the same bytes each run)
+    assert t.column_names == [f for f in FIELDS if f != "search_ms"] and t.num_rows == 2
     row = t.to_pylist()[1]
     assert row["robot"] == "ur3" and row["intervals"]["yOff"] == "y5" and row["values"]["colorUp"] is None
     assert row["tree"][1]["parent"] == 0
