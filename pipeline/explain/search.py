@@ -144,6 +144,9 @@ class SearchResult:
     # what they share; `tree` builds the TreeNodes when first asked for.
     tree_rows: tuple[tuple, ...] = field(default=(), repr=False)
     frame: _Frame | None = field(default=None, repr=False, compare=False)
+    # Per tree row, its searched (variable, state) pairs when the search ran on a grid (shared
+    # tuples of the grid: `tree_dicts` then skips spelling out the states).
+    tree_pairs: tuple = field(default=(), repr=False, compare=False)
 
     def tree_dicts(self) -> list[dict]:
         """The tree as plain dicts: id, parent, intervals (the node's states), changed_var, p,
@@ -153,6 +156,12 @@ class SearchResult:
             return []
         start, order, labels, get = f.start, f.order, f.labels, tuple.__getitem__
         out = []
+        if self.tree_pairs:
+            for (cid, par, var, p, ok, sol, _), pairs in zip(self.tree_rows, self.tree_pairs):
+                states = start.copy()
+                states.update(pairs)
+                out.append({"id": cid, "parent": par, "intervals": states, "changed_var": var, "p": p, "supported": ok, "solution": sol})
+            return out
         for cid, par, var, p, ok, sol, values in self.tree_rows:
             states = dict(start)
             states.update(zip(order, map(get, labels, values)))
@@ -377,9 +386,10 @@ class Explainer:
         return best
 
     def _grid(self, order: tuple[str, ...]):
-        """(digits, moves, strides) of the searched variables' state grid, or None if it is
-        larger than MAX_GRID: code = sum of state index * stride; digits[code] the state
-        indices; moves[code] the (variable, child code) pairs in the search's order."""
+        """(digits, moves, strides, pairs) of the searched variables' state grid, or None if it
+        is larger than MAX_GRID: code = sum of state index * stride; digits[code] the state
+        indices; moves[code] the (variable, child code) pairs in the search's order;
+        pairs[code] the (variable, state name) pairs of the code."""
         if order in self._grids:
             return self._grids[order]
         cards = [len(self._states[v]) for v in order]
@@ -397,7 +407,9 @@ class Explainer:
                 [(var, code + (j - x[i]) * strides[i]) for i, var in enumerate(order) for j in nbrs[i][x[i]]]
                 for code, x in enumerate(digits)
             ]
-            grid = (digits, moves, strides)
+            names = [self._states[v] for v in order]
+            pairs = [tuple(zip(order, [names[i][j] for i, j in enumerate(x)])) for x in digits]
+            grid = (digits, moves, strides, pairs)
         self._grids[order] = grid
         return grid
 
@@ -459,7 +471,7 @@ class Explainer:
         if grid is not None:
             # Nodes as integer codes on the precomputed grid of the searched variables: the
             # children of a code and (P, support) of every code are list lookups.
-            digits, moves, strides = grid
+            digits, moves, strides, pairs = grid
             held = tuple(c if i is None else None for i, c in slots)
             values = self._grid_values(order, held, slots, digits)
             children = moves.__getitem__
@@ -506,7 +518,9 @@ class Explainer:
             if stop == "max_nodes":
                 break
             level = nxt
+        tree_pairs: tuple = ()
         if digits is not None:
+            tree_pairs = (pairs[root], *[pairs[r[6]] for r in raw[1:]])
             raw = [r if r[0] == 0 else r[:6] + (digits[r[6]],) for r in raw]
             solutions = [(cid, digits[y], p, d) for cid, y, p, d in solutions]
         sols = [
@@ -527,4 +541,5 @@ class Explainer:
             stop_reason="" if first else stop,
             tree_rows=tuple(raw),
             frame=frame,
+            tree_pairs=tree_pairs,
         )
