@@ -30,7 +30,7 @@ stages:
       python stages/ingest.py recordings/real/cube_stacking/tiago-2026-11-30.csv recordings/real/cube_stacking/ur3-2026-11-30.csv
       --out recordings/real/cube_stacking/ &&
       python stages/ingest.py recordings/real/sphere_dropping/tiago-2026-11-30.csv --out recordings/real/sphere_dropping/ &&
-      python stages/ingest.py recordings/real/cube_tower/tiago.csv --out recordings/real/cube_tower/
+      python stages/ingest.py recordings/real/cube_tower/tiago-2026-11-30.csv --out recordings/real/cube_tower/
     deps:
       - stages/ingest.py
       - pipeline/ingest.py
@@ -42,7 +42,7 @@ stages:
       - recordings/real/cube_stacking/bags
       - recordings/real/sphere_dropping/tiago-2026-11-30.csv
       - recordings/real/sphere_dropping/bags
-      - recordings/real/cube_tower/tiago.csv
+      - recordings/real/cube_tower/tiago-2026-11-30.csv
       - recordings/real/cube_tower/bags
     params:
       - ingest
@@ -50,7 +50,7 @@ stages:
       - recordings/real/cube_stacking/tiago-2026-11-30.mcap
       - recordings/real/cube_stacking/ur3-2026-11-30.mcap
       - recordings/real/sphere_dropping/tiago-2026-11-30.mcap
-      - recordings/real/cube_tower/tiago.mcap
+      - recordings/real/cube_tower/tiago-2026-11-30.mcap
 
   tabulate:
     foreach: [cube_stacking, sphere_dropping, cube_tower]

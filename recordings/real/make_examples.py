@@ -61,7 +61,8 @@ SHEET_VARIABLES = {
     "cube_stacking": ["xOff", "yOff", "dropOff", "colorUp", "colorDown"],
     "sphere_dropping": ["xOff", "yOff", "contType", "contSize", "contHeight", "contCurvature", "contColor"],
     # Each action's placement and outcome; an action not attempted is left empty.
-    "cube_tower": [f"{n}_{i}" for i in (1, 2, 3) for n in ("xOff", "yOff", "dropOff", "onTop")],
+    # and where the cube came to rest (towerX_i, measured by the robot's camera; a model variable).
+    "cube_tower": [f"{n}_{i}" for i in (1, 2, 3) for n in ("xOff", "yOff", "dropOff", "onTop")] + ["towerX_1", "towerX_2"],
 }
 
 
