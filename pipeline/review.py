@@ -748,7 +748,7 @@ TREE_LEGEND = (
     ("unsupported", "too little training data"),
 )
 # Tree drawing units: horizontal distance of neighbouring leaves, vertical of depths.
-TREE_DX, TREE_DY = 150.0, 80.0
+TREE_DX, TREE_DY = 170.0, 80.0
 
 
 def tree_layout(tree: Sequence[Mapping[str, Any]]) -> dict[str, tuple[float, float]]:
@@ -867,7 +867,7 @@ def tree_drawing(spec: TaskSpec, explanation: Mapping[str, Any], max_nodes: int 
         i = str(n["id"])
         root = n.get("parent") is None or str(n.get("parent")) not in known
         conf = configuration(n.get("intervals") or {}, names)
-        labels.append(f"{'failure ' if root else ('fix ' if i == fix else '')}{conf}\nP {_fmt_p(n.get('p'))[:4]}")
+        labels.append(f"{'failure ' if root else ('fix ' if i == fix else '')}{conf} P={_fmt_p(n.get('p'))[:4]}")
         if root:
             kinds.append("failure")
         elif i == fix:
@@ -883,9 +883,10 @@ def tree_drawing(spec: TaskSpec, explanation: Mapping[str, Any], max_nodes: int 
     edges = [(str(n["parent"]), str(n["id"])) for n in tree if n.get("parent") is not None and str(n["parent"]) in known]
     xs = [p[0] for p in pos.values()]
     ys = [p[1] for p in pos.values()]
-    legend_x = max(xs) + TREE_DX
-    x_range = (min(xs) - 0.75 * TREE_DX, legend_x + 1.6 * TREE_DX)
-    y_range = (min(ys) - 0.6 * TREE_DY, max(max(ys), (len(TREE_LEGEND) - 1) * TREE_DY * 0.45) + 0.7 * TREE_DY)
+    # The legend: two columns under the tree (labels are drawn at a fixed size on screen).
+    rows = -(-len(TREE_LEGEND) // 2)
+    x_range = (min(xs) - 0.75 * TREE_DX, max(max(xs), min(xs) + 2.6 * TREE_DX) + 0.75 * TREE_DX)
+    y_range = (min(ys) - 0.6 * TREE_DY, max(ys) + (0.9 + 0.45 * rows) * TREE_DY)
     return TreeDrawing(ids, [pos[i] for i in ids], labels, kinds, edges, path, x_range, y_range)
 
 
@@ -918,11 +919,13 @@ def log_tree(rec: rr.RecordingStream, root: str, drawing: TreeDrawing) -> None:
         ),
         static=True,
     )
-    x0 = drawing.x_range[1] - 1.45 * TREE_DX
+    rows = -(-len(TREE_LEGEND) // 2)
+    x0 = drawing.x_range[0] + 0.4 * TREE_DX
+    y0 = max(p[1] for p in drawing.positions) + 0.9 * TREE_DY
     rec.log(
         f"{root}/legend",
         rr.Points2D(
-            [(x0, k * TREE_DY * 0.45) for k in range(len(TREE_LEGEND))],
+            [(x0 + (k // rows) * 1.6 * TREE_DX, y0 + (k % rows) * 0.45 * TREE_DY) for k in range(len(TREE_LEGEND))],
             radii=[7.0],
             colors=[TREE_COLORS[k] for k, _ in TREE_LEGEND],
             labels=[text for _, text in TREE_LEGEND],
@@ -1033,7 +1036,7 @@ def log_cpt(rec: rr.RecordingStream, root: str, cpt: OutcomeCPT, cell: int = CPT
     texts.append(f"P({cpt.outcome})"), points.append((bx + 0.25 * cell, -0.45 * cell))
     rec.log(
         f"{root}/labels",
-        rr.Points2D(points, radii=[0.01], colors=[(230, 230, 230)], labels=texts, show_labels=True),
+        rr.Points2D(points, radii=[0.01], colors=[(90, 90, 90)], labels=texts, show_labels=True),
         static=True,
     )
 
@@ -1138,8 +1141,8 @@ def log_scene(rec: rr.RecordingStream) -> None:
         static=True,
     )
     h = TABLE_HALF_SIZE[0]
-    o = (-0.45 * h, -0.45 * h, 0.0005)
-    n = 0.25 * h
+    o = (-0.45 * h, 0.25 * h, 0.0005)  # back left, clear of the bodies and of the camera
+    n = 0.2 * h
     rec.log(
         f"{RERUN_WORLD}/axes",
         rr.Arrows3D(

@@ -218,8 +218,8 @@ def test_search_tree_drawing(cube_review):
     rec = records[0]
     start, sol = rec["intervals"], rec["solution_intervals"]
     conf = " ".join(str(start[v]) for v in ("xOff", "yOff", "dropOff", "colorUp", "colorDown"))
-    assert labels[0] == f"failure {conf}\nP 0.31"  # the full configuration and P
-    assert labels[2].startswith("fix ") and sol["dropOff"] in labels[2] and labels[2].endswith("P 0.93")
+    assert labels[0] == f"failure {conf} P=0.31"  # the full configuration and P, one line
+    assert labels[2].startswith("fix ") and sol["dropOff"] in labels[2] and labels[2].endswith("P=0.93")
     # Tidy: leaves 1, 2, 4 side by side, 3 over its child 4, the root over its first and last child.
     dx, dy = rv.TREE_DX, rv.TREE_DY
     assert xy == [(dx, 0), (0, dy), (dx, dy), (2 * dx, dy), (2 * dx, 2 * dy)]
@@ -243,8 +243,8 @@ def test_tree_path_and_bounds():
     assert d.kinds == ["failure", "path", "fix", "solution"]
     xs = [p[0] for p in d.positions]
     ys = [p[1] for p in d.positions]
-    assert d.x_range[0] < min(xs) and d.x_range[1] > max(xs) + rv.TREE_DX  # room for the legend
-    assert d.y_range[0] < min(ys) and d.y_range[1] > max(ys)
+    assert d.x_range[0] < min(xs) and d.x_range[1] > max(xs)
+    assert d.y_range[0] < min(ys) and d.y_range[1] > max(ys) + rv.TREE_DY  # room for the legend below
 
 
 def test_ghost_at_the_solution_midpoint(cube_review):
