@@ -890,12 +890,26 @@ def test_review_in_headless_chromium(cube_data, cube_model, cube_explained, tmp_
             assert all(counts.get(key, 0) >= m for key, m in _MINIMA.items()), f"first trial's tab after {timeout_s:g} s: {counts}"
             centres = _tab_centres(img)
             assert len(centres) >= n + 1, f"tab bar: {len(centres)} titles found, expected the index and {n} trials"
-            for i in range(1, n + 1):
+            def explanation(a: np.ndarray) -> np.ndarray:
+                h, w, _ = a.shape
+                return a[int(0.08 * h):int(0.42 * h), int(0.61 * w):int(0.99 * w)]
+
+            shown = [explanation(img)]  # the first trial's tab, open by default
+            for i in range(2, n + 1):  # click the other trials' tabs: each shows its own panes
                 b.click(centres[i], 49)
-                b.pump(6)
-                path = b.screenshot(shots / f"trial-{i}.png")
+                changed, tab_deadline = False, time.monotonic() + max(60.0, timeout_s / 4)
+                while not changed and time.monotonic() < tab_deadline:
+                    b.pump(5)
+                    try:
+                        path = b.screenshot(shots / f"trial-{i}.png", timeout_s=max(5.0, tab_deadline - time.monotonic()))
+                    except Exception:  # a busy page: try again
+                        continue
+                    now = _png(path)
+                    changed = all((np.abs(explanation(now) - e).max(axis=-1) > 60).mean() > 0.01 for e in shown)
                 print(path)
-                c = _regions_of_a_trial_tab(_png(path))
+                assert changed, f"tab {i} still shows an earlier trial's explanation ({path})"
+                shown.append(explanation(now))
+                c = _regions_of_a_trial_tab(now)
                 assert all(c[key] >= m for key, m in _MINIMA.items()), f"tab {i}: {c} ({path})"
             b.pump(2)
             hosts = {urlsplit(u).hostname for u in b.requests() if urlsplit(u).scheme in ("http", "https", "ws", "wss")}
