@@ -106,20 +106,12 @@ def test_advice_never_changes_a_variable_the_robot_cannot_act_on():
     assert a.correct and not a.found and a.advised == BAD_X
 
 
-@dataclasses.dataclass(frozen=True)
-class ActionVariable(Variable):
-    """A spec variable with the action index a multi-action task's spec gives it."""
-
-    action: int = 0
-
-
 def two_action_spec():
     # A pretend two-action cube task: the x offset is decided (and executed) first.
     acts = {"xOff": 0, "yOff": 1, "dropOff": 1, "colorUp": 1, "colorDown": 1}
     return dataclasses.replace(
         CUBE,
-        variables=tuple(ActionVariable(**{f.name: getattr(v, f.name) for f in dataclasses.fields(v)}, action=acts[v.name])
-                        for v in CUBE.variables),
+        variables=tuple(dataclasses.replace(v, action=acts[v.name]) for v in CUBE.variables),
     )
 
 
@@ -197,3 +189,23 @@ def test_cli_predict_prints_the_same_advice(model_dir, capsys):
     assert code == 2 and "earlier actions only" in err and out == ""
     code, _, err = run_cli(["predict", str(model_dir), "xOff=0.5", "yOff=0", "dropOff=0.01"], capsys)
     assert code == 2 and "outside the physically plausible range" in err
+
+
+def test_a_measured_result_of_an_action_is_not_part_of_its_plan():
+    # A multi-action task measures where a cube came to rest after its action: that state is
+    # evidence for later actions, never known while its own action is planned.
+    from pipeline.advise import results_of_actions
+
+    tower = load_task("cube_tower")
+    results = results_of_actions(tower)
+    assert results == {v.name for v in tower.model_variables if v.is_measured}
+    assert results and not any(v.startswith("xOff") for v in results)
+    assert results_of_actions(CUBE) == set()  # a task without actions measures its setup first
+    spec = two_action_spec()
+    measured = dataclasses.replace(spec.variable("dropOff"), sample={"measured": "after action 1"})
+    spec2 = dataclasses.replace(spec, variables=tuple(measured if v.name == "dropOff" else v for v in spec.variables))
+    assert results_of_actions(spec2) == {"dropOff"}
+    adv = Advisor(fit(spec), epsilon=0.7, min_support=5)
+    adv.results_ = results_of_actions(spec2)
+    with pytest.raises(QueryError, match="measured after action 1"):
+        adv.advise({"yOff": 0.0, "dropOff": 0.01}, history={"xOff": 0.0})

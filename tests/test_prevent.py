@@ -162,7 +162,9 @@ class Recording:
 
     def __init__(self, advisor):
         self.a, self.calls = advisor, []
-        self.actions_, self.model_, self.margin = advisor.actions_, advisor.model_, advisor.margin
+
+    def __getattr__(self, name):  # actions_, results_, model_, margin, ...: the advisor's
+        return getattr(self.a, name)
 
     def advise(self, plan, history=None):
         out = self.a.advise(plan, history)
