@@ -152,7 +152,7 @@ def test_explanations_metrics_plots_review(pipeline_run):
     s2r = json.loads((work / "metrics/sim2real.json").read_text())
     assert 0.0 <= s2r["tasks"]["cube_stacking"]["accuracy"]["tiago"]["value"] <= 1.0
     pngs = sorted((work / "plots").glob("*.png"))
-    assert len(pngs) == 7
+    assert len(pngs) == 9  # 7 of sim2real, 2 learning curves of the adapted models
     assert all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs)
 
 
