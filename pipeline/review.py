@@ -885,7 +885,7 @@ def tree_drawing(spec: TaskSpec, explanation: Mapping[str, Any], max_nodes: int 
     ys = [p[1] for p in pos.values()]
     # The legend: two columns under the tree (labels are drawn at a fixed size on screen).
     rows = -(-len(TREE_LEGEND) // 2)
-    x_range = (min(xs) - 0.75 * TREE_DX, max(max(xs), min(xs) + 2.6 * TREE_DX) + 0.75 * TREE_DX)
+    x_range = (min(xs) - 0.75 * TREE_DX, max(max(xs), min(xs) + 3.0 * TREE_DX) + 0.75 * TREE_DX)
     y_range = (min(ys) - 0.6 * TREE_DY, max(ys) + (0.9 + 0.45 * rows) * TREE_DY)
     return TreeDrawing(ids, [pos[i] for i in ids], labels, kinds, edges, path, x_range, y_range)
 
@@ -920,7 +920,7 @@ def log_tree(rec: rr.RecordingStream, root: str, drawing: TreeDrawing) -> None:
         static=True,
     )
     rows = -(-len(TREE_LEGEND) // 2)
-    x0 = drawing.x_range[0] + 0.4 * TREE_DX
+    x0 = drawing.x_range[0] + 0.8 * TREE_DX  # room for the first column's labels (centred on the point)
     y0 = max(p[1] for p in drawing.positions) + 0.9 * TREE_DY
     rec.log(
         f"{root}/legend",
