@@ -123,9 +123,14 @@ class Browser:
         path.write_bytes(base64.b64decode(data))
         return path
 
-    def click(self, x: float, y: float) -> None:
-        for kind in ("mouseMoved", "mousePressed", "mouseReleased"):
-            self.call("Input.dispatchMouseEvent", type=kind, x=x, y=y, button="left", clickCount=1)
+    def click(self, x: float, y: float, hold_s: float = 1.0) -> None:
+        """A left click; the button is held `hold_s` so that a slow page sees press and release
+        in different frames."""
+        self.call("Input.dispatchMouseEvent", type="mouseMoved", x=x, y=y)
+        self.pump(hold_s)
+        self.call("Input.dispatchMouseEvent", type="mousePressed", x=x, y=y, button="left", buttons=1, clickCount=1)
+        self.pump(hold_s)
+        self.call("Input.dispatchMouseEvent", type="mouseReleased", x=x, y=y, button="left", buttons=0, clickCount=1)
 
     def requests(self) -> list[str]:
         """Every URL the page asked for (Network.requestWillBeSent)."""
