@@ -152,10 +152,19 @@ def prior_of(model) -> Prior:
         r = shape[j]
         if par in model.intervals:
             iv = model.intervals[par]
-            mids = np.array([iv.midpoint(i) for i in range(r)])
+            n_iv = len(iv.labels)
+            # States past the intervals (a multi-action task's `na`: the action was not
+            # attempted) are not on the variable's scale: their own 0/1 term, 0 on the scale.
+            mids = np.array([iv.midpoint(i) if i < n_iv else np.nan for i in range(r)])
             lo, hi = iv.edges[0], iv.edges[-1]
-            cols.append((2.0 * (mids[idx] - lo) / (hi - lo)) - 1.0)
+            x = (2.0 * (mids[idx] - lo) / (hi - lo)) - 1.0
+            off_scale = np.isnan(x)
+            cols.append(np.where(off_scale, 0.0, x))
             names.append(par)
+            states = model.states(par)
+            for s in range(n_iv, r):
+                cols.append((idx == s).astype(np.float64))
+                names.append(f"{par}={states[s]}")
         elif model.spec.variable(par).kind == "ordinal":
             cols.append(2.0 * idx / max(r - 1, 1) - 1.0)
             names.append(par)
