@@ -103,6 +103,11 @@ FRAME_TRANSFORMS_JSON_SCHEMA = {
 
 # --- Parquet ----------------------------------------------------------------------------
 TRIALS_FILE = "trials.parquet"
+# A model folder (models/<task>/): its format version and network files. XMLBIF under the
+# suffix pyAgrum knows; BIF for bnlearn's read.bif (and pgmpy, pyAgrum).
+MODEL_FORMAT_VERSION = 2  # 2: network.bifxml + network.bif (1: network.xmlbif)
+NETWORK_FILE = "network.bifxml"
+BIF_FILE = "network.bif"
 TRAJECTORIES_FILE = "trajectories.parquet"
 SALVAGE_REPORT_FILE = "salvage.json"  # what tabulate --salvage lost, beside the tables
 

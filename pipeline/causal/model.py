@@ -49,6 +49,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from pipeline import schema
 from pipeline.atomic import atomic_dir
 from pipeline.causal import bn as bnlib
 from pipeline.causal.counts import Marginals
@@ -64,11 +65,10 @@ from pipeline.tasks import TaskSpec, load_task
 if TYPE_CHECKING:  # annotations only: pandas costs a second to import
     import pandas as pd
 
-FORMAT_VERSION = 2  # 2: network.bifxml + network.bif (1: network.xmlbif)
+FORMAT_VERSION = schema.MODEL_FORMAT_VERSION
 MAX_JOINT_CELLS = 4_000_000
-# XMLBIF under the suffix pyAgrum knows; BIF for bnlearn's read.bif (and pgmpy, pyAgrum).
-NETWORK_FILE = "network.bifxml"
-BIF_FILE = "network.bif"
+NETWORK_FILE = schema.NETWORK_FILE
+BIF_FILE = schema.BIF_FILE
 MODEL_FILE = "model.json"
 INTERVALS_FILE = "intervals.json"
 SUPPORT_FILE = "support.json"

@@ -4,7 +4,7 @@ Imports only what a review needs (rerun, pyarrow, pybullet for the replay; not p
 or pandas) and reads only the reviewed records: the explanations' Parquet file with a
 `trial_id` filter (or the .jsonl), the trials and trajectories with the same filter, and
 the model's files directly (model.json, intervals.json, support.json and the outcome's table
-of network.xmlbif).
+of network.bifxml).
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from pydantic import Field, NonNegativeInt, PositiveFloat, PositiveInt
 from pipeline.atomic import atomic_path
 from pipeline.errors import ModelError, ParamsError, TableError
 from pipeline.params import StrictModel
-from pipeline.schema import TRAJECTORIES_FILE, TRIALS_FILE
+from pipeline.schema import MODEL_FORMAT_VERSION, NETWORK_FILE, TRAJECTORIES_FILE, TRIALS_FILE
 
 HELP = "review failures in the rerun viewer: trajectories, explanations, search trees (.rrd, web viewer)"
 log = logging.getLogger("whyfail.review")
@@ -217,12 +217,12 @@ def read_review_model(directory) -> tuple[Any, dict[str, Any], Any]:
 
     d = Path(directory)
     meta = _json(d / "model.json")
-    if meta.get("format_version") != 1:
-        raise ModelError(f"{d / 'model.json'}: format_version {meta.get('format_version')!r}, expected 1")
+    if meta.get("format_version") != MODEL_FORMAT_VERSION:
+        raise ModelError(f"{d / 'model.json'}: format_version {meta.get('format_version')!r}, expected {MODEL_FORMAT_VERSION}")
     spec = load_task(meta["task"])
     intervals = {v: Intervals.from_json(raw) for v, raw in _json(d / "intervals.json").items()}
     outcome = spec.outcome.name
-    parents, table, states = outcome_table_xmlbif(d / "network.xmlbif", outcome)
+    parents, table, states = outcome_table_xmlbif(d / NETWORK_FILE, outcome)
     names = [str(s) for s in meta["states"][outcome]]
     if [str(s) for s in states[outcome]] != names:
         raise ModelError(f"{d}: states of {outcome!r} differ between network and model.json")
