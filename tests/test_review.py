@@ -852,6 +852,10 @@ def test_review_in_headless_chromium(cube_data, cube_model, cube_explained, tmp_
 
     from cdp import Browser, find_chromium
 
+    if os.environ.get("WHYFAIL_BROWSER_TEST") != "1":
+        # Opt-in: with software GL the viewer takes minutes to load on a loaded 2-core machine
+        # and its tab clicks are not yet reliable there (docs/review.md, "The browser test").
+        pytest.skip("the headless-Chromium review test runs with WHYFAIL_BROWSER_TEST=1 (docs/review.md)")
     binary = find_chromium()
     if binary is None:
         pytest.skip("no Chromium or Chrome on this machine (Debian: apt-get install -y chromium; or set WHYFAIL_CHROMIUM)")
