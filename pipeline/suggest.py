@@ -208,4 +208,7 @@ def sheet_rows(model, points: pd.DataFrame, robot: str, trials_per_point: int, o
             row["notes"] = note
             rows.append(row)
             k += 1
-    return pd.DataFrame(rows, columns=[*SHEET_HEAD, *parents, model.outcome, *SHEET_TAIL])
+    # Every model variable has a column (ingest refuses a sheet without one); the ones that are
+    # not parents of the outcome stay empty: not recorded, stored as missing.
+    others = [v.name for v in model.spec.model_variables if v.name not in parents]
+    return pd.DataFrame(rows, columns=[*SHEET_HEAD, *parents, *others, model.outcome, *SHEET_TAIL])

@@ -28,13 +28,15 @@ def test_explain_writes_only_its_outputs_and_per_task_metrics(tmp_path, monkeypa
     monkeypatch.chdir(run)
     cube = ["explain", str(src / "models/cube_stacking"), "--trials", str(src / "cube_stacking.parquet")]
     assert main([*cube, "--out", str(run / "out/cube.parquet")]) == 0, capsys.readouterr().err
-    # Only the two files named: nothing in ./metrics, no closed loop.
-    assert files(run) == ["out/cube.jsonl", "out/cube.parquet"]
+    # Only the two files named (and the run's git-ignored provenance side log beside them):
+    # nothing in ./metrics, no closed loop.
+    assert files(run) == ["out/cube.jsonl", "out/cube.parquet", "out/cube.provenance.json"]
     assert main([*cube, "--out", str(run / "out/cube.parquet"), "--metrics", str(run / "m")]) == 0
     sphere = ["explain", str(src / "models/sphere_dropping"), "--trials", str(src / "sphere_dropping.parquet")]
     assert main([*sphere, "--out", str(run / "out/sphere.parquet"), "--metrics", str(run / "m")]) == 0
     assert files(run) == ["m/explain_cube_stacking.json", "m/explain_sphere_dropping.json", "out/cube.jsonl",
-                          "out/cube.parquet", "out/sphere.jsonl", "out/sphere.parquet"]
+                          "out/cube.parquet", "out/cube.provenance.json", "out/sphere.jsonl", "out/sphere.parquet",
+                          "out/sphere.provenance.json"]
     for task, name in [("cube_stacking", "cube"), ("sphere_dropping", "sphere")]:
         counts = json.loads((run / f"m/explain_{task}.json").read_text())
         records = (run / f"out/{name}.jsonl").read_text().splitlines()

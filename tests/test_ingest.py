@@ -280,7 +280,7 @@ def test_shipped_sheets_are_named_robot_date_and_listed_in_dvc_yaml():
     import yaml
 
     sheets = sorted(p.relative_to(REPO).as_posix() for p in (REPO / "recordings" / "real").glob("*/*.csv"))
-    assert len(sheets) == 3
+    assert len(sheets) == 4  # cube: tiago, ur3; sphere: tiago; tower: tiago
     stage = yaml.safe_load((REPO / "dvc.yaml").read_text())["stages"]["ingest"]
     for rel in sheets:
         sheet = parse_sheet(REPO / rel)  # every model column present, nothing contradicts the spec

@@ -744,7 +744,10 @@ def test_review_command_replays_and_reads_parquet(cube_data, cube_model, cube_ex
 def _children(pid: int) -> list[int]:
     out = []
     for task in Path(f"/proc/{pid}/task").iterdir():
-        out += [int(c) for c in (task / "children").read_text().split()]
+        try:  # a thread may end between the listing and the read
+            out += [int(c) for c in (task / "children").read_text().split()]
+        except FileNotFoundError:
+            continue
     return out
 
 
