@@ -171,6 +171,8 @@ stages:
           cache: false
       - metrics/adapt_curve_sphere_dropping.csv:
           cache: false
+      - metrics/adapt_curve_cube_tower.csv:
+          cache: false
       - metrics/sim2real_cube_tower.csv:
           cache: false
     metrics:
@@ -194,6 +196,8 @@ stages:
       - plots/adapt_curve_cube_stacking.png:
           cache: false
       - plots/adapt_curve_sphere_dropping.png:
+          cache: false
+      - plots/adapt_curve_cube_tower.png:
           cache: false
       - plots/cpt_cube_tower.png:
           cache: false

@@ -60,6 +60,17 @@ def fmt_interval(v: Any, _sd: Any = None) -> str:
     return f"{x:.2f}" if x is not None else str(v)
 
 
+def fmt_reduction(v: Any, _sd: Any = None) -> str:
+    """The prevent stage's error reduction with its interval: 99.5 % [98.9, 99.9]."""
+    if not isinstance(v, dict):
+        return MISSING
+    x, ci = _number(v.get("error_reduction")), v.get("error_reduction_interval") or [None, None]
+    lo, hi = (_number(c) for c in ci)
+    if x is None:
+        return MISSING
+    return f"{100 * x:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}]" if lo is not None and hi is not None else f"{100 * x:.1f} %"
+
+
 @dataclass(frozen=True)
 class Row:
     """One line of the report (or one per key where the path has a `*`)."""
@@ -85,10 +96,11 @@ ROWS: tuple[Row, ...] = (
     Row("noise ceiling", "sim2real.json", "tasks/{task}/accuracy/*/noise_ceiling", fmt_interval),
     Row("correspondence", "sim2real.json", "tasks/{task}/correspondence/*", fmt_interval),
     Row("model vs fresh sim trials", "sim2real.json", "tasks/{task}/model_vs_sim", fmt_interval),
-    Row("failed trials", "prevention.json", "{task}/failures", fmt_count),
-    Row("failures explained", "prevention.json", "{task}/explained", fmt_count),
-    Row("prevented, midpoint", "prevention.json", "{task}/closed_loop/*/prevented_midpoint", fmt_share),
-    Row("prevented, drawn", "prevention.json", "{task}/closed_loop/*/prevented_draw", fmt_share),
+    Row("adapted, leave one point out", "sim2real.json", "tasks/{task}/adapted/*/leave_one_point_out", fmt_interval),
+    Row("failed trials", "explain_{task}.json", "failures", fmt_count),
+    Row("failures explained", "explain_{task}.json", "explained", fmt_count),
+    Row("error reduction, advised (default physics)", "prevention.json", "{task}/default", fmt_reduction),
+    Row("error reduction, advised (reality-gap)", "prevention.json", "{task}/reality-gap", fmt_reduction),
 )
 
 

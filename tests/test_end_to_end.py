@@ -174,7 +174,7 @@ def test_explanations_metrics_plots_review(pipeline_run):
     assert s2r["tasks"]["cube_stacking"]["accuracy"]["tiago"]["value"] == pytest.approx(
         1 - (tiago["p_model"] - tiago["p_real"]).abs().mean(), abs=1e-5)
     pngs = sorted((work / "plots").glob("*.png"))
-    assert len(pngs) == 12  # 10 of sim2real (3 tasks), 2 learning curves of the adapted models
+    assert len(pngs) == 13  # 10 of sim2real (3 tasks), 3 learning curves of the adapted models
     assert all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs)
 
 

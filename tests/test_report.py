@@ -24,8 +24,11 @@ def _metrics(folder: Path) -> Path:
                                            "ur3": {"value": 0.5}},
                               "model_vs_sim": {"value": 0.812, "ci_low": 0.795, "ci_high": 0.829}},
             "sphere_dropping": {"skipped": "no real trials"}}},
-        "prevention.json": {"cube_stacking": {"failures": 7484, "explained": 7361,
-                                              "closed_loop": {"epsilon_0.8": {"prevented_midpoint": 0.85, "prevented_draw": 0.5}}}},
+        "explain_cube_stacking.json": {"failures": 7484, "explained": 7361},
+        "prevention.json": {"cube_stacking": {
+            "advisor": {"epsilon": 0.95}, "seed": 1000,
+            "default": {"error_reduction": 0.99462, "error_reduction_interval": [0.98886, 0.99866]},
+            "reality-gap": {"error_reduction": 0.5}}},
     }
     for name, data in files.items():
         (folder / name).write_text(json.dumps(data))
@@ -33,19 +36,19 @@ def _metrics(folder: Path) -> Path:
 
 
 EXPECTED = """\
-                              cube_stacking      sphere_dropping
-sim trials learned            1,234              20,000
-arcs                          3                  —
-CV pred loss                  0.123 (sd 0.0046)  0.200
-CV log loss, BDeu (nats/row)  8.000              —
-sim2real accuracy, tiago      0.84 [0.80, 0.87]  —
-sim2real accuracy, ur3        0.50               —
-noise ceiling, tiago          0.89               —
-model vs fresh sim trials     0.81 [0.80, 0.83]  —
-failed trials                 7,484              —
-failures explained            7,361              —
-prevented, midpoint, ε 0.8    85 %               —
-prevented, drawn, ε 0.8       50 %               —
+                                            cube_stacking        sphere_dropping
+sim trials learned                          1,234                20,000
+arcs                                        3                    —
+CV pred loss                                0.123 (sd 0.0046)    0.200
+CV log loss, BDeu (nats/row)                8.000                —
+sim2real accuracy, tiago                    0.84 [0.80, 0.87]    —
+sim2real accuracy, ur3                      0.50                 —
+noise ceiling, tiago                        0.89                 —
+model vs fresh sim trials                   0.81 [0.80, 0.83]    —
+failed trials                               7,484                —
+failures explained                          7,361                —
+error reduction, advised (default physics)  99.5 % [98.9, 99.9]  —
+error reduction, advised (reality-gap)      50.0 %               —
 """
 
 
@@ -60,7 +63,7 @@ def test_markdown_table(tmp_path, capsys):
     assert main(["report", "--metrics", str(folder), "--markdown", "--task", "cube_stacking"]) == 0
     out = capsys.readouterr().out.splitlines()
     assert out[:2] == ["| | cube_stacking |", "|---|---|"]
-    assert "| CV pred loss | 0.123 (sd 0.0046) |" in out and "| prevented, drawn, ε 0.8 | 50 % |" in out
+    assert "| CV pred loss | 0.123 (sd 0.0046) |" in out and "| error reduction, advised (reality-gap) | 50.0 % |" in out
     assert len(out) == 2 + 12
 
 
