@@ -102,3 +102,11 @@ def cube_frame(n: int, seed: int = 0) -> pd.DataFrame:
 def to_arrow(df: pd.DataFrame, spec: TaskSpec) -> pa.Table:
     """The frame as a table of trials_schema(spec) (dictionary-encoded categories)."""
     return pa.Table.from_pandas(df, schema=schema.trials_schema(spec), preserve_index=False)
+
+
+def write_trials(path, df: pd.DataFrame, spec: TaskSpec) -> None:
+    """Write planted rows as a trials table of `spec`'s schema (the columns tabulate writes)."""
+    import pyarrow.parquet as pq
+
+    sch = schema.trials_schema(spec)
+    pq.write_table(pa.Table.from_pandas(df[[f.name for f in sch]], schema=sch, preserve_index=False), path)

@@ -7,14 +7,13 @@ import json
 
 import numpy as np
 import pandas as pd
-import pyarrow as pa
-import pyarrow.parquet as pq
 import pytest
 import yaml
 
 from pipeline import adapt, schema, sim2real
 from pipeline.causal.model import CausalModel, fit_model
 from pipeline.cli import main
+import planted
 from pipeline.tasks import load_task
 
 CUBE = load_task("cube_stacking")
@@ -76,8 +75,7 @@ def real_rows(robot: str, seed: int, per_point: int = 5, colour_effect: bool = F
 
 
 def write_trials(path, df: pd.DataFrame) -> None:
-    sch = schema.trials_schema(CUBE)
-    pq.write_table(pa.Table.from_pandas(df[[f.name for f in sch]], schema=sch, preserve_index=False), path)
+    planted.write_trials(path, df, CUBE)
 
 
 @pytest.fixture(scope="module")

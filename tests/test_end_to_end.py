@@ -60,17 +60,22 @@ def _tiny_params(path: Path) -> None:
     path.write_text(yaml.safe_dump(p, sort_keys=False))
 
 
-@pytest.fixture(scope="module")
-def pipeline_run(tmp_path_factory):
-    if shutil.which("git") is None:
-        pytest.skip("git is needed by DVC")
-    work = tmp_path_factory.mktemp("repo")
+def _copy_tracked(work: Path) -> None:
+    """Copy the files git tracks in this checkout (as they are in its work tree) into `work`."""
     files = subprocess.run(["git", "ls-files", "-z"], cwd=REPO, capture_output=True, check=True).stdout
     for rel in filter(None, files.decode().split("\0")):
         src = REPO / rel
         if src.is_file():
             (work / rel).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(src, work / rel)
+
+
+@pytest.fixture(scope="module")
+def pipeline_run(tmp_path_factory):
+    if shutil.which("git") is None:
+        pytest.skip("git is needed by DVC")
+    work = tmp_path_factory.mktemp("repo")
+    _copy_tracked(work)
     _tiny_params(work / "params.yaml")
     _run(["git", "init", "-q"], work)
     _run(["git", "add", "-A"], work)
@@ -184,12 +189,7 @@ def second_clone(pipeline_run, tmp_path_factory):
     and its own `dvc repro` of the same params."""
     first, _ = pipeline_run
     work = tmp_path_factory.mktemp("clone2") / "whyfail"
-    files = subprocess.run(["git", "ls-files", "-z"], cwd=REPO, capture_output=True, check=True).stdout
-    for rel in filter(None, files.decode().split("\0")):
-        src = REPO / rel
-        if src.is_file():
-            (work / rel).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(src, work / rel)
+    _copy_tracked(work)
     shutil.copy2(first / "params.yaml", work / "params.yaml")
     _run(["git", "init", "-q"], work)
     _run(["git", "add", "-A"], work)

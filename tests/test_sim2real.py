@@ -147,10 +147,9 @@ def test_noise_ceiling_hand_worked():
 
 # --- the CLI on a small real fitted model --------------------------------------------------------
 
-import pyarrow as pa  # noqa: E402
-import pyarrow.parquet as pq  # noqa: E402
 import yaml  # noqa: E402
 
+import planted  # noqa: E402
 from pipeline import schema  # noqa: E402
 from pipeline.cli import main  # noqa: E402
 from pipeline.causal.model import CausalModel, fit_model  # noqa: E402
@@ -198,8 +197,7 @@ def real_rows(seed: int) -> pd.DataFrame:
 
 
 def write_trials(path, df: pd.DataFrame) -> None:
-    sch = schema.trials_schema(CUBE)
-    pq.write_table(pa.Table.from_pandas(df[[f.name for f in sch]], schema=sch, preserve_index=False), path)
+    planted.write_trials(path, df, CUBE)
 
 
 @pytest.fixture(scope="module")
