@@ -146,9 +146,8 @@ review:
   # Simulated trials re-simulated to rest at this rate (Hz), the fix as a ghost trajectory;
   # null: the recorded trajectory.
   replay_hz: 240
-  # --serve: web viewer (HTTP) and gRPC ports; seconds to wait for them to listen.
+  # --serve: the port of the web viewer and the recording (HTTP); seconds to wait for it to listen.
   web_port: 9090
-  grpc_port: 9876
   serve_timeout_s: 20.0
   # Most search-tree nodes drawn per trial (breadth-first, plus each solution's path); null: all.
   max_tree_nodes: 60

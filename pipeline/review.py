@@ -1447,17 +1447,17 @@ VIEWER_FILES = {
     "/re_viewer_bg.wasm": ("re_viewer_bg.wasm", "application/wasm"),
     "/favicon.ico": ("favicon.ico", "image/x-icon"),
 }
-LOOPBACK = ("127.0.0.1", "localhost", "::1")
 
 
-def viewer_url(bind: str, web_port: int, grpc_port: int) -> str:
-    """The address a browser opens to see a review served by `serve_web`."""
+def viewer_url(bind: str, web_port: int, rrd_name: str = "review.rrd") -> str:
+    """The address a browser opens to see a review served by `serve_web`: the viewer's page
+    with the recording's URL on the same origin."""
     host = "127.0.0.1" if bind in ("0.0.0.0", "::", "") else bind
     host = f"[{host}]" if ":" in host else host
-    proxy = quote(f"rerun+http://{host}:{grpc_port}/proxy", safe="")
+    rrd = quote(f"http://{host}:{web_port}/{quote(rrd_name)}", safe="")
     # persist=0: no viewer state kept in the browser; hide_welcome_screen: no examples list
     # (which the viewer would fetch from rerun's site).
-    return f"http://{host}:{web_port}/?url={proxy}&persist=0&notebook=0&hide_welcome_screen"
+    return f"http://{host}:{web_port}/?url={rrd}&persist=0&notebook=0&hide_welcome_screen"
 
 
 def _analytics_off_env(config_home: Path) -> dict[str, str]:
@@ -1561,9 +1561,8 @@ def fetch_viewer_assets(dest, timeout_s: float = 30.0) -> Path:
     proc, log_path = _start_rerun(
         ["--serve-web", "--bind", "127.0.0.1", "--port", str(grpc), "--web-viewer-port", str(web)], dest, "assets.log"
     )
-    server = WebServer(proc, log_path, "")
     try:
-        wait_listening(server, "127.0.0.1", [web], timeout_s)
+        _wait_port(proc, log_path, "127.0.0.1", web, timeout_s)
         for name in sorted({f for f, _ in VIEWER_FILES.values()}):
             with urllib.request.urlopen(f"http://127.0.0.1:{web}/{name}", timeout=timeout_s) as r:
                 (dest / name).write_bytes(r.read())
@@ -1572,15 +1571,15 @@ def fetch_viewer_assets(dest, timeout_s: float = 30.0) -> Path:
     return dest
 
 
-def guard_script(grpc_port: int) -> str:
+def guard_script() -> str:
     """JavaScript run before the viewer: answers any fetch to another origin than the page's
-    and the gRPC port on the page's host with a local 403 response (the network is never
-    touched), and refuses such XMLHttpRequests, beacons and WebSockets. The web viewer's
-    analytics (tel.rerun.io), update check (api.github.com) and examples list (app.rerun.io)
-    have no switch in the web build; this stops them before they are sent."""
+    with a local 403 response (the network is never touched), and refuses such XMLHttpRequests,
+    beacons and WebSockets. The web viewer's analytics (tel.rerun.io), update check
+    (api.github.com) and examples list (app.rerun.io) have no switch in the web build; this
+    stops them before they are sent."""
     return (
         "<script>(function(){"
-        f"var ok=[location.origin,location.protocol+'//'+location.host.replace(/:\\d+$/,'')+':{int(grpc_port)}'];"
+        "var ok=[location.origin];"
         "function allowed(u){try{return ok.indexOf(new URL(String(u),location.href).origin)>=0}catch(e){return false}}"
         "function refuse(u){return new TypeError('whyfail review: request to '+u+' refused: the review stays on this machine')}"
         "var f=window.fetch.bind(window);"
@@ -1590,48 +1589,54 @@ def guard_script(grpc_port: int) -> str:
         "var op=XMLHttpRequest.prototype.open;"
         "XMLHttpRequest.prototype.open=function(m,u){if(!allowed(u))throw refuse(u);return op.apply(this,arguments)};"
         "if(navigator.sendBeacon){navigator.sendBeacon=function(u){return false}}"
-        "var WS=window.WebSocket;if(WS){window.WebSocket=function(u,p){var h=new URL(String(u),location.href);"
-        "if(['127.0.0.1','localhost','[::1]',location.hostname].indexOf(h.hostname)<0)throw refuse(u);return new WS(u,p)}}"
+        "var WS=window.WebSocket;if(WS){window.WebSocket=function(u,p){throw refuse(u)}}"
         "})();</script>"
     )
 
 
-def viewer_page(index_html: bytes, grpc_port: int) -> bytes:
+def viewer_page(index_html: bytes) -> bytes:
     """rerun's index.html for an offline review: links to other hosts (web fonts) removed,
     `guard_script` first in the head."""
     html = index_html.decode("utf-8")
     html = re.sub(r"<link\b[^>]*\bhref=\"https?://[^\"]*\"[^>]*>", "", html, flags=re.S)
     i = html.find("<head>")
     at = i + len("<head>") if i >= 0 else 0
-    return (html[:at] + guard_script(grpc_port) + html[at:]).encode("utf-8")
+    return (html[:at] + guard_script() + html[at:]).encode("utf-8")
 
 
-def content_security_policy(host: str, grpc_port: int) -> str:
-    """The page's CSP: scripts, styles, images and connections only from the page's origin and
-    the gRPC port on the same host (`host` as the browser named it, e.g. 127.0.0.1:9090)."""
-    name = host.rsplit(":", 1)[0] if host and not host.endswith("]") else host
-    name = name or "127.0.0.1"
+def content_security_policy() -> str:
+    """The page's CSP: scripts, styles, images, workers and connections (the recording) only
+    from the page's own origin."""
     return (
         "default-src 'none'; "
         "script-src 'self' 'unsafe-inline' 'wasm-unsafe-eval'; "
         "style-src 'self' 'unsafe-inline'; "
         "img-src 'self' data: blob:; font-src 'self' data:; media-src 'self' blob:; "
         "worker-src 'self' blob:; "
-        f"connect-src 'self' http://{name}:{int(grpc_port)}; "
+        "connect-src 'self'; "
         "base-uri 'none'; form-action 'none'; frame-ancestors 'self'"
     )
 
 
-def viewer_http_server(assets_dir, bind: str, web_port: int, grpc_port: int):
+# Signals that stop `whyfail review --serve`: blocked in the server's threads, so that the
+# kernel delivers them to the main thread, where Python runs its handlers.
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+def viewer_http_server(assets_dir, bind: str, web_port: int, rrd_path=None):
     """An HTTP server (not started) serving the viewer's files from `assets_dir` at
-    VIEWER_FILES' paths, every response with `content_security_policy`; 404 otherwise."""
+    VIEWER_FILES' paths and the recording `rrd_path` at /<its name>, every response with
+    `content_security_policy`; 404 otherwise."""
     from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
     assets_dir = Path(assets_dir)
     files: dict[str, tuple[bytes, str]] = {}
     for path, (name, ctype) in VIEWER_FILES.items():
         data = (assets_dir / name).read_bytes()
-        files[path] = (viewer_page(data, grpc_port) if name == "index.html" else data, ctype)
+        files[path] = (viewer_page(data) if name == "index.html" else data, ctype)
+    if rrd_path is not None:
+        files["/" + quote(Path(rrd_path).name)] = (Path(rrd_path).read_bytes(), "application/octet-stream")
+    csp = content_security_policy()
 
     class Handler(BaseHTTPRequestHandler):
         server_version = "whyfail-review"
@@ -1640,7 +1645,6 @@ def viewer_http_server(assets_dir, bind: str, web_port: int, grpc_port: int):
         def _send(self, body: bool) -> None:
             path = self.path.split("?", 1)[0].split("#", 1)[0]
             entry = files.get(path)
-            csp = content_security_policy(self.headers.get("Host", ""), grpc_port)
             if entry is None:
                 self.send_response(404)
                 payload, ctype = b"not found\n", "text/plain"
@@ -1675,73 +1679,79 @@ def viewer_http_server(assets_dir, bind: str, web_port: int, grpc_port: int):
     class Server(ThreadingHTTPServer):
         address_family = family
         daemon_threads = True
+        block_on_close = False
 
     return Server((bind, web_port), Handler)
 
 
 @dataclass
 class WebServer:
-    """A running review server: the rerun gRPC process serving the recording, the HTTP server
-    of the viewer's files (a thread of this process), where rerun logs, and the page's URL."""
+    """A running review server: the HTTP server of the viewer's files and the recording (a
+    thread of this process, stop signals blocked in it) and the page's URL."""
 
-    proc: subprocess.Popen
-    log_path: Path
     url: str
     http: Any = None
     thread: Any = None
 
 
-def serve_web(rrd_path, bind: str, web_port: int, grpc_port: int, workdir) -> WebServer:
-    """Serve the recording `rrd_path` to a browser: the rerun CLI serves it over gRPC on
-    bind:grpc_port (analytics off, config and logs under `workdir`, a process group of its own
-    that dies with this process), and this process serves rerun's web viewer files on
-    bind:web_port behind a Content-Security-Policy that lets the page reach only its own
-    origin and the gRPC port. Stop it with `stop_server`."""
+def _serve_without_stop_signals(http) -> None:
+    # Threads started from here (one per request) inherit this mask.
+    signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+    http.serve_forever(poll_interval=0.2)
+
+
+def serve_web(rrd_path, bind: str, web_port: int, workdir) -> WebServer:
+    """Serve the recording `rrd_path` to a browser: this process serves rerun's web viewer
+    files (copied out of the rerun CLI by `fetch_viewer_assets` into `workdir`) and the
+    recording on bind:web_port, behind a Content-Security-Policy that lets the page reach only
+    its own origin. No rerun process keeps running. Stop it with `stop_server`."""
     import threading
 
     workdir = Path(workdir)
     assets = fetch_viewer_assets(workdir / "viewer")
-    hosts = ["127.0.0.1", "localhost", "[::1]"] if bind in LOOPBACK else ["*"]
-    cors = [a for h in hosts for a in ("--cors-allow-origin", f"http://{h}:{web_port}")]
-    proc, log_path = _start_rerun(
-        ["--serve-grpc", "--bind", bind, "--port", str(grpc_port), *cors, str(rrd_path)], workdir, "rerun.log"
-    )
-    server = WebServer(proc, log_path, viewer_url(bind, web_port, grpc_port))
     try:
-        server.http = viewer_http_server(assets, bind, web_port, grpc_port)
+        http = viewer_http_server(assets, bind, web_port, rrd_path)
     except OSError as e:
-        _stop_process(proc)
         raise ReviewError(f"cannot serve the web viewer on {bind}:{web_port}: {e}") from None
-    server.thread = threading.Thread(target=server.http.serve_forever, kwargs={"poll_interval": 0.2}, daemon=True)
+    server = WebServer(viewer_url(bind, web_port, Path(rrd_path).name), http)
+    server.thread = threading.Thread(target=_serve_without_stop_signals, args=(http,), name="whyfail-review-http", daemon=True)
     server.thread.start()
     return server
 
 
 def stop_server(server: WebServer, timeout_s: float = 5.0) -> None:
-    """Stop a server started by `serve_web`: the HTTP server and the rerun process group,
-    waiting for both."""
+    """Stop a server started by `serve_web`: the HTTP server's loop ended, its socket closed."""
     if server.http is not None:
         server.http.shutdown()
         server.http.server_close()
         server.http = None
-    _stop_process(server.proc, timeout_s)
+    if server.thread is not None:
+        server.thread.join(timeout_s)
 
 
-def wait_listening(server: WebServer, bind: str, ports: Sequence[int], timeout_s: float = 20.0) -> None:
-    """Return once every port accepts TCP connections; ReviewError if the server exits first or
-    does not listen within `timeout_s`."""
-    host = "127.0.0.1" if bind in ("0.0.0.0", "::", "") else bind
+def _wait_port(proc, log_path: Path | None, host: str, port: int, timeout_s: float) -> None:
+    """Return once host:port accepts TCP connections; ReviewError if `proc` (when given)
+    exits first or nothing listens within `timeout_s`."""
     deadline = time.monotonic() + timeout_s
-    pending = list(ports)
-    while pending:
-        if server.proc.poll() is not None:
-            err = server.log_path.read_text(errors="replace")[-500:] if server.log_path.exists() else ""
-            raise ReviewError(f"the rerun server exited ({server.proc.returncode}): {err.strip()}")
+    while True:
+        if proc is not None and proc.poll() is not None:
+            err = log_path.read_text(errors="replace")[-500:] if log_path and log_path.exists() else ""
+            raise ReviewError(f"the rerun process exited ({proc.returncode}): {err.strip()}")
         try:
-            with socket.create_connection((host, pending[0]), timeout=0.5):
-                pending.pop(0)
+            with socket.create_connection((host, port), timeout=0.5):
+                return
         except OSError:
             if time.monotonic() > deadline:
-                stop_server(server)
-                raise ReviewError(f"the rerun server did not listen on {host}:{pending[0]} within {timeout_s:g} s")
+                raise ReviewError(f"nothing listens on {host}:{port} within {timeout_s:g} s") from None
             time.sleep(0.1)
+
+
+def wait_listening(server: WebServer, bind: str, timeout_s: float = 20.0) -> None:
+    """Return once the server accepts connections; ReviewError (the server stopped) if it
+    does not within `timeout_s`."""
+    host = "127.0.0.1" if bind in ("0.0.0.0", "::", "") else bind
+    try:
+        _wait_port(None, None, host, server.http.server_address[1], timeout_s)
+    except ReviewError:
+        stop_server(server)
+        raise

@@ -461,46 +461,52 @@ def _free_port() -> int:
 
 
 def test_serve_web_on_loopback(cube_review, tmp_path):
-    """The viewer's files come from this process behind a CSP that allows only the page's origin
-    and the gRPC port; the page refuses other hosts before any request; rerun serves gRPC only."""
+    """The viewer's files and the recording come from this process behind a CSP that allows only
+    the page's origin; the page refuses other hosts before any request; no rerun process runs."""
     path = cube_review[0]
-    web, grpc = _free_port(), _free_port()
-    server = rv.serve_web(path, "127.0.0.1", web, grpc, tmp_path / "srv")
+    web = _free_port()
+    server = rv.serve_web(path, "127.0.0.1", web, tmp_path / "srv")
     try:
-        rv.wait_listening(server, "127.0.0.1", [grpc, web], timeout_s=30)
-        assert server.url == (f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy"
+        rv.wait_listening(server, "127.0.0.1", timeout_s=30)
+        assert server.url == (f"http://127.0.0.1:{web}/?url=http%3A%2F%2F127.0.0.1%3A{web}%2Fcube.rrd"
                               "&persist=0&notebook=0&hide_welcome_screen")
         with urllib.request.urlopen(f"http://127.0.0.1:{web}/?url=x", timeout=10) as r:
             page = r.read().decode()
             csp = r.headers["Content-Security-Policy"]
-        assert "default-src 'none'" in csp and f"connect-src 'self' http://127.0.0.1:{grpc};" in csp
-        assert "https://" not in csp and "*" not in csp
+        assert "default-src 'none'" in csp and "connect-src 'self';" in csp
+        assert "http" not in csp and "*" not in csp
         assert page.index("whyfail review: not sent (offline)") < page.index("re_viewer.js")  # the guard runs first
         assert "fonts.googleapis.com" not in page and "<link" in page  # external links gone, local ones kept
         with urllib.request.urlopen(f"http://127.0.0.1:{web}/re_viewer_bg.wasm", timeout=30) as r:
             assert r.headers["Content-Type"] == "application/wasm" and r.read(4) == b"\0asm"
+        with urllib.request.urlopen(f"http://127.0.0.1:{web}/cube.rrd", timeout=30) as r:
+            assert r.read() == Path(path).read_bytes() and "connect-src 'self';" in r.headers["Content-Security-Policy"]
         with pytest.raises(urllib.error.HTTPError, match="404"):
             urllib.request.urlopen(f"http://127.0.0.1:{web}/sw.js", timeout=10)
-        cmd = Path(f"/proc/{server.proc.pid}/cmdline").read_bytes().split(b"\0")
-        assert b"--serve-grpc" in cmd and b"--serve-web" not in cmd and cmd[cmd.index(b"--bind") + 1] == b"127.0.0.1"
-        cfg = json.loads((tmp_path / "srv" / "config" / "rerun" / "analytics.json").read_text())
-        assert cfg["analytics_enabled"] is False
+        assert _children(os.getpid()) == [] or all(b"rerun" not in Path(f"/proc/{k}/cmdline").read_bytes()
+                                                    for k in _children(os.getpid()))
+        cfg = json.loads((tmp_path / "srv" / "viewer" / "config" / "rerun" / "analytics.json").read_text())
+        assert cfg["analytics_enabled"] is False  # the brief helper that copied the viewer's files
+        blocked = next(int(line.split()[1], 16) for line in
+                       Path(f"/proc/self/task/{server.thread.native_id}/status").read_text().splitlines() if line.startswith("SigBlk:"))
+        assert all(blocked >> (int(s) - 1) & 1 for s in rv.STOP_SIGNALS)  # signals go to the main thread
     finally:
         rv.stop_server(server)
-    assert server.proc.returncode is not None
-    for port in (web, grpc):
-        with pytest.raises(OSError):  # nothing listens any more
-            socket.create_connection(("127.0.0.1", port), timeout=1).close()
+    assert not server.thread.is_alive()
+    with pytest.raises(OSError):  # nothing listens any more
+        socket.create_connection(("127.0.0.1", web), timeout=1).close()
 
 
 def test_guard_page_and_csp_unit():
     page = rv.viewer_page(b'<html><head><link href="https://fonts.example/x.css" rel="stylesheet" />'
-                          b'<link rel="icon" href="favicon.ico" /></head></html>', 9876)
+                          b'<link rel="icon" href="favicon.ico" /></head></html>')
     text = page.decode()
     assert "fonts.example" not in text and 'href="favicon.ico"' in text
-    assert text.startswith("<html><head><script>") and "':9876'" in text
-    assert "connect-src 'self' http://[::1]:9876;" in rv.content_security_policy("[::1]:9090", 9876)
-    assert "connect-src 'self' http://192.168.1.5:1;" in rv.content_security_policy("192.168.1.5:9090", 1)
+    assert text.startswith("<html><head><script>") and "var ok=[location.origin];" in text
+    csp = rv.content_security_policy()
+    assert "connect-src 'self';" in csp and "default-src 'none';" in csp
+    assert rv.viewer_url("0.0.0.0", 9090, "a b.rrd") == (
+        "http://127.0.0.1:9090/?url=http%3A%2F%2F127.0.0.1%3A9090%2Fa%2520b.rrd&persist=0&notebook=0&hide_welcome_screen")
 
 
 # --- the command, end to end: simulate, tabulate, learn, explain, review ------------------
@@ -563,14 +569,14 @@ def test_review_command_end_to_end(cube_data, cube_model, tmp_path, capsys):
     assert whyfail(["review", str(models), "--failures", "-1", "--save", str(bad)]) == 2
     assert "--failures must be 0 or more" in capsys.readouterr().err and not bad.exists()
     # --serve: the command prints the loopback address, serves, and stops its server on SIGINT.
-    web, grpc = _free_port(), _free_port()
+    web = _free_port()
     cmd = [str(Path(sys.executable).with_name("whyfail")), "review", str(models), "--data", str(root / "data"),
-           "--explanations", str(jsonl), "--failures", "2", "--serve", "--web-port", str(web), "--grpc-port", str(grpc)]
+           "--explanations", str(jsonl), "--failures", "2", "--serve", "--web-port", str(web)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, start_new_session=True)
     try:
         line = proc.stdout.readline()
         assert line.strip() == (f"serving 2 trial(s) at http://127.0.0.1:{web}/"
-                                f"?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy&persist=0&notebook=0&hide_welcome_screen")
+                                f"?url=http%3A%2F%2F127.0.0.1%3A{web}%2Fcube_stacking.rrd&persist=0&notebook=0&hide_welcome_screen")
         with urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=10) as r:
             assert r.status == 200
         proc.send_signal(signal.SIGINT)
@@ -590,9 +596,8 @@ def test_connect_streams_to_a_running_server(cube_review, tmp_path):
     got = tmp_path / "got.rrd"
     proc = subprocess.Popen([rv.rerun_executable(), "--serve-grpc", "--bind", "127.0.0.1", "--port", str(grpc), "--save", str(got)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    server = rv.WebServer(proc, tmp_path / "none.log", "")
     try:
-        rv.wait_listening(server, "127.0.0.1", [grpc], timeout_s=30)
+        rv._wait_port(proc, None, "127.0.0.1", grpc, timeout_s=30)
         rv.connect_review(f"rerun+http://127.0.0.1:{grpc}/proxy", review)
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline:  # the server writes what it received as it comes
@@ -604,7 +609,7 @@ def test_connect_streams_to_a_running_server(cube_review, tmp_path):
                 pass
             time.sleep(0.2)
     finally:
-        rv.stop_server(server)
+        rv._stop_process(proc)
     ents = read_rrd(got)
     text = column(ents["/" + rv.trial_root(records[0]["trial_id"]) + "/explanation"], "TextDocument:text")[0][0]
     assert records[0]["sentence"] in text
@@ -759,36 +764,61 @@ def _alive(pid: int) -> bool:
     return stat.rsplit(")", 1)[1].split()[0] != "Z"
 
 
-# A known bug (README, Known limits): the stop hangs in some runs (the process does not exit
-# within 60 s), for SIGTERM and SIGHUP alike; not strict, so a passing run shows as XPASS.
-@pytest.mark.xfail(reason="review --serve sometimes hangs on SIGTERM/SIGHUP (known limit)", strict=False)
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
-def test_serve_stops_its_server_on_signals(cube_data, cube_model, cube_explained, sig, tmp_path):
-    """A real signal to `whyfail review --serve`: the rerun server it started is gone, its port
-    closed, its temporary folder removed, the exit code 0."""
+def _tgkill(pid: int, tid: int, sig: int) -> None:
+    """Send `sig` to one thread `tid` of process `pid` (Linux tgkill), not to the process."""
+    import ctypes
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.syscall(234, pid, tid, int(sig)) != 0:  # SYS_tgkill on x86-64
+        raise OSError(ctypes.get_errno(), "tgkill")
+
+
+def _threads_taking(pid: int, sig: int) -> list[int]:
+    """The threads of `pid` other than its main thread that do not block `sig` (where the
+    kernel may deliver a signal sent to the process)."""
+    out = []
+    for t in Path(f"/proc/{pid}/task").iterdir():
+        blocked = next(int(line.split()[1], 16) for line in (t / "status").read_text().splitlines() if line.startswith("SigBlk:"))
+        if int(t.name) != pid and not blocked >> (int(sig) - 1) & 1:
+            out.append(int(t.name))
+    return out
+
+
+# Each signal several times (an intermittent hang would show), and once sent to another thread
+# than the main one (rerun's SDK keeps threads that do not block signals): the cause of the hang
+# this test caught was a main thread blocked in waitpid() while the kernel delivered the signal
+# to one of those threads, so the main thread was never interrupted to run Python's handler.
+@pytest.mark.parametrize("sig,run,to_thread", [
+    *((signal.SIGTERM, k, False) for k in range(3)), *((signal.SIGHUP, k, False) for k in range(3)),
+    (signal.SIGTERM, 0, True), (signal.SIGHUP, 0, True),
+])
+def test_serve_stops_on_signals(cube_data, cube_model, cube_explained, sig, run, to_thread, tmp_path):
+    """A real signal to `whyfail review --serve`: the server stops, its port closes, no child
+    process is left (the viewer-files helper included), its temporary folder is removed, exit 0."""
     root, _, _ = cube_data
     parquet, _ = cube_explained
-    web, grpc = _free_port(), _free_port()
+    web = _free_port()
     env = {**os.environ, "TMPDIR": str(tmp_path)}
     cmd = [str(Path(sys.executable).with_name("whyfail")), "review", str(cube_model), "--data", str(root / "data"),
-           "--explanations", str(parquet), "--failures", "1", "--serve", "--web-port", str(web), "--grpc-port", str(grpc)]
+           "--explanations", str(parquet), "--failures", "1", "--serve", "--web-port", str(web)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env, start_new_session=True)
     try:
-        assert proc.stdout.readline().startswith("serving 1 trial(s) at http://127.0.0.1:")
+        line = proc.stdout.readline()
+        assert line.startswith(f"serving 1 trial(s) at http://127.0.0.1:{web}/"), line
         folders = list(tmp_path.glob("whyfail-review-*"))
-        assert len(folders) == 1
-        kids = _children(proc.pid)
-        rerun = [k for k in kids if b"--serve-grpc" in Path(f"/proc/{k}/cmdline").read_bytes()]
-        assert len(rerun) == 1
-        proc.send_signal(sig)
-        assert proc.wait(timeout=60) == 0
-        deadline = time.monotonic() + 10
-        while _alive(rerun[0]) and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert not _alive(rerun[0])
-        for port in (web, grpc):
-            with pytest.raises(OSError):
-                socket.create_connection(("127.0.0.1", port), timeout=1).close()
+        assert len(folders) == 1 and (folders[0] / "server" / "viewer" / "re_viewer_bg.wasm").exists()
+        assert _children(proc.pid) == []  # the viewer-files helper has stopped; nothing else runs
+        with urllib.request.urlopen(f"http://127.0.0.1:{web}/cube_stacking.rrd", timeout=10) as r:
+            assert r.read(4) == b"RRF2"  # the recording is served by the same port
+        if to_thread:
+            others = _threads_taking(proc.pid, sig)
+            assert others, "no thread but the main one takes the signal"
+            _tgkill(proc.pid, others[0], sig)
+        else:
+            proc.send_signal(sig)
+        assert proc.wait(timeout=30) == 0
+        with pytest.raises(OSError):
+            socket.create_connection(("127.0.0.1", web), timeout=1).close()
         assert not folders[0].exists()
     finally:
         if proc.poll() is None:

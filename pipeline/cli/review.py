@@ -41,9 +41,8 @@ class Params(StrictModel):
     # Reviewed simulated trials are re-simulated to rest at this rate (Hz), with the fix as a
     # ghost trajectory; null shows the recorded trajectory (cut where the outcome was decided).
     replay_hz: PositiveFloat | None = 240.0
-    # Ports of --serve: the web viewer (HTTP) and the gRPC server it reads from.
+    # Port of --serve: the web viewer and the recording (HTTP).
     web_port: int = Field(9090, ge=1, le=65535)
-    grpc_port: int = Field(9876, ge=1, le=65535)
     # Most search-tree nodes drawn per trial (the first in breadth-first order, plus every
     # solution's path); null draws them all.
     max_tree_nodes: PositiveInt | None = 60
@@ -67,7 +66,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     out.add_argument("--connect", metavar="URL", help="stream to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
     parser.add_argument("--bind", default="127.0.0.1", metavar="ADDR", help="address --serve listens on (default 127.0.0.1)")
     parser.add_argument("--web-port", type=int, metavar="PORT", help="web viewer port of --serve (default: params web_port)")
-    parser.add_argument("--grpc-port", type=int, metavar="PORT", help="gRPC port of --serve (default: params grpc_port)")
 
 
 # --- reading ------------------------------------------------------------------------------
@@ -242,10 +240,8 @@ def run(args: argparse.Namespace, params: Params) -> int:
 
     if args.failures is not None and args.failures < 0:
         raise ParamsError(f"--failures must be 0 or more, got {args.failures}")
-    for name in ("web_port", "grpc_port"):
-        port = getattr(args, name)
-        if port is not None and not 1 <= port <= 65535:
-            raise ParamsError(f"--{name.replace('_', '-')} must be a port in 1..65535, got {port}")
+    if args.web_port is not None and not 1 <= args.web_port <= 65535:
+        raise ParamsError(f"--web-port must be a port in 1..65535, got {args.web_port}")
     spec, intervals, cpt = read_review_model(args.model)
     data = Path(args.data or f"data/{spec.name}")
     expl_path = _explanations_path(args.explanations, spec.name)
@@ -299,14 +295,21 @@ class _Stop(BaseException):
 
 
 def _stop_on(signum, frame):  # noqa: ARG001 (signal handler)
+    # Once: a second signal during the clean-up must not interrupt it.
+    for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(s, signal.SIG_IGN)
     raise _Stop(signum)
 
 
 def _serve(rv, review, args: argparse.Namespace, params: Params) -> int:
+    import threading
+
     web = args.web_port or params.web_port
-    grpc = args.grpc_port or params.grpc_port
-    # SIGTERM and SIGHUP stop the review like Ctrl-C: the server stopped, the folder removed.
-    previous = {s: signal.signal(s, _stop_on) for s in (signal.SIGTERM, signal.SIGHUP)}
+    # Ctrl-C (SIGINT), SIGTERM and SIGHUP stop the review the same way: the server stopped, the
+    # folder removed. The server's threads block these signals (rv.STOP_SIGNALS), so the kernel
+    # delivers them to this thread, and this thread never blocks in a call that a signal
+    # delivered elsewhere would not interrupt: it waits in short steps.
+    previous = {s: signal.signal(s, _stop_on) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
     server = None
     try:
         with tempfile.TemporaryDirectory(prefix="whyfail-review-") as tmpdir:
@@ -317,14 +320,16 @@ def _serve(rv, review, args: argparse.Namespace, params: Params) -> int:
                 else:
                     rrd = Path(tmpdir) / f"{review.spec.name}.rrd"
                     rv.save_review(rrd, review)
-                server = rv.serve_web(rrd, args.bind, web, grpc, Path(tmpdir) / "server")
-                rv.wait_listening(server, args.bind, [grpc, web], params.serve_timeout_s)
+                server = rv.serve_web(rrd, args.bind, web, Path(tmpdir) / "server")
+                rv.wait_listening(server, args.bind, params.serve_timeout_s)
                 print(f"serving {len(review.trials)} trial(s) at {server.url}", flush=True)
                 print("press Ctrl-C to stop", file=sys.stderr, flush=True)
-                rc = server.proc.wait()
-                log.error("the rerun server stopped by itself (exit %s); see %s", rc, server.log_path)
+                idle = threading.Event()
+                while server.thread.is_alive():
+                    idle.wait(0.25)
+                log.error("the review's web server stopped by itself")
                 return 1
-            except (KeyboardInterrupt, _Stop):
+            except _Stop:
                 return 0
             finally:
                 if server is not None:
