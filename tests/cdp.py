@@ -16,6 +16,11 @@ import urllib.request
 from pathlib import Path
 
 CHROMIUM_NAMES = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")
+# WebGPU on SwiftShader (Vulkan on the CPU): rerun's viewer then compiles its pipelines without
+# blocking the page, which loads a review in about half the time of WebGL on SwiftShader, the
+# fallback Chromium picks by itself without a GPU (measured on a 2-core machine).
+SOFTWARE_WEBGPU_ARGS = ("--enable-unsafe-webgpu", "--enable-features=Vulkan,WebGPU", "--use-vulkan=swiftshader",
+                        "--use-webgpu-adapter=swiftshader", "--use-angle=swiftshader")
 
 
 def find_chromium() -> str | None:
@@ -110,9 +115,9 @@ class Browser:
             if "method" in msg:
                 self.events.append(msg)
 
-    def evaluate(self, expression: str):
+    def evaluate(self, expression: str, timeout_s: float = 180.0):
         """The value of a JavaScript expression in the page (awaited if a promise)."""
-        r = self.call("Runtime.evaluate", expression=expression, returnByValue=True, awaitPromise=True)
+        r = self.call("Runtime.evaluate", timeout_s=timeout_s, expression=expression, returnByValue=True, awaitPromise=True)
         if "exceptionDetails" in r:
             raise RuntimeError(f"{expression}: {r['exceptionDetails'].get('text')}")
         return r.get("result", {}).get("value")
@@ -301,14 +306,15 @@ def one(d: dict, key: str, default=None):
 class ViewerControl:
     """rerun 0.41's Viewer Control API of the web viewer running in `browser`'s page."""
 
-    def __init__(self, browser: Browser):
+    def __init__(self, browser: Browser, timeout_s: float = 60.0):
         self.b = browser
+        self.timeout_s = timeout_s  # each call's wait for the page (a busy page answers late)
 
     def ready(self) -> bool:
         """Whether the viewer app started (rerun's page sets window._handle then)."""
         try:
-            return bool(self.b.evaluate("typeof window._handle === 'object' && window._handle !== null"))
-        except Exception:
+            return bool(self.b.evaluate("typeof window._handle === 'object' && window._handle !== null", self.timeout_s))
+        except (RuntimeError, TimeoutError):
             return False
 
     def state(self) -> dict:
@@ -316,7 +322,7 @@ class ViewerControl:
         timelines, the current blueprint's views with `visible` and their error reports, what
         is still loading)."""
         b64 = self.b.evaluate("(() => { const b = window._handle.viewer_state(); let s = '';"
-                              " for (let i = 0; i < b.length; i++) s += String.fromCharCode(b[i]); return btoa(s); })()")
+                              " for (let i = 0; i < b.length; i++) s += String.fromCharCode(b[i]); return btoa(s); })()", self.timeout_s)
         return pb_decode(base64.b64decode(b64), "GetStateResponse")
 
     def request(self, op: str, fields: list[tuple[int, object]]) -> dict:
@@ -326,7 +332,8 @@ class ViewerControl:
             "(async () => { const s = atob('" + req + "'); const a = new Uint8Array(s.length);"
             " for (let i = 0; i < s.length; i++) a[i] = s.charCodeAt(i);"
             " const b = await window._handle.viewer_control(a); let t = '';"
-            " for (let i = 0; i < b.length; i++) t += String.fromCharCode(b[i]); return btoa(t); })()"
+            " for (let i = 0; i < b.length; i++) t += String.fromCharCode(b[i]); return btoa(t); })()",
+            self.timeout_s,
         )
         resp = pb_decode(base64.b64decode(b64), "ViewerControlResponse")
         got = one(resp, op)

@@ -26,6 +26,7 @@ from pipeline.causal.discretize import make_intervals  # noqa: E402
 from pipeline.cli import main as whyfail  # noqa: E402
 from pipeline.tasks import load_task  # noqa: E402
 from rerun import escape_entity_path_part as rr_escape  # noqa: E402
+from cdp import one  # noqa: E402 (tests/cdp.py)
 
 CUBE = load_task("cube_stacking")
 SPHERE = load_task("sphere_dropping")
@@ -860,38 +861,40 @@ _MINIMA = {"3D view: table": 2000, "3D view: ghost": 30, "explanation: text": 40
            "tree: fix node": 20, "CPT: viridis cells": 300}
 
 
-def _tab_centres(img: np.ndarray, y0: int = 34, y1: int = 64) -> list[float]:
-    """x centres of the tab titles in the tab bar (runs of text pixels split by gaps)."""
-    band = img[y0:y1]
-    med = np.median(band.reshape(-1, 3), axis=0)
-    cols = (np.abs(band - med).max(axis=-1) > 90).sum(axis=0) > 0
-    xs = np.flatnonzero(cols)
-    if not len(xs):
-        return []
-    groups, start, prev = [], xs[0], xs[0]
-    for x in xs[1:]:
-        if x - prev > 16:
-            groups.append((start, prev))
-            start = x
-        prev = x
-    groups.append((start, prev))
-    return [(a + b) / 2 for a, b in groups if b - a > 20]
+def _views_by_trial(state: dict, ids: list[str]) -> dict[str, dict[str, list[dict]]]:
+    """trial id -> view class -> the views of that trial's tab (by origin under the trial's
+    entity, the 3D view by its name: the trial's short number)."""
+    out: dict[str, dict[str, list[dict]]] = {i: {} for i in ids}
+    for v in state["views"]:
+        origin, name, cls = one(v, "origin", ""), one(v, "name", ""), one(v, "class", "")
+        for i in ids:
+            if origin.startswith("/" + rv.trial_root(i) + "/") or (cls == "3D" and name.startswith(f"#{rv.short_id(i)} ")):
+                out[i].setdefault(cls, []).append(v)
+    return out
+
+
+def _tab_of(blueprint: dict, container: str, view_origins: dict[str, str]) -> set[str]:
+    """The origins of every view under a blueprint container (recursively)."""
+    entry = blueprint.get("/" + container, {})
+    if container.startswith("view/"):
+        return {view_origins.get(container.split("/", 1)[1], "")}
+    return set().union(*(_tab_of(blueprint, c, view_origins) for c in entry.get("ContainerBlueprint", {}).get("contents", [])))
 
 
 @pytest.mark.slow
 def test_review_in_headless_chromium(cube_data, cube_model, cube_explained, tmp_path):
     """`whyfail review --serve` of 3 failures opened in headless Chromium over the DevTools
-    protocol: the viewer loads the recording, each trial's tab draws its 3D view (table and
-    ghost), explanation, tree and CPT, no console or blueprint error, and no request leaves
-    the loopback interface. Screenshots are kept under a temporary folder (paths printed)."""
+    protocol: the viewer reports (its Viewer Control API) the review's recording loaded and
+    every trial's six views without an error report, no viewer log error or blueprint warning;
+    each trial's tab, made active through the viewer's blueprint, draws its 3D view (table and
+    ghost), explanation, tree and CPT (pixels of a screenshot); no console error, and every
+    request of the page went to the loopback host. Screenshots are kept (paths printed)."""
     from urllib.parse import urlsplit
 
-    from cdp import Browser, find_chromium
+    from cdp import SOFTWARE_WEBGPU_ARGS, Browser, ViewerControl, find_chromium
 
-    if os.environ.get("WHYFAIL_BROWSER_TEST") != "1":
-        # Opt-in: with software GL the viewer takes minutes to load on a loaded 2-core machine
-        # and its tab clicks are not yet reliable there (docs/review.md, "The browser test").
-        pytest.skip("the headless-Chromium review test runs with WHYFAIL_BROWSER_TEST=1 (docs/review.md)")
+    from pipeline.cli.review import read_records
+
     binary = find_chromium()
     if binary is None:
         pytest.skip("no Chromium or Chrome on this machine (Debian: apt-get install -y chromium; or set WHYFAIL_CHROMIUM)")
@@ -899,65 +902,109 @@ def test_review_in_headless_chromium(cube_data, cube_model, cube_explained, tmp_
     root, _, _ = cube_data
     parquet, _ = cube_explained
     n = 3
-    web, grpc = _free_port(), _free_port()
+    ids = rv.select_trials(read_records(parquet, CUBE.name, select_only=True), None, n, ["sim", "real"])
+    assert len(ids) == n
+    store = f"Recording:{rv.RERUN_APP_ID}:{rv.RERUN_APP_ID}-review-{CUBE.name}"
+    web = _free_port()
     cmd = [str(Path(sys.executable).with_name("whyfail")), "review", str(cube_model), "--data", str(root / "data"),
-           "--explanations", str(parquet), "--failures", str(n), "--serve", "--web-port", str(web), "--grpc-port", str(grpc)]
+           "--explanations", str(parquet), "--failures", str(n), "--serve", "--web-port", str(web)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, start_new_session=True)
     shots = Path(os.environ.get("WHYFAIL_SCREENSHOTS") or tmp_path / "screenshots")
     shots.mkdir(parents=True, exist_ok=True)
+    print(f"\nscreenshots: {shots}", flush=True)
     timeout_s = float(os.environ.get("WHYFAIL_BROWSER_TIMEOUT", "240"))
+    gl = () if os.environ.get("WHYFAIL_BROWSER_GL") == "webgl" else SOFTWARE_WEBGPU_ARGS
     try:
         line = proc.stdout.readline()
         assert line.startswith("serving"), line
         url = line.split(" at ", 1)[1].strip()
-        with Browser(binary) as b:
+        with Browser(binary, extra_args=list(gl)) as b:
+            vc = ViewerControl(b)
+            t0 = time.monotonic()
+            deadline = t0 + timeout_s
+
+            def left() -> float:
+                vc.timeout_s = max(5.0, deadline - time.monotonic())
+                return deadline - time.monotonic()
+
             b.call("Page.navigate", url=url)
-            deadline = time.monotonic() + timeout_s
-            counts: dict[str, int] = {}
-            k = 0
-            img = None
-            while True:  # poll until the first trial's tab has drawn every pane
-                b.pump(8)
-                k += 1
-                try:  # a busy page (software GL, a loaded machine) may not answer in time: poll on
-                    img = _png(b.screenshot(shots / f"loading-{k:02d}.png", timeout_s=max(5.0, deadline - time.monotonic())))
-                    counts = _regions_of_a_trial_tab(img)
-                except Exception as e:  # the websocket's timeout
-                    counts = {"screenshot": repr(e)}
-                if all(counts.get(key, 0) >= m for key, m in _MINIMA.items()) or time.monotonic() > deadline:
+            while not vc.ready():  # the wasm app started
+                assert left() > 0, f"the viewer did not start within {timeout_s:g} s"
+                b.pump(0.5)
+            state, views = {}, {}
+            while True:  # the review's recording loaded, with every trial's views
+                try:
+                    state = vc.state()
+                    views = _views_by_trial(state, ids)
+                    loaded = (one(state, "active_store_id") == store and not state["loading"]
+                              and all(len(v.get("TimeSeries", [])) == 2 for v in views.values()))
+                except Exception as e:  # a busy page answers late: ask again
+                    loaded, state = False, {"error": repr(e)}
+                if loaded:
                     break
-            print(f"screenshots: {shots}", flush=True)
-            assert all(counts.get(key, 0) >= m for key, m in _MINIMA.items()), f"first trial's tab after {timeout_s:g} s: {counts}"
-            centres = _tab_centres(img)
-            assert len(centres) >= n + 1, f"tab bar: {len(centres)} titles found, expected the index and {n} trials"
+                assert left() > 0, f"the recording did not load within {timeout_s:g} s: {state}"
+                b.pump(1)
+            t_loaded = time.monotonic() - t0
+            assert one(state, "viewer_version", "").startswith("0.41"), state.get("viewer_version")
+            rec = next(r for r in state["recordings"] if one(r, "store_id") == store)
+            assert [one(one(t, "timeline"), "name") for t in rec["timelines"]] == [rv.RERUN_TIMELINE]
+            for i, v in views.items():  # each trial's own views (and a CPT view per tab, below)
+                assert sorted((c, len(vs)) for c, vs in v.items()) == [("2D", 1), ("3D", 1), ("TextDocument", 1), ("TimeSeries", 2)], (i, v)
+            assert sum(one(v, "origin") == "/model/cpt_map" for v in state["views"]) == n + 1
+            reports = [(one(v, "name"), v["reports"]) for v in state["views"] if v["reports"]]
+            assert reports == [], reports
+
+            # Tabs: the blueprint's root Tabs container, each tab's views found by their origins.
+            bp = vc.blueprint(store)
+            origins = {one(v, "view_id"): one(v, "origin") for v in state["views"]}
+            tabs_key = next(k for k, v in bp.items() if v.get("ContainerBlueprint", {}).get("container_kind") == "Tabs")
+            tabs = bp[tabs_key]["ContainerBlueprint"]
+            tab_of = {}
+            for c in tabs["contents"]:
+                mine = [i for i in ids if "/" + rv.trial_root(i) + "/explanation" in _tab_of(bp, c, origins)]
+                if mine:
+                    tab_of[mine[0]] = c
+            assert sorted(tab_of) == sorted(ids) and tabs["active_tab"] == tab_of[ids[0]]  # opens on the first trial
+            for i, c in tab_of.items():  # the 3D view (origin /), series, explanation, tree and CPT
+                base = "/" + rv.trial_root(i)
+                assert _tab_of(bp, c, origins) == {"/", f"{base}/series/height", f"{base}/series/outcome",
+                                                   f"{base}/explanation", f"{base}/tree", "/model/cpt_map"}, (i, _tab_of(bp, c, origins))
+
             def explanation(a: np.ndarray) -> np.ndarray:
                 h, w, _ = a.shape
                 return a[int(0.08 * h):int(0.42 * h), int(0.61 * w):int(0.99 * w)]
 
-            shown = [explanation(img)]  # the first trial's tab, open by default
-            for i in range(2, n + 1):  # click the other trials' tabs: each shows its own panes
-                b.click(centres[i], 49)
-                changed, tab_deadline = False, time.monotonic() + max(60.0, timeout_s / 4)
-                while not changed and time.monotonic() < tab_deadline:
-                    b.pump(5)
+            shown = []
+            for k, i in enumerate(ids):
+                if k:  # make the trial's tab active, as a click on its title would
+                    tabs["active_tab"] = tab_of[i]
+                    vc.set_blueprint(store, bp)
+                counts, path, now = {}, None, None
+                while True:  # poll screenshots until the tab has drawn every pane
+                    b.pump(2)
                     try:
-                        path = b.screenshot(shots / f"trial-{i}.png", timeout_s=max(5.0, tab_deadline - time.monotonic()))
-                    except Exception:  # a busy page: try again
-                        continue
-                    now = _png(path)
-                    changed = all((np.abs(explanation(now) - e).max(axis=-1) > 60).mean() > 0.01 for e in shown)
-                print(path)
-                assert changed, f"tab {i} still shows an earlier trial's explanation ({path})"
+                        path = b.screenshot(shots / f"trial-{k + 1}.png", timeout_s=max(5.0, left()))
+                        now = _png(path)
+                        counts = _regions_of_a_trial_tab(now)
+                        new = all((np.abs(explanation(now) - e).max(axis=-1) > 60).mean() > 0.01 for e in shown)
+                    except Exception as e:  # the websocket's timeout on a busy page
+                        counts, new = {"screenshot": repr(e)}, False
+                    done = new and all(counts.get(key, 0) >= m for key, m in _MINIMA.items())
+                    if done or left() <= 0:
+                        break
+                print(path, flush=True)
+                assert done, f"trial {i}'s tab after {time.monotonic() - t0:.0f} s: {counts} ({path})"
                 shown.append(explanation(now))
-                c = _regions_of_a_trial_tab(now)
-                assert all(c[key] >= m for key, m in _MINIMA.items()), f"tab {i}: {c} ({path})"
-            b.pump(2)
+            print(f"loaded in {t_loaded:.0f} s, {n} tabs checked in {time.monotonic() - t0:.0f} s", flush=True)
+
+            logs = vc.logs()
+            bad = [e for e in logs if e["level"] == "ERROR" or (e["level"] == "WARN" and "blueprint" in (e["message"] or "").lower())]
+            assert bad == [], bad
+            b.pump(1)
             hosts = {urlsplit(u).hostname for u in b.requests() if urlsplit(u).scheme in ("http", "https", "ws", "wss")}
-            assert hosts <= {"127.0.0.1", "localhost", "::1"}, f"requests left the machine: {sorted(hosts)}"
+            assert hosts == {"127.0.0.1"}, f"requests left the machine: {sorted(hosts)}"
             errors = b.console(("error",))
             assert errors == [], errors[:5]
-            blueprint = [m for m in b.console(("error", "warning", "warn", "info", "log")) if "blueprint" in m.lower()]
-            assert not [m for m in blueprint if "broken" in m.lower() or "error" in m.lower()], blueprint[:5]
     finally:
         if proc.poll() is None:
             proc.send_signal(signal.SIGTERM)
