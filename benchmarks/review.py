@@ -2,16 +2,19 @@
 
 1. Kernel: `pipeline.review.save_review` of a built review to .rrd with send_columns (the
    stage's way) against one log call per pose (the baseline), side by side in one run.
-2. Command: `whyfail review MODEL --data DIR --explanations FILE --failures N --save FILE.rrd`
-   as a child process, from process start to the .rrd written (start-up, model load, reading
-   the Parquet tables and the explanations, building, saving), wall and CPU time; no baseline,
-   measured against the goal of 1.5 s.
+2. Command: `whyfail review MODEL --data DIR --explanations FILE.parquet --failures N --save
+   FILE.rrd` as a child process, from process start to the .rrd written (start-up, model load,
+   reading the Parquet tables and the explanations, re-simulating the trials and their fixes at
+   240 Hz, building, saving), wall and CPU time, against the goal of 1.5 s; side by side in the
+   same run, the floor no review can go under: a Python process that only imports rerun
+   (`python -c "import rerun"`, which brings NumPy and pyarrow), and one that imports what a
+   review must (rerun and rerun.blueprint, pyarrow.parquet, pydantic, pybullet).
 
 Real inputs: cube trials simulated in pybullet with trajectories at --record-hz, written by
 TrialWriter and tabulated by `whyfail tabulate`, a model learned from them, and every
 failure's explanation record from the search, written as the explain stage writes them.
 
-    .venv/bin/python benchmarks/review.py [--failures 100] [--record-hz 30] [--repeat 3]
+    .venv/bin/python benchmarks/review.py [--failures 100] [--record-hz 30] [--repeat 3] [--command-failures 5]
 
 Ends with one JSON line of the figures and goals.
 """
@@ -63,6 +66,7 @@ def main() -> int:
     ap.add_argument("--failures", type=int, default=100)
     ap.add_argument("--record-hz", type=float, default=30.0)
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--command-failures", type=int, default=5, help="failures the timed command reviews (the goal's 5)")
     args = ap.parse_args()
 
     t0 = time.perf_counter()
@@ -84,7 +88,7 @@ def main() -> int:
         f"prepared in {time.perf_counter() - t0:.1f} s"
     )
 
-    command = time_command(spec, trials, trajs, records, model, args.failures, args.repeat)
+    command = time_command(spec, trials, trajs, records, model, args.command_failures, args.repeat)
     times: dict[str, list[float]] = {"send_columns": [], "per-pose log": []}
     sizes: dict[str, int] = {}
     with tempfile.TemporaryDirectory() as d:
@@ -102,13 +106,17 @@ def main() -> int:
     ratio = med['per-pose log'] / med['send_columns']
     print(f"ratio per-pose / send_columns: {ratio:.1f}x "
           f"(medians of {args.repeat}; review of {len(review.trials)} failures)")
-    print(f"whyfail review as a command ({len(review.trials)} failures): median {command['wall_s']:.2f} s wall, "
+    print(f"whyfail review as a command ({args.command_failures} failures): median {command['wall_s']:.2f} s wall, "
           f"{command['cpu_s']:.2f} s CPU (of {args.repeat}; goal <= 1.5 s: {'met' if command['wall_s'] <= 1.5 else 'missed'})")
+    for name, f in command["floors"].items():
+        print(f"  floor {name}: median {f['wall_s']:.2f} s wall, {f['cpu_s']:.2f} s CPU; "
+              f"command / floor CPU: {command['cpu_s'] / f['cpu_s']:.2f}x")
     print(json.dumps({
         "benchmark": "review", "failures": len(review.trials), "poses": poses, "record_hz": args.record_hz,
         "save_review_send_columns_s": round(med["send_columns"], 4), "save_review_per_pose_s": round(med["per-pose log"], 4),
-        "ratio_per_pose_vs_send_columns": round(ratio, 2), "command": command,
-        "goals": {"command_wall_s": {"goal": 1.5, "value": command["wall_s"], "met": command["wall_s"] <= 1.5}},
+        "ratio_per_pose_vs_send_columns": round(ratio, 2), "command_failures": args.command_failures, "command": command,
+        "goals": {"command_wall_s": {"goal": 1.5, "value": command["wall_s"], "met": command["wall_s"] <= 1.5},
+                  "command_cpu_s": {"goal": 1.5, "value": command["cpu_s"], "met": command["cpu_s"] <= 1.5}},
     }))
     return 0
 
@@ -134,21 +142,31 @@ def time_command(spec, trials, trajs, records, model, failures: int, repeat: int
                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         model.save(d / "model")
         write_explanations(spec, iter(records), d / "e.parquet", d / "e.jsonl")
-        walls, cpus = [], []
-        for i in range(repeat):
+        floors = {
+            "import rerun": [py, "-c", "import rerun"],
+            "imports a review needs": [py, "-c", "import rerun, rerun.blueprint, pyarrow.parquet, pydantic, pybullet"],
+        }
+        runs: dict[str, tuple[list[float], list[float]]] = {k: ([], []) for k in ("review", *floors)}
+        for i in range(repeat):  # interleaved, so that the machine's load weighs on each alike
             out = d / f"r{i}.rrd"
-            cmd = [*cli, "review", str(d / "model"), "--data", str(d / "data"), "--explanations", str(d / "e.jsonl"),
+            cmd = [*cli, "review", str(d / "model"), "--data", str(d / "data"), "--explanations", str(d / "e.parquet"),
                    "--failures", str(failures), "--save", str(out)]
-            t0 = time.perf_counter()
-            p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env={**os.environ, "RERUN_ANALYTICS": "0"})
-            err = p.stderr.read()
-            _, status, ru = os.wait4(p.pid, 0)
-            walls.append(time.perf_counter() - t0)
-            cpus.append(ru.ru_utime + ru.ru_stime)
-            if os.waitstatus_to_exitcode(status) != 0 or not out.exists():
-                raise SystemExit(f"whyfail review failed: {err.decode()[-2000:]}")
+            for name, argv in (("review", cmd), *floors.items()):
+                t0 = time.perf_counter()
+                p = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env={**os.environ, "RERUN_ANALYTICS": "0"})
+                err = p.stderr.read()
+                _, status, ru = os.wait4(p.pid, 0)
+                runs[name][0].append(time.perf_counter() - t0)
+                runs[name][1].append(ru.ru_utime + ru.ru_stime)
+                if os.waitstatus_to_exitcode(status) != 0 or (name == "review" and not out.exists()):
+                    raise SystemExit(f"{name} failed: {err.decode()[-2000:]}")
         assert (d / "data" / schema.TRIALS_FILE).exists()
-    return {"wall_s": round(statistics.median(walls), 3), "cpu_s": round(statistics.median(cpus), 3), "runs": repeat}
+
+    def med(name: str) -> dict:
+        walls, cpus = runs[name]
+        return {"wall_s": round(statistics.median(walls), 3), "cpu_s": round(statistics.median(cpus), 3)}
+
+    return {**med("review"), "runs": repeat, "floors": {k: med(k) for k in floors}}
 
 
 if __name__ == "__main__":

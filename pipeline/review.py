@@ -39,7 +39,6 @@ import socket
 import subprocess
 import sys
 import time
-import urllib.request
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -1555,6 +1554,8 @@ def fetch_viewer_assets(dest, timeout_s: float = 30.0) -> Path:
     """Copy rerun's web viewer files (VIEWER_FILES) into the folder `dest`: the rerun CLI embeds
     them, so it is run once, briefly, serving them on a free loopback port; nothing else is
     contacted. Returns `dest`."""
+    import urllib.request
+
     dest = Path(dest)
     dest.mkdir(parents=True, exist_ok=True)
     web, grpc = free_port(), free_port()

@@ -125,7 +125,6 @@ def _explanations_path(arg: str | None, task: str) -> Path:
 def read_selection(path: Path, task: str) -> list[dict[str, Any]]:
     """What selecting the reviewed failures needs of every record (trial_id, source, the
     tree's node count), from the explanations' Parquet file without reading the trees."""
-    import pyarrow.compute as pc
     import pyarrow.parquet as pq
 
     if not path.exists():
@@ -143,7 +142,8 @@ def read_selection(path: Path, task: str) -> list[dict[str, Any]]:
         raise
     except Exception as e:
         raise TableError(f"{path}: cannot read the explanations: {e}") from None
-    n = [k or 0 for k in pc.list_value_length(t.column("tree")).to_pylist()]  # (pa.scalar would import pandas)
+    # Node counts from the lists themselves (pyarrow.compute's list_value_length costs ~0.1 s to import).
+    n = [len(k) if k else 0 for k in t.column("tree").to_pylist()]
     return [{"trial_id": i, "source": s, "tree": k} for i, s, k in zip(t.column("trial_id").to_pylist(), t.column("source").to_pylist(), n)]
 
 
@@ -235,7 +235,35 @@ def read_review_model(directory) -> tuple[Any, dict[str, Any], Any]:
 
 
 # --- the command ----------------------------------------------------------------------------
+class _NoPandas:
+    """An import finder that reports pandas as absent."""
+
+    def find_spec(self, name, path=None, target=None):  # noqa: ARG002 (the finder protocol)
+        if name == "pandas" or name.startswith("pandas."):
+            raise ModuleNotFoundError("pandas is not needed by the review", name=name)
+        return None
+
+
+def pyarrow_without_pandas() -> None:
+    """Keep pyarrow from importing pandas (~0.7 s) in this process: pyarrow looks for pandas
+    once, at its first conversion, to tell pandas objects from others, and rerun converts
+    everything through pyarrow. A review passes no pandas object, so that first look is made
+    here with pandas reported absent; pyarrow keeps the answer, and a later `import pandas`
+    still works. Nothing is done if pandas is already imported."""
+    if "pandas" in sys.modules:
+        return
+    import pyarrow as pa
+
+    finder = _NoPandas()
+    sys.meta_path.insert(0, finder)
+    try:
+        pa.array([0])  # an untyped list: the conversion that asks whether it is a pandas object
+    finally:
+        sys.meta_path.remove(finder)
+
+
 def run(args: argparse.Namespace, params: Params) -> int:
+    pyarrow_without_pandas()
     from pipeline import review as rv
 
     if args.failures is not None and args.failures < 0:
