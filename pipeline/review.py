@@ -176,6 +176,42 @@ def _eye(spec: TaskSpec):
 body_color, number = _color, _num
 
 
+def action_bodies(spec: TaskSpec) -> dict[int, str]:
+    """Action index -> the body that action releases, for a multi-action task whose geometry
+    names them (`ACTION_BODIES`, in action order); empty otherwise."""
+    from pipeline.errors import SpecError
+    from pipeline.tasks import get_task
+
+    if not spec.actions:
+        return {}
+    try:
+        names = getattr(get_task(spec.name).geometry(), "ACTION_BODIES", ())
+    except SpecError:
+        return {}
+    return {a.index: b for a, b in zip(spec.actions, names) if b in spec.bodies}
+
+
+def release_index(traj: Trajectory, ends: Sequence[float], action: int | None) -> int:
+    """Index of the first pose of `traj` after action `action` was released (action 1, or no
+    action: the first pose; action i > 1 is released when action i-1 ends)."""
+    if not action or action <= 1 or len(ends) < action - 1 or len(traj) == 0:
+        return 0
+    return min(int(np.searchsorted(np.asarray(traj.t, dtype=float), ends[action - 2], side="right")), len(traj) - 1)
+
+
+def corrected_actions(spec: TaskSpec, explanation: Mapping[str, Any]) -> list[int]:
+    """The actions whose variables the explanation's solution changes, in time order."""
+    out = set()
+    for v in explanation.get("changed") or ():
+        try:
+            a = spec.action_of(v)
+        except (KeyError, ValueError, AttributeError):
+            a = None
+        if a is not None:
+            out.add(a)
+    return sorted(out)
+
+
 def scene_bodies(spec: TaskSpec, values: Mapping[str, Any]) -> list[BodyView]:
     """The bodies of `spec`'s scene at the setup given by `values` (missing values: neutral)."""
     from pipeline.errors import SpecError
@@ -376,6 +412,10 @@ class Replay:
     decided_s: float | None = None
     # Whether the outcome equals the recorded one (None: nothing recorded to compare with).
     matches: bool | None = None
+    # Multi-action tasks: when each action ended (s; its outcome decided, the next action
+    # released then) and each action's outcome state (the spec's actions' outcome variables).
+    action_ends: tuple[float, ...] = ()
+    action_outcomes: tuple[Any, ...] = ()
 
 
 def trial_number(trial_id: str) -> int | None:
@@ -415,7 +455,10 @@ def with_replays(review: Review, rate_hz: float, physics_for=None) -> Review:
             if t.source != "sim" or row is None or k is None or not _present(row.get("seed")):
                 out.append(t)
                 continue
-            if any(v.name not in row or not _present(row[v.name]) for v in spec.sampled_variables):
+            # The trial's own draws (the simulate stage's stream): they fill the values of
+            # actions that were not attempted (null in the row), which a fix may reach.
+            drawn = sample_values(spec, trial_rng(int(row["seed"]), k))
+            if any(v.name not in drawn and (v.name not in row or not _present(row[v.name])) for v in spec.sampled_variables):
                 out.append(t)
                 continue
             physics = physics_for(row, spec.name)
@@ -430,13 +473,15 @@ def with_replays(review: Review, rate_hz: float, physics_for=None) -> Review:
                 sample_values(spec, rng)  # past the value draws, as the simulate stage
                 return sim.run_trial(dict(values), rng, record=True)
 
-            sampled = {v.name: row[v.name] for v in spec.sampled_variables}
+            sampled = {v.name: row[v.name] if v.name in row and _present(row[v.name]) else drawn[v.name]
+                       for v in spec.sampled_variables}
             res = run(sampled)
             recorded = row.get(spec.outcome.name)
             decided = float(row["sim_seconds"]) if _present(row.get("sim_seconds")) else None
             replay = Replay(
                 res.trajectory, bool(res.outcome), sampled, decided,
                 None if recorded is None else bool(res.outcome) == bool(recorded),
+                tuple(res.action_end_seconds), tuple(res.values.get(a.outcome) for a in spec.actions),
             )
             fix = None
             e = t.explanation or {}
@@ -445,14 +490,15 @@ def with_replays(review: Review, rate_hz: float, physics_for=None) -> Review:
                     scene_module = load_scene_module(spec.scene)
                 try:
                     new = closed_loop.realize(
-                        spec, review.intervals, row, e["solution_intervals"], e["changed"], "midpoint",
+                        spec, review.intervals, {**row, **sampled}, e["solution_intervals"], e["changed"], "midpoint",
                         np.random.default_rng(0), scene_module,
                     )
                 except (KeyError, ValueError):  # an interval the model does not know
                     new = None
                 if new is not None:
                     fr = run(new)
-                    fix = Replay(fr.trajectory, bool(fr.outcome), new)
+                    fix = Replay(fr.trajectory, bool(fr.outcome), new, action_ends=tuple(fr.action_end_seconds),
+                                 action_outcomes=tuple(fr.values.get(a.outcome) for a in spec.actions))
             out.append(dataclasses.replace(t, replay=replay, fix=fix))
     finally:
         for s in sims.values():
@@ -1208,6 +1254,57 @@ def log_series(rec: rr.RecordingStream, spec: TaskSpec, trial: TrialReview, root
         )
 
 
+ACTION_MARKER_COLOR = (0, 158, 115)  # Okabe-Ito bluish green: released, stood
+ACTION_FAILED_COLOR = (213, 94, 0)  # vermillion: the action failed
+
+
+def action_events(spec: TaskSpec, replay: Replay) -> list[tuple[float, str, str, int, Any]]:
+    """(time s, kind "released"/"decided", text, action index, outcome state) of every action of
+    a multi-action trial's replay, in time order: action i is released when action i-1 ends
+    (action 1 at 0 s), and its outcome is decided when it ends."""
+    out = []
+    start = 0.0
+    for a, end, state in zip(spec.actions, replay.action_ends, replay.action_outcomes):
+        what = a.words or f"action {a.index}"
+        out.append((start, "released", f"action {a.index}: {what} released", a.index, None))
+        try:
+            said = spec.variable(a.outcome).words.names.get(str(state), str(state))
+        except (KeyError, ValueError, AttributeError):
+            said = str(state)
+        out.append((float(end), "decided", f"action {a.index}: {what} {said} ({a.outcome} = {state}, {end:.2f} s)", a.index, state))
+        start = float(end)
+    return out
+
+
+def log_action_markers(rec: rr.RecordingStream, spec: TaskSpec, trial: TrialReview, root: str) -> None:
+    """Per-action markers on the sim_time timeline of a multi-action trial's replay: a text
+    log event when each action was released and when its outcome was decided (WARN if it
+    failed), and marker series on the outcome plot (released: at 1; decided: 1 if the action
+    succeeded, else 0)."""
+    if trial.replay is None or not spec.actions or not trial.replay.action_ends:
+        return
+    events = action_events(spec, trial.replay)
+    from pipeline.tasks import ACTION_SUCCESS
+
+    rec.send_columns(
+        f"{root}/events",
+        indexes=[rr.TimeColumn(RERUN_TIMELINE, duration=[t for t, *_ in events])],
+        columns=rr.TextLog.columns(
+            text=[text for _, _, text, _, _ in events],
+            level=["WARN" if kind == "decided" and state != ACTION_SUCCESS else "INFO" for _, kind, _, _, state in events],
+        ),
+    )
+    released = [(t, i) for t, kind, _, i, _ in events if kind == "released"]
+    decided = [(t, i, state) for t, kind, _, i, state in events if kind == "decided"]
+    rec.log(f"{root}/series/outcome/released", rr.SeriesPoints(colors=[ACTION_MARKER_COLOR], markers=["up"], marker_sizes=[6.0],
+                                                               names=["action released"]), static=True)
+    _scalars(rec, f"{root}/series/outcome/released", np.array([t for t, _ in released]), np.ones(len(released)))
+    rec.log(f"{root}/series/outcome/decided", rr.SeriesPoints(colors=[ACTION_MARKER_COLOR], markers=["diamond"], marker_sizes=[6.0],
+                                                              names=["action decided (1 stood, 0 failed)"]), static=True)
+    _scalars(rec, f"{root}/series/outcome/decided", np.array([t for t, _, _ in decided]),
+             np.array([1.0 if state == ACTION_SUCCESS else 0.0 for _, _, state in decided]))
+
+
 def log_trial(
     rec: rr.RecordingStream,
     spec: TaskSpec,
@@ -1242,24 +1339,35 @@ def log_trial(
     if ghost_values is not None:
         label = fix_label(spec, e)
         fix_traj = trial.fix.trajectory if trial.fix is not None else None
-        start = {b: (traj.positions[traj.bodies.index(b), 0] if traj is not None and b in traj.bodies else None) for b in spec.bodies}
+        # A multi-action task: the ghost starts at the earliest action the solution corrects
+        # (its body labelled, the arrow at its release), whichever action failed.
+        released_by = action_bodies(spec)
+        action_of_body = {b: i for i, b in released_by.items()}
+        corrected = corrected_actions(spec, e) if released_by else []
+        first_corrected = released_by.get(corrected[0]) if corrected else None
+        ends = trial.replay.action_ends if trial.replay is not None else ()
+        fix_ends = trial.fix.action_ends if trial.fix is not None else ()
+        pairs = [(b, g) for b, g in zip(bodies, scene_bodies(spec, ghost_values)) if not _same_setup(b, g)]
+        if corrected:  # the bodies of the corrected actions and of those after them
+            pairs = [(b, g) for b, g in pairs if action_of_body.get(g.name, 0) >= corrected[0]]
+            pairs.sort(key=lambda bg: bg[1].name != first_corrected)
         arrows_o, arrows_v = [], []
         first = True
-        for body, ghost in zip(bodies, scene_bodies(spec, ghost_values)):
-            if _same_setup(body, ghost):
-                continue
+        for body, ghost in pairs:
             path = f"{world}/ghost/{rr.escape_entity_path_part(ghost.name)}"
             rec.log(path, _shape_archetype(ghost.shape, GHOST_COLOR, ghost=True, label=label if first else None), static=True)
             first = False
+            action = action_of_body.get(ghost.name)
             g0 = np.asarray(ghost.position, dtype=float)
             if fix_traj is not None and ghost.name in fix_traj.bodies:
-                g0 = fix_traj.positions[fix_traj.bodies.index(ghost.name), 0]
+                g0 = fix_traj.positions[fix_traj.bodies.index(ghost.name), release_index(fix_traj, fix_ends, action)]
                 log_trajectory_columns(rec, f"{world}/ghost", fix_traj, bodies=[ghost.name])
             else:
                 rec.log(path, rr.Transform3D(translation=ghost.position, quaternion=rr.Quaternion(xyzw=ghost.quaternion)), static=True)
-            a0 = start.get(ghost.name)
-            a0 = np.asarray(body.position, dtype=float) if a0 is None else np.asarray(a0, dtype=float)
-            if np.linalg.norm(g0 - a0) > 1e-4:
+            a0 = np.asarray(body.position, dtype=float)
+            if traj is not None and body.name in traj.bodies:
+                a0 = np.asarray(traj.positions[traj.bodies.index(body.name), release_index(traj, ends, action)], dtype=float)
+            if (not corrected or action in corrected) and np.linalg.norm(g0 - a0) > 1e-4:
                 arrows_o.append(a0), arrows_v.append(g0 - a0)
         if arrows_o:
             rec.log(
@@ -1268,6 +1376,7 @@ def log_trial(
                 static=True,
             )
     log_series(rec, spec, trial, root)
+    log_action_markers(rec, spec, trial, root)
     rec.log(
         f"{root}/explanation",
         rr.TextDocument(explanation_markdown(spec, trial, intervals), media_type=rr.MediaType.MARKDOWN),

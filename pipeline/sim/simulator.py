@@ -30,6 +30,9 @@ class TrialResult:
     capped: bool
     # Poses of spec.bodies at record_hz (plus the final pose), None if not recorded.
     trajectory: Trajectory | None
+    # Multi-action scenes: the simulated time (s) at which each action ended (its outcome
+    # decided; the next action is released then), in action order.
+    action_end_seconds: tuple[float, ...] = ()
 
 
 def load_scene_module(scene: str):
@@ -78,6 +81,7 @@ class Simulator:
         ph, w, scene = self.physics, self.world, self.scene
         early_exit = self.early_exit
         setup = scene.reset(values, rng)
+        self._ends: list[int] = []
         if len(setup.bodies) != len(self.spec.bodies):
             raise SpecError(
                 f"scene {self.spec.scene!r} built {len(setup.bodies)} bodies; "
@@ -129,7 +133,7 @@ class Simulator:
                 early = scene.early_outcome() if early_exit else None
                 if early is not None:
                     outcome = early
-                    if multi and self._next_action(early):
+                    if multi and self._next_action(early, n):
                         outcome, streak, moving, settle_steps = None, 0, self._setup.moving, n + self._settle
                         continue
                     break
@@ -142,14 +146,14 @@ class Simulator:
                             break
                     streak = streak + 1 if still else 0
                     if streak >= need:
-                        if multi and self._next_action(None):
+                        if multi and self._next_action(None, n):
                             streak, moving, settle_steps = 0, self._setup.moving, n + self._settle
                             continue
                         break
             if n >= self._cap_steps:
                 capped = True
                 if multi:
-                    self._next_action(False)
+                    self._next_action(False, n)
                 break
         if outcome is None or multi:
             outcome = scene.final_outcome()
@@ -169,11 +173,13 @@ class Simulator:
             sim_seconds=n * ph.time_step,
             capped=capped,
             trajectory=trajectory,
+            action_end_seconds=tuple(k * ph.time_step for k in self._ends),
         )
 
-    def _next_action(self, early: bool | None) -> bool:
-        """End a multi-action scene's current action; True if it released another one (kept
-        in self._setup, with its settling time in steps in self._settle)."""
+    def _next_action(self, early: bool | None, n: int) -> bool:
+        """End a multi-action scene's current action at step `n`; True if it released another
+        one (kept in self._setup, with its settling time in steps in self._settle)."""
+        self._ends.append(n)
         nxt = self.scene.next_action(early)
         if nxt is None:
             return False

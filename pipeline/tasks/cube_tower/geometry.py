@@ -25,3 +25,7 @@ def bodies(values: Mapping[str, Any]) -> list[BodyView]:
         y += number(values, f"yOff_{i}") or 0.0
         out.append(BodyView(f"cube_{i}", box, _COLORS[i], (x, y, h + i * EDGE)))
     return out
+
+# The body each action releases, in action order (the review's per-action markers and the ghost
+# of a corrected action use it).
+ACTION_BODIES = tuple(f"cube_{i}" for i in range(1, ACTIONS + 1))
