@@ -39,7 +39,6 @@ import socket
 import subprocess
 import sys
 import time
-import urllib.request
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -175,6 +174,42 @@ def _eye(spec: TaskSpec):
 
 # Public names for the task folders' geometry modules (`pipeline/tasks/<task>/geometry.py`).
 body_color, number = _color, _num
+
+
+def action_bodies(spec: TaskSpec) -> dict[int, str]:
+    """Action index -> the body that action releases, for a multi-action task whose geometry
+    names them (`ACTION_BODIES`, in action order); empty otherwise."""
+    from pipeline.errors import SpecError
+    from pipeline.tasks import get_task
+
+    if not spec.actions:
+        return {}
+    try:
+        names = getattr(get_task(spec.name).geometry(), "ACTION_BODIES", ())
+    except SpecError:
+        return {}
+    return {a.index: b for a, b in zip(spec.actions, names) if b in spec.bodies}
+
+
+def release_index(traj: Trajectory, ends: Sequence[float], action: int | None) -> int:
+    """Index of the first pose of `traj` after action `action` was released (action 1, or no
+    action: the first pose; action i > 1 is released when action i-1 ends)."""
+    if not action or action <= 1 or len(ends) < action - 1 or len(traj) == 0:
+        return 0
+    return min(int(np.searchsorted(np.asarray(traj.t, dtype=float), ends[action - 2], side="right")), len(traj) - 1)
+
+
+def corrected_actions(spec: TaskSpec, explanation: Mapping[str, Any]) -> list[int]:
+    """The actions whose variables the explanation's solution changes, in time order."""
+    out = set()
+    for v in explanation.get("changed") or ():
+        try:
+            a = spec.action_of(v)
+        except (KeyError, ValueError, AttributeError):
+            a = None
+        if a is not None:
+            out.add(a)
+    return sorted(out)
 
 
 def scene_bodies(spec: TaskSpec, values: Mapping[str, Any]) -> list[BodyView]:
@@ -377,6 +412,10 @@ class Replay:
     decided_s: float | None = None
     # Whether the outcome equals the recorded one (None: nothing recorded to compare with).
     matches: bool | None = None
+    # Multi-action tasks: when each action ended (s; its outcome decided, the next action
+    # released then) and each action's outcome state (the spec's actions' outcome variables).
+    action_ends: tuple[float, ...] = ()
+    action_outcomes: tuple[Any, ...] = ()
 
 
 def trial_number(trial_id: str) -> int | None:
@@ -416,7 +455,10 @@ def with_replays(review: Review, rate_hz: float, physics_for=None) -> Review:
             if t.source != "sim" or row is None or k is None or not _present(row.get("seed")):
                 out.append(t)
                 continue
-            if any(v.name not in row or not _present(row[v.name]) for v in spec.sampled_variables):
+            # The trial's own draws (the simulate stage's stream): they fill the values of
+            # actions that were not attempted (null in the row), which a fix may reach.
+            drawn = sample_values(spec, trial_rng(int(row["seed"]), k))
+            if any(v.name not in drawn and (v.name not in row or not _present(row[v.name])) for v in spec.sampled_variables):
                 out.append(t)
                 continue
             physics = physics_for(row, spec.name)
@@ -431,13 +473,15 @@ def with_replays(review: Review, rate_hz: float, physics_for=None) -> Review:
                 sample_values(spec, rng)  # past the value draws, as the simulate stage
                 return sim.run_trial(dict(values), rng, record=True)
 
-            sampled = {v.name: row[v.name] for v in spec.sampled_variables}
+            sampled = {v.name: row[v.name] if v.name in row and _present(row[v.name]) else drawn[v.name]
+                       for v in spec.sampled_variables}
             res = run(sampled)
             recorded = row.get(spec.outcome.name)
             decided = float(row["sim_seconds"]) if _present(row.get("sim_seconds")) else None
             replay = Replay(
                 res.trajectory, bool(res.outcome), sampled, decided,
                 None if recorded is None else bool(res.outcome) == bool(recorded),
+                tuple(res.action_end_seconds), tuple(res.values.get(a.outcome) for a in spec.actions),
             )
             fix = None
             e = t.explanation or {}
@@ -446,14 +490,15 @@ def with_replays(review: Review, rate_hz: float, physics_for=None) -> Review:
                     scene_module = load_scene_module(spec.scene)
                 try:
                     new = closed_loop.realize(
-                        spec, review.intervals, row, e["solution_intervals"], e["changed"], "midpoint",
+                        spec, review.intervals, {**row, **sampled}, e["solution_intervals"], e["changed"], "midpoint",
                         np.random.default_rng(0), scene_module,
                     )
                 except (KeyError, ValueError):  # an interval the model does not know
                     new = None
                 if new is not None:
                     fr = run(new)
-                    fix = Replay(fr.trajectory, bool(fr.outcome), new)
+                    fix = Replay(fr.trajectory, bool(fr.outcome), new, action_ends=tuple(fr.action_end_seconds),
+                                 action_outcomes=tuple(fr.values.get(a.outcome) for a in spec.actions))
             out.append(dataclasses.replace(t, replay=replay, fix=fix))
     finally:
         for s in sims.values():
@@ -1209,6 +1254,57 @@ def log_series(rec: rr.RecordingStream, spec: TaskSpec, trial: TrialReview, root
         )
 
 
+ACTION_MARKER_COLOR = (0, 158, 115)  # Okabe-Ito bluish green: released, stood
+ACTION_FAILED_COLOR = (213, 94, 0)  # vermillion: the action failed
+
+
+def action_events(spec: TaskSpec, replay: Replay) -> list[tuple[float, str, str, int, Any]]:
+    """(time s, kind "released"/"decided", text, action index, outcome state) of every action of
+    a multi-action trial's replay, in time order: action i is released when action i-1 ends
+    (action 1 at 0 s), and its outcome is decided when it ends."""
+    out = []
+    start = 0.0
+    for a, end, state in zip(spec.actions, replay.action_ends, replay.action_outcomes):
+        what = a.words or f"action {a.index}"
+        out.append((start, "released", f"action {a.index}: {what} released", a.index, None))
+        try:
+            said = spec.variable(a.outcome).words.names.get(str(state), str(state))
+        except (KeyError, ValueError, AttributeError):
+            said = str(state)
+        out.append((float(end), "decided", f"action {a.index}: {what} {said} ({a.outcome} = {state}, {end:.2f} s)", a.index, state))
+        start = float(end)
+    return out
+
+
+def log_action_markers(rec: rr.RecordingStream, spec: TaskSpec, trial: TrialReview, root: str) -> None:
+    """Per-action markers on the sim_time timeline of a multi-action trial's replay: a text
+    log event when each action was released and when its outcome was decided (WARN if it
+    failed), and marker series on the outcome plot (released: at 1; decided: 1 if the action
+    succeeded, else 0)."""
+    if trial.replay is None or not spec.actions or not trial.replay.action_ends:
+        return
+    events = action_events(spec, trial.replay)
+    from pipeline.tasks import ACTION_SUCCESS
+
+    rec.send_columns(
+        f"{root}/events",
+        indexes=[rr.TimeColumn(RERUN_TIMELINE, duration=[t for t, *_ in events])],
+        columns=rr.TextLog.columns(
+            text=[text for _, _, text, _, _ in events],
+            level=["WARN" if kind == "decided" and state != ACTION_SUCCESS else "INFO" for _, kind, _, _, state in events],
+        ),
+    )
+    released = [(t, i) for t, kind, _, i, _ in events if kind == "released"]
+    decided = [(t, i, state) for t, kind, _, i, state in events if kind == "decided"]
+    rec.log(f"{root}/series/outcome/released", rr.SeriesPoints(colors=[ACTION_MARKER_COLOR], markers=["up"], marker_sizes=[6.0],
+                                                               names=["action released"]), static=True)
+    _scalars(rec, f"{root}/series/outcome/released", np.array([t for t, _ in released]), np.ones(len(released)))
+    rec.log(f"{root}/series/outcome/decided", rr.SeriesPoints(colors=[ACTION_MARKER_COLOR], markers=["diamond"], marker_sizes=[6.0],
+                                                              names=["action decided (1 stood, 0 failed)"]), static=True)
+    _scalars(rec, f"{root}/series/outcome/decided", np.array([t for t, _, _ in decided]),
+             np.array([1.0 if state == ACTION_SUCCESS else 0.0 for _, _, state in decided]))
+
+
 def log_trial(
     rec: rr.RecordingStream,
     spec: TaskSpec,
@@ -1243,24 +1339,35 @@ def log_trial(
     if ghost_values is not None:
         label = fix_label(spec, e)
         fix_traj = trial.fix.trajectory if trial.fix is not None else None
-        start = {b: (traj.positions[traj.bodies.index(b), 0] if traj is not None and b in traj.bodies else None) for b in spec.bodies}
+        # A multi-action task: the ghost starts at the earliest action the solution corrects
+        # (its body labelled, the arrow at its release), whichever action failed.
+        released_by = action_bodies(spec)
+        action_of_body = {b: i for i, b in released_by.items()}
+        corrected = corrected_actions(spec, e) if released_by else []
+        first_corrected = released_by.get(corrected[0]) if corrected else None
+        ends = trial.replay.action_ends if trial.replay is not None else ()
+        fix_ends = trial.fix.action_ends if trial.fix is not None else ()
+        pairs = [(b, g) for b, g in zip(bodies, scene_bodies(spec, ghost_values)) if not _same_setup(b, g)]
+        if corrected:  # the bodies of the corrected actions and of those after them
+            pairs = [(b, g) for b, g in pairs if action_of_body.get(g.name, 0) >= corrected[0]]
+            pairs.sort(key=lambda bg: bg[1].name != first_corrected)
         arrows_o, arrows_v = [], []
         first = True
-        for body, ghost in zip(bodies, scene_bodies(spec, ghost_values)):
-            if _same_setup(body, ghost):
-                continue
+        for body, ghost in pairs:
             path = f"{world}/ghost/{rr.escape_entity_path_part(ghost.name)}"
             rec.log(path, _shape_archetype(ghost.shape, GHOST_COLOR, ghost=True, label=label if first else None), static=True)
             first = False
+            action = action_of_body.get(ghost.name)
             g0 = np.asarray(ghost.position, dtype=float)
             if fix_traj is not None and ghost.name in fix_traj.bodies:
-                g0 = fix_traj.positions[fix_traj.bodies.index(ghost.name), 0]
+                g0 = fix_traj.positions[fix_traj.bodies.index(ghost.name), release_index(fix_traj, fix_ends, action)]
                 log_trajectory_columns(rec, f"{world}/ghost", fix_traj, bodies=[ghost.name])
             else:
                 rec.log(path, rr.Transform3D(translation=ghost.position, quaternion=rr.Quaternion(xyzw=ghost.quaternion)), static=True)
-            a0 = start.get(ghost.name)
-            a0 = np.asarray(body.position, dtype=float) if a0 is None else np.asarray(a0, dtype=float)
-            if np.linalg.norm(g0 - a0) > 1e-4:
+            a0 = np.asarray(body.position, dtype=float)
+            if traj is not None and body.name in traj.bodies:
+                a0 = np.asarray(traj.positions[traj.bodies.index(body.name), release_index(traj, ends, action)], dtype=float)
+            if (not corrected or action in corrected) and np.linalg.norm(g0 - a0) > 1e-4:
                 arrows_o.append(a0), arrows_v.append(g0 - a0)
         if arrows_o:
             rec.log(
@@ -1269,6 +1376,7 @@ def log_trial(
                 static=True,
             )
     log_series(rec, spec, trial, root)
+    log_action_markers(rec, spec, trial, root)
     rec.log(
         f"{root}/explanation",
         rr.TextDocument(explanation_markdown(spec, trial, intervals), media_type=rr.MediaType.MARKDOWN),
@@ -1447,17 +1555,17 @@ VIEWER_FILES = {
     "/re_viewer_bg.wasm": ("re_viewer_bg.wasm", "application/wasm"),
     "/favicon.ico": ("favicon.ico", "image/x-icon"),
 }
-LOOPBACK = ("127.0.0.1", "localhost", "::1")
 
 
-def viewer_url(bind: str, web_port: int, grpc_port: int) -> str:
-    """The address a browser opens to see a review served by `serve_web`."""
+def viewer_url(bind: str, web_port: int, rrd_name: str = "review.rrd") -> str:
+    """The address a browser opens to see a review served by `serve_web`: the viewer's page
+    with the recording's URL on the same origin."""
     host = "127.0.0.1" if bind in ("0.0.0.0", "::", "") else bind
     host = f"[{host}]" if ":" in host else host
-    proxy = quote(f"rerun+http://{host}:{grpc_port}/proxy", safe="")
+    rrd = quote(f"http://{host}:{web_port}/{quote(rrd_name)}", safe="")
     # persist=0: no viewer state kept in the browser; hide_welcome_screen: no examples list
     # (which the viewer would fetch from rerun's site).
-    return f"http://{host}:{web_port}/?url={proxy}&persist=0&notebook=0&hide_welcome_screen"
+    return f"http://{host}:{web_port}/?url={rrd}&persist=0&notebook=0&hide_welcome_screen"
 
 
 def _analytics_off_env(config_home: Path) -> dict[str, str]:
@@ -1555,15 +1663,16 @@ def fetch_viewer_assets(dest, timeout_s: float = 30.0) -> Path:
     """Copy rerun's web viewer files (VIEWER_FILES) into the folder `dest`: the rerun CLI embeds
     them, so it is run once, briefly, serving them on a free loopback port; nothing else is
     contacted. Returns `dest`."""
+    import urllib.request
+
     dest = Path(dest)
     dest.mkdir(parents=True, exist_ok=True)
     web, grpc = free_port(), free_port()
     proc, log_path = _start_rerun(
         ["--serve-web", "--bind", "127.0.0.1", "--port", str(grpc), "--web-viewer-port", str(web)], dest, "assets.log"
     )
-    server = WebServer(proc, log_path, "")
     try:
-        wait_listening(server, "127.0.0.1", [web], timeout_s)
+        _wait_port(proc, log_path, "127.0.0.1", web, timeout_s)
         for name in sorted({f for f, _ in VIEWER_FILES.values()}):
             with urllib.request.urlopen(f"http://127.0.0.1:{web}/{name}", timeout=timeout_s) as r:
                 (dest / name).write_bytes(r.read())
@@ -1572,15 +1681,15 @@ def fetch_viewer_assets(dest, timeout_s: float = 30.0) -> Path:
     return dest
 
 
-def guard_script(grpc_port: int) -> str:
+def guard_script() -> str:
     """JavaScript run before the viewer: answers any fetch to another origin than the page's
-    and the gRPC port on the page's host with a local 403 response (the network is never
-    touched), and refuses such XMLHttpRequests, beacons and WebSockets. The web viewer's
-    analytics (tel.rerun.io), update check (api.github.com) and examples list (app.rerun.io)
-    have no switch in the web build; this stops them before they are sent."""
+    with a local 403 response (the network is never touched), and refuses such XMLHttpRequests,
+    beacons and WebSockets. The web viewer's analytics (tel.rerun.io), update check
+    (api.github.com) and examples list (app.rerun.io) have no switch in the web build; this
+    stops them before they are sent."""
     return (
         "<script>(function(){"
-        f"var ok=[location.origin,location.protocol+'//'+location.host.replace(/:\\d+$/,'')+':{int(grpc_port)}'];"
+        "var ok=[location.origin];"
         "function allowed(u){try{return ok.indexOf(new URL(String(u),location.href).origin)>=0}catch(e){return false}}"
         "function refuse(u){return new TypeError('whyfail review: request to '+u+' refused: the review stays on this machine')}"
         "var f=window.fetch.bind(window);"
@@ -1590,48 +1699,54 @@ def guard_script(grpc_port: int) -> str:
         "var op=XMLHttpRequest.prototype.open;"
         "XMLHttpRequest.prototype.open=function(m,u){if(!allowed(u))throw refuse(u);return op.apply(this,arguments)};"
         "if(navigator.sendBeacon){navigator.sendBeacon=function(u){return false}}"
-        "var WS=window.WebSocket;if(WS){window.WebSocket=function(u,p){var h=new URL(String(u),location.href);"
-        "if(['127.0.0.1','localhost','[::1]',location.hostname].indexOf(h.hostname)<0)throw refuse(u);return new WS(u,p)}}"
+        "var WS=window.WebSocket;if(WS){window.WebSocket=function(u,p){throw refuse(u)}}"
         "})();</script>"
     )
 
 
-def viewer_page(index_html: bytes, grpc_port: int) -> bytes:
+def viewer_page(index_html: bytes) -> bytes:
     """rerun's index.html for an offline review: links to other hosts (web fonts) removed,
     `guard_script` first in the head."""
     html = index_html.decode("utf-8")
     html = re.sub(r"<link\b[^>]*\bhref=\"https?://[^\"]*\"[^>]*>", "", html, flags=re.S)
     i = html.find("<head>")
     at = i + len("<head>") if i >= 0 else 0
-    return (html[:at] + guard_script(grpc_port) + html[at:]).encode("utf-8")
+    return (html[:at] + guard_script() + html[at:]).encode("utf-8")
 
 
-def content_security_policy(host: str, grpc_port: int) -> str:
-    """The page's CSP: scripts, styles, images and connections only from the page's origin and
-    the gRPC port on the same host (`host` as the browser named it, e.g. 127.0.0.1:9090)."""
-    name = host.rsplit(":", 1)[0] if host and not host.endswith("]") else host
-    name = name or "127.0.0.1"
+def content_security_policy() -> str:
+    """The page's CSP: scripts, styles, images, workers and connections (the recording) only
+    from the page's own origin."""
     return (
         "default-src 'none'; "
         "script-src 'self' 'unsafe-inline' 'wasm-unsafe-eval'; "
         "style-src 'self' 'unsafe-inline'; "
         "img-src 'self' data: blob:; font-src 'self' data:; media-src 'self' blob:; "
         "worker-src 'self' blob:; "
-        f"connect-src 'self' http://{name}:{int(grpc_port)}; "
+        "connect-src 'self'; "
         "base-uri 'none'; form-action 'none'; frame-ancestors 'self'"
     )
 
 
-def viewer_http_server(assets_dir, bind: str, web_port: int, grpc_port: int):
+# Signals that stop `whyfail review --serve`: blocked in the server's threads, so that the
+# kernel delivers them to the main thread, where Python runs its handlers.
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+def viewer_http_server(assets_dir, bind: str, web_port: int, rrd_path=None):
     """An HTTP server (not started) serving the viewer's files from `assets_dir` at
-    VIEWER_FILES' paths, every response with `content_security_policy`; 404 otherwise."""
+    VIEWER_FILES' paths and the recording `rrd_path` at /<its name>, every response with
+    `content_security_policy`; 404 otherwise."""
     from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
     assets_dir = Path(assets_dir)
     files: dict[str, tuple[bytes, str]] = {}
     for path, (name, ctype) in VIEWER_FILES.items():
         data = (assets_dir / name).read_bytes()
-        files[path] = (viewer_page(data, grpc_port) if name == "index.html" else data, ctype)
+        files[path] = (viewer_page(data) if name == "index.html" else data, ctype)
+    if rrd_path is not None:
+        files["/" + quote(Path(rrd_path).name)] = (Path(rrd_path).read_bytes(), "application/octet-stream")
+    csp = content_security_policy()
 
     class Handler(BaseHTTPRequestHandler):
         server_version = "whyfail-review"
@@ -1640,7 +1755,6 @@ def viewer_http_server(assets_dir, bind: str, web_port: int, grpc_port: int):
         def _send(self, body: bool) -> None:
             path = self.path.split("?", 1)[0].split("#", 1)[0]
             entry = files.get(path)
-            csp = content_security_policy(self.headers.get("Host", ""), grpc_port)
             if entry is None:
                 self.send_response(404)
                 payload, ctype = b"not found\n", "text/plain"
@@ -1675,73 +1789,79 @@ def viewer_http_server(assets_dir, bind: str, web_port: int, grpc_port: int):
     class Server(ThreadingHTTPServer):
         address_family = family
         daemon_threads = True
+        block_on_close = False
 
     return Server((bind, web_port), Handler)
 
 
 @dataclass
 class WebServer:
-    """A running review server: the rerun gRPC process serving the recording, the HTTP server
-    of the viewer's files (a thread of this process), where rerun logs, and the page's URL."""
+    """A running review server: the HTTP server of the viewer's files and the recording (a
+    thread of this process, stop signals blocked in it) and the page's URL."""
 
-    proc: subprocess.Popen
-    log_path: Path
     url: str
     http: Any = None
     thread: Any = None
 
 
-def serve_web(rrd_path, bind: str, web_port: int, grpc_port: int, workdir) -> WebServer:
-    """Serve the recording `rrd_path` to a browser: the rerun CLI serves it over gRPC on
-    bind:grpc_port (analytics off, config and logs under `workdir`, a process group of its own
-    that dies with this process), and this process serves rerun's web viewer files on
-    bind:web_port behind a Content-Security-Policy that lets the page reach only its own
-    origin and the gRPC port. Stop it with `stop_server`."""
+def _serve_without_stop_signals(http) -> None:
+    # Threads started from here (one per request) inherit this mask.
+    signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+    http.serve_forever(poll_interval=0.2)
+
+
+def serve_web(rrd_path, bind: str, web_port: int, workdir) -> WebServer:
+    """Serve the recording `rrd_path` to a browser: this process serves rerun's web viewer
+    files (copied out of the rerun CLI by `fetch_viewer_assets` into `workdir`) and the
+    recording on bind:web_port, behind a Content-Security-Policy that lets the page reach only
+    its own origin. No rerun process keeps running. Stop it with `stop_server`."""
     import threading
 
     workdir = Path(workdir)
     assets = fetch_viewer_assets(workdir / "viewer")
-    hosts = ["127.0.0.1", "localhost", "[::1]"] if bind in LOOPBACK else ["*"]
-    cors = [a for h in hosts for a in ("--cors-allow-origin", f"http://{h}:{web_port}")]
-    proc, log_path = _start_rerun(
-        ["--serve-grpc", "--bind", bind, "--port", str(grpc_port), *cors, str(rrd_path)], workdir, "rerun.log"
-    )
-    server = WebServer(proc, log_path, viewer_url(bind, web_port, grpc_port))
     try:
-        server.http = viewer_http_server(assets, bind, web_port, grpc_port)
+        http = viewer_http_server(assets, bind, web_port, rrd_path)
     except OSError as e:
-        _stop_process(proc)
         raise ReviewError(f"cannot serve the web viewer on {bind}:{web_port}: {e}") from None
-    server.thread = threading.Thread(target=server.http.serve_forever, kwargs={"poll_interval": 0.2}, daemon=True)
+    server = WebServer(viewer_url(bind, web_port, Path(rrd_path).name), http)
+    server.thread = threading.Thread(target=_serve_without_stop_signals, args=(http,), name="whyfail-review-http", daemon=True)
     server.thread.start()
     return server
 
 
 def stop_server(server: WebServer, timeout_s: float = 5.0) -> None:
-    """Stop a server started by `serve_web`: the HTTP server and the rerun process group,
-    waiting for both."""
+    """Stop a server started by `serve_web`: the HTTP server's loop ended, its socket closed."""
     if server.http is not None:
         server.http.shutdown()
         server.http.server_close()
         server.http = None
-    _stop_process(server.proc, timeout_s)
+    if server.thread is not None:
+        server.thread.join(timeout_s)
 
 
-def wait_listening(server: WebServer, bind: str, ports: Sequence[int], timeout_s: float = 20.0) -> None:
-    """Return once every port accepts TCP connections; ReviewError if the server exits first or
-    does not listen within `timeout_s`."""
-    host = "127.0.0.1" if bind in ("0.0.0.0", "::", "") else bind
+def _wait_port(proc, log_path: Path | None, host: str, port: int, timeout_s: float) -> None:
+    """Return once host:port accepts TCP connections; ReviewError if `proc` (when given)
+    exits first or nothing listens within `timeout_s`."""
     deadline = time.monotonic() + timeout_s
-    pending = list(ports)
-    while pending:
-        if server.proc.poll() is not None:
-            err = server.log_path.read_text(errors="replace")[-500:] if server.log_path.exists() else ""
-            raise ReviewError(f"the rerun server exited ({server.proc.returncode}): {err.strip()}")
+    while True:
+        if proc is not None and proc.poll() is not None:
+            err = log_path.read_text(errors="replace")[-500:] if log_path and log_path.exists() else ""
+            raise ReviewError(f"the rerun process exited ({proc.returncode}): {err.strip()}")
         try:
-            with socket.create_connection((host, pending[0]), timeout=0.5):
-                pending.pop(0)
+            with socket.create_connection((host, port), timeout=0.5):
+                return
         except OSError:
             if time.monotonic() > deadline:
-                stop_server(server)
-                raise ReviewError(f"the rerun server did not listen on {host}:{pending[0]} within {timeout_s:g} s")
+                raise ReviewError(f"nothing listens on {host}:{port} within {timeout_s:g} s") from None
             time.sleep(0.1)
+
+
+def wait_listening(server: WebServer, bind: str, timeout_s: float = 20.0) -> None:
+    """Return once the server accepts connections; ReviewError (the server stopped) if it
+    does not within `timeout_s`."""
+    host = "127.0.0.1" if bind in ("0.0.0.0", "::", "") else bind
+    try:
+        _wait_port(None, None, host, server.http.server_address[1], timeout_s)
+    except ReviewError:
+        stop_server(server)
+        raise

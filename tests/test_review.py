@@ -26,6 +26,7 @@ from pipeline.causal.discretize import make_intervals  # noqa: E402
 from pipeline.cli import main as whyfail  # noqa: E402
 from pipeline.tasks import load_task  # noqa: E402
 from rerun import escape_entity_path_part as rr_escape  # noqa: E402
+from cdp import one  # noqa: E402 (tests/cdp.py)
 
 CUBE = load_task("cube_stacking")
 SPHERE = load_task("sphere_dropping")
@@ -461,46 +462,52 @@ def _free_port() -> int:
 
 
 def test_serve_web_on_loopback(cube_review, tmp_path):
-    """The viewer's files come from this process behind a CSP that allows only the page's origin
-    and the gRPC port; the page refuses other hosts before any request; rerun serves gRPC only."""
+    """The viewer's files and the recording come from this process behind a CSP that allows only
+    the page's origin; the page refuses other hosts before any request; no rerun process runs."""
     path = cube_review[0]
-    web, grpc = _free_port(), _free_port()
-    server = rv.serve_web(path, "127.0.0.1", web, grpc, tmp_path / "srv")
+    web = _free_port()
+    server = rv.serve_web(path, "127.0.0.1", web, tmp_path / "srv")
     try:
-        rv.wait_listening(server, "127.0.0.1", [grpc, web], timeout_s=30)
-        assert server.url == (f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy"
+        rv.wait_listening(server, "127.0.0.1", timeout_s=30)
+        assert server.url == (f"http://127.0.0.1:{web}/?url=http%3A%2F%2F127.0.0.1%3A{web}%2Fcube.rrd"
                               "&persist=0&notebook=0&hide_welcome_screen")
         with urllib.request.urlopen(f"http://127.0.0.1:{web}/?url=x", timeout=10) as r:
             page = r.read().decode()
             csp = r.headers["Content-Security-Policy"]
-        assert "default-src 'none'" in csp and f"connect-src 'self' http://127.0.0.1:{grpc};" in csp
-        assert "https://" not in csp and "*" not in csp
+        assert "default-src 'none'" in csp and "connect-src 'self';" in csp
+        assert "http" not in csp and "*" not in csp
         assert page.index("whyfail review: not sent (offline)") < page.index("re_viewer.js")  # the guard runs first
         assert "fonts.googleapis.com" not in page and "<link" in page  # external links gone, local ones kept
         with urllib.request.urlopen(f"http://127.0.0.1:{web}/re_viewer_bg.wasm", timeout=30) as r:
             assert r.headers["Content-Type"] == "application/wasm" and r.read(4) == b"\0asm"
+        with urllib.request.urlopen(f"http://127.0.0.1:{web}/cube.rrd", timeout=30) as r:
+            assert r.read() == Path(path).read_bytes() and "connect-src 'self';" in r.headers["Content-Security-Policy"]
         with pytest.raises(urllib.error.HTTPError, match="404"):
             urllib.request.urlopen(f"http://127.0.0.1:{web}/sw.js", timeout=10)
-        cmd = Path(f"/proc/{server.proc.pid}/cmdline").read_bytes().split(b"\0")
-        assert b"--serve-grpc" in cmd and b"--serve-web" not in cmd and cmd[cmd.index(b"--bind") + 1] == b"127.0.0.1"
-        cfg = json.loads((tmp_path / "srv" / "config" / "rerun" / "analytics.json").read_text())
-        assert cfg["analytics_enabled"] is False
+        assert _children(os.getpid()) == [] or all(b"rerun" not in Path(f"/proc/{k}/cmdline").read_bytes()
+                                                    for k in _children(os.getpid()))
+        cfg = json.loads((tmp_path / "srv" / "viewer" / "config" / "rerun" / "analytics.json").read_text())
+        assert cfg["analytics_enabled"] is False  # the brief helper that copied the viewer's files
+        blocked = next(int(line.split()[1], 16) for line in
+                       Path(f"/proc/self/task/{server.thread.native_id}/status").read_text().splitlines() if line.startswith("SigBlk:"))
+        assert all(blocked >> (int(s) - 1) & 1 for s in rv.STOP_SIGNALS)  # signals go to the main thread
     finally:
         rv.stop_server(server)
-    assert server.proc.returncode is not None
-    for port in (web, grpc):
-        with pytest.raises(OSError):  # nothing listens any more
-            socket.create_connection(("127.0.0.1", port), timeout=1).close()
+    assert not server.thread.is_alive()
+    with pytest.raises(OSError):  # nothing listens any more
+        socket.create_connection(("127.0.0.1", web), timeout=1).close()
 
 
 def test_guard_page_and_csp_unit():
     page = rv.viewer_page(b'<html><head><link href="https://fonts.example/x.css" rel="stylesheet" />'
-                          b'<link rel="icon" href="favicon.ico" /></head></html>', 9876)
+                          b'<link rel="icon" href="favicon.ico" /></head></html>')
     text = page.decode()
     assert "fonts.example" not in text and 'href="favicon.ico"' in text
-    assert text.startswith("<html><head><script>") and "':9876'" in text
-    assert "connect-src 'self' http://[::1]:9876;" in rv.content_security_policy("[::1]:9090", 9876)
-    assert "connect-src 'self' http://192.168.1.5:1;" in rv.content_security_policy("192.168.1.5:9090", 1)
+    assert text.startswith("<html><head><script>") and "var ok=[location.origin];" in text
+    csp = rv.content_security_policy()
+    assert "connect-src 'self';" in csp and "default-src 'none';" in csp
+    assert rv.viewer_url("0.0.0.0", 9090, "a b.rrd") == (
+        "http://127.0.0.1:9090/?url=http%3A%2F%2F127.0.0.1%3A9090%2Fa%2520b.rrd&persist=0&notebook=0&hide_welcome_screen")
 
 
 # --- the command, end to end: simulate, tabulate, learn, explain, review ------------------
@@ -563,14 +570,14 @@ def test_review_command_end_to_end(cube_data, cube_model, tmp_path, capsys):
     assert whyfail(["review", str(models), "--failures", "-1", "--save", str(bad)]) == 2
     assert "--failures must be 0 or more" in capsys.readouterr().err and not bad.exists()
     # --serve: the command prints the loopback address, serves, and stops its server on SIGINT.
-    web, grpc = _free_port(), _free_port()
+    web = _free_port()
     cmd = [str(Path(sys.executable).with_name("whyfail")), "review", str(models), "--data", str(root / "data"),
-           "--explanations", str(jsonl), "--failures", "2", "--serve", "--web-port", str(web), "--grpc-port", str(grpc)]
+           "--explanations", str(jsonl), "--failures", "2", "--serve", "--web-port", str(web)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, start_new_session=True)
     try:
         line = proc.stdout.readline()
         assert line.strip() == (f"serving 2 trial(s) at http://127.0.0.1:{web}/"
-                                f"?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy&persist=0&notebook=0&hide_welcome_screen")
+                                f"?url=http%3A%2F%2F127.0.0.1%3A{web}%2Fcube_stacking.rrd&persist=0&notebook=0&hide_welcome_screen")
         with urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=10) as r:
             assert r.status == 200
         proc.send_signal(signal.SIGINT)
@@ -590,9 +597,8 @@ def test_connect_streams_to_a_running_server(cube_review, tmp_path):
     got = tmp_path / "got.rrd"
     proc = subprocess.Popen([rv.rerun_executable(), "--serve-grpc", "--bind", "127.0.0.1", "--port", str(grpc), "--save", str(got)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    server = rv.WebServer(proc, tmp_path / "none.log", "")
     try:
-        rv.wait_listening(server, "127.0.0.1", [grpc], timeout_s=30)
+        rv._wait_port(proc, None, "127.0.0.1", grpc, timeout_s=30)
         rv.connect_review(f"rerun+http://127.0.0.1:{grpc}/proxy", review)
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline:  # the server writes what it received as it comes
@@ -604,7 +610,7 @@ def test_connect_streams_to_a_running_server(cube_review, tmp_path):
                 pass
             time.sleep(0.2)
     finally:
-        rv.stop_server(server)
+        rv._stop_process(proc)
     ents = read_rrd(got)
     text = column(ents["/" + rv.trial_root(records[0]["trial_id"]) + "/explanation"], "TextDocument:text")[0][0]
     assert records[0]["sentence"] in text
@@ -759,36 +765,61 @@ def _alive(pid: int) -> bool:
     return stat.rsplit(")", 1)[1].split()[0] != "Z"
 
 
-# A known bug (README, Known limits): the stop hangs in some runs (the process does not exit
-# within 60 s), for SIGTERM and SIGHUP alike; not strict, so a passing run shows as XPASS.
-@pytest.mark.xfail(reason="review --serve sometimes hangs on SIGTERM/SIGHUP (known limit)", strict=False)
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
-def test_serve_stops_its_server_on_signals(cube_data, cube_model, cube_explained, sig, tmp_path):
-    """A real signal to `whyfail review --serve`: the rerun server it started is gone, its port
-    closed, its temporary folder removed, the exit code 0."""
+def _tgkill(pid: int, tid: int, sig: int) -> None:
+    """Send `sig` to one thread `tid` of process `pid` (Linux tgkill), not to the process."""
+    import ctypes
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.syscall(234, pid, tid, int(sig)) != 0:  # SYS_tgkill on x86-64
+        raise OSError(ctypes.get_errno(), "tgkill")
+
+
+def _threads_taking(pid: int, sig: int) -> list[int]:
+    """The threads of `pid` other than its main thread that do not block `sig` (where the
+    kernel may deliver a signal sent to the process)."""
+    out = []
+    for t in Path(f"/proc/{pid}/task").iterdir():
+        blocked = next(int(line.split()[1], 16) for line in (t / "status").read_text().splitlines() if line.startswith("SigBlk:"))
+        if int(t.name) != pid and not blocked >> (int(sig) - 1) & 1:
+            out.append(int(t.name))
+    return out
+
+
+# Each signal several times (an intermittent hang would show), and once sent to another thread
+# than the main one (rerun's SDK keeps threads that do not block signals): the cause of the hang
+# this test caught was a main thread blocked in waitpid() while the kernel delivered the signal
+# to one of those threads, so the main thread was never interrupted to run Python's handler.
+@pytest.mark.parametrize("sig,run,to_thread", [
+    *((signal.SIGTERM, k, False) for k in range(3)), *((signal.SIGHUP, k, False) for k in range(3)),
+    (signal.SIGTERM, 0, True), (signal.SIGHUP, 0, True),
+])
+def test_serve_stops_on_signals(cube_data, cube_model, cube_explained, sig, run, to_thread, tmp_path):
+    """A real signal to `whyfail review --serve`: the server stops, its port closes, no child
+    process is left (the viewer-files helper included), its temporary folder is removed, exit 0."""
     root, _, _ = cube_data
     parquet, _ = cube_explained
-    web, grpc = _free_port(), _free_port()
+    web = _free_port()
     env = {**os.environ, "TMPDIR": str(tmp_path)}
     cmd = [str(Path(sys.executable).with_name("whyfail")), "review", str(cube_model), "--data", str(root / "data"),
-           "--explanations", str(parquet), "--failures", "1", "--serve", "--web-port", str(web), "--grpc-port", str(grpc)]
+           "--explanations", str(parquet), "--failures", "1", "--serve", "--web-port", str(web)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env, start_new_session=True)
     try:
-        assert proc.stdout.readline().startswith("serving 1 trial(s) at http://127.0.0.1:")
+        line = proc.stdout.readline()
+        assert line.startswith(f"serving 1 trial(s) at http://127.0.0.1:{web}/"), line
         folders = list(tmp_path.glob("whyfail-review-*"))
-        assert len(folders) == 1
-        kids = _children(proc.pid)
-        rerun = [k for k in kids if b"--serve-grpc" in Path(f"/proc/{k}/cmdline").read_bytes()]
-        assert len(rerun) == 1
-        proc.send_signal(sig)
-        assert proc.wait(timeout=60) == 0
-        deadline = time.monotonic() + 10
-        while _alive(rerun[0]) and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert not _alive(rerun[0])
-        for port in (web, grpc):
-            with pytest.raises(OSError):
-                socket.create_connection(("127.0.0.1", port), timeout=1).close()
+        assert len(folders) == 1 and (folders[0] / "server" / "viewer" / "re_viewer_bg.wasm").exists()
+        assert _children(proc.pid) == []  # the viewer-files helper has stopped; nothing else runs
+        with urllib.request.urlopen(f"http://127.0.0.1:{web}/cube_stacking.rrd", timeout=10) as r:
+            assert r.read(4) == b"RRF2"  # the recording is served by the same port
+        if to_thread:
+            others = _threads_taking(proc.pid, sig)
+            assert others, "no thread but the main one takes the signal"
+            _tgkill(proc.pid, others[0], sig)
+        else:
+            proc.send_signal(sig)
+        assert proc.wait(timeout=30) == 0
+        with pytest.raises(OSError):
+            socket.create_connection(("127.0.0.1", web), timeout=1).close()
         assert not folders[0].exists()
     finally:
         if proc.poll() is None:
@@ -830,38 +861,40 @@ _MINIMA = {"3D view: table": 2000, "3D view: ghost": 30, "explanation: text": 40
            "tree: fix node": 20, "CPT: viridis cells": 300}
 
 
-def _tab_centres(img: np.ndarray, y0: int = 34, y1: int = 64) -> list[float]:
-    """x centres of the tab titles in the tab bar (runs of text pixels split by gaps)."""
-    band = img[y0:y1]
-    med = np.median(band.reshape(-1, 3), axis=0)
-    cols = (np.abs(band - med).max(axis=-1) > 90).sum(axis=0) > 0
-    xs = np.flatnonzero(cols)
-    if not len(xs):
-        return []
-    groups, start, prev = [], xs[0], xs[0]
-    for x in xs[1:]:
-        if x - prev > 16:
-            groups.append((start, prev))
-            start = x
-        prev = x
-    groups.append((start, prev))
-    return [(a + b) / 2 for a, b in groups if b - a > 20]
+def _views_by_trial(state: dict, ids: list[str]) -> dict[str, dict[str, list[dict]]]:
+    """trial id -> view class -> the views of that trial's tab (by origin under the trial's
+    entity, the 3D view by its name: the trial's short number)."""
+    out: dict[str, dict[str, list[dict]]] = {i: {} for i in ids}
+    for v in state["views"]:
+        origin, name, cls = one(v, "origin", ""), one(v, "name", ""), one(v, "class", "")
+        for i in ids:
+            if origin.startswith("/" + rv.trial_root(i) + "/") or (cls == "3D" and name.startswith(f"#{rv.short_id(i)} ")):
+                out[i].setdefault(cls, []).append(v)
+    return out
+
+
+def _tab_of(blueprint: dict, container: str, view_origins: dict[str, str]) -> set[str]:
+    """The origins of every view under a blueprint container (recursively)."""
+    entry = blueprint.get("/" + container, {})
+    if container.startswith("view/"):
+        return {view_origins.get(container.split("/", 1)[1], "")}
+    return set().union(*(_tab_of(blueprint, c, view_origins) for c in entry.get("ContainerBlueprint", {}).get("contents", [])))
 
 
 @pytest.mark.slow
 def test_review_in_headless_chromium(cube_data, cube_model, cube_explained, tmp_path):
     """`whyfail review --serve` of 3 failures opened in headless Chromium over the DevTools
-    protocol: the viewer loads the recording, each trial's tab draws its 3D view (table and
-    ghost), explanation, tree and CPT, no console or blueprint error, and no request leaves
-    the loopback interface. Screenshots are kept under a temporary folder (paths printed)."""
+    protocol: the viewer reports (its Viewer Control API) the review's recording loaded and
+    every trial's six views without an error report, no viewer log error or blueprint warning;
+    each trial's tab, made active through the viewer's blueprint, draws its 3D view (table and
+    ghost), explanation, tree and CPT (pixels of a screenshot); no console error, and every
+    request of the page went to the loopback host. Screenshots are kept (paths printed)."""
     from urllib.parse import urlsplit
 
-    from cdp import Browser, find_chromium
+    from cdp import SOFTWARE_WEBGPU_ARGS, Browser, ViewerControl, find_chromium
 
-    if os.environ.get("WHYFAIL_BROWSER_TEST") != "1":
-        # Opt-in: with software GL the viewer takes minutes to load on a loaded 2-core machine
-        # and its tab clicks are not yet reliable there (docs/review.md, "The browser test").
-        pytest.skip("the headless-Chromium review test runs with WHYFAIL_BROWSER_TEST=1 (docs/review.md)")
+    from pipeline.cli.review import read_records
+
     binary = find_chromium()
     if binary is None:
         pytest.skip("no Chromium or Chrome on this machine (Debian: apt-get install -y chromium; or set WHYFAIL_CHROMIUM)")
@@ -869,65 +902,109 @@ def test_review_in_headless_chromium(cube_data, cube_model, cube_explained, tmp_
     root, _, _ = cube_data
     parquet, _ = cube_explained
     n = 3
-    web, grpc = _free_port(), _free_port()
+    ids = rv.select_trials(read_records(parquet, CUBE.name, select_only=True), None, n, ["sim", "real"])
+    assert len(ids) == n
+    store = f"Recording:{rv.RERUN_APP_ID}:{rv.RERUN_APP_ID}-review-{CUBE.name}"
+    web = _free_port()
     cmd = [str(Path(sys.executable).with_name("whyfail")), "review", str(cube_model), "--data", str(root / "data"),
-           "--explanations", str(parquet), "--failures", str(n), "--serve", "--web-port", str(web), "--grpc-port", str(grpc)]
+           "--explanations", str(parquet), "--failures", str(n), "--serve", "--web-port", str(web)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, start_new_session=True)
     shots = Path(os.environ.get("WHYFAIL_SCREENSHOTS") or tmp_path / "screenshots")
     shots.mkdir(parents=True, exist_ok=True)
+    print(f"\nscreenshots: {shots}", flush=True)
     timeout_s = float(os.environ.get("WHYFAIL_BROWSER_TIMEOUT", "240"))
+    gl = () if os.environ.get("WHYFAIL_BROWSER_GL") == "webgl" else SOFTWARE_WEBGPU_ARGS
     try:
         line = proc.stdout.readline()
         assert line.startswith("serving"), line
         url = line.split(" at ", 1)[1].strip()
-        with Browser(binary) as b:
+        with Browser(binary, extra_args=list(gl)) as b:
+            vc = ViewerControl(b)
+            t0 = time.monotonic()
+            deadline = t0 + timeout_s
+
+            def left() -> float:
+                vc.timeout_s = max(5.0, deadline - time.monotonic())
+                return deadline - time.monotonic()
+
             b.call("Page.navigate", url=url)
-            deadline = time.monotonic() + timeout_s
-            counts: dict[str, int] = {}
-            k = 0
-            img = None
-            while True:  # poll until the first trial's tab has drawn every pane
-                b.pump(8)
-                k += 1
-                try:  # a busy page (software GL, a loaded machine) may not answer in time: poll on
-                    img = _png(b.screenshot(shots / f"loading-{k:02d}.png", timeout_s=max(5.0, deadline - time.monotonic())))
-                    counts = _regions_of_a_trial_tab(img)
-                except Exception as e:  # the websocket's timeout
-                    counts = {"screenshot": repr(e)}
-                if all(counts.get(key, 0) >= m for key, m in _MINIMA.items()) or time.monotonic() > deadline:
+            while not vc.ready():  # the wasm app started
+                assert left() > 0, f"the viewer did not start within {timeout_s:g} s"
+                b.pump(0.5)
+            state, views = {}, {}
+            while True:  # the review's recording loaded, with every trial's views
+                try:
+                    state = vc.state()
+                    views = _views_by_trial(state, ids)
+                    loaded = (one(state, "active_store_id") == store and not state["loading"]
+                              and all(len(v.get("TimeSeries", [])) == 2 for v in views.values()))
+                except Exception as e:  # a busy page answers late: ask again
+                    loaded, state = False, {"error": repr(e)}
+                if loaded:
                     break
-            print(f"screenshots: {shots}", flush=True)
-            assert all(counts.get(key, 0) >= m for key, m in _MINIMA.items()), f"first trial's tab after {timeout_s:g} s: {counts}"
-            centres = _tab_centres(img)
-            assert len(centres) >= n + 1, f"tab bar: {len(centres)} titles found, expected the index and {n} trials"
+                assert left() > 0, f"the recording did not load within {timeout_s:g} s: {state}"
+                b.pump(1)
+            t_loaded = time.monotonic() - t0
+            assert one(state, "viewer_version", "").startswith("0.41"), state.get("viewer_version")
+            rec = next(r for r in state["recordings"] if one(r, "store_id") == store)
+            assert [one(one(t, "timeline"), "name") for t in rec["timelines"]] == [rv.RERUN_TIMELINE]
+            for i, v in views.items():  # each trial's own views (and a CPT view per tab, below)
+                assert sorted((c, len(vs)) for c, vs in v.items()) == [("2D", 1), ("3D", 1), ("TextDocument", 1), ("TimeSeries", 2)], (i, v)
+            assert sum(one(v, "origin") == "/model/cpt_map" for v in state["views"]) == n + 1
+            reports = [(one(v, "name"), v["reports"]) for v in state["views"] if v["reports"]]
+            assert reports == [], reports
+
+            # Tabs: the blueprint's root Tabs container, each tab's views found by their origins.
+            bp = vc.blueprint(store)
+            origins = {one(v, "view_id"): one(v, "origin") for v in state["views"]}
+            tabs_key = next(k for k, v in bp.items() if v.get("ContainerBlueprint", {}).get("container_kind") == "Tabs")
+            tabs = bp[tabs_key]["ContainerBlueprint"]
+            tab_of = {}
+            for c in tabs["contents"]:
+                mine = [i for i in ids if "/" + rv.trial_root(i) + "/explanation" in _tab_of(bp, c, origins)]
+                if mine:
+                    tab_of[mine[0]] = c
+            assert sorted(tab_of) == sorted(ids) and tabs["active_tab"] == tab_of[ids[0]]  # opens on the first trial
+            for i, c in tab_of.items():  # the 3D view (origin /), series, explanation, tree and CPT
+                base = "/" + rv.trial_root(i)
+                assert _tab_of(bp, c, origins) == {"/", f"{base}/series/height", f"{base}/series/outcome",
+                                                   f"{base}/explanation", f"{base}/tree", "/model/cpt_map"}, (i, _tab_of(bp, c, origins))
+
             def explanation(a: np.ndarray) -> np.ndarray:
                 h, w, _ = a.shape
                 return a[int(0.08 * h):int(0.42 * h), int(0.61 * w):int(0.99 * w)]
 
-            shown = [explanation(img)]  # the first trial's tab, open by default
-            for i in range(2, n + 1):  # click the other trials' tabs: each shows its own panes
-                b.click(centres[i], 49)
-                changed, tab_deadline = False, time.monotonic() + max(60.0, timeout_s / 4)
-                while not changed and time.monotonic() < tab_deadline:
-                    b.pump(5)
+            shown = []
+            for k, i in enumerate(ids):
+                if k:  # make the trial's tab active, as a click on its title would
+                    tabs["active_tab"] = tab_of[i]
+                    vc.set_blueprint(store, bp)
+                counts, path, now = {}, None, None
+                while True:  # poll screenshots until the tab has drawn every pane
+                    b.pump(2)
                     try:
-                        path = b.screenshot(shots / f"trial-{i}.png", timeout_s=max(5.0, tab_deadline - time.monotonic()))
-                    except Exception:  # a busy page: try again
-                        continue
-                    now = _png(path)
-                    changed = all((np.abs(explanation(now) - e).max(axis=-1) > 60).mean() > 0.01 for e in shown)
-                print(path)
-                assert changed, f"tab {i} still shows an earlier trial's explanation ({path})"
+                        path = b.screenshot(shots / f"trial-{k + 1}.png", timeout_s=max(5.0, left()))
+                        now = _png(path)
+                        counts = _regions_of_a_trial_tab(now)
+                        new = all((np.abs(explanation(now) - e).max(axis=-1) > 60).mean() > 0.01 for e in shown)
+                    except Exception as e:  # the websocket's timeout on a busy page
+                        counts, new = {"screenshot": repr(e)}, False
+                    done = new and all(counts.get(key, 0) >= m for key, m in _MINIMA.items())
+                    if done or left() <= 0:
+                        break
+                print(path, flush=True)
+                assert done, f"trial {i}'s tab after {time.monotonic() - t0:.0f} s: {counts} ({path})"
                 shown.append(explanation(now))
-                c = _regions_of_a_trial_tab(now)
-                assert all(c[key] >= m for key, m in _MINIMA.items()), f"tab {i}: {c} ({path})"
-            b.pump(2)
+            print(f"loaded in {t_loaded:.0f} s, {n} tabs checked in {time.monotonic() - t0:.0f} s", flush=True)
+
+            logs = vc.logs()
+            bad = [e for e in logs if e["level"] == "ERROR" or (e["level"] == "WARN" and "blueprint" in (e["message"] or "").lower())]
+            assert bad == [], bad
+            b.pump(1)
             hosts = {urlsplit(u).hostname for u in b.requests() if urlsplit(u).scheme in ("http", "https", "ws", "wss")}
-            assert hosts <= {"127.0.0.1", "localhost", "::1"}, f"requests left the machine: {sorted(hosts)}"
+            assert hosts == {"127.0.0.1"}, f"requests left the machine: {sorted(hosts)}"
             errors = b.console(("error",))
             assert errors == [], errors[:5]
-            blueprint = [m for m in b.console(("error", "warning", "warn", "info", "log")) if "blueprint" in m.lower()]
-            assert not [m for m in blueprint if "broken" in m.lower() or "error" in m.lower()], blueprint[:5]
     finally:
         if proc.poll() is None:
             proc.send_signal(signal.SIGTERM)
