@@ -59,7 +59,7 @@ learn:
     cube_tower:
       # Temporal tiers come from the spec's actions (docs/tower.md); null values of actions
       # that were not attempted are the state na, not missing.
-      bins: {xOff_1: 3, xOff_2: 3, xOff_3: 3, towerX_1: 3, towerX_2: 3}
+      bins: {xOff_1: 7, xOff_2: 7, xOff_3: 7, towerX_1: 5, towerX_2: 5}
       labels: {xOff_1: x, xOff_2: x, xOff_3: x, towerX_1: t, towerX_2: t}
       alpha: 0.05
       estimator: mle

@@ -72,14 +72,33 @@ def test_temporal_tiers_forbid_later_causes_and_gate_later_actions():
     forbidden = set(forbidden)
     assert ("towerX_2", "towerX_1") in forbidden and ("xOff_3", "xOff_1") in forbidden
     assert ("towerStands", "xOff_1") in forbidden
-    # Action 2's randomized offset may depend only on action 1 (whether it is attempted).
-    assert ("towerX_1", "xOff_2") not in forbidden and ("xOff_1", "xOff_2") not in forbidden
+    # Action 2's randomized offset depends only on whether action 2 happens: the first
+    # action's outcome (a model node, so its gate arc is required).
+    assert ("towerX_1", "xOff_2") in forbidden and ("xOff_1", "xOff_2") in forbidden
+    assert ("onTop_1", "xOff_2") not in forbidden
     assert ("towerX_2", "xOff_2") in forbidden
+    # An action's outcome causes nothing of its own action; its measured state may cause it.
+    assert ("onTop_1", "towerX_1") in forbidden and ("towerX_1", "onTop_1") not in forbidden
     assert ("xOff_1", "towerX_2") not in forbidden and ("towerX_2", "towerStands") not in forbidden
-    assert required == []  # the action outcomes are not model nodes
+    assert required == [("onTop_1", "xOff_2"), ("onTop_2", "xOff_3")]
     k = knowledge_of(TOWER, LearnParams())
     assert k.roots == ("xOff_1",) and k.sink == "towerStands"
     assert temporal_arcs(load_task("cube_stacking")) == ([], [])
+
+
+def test_context_table_counts_only_the_rows_where_the_gate_succeeded():
+    from pipeline.causal.counts import Marginals
+    from pipeline.causal.model import context_table
+
+    # Axes (a, b, gate): b has a third state (its `na`) seen only where the gate failed.
+    t = np.zeros((2, 3, 2), dtype=np.int64)
+    t[0, 0, 0], t[1, 1, 0], t[0, 1, 0] = 5, 7, 2
+    t[1, 2, 1], t[0, 2, 1] = 11, 3
+    table, kept = context_table(Marginals(t, ["a", "b", "gate"]), ["a", "b"], "gate", 0)
+    assert kept == ["a", "b"] and table.tolist() == [[5, 2], [0, 7]]
+    # A node constant in the context is dropped (summed out).
+    table, kept = context_table(Marginals(t, ["a", "b", "gate"]), ["a", "b"], "gate", 1)
+    assert kept == ["a"] and table.tolist() == [3, 11]
 
 
 def test_planted_tower_graph_is_recovered_with_the_tiers():

@@ -9,13 +9,17 @@ import pandas as pd
 from pipeline.tasks import ACTION_STATES, load_task
 from tests.planted import _choice, _frame, _in_bins
 
-# Over the model nodes (the onTop_i are recorded, not modelled): where cube i rests
-# decides whether action i+1 happens (the `na` state of xOff_{i+1}).
-TOWER_TRUTH = {
-    ("xOff_1", "towerX_1"), ("towerX_1", "xOff_2"),
-    ("xOff_2", "towerX_2"), ("towerX_1", "towerX_2"), ("towerX_2", "xOff_3"),
-    ("xOff_3", "towerStands"), ("towerX_2", "towerStands"),
+# Over the model nodes: where cube i rests decides whether it stays on top (onTop_i); whether
+# action i+1 happens at all is its gate (onTop_i -> each node of action i+1, from the spec).
+TOWER_GATES = {
+    ("onTop_1", "xOff_2"), ("onTop_1", "towerX_2"), ("onTop_1", "onTop_2"),
+    ("onTop_2", "xOff_3"), ("onTop_2", "towerStands"),
 }
+TOWER_TRUTH = {
+    ("xOff_1", "towerX_1"), ("towerX_1", "onTop_1"),
+    ("xOff_2", "towerX_2"), ("towerX_1", "towerX_2"), ("towerX_2", "onTop_2"),
+    ("xOff_3", "towerStands"), ("towerX_2", "towerStands"),
+} | TOWER_GATES
 SUCCESS, FAILURE, NOT_ATTEMPTED = ACTION_STATES
 _K = 5
 # P(success) of an action by the bin of the tower top it lands on (a leaning tower fails).
@@ -39,8 +43,14 @@ def tower_frame(n: int, seed: int = 0) -> pd.DataFrame:
     t1 = _near(rng, x1, 0.8)
     ok1 = rng.uniform(size=n) < _P_FIRST[t1]
     x2 = rng.integers(0, _K, n)
-    # The top after action 2 follows the first cube's rest or the second's offset (a uniform mixture).
-    t2 = _near(rng, np.where(rng.uniform(size=n) < 0.5, t1, x2), 0.9)
+    # The top after action 2 follows the second cube's offset or (a mixture) leans with the
+    # first cube's rest: K(t2 | t1) = 1/K + a (t1 - 2)(t2 - 2). Where action 2 happens the
+    # first cube's rest is symmetric about the middle bin, so t2 stays uniform there and the
+    # learner's equal-frequency intervals of towerX_2 are the planted bins.
+    c = np.arange(_K) - (_K - 1) / 2
+    lean = np.cumsum(1.0 / _K + 0.045 * np.outer(c, c), axis=1)
+    from_t1 = np.minimum((rng.uniform(size=n)[:, None] > lean[t1]).sum(axis=1), _K - 1)
+    t2 = np.where(rng.uniform(size=n) < 0.5, x2, from_t1)
     ok2 = ok1 & (rng.uniform(size=n) < _P_FIRST[t2])
     x3 = rng.integers(0, _K, n)
     # The third cube stands if it is placed well on a tower that does not lean.

@@ -457,12 +457,112 @@ def temporal_arcs(spec: TaskSpec) -> tuple[list[tuple[str, str]], list[tuple[str
 
 def learn_structure(marginals: Marginals, nodes: list[str], spec: TaskSpec, params: LearnParams) -> Structure:
     """Grow-Shrink (or PC-stable, `algorithm: pc`) with the task's background knowledge
-    (undirected arcs are left in `Structure.undirected` for the caller to judge)."""
+    (undirected arcs are left in `Structure.undirected` for the caller to judge). A
+    multi-action task whose action outcomes are model nodes is learned per action context
+    (`learn_by_context`)."""
+    if params.knowledge and action_outcome_nodes(spec, nodes):
+        return learn_by_context(marginals, nodes, spec, params)
+    return _learner(params)(marginals, nodes, knowledge_of(spec, params), params.alpha)
+
+
+def _learner(params: LearnParams):
     if params.algorithm == "pc":
         from pipeline.causal.pc import pc_stable
 
-        return pc_stable(marginals, nodes, knowledge_of(spec, params), params.alpha)
-    return grow_shrink(marginals, nodes, knowledge_of(spec, params), params.alpha)
+        return pc_stable
+    return grow_shrink
+
+
+def action_outcome_nodes(spec: TaskSpec, nodes: list[str]) -> list[str]:
+    """The outcomes of a multi-action task's actions that are model nodes, in time order."""
+    return [a.outcome for a in spec.actions if a.outcome in nodes]
+
+
+def context_gate(spec: TaskSpec, nodes: list[str], node: str) -> str | None:
+    """The gate of a node: the latest action-outcome node of an earlier tier (the node exists,
+    i.e. is not `na` / not attempted / a failure of the task, only where it is a success);
+    None for the first action's nodes."""
+    gates = [g for g in action_outcome_nodes(spec, nodes) if spec.tier(g) < spec.tier(node)]
+    return gates[-1] if gates else None
+
+
+def context_table(marginals: Marginals, nodes: list[str], gate: str | None, code: int = 0) -> tuple[np.ndarray, list[str]]:
+    """Counts over `nodes` on the rows where `gate` is in state `code` (all rows without a
+    gate), each axis cut to the states seen there; nodes with fewer than two such states
+    dropped. (table, the nodes kept)."""
+    if gate is None:
+        t = marginals.of(list(nodes))
+    else:
+        t = marginals.of([*nodes, gate])[..., code]
+    keep = []
+    for ax, n in enumerate(nodes):
+        seen = np.flatnonzero(t.sum(axis=tuple(a for a in range(t.ndim) if a != ax)))
+        t = np.take(t, seen, axis=ax)
+        keep.append(len(seen) >= 2)
+    if not all(keep):
+        drop = tuple(a for a, k in enumerate(keep) if not k)
+        t = t.sum(axis=drop)
+    return t, [n for n, k in zip(nodes, keep) if k]
+
+
+def learn_by_context(marginals: Marginals, nodes: list[str], spec: TaskSpec, params: LearnParams) -> Structure:
+    """Context-specific learning of a multi-action task whose action outcomes are nodes.
+
+    Action i happens only where the previous action succeeded: there (and only there) its
+    variables have values; elsewhere they are `na` / not attempted, a function of the gate.
+    Those functional rows break the CI tests, so the parents of the nodes of each context (the
+    nodes with the same gate, `context_gate`) are learned from the rows where the gate is a
+    success: Grow-Shrink (or PC) over those nodes and every earlier node that varies there
+    (earlier action outcomes are all successes there), with the temporal tiers, every
+    randomized variable a root, the task outcome a sink. Each node of the context keeps the
+    parents learned in its context, plus its gate (origin `gate`: known from the spec). Arcs
+    among the earlier nodes come from their own contexts."""
+    from pipeline.tasks import ACTION_SUCCESS
+
+    know = knowledge_of(spec, params)
+    outcomes = action_outcome_nodes(spec, nodes)
+    # The settings of earlier actions that left a measured state: they act on later actions
+    # through it (the state the next action inherits), so they are not candidates there.
+    measured_tiers = {spec.tier(n) for n in nodes if n not in outcomes and n != spec.outcome.name
+                      and spec.variable(n).is_measured}
+    settings = {v.name for v in spec.model_variables if v.name in nodes and not v.is_measured
+                and spec.tier(v.name) in measured_tiers}
+    out = Structure(nodes=list(nodes))
+    groups: dict[str | None, list[str]] = {}
+    for n in nodes:
+        groups.setdefault(context_gate(spec, nodes, n), []).append(n)
+    for gate, members in groups.items():
+        last = max(spec.tier(n) for n in members)
+        first = min(spec.tier(n) for n in members)
+        ctx = [n for n in nodes if spec.tier(n) <= last
+               and not (n in outcomes and gate is not None and spec.tier(n) <= spec.tier(gate))
+               and not (spec.tier(n) < first and n in settings)]
+        code = spec.variable(gate).categories.index(ACTION_SUCCESS) if gate is not None else 0
+        table, ctx = context_table(marginals, ctx, gate, code)
+        inner = Knowledge(
+            sink=know.sink if know.sink in ctx else None,
+            roots=tuple(v.name for v in spec.model_variables if v.randomized and v.name in ctx),
+            required=tuple(a for a in know.required if a[0] in ctx and a[1] in ctx),
+            forbidden=tuple(a for a in know.forbidden if a[0] in ctx and a[1] in ctx),
+            orient=tuple(a for a in know.orient if a[0] in ctx and a[1] in ctx),
+        )
+        s = _learner(params)(Marginals(table, ctx), ctx, inner, params.alpha)
+        out.n_tests += s.n_tests
+        for (a, b), how in s.arcs.items():
+            if b in members:
+                out.arcs[(a, b)] = how
+        out.undirected += [e for e in s.undirected if set(e) & set(members)]
+        out.removed += [e for e in s.removed if set(e) & set(members)]
+        out.orient_unused += s.orient_unused
+        for m_ in members:
+            if m_ in s.markov_blankets:
+                out.markov_blankets[m_] = s.markov_blankets[m_]
+            if m_ in s.deterministic:
+                out.deterministic[m_] = s.deterministic[m_]
+            if gate is not None:
+                out.arcs[(gate, m_)] = "gate"
+    check_acyclic(out.nodes, list(out.arcs))
+    return out
 
 
 def require_dag(s: Structure, spec: TaskSpec) -> None:

@@ -39,7 +39,7 @@ variables:
     sample: {uniform: [-0.03, 0.03]}
     randomized: true
     actionable: true
-    bins: 3
+    bins: 7
     physical_range: [-0.15, 0.15]
     words: {subject: The first cube was stacked, up: too far to the right, down: too far to the left, relation: of the base cube}
   - name: yOff_1
@@ -65,7 +65,6 @@ variables:
   - name: onTop_1
     kind: categorical
     action: 1
-    model: false
     categories: [success, failure, not_attempted]
     sample: {measured: cube 1 at rest on cube 0 with everything below standing}
     words: {subject: The first cube, names: {success: stayed on top, failure: fell, not_attempted: was not stacked}}
@@ -74,7 +73,7 @@ variables:
     unit: m
     action: 1
     sample: {measured: x of cube 1's resting centre relative to the base cube's}
-    bins: 3
+    bins: 5
     physical_range: [-0.3, 0.3]
     words: {subject: The tower was, up: leaning to the right, down: leaning to the left}
   - name: towerY_1
@@ -99,7 +98,7 @@ variables:
     sample: {uniform: [-0.03, 0.03]}
     randomized: true
     actionable: true
-    bins: 3
+    bins: 7
     physical_range: [-0.15, 0.15]
     words: {subject: The second cube was stacked, up: too far to the right, down: too far to the left, relation: of the first cube}
   - name: yOff_2
@@ -125,7 +124,6 @@ variables:
   - name: onTop_2
     kind: categorical
     action: 2
-    model: false
     categories: [success, failure, not_attempted]
     sample: {measured: cube 2 at rest on cube 1 with everything below standing}
     words: {subject: The second cube, names: {success: stayed on top, failure: fell, not_attempted: was not stacked}}
@@ -134,7 +132,7 @@ variables:
     unit: m
     action: 2
     sample: {measured: x of cube 2's resting centre relative to the base cube's}
-    bins: 3
+    bins: 5
     physical_range: [-0.3, 0.3]
     words: {subject: The tower was, up: leaning to the right, down: leaning to the left}
   - name: towerY_2
@@ -159,7 +157,7 @@ variables:
     sample: {uniform: [-0.03, 0.03]}
     randomized: true
     actionable: true
-    bins: 3
+    bins: 7
     physical_range: [-0.15, 0.15]
     words: {subject: The third cube was stacked, up: too far to the right, down: too far to the left, relation: of the second cube}
   - name: yOff_3
