@@ -103,15 +103,34 @@ class CausalModel:
     # Set on a model adapted to one robot (pipeline/adapt.py): adapted_from, robot,
     # trial_ids, adaptation; written into model.json as top-level keys.
     adaptation: dict = field(default_factory=dict)
+    # A view whose outcome is another node (an action's own outcome): (node, goal states);
+    # None: the task's outcome. Made by `for_outcome`; never saved.
+    target: tuple[str, tuple[str, ...]] | None = None
 
     def __post_init__(self) -> None:
         self._axis = {n: i for i, n in enumerate(self.nodes)}
         self._kernels: dict[frozenset, np.ndarray] = {}
 
+    def for_outcome(self, node: str, goal_states: tuple[str, ...] | list[str]) -> "CausalModel":
+        """The same network read with `node` as the outcome and `goal_states` as X_goal (an
+        action's own outcome: P, the CPT fast path and support then refer to that node). The
+        view shares the CPTs and the cached joint kernels."""
+        self._check_node(node)
+        bad = [g for g in goal_states if g not in self.state_names[node]]
+        if bad:
+            raise QueryError(f"{node}: goal state(s) {bad} are not among {self.state_names[node]}")
+        if node == self.spec.outcome.name and list(goal_states) == [outcome_state(g) for g in self.spec.outcome.goal]:
+            return self
+        from dataclasses import replace
+
+        view = replace(self, target=(node, tuple(goal_states)))
+        view._kernels = self._kernels
+        return view
+
     # --- graph --------------------------------------------------------------------------
     @property
     def outcome(self) -> str:
-        return self.spec.outcome.name
+        return self.target[0] if self.target else self.spec.outcome.name
 
     @property
     def edges(self) -> list[tuple[str, str]]:
@@ -135,6 +154,8 @@ class CausalModel:
 
     @property
     def goal_states(self) -> list[str]:
+        if self.target:
+            return list(self.target[1])
         return [outcome_state(g) for g in self.spec.outcome.goal]
 
     # --- values -> states ---------------------------------------------------------------
@@ -187,7 +208,11 @@ class CausalModel:
         k = self._kernel(frozenset(do))
         sel = tuple(idx.get(n, slice(None)) for n in self.nodes)
         sub = k[sel]
-        # Remaining axes keep node order; the outcome (last node, never indexed) is the last.
+        # Remaining axes keep node order; the outcome (never indexed) moves last (the task's
+        # outcome is the last node already).
+        ax = [n for n in self.nodes if n not in idx].index(self.outcome)
+        if ax != sub.ndim - 1:
+            sub = np.moveaxis(sub, ax, -1)
         dist = sub.reshape(-1, sub.shape[-1]).sum(axis=0)
         den = float(dist.sum())
         if den <= 0.0:
@@ -327,6 +352,8 @@ class CausalModel:
     # --- persistence --------------------------------------------------------------------
     def save(self, directory: str | Path) -> None:
         """Write the model files into `directory` (replaced atomically)."""
+        if self.target:
+            raise ModelError(f"a view of the model with outcome {self.target[0]!r} is not saved; save the model itself")
         with atomic_dir(directory) as tmp:
             # Written without pgmpy (its import costs seconds); the same bytes as its writer.
             write_xmlbif(tmp / NETWORK_FILE, self.nodes, self.state_names, self.cpts)

@@ -263,5 +263,10 @@ def run_stage(args: argparse.Namespace, params: Params, places: list[str]) -> in
         if args.metrics:
             # Deterministic numbers only (a DVC metric): no timings. One file per task.
             path = Path(args.metrics) / METRICS_NAME.format(task=spec.name)
-            write_text(path, json.dumps({"failures": len(records), "explained": found}, indent=2, sort_keys=True) + "\n")
+            figures = {"failures": len(records), "explained": found}
+            if spec.actions:
+                from pipeline.explain.actions import action_counts
+
+                figures.update(action_counts(spec, records))
+            write_text(path, json.dumps(figures, indent=2, sort_keys=True) + "\n")
     return 0

@@ -9,6 +9,7 @@ from typing import Any, Iterator, Mapping
 import pandas as pd
 
 from pipeline.errors import QueryError
+from pipeline.explain.actions import action_model, failed_action, per_action, up_to_action
 from pipeline.explain.records import FIELDS, explanation_record
 from pipeline.explain.search import Explainer
 
@@ -55,12 +56,28 @@ def explain_failures(explainer: Explainer, failed: pd.DataFrame, trees: str = "r
     m = explainer.model
     spec = m.spec
     names = [v.name for v in spec.model_variables if v.name in m.nodes]
-    # A variable of an action that was not attempted has no value by design: it is inferred.
-    required = [p for p in m.parents(m.outcome) if spec.absent_when(p) is None]
+    across = per_action(m)
+    views: dict = {}
+
+    def for_row(values: dict) -> tuple[Explainer, dict]:
+        # A multi-action task with action outcome nodes: the failed action's own outcome
+        # (pipeline/explain/actions.py), over that action's variables and the earlier ones.
+        j = failed_action(spec, values) if across else None
+        if j is None:
+            return explainer, values
+        ex = views.get(j)
+        if ex is None:
+            ex = Explainer(action_model(m, j), explainer.settings, cache=explainer.cache, remember=explainer.remember)
+            views[j] = ex
+        return ex, up_to_action(spec, values, j, ex.model.outcome)
+
     for row in failed.to_dict("records"):
         meta = {k: _value(row.get(k)) for k in ("trial_id", "source", "robot")}
         values = {n: _value(row.get(n)) for n in names}
         values = {n: v for n, v in values.items() if v is not None}
+        ex, values = for_row(values)
+        # A variable of an action that was not attempted has no value by design: it is inferred.
+        required = [p for p in ex.model.parents(ex.model.outcome) if spec.absent_when(p) is None]
         missing = [n for n in required if n not in values]
         if missing:
             log.warning("trial %s: no value for %s; not explained", meta["trial_id"], ", ".join(missing))
@@ -74,7 +91,7 @@ def explain_failures(explainer: Explainer, failed: pd.DataFrame, trees: str = "r
             trees == "reviewable" and (meta["source"] == "real" or bool(_value(row.get("has_trajectory"))))
         )
         try:
-            yield explanation_record(explainer, values, with_tree=keep, **meta)
+            yield explanation_record(ex, values, with_tree=keep, **meta)
         except QueryError as e:
             log.warning("trial %s: %s; not explained", meta["trial_id"], e)
             yield unexplained_record(spec, meta, values, f"Not explained: {e}.")

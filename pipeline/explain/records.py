@@ -188,7 +188,7 @@ def record_json(record: Mapping[str, Any]) -> str:
 
 
 # Fields of a record kept in memory after it is written (for counts and the closed loop).
-SUMMARY_FIELDS = ("trial_id", "source", "found", "solution_intervals", "changed", "search_ms")
+SUMMARY_FIELDS = ("trial_id", "source", "found", "intervals", "solution_intervals", "changed", "search_ms")
 
 
 def write_explanations(
