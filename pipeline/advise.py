@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from pipeline.errors import QueryError
+from pipeline.explain.actions import action_model, per_action
 from pipeline.explain.query import check_complete, parse_assignments
 from pipeline.explain.records import explain_states
 from pipeline.explain.search import Explainer, SearchSettings
@@ -164,17 +165,30 @@ class Advisor:
         self.results_ = results_of_actions(self.spec_)
         # cache=False asks the model at every search node (a baseline for benchmarks).
         self.cache = cache
-        self._explainers: dict[tuple[str, ...], Explainer] = {}
+        self._explainers: dict[tuple, Explainer] = {}
         self._parents = list(model.parents(model.outcome))
+        # A multi-action task whose action outcomes are nodes: each action is rated by its
+        # own outcome (pipeline/explain/actions.py); the views per action, cached.
+        self.per_action_ = per_action(model)
+        self._views: dict = {}
 
-    def explainer(self, fixed: tuple[str, ...]) -> Explainer:
-        """The (cached) explainer that never changes `fixed`."""
-        ex = self._explainers.get(fixed)
+    def model_for(self, action: int):
+        """The model whose outcome rates action `action` (the task's model when the actions'
+        outcomes are not nodes)."""
+        if not self.per_action_:
+            return self.model_
+        return action_model(self.model_, action, self._views)
+
+    def explainer(self, fixed: tuple[str, ...], action: int | None = None) -> Explainer:
+        """The (cached) explainer that never changes `fixed`, rating action `action`."""
+        key = (fixed, action if self.per_action_ else None)
+        ex = self._explainers.get(key)
         if ex is None:
             from dataclasses import replace
 
-            ex = Explainer(self.model_, replace(self.settings_, fixed=fixed), cache=self.cache)
-            self._explainers[fixed] = ex
+            model = self.model_for(action) if action is not None else self.model_
+            ex = Explainer(model, replace(self.settings_, fixed=fixed), cache=self.cache)
+            self._explainers[key] = ex
         return ex
 
     def current_action(self, plan: Mapping[str, Any], history: Mapping[str, Any]) -> int:
@@ -213,17 +227,19 @@ class Advisor:
                 f"give it in the history of a later action"
             )
         given = {**history, **plan}
+        rated = self.model_for(action)
+        parents = list(rated.parents(rated.outcome))
         # Parents of the outcome up to the current action must be known; later ones are
         # marginalized (not planned yet).
-        required = [p for p in self._parents if self.actions_.get(p, 0) <= action and p not in self.results_
+        required = [p for p in parents if self.actions_.get(p, 0) <= action and p not in self.results_
                     or self.actions_.get(p, 0) < action]
         check_complete(spec, given, required, where="plan")
         states, outside = m.to_states(given)
         fixed = tuple(sorted(v for v in states if v not in plan or self.actions_[v] != action))
-        ex = self.explainer(fixed)
+        ex = self.explainer(fixed, action)
         start = {v: s for v, s in states.items() if v in ex.relevant}
         result, sentence = explain_states(ex, start)
-        support = self._support(states)
+        support = self._support(states, rated)
         changeable = list(result.searchable)
         correct = not (result.p_now > self.epsilon)
         advised = dict(plan)
@@ -265,7 +281,7 @@ class Advisor:
             advised_intervals={v: adv_states[v] for v in plan if v in adv_states},
             changed=changed,
             p_advised=p_adv,
-            support_advised=self._support(adv_states),
+            support_advised=self._support(adv_states, rated),
             sentence=sentence,
             changeable=changeable,
             nodes_expanded=result.nodes_expanded,
@@ -273,10 +289,12 @@ class Advisor:
             other_solutions=others,
         )
 
-    def _support(self, states: Mapping[str, str]) -> int | None:
-        if any(p not in states for p in self._parents):
+    def _support(self, states: Mapping[str, str], model=None) -> int | None:
+        model = model or self.model_
+        parents = list(model.parents(model.outcome))
+        if any(p not in states for p in parents):
             return None
-        return int(self.model_.support(self.model_.outcome, {p: states[p] for p in self._parents}))
+        return int(model.support(model.outcome, {p: states[p] for p in parents}))
 
 
 def change_size(advice: Advice) -> dict[str, float]:

@@ -99,7 +99,11 @@ def run_advised(sim, advisor, k: int, seed: int, planned, ok_plan: bool, scene_m
             continue
         changed += [v for v in a.changed if v not in changed]
         last = a
-        new = realize(spec, advisor.model_.intervals, res.values, a.advised_intervals, a.changed, "nearest", None,
+        # The sampled values of the actions the latest run did not attempt (null there) are
+        # the episode's own draws: a changed earlier action may let them happen now.
+        drawn, _ = plan_of(spec, seed, k)
+        base = {**drawn, **{v: x for v, x in res.values.items() if x is not None}}
+        new = realize(spec, advisor.model_.intervals, base, a.advised_intervals, a.changed, "nearest", None,
                       scene_module, margin=advisor.margin)
         if new is None:  # the action is executed as planned
             realizable = False
