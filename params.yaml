@@ -78,7 +78,7 @@ explain:
   priority:
     cube_stacking: [dropOff, xOff, yOff, colorUp, colorDown]
     sphere_dropping: [contSize, contHeight, xOff, yOff, contType, contColor]
-    cube_tower: [xOff_3, xOff_2, xOff_1]
+    cube_tower: [xOff_1, xOff_2, xOff_3]
   # Search trees kept in the outputs: all | reviewable (real, or with a trajectory) | none.
   trees: reviewable
 advise:
