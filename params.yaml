@@ -95,7 +95,7 @@ advise:
 prevent:
   # Episodes per task (plans drawn from the task's sampling ranges): about +-2 % on the
   # error reduction at the default model (README).
-  episodes: {cube_stacking: 1000, sphere_dropping: 2000, cube_tower: 1000}
+  episodes: {cube_stacking: 1000, sphere_dropping: 2000, cube_tower: 500}
   # Episode k: plan and release perturbation from SeedSequence(seed, spawn_key=(k,)); not
   # simulate.seed, so no episode repeats a training trial.
   seed: 1000
