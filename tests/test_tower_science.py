@@ -155,3 +155,14 @@ def test_the_advisor_rates_each_action_by_its_own_outcome_and_prevents_on_real_p
     assert not any(e.success_planned for e in eps)
     assert all("xOff_1" in e.changed and e.realizable for e in eps)
     assert sum(e.success_advised for e in eps) >= 5
+
+
+def test_a_plan_rated_above_epsilon_reads_as_its_own_action(planted):
+    from pipeline.explain.words import success_sentence
+
+    assert success_sentence(TOWER, 0.97, 0.95, "onTop_1") == "Nothing to correct: P(the first cube stayed on top) = 0.970 > 0.95."
+    assert success_sentence(TOWER, 0.9, 0.8) == "Nothing to correct: P(the tower of three cubes stood) = 0.900 > 0.8."
+    from pipeline.advise import Advisor
+
+    a = Advisor(planted, epsilon=0.5, min_support=1, margin=0.5).advise({"xOff_1": 0.0})
+    assert not a.correct and "the first cube stayed on top" in a.sentence

@@ -70,7 +70,7 @@ def explain_states(explainer: Explainer, start: Mapping[str, str]) -> tuple[Sear
     p_now, _ = explainer.query(start, start)
     if p_now > s.epsilon:
         result = explainer.search(start, expand=False)
-        return result, success_sentence(explainer.model.spec, result.p_now, s.epsilon)
+        return result, success_sentence(explainer.model.spec, result.p_now, s.epsilon, explainer.model.outcome)
     result = explainer.search_cached(start)
     if result.found:
         return result, _sentence(explainer, start, result.solution)

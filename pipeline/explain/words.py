@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from typing import Mapping, Sequence
 
-from pipeline.tasks import ACTION_FAILURE, TaskSpec, Variable
+from pipeline.tasks import ACTION_FAILURE, ACTION_SUCCESS, TaskSpec, Variable
 
 
 def _join(phrases: Sequence[str]) -> str:
@@ -116,7 +116,18 @@ def no_solution_sentence(epsilon: float, best_p: float, max_changes: int, reason
     )
 
 
-def success_sentence(spec: TaskSpec, p: float, epsilon: float) -> str:
-    """The result when the given parametrization already reaches epsilon."""
-    what = spec.outcome.success_words or "success"
-    return f"Nothing to correct: P({what}) = {p:.3f} > {epsilon:g}."
+def success_words(spec: TaskSpec, outcome: str | None = None) -> str:
+    """What success reads as: the task's `success_words`, or for an action's own outcome
+    variable its subject and success name ("the first cube stayed on top")."""
+    if outcome is None or outcome == spec.outcome.name:
+        return spec.outcome.success_words or "success"
+    var = spec.variable(outcome)
+    name = var.words.names.get(ACTION_SUCCESS, ACTION_SUCCESS)
+    text = f"{var.words.subject} {name}".strip() if var.words.subject else f"{outcome} = {name}"
+    return text[0].lower() + text[1:]
+
+
+def success_sentence(spec: TaskSpec, p: float, epsilon: float, outcome: str | None = None) -> str:
+    """The result when the given parametrization already reaches epsilon (`outcome`: the
+    node rated, default the task's outcome)."""
+    return f"Nothing to correct: P({success_words(spec, outcome)}) = {p:.3f} > {epsilon:g}."
