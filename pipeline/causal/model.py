@@ -9,7 +9,7 @@ Load API (what explain, sim2real and review use)::
     m.spec: TaskSpec; m.outcome: str; m.nodes: list[str] (outcome last)
     m.edges: list[(parent, child)]; m.parents(node) -> list[str]
     m.hand_oriented: list[(a, b)]           # arcs directed by the `orient` param
-    m.arc_origin: {(a, b): how}             # v-structure | meek | knowledge | required | orient | deterministic
+    m.arc_origin: {(a, b): how}             # v-structure | meek | knowledge | required | orient | deterministic | gate
     m.states(var) -> list[str]              # interval labels ("x1".."x5"), categories, or
                                             # "False"/"True" for the outcome, in order
     m.intervals: {var: Intervals}           # continuous vars: .edges (metres, k+1), .labels,
@@ -20,6 +20,8 @@ Load API (what explain, sim2real and review use)::
                                             # P(outcome in X_goal | evidence, do(do)); other
                                             # variables are marginalized through the graph
     m.outcome_cpt() -> (parents, table)     # P(goal | parents), shape [len(states(p)) ...]
+    m.for_outcome(node, goal_states)        # a view rating another node (an action's own
+                                            # outcome): outcome, p_goal, support refer to it
     m.support(var=None, config={}) -> int   # training rows with that parent configuration
                                             # of var (default: the outcome)
     m.supported(var=None, config={}) -> bool
@@ -541,9 +543,11 @@ def learn_by_context(marginals: Marginals, nodes: list[str], spec: TaskSpec, par
     nodes with the same gate, `context_gate`) are learned from the rows where the gate is a
     success: Grow-Shrink (or PC) over those nodes and every earlier node that varies there
     (earlier action outcomes are all successes there), with the temporal tiers, every
-    randomized variable a root, the task outcome a sink. Each node of the context keeps the
-    parents learned in its context, plus its gate (origin `gate`: known from the spec). Arcs
-    among the earlier nodes come from their own contexts."""
+    randomized variable a root, the task outcome a sink. The settings of an earlier action
+    that left a measured state node are not candidates in a later context: they act on later
+    actions through that state (what the next action inherits). Each node of the context
+    keeps the parents learned in its context, plus its gate (origin `gate`: known from the
+    spec). Arcs among the earlier nodes come from their own contexts."""
     from pipeline.tasks import ACTION_SUCCESS
 
     know = knowledge_of(spec, params)
