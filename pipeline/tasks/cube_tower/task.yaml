@@ -5,11 +5,11 @@
 # actually rests* after action i-1 (what a robot sees), in world x/y. After each action the
 # scene measures where cube i came to rest (the top the next action inherits; also when it
 # fell): towerX_i, towerY_i (relative to the base cube's centre) and tilt_i (from upright, rad).
-# The causal model holds xOff_i, towerX_1, towerX_2 and towerStands: the learner's
-# joint count table bounds a network's size, so yOff_i and dropOff_i are drawn from narrow
-# ranges (they still act in the physics) and, like towerY_i and tilt_i, are recorded only;
-# onTop_i are recorded only too: a not-attempted action's `na` states and towerStands carry
-# them (in the model they would be functions of those, which breaks the CI tests).
+# The causal model holds xOff_i, towerX_1, towerX_2, the per-action outcomes onTop_1, onTop_2
+# and towerStands (true exactly when onTop_3 is a success, so onTop_3 is not a node): the
+# learner's joint count table bounds a network's size, so yOff_i and dropOff_i are drawn from
+# narrow ranges (they still act in the physics) and, like towerY_i and tilt_i, are recorded
+# only. The structure is learned per action context (docs/tower.md).
 # onTop_i: cube i rests on the cube below and everything below still stands; an action after a
 # failed one is not attempted (its variables are null, onTop_i = not_attempted); the
 # learner models such a null as the state `na` of the variable (docs/tower.md).
