@@ -59,7 +59,7 @@ learn:
     cube_tower:
       # Temporal tiers come from the spec's actions (docs/tower.md); null values of actions
       # that were not attempted are the state na, not missing.
-      bins: {xOff_1: 3, xOff_2: 3, xOff_3: 3, towerX_1: 3, towerX_2: 3}
+      bins: {xOff_1: 7, xOff_2: 7, xOff_3: 7, towerX_1: 5, towerX_2: 5}
       labels: {xOff_1: x, xOff_2: x, xOff_3: x, towerX_1: t, towerX_2: t}
       alpha: 0.05
       estimator: mle
@@ -95,7 +95,7 @@ advise:
 prevent:
   # Episodes per task (plans drawn from the task's sampling ranges): about +-2 % on the
   # error reduction at the default model (README).
-  episodes: {cube_stacking: 1000, sphere_dropping: 2000, cube_tower: 1000}
+  episodes: {cube_stacking: 1000, sphere_dropping: 2000, cube_tower: 500}
   # Episode k: plan and release perturbation from SeedSequence(seed, spawn_key=(k,)); not
   # simulate.seed, so no episode repeats a training trial.
   seed: 1000

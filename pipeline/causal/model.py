@@ -9,7 +9,7 @@ Load API (what explain, sim2real and review use)::
     m.spec: TaskSpec; m.outcome: str; m.nodes: list[str] (outcome last)
     m.edges: list[(parent, child)]; m.parents(node) -> list[str]
     m.hand_oriented: list[(a, b)]           # arcs directed by the `orient` param
-    m.arc_origin: {(a, b): how}             # v-structure | meek | knowledge | required | orient | deterministic
+    m.arc_origin: {(a, b): how}             # v-structure | meek | knowledge | required | orient | deterministic | gate
     m.states(var) -> list[str]              # interval labels ("x1".."x5"), categories, or
                                             # "False"/"True" for the outcome, in order
     m.intervals: {var: Intervals}           # continuous vars: .edges (metres, k+1), .labels,
@@ -20,6 +20,8 @@ Load API (what explain, sim2real and review use)::
                                             # P(outcome in X_goal | evidence, do(do)); other
                                             # variables are marginalized through the graph
     m.outcome_cpt() -> (parents, table)     # P(goal | parents), shape [len(states(p)) ...]
+    m.for_outcome(node, goal_states)        # a view rating another node (an action's own
+                                            # outcome): outcome, p_goal, support refer to it
     m.support(var=None, config={}) -> int   # training rows with that parent configuration
                                             # of var (default: the outcome)
     m.supported(var=None, config={}) -> bool
@@ -103,15 +105,34 @@ class CausalModel:
     # Set on a model adapted to one robot (pipeline/adapt.py): adapted_from, robot,
     # trial_ids, adaptation; written into model.json as top-level keys.
     adaptation: dict = field(default_factory=dict)
+    # A view whose outcome is another node (an action's own outcome): (node, goal states);
+    # None: the task's outcome. Made by `for_outcome`; never saved.
+    target: tuple[str, tuple[str, ...]] | None = None
 
     def __post_init__(self) -> None:
         self._axis = {n: i for i, n in enumerate(self.nodes)}
         self._kernels: dict[frozenset, np.ndarray] = {}
 
+    def for_outcome(self, node: str, goal_states: tuple[str, ...] | list[str]) -> "CausalModel":
+        """The same network read with `node` as the outcome and `goal_states` as X_goal (an
+        action's own outcome: P, the CPT fast path and support then refer to that node). The
+        view shares the CPTs and the cached joint kernels."""
+        self._check_node(node)
+        bad = [g for g in goal_states if g not in self.state_names[node]]
+        if bad:
+            raise QueryError(f"{node}: goal state(s) {bad} are not among {self.state_names[node]}")
+        if node == self.spec.outcome.name and list(goal_states) == [outcome_state(g) for g in self.spec.outcome.goal]:
+            return self
+        from dataclasses import replace
+
+        view = replace(self, target=(node, tuple(goal_states)))
+        view._kernels = self._kernels
+        return view
+
     # --- graph --------------------------------------------------------------------------
     @property
     def outcome(self) -> str:
-        return self.spec.outcome.name
+        return self.target[0] if self.target else self.spec.outcome.name
 
     @property
     def edges(self) -> list[tuple[str, str]]:
@@ -135,6 +156,8 @@ class CausalModel:
 
     @property
     def goal_states(self) -> list[str]:
+        if self.target:
+            return list(self.target[1])
         return [outcome_state(g) for g in self.spec.outcome.goal]
 
     # --- values -> states ---------------------------------------------------------------
@@ -187,7 +210,11 @@ class CausalModel:
         k = self._kernel(frozenset(do))
         sel = tuple(idx.get(n, slice(None)) for n in self.nodes)
         sub = k[sel]
-        # Remaining axes keep node order; the outcome (last node, never indexed) is the last.
+        # Remaining axes keep node order; the outcome (never indexed) moves last (the task's
+        # outcome is the last node already).
+        ax = [n for n in self.nodes if n not in idx].index(self.outcome)
+        if ax != sub.ndim - 1:
+            sub = np.moveaxis(sub, ax, -1)
         dist = sub.reshape(-1, sub.shape[-1]).sum(axis=0)
         den = float(dist.sum())
         if den <= 0.0:
@@ -327,6 +354,8 @@ class CausalModel:
     # --- persistence --------------------------------------------------------------------
     def save(self, directory: str | Path) -> None:
         """Write the model files into `directory` (replaced atomically)."""
+        if self.target:
+            raise ModelError(f"a view of the model with outcome {self.target[0]!r} is not saved; save the model itself")
         with atomic_dir(directory) as tmp:
             # Written without pgmpy (its import costs seconds); the same bytes as its writer.
             write_xmlbif(tmp / NETWORK_FILE, self.nodes, self.state_names, self.cpts)
@@ -457,12 +486,114 @@ def temporal_arcs(spec: TaskSpec) -> tuple[list[tuple[str, str]], list[tuple[str
 
 def learn_structure(marginals: Marginals, nodes: list[str], spec: TaskSpec, params: LearnParams) -> Structure:
     """Grow-Shrink (or PC-stable, `algorithm: pc`) with the task's background knowledge
-    (undirected arcs are left in `Structure.undirected` for the caller to judge)."""
+    (undirected arcs are left in `Structure.undirected` for the caller to judge). A
+    multi-action task whose action outcomes are model nodes is learned per action context
+    (`learn_by_context`)."""
+    if params.knowledge and action_outcome_nodes(spec, nodes):
+        return learn_by_context(marginals, nodes, spec, params)
+    return _learner(params)(marginals, nodes, knowledge_of(spec, params), params.alpha)
+
+
+def _learner(params: LearnParams):
     if params.algorithm == "pc":
         from pipeline.causal.pc import pc_stable
 
-        return pc_stable(marginals, nodes, knowledge_of(spec, params), params.alpha)
-    return grow_shrink(marginals, nodes, knowledge_of(spec, params), params.alpha)
+        return pc_stable
+    return grow_shrink
+
+
+def action_outcome_nodes(spec: TaskSpec, nodes: list[str]) -> list[str]:
+    """The outcomes of a multi-action task's actions that are model nodes, in time order."""
+    return [a.outcome for a in spec.actions if a.outcome in nodes]
+
+
+def context_gate(spec: TaskSpec, nodes: list[str], node: str) -> str | None:
+    """The gate of a node: the latest action-outcome node of an earlier tier (the node exists,
+    i.e. is not `na` / not attempted / a failure of the task, only where it is a success);
+    None for the first action's nodes."""
+    gates = [g for g in action_outcome_nodes(spec, nodes) if spec.tier(g) < spec.tier(node)]
+    return gates[-1] if gates else None
+
+
+def context_table(marginals: Marginals, nodes: list[str], gate: str | None, code: int = 0) -> tuple[np.ndarray, list[str]]:
+    """Counts over `nodes` on the rows where `gate` is in state `code` (all rows without a
+    gate), each axis cut to the states seen there; nodes with fewer than two such states
+    dropped. (table, the nodes kept)."""
+    if gate is None:
+        t = marginals.of(list(nodes))
+    else:
+        t = marginals.of([*nodes, gate])[..., code]
+    keep = []
+    for ax, n in enumerate(nodes):
+        seen = np.flatnonzero(t.sum(axis=tuple(a for a in range(t.ndim) if a != ax)))
+        t = np.take(t, seen, axis=ax)
+        keep.append(len(seen) >= 2)
+    if not all(keep):
+        drop = tuple(a for a, k in enumerate(keep) if not k)
+        t = t.sum(axis=drop)
+    return t, [n for n, k in zip(nodes, keep) if k]
+
+
+def learn_by_context(marginals: Marginals, nodes: list[str], spec: TaskSpec, params: LearnParams) -> Structure:
+    """Context-specific learning of a multi-action task whose action outcomes are nodes.
+
+    Action i happens only where the previous action succeeded: there (and only there) its
+    variables have values; elsewhere they are `na` / not attempted, a function of the gate.
+    Those functional rows break the CI tests, so the parents of the nodes of each context (the
+    nodes with the same gate, `context_gate`) are learned from the rows where the gate is a
+    success: Grow-Shrink (or PC) over those nodes and every earlier node that varies there
+    (earlier action outcomes are all successes there), with the temporal tiers, every
+    randomized variable a root, the task outcome a sink. The settings of an earlier action
+    that left a measured state node are not candidates in a later context: they act on later
+    actions through that state (what the next action inherits). Each node of the context
+    keeps the parents learned in its context, plus its gate (origin `gate`: known from the
+    spec). Arcs among the earlier nodes come from their own contexts."""
+    from pipeline.tasks import ACTION_SUCCESS
+
+    know = knowledge_of(spec, params)
+    outcomes = action_outcome_nodes(spec, nodes)
+    # The settings of earlier actions that left a measured state: they act on later actions
+    # through it (the state the next action inherits), so they are not candidates there.
+    measured_tiers = {spec.tier(n) for n in nodes if n not in outcomes and n != spec.outcome.name
+                      and spec.variable(n).is_measured}
+    settings = {v.name for v in spec.model_variables if v.name in nodes and not v.is_measured
+                and spec.tier(v.name) in measured_tiers}
+    out = Structure(nodes=list(nodes))
+    groups: dict[str | None, list[str]] = {}
+    for n in nodes:
+        groups.setdefault(context_gate(spec, nodes, n), []).append(n)
+    for gate, members in groups.items():
+        last = max(spec.tier(n) for n in members)
+        first = min(spec.tier(n) for n in members)
+        ctx = [n for n in nodes if spec.tier(n) <= last
+               and not (n in outcomes and gate is not None and spec.tier(n) <= spec.tier(gate))
+               and not (spec.tier(n) < first and n in settings)]
+        code = spec.variable(gate).categories.index(ACTION_SUCCESS) if gate is not None else 0
+        table, ctx = context_table(marginals, ctx, gate, code)
+        inner = Knowledge(
+            sink=know.sink if know.sink in ctx else None,
+            roots=tuple(v.name for v in spec.model_variables if v.randomized and v.name in ctx),
+            required=tuple(a for a in know.required if a[0] in ctx and a[1] in ctx),
+            forbidden=tuple(a for a in know.forbidden if a[0] in ctx and a[1] in ctx),
+            orient=tuple(a for a in know.orient if a[0] in ctx and a[1] in ctx),
+        )
+        s = _learner(params)(Marginals(table, ctx), ctx, inner, params.alpha)
+        out.n_tests += s.n_tests
+        for (a, b), how in s.arcs.items():
+            if b in members:
+                out.arcs[(a, b)] = how
+        out.undirected += [e for e in s.undirected if set(e) & set(members)]
+        out.removed += [e for e in s.removed if set(e) & set(members)]
+        out.orient_unused += s.orient_unused
+        for m_ in members:
+            if m_ in s.markov_blankets:
+                out.markov_blankets[m_] = s.markov_blankets[m_]
+            if m_ in s.deterministic:
+                out.deterministic[m_] = s.deterministic[m_]
+            if gate is not None:
+                out.arcs[(gate, m_)] = "gate"
+    check_acyclic(out.nodes, list(out.arcs))
+    return out
 
 
 def require_dag(s: Structure, spec: TaskSpec) -> None:

@@ -70,7 +70,7 @@ def explain_states(explainer: Explainer, start: Mapping[str, str]) -> tuple[Sear
     p_now, _ = explainer.query(start, start)
     if p_now > s.epsilon:
         result = explainer.search(start, expand=False)
-        return result, success_sentence(explainer.model.spec, result.p_now, s.epsilon)
+        return result, success_sentence(explainer.model.spec, result.p_now, s.epsilon, explainer.model.outcome)
     result = explainer.search_cached(start)
     if result.found:
         return result, _sentence(explainer, start, result.solution)
@@ -188,7 +188,7 @@ def record_json(record: Mapping[str, Any]) -> str:
 
 
 # Fields of a record kept in memory after it is written (for counts and the closed loop).
-SUMMARY_FIELDS = ("trial_id", "source", "found", "solution_intervals", "changed", "search_ms")
+SUMMARY_FIELDS = ("trial_id", "source", "found", "intervals", "solution_intervals", "changed", "search_ms")
 
 
 def write_explanations(

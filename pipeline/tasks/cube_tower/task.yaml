@@ -5,11 +5,11 @@
 # actually rests* after action i-1 (what a robot sees), in world x/y. After each action the
 # scene measures where cube i came to rest (the top the next action inherits; also when it
 # fell): towerX_i, towerY_i (relative to the base cube's centre) and tilt_i (from upright, rad).
-# The causal model holds xOff_i, towerX_1, towerX_2 and towerStands: the learner's
-# joint count table bounds a network's size, so yOff_i and dropOff_i are drawn from narrow
-# ranges (they still act in the physics) and, like towerY_i and tilt_i, are recorded only;
-# onTop_i are recorded only too: a not-attempted action's `na` states and towerStands carry
-# them (in the model they would be functions of those, which breaks the CI tests).
+# The causal model holds xOff_i, towerX_1, towerX_2, the per-action outcomes onTop_1, onTop_2
+# and towerStands (true exactly when onTop_3 is a success, so onTop_3 is not a node): the
+# learner's joint count table bounds a network's size, so yOff_i and dropOff_i are drawn from
+# narrow ranges (they still act in the physics) and, like towerY_i and tilt_i, are recorded
+# only. The structure is learned per action context (docs/tower.md).
 # onTop_i: cube i rests on the cube below and everything below still stands; an action after a
 # failed one is not attempted (its variables are null, onTop_i = not_attempted); the
 # learner models such a null as the state `na` of the variable (docs/tower.md).
@@ -39,7 +39,7 @@ variables:
     sample: {uniform: [-0.03, 0.03]}
     randomized: true
     actionable: true
-    bins: 3
+    bins: 7
     physical_range: [-0.15, 0.15]
     words: {subject: The first cube was stacked, up: too far to the right, down: too far to the left, relation: of the base cube}
   - name: yOff_1
@@ -65,7 +65,6 @@ variables:
   - name: onTop_1
     kind: categorical
     action: 1
-    model: false
     categories: [success, failure, not_attempted]
     sample: {measured: cube 1 at rest on cube 0 with everything below standing}
     words: {subject: The first cube, names: {success: stayed on top, failure: fell, not_attempted: was not stacked}}
@@ -74,7 +73,7 @@ variables:
     unit: m
     action: 1
     sample: {measured: x of cube 1's resting centre relative to the base cube's}
-    bins: 3
+    bins: 5
     physical_range: [-0.3, 0.3]
     words: {subject: The tower was, up: leaning to the right, down: leaning to the left}
   - name: towerY_1
@@ -99,7 +98,7 @@ variables:
     sample: {uniform: [-0.03, 0.03]}
     randomized: true
     actionable: true
-    bins: 3
+    bins: 7
     physical_range: [-0.15, 0.15]
     words: {subject: The second cube was stacked, up: too far to the right, down: too far to the left, relation: of the first cube}
   - name: yOff_2
@@ -125,7 +124,6 @@ variables:
   - name: onTop_2
     kind: categorical
     action: 2
-    model: false
     categories: [success, failure, not_attempted]
     sample: {measured: cube 2 at rest on cube 1 with everything below standing}
     words: {subject: The second cube, names: {success: stayed on top, failure: fell, not_attempted: was not stacked}}
@@ -134,7 +132,7 @@ variables:
     unit: m
     action: 2
     sample: {measured: x of cube 2's resting centre relative to the base cube's}
-    bins: 3
+    bins: 5
     physical_range: [-0.3, 0.3]
     words: {subject: The tower was, up: leaning to the right, down: leaning to the left}
   - name: towerY_2
@@ -159,7 +157,7 @@ variables:
     sample: {uniform: [-0.03, 0.03]}
     randomized: true
     actionable: true
-    bins: 3
+    bins: 7
     physical_range: [-0.15, 0.15]
     words: {subject: The third cube was stacked, up: too far to the right, down: too far to the left, relation: of the second cube}
   - name: yOff_3
