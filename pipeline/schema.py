@@ -28,6 +28,10 @@ CHUNK_METADATA = "whyfail.chunk"  # chunk index and the trial ids it holds
 TRIAL_GAP_NS = 1_000_000_000
 
 CHUNK_GLOB = "chunk-*.mcap"
+# Values of the simulate params `trajectories` (recorded in each chunk's params metadata) and
+# `executor`; here so that `whyfail simulate --help` lists them without importing the stage.
+TRAJECTORY_MODES = ("all", "failures", "fraction", "none")
+EXECUTORS = ("process", "ray")
 
 
 def chunk_name(index: int) -> str:

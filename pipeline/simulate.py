@@ -52,8 +52,8 @@ log = logging.getLogger(__name__)
 # Which trials keep their trajectory in the recording: every trial; failures; a share
 # `trajectory_fraction` of all trials ("fraction") or of the failures ("failures"), drawn
 # per trial from its own seeded stream; none.
-TRAJECTORY_MODES = ("all", "failures", "fraction", "none")
-EXECUTORS = ("process", "ray")
+TRAJECTORY_MODES = schema.TRAJECTORY_MODES
+EXECUTORS = schema.EXECUTORS
 # Second spawn-key element of the per-trial stream that decides "fraction" keeping; kept
 # apart from trial_rng(seed, k) so the choice never perturbs the physics' randomness.
 _KEEP_STREAM = 1

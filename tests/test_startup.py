@@ -1,5 +1,6 @@
 """Start-up: each command imports only what it uses (checked in a fresh interpreter)."""
 
+import argparse
 import json
 import pkgutil
 import subprocess
@@ -9,6 +10,7 @@ import pytest
 
 import pipeline
 import pipeline.cli
+from pipeline import schema
 from pipeline.cli import COMMANDS
 
 # Every module under pipeline/cli, whoever added it, and every command `whyfail --help` lists.
@@ -40,12 +42,69 @@ def test_whyfail_help_imports_no_stage_library():
     assert not loaded & {*HEAVY, "pydantic", "yaml"}, loaded & {*HEAVY, "pydantic", "yaml"}
 
 
+def _help_in_fresh_process(stage: str) -> tuple[str, set[str]]:
+    """`whyfail STAGE --help`'s text and sys.modules, in a new interpreter (80 columns)."""
+    probe = (
+        "import io, contextlib, json, sys\nfrom pipeline.cli import main\nbuf = io.StringIO()\n"
+        f"try:\n    with contextlib.redirect_stdout(buf):\n        main([{stage!r}, '--help'])\n"
+        "except SystemExit:\n    pass\nprint(json.dumps([buf.getvalue(), sorted(sys.modules)]))\n"
+    )
+    env = {**__import__("os").environ, "COLUMNS": "80"}
+    r = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120, env=env)
+    assert r.returncode == 0, r.stderr
+    text, modules = json.loads(r.stdout.strip().splitlines()[-1])
+    return text, set(modules)
+
+
 @pytest.mark.parametrize("stage", STAGES)
-def test_stage_help_imports_no_heavy_library(stage):
-    loaded = _modules_after("import io, contextlib\nfrom pipeline.cli import main\n"
-                            f"with contextlib.redirect_stdout(io.StringIO()):\n    main([{stage!r}, '--help'])")
-    assert f"pipeline.cli.{stage}" in loaded or stage not in CLI_MODULES
+def test_stage_help_imports_nothing_heavy_and_is_the_full_help(stage, monkeypatch):
+    text, modules = _help_in_fresh_process(stage)
+    loaded = modules | {n.split(".")[0] for n in modules}
+    assert f"pipeline.cli.{stage}" in loaded
     assert not loaded & set(HEAVY), f"whyfail {stage} --help imports {sorted(loaded & set(HEAVY))}"
+    # The params models are built when the command runs, not for its help (pydantic's import
+    # alone is ~0.25 CPU-s, most of a help's start-up).
+    assert "pydantic" not in loaded, f"whyfail {stage} --help imports pydantic"
+    # The same parser built here, after the stage's params model was built (pydantic loaded):
+    # the help text is the same, and it lists every option and positional of the command.
+    import importlib
+
+    from pipeline.cli import build_parser
+
+    mod = importlib.import_module(f"pipeline.cli.{stage}")
+    assert mod.Params().model_config["extra"] == "forbid"
+    monkeypatch.setenv("COLUMNS", "80")
+    parser = build_parser(stage)
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices[stage]
+    assert sub.format_help() == text
+    shown = [a for a in sub._actions if a.help != argparse.SUPPRESS]
+    assert len(shown) >= 3  # -h, --params and the stage's own
+    for action in shown:
+        for name in action.option_strings or [action.metavar or action.dest]:
+            assert name in text, f"whyfail {stage} --help does not show {name}"
+
+
+def test_lazy_params_models_behave_like_module_classes():
+    import pickle
+
+    import pipeline.cli.simulate as sim
+    from pipeline.cli.simulate import Params
+
+    assert sim.Params is Params and Params.__qualname__ == "Params" and Params.__module__ == sim.__name__
+    p = Params(seed=3, trajectories="all")
+    assert pickle.loads(pickle.dumps(p)) == p  # found again as pipeline.cli.simulate.Params
+    with pytest.raises(AttributeError, match="no attribute 'NoSuchModel'"):
+        sim.NoSuchModel  # noqa: B018
+    # The choices of --trajectories and --executor are the model's Literal values.
+    from typing import get_args
+
+    assert get_args(Params.model_fields["trajectories"].annotation) == schema.TRAJECTORY_MODES
+    assert get_args(Params.model_fields["executor"].annotation) == schema.EXECUTORS
+    from pipeline.errors import ParamsError
+    from pipeline.params import parse_params
+
+    with pytest.raises(ParamsError, match="trajectories"):
+        parse_params(Params, {"trajectories": "some"}, "simulate")
 
 
 @pytest.mark.parametrize("module", CLI_MODULES)

@@ -2,7 +2,9 @@
 
 Each stage lives in `pipeline/cli/<stage>.py` and defines:
   HELP: str                               one line for `whyfail --help`
-  Params: a StrictModel subclass          the stage's section of params.yaml
+  Params: a StrictModel subclass          the stage's section of params.yaml, built on first
+                                          use by `lazy_models` (pydantic is not imported for
+                                          `whyfail STAGE --help`)
   add_arguments(parser) -> None           its command-line arguments
   run(args, params) -> int                the work; returns the exit code
 `--params FILE` reads the stage's section of FILE (default: the Params model's defaults);
@@ -15,6 +17,7 @@ import argparse
 import importlib
 import logging
 import sys
+from typing import Any, Callable
 
 from pipeline import __version__
 from pipeline.errors import WhyfailError
@@ -38,6 +41,28 @@ COMMANDS = {
 }
 # The params section of a command is its name, except predict and serve, which read `advise`.
 PARAMS_SECTION = {"predict": "advise", "serve": "advise"}
+
+
+def lazy_models(module: str, build: Callable[[], dict[str, type]], *names: str) -> Callable[[str], Any]:
+    """A module `__getattr__` (PEP 562) that builds the module's params models on first use.
+
+    `build()` defines the models (importing pydantic there) and returns them by name; they are
+    stored as the module's globals, so `from pipeline.cli.<stage> import Params`, `mod.Params`
+    and pickling work as for a class defined at module level, while `whyfail STAGE --help`
+    imports no pydantic. `names` are the attributes `build` defines (any other attribute is an
+    AttributeError without building).
+    """
+
+    def __getattr__(name: str) -> Any:
+        if name not in names:
+            raise AttributeError(f"module {module!r} has no attribute {name!r}")
+        namespace = sys.modules[module].__dict__
+        for key, model in build().items():
+            model.__qualname__ = key  # pickled instances find the class as module.<key>
+            namespace[key] = model
+        return namespace[name]
+
+    return __getattr__
 
 
 def _load(name: str):

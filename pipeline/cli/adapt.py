@@ -8,11 +8,9 @@ import logging
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field
-
 from pipeline.atomic import atomic_dir
+from pipeline.cli import lazy_models
 from pipeline.errors import ModelError, TableError
-from pipeline.params import StrictModel
 
 HELP = ("Adapt a simulation-learned model to one robot with its real trials; write the adapted "
         "model (the same format as a learned one).")
@@ -20,35 +18,46 @@ log = logging.getLogger("whyfail.adapt")
 REPORT_FILE = "adapt.json"
 
 
-class Params(StrictModel):
-    # Dirichlet prior strengths tried, in trials per parent configuration of the outcome
-    # (null: the recalibrated simulation as is).
-    ess_grid: list[float | None] = [1.0, 3.0, 10.0, 30.0, 100.0, None]
-    # L2 penalties of the recalibration tried (null: no recalibration).
-    l2_grid: list[float | None] = [0.3, 3.0, 30.0, None]
-    # Used when the trials cover fewer than min_cv_points parent configurations.
-    default_ess: float | None = Field(10.0, gt=0)
-    default_l2: float | None = Field(None, gt=0)
-    min_cv_points: int = Field(3, ge=2)
-    # A robot needs at least this many real trials.
-    min_trials: int = Field(10, ge=1)
-    # Significance level of the structure tests on the real trials.
-    alpha: float = Field(0.05, gt=0, lt=1)
-    # Loss of the choice of l2 (leave one configuration out): deviance | abs.
-    cv_loss: Literal["deviance", "abs"] = "deviance"
+def _models() -> dict[str, type]:
+    """The params models of `whyfail adapt`, built on first use: `whyfail adapt --help`
+    imports no pydantic (the module `__getattr__` below)."""
+    from pydantic import Field
+    from pipeline.params import StrictModel
 
-    def settings(self):
-        """These params as pipeline.adapt.AdaptSettings."""
-        from pipeline.adapt import AdaptSettings
+    class Params(StrictModel):
+        # Dirichlet prior strengths tried, in trials per parent configuration of the outcome
+        # (null: the recalibrated simulation as is).
+        ess_grid: list[float | None] = [1.0, 3.0, 10.0, 30.0, 100.0, None]
+        # L2 penalties of the recalibration tried (null: no recalibration).
+        l2_grid: list[float | None] = [0.3, 3.0, 30.0, None]
+        # Used when the trials cover fewer than min_cv_points parent configurations.
+        default_ess: float | None = Field(10.0, gt=0)
+        default_l2: float | None = Field(None, gt=0)
+        min_cv_points: int = Field(3, ge=2)
+        # A robot needs at least this many real trials.
+        min_trials: int = Field(10, ge=1)
+        # Significance level of the structure tests on the real trials.
+        alpha: float = Field(0.05, gt=0, lt=1)
+        # Loss of the choice of l2 (leave one configuration out): deviance | abs.
+        cv_loss: Literal["deviance", "abs"] = "deviance"
 
-        for name, grid in (("ess_grid", self.ess_grid), ("l2_grid", self.l2_grid)):
-            if not grid or any(v is not None and v <= 0 for v in grid):
-                raise_params(f"adapt.{name}: a non-empty list of positive numbers (or null), got {grid}")
-        return AdaptSettings(
-            ess_grid=tuple(self.ess_grid), l2_grid=tuple(self.l2_grid), default_ess=self.default_ess,
-            default_l2=self.default_l2, min_cv_points=self.min_cv_points, min_trials=self.min_trials,
-            alpha=self.alpha, cv_loss=self.cv_loss,
-        )
+        def settings(self):
+            """These params as pipeline.adapt.AdaptSettings."""
+            from pipeline.adapt import AdaptSettings
+
+            for name, grid in (("ess_grid", self.ess_grid), ("l2_grid", self.l2_grid)):
+                if not grid or any(v is not None and v <= 0 for v in grid):
+                    raise_params(f"adapt.{name}: a non-empty list of positive numbers (or null), got {grid}")
+            return AdaptSettings(
+                ess_grid=tuple(self.ess_grid), l2_grid=tuple(self.l2_grid), default_ess=self.default_ess,
+                default_l2=self.default_l2, min_cv_points=self.min_cv_points, min_trials=self.min_trials,
+                alpha=self.alpha, cv_loss=self.cv_loss,
+            )
+
+    return {"Params": Params}
+
+
+__getattr__ = lazy_models(__name__, _models, "Params")
 
 
 def raise_params(msg: str):

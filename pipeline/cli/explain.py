@@ -17,12 +17,10 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from pydantic import Field, field_validator
-
 from pipeline import schema
 from pipeline.atomic import write_text
+from pipeline.cli import lazy_models
 from pipeline.errors import ModelError, ParamsError, QueryError, TableError
-from pipeline.params import StrictModel
 from pipeline.tasks import list_tasks, task_defaults
 
 HELP = "explain failures: the closest successful parametrization and a sentence (one query, or every failed trial)"
@@ -33,32 +31,43 @@ DATA_DIR = "data"
 METRICS_NAME = "explain_{task}.json"
 
 
-class Params(StrictModel):
-    """The `explain` section of params.yaml (also read by `whyfail predict`)."""
+def _models() -> dict[str, type]:
+    """The params models of `whyfail explain`, built on first use: `whyfail explain --help`
+    imports no pydantic (the module `__getattr__` below)."""
+    from pydantic import Field, field_validator
+    from pipeline.params import StrictModel
 
-    # Success threshold: a solution has P(outcome in X_goal | do(solution)) > epsilon.
-    epsilon: float = Field(0.8, gt=0, lt=1)
-    # A solution's outcome-parent configuration needs at least this many training rows.
-    min_support: int = Field(20, ge=0)
-    # Search limit: most single-interval steps from the failure, and most nodes generated.
-    max_changes: int = Field(8, ge=1)
-    max_nodes: int = Field(20000, ge=1)
-    # Variables tried first, per task (the others follow in spec order): decides which of
-    # several minimal solutions is "the" closest one (Table I, Example 2). Default: each task
-    # folder's `defaults.explain.priority`.
-    priority: dict[str, list[str]] = Field(default_factory=lambda: task_defaults("explain", "priority"))
-    # Which records keep their search tree: all | reviewable (real trials and simulated trials
-    # with a recorded trajectory) | none.
-    trees: str = "reviewable"
+    class Params(StrictModel):
+        """The `explain` section of params.yaml (also read by `whyfail predict`)."""
 
-    @field_validator("trees")
-    @classmethod
-    def _trees(cls, v: str) -> str:
-        from pipeline.explain.batch import TREE_MODES
+        # Success threshold: a solution has P(outcome in X_goal | do(solution)) > epsilon.
+        epsilon: float = Field(0.8, gt=0, lt=1)
+        # A solution's outcome-parent configuration needs at least this many training rows.
+        min_support: int = Field(20, ge=0)
+        # Search limit: most single-interval steps from the failure, and most nodes generated.
+        max_changes: int = Field(8, ge=1)
+        max_nodes: int = Field(20000, ge=1)
+        # Variables tried first, per task (the others follow in spec order): decides which of
+        # several minimal solutions is "the" closest one (Table I, Example 2). Default: each task
+        # folder's `defaults.explain.priority`.
+        priority: dict[str, list[str]] = Field(default_factory=lambda: task_defaults("explain", "priority"))
+        # Which records keep their search tree: all | reviewable (real trials and simulated trials
+        # with a recorded trajectory) | none.
+        trees: str = "reviewable"
 
-        if v not in TREE_MODES:
-            raise ValueError(f"trees must be one of {', '.join(TREE_MODES)}")
-        return v
+        @field_validator("trees")
+        @classmethod
+        def _trees(cls, v: str) -> str:
+            from pipeline.explain.batch import TREE_MODES
+
+            if v not in TREE_MODES:
+                raise ValueError(f"trees must be one of {', '.join(TREE_MODES)}")
+            return v
+
+    return {"Params": Params}
+
+
+__getattr__ = lazy_models(__name__, _models, "Params")
 
 
 def search_settings(params: Params, spec) -> "Any":

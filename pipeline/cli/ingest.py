@@ -9,18 +9,28 @@ from pathlib import Path
 
 from pipeline import schema
 from pipeline.atomic import atomic_path
+from pipeline.cli import lazy_models
 from pipeline.errors import SheetError, WhyfailError
-from pipeline.params import StrictModel
 
 HELP = "validate operator sheets of real trials (and their ROS 2 bags) and write them as MCAP recordings"
 log = logging.getLogger("whyfail.ingest")
 
 
-class Params(StrictModel):
-    # TF frame that is the world frame of the task in the bags.
-    world_frame: str = "world"
-    # Per task: body -> TF frame id in the bags (bodies not listed: their own name).
-    frames: dict[str, dict[str, str]] = {}
+def _models() -> dict[str, type]:
+    """The params models of `whyfail ingest`, built on first use: `whyfail ingest --help`
+    imports no pydantic (the module `__getattr__` below)."""
+    from pipeline.params import StrictModel
+
+    class Params(StrictModel):
+        # TF frame that is the world frame of the task in the bags.
+        world_frame: str = "world"
+        # Per task: body -> TF frame id in the bags (bodies not listed: their own name).
+        frames: dict[str, dict[str, str]] = {}
+
+    return {"Params": Params}
+
+
+__getattr__ = lazy_models(__name__, _models, "Params")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -8,12 +8,9 @@ import json
 import logging
 from pathlib import Path
 
-from pydantic import Field
-
 from pipeline.atomic import atomic_dir, write_text
-from pipeline.causal.params import LearnParams
+from pipeline.cli import lazy_models
 from pipeline.errors import TableError
-from pipeline.params import StrictModel
 from pipeline.progress import progress
 from pipeline.tasks import load_task
 
@@ -21,9 +18,21 @@ HELP = "learn the causal Bayesian network of a task from its simulated trials"
 log = logging.getLogger("whyfail.learn")
 
 
-class Params(StrictModel):
-    # Per task name: how its network is learned (a task not listed uses the defaults).
-    tasks: dict[str, LearnParams] = Field(default_factory=dict)
+def _models() -> dict[str, type]:
+    """The params models of `whyfail learn`, built on first use: `whyfail learn --help`
+    imports no pydantic (the module `__getattr__` below)."""
+    from pydantic import Field
+    from pipeline.causal.params import LearnParams
+    from pipeline.params import StrictModel
+
+    class Params(StrictModel):
+        # Per task name: how its network is learned (a task not listed uses the defaults).
+        tasks: dict[str, LearnParams] = Field(default_factory=dict)
+
+    return {"Params": Params}
+
+
+__getattr__ = lazy_models(__name__, _models, "Params")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

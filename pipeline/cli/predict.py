@@ -8,10 +8,8 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from pydantic import Field
-
+from pipeline.cli import lazy_models
 from pipeline.errors import QueryError
-from pipeline.params import StrictModel
 
 HELP = "P(success) of a planned action and, below epsilon, the corrected plan as values to execute"
 
@@ -24,22 +22,33 @@ def _default_priority() -> dict[str, list[str]]:
     return dict(ExplainParams().priority)
 
 
-class Params(StrictModel):
-    """The `advise` section of params.yaml: the Advisor's settings."""
+def _models() -> dict[str, type]:
+    """The params models of `whyfail predict`, built on first use: `whyfail predict --help`
+    imports no pydantic (the module `__getattr__` below)."""
+    from pydantic import Field
+    from pipeline.params import StrictModel
 
-    # A plan is executed as it is when P(outcome in X_goal | plan, history) > epsilon.
-    # Defaults: the best of benchmarks/advise_sweep.py (README, Results).
-    epsilon: float = Field(0.95, gt=0, lt=1)
-    # A correction's outcome-parent configuration needs at least this many training rows.
-    min_support: int = Field(20, ge=0)
-    # A corrected value lies at least margin * (interval width) inside the solution's
-    # interval (0.5: the midpoint).
-    margin: float = Field(0.5, gt=0, le=0.5)
-    # Search limits, as explain's.
-    max_changes: int = Field(8, ge=1)
-    max_nodes: int = Field(20000, ge=1)
-    # Variables tried first, per task (as explain's priority).
-    priority: dict[str, list[str]] = Field(default_factory=_default_priority)
+    class Params(StrictModel):
+        """The `advise` section of params.yaml: the Advisor's settings."""
+
+        # A plan is executed as it is when P(outcome in X_goal | plan, history) > epsilon.
+        # Defaults: the best of benchmarks/advise_sweep.py (README, Results).
+        epsilon: float = Field(0.95, gt=0, lt=1)
+        # A correction's outcome-parent configuration needs at least this many training rows.
+        min_support: int = Field(20, ge=0)
+        # A corrected value lies at least margin * (interval width) inside the solution's
+        # interval (0.5: the midpoint).
+        margin: float = Field(0.5, gt=0, le=0.5)
+        # Search limits, as explain's.
+        max_changes: int = Field(8, ge=1)
+        max_nodes: int = Field(20000, ge=1)
+        # Variables tried first, per task (as explain's priority).
+        priority: dict[str, list[str]] = Field(default_factory=_default_priority)
+
+    return {"Params": Params}
+
+
+__getattr__ = lazy_models(__name__, _models, "Params")
 
 
 def make_advisor(model: Any, params: Params):

@@ -13,9 +13,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from pydantic import Field
-
-from pipeline.params import StrictModel
+from pipeline.cli import lazy_models
 from pipeline.tasks import task_defaults
 
 HELP = "failures prevented by the advisor: plans vs advised plans, same random numbers, per physics profile"
@@ -24,23 +22,34 @@ log = logging.getLogger("whyfail.prevent")
 METRICS_FILE = "metrics/prevention.json"
 
 
-class Params(StrictModel):
-    """The `prevent` section of params.yaml."""
+def _models() -> dict[str, type]:
+    """The params models of `whyfail prevent`, built on first use: `whyfail prevent --help`
+    imports no pydantic (the module `__getattr__` below)."""
+    from pydantic import Field
+    from pipeline.params import StrictModel
 
-    # Episodes per task (plans drawn from the task's sampling ranges); sized for a 95 %
-    # interval of about +-2 % on the error reduction (docs in the README).
-    episodes: dict[str, int] = Field(default_factory=lambda: task_defaults("prevent", "episodes"))
-    # Episode k draws its plan and perturbation from SeedSequence(seed, spawn_key=(k,));
-    # not the simulate stage's seed, so that no episode repeats a training trial.
-    seed: int = Field(1000, ge=0)
-    # Physics profiles the episodes run in (the model is the one learned in `default`).
-    profiles: list[str] = Field(default_factory=lambda: ["default", "reality-gap"])
-    # Bootstrap resamples of the error reduction's interval, their seed, the level.
-    resamples: int = Field(2000, ge=0)
-    bootstrap_seed: int = Field(0, ge=0)
-    level: float = Field(0.95, gt=0, lt=1)
-    # A corrected plan whose outcome-parent cell had fewer training rows counts as thin support.
-    thin_support: int = Field(100, ge=0)
+    class Params(StrictModel):
+        """The `prevent` section of params.yaml."""
+
+        # Episodes per task (plans drawn from the task's sampling ranges); sized for a 95 %
+        # interval of about +-2 % on the error reduction (docs in the README).
+        episodes: dict[str, int] = Field(default_factory=lambda: task_defaults("prevent", "episodes"))
+        # Episode k draws its plan and perturbation from SeedSequence(seed, spawn_key=(k,));
+        # not the simulate stage's seed, so that no episode repeats a training trial.
+        seed: int = Field(1000, ge=0)
+        # Physics profiles the episodes run in (the model is the one learned in `default`).
+        profiles: list[str] = Field(default_factory=lambda: ["default", "reality-gap"])
+        # Bootstrap resamples of the error reduction's interval, their seed, the level.
+        resamples: int = Field(2000, ge=0)
+        bootstrap_seed: int = Field(0, ge=0)
+        level: float = Field(0.95, gt=0, lt=1)
+        # A corrected plan whose outcome-parent cell had fewer training rows counts as thin support.
+        thin_support: int = Field(100, ge=0)
+
+    return {"Params": Params}
+
+
+__getattr__ = lazy_models(__name__, _models, "Params")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

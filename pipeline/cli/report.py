@@ -6,8 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
+from pipeline.cli import lazy_models
 from pipeline.errors import MetricsError
-from pipeline.params import StrictModel
 from pipeline.report import collect, format_markdown, format_text, tasks_in
 from pipeline.tasks import list_tasks
 
@@ -15,8 +15,18 @@ HELP = ("print the key results per task (CV losses, sim2real accuracies, prevent
         "as one table read from the metrics files")
 
 
-class Params(StrictModel):
-    """The report has no params: it reads what the metrics files hold."""
+def _models() -> dict[str, type]:
+    """The params models of `whyfail report`, built on first use: `whyfail report --help`
+    imports no pydantic (the module `__getattr__` below)."""
+    from pipeline.params import StrictModel
+
+    class Params(StrictModel):
+        """The report has no params: it reads what the metrics files hold."""
+
+    return {"Params": Params}
+
+
+__getattr__ = lazy_models(__name__, _models, "Params")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -18,37 +18,46 @@ import tempfile
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import Field, NonNegativeInt, PositiveFloat, PositiveInt
-
 from pipeline.atomic import atomic_path
+from pipeline.cli import lazy_models
 from pipeline.errors import ModelError, ParamsError, TableError
-from pipeline.params import StrictModel
 from pipeline.schema import MODEL_FORMAT_VERSION, NETWORK_FILE, TRAJECTORIES_FILE, TRIALS_FILE
 
 HELP = "review failures in the rerun viewer: trajectories, explanations, search trees (.rrd, web viewer)"
 log = logging.getLogger("whyfail.review")
 
 
-class Params(StrictModel):
-    """The `review` section of params.yaml."""
+def _models() -> dict[str, type]:
+    """The params models of `whyfail review`, built on first use: `whyfail review --help`
+    imports no pydantic (the module `__getattr__` below)."""
+    from pydantic import Field, NonNegativeInt, PositiveFloat, PositiveInt
+    from pipeline.params import StrictModel
 
-    # Failures reviewed when neither --trial nor --failures is given (explanations' order).
-    failures: NonNegativeInt = 20
-    # Sources of the failures reviewed: sim and/or real.
-    sources: list[Literal["sim", "real"]] = ["sim", "real"]
-    # Trajectory rate shown in the viewer (Hz); null keeps every recorded pose.
-    rate_hz: PositiveFloat | None = None
-    # Reviewed simulated trials are re-simulated to rest at this rate (Hz), with the fix as a
-    # ghost trajectory; null shows the recorded trajectory (cut where the outcome was decided).
-    replay_hz: PositiveFloat | None = 240.0
-    # Ports of --serve: the web viewer (HTTP) and the gRPC server it reads from.
-    web_port: int = Field(9090, ge=1, le=65535)
-    grpc_port: int = Field(9876, ge=1, le=65535)
-    # Most search-tree nodes drawn per trial (the first in breadth-first order, plus every
-    # solution's path); null draws them all.
-    max_tree_nodes: PositiveInt | None = 60
-    # Seconds --serve waits for the viewer to listen.
-    serve_timeout_s: PositiveFloat = 20.0
+    class Params(StrictModel):
+        """The `review` section of params.yaml."""
+
+        # Failures reviewed when neither --trial nor --failures is given (explanations' order).
+        failures: NonNegativeInt = 20
+        # Sources of the failures reviewed: sim and/or real.
+        sources: list[Literal["sim", "real"]] = ["sim", "real"]
+        # Trajectory rate shown in the viewer (Hz); null keeps every recorded pose.
+        rate_hz: PositiveFloat | None = None
+        # Reviewed simulated trials are re-simulated to rest at this rate (Hz), with the fix as a
+        # ghost trajectory; null shows the recorded trajectory (cut where the outcome was decided).
+        replay_hz: PositiveFloat | None = 240.0
+        # Ports of --serve: the web viewer (HTTP) and the gRPC server it reads from.
+        web_port: int = Field(9090, ge=1, le=65535)
+        grpc_port: int = Field(9876, ge=1, le=65535)
+        # Most search-tree nodes drawn per trial (the first in breadth-first order, plus every
+        # solution's path); null draws them all.
+        max_tree_nodes: PositiveInt | None = 60
+        # Seconds --serve waits for the viewer to listen.
+        serve_timeout_s: PositiveFloat = 20.0
+
+    return {"Params": Params}
+
+
+__getattr__ = lazy_models(__name__, _models, "Params")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

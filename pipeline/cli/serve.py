@@ -17,9 +17,7 @@ import sys
 import threading
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
-from pydantic import Field
-
-from pipeline.cli.predict import Params as AdviseParams
+from pipeline.cli import lazy_models
 from pipeline.errors import ParamsError, WhyfailError
 
 HELP = "serve the advisor as JSON over HTTP: POST /advise, GET /health, GET /models (loopback by default)"
@@ -28,8 +26,19 @@ log = logging.getLogger("whyfail.serve")
 DEFAULT_PORT = 8765
 
 
-class Params(AdviseParams):
-    """The `advise` section of params.yaml (the Advisor's settings), as `whyfail predict`."""
+def _models() -> dict[str, type]:
+    """The params models of `whyfail serve`, built on first use: `whyfail serve --help`
+    imports no pydantic (the module `__getattr__` below)."""
+    from pydantic import Field
+    from pipeline.cli.predict import Params as AdviseParams
+
+    class Params(AdviseParams):
+        """The `advise` section of params.yaml (the Advisor's settings), as `whyfail predict`."""
+
+    return {"Params": Params}
+
+
+__getattr__ = lazy_models(__name__, _models, "Params")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -8,11 +8,9 @@ import logging
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field
-
 from pipeline.atomic import atomic_path, write_text
+from pipeline.cli import lazy_models
 from pipeline.errors import ParamsError, TableError
-from pipeline.params import StrictModel
 from pipeline.tasks import task_defaults
 
 HELP = "Measure the model's sim2real accuracy on the real trials; write metrics and the paper's plots."
@@ -22,37 +20,48 @@ CURVE_PNG = "adapt_curve_{task}.png"
 log = logging.getLogger("whyfail.sim2real")
 
 
-class Params(StrictModel):
-    # Bootstrap resamples behind every interval.
-    resamples: int = Field(2000, ge=100)
-    # Seed of the bootstrap and of the re-simulated reference trials.
-    seed: int = 0
-    # Level of the bootstrap intervals (and of the per-point Wilson intervals).
-    level: float = Field(0.95, gt=0, lt=1)
-    # Variables whose values identify an evaluation point, per task; a task not listed uses
-    # every model variable its real trials record. Default: the task folders' `defaults.sim2real`.
-    point_variables: dict[str, list[str]] = Field(default_factory=lambda: task_defaults("sim2real", "point_variables"))
-    # The two axes of every heatmap: one pair for every task, or per task (a task not listed:
-    # its first two continuous point variables).
-    axes: tuple[str, str] | dict[str, tuple[str, str]] = Field(default_factory=lambda: task_defaults("sim2real", "axes"))
-    # Variables given one CPT panel per state, per task (a task not listed: the outcome's
-    # parents other than the axes, at most two). The paper's Fig. 6 and 9.
-    cpt_panels: dict[str, list[str]] = Field(default_factory=lambda: task_defaults("sim2real", "cpt_panels"))
-    # The simulated reference at the evaluation points: fresh trials simulated there
-    # ("resimulate", held out by construction), the table's own simulated trials in the
-    # point's intervals ("table", in-sample), or none.
-    sim_reference: Literal["resimulate", "table", "none"] = "resimulate"
-    # Fresh simulated trials per evaluation point (sim_reference: resimulate).
-    sim_trials_per_point: int = Field(40, ge=1)
-    # Physics profile of the re-simulation (the one the model was learned from).
-    sim_profile: str = "default"
-    # Score the model adapted to each robot (params `adapt`) on real trials it never saw:
-    # leave one point out, split by iteration, learning curve.
-    adapted: bool = True
-    # Split by iteration: the first k trials of every point adapt, the rest are scored.
-    split_trials: int = Field(3, ge=1)
-    # Learning curve: seeded draws of the points adapted on, per number of points.
-    curve_repeats: int = Field(10, ge=0)
+def _models() -> dict[str, type]:
+    """The params models of `whyfail sim2real`, built on first use: `whyfail sim2real --help`
+    imports no pydantic (the module `__getattr__` below)."""
+    from pydantic import Field
+    from pipeline.params import StrictModel
+
+    class Params(StrictModel):
+        # Bootstrap resamples behind every interval.
+        resamples: int = Field(2000, ge=100)
+        # Seed of the bootstrap and of the re-simulated reference trials.
+        seed: int = 0
+        # Level of the bootstrap intervals (and of the per-point Wilson intervals).
+        level: float = Field(0.95, gt=0, lt=1)
+        # Variables whose values identify an evaluation point, per task; a task not listed uses
+        # every model variable its real trials record. Default: the task folders' `defaults.sim2real`.
+        point_variables: dict[str, list[str]] = Field(default_factory=lambda: task_defaults("sim2real", "point_variables"))
+        # The two axes of every heatmap: one pair for every task, or per task (a task not listed:
+        # its first two continuous point variables).
+        axes: tuple[str, str] | dict[str, tuple[str, str]] = Field(default_factory=lambda: task_defaults("sim2real", "axes"))
+        # Variables given one CPT panel per state, per task (a task not listed: the outcome's
+        # parents other than the axes, at most two). The paper's Fig. 6 and 9.
+        cpt_panels: dict[str, list[str]] = Field(default_factory=lambda: task_defaults("sim2real", "cpt_panels"))
+        # The simulated reference at the evaluation points: fresh trials simulated there
+        # ("resimulate", held out by construction), the table's own simulated trials in the
+        # point's intervals ("table", in-sample), or none.
+        sim_reference: Literal["resimulate", "table", "none"] = "resimulate"
+        # Fresh simulated trials per evaluation point (sim_reference: resimulate).
+        sim_trials_per_point: int = Field(40, ge=1)
+        # Physics profile of the re-simulation (the one the model was learned from).
+        sim_profile: str = "default"
+        # Score the model adapted to each robot (params `adapt`) on real trials it never saw:
+        # leave one point out, split by iteration, learning curve.
+        adapted: bool = True
+        # Split by iteration: the first k trials of every point adapt, the rest are scored.
+        split_trials: int = Field(3, ge=1)
+        # Learning curve: seeded draws of the points adapted on, per number of points.
+        curve_repeats: int = Field(10, ge=0)
+
+    return {"Params": Params}
+
+
+__getattr__ = lazy_models(__name__, _models, "Params")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

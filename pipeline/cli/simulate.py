@@ -4,49 +4,59 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import Any, Literal, get_args
-
-from pydantic import Field, NonNegativeInt, PositiveFloat, PositiveInt
+from typing import Any, Literal
 
 from pipeline import __version__
+from pipeline.cli import lazy_models
 from pipeline.errors import ParamsError
-from pipeline.params import StrictModel
 from pipeline.progress import progress
 from pipeline.provenance import write_provenance
+from pipeline.schema import EXECUTORS, TRAJECTORY_MODES
 from pipeline.tasks import list_tasks, task_defaults
 
 HELP = "simulate trials of a task in pybullet and record them to MCAP (chunked, resumable, parallel)"
 
 
-class Params(StrictModel):
-    """The `simulate` section of params.yaml."""
+def _models() -> dict[str, type]:
+    """The params models of `whyfail simulate`, built on first use: `whyfail simulate --help`
+    imports no pydantic (the module `__getattr__` below)."""
+    from pydantic import Field, NonNegativeInt, PositiveFloat, PositiveInt
+    from pipeline.params import StrictModel
 
-    # Trials per task (default: each task folder's `defaults.simulate.trials`); --trials overrides.
-    trials: dict[str, PositiveInt] = Field(default_factory=lambda: task_defaults("simulate", "trials"))
-    # Seed of the run: trial k draws from SeedSequence(seed, spawn_key=(k,)).
-    seed: NonNegativeInt = 0
-    # Physics profile: default | reality-gap.
-    profile: str = "default"
-    # Trials per MCAP file.
-    chunk_size: PositiveInt = 1000
-    # Worker processes; 0 = all cores.
-    workers: NonNegativeInt = 0
-    # process (a local pool) or ray (RAY_ADDRESS, else a local Ray).
-    executor: Literal["process", "ray"] = "process"
-    # Times a chunk is retried after its worker process died (killed, a physics-engine crash).
-    retries: NonNegativeInt = 2
-    # Trajectory sample rate (Hz).
-    record_hz: PositiveFloat = 30.0
-    # Which trials keep a trajectory: all | failures | fraction | none.
-    trajectories: Literal["all", "failures", "fraction", "none"] = "failures"
-    # Share kept of the trials the mode selects, one number or per task (bounds 800k-trial runs).
-    trajectory_fraction: float | dict[str, float] = Field(
-        default_factory=lambda: task_defaults("simulate", "trajectory_fraction")
-    )
-    # Physics overrides: profile -> task -> {PhysicsProfile field: value}.
-    physics: dict[str, dict[str, dict[str, Any]]] = {}
-    # Sampling range overrides: task -> {variable: [min, max]} (SI units).
-    ranges: dict[str, dict[str, list[float]]] = {}
+    class Params(StrictModel):
+        """The `simulate` section of params.yaml."""
+
+        # Trials per task (default: each task folder's `defaults.simulate.trials`); --trials overrides.
+        trials: dict[str, PositiveInt] = Field(default_factory=lambda: task_defaults("simulate", "trials"))
+        # Seed of the run: trial k draws from SeedSequence(seed, spawn_key=(k,)).
+        seed: NonNegativeInt = 0
+        # Physics profile: default | reality-gap.
+        profile: str = "default"
+        # Trials per MCAP file.
+        chunk_size: PositiveInt = 1000
+        # Worker processes; 0 = all cores.
+        workers: NonNegativeInt = 0
+        # process (a local pool) or ray (RAY_ADDRESS, else a local Ray).
+        executor: Literal[EXECUTORS] = "process"
+        # Times a chunk is retried after its worker process died (killed, a physics-engine crash).
+        retries: NonNegativeInt = 2
+        # Trajectory sample rate (Hz).
+        record_hz: PositiveFloat = 30.0
+        # Which trials keep a trajectory: all | failures | fraction | none.
+        trajectories: Literal[TRAJECTORY_MODES] = "failures"
+        # Share kept of the trials the mode selects, one number or per task (bounds 800k-trial runs).
+        trajectory_fraction: float | dict[str, float] = Field(
+            default_factory=lambda: task_defaults("simulate", "trajectory_fraction")
+        )
+        # Physics overrides: profile -> task -> {PhysicsProfile field: value}.
+        physics: dict[str, dict[str, dict[str, Any]]] = {}
+        # Sampling range overrides: task -> {variable: [min, max]} (SI units).
+        ranges: dict[str, dict[str, list[float]]] = {}
+
+    return {"Params": Params}
+
+
+__getattr__ = lazy_models(__name__, _models, "Params")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -57,9 +67,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, metavar="W", help="worker processes (0 = all cores)")
     parser.add_argument("--chunk-size", type=int, metavar="C", help="trials per MCAP file")
     parser.add_argument("--profile", metavar="NAME", help="physics profile (default, reality-gap)")
-    parser.add_argument("--executor", choices=get_args(Params.model_fields["executor"].annotation), help="process pool (default) or Ray tasks")
+    parser.add_argument("--executor", choices=EXECUTORS, help="process pool (default) or Ray tasks")
     parser.add_argument("--retries", type=int, metavar="R", help="retries of a chunk whose worker died (default 2)")
-    parser.add_argument("--trajectories", choices=get_args(Params.model_fields["trajectories"].annotation), help="which trials keep a trajectory")
+    parser.add_argument("--trajectories", choices=TRAJECTORY_MODES, help="which trials keep a trajectory")
     parser.add_argument(
         "--overwrite",
         action="store_true",

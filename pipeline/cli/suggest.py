@@ -7,23 +7,32 @@ import logging
 from datetime import datetime, timezone
 from pathlib import Path
 
-from pydantic import Field
-
 from pipeline.atomic import atomic_path
+from pipeline.cli import lazy_models
 from pipeline.errors import ModelError, ParamsError
-from pipeline.params import StrictModel
 
 HELP = ("Suggest the N evaluation points whose real trials are expected to improve the robot's "
         "model most; write them as a pre-filled operator sheet (outcomes empty).")
 log = logging.getLogger("whyfail.suggest")
 
 
-class Params(StrictModel):
-    # Real trials per suggested point (rows of the sheet).
-    trials_per_point: int = Field(5, ge=1)
-    # Grid step per continuous variable, in SI units (metres); others use default_step.
-    grid: dict[str, float] = {}
-    default_step: float = Field(0.005, gt=0)
+def _models() -> dict[str, type]:
+    """The params models of `whyfail suggest`, built on first use: `whyfail suggest --help`
+    imports no pydantic (the module `__getattr__` below)."""
+    from pydantic import Field
+    from pipeline.params import StrictModel
+
+    class Params(StrictModel):
+        # Real trials per suggested point (rows of the sheet).
+        trials_per_point: int = Field(5, ge=1)
+        # Grid step per continuous variable, in SI units (metres); others use default_step.
+        grid: dict[str, float] = {}
+        default_step: float = Field(0.005, gt=0)
+
+    return {"Params": Params}
+
+
+__getattr__ = lazy_models(__name__, _models, "Params")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -7,21 +7,30 @@ import json
 import logging
 from pathlib import Path
 
-from pydantic import Field
-
 from pipeline import schema
 from pipeline.atomic import atomic_path, write_text
+from pipeline.cli import lazy_models
 from pipeline.errors import RecordingError
-from pipeline.params import StrictModel
 from pipeline.progress import progress
 
 HELP = "turn MCAP recordings (sim and real, one task) into trials.parquet and trajectories.parquet"
 log = logging.getLogger("whyfail.tabulate")
 
 
-class Params(StrictModel):
-    # Rows buffered before a Parquet row group is written (bounds memory).
-    batch_rows: int = Field(65536, gt=0)
+def _models() -> dict[str, type]:
+    """The params models of `whyfail tabulate`, built on first use: `whyfail tabulate --help`
+    imports no pydantic (the module `__getattr__` below)."""
+    from pydantic import Field
+    from pipeline.params import StrictModel
+
+    class Params(StrictModel):
+        # Rows buffered before a Parquet row group is written (bounds memory).
+        batch_rows: int = Field(65536, gt=0)
+
+    return {"Params": Params}
+
+
+__getattr__ = lazy_models(__name__, _models, "Params")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
