@@ -15,7 +15,10 @@ if TYPE_CHECKING:  # pyarrow is imported on first use: `whyfail STAGE --help` ne
 TRIAL_TOPIC = "/whyfail/trial"
 TRIAL_SCHEMA_NAME = "whyfail.Trial"
 # Trajectories of the moving bodies, Foxglove's well-known FrameTransforms (JSON encoding):
-# one message per sample time with one transform per body, parent frame WORLD_FRAME.
+# one message per trial (at its start) holding one transform per body and sample time, each
+# stamped with its sample time, parent frame WORLD_FRAME. (Earlier files held one
+# message per sample time; readers place every pose by its transform's timestamp, so both
+# layouts read alike.)
 TRAJECTORY_TOPIC = "/whyfail/tf"
 TRAJECTORY_SCHEMA_NAME = "foxglove.FrameTransforms"
 WORLD_FRAME = "world"
@@ -23,8 +26,8 @@ WORLD_FRAME = "world"
 RUN_METADATA = "whyfail.run"  # params, package version, git commit, pybullet version
 CHUNK_METADATA = "whyfail.chunk"  # chunk index and the trial ids it holds
 # Trials in one file are laid end to end on the log-time axis, TRIAL_GAP_NS apart; each trial's
-# message carries its [t_start_ns, t_end_ns] and trajectory messages carry the trial's index in
-# the file as their MCAP `sequence`: that is the trial boundary.
+# message carries its [t_start_ns, t_end_ns] and its trajectory message carries the trial's
+# index in the file as its MCAP `sequence`: that is the trial boundary.
 TRIAL_GAP_NS = 1_000_000_000
 
 CHUNK_GLOB = "chunk-*.mcap"

@@ -44,6 +44,7 @@ _TF_ARROW = pa.schema(
             pa.list_(
                 pa.struct(
                     [
+                        ("timestamp", pa.struct([("sec", pa.int64()), ("nsec", pa.int64())])),
                         ("parent_frame_id", pa.string()),
                         ("child_frame_id", pa.string()),
                         ("translation", _VEC),
@@ -282,7 +283,13 @@ def trajectory_table(msgs: TopicMessages, trial_ids: list, t0_ns: list, where: s
     row_t0 = msg_t0[parents]
     keep = row_t0 >= 0
     ids = pa.array((trial_ids + [None] * (hi + 1 - len(trial_ids)))[lo : hi + 1], pa.string())
-    lt = np.asarray(msgs.log_time, dtype=np.int64)[parents]
+    # Each pose's time is its transform's timestamp: one message per trial holds every sample
+    # (this version); earlier files hold one message per sample, stamped with its log time.
+    stamp = flat.field("timestamp")
+    if stamp.null_count:
+        i = int(np.argmax(pc.is_null(stamp).to_numpy(zero_copy_only=False)))
+        raise RecordingError(f"{where}: a transform of trial index {int(seq[parents[i]])} has no timestamp")
+    lt = stamp.field("sec").to_numpy() * 1_000_000_000 + stamp.field("nsec").to_numpy()
     trans, rot = flat.field("translation"), flat.field("rotation")
     table = pa.Table.from_arrays(
         [

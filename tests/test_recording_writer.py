@@ -73,3 +73,75 @@ def test_flipped_byte_is_detected_not_read_as_data(tmp_path):
     path.write_bytes(bytes(data))
     with pytest.raises(RecordingError, match=str(path.name)):
         read_recording(path)
+
+
+class _PerSampleWriter(TrialWriter):
+    """The earlier layout: one FrameTransforms message per sample time, at that log time."""
+
+    def _write_trajectory(self, traj, start_ns, sequence):
+        import orjson
+
+        for i, t in enumerate(traj.t.tolist()):
+            ns = start_ns + int(round(t * 1e9))
+            stamp = {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
+            transforms = [
+                {"timestamp": stamp, "parent_frame_id": schema.WORLD_FRAME, "child_frame_id": body,
+                 "translation": dict(zip("xyz", traj.positions[b, i].tolist())),
+                 "rotation": dict(zip("xyzw", traj.quaternions[b, i].tolist()))}
+                for b, body in enumerate(traj.bodies)
+            ]
+            self._writer.add_message(channel_id=self._tf_channel, log_time=ns, publish_time=ns,
+                                     sequence=sequence, data=orjson.dumps({"transforms": transforms}))
+
+
+def test_one_trajectory_message_per_trial_each_pose_stamped_with_its_time(tmp_path):
+    path = tmp_path / "c.mcap"
+    trajs = [_traj(12, 0), None, _traj(7, 2)]
+    _write(path, [(_trial(k, k % 2 == 0), trajs[k]) for k in range(3)])
+    with open(path, "rb") as f:
+        msgs = [(c.topic, m) for _, c, m in make_reader(f).iter_messages(topics=[schema.TRAJECTORY_TOPIC])]
+    assert [m.sequence for _, m in msgs] == [0, 2]  # one message per trial with a trajectory
+    trials = read_recording(path).trials
+    for (_, m), k in zip(msgs, (0, 2)):
+        assert m.log_time == trials[k]["t_start_ns"]
+        tfs = json.loads(m.data)["transforms"]
+        assert len(tfs) == 2 * len(trajs[k])  # every sample, both bodies
+        stamps = [tr["timestamp"]["sec"] * 10**9 + tr["timestamp"]["nsec"] for tr in tfs]
+        expected = [trials[k]["t_start_ns"] + round(t * 1e9) for t in trajs[k].t for _ in range(2)]
+        assert stamps == expected
+        assert stamps[-1] == trials[k]["t_end_ns"]
+
+
+def test_earlier_per_sample_files_read_the_same(tmp_path):
+    import pyarrow.parquet as pq
+
+    from pipeline.cli import main
+
+    trials = [(_trial(k, k % 2 == 0), [_traj(12, 0), None, _traj(7, 2), _traj(1, 3)][k]) for k in range(4)]
+    spec = load_task("cube_stacking")
+    for name, cls in (("new", TrialWriter), ("old", _PerSampleWriter)):
+        (tmp_path / name).mkdir()
+        with open(tmp_path / name / "c.mcap", "wb") as f:
+            w = cls(f, spec, {"params": {"seed": 1}})
+            for trial, traj in trials:
+                w.write_trial(trial, traj)
+            w.finish()
+    new, old = (read_recording(tmp_path / n / "c.mcap") for n in ("new", "old"))
+    assert new.trials == old.trials and set(new.trajectories) == set(old.trajectories) == {"t0", "t2", "t3"}
+    for tid, a in new.trajectories.items():
+        b = old.trajectories[tid]
+        assert a.bodies == b.bodies == ("cube_down", "cube_up")
+        np.testing.assert_array_equal(a.t, b.t)
+        np.testing.assert_array_equal(a.positions, b.positions)
+        np.testing.assert_array_equal(a.quaternions, b.quaternions)
+    np.testing.assert_array_equal(new.trajectories["t2"].positions, trials[2][1].positions)
+    tables = {}
+    for n in ("new", "old"):
+        assert main(["tabulate", str(tmp_path / n), "--task", "cube_stacking", "--out", str(tmp_path / f"{n}_out")]) == 0
+        tables[n] = pq.read_table(tmp_path / f"{n}_out" / schema.TRAJECTORIES_FILE)
+    assert tables["new"].num_rows == 2 * (12 + 7 + 1)
+    assert tables["new"].equals(tables["old"])
+    import pyarrow.compute as pc
+
+    t2 = tables["new"].filter(pc.equal(tables["new"]["trial_id"], "t2"))
+    np.testing.assert_allclose(t2["t"].to_numpy()[::2], trials[2][1].t, atol=1e-9)

@@ -483,25 +483,37 @@ def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:
     return out
 
 
-def _trajectory(samples: list[tuple[int, dict]], t0: int) -> Trajectory:
-    bodies = tuple(tr["child_frame_id"] for tr in samples[0][1]["transforms"])
-    n = len(samples)
-    ts = np.array([(ns - t0) / 1e9 for ns, _ in samples])
-    pos = np.empty((len(bodies), n, 3))
-    quat = np.empty((len(bodies), n, 4))
-    for i, (_, s) in enumerate(samples):
-        for b, tr in enumerate(s["transforms"]):
+def _trajectory(messages: list[dict], t0: int) -> Trajectory:
+    """One trial's FrameTransforms messages -> its Trajectory, every pose placed by its
+    transform's own timestamp: files of this version hold one message with every sample,
+    earlier ones one message per sample time (stamped with its log time); both read alike."""
+    bodies: dict[str, int] = {}
+    at: dict[int, dict[int, tuple]] = {}
+    for msg in messages:
+        for tr in msg["transforms"]:
+            b = bodies.setdefault(tr["child_frame_id"], len(bodies))
+            s = tr["timestamp"]
             p, q = tr["translation"], tr["rotation"]
-            pos[b, i] = (p["x"], p["y"], p["z"])
-            quat[b, i] = (q["x"], q["y"], q["z"], q["w"])
-    return Trajectory(bodies=bodies, t=ts, positions=pos, quaternions=quat)
+            at.setdefault(s["sec"] * 1_000_000_000 + s["nsec"], {})[b] = (
+                p["x"], p["y"], p["z"], q["x"], q["y"], q["z"], q["w"],
+            )
+    times = sorted(at)
+    poses = np.full((len(bodies), len(times), 7), np.nan)
+    for i, ns in enumerate(times):
+        for b, pose in at[ns].items():
+            poses[b, i] = pose
+    ts = np.array([(ns - t0) / 1e9 for ns in times])
+    return Trajectory(
+        bodies=tuple(bodies), t=ts, positions=np.ascontiguousarray(poses[:, :, :3]),
+        quaternions=np.ascontiguousarray(poses[:, :, 3:]),
+    )
 
 
 def read_recording(path: str | Path, trajectories: bool = True) -> Recording:
     """Every trial (and, if asked, trajectory) of one MCAP file, CRCs validated."""
     path = Path(path)
     trials: list[dict[str, Any]] = []
-    samples: dict[int, list[tuple[int, dict]]] = {}
+    samples: dict[int, list[dict]] = {}
     metadata: dict[str, dict[str, str]] = {}
     topics = {schema.TRIAL_TOPIC} | ({schema.TRAJECTORY_TOPIC} if trajectories else set())
     seq_of: list[int] = []
@@ -518,14 +530,13 @@ def read_recording(path: str | Path, trajectories: bool = True) -> Recording:
                     seq_of.append(seq)
             tf = ch.topics.get(schema.TRAJECTORY_TOPIC)
             if tf:
-                for seq, lt, data in zip(tf.sequence, tf.log_time, tf.data):
-                    samples.setdefault(seq, []).append((lt, json.loads(data)))
+                for seq, data in zip(tf.sequence, tf.data):
+                    samples.setdefault(seq, []).append(json.loads(data))
     except (OSError, ValueError) as e:
         raise RecordingError(f"{path}: damaged or unreadable MCAP: {type(e).__name__}: {e}") from None
     trajs: dict[str, Trajectory] = {}
     for seq, trial in zip(seq_of, trials):
         s = samples.get(seq)
         if trial.get("has_trajectory") and s:
-            s.sort(key=lambda d: d[0])
             trajs[trial["trial_id"]] = _trajectory(s, trial["t_start_ns"])
     return Recording(path=path, metadata=metadata, trials=trials, trajectories=trajs)

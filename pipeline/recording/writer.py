@@ -14,10 +14,6 @@ from pipeline.tasks import TaskSpec
 from pipeline.trajectory import Trajectory
 
 
-def _stamp(ns: int) -> dict[str, int]:
-    return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
-
-
 def _meta(d: dict[str, Any]) -> dict[str, str]:
     return {str(k): v if isinstance(v, str) else json.dumps(v, sort_keys=True) for k, v in d.items()}
 
@@ -26,8 +22,9 @@ class TrialWriter:
     """Writes trials one after another into one MCAP stream.
 
     Trials are laid end to end on the log-time axis (schema.TRIAL_GAP_NS apart): the trial
-    message at the trial's start, then its trajectory samples with MCAP `sequence` = the
-    trial's index in this file.
+    message at the trial's start, then its trajectory as one FrameTransforms message at the
+    same log time (every sample's transforms, each with its sample time as its timestamp),
+    both with MCAP `sequence` = the trial's index in this file.
     """
 
     def __init__(
@@ -83,33 +80,38 @@ class TrialWriter:
         self._count += 1
 
     def _write_trajectory(self, traj: Trajectory, start_ns: int, sequence: int) -> None:
+        # One FrameTransforms message per trial at the trial's start: every sample's transforms,
+        # each stamped with its sample time (one MCAP message per sample cost ~24 us each in
+        # mcap's Python writer, ~10 a cube failure: most of the stage's overhead on cubes).
+        bodies = traj.bodies
         pos = traj.positions.tolist()
         quat = traj.quaternions.tolist()
+        world = schema.WORLD_FRAME
+        transforms = []
+        append = transforms.append
         for i, t in enumerate(traj.t.tolist()):
             ns = start_ns + int(round(t * 1e9))
-            stamp = _stamp(ns)
-            transforms = []
-            for b, body in enumerate(traj.bodies):
-                p = pos[b][i]
-                q = quat[b][i]
-                transforms.append(
+            stamp = {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
+            for b, body in enumerate(bodies):
+                px, py, pz = pos[b][i]
+                qx, qy, qz, qw = quat[b][i]
+                append(
                     {
                         "timestamp": stamp,
-                        "parent_frame_id": schema.WORLD_FRAME,
+                        "parent_frame_id": world,
                         "child_frame_id": body,
-                        "translation": {"x": p[0], "y": p[1], "z": p[2]},
-                        "rotation": {"x": q[0], "y": q[1], "z": q[2], "w": q[3]},
+                        "translation": {"x": px, "y": py, "z": pz},
+                        "rotation": {"x": qx, "y": qy, "z": qz, "w": qw},
                     }
                 )
-            self._writer.add_message(
-                channel_id=self._tf_channel,
-                log_time=ns,
-                publish_time=ns,
-                sequence=sequence,
-                # orjson: exact shortest float repr like json.dumps, ~8x faster (a cube trial's
-                # trajectory encoding was a third of its cost)
-                data=orjson.dumps({"transforms": transforms}),
-            )
+        self._writer.add_message(
+            channel_id=self._tf_channel,
+            log_time=start_ns,
+            publish_time=start_ns,
+            sequence=sequence,
+            # orjson: exact shortest float repr like json.dumps, ~8x faster
+            data=orjson.dumps({"transforms": transforms}),
+        )
 
     def add_metadata(self, name: str, data: dict[str, Any]) -> None:
         self._writer.add_metadata(name, _meta(data))
