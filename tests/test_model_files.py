@@ -123,3 +123,45 @@ def test_an_old_model_folder_is_refused_by_format_version(models, tmp_path):
     (old / "model.json").write_text(json.dumps(meta))
     with pytest.raises(ModelError, match="format_version 1, expected 2"):
         CausalModel.load(old)
+
+
+@pytest.mark.parametrize("task", ["cube_stacking", "sphere_dropping"])
+def test_the_pgmpy_free_xmlbif_reader_reads_what_pgmpy_reads(models, task):
+    import subprocess
+    import sys
+
+    from pipeline.causal import bn as bnlib
+
+    m, d = models[task]
+    states, tables, net = bnlib.load_xmlbif(d / NETWORK_FILE)
+    ref_states, ref_tables, _ = bnlib.load_xmlbif_pgmpy(d / NETWORK_FILE)
+    assert net is None and states == ref_states and set(tables) == set(ref_tables) == set(m.nodes)
+    for v, (parents, table) in tables.items():
+        assert parents == ref_tables[v][0] == list(m.cpt(v).parents)
+        np.testing.assert_array_equal(table, ref_tables[v][1])  # bit for bit
+        np.testing.assert_array_equal(table, m.cpt(v).table)
+    # A loaded model answers queries as before (its pgmpy network is built on first use), and
+    # loading it imports no pgmpy.
+    loaded = CausalModel.load(d)
+    assert "bn" not in loaded.__dict__
+    assert loaded.bn.get_cpds(m.outcome).get_values().shape[0] == len(m.states(m.outcome))
+    probe = f"import sys\nfrom pipeline.causal.model import CausalModel\nCausalModel.load({str(d)!r})\nprint('pgmpy' in sys.modules)"
+    r = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and r.stdout.strip() == "False", r.stderr
+
+
+def test_the_xmlbif_reader_names_the_file_and_variable_of_a_bad_table(models, tmp_path):
+    from pipeline.causal import bn as bnlib
+
+    _, d = models["cube_stacking"]
+    text = (d / NETWORK_FILE).read_text()
+    bad = tmp_path / NETWORK_FILE
+    first_table = text.index("<TABLE>") + len("<TABLE>")
+    bad.write_text(text[:first_table] + "0.5 " + text[first_table:])  # one number too many
+    with pytest.raises(ModelError, match=r"network\.bifxml: the table of '\w+' does not fit"):
+        bnlib.load_xmlbif(bad)
+    bad.write_text(text.replace("<DEFINITION>", "<DEFINITIO>", 1).replace("</DEFINITION>", "</DEFINITIO>", 1))
+    with pytest.raises(ModelError, match="no DEFINITION"):
+        bnlib.load_xmlbif(bad)
+    with pytest.raises(ModelError, match="not found"):
+        bnlib.load_xmlbif(tmp_path / "none.bifxml")

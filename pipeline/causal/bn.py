@@ -89,7 +89,49 @@ def save_bif(nodes: list[str], states: dict[str, list[str]], cpts: dict, path: s
 
 
 def load_xmlbif(path: str | Path) -> tuple[dict[str, list[str]], dict[str, tuple[list[str], np.ndarray]], object]:
-    """Read an XMLBIF network: (states per node, node -> (parents, table (r, *r_parents)), bn)."""
+    """Read an XMLBIF network: (states per node, node -> (parents, table (r, *r_parents)), None).
+
+    Parsed with the standard library, as pgmpy's reader reads it (states in OUTCOME order,
+    parents in GIVEN order, TABLE as one distribution of the node per parent configuration,
+    the last parent fastest; floats by `float`): the same states and tables (tested). The
+    third item is None: the model builds its pgmpy network from the tables when asked, so
+    loading a model imports no pgmpy (seconds of a stage's start-up)."""
+    import xml.etree.ElementTree as ET
+
+    try:
+        root = ET.parse(str(path)).getroot()
+    except FileNotFoundError:
+        raise ModelError(f"{path}: network file not found") from None
+    except (ET.ParseError, OSError) as e:
+        raise ModelError(f"{path}: not a readable XMLBIF network: {e}") from None
+    states: dict[str, list[str]] = {}
+    for var in root.iter("VARIABLE"):
+        name = (var.findtext("NAME") or "").strip()
+        outcomes = [(o.text or "").strip() for o in var.findall("OUTCOME")]
+        if not name or not outcomes or name in states:
+            raise ModelError(f"{path}: a VARIABLE without a name or states, or named twice ({name!r})")
+        states[name] = outcomes
+    tables: dict[str, tuple[list[str], np.ndarray]] = {}
+    for d in root.iter("DEFINITION"):
+        v = (d.findtext("FOR") or "").strip()
+        parents = [(g.text or "").strip() for g in d.findall("GIVEN")]
+        if v not in states or v in tables or any(q not in states for q in parents):
+            raise ModelError(f"{path}: DEFINITION of {v!r}: unknown or repeated variable (given {parents})")
+        try:
+            values = np.array([float(x) for x in (d.findtext("TABLE") or "").split()], dtype=np.float64)
+            table = values.reshape([len(states[q]) for q in parents] + [len(states[v])])
+        except ValueError as e:
+            raise ModelError(f"{path}: the table of {v!r} does not fit its variables: {e}") from None
+        tables[v] = (parents, np.ascontiguousarray(np.moveaxis(table, -1, 0)))
+    missing = sorted(set(states) - set(tables))
+    if missing:
+        raise ModelError(f"{path}: no DEFINITION (CPT) for {', '.join(missing)}")
+    return states, tables, None
+
+
+def load_xmlbif_pgmpy(path: str | Path) -> tuple[dict[str, list[str]], dict[str, tuple[list[str], np.ndarray]], object]:
+    """`load_xmlbif` through pgmpy's reader (the reference the tests compare against), with
+    pgmpy's network as the third item."""
     DiscreteBayesianNetwork, _ = _pgmpy()
     try:
         bn = DiscreteBayesianNetwork.load(str(path), filetype="xmlbif")

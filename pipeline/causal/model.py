@@ -392,7 +392,8 @@ class CausalModel:
             params=_read_json(d / PARAMS_FILE),
             adaptation={k: meta[k] for k in ADAPTATION_KEYS if k in meta},
         )
-        m.__dict__["bn"] = bn
+        if bn is not None:
+            m.__dict__["bn"] = bn
         return m
 
 
