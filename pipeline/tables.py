@@ -286,10 +286,12 @@ def trajectory_table(msgs: TopicMessages, trial_ids: list, t0_ns: list, where: s
     # Each pose's time is its transform's timestamp: one message per trial holds every sample
     # (this version); earlier files hold one message per sample, stamped with its log time.
     stamp = flat.field("timestamp")
-    if stamp.null_count:
-        i = int(np.argmax(pc.is_null(stamp).to_numpy(zero_copy_only=False)))
-        raise RecordingError(f"{where}: a transform of trial index {int(seq[parents[i]])} has no timestamp")
-    lt = stamp.field("sec").to_numpy() * 1_000_000_000 + stamp.field("nsec").to_numpy()
+    sec, nsec = stamp.field("sec"), stamp.field("nsec")
+    missing = pc.or_(pc.or_(pc.is_null(stamp), pc.is_null(sec)), pc.is_null(nsec))
+    if pc.any(missing).as_py():
+        i = int(np.argmax(missing.to_numpy(zero_copy_only=False)))
+        raise RecordingError(f"{where}: a transform of trial index {int(seq[parents[i]])} has no timestamp (sec, nsec)")
+    lt = sec.to_numpy() * 1_000_000_000 + nsec.to_numpy()
     trans, rot = flat.field("translation"), flat.field("rotation")
     table = pa.Table.from_arrays(
         [

@@ -145,3 +145,29 @@ def test_earlier_per_sample_files_read_the_same(tmp_path):
 
     t2 = tables["new"].filter(pc.equal(tables["new"]["trial_id"], "t2"))
     np.testing.assert_allclose(t2["t"].to_numpy()[::2], trials[2][1].t, atol=1e-9)
+
+
+def test_a_transform_without_timestamp_is_an_error_naming_the_file_and_trial(tmp_path, capsys):
+    from pipeline.cli import main
+
+    class _NoStamp(TrialWriter):
+        def _write_trajectory(self, traj, start_ns, sequence):
+            import orjson
+
+            tfs = [{"parent_frame_id": schema.WORLD_FRAME, "child_frame_id": b,
+                    "translation": {"x": 0.0, "y": 0.0, "z": 0.0}, "rotation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}
+                   for b in traj.bodies]
+            self._writer.add_message(channel_id=self._tf_channel, log_time=start_ns, publish_time=start_ns,
+                                     sequence=sequence, data=orjson.dumps({"transforms": tfs}))
+
+    (tmp_path / "rec").mkdir()
+    with open(tmp_path / "rec" / "c.mcap", "wb") as f:
+        w = _NoStamp(f, load_task("cube_stacking"), {"params": {}})
+        w.write_trial(_trial(0, True), None)
+        w.write_trial(_trial(1, False), _traj(3, 1))
+        w.finish()
+    assert main(["tabulate", str(tmp_path / "rec"), "--task", "cube_stacking", "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert "c.mcap" in err and "trial index 1" in err and "no timestamp" in err
+    out = tmp_path / "out"
+    assert not out.exists() or list(out.glob("*")) == []  # nothing half-written
