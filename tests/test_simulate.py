@@ -464,3 +464,49 @@ def test_ray_retries_are_simulate_retries(tmp_path, prov, monkeypatch):
                        executor="ray", workers=2, retries=0)
     killer.join(timeout=5)
     assert killed
+
+
+@pytest.mark.parametrize("task", ["cube_stacking", "sphere_dropping"])
+def test_poses_of_a_sample_are_reused_by_the_check_of_the_same_step(task, monkeypatch):
+    # The early-outcome check of a step with a trajectory sample reads the poses just sampled
+    # (World.memo) instead of asking pybullet again: the same trials, fewer queries.
+    import numpy as np
+
+    from pipeline.sim import Simulator
+    from pipeline.sim import bullet
+    from pipeline.simulate import make_plan
+    from pipeline.tasks import sample_values, trial_rng
+
+    plan = make_plan(task, 1)
+    calls = {"n": 0}
+    real = bullet.p.getBasePositionAndOrientation
+
+    def counted(*a, **kw):
+        calls["n"] += 1
+        return real(*a, **kw)
+
+    monkeypatch.setattr(bullet.p, "getBasePositionAndOrientation", counted)
+
+    def run(memo: bool):
+        sim = Simulator(plan.spec, plan.physics, record_hz=plan.record_hz)
+        if not memo:  # a World that never keeps poses
+            type(sim.world).memo = property(lambda self: None, lambda self, v: None)
+        calls["n"] = 0
+        try:
+            out = []
+            for k in range(12):
+                rng = trial_rng(plan.seed, k)
+                out.append(sim.run_trial(sample_values(plan.spec, rng), rng, record=True))
+            return out, calls["n"]
+        finally:
+            sim.close()
+            if not memo:
+                del type(sim.world).memo
+
+    with_memo, n_memo = run(True)
+    without, n_plain = run(False)
+    for a, b in zip(with_memo, without):
+        assert (a.outcome, a.steps, a.values) == (b.outcome, b.steps, b.values)
+        np.testing.assert_array_equal(a.trajectory.positions, b.trajectory.positions)
+        np.testing.assert_array_equal(a.trajectory.quaternions, b.trajectory.quaternions)
+    assert n_memo < n_plain

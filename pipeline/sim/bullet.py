@@ -99,6 +99,10 @@ class World:
         restitution_threshold: float = 0.2,
     ):
         self.client = p.connect(p.DIRECT)
+        # Poses already queried at the current step ({body: (position, quaternion)}), set by
+        # the simulator between a trajectory sample and the check of the same step, None
+        # otherwise: the scene's check reads them instead of asking pybullet again.
+        self.memo: dict | None = None
         self.time_step = time_step
         self.solver_iterations = solver_iterations
         self.gravity = gravity
@@ -222,9 +226,15 @@ class World:
 
     def pose(self, body: int) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:
         """(position, quaternion xyzw) of the body's centre of mass, world frame."""
+        memo = self.memo
+        if memo is not None and body in memo:
+            return memo[body]
         return p.getBasePositionAndOrientation(body, physicsClientId=self.client)
 
     def position(self, body: int) -> tuple[float, float, float]:
+        memo = self.memo
+        if memo is not None and body in memo:
+            return memo[body][0]
         return p.getBasePositionAndOrientation(body, physicsClientId=self.client)[0]
 
     def velocity(self, body: int) -> tuple[tuple[float, float, float], tuple[float, float, float]]:

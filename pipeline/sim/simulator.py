@@ -77,6 +77,7 @@ class Simulator:
         check_values(self.spec, values)
         ph, w, scene = self.physics, self.world, self.scene
         early_exit = self.early_exit
+        w.memo = None
         setup = scene.reset(values, rng)
         if len(setup.bodies) != len(self.spec.bodies):
             raise SpecError(
@@ -98,11 +99,15 @@ class Simulator:
         bodies = setup.bodies
         samples: list[tuple] = []
         times: list[int] = []
+        memo: dict = {}
 
         def sample() -> tuple:
+            # The poses stay in `memo` for the check of the same step (w.memo): the same
+            # numbers pybullet would return again, two queries fewer per sample.
             out: tuple = ()
+            memo.clear()
             for b in bodies:
-                position, orientation = pose(b)
+                position, orientation = memo[b] = pose(b)
                 out += position + orientation
             return out
 
@@ -125,8 +130,11 @@ class Simulator:
                 samples.append(sample())
                 k_sample += 1
                 next_sample = math.ceil(k_sample * per_sample - 1e-9)
+                if n % check_every == 0:
+                    w.memo = memo
             if n % check_every == 0:
                 early = scene.early_outcome() if early_exit else None
+                w.memo = None
                 if early is not None:
                     outcome = early
                     if multi and self._next_action(early):
