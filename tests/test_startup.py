@@ -123,3 +123,26 @@ def test_no_module_of_the_package_imports_pyplot():
     loaded = _modules_after("import importlib\n" + "".join(f"importlib.import_module({n!r})\n" for n in names))
     assert "matplotlib.figure" in loaded  # the plotting modules were imported
     assert "matplotlib.pyplot" not in loaded
+
+
+@pytest.mark.parametrize("module", CLI_MODULES)
+def test_names_imported_for_the_params_models_are_not_used_outside_them(module):
+    # `_models()` imports pydantic and the models' types on first use; a command that used one
+    # of those names elsewhere in the module would fail with a NameError when it runs.
+    import ast
+    import importlib.util
+
+    path = importlib.util.find_spec(f"pipeline.cli.{module}").origin
+    tree = ast.parse(open(path).read())
+    build = [n for n in tree.body if isinstance(n, ast.FunctionDef) and n.name == "_models"]
+    assert build, f"pipeline/cli/{module}.py defines no _models()"
+    local = {a.asname or a.name for n in ast.walk(build[0]) if isinstance(n, ast.ImportFrom) for a in n.names}
+    assert local  # pydantic or a params base class
+    used = set()
+    for node in tree.body:
+        if node is build[0]:
+            continue
+        # a function that imports the name itself is fine
+        own = {a.asname or a.name for n in ast.walk(node) if isinstance(n, (ast.Import, ast.ImportFrom)) for a in n.names}
+        used |= {(n.id, n.lineno) for n in ast.walk(node) if isinstance(n, ast.Name) and n.id in local - own}
+    assert not used, f"pipeline/cli/{module}.py uses names imported only inside _models(): {sorted(used)}"

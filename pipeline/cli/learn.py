@@ -69,6 +69,7 @@ def run(args: argparse.Namespace, params: Params) -> int:
     from pipeline.causal.cv import cross_validate, cv_metrics
     from pipeline.causal.data import check_columns, encode_table, parquet_source, trial_id_reader
     from pipeline.causal.model import CV_FILE, DAG_PNG_FILE, fit_encoded
+    from pipeline.causal.params import LearnParams
     from pipeline.causal.plot import write_dag_png
 
     path = Path(args.trials)
