@@ -100,6 +100,9 @@ def per_core(task: str, trials: int, rounds: int, prov, trajectories: str | None
         stage_s.append(s)
         bare_s.append(bare_round(plan, steps))
     stage, bare = trials / min(stage_s), trials / min(bare_s)
+    # Each round's stage and bare loop run back to back (the same load): their ratio, and the
+    # median over rounds, is steadier on a shared host than the best of each side.
+    paired = sorted(b / s for s, b in zip(stage_s, bare_s))
     return {
         "task": task,
         "trials": trials,
@@ -107,6 +110,8 @@ def per_core(task: str, trials: int, rounds: int, prov, trajectories: str | None
         "stage_per_s": stage,
         "bare_per_s": bare,
         "ratio": stage / bare,
+        "paired_ratios": [round(x, 3) for x in paired],
+        "median_paired_ratio": paired[len(paired) // 2] if len(paired) % 2 else (paired[len(paired) // 2 - 1] + paired[len(paired) // 2]) / 2,
         "stage_rounds_s": [round(x, 3) for x in stage_s],
         "bare_rounds_s": [round(x, 3) for x in bare_s],
     }
@@ -209,7 +214,8 @@ def main() -> None:
             continue
         r = per_core(task, n, args.rounds, prov, args.trajectories)
         print(f"{task:16} {n:7d} {r['mean_steps']:6.0f} {r['stage_per_s']:8.0f} {r['bare_per_s']:8.0f} "
-              f"{r['ratio']:6.2f}   rounds stage {r['stage_rounds_s']} s, bare {r['bare_rounds_s']} s")
+              f"{r['ratio']:6.2f}   rounds stage {r['stage_rounds_s']} s, bare {r['bare_rounds_s']} s; "
+              f"per-round ratios {r['paired_ratios']}, median {r['median_paired_ratio']:.2f}")
 
     if args.tower > 0:
         r = tower_per_core(args.tower, args.rounds, prov)
