@@ -81,8 +81,8 @@ class TrialWriter:
 
     def _write_trajectory(self, traj: Trajectory, start_ns: int, sequence: int) -> None:
         # One FrameTransforms message per trial at the trial's start: every sample's transforms,
-        # each stamped with its sample time (one MCAP message per sample cost ~24 us each in
-        # mcap's Python writer, ~10 a cube failure: most of the stage's overhead on cubes).
+        # each stamped with its sample time (earlier files: one message per sample, ~10 a cube
+        # failure; readers place poses by timestamp, so both layouts read alike).
         bodies = traj.bodies
         pos = traj.positions.tolist()
         quat = traj.quaternions.tolist()
