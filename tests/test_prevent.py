@@ -193,16 +193,20 @@ def test_a_multi_action_task_is_advised_action_by_action_with_the_measured_histo
     assert any(a.changed for _, _, a in adv.calls[::2]) and any(a.changed for _, _, a in adv.calls[1::2])
 
 
-def test_cli_prevent_is_the_same_whatever_the_workers(cube_model_dir, tmp_path, capsys):
+def test_cli_prevent_is_the_same_whatever_the_workers(cube_model_dir, tmp_path, capsys, monkeypatch):
     from pipeline.cli import main
+    from pipeline.cli import prevent as cli_prevent
 
     params = tmp_path / "params.yaml"
     params.write_text("prevent:\n  episodes: {cube_stacking: 15}\n  resamples: 50\nadvise:\n  min_support: 5\n")
     outs = []
-    for w in (1, 2):
-        out = tmp_path / f"w{w}.json"
+    # One process, whole jobs; two workers (parts of 250: one a job); one process, parts of
+    # 4 episodes (the last part short): the parts join to the same episodes in the same order.
+    for w, part in ((1, 1000), (2, 250), (1, 4)):
+        monkeypatch.setattr(cli_prevent, "PART_EPISODES", part)
+        out = tmp_path / f"w{w}-{part}.json"
         assert main(["prevent", str(cube_model_dir), "--out", str(out), "--params", str(params), "--workers", str(w)]) == 0
         outs.append(out.read_bytes())
-    assert outs[0] == outs[1]
+    assert outs[0] == outs[1] == outs[2]
     got = json.loads(outs[0])["cube_stacking"]
     assert set(got) == {"advisor", "seed", "default", "reality-gap"}

@@ -273,6 +273,20 @@ def test_cli_deterministic(cube_case):
         assert (cube_case / "again" / name).read_bytes() == (cube_case / "again2" / name).read_bytes()
 
 
+def test_cli_the_same_whatever_the_workers(cube_case, capsys):
+    # Two jobs (the pair twice): in one process, and on two worker processes (spawned).
+    pair = [str(cube_case / "model"), str(cube_case / "trials.parquet")]
+    outs = []
+    for w in (1, 2):
+        out = cube_case / f"workers{w}"
+        assert main(["sim2real", "--params", str(cube_case / "params.yaml"), *pair, *pair, "--out", str(out),
+                     "--workers", str(w)]) == 0
+        outs.append({name: (out / name).read_bytes() for name in ("sim2real.json", "sim2real_cube_stacking.csv")})
+        printed = capsys.readouterr().out
+        assert printed.count("cube_stacking tiago: sim2real accuracy") == 2
+    assert outs[0] == outs[1]
+
+
 def test_cli_table_reference_equals_model_in_sample(cube_case):
     # With every parent given, the MLE model's P is the frequency of the table's simulated
     # trials in those intervals: the in-sample reference agrees exactly.

@@ -17,6 +17,7 @@ from pipeline.cli import lazy_models
 from pipeline.tasks import task_defaults
 
 HELP = "failures prevented by the advisor: plans vs advised plans, same random numbers, per physics profile"
+PART_EPISODES = 250
 log = logging.getLogger("whyfail.prevent")
 
 METRICS_FILE = "metrics/prevention.json"
@@ -106,16 +107,28 @@ def run(args: argparse.Namespace, params: Params) -> int:
         for profile in params.profiles:
             resolve_profile(profile, spec.name)  # unknown profile: an error now
             jobs.append((str(model_dir(place)), spec.name, profile, n))
-    workers = min(len(jobs), args.workers or os.cpu_count() or 1)
+    # Each job's episodes run in parts of at most PART_EPISODES (episode k's randomness is its
+    # own, so the parts join to the same episodes whatever the split and the worker count):
+    # the parts of the long jobs keep every worker busy to the end.
+    parts = [(i, model, task, profile, lo, min(lo + PART_EPISODES, n))
+             for i, (model, task, profile, n) in enumerate(jobs) for lo in range(0, n, PART_EPISODES)]
+    workers = min(len(parts), args.workers or os.cpu_count() or 1)
     t0 = time.perf_counter()
     if workers <= 1:
-        results = [_job(j, adv_params, params) for j in jobs]
+        done = [_part(p, adv_params, params.seed) for p in parts]
     else:
         import concurrent.futures as cf
         import multiprocessing as mp
 
         with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-            results = list(pool.map(_job, jobs, [adv_params] * len(jobs), [params] * len(jobs)))
+            done = list(pool.map(_part, parts, [adv_params] * len(parts), [params.seed] * len(parts)))
+    episodes: list[list] = [[] for _ in jobs]
+    for (i, *_), eps in zip(parts, done):
+        episodes[i].extend(eps)
+    from pipeline.prevent import prevention_metrics
+
+    results = [prevention_metrics(eps, params.thin_support, params.resamples, params.bootstrap_seed, params.level)
+               for eps in episodes]
     for (_, task, profile, n), fig in zip(jobs, results):
         metrics[task][profile] = fig
         lo, hi = fig["error_reduction_interval"]
@@ -125,22 +138,21 @@ def run(args: argparse.Namespace, params: Params) -> int:
             task, profile, n, fig["failures_planned"], fig["failures_advised"], _pct(fig["error_reduction"]),
             _pct(lo), _pct(hi), 100 * (fig["changed_share"] or 0), 100 * (fig["success_rate_left_alone"] or 0),
         )
-    log.info("%d jobs on %d worker(s) in %.1f s", len(jobs), workers, time.perf_counter() - t0)
+    log.info("%d jobs in %d parts on %d worker(s) in %.1f s", len(jobs), len(parts), workers, time.perf_counter() - t0)
     path = Path(args.out)
     write_text(path, json.dumps(_merge(path, metrics), indent=2, sort_keys=True) + "\n")
     return 0
 
 
-def _job(job: tuple[str, str, str, int], adv_params, params: Params) -> dict[str, Any]:
-    """One (model folder, task, profile, episodes) job: its figures (runs in a worker)."""
+def _part(part: tuple[int, str, str, str, int, int], adv_params, seed: int) -> list:
+    """Episodes lo..hi-1 of one (model folder, task, profile) job (runs in a worker)."""
     from pipeline.cli.predict import make_advisor
-    from pipeline.prevent import prevention_metrics, run_episodes
+    from pipeline.prevent import run_episodes
     from pipeline.sim import resolve_profile
 
-    model, task, profile, n = job
+    _, model, task, profile, lo, hi = part
     advisor = make_advisor(model, adv_params)
-    episodes = run_episodes(advisor.spec_, advisor, resolve_profile(profile, task), range(n), params.seed)
-    return prevention_metrics(episodes, params.thin_support, params.resamples, params.bootstrap_seed, params.level)
+    return run_episodes(advisor.spec_, advisor, resolve_profile(profile, task), range(lo, hi), seed)
 
 
 def _pct(x: float | None) -> str:

@@ -71,6 +71,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--out", required=True, type=Path, help="metrics folder: sim2real.json, sim2real_<task>.csv")
     parser.add_argument("--plots", type=Path, help="write the PNG figures into this folder")
+    parser.add_argument("--workers", type=int, default=0,
+                        help="processes, one task each (0 = all cores; the results are the same whatever the number)")
 
 
 def axes_of(params: Params, spec) -> tuple[str, str]:
@@ -151,11 +153,14 @@ def _run_trial_for(spec, profile: str):
 
 
 def run(args: argparse.Namespace, params: Params) -> int:
+    import os
+
     from pipeline import sim2real
-    from pipeline.causal.model import CausalModel
 
     if len(args.inputs) % 2:
         raise ParamsError(f"inputs must be pairs of MODEL_DIR TRIALS; got {len(args.inputs)} paths: {args.inputs}")
+    if args.workers < 0:
+        raise ParamsError(f"--workers {args.workers}: must be 0 (all cores) or more")
     pairs = [(Path(a), Path(b)) for a, b in zip(args.inputs[::2], args.inputs[1::2])]
     metrics: dict = {
         "definition": sim2real.DEFINITIONS,
@@ -164,97 +169,117 @@ def run(args: argparse.Namespace, params: Params) -> int:
         "seed": params.seed,
         "tasks": {},
     }
-    results = []
-    adapted_scores: list = []
     adapt_params = _adapt_params(args)
-    for model_dir, trials_path in pairs:
-        model = CausalModel.load(model_dir)
-        task = model.spec.name
-        trials = _read_trials(trials_path, task)
-        real = trials[trials["source"] == "real"]
-        if real.empty:
-            msg = f"{trials_path}: no real trials of {task}; sim2real skipped for this task"
-            print(f"whyfail sim2real: {msg}")
-            metrics["tasks"][task] = {"skipped": msg}
-            continue
-        point_vars = params.point_variables.get(task) or sim2real.default_point_variables(model.spec, real)
-        missing = [v for v in point_vars if v not in trials]
-        if missing:
-            raise TableError(f"{trials_path}: no column {missing} (point variables of {task}, params sim2real.point_variables)")
-        run_trial, close, scene_module = (None, lambda: None, None)
-        if params.sim_reference == "resimulate":
-            run_trial, close, scene_module = _run_trial_for(model.spec, params.sim_profile)
-        try:
-            result = sim2real.evaluate_task(
-                model, trials, point_vars, params.seed, params.resamples, params.level,
-                params.sim_reference, run_trial, params.sim_trials_per_point, scene_module,
-            )
-        finally:
-            close()
-        scores = None
-        if model.adaptation:
-            _flag_in_sample(model, real, result)
-        elif params.adapted:
-            scores = sim2real.evaluate_adapted(
-                model, trials, result.points, point_vars, adapt_params.settings(), params.seed, params.resamples,
-                params.level, params.split_trials, params.curve_repeats,
-            )
-            result.summary["adapted"] = scores.summary
-            adapted_scores.append(scores)
-            for robot, e in scores.summary.items():
-                lo = e.get("leave_one_point_out")
-                if lo:
-                    print(f"{task} {robot}: adapted, leave one point out {lo['value']:.3f} [{lo['ci_low']:.3f}, "
-                          f"{lo['ci_high']:.3f}] (simulation only {lo['sim_only']:.3f}, noise ceiling {lo['noise_ceiling']:.3f})")
-                sp = e.get("split_by_iteration")
-                if sp:
-                    print(f"{task} {robot}: adapted, split by iteration (first {params.split_trials} adapt) "
-                          f"{sp['value']:.3f} [{sp['ci_low']:.3f}, {sp['ci_high']:.3f}] (simulation only "
-                          f"{sp['sim_only']['value']:.3f} on the same trials)")
-        for w in result.warnings:
-            log.warning(w)
-        entry = dict(result.summary)
-        entry["point_variables"] = point_vars
-        entry["warnings"] = result.warnings
-        metrics["tasks"][task] = entry
-        results.append((model, result))
-        for robot, fig in result.summary["accuracy"].items():
-            print(f"{task} {robot}: sim2real accuracy {fig['value']:.3f} "
-                  f"[{fig['ci_low']:.3f}, {fig['ci_high']:.3f}] over {fig['points']} points, {fig['trials']} trials")
-        for pair, fig in result.summary["correspondence"].items():
-            print(f"{task} {pair}: correspondence {fig['value']:.3f} [{fig['ci_low']:.3f}, {fig['ci_high']:.3f}] "
-                  f"over {fig['points']} shared points")
-        if "model_vs_sim" in result.summary:
-            fig = result.summary["model_vs_sim"]
-            what = "fresh simulated" if params.sim_reference == "resimulate" else "the table's simulated"
-            print(f"{task}: model vs {what} trials at the points {fig['value']:.3f} "
-                  f"[{fig['ci_low']:.3f}, {fig['ci_high']:.3f}]")
-    # Figures first: should one fail, no metrics file claims a finished run.
     if args.plots is not None:
-        from pipeline.plots import write_task_figures
-
         args.plots.mkdir(parents=True, exist_ok=True)
-        for model, result in results:
-            panels = params.cpt_panels.get(result.task)
-            for path in write_task_figures(model, result, args.plots, axes_of(params, model.spec), panels):
-                print(f"wrote {path}")
-        from pipeline.plots import plot_learning_curve
+    # One task a job: its evaluation and its figures (every figure before any metrics file,
+    # so that no metrics claim a finished run should a figure fail). Each task's numbers
+    # come from its own seeded streams, so they are the same whatever the worker count.
+    jobs = [(m, t, params, adapt_params, args.plots) for m, t in pairs]
+    workers = min(len(jobs), args.workers or os.cpu_count() or 1)
+    if workers <= 1:
+        done = [_task(*j) for j in jobs]
+    else:
+        import concurrent.futures as cf
+        import multiprocessing as mp
 
-        for sc in adapted_scores:
-            if len(sc.curve):
-                print(f"wrote {plot_learning_curve(sc.curve, sc.task, args.plots / CURVE_PNG.format(task=sc.task))}")
+        with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+            done = list(pool.map(_task, *zip(*jobs)))
     args.out.mkdir(parents=True, exist_ok=True)
-    lopo = {sc.task: sc.lopo for sc in adapted_scores}
-    for model, result in results:
-        frame = sim2real.points_csv_frame(result)
-        if result.task in lopo:
-            frame = frame.merge(lopo[result.task].rename(columns={"p_adapted": "p_adapted_lopo"}),
-                                on=["task", "robot", "point"], how="left")
-        with atomic_path(args.out / f"sim2real_{result.task}.csv", suffix=".csv") as tmp:
-            frame.to_csv(tmp, index=False, float_format="%.6g")
-    for sc in adapted_scores:
-        with atomic_path(args.out / CURVE_CSV.format(task=sc.task), suffix=".csv") as tmp:
-            sc.curve.to_csv(tmp, index=False, float_format="%.6g")
+    for d in done:
+        for line in d["lines"]:
+            print(line)
+        for w in d["warnings"]:
+            log.warning(w)
+        metrics["tasks"][d["task"]] = d["entry"]
+        if d["frame"] is not None:
+            with atomic_path(args.out / f"sim2real_{d['task']}.csv", suffix=".csv") as tmp:
+                d["frame"].to_csv(tmp, index=False, float_format="%.6g")
+        if d["curve"] is not None:
+            with atomic_path(args.out / CURVE_CSV.format(task=d["task"]), suffix=".csv") as tmp:
+                d["curve"].to_csv(tmp, index=False, float_format="%.6g")
     write_text(args.out / METRICS_FILE, json.dumps(metrics, indent=2, sort_keys=False) + "\n")
     print(f"wrote {args.out / METRICS_FILE}")
     return 0
+
+
+def _task(model_dir: Path, trials_path: Path, params: Params, adapt_params, plots: Path | None) -> dict:
+    """One task's sim2real (runs in a worker): its metrics entry, the lines to print, its
+    warnings, its points and learning-curve tables; its figures written into `plots`."""
+    from pipeline import sim2real
+    from pipeline.causal.model import CausalModel
+
+    model = CausalModel.load(model_dir)
+    task = model.spec.name
+    trials = _read_trials(trials_path, task)
+    real = trials[trials["source"] == "real"]
+    out = {"task": task, "lines": [], "warnings": [], "frame": None, "curve": None}
+    lines = out["lines"]
+    if real.empty:
+        msg = f"{trials_path}: no real trials of {task}; sim2real skipped for this task"
+        lines.append(f"whyfail sim2real: {msg}")
+        out["entry"] = {"skipped": msg}
+        return out
+    point_vars = params.point_variables.get(task) or sim2real.default_point_variables(model.spec, real)
+    missing = [v for v in point_vars if v not in trials]
+    if missing:
+        raise TableError(f"{trials_path}: no column {missing} (point variables of {task}, params sim2real.point_variables)")
+    run_trial, close, scene_module = (None, lambda: None, None)
+    if params.sim_reference == "resimulate":
+        run_trial, close, scene_module = _run_trial_for(model.spec, params.sim_profile)
+    try:
+        result = sim2real.evaluate_task(
+            model, trials, point_vars, params.seed, params.resamples, params.level,
+            params.sim_reference, run_trial, params.sim_trials_per_point, scene_module,
+        )
+    finally:
+        close()
+    scores = None
+    if model.adaptation:
+        _flag_in_sample(model, real, result)
+    elif params.adapted:
+        scores = sim2real.evaluate_adapted(
+            model, trials, result.points, point_vars, adapt_params.settings(), params.seed, params.resamples,
+            params.level, params.split_trials, params.curve_repeats,
+        )
+        result.summary["adapted"] = scores.summary
+        for robot, e in scores.summary.items():
+            lo = e.get("leave_one_point_out")
+            if lo:
+                lines.append(f"{task} {robot}: adapted, leave one point out {lo['value']:.3f} [{lo['ci_low']:.3f}, "
+                             f"{lo['ci_high']:.3f}] (simulation only {lo['sim_only']:.3f}, noise ceiling {lo['noise_ceiling']:.3f})")
+            sp = e.get("split_by_iteration")
+            if sp:
+                lines.append(f"{task} {robot}: adapted, split by iteration (first {params.split_trials} adapt) "
+                             f"{sp['value']:.3f} [{sp['ci_low']:.3f}, {sp['ci_high']:.3f}] (simulation only "
+                             f"{sp['sim_only']['value']:.3f} on the same trials)")
+    out["warnings"] = list(result.warnings)
+    entry = dict(result.summary)
+    entry["point_variables"] = point_vars
+    entry["warnings"] = result.warnings
+    out["entry"] = entry
+    for robot, fig in result.summary["accuracy"].items():
+        lines.append(f"{task} {robot}: sim2real accuracy {fig['value']:.3f} "
+                     f"[{fig['ci_low']:.3f}, {fig['ci_high']:.3f}] over {fig['points']} points, {fig['trials']} trials")
+    for pair, fig in result.summary["correspondence"].items():
+        lines.append(f"{task} {pair}: correspondence {fig['value']:.3f} [{fig['ci_low']:.3f}, {fig['ci_high']:.3f}] "
+                     f"over {fig['points']} shared points")
+    if "model_vs_sim" in result.summary:
+        fig = result.summary["model_vs_sim"]
+        what = "fresh simulated" if params.sim_reference == "resimulate" else "the table's simulated"
+        lines.append(f"{task}: model vs {what} trials at the points {fig['value']:.3f} "
+                     f"[{fig['ci_low']:.3f}, {fig['ci_high']:.3f}]")
+    if plots is not None:
+        from pipeline.plots import plot_learning_curve, write_task_figures
+
+        for path in write_task_figures(model, result, plots, axes_of(params, model.spec), params.cpt_panels.get(task)):
+            lines.append(f"wrote {path}")
+        if scores is not None and len(scores.curve):
+            lines.append(f"wrote {plot_learning_curve(scores.curve, task, plots / CURVE_PNG.format(task=task))}")
+    frame = sim2real.points_csv_frame(result)
+    if scores is not None:
+        frame = frame.merge(scores.lopo.rename(columns={"p_adapted": "p_adapted_lopo"}),
+                            on=["task", "robot", "point"], how="left")
+        out["curve"] = scores.curve
+    out["frame"] = frame
+    return out
