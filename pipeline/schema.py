@@ -190,3 +190,17 @@ RERUN_APP_ID = "whyfail"
 RERUN_TIMELINE = "sim_time"
 RERUN_WORLD = "world"
 RERUN_TRIALS = "trials"  # trials/<trial_id>/...
+
+
+def read_model_json(path):
+    """One JSON file of a model folder; a ModelError naming it if it is missing or not JSON."""
+    import json
+
+    from pipeline.errors import ModelError
+
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ModelError(f"{path}: missing from the model folder") from None
+    except json.JSONDecodeError as e:
+        raise ModelError(f"{path}: not valid JSON: {e}") from None

@@ -208,39 +208,30 @@ def pb_encode(fields: list[tuple[int, object]]) -> bytes:
     return bytes(out)
 
 
+def _varint(data: bytes, p: int) -> tuple[int, int]:
+    """The varint at `data[p:]` and the position after it."""
+    v = s = 0
+    while True:
+        c = data[p]
+        p += 1
+        v |= (c & 0x7F) << s
+        s += 7
+        if c < 0x80:
+            return v, p
+
+
 def pb_fields(data: bytes) -> list[tuple[int, object]]:
     """The (field number, raw value) pairs of protobuf wire bytes (varints as int, fixed
     widths as bytes, length-delimited as bytes)."""
     out, p = [], 0
     while p < len(data):
-        tag = s = 0
-        while True:
-            c = data[p]
-            p += 1
-            tag |= (c & 0x7F) << s
-            s += 7
-            if c < 0x80:
-                break
+        tag, p = _varint(data, p)
         num, wire = tag >> 3, tag & 7
         if wire == 0:
-            v = s = 0
-            while True:
-                c = data[p]
-                p += 1
-                v |= (c & 0x7F) << s
-                s += 7
-                if c < 0x80:
-                    break
+            v, p = _varint(data, p)
             out.append((num, v))
         elif wire == 2:
-            n = s = 0
-            while True:
-                c = data[p]
-                p += 1
-                n |= (c & 0x7F) << s
-                s += 7
-                if c < 0x80:
-                    break
+            n, p = _varint(data, p)
             out.append((num, data[p:p + n]))
             p += n
         elif wire in (1, 5):

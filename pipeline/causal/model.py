@@ -383,7 +383,7 @@ class CausalModel:
     def load(cls, directory: str | Path, spec: TaskSpec | None = None) -> "CausalModel":
         """Read a model saved by `save`. `spec` defaults to the shipped task named in model.json."""
         d = Path(directory)
-        meta = _read_json(d / MODEL_FILE)
+        meta = schema.read_model_json(d / MODEL_FILE)
         if meta.get("format_version") != FORMAT_VERSION:
             raise ModelError(f"{d / MODEL_FILE}: format_version {meta.get('format_version')!r}, expected {FORMAT_VERSION}")
         spec = spec or load_task(meta["task"])
@@ -393,7 +393,7 @@ class CausalModel:
         nodes = list(meta["nodes"])
         if set(states) != set(nodes):
             raise ModelError(f"{d / NETWORK_FILE}: nodes {sorted(states)} differ from model.json {sorted(nodes)}")
-        support = _read_json(d / SUPPORT_FILE)
+        support = schema.read_model_json(d / SUPPORT_FILE)
         cpts = {}
         for v in nodes:
             parents, table = tables[v]
@@ -408,7 +408,7 @@ class CausalModel:
                 table=table,
                 support=np.asarray(s["support"], dtype=np.int64).reshape(s["shape"]),
             )
-        intervals = {v: Intervals.from_json(raw) for v, raw in _read_json(d / INTERVALS_FILE).items()}
+        intervals = {v: Intervals.from_json(raw) for v, raw in schema.read_model_json(d / INTERVALS_FILE).items()}
         arc_origin = {(a["from"], a["to"]): a["origin"] for a in meta["arcs"]}
         m = cls(
             spec=spec,
@@ -418,7 +418,7 @@ class CausalModel:
             cpts=cpts,
             arc_origin=arc_origin,
             training=meta.get("training", {}),
-            params=_read_json(d / PARAMS_FILE),
+            params=schema.read_model_json(d / PARAMS_FILE),
             adaptation={k: meta[k] for k in ADAPTATION_KEYS if k in meta},
         )
         if bn is not None:
@@ -428,15 +428,6 @@ class CausalModel:
 
 def _dump(path: Path, obj) -> None:
     path.write_text(json.dumps(obj, indent=2, allow_nan=False) + "\n")
-
-
-def _read_json(path: Path):
-    try:
-        return json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ModelError(f"{path}: missing from the model folder") from None
-    except json.JSONDecodeError as e:
-        raise ModelError(f"{path}: not valid JSON: {e}") from None
 
 
 # --- learning -----------------------------------------------------------------------------

@@ -10,7 +10,6 @@ of network.bifxml).
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import signal
 import sys
@@ -21,7 +20,7 @@ from typing import Any, Literal
 from pipeline.atomic import atomic_path
 from pipeline.cli import lazy_models
 from pipeline.errors import ModelError, ParamsError, TableError
-from pipeline.schema import MODEL_FORMAT_VERSION, NETWORK_FILE, TRAJECTORIES_FILE, TRIALS_FILE
+from pipeline.schema import MODEL_FORMAT_VERSION, NETWORK_FILE, TRAJECTORIES_FILE, TRIALS_FILE, read_model_json
 
 HELP = "review failures in the rerun viewer: trajectories, explanations, search trees (.rrd, web viewer)"
 log = logging.getLogger("whyfail.review")
@@ -175,15 +174,6 @@ def read_records(path: Path, task: str, ids: list[str] | None = None, select_onl
     return records if ids is None or select_only else [r for r in records if str(r["trial_id"]) in set(ids)]
 
 
-def _json(path: Path):
-    try:
-        return json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ModelError(f"{path}: missing from the model folder") from None
-    except json.JSONDecodeError as e:
-        raise ModelError(f"{path}: not valid JSON: {e}") from None
-
-
 def outcome_table_xmlbif(path: Path, outcome: str):
     """(parents, table of shape (states of the outcome, *states of the parents)) of `outcome`'s
     CPT in an XMLBIF file (the XMLBIF order: one distribution of the outcome per parent
@@ -223,11 +213,11 @@ def read_review_model(directory) -> tuple[Any, dict[str, Any], Any]:
     from pipeline.tasks import load_task
 
     d = Path(directory)
-    meta = _json(d / "model.json")
+    meta = read_model_json(d / "model.json")
     if meta.get("format_version") != MODEL_FORMAT_VERSION:
         raise ModelError(f"{d / 'model.json'}: format_version {meta.get('format_version')!r}, expected {MODEL_FORMAT_VERSION}")
     spec = load_task(meta["task"])
-    intervals = {v: Intervals.from_json(raw) for v, raw in _json(d / "intervals.json").items()}
+    intervals = {v: Intervals.from_json(raw) for v, raw in read_model_json(d / "intervals.json").items()}
     outcome = spec.outcome.name
     parents, table, states = outcome_table_xmlbif(d / NETWORK_FILE, outcome)
     names = [str(s) for s in meta["states"][outcome]]
@@ -236,7 +226,7 @@ def read_review_model(directory) -> tuple[Any, dict[str, Any], Any]:
     goal = [names.index(str(g)) for g in spec.outcome.goal if str(g) in names]
     p_goal = table[goal].sum(axis=0)
     pstates = tuple(tuple(str(s) for s in meta["states"][p]) for p in parents)
-    sup = _json(d / "support.json").get(outcome) or {}
+    sup = read_model_json(d / "support.json").get(outcome) or {}
     support = None
     if sup.get("parents") == parents:
         support = np.asarray(sup["support"], dtype=np.int64).reshape(sup["shape"])
