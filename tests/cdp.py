@@ -208,7 +208,7 @@ def pb_encode(fields: list[tuple[int, object]]) -> bytes:
     return bytes(out)
 
 
-def _varint(data: bytes, p: int) -> tuple[int, int]:
+def _read_varint(data: bytes, p: int) -> tuple[int, int]:
     """The varint at `data[p:]` and the position after it."""
     v = s = 0
     while True:
@@ -225,13 +225,13 @@ def pb_fields(data: bytes) -> list[tuple[int, object]]:
     widths as bytes, length-delimited as bytes)."""
     out, p = [], 0
     while p < len(data):
-        tag, p = _varint(data, p)
+        tag, p = _read_varint(data, p)
         num, wire = tag >> 3, tag & 7
         if wire == 0:
-            v, p = _varint(data, p)
+            v, p = _read_varint(data, p)
             out.append((num, v))
         elif wire == 2:
-            n, p = _varint(data, p)
+            n, p = _read_varint(data, p)
             out.append((num, data[p:p + n]))
             p += n
         elif wire in (1, 5):

@@ -26,7 +26,7 @@ from pipeline.causal.discretize import make_intervals  # noqa: E402
 from pipeline.cli import main as whyfail  # noqa: E402
 from pipeline.tasks import load_task  # noqa: E402
 from rerun import escape_entity_path_part as rr_escape  # noqa: E402
-from cdp import one  # noqa: E402 (tests/cdp.py)
+from cdp import one, pb_encode, pb_fields  # noqa: E402 (tests/cdp.py)
 
 CUBE = load_task("cube_stacking")
 SPHERE = load_task("sphere_dropping")
@@ -1013,3 +1013,15 @@ def test_review_in_headless_chromium(cube_data, cube_model, cube_explained, tmp_
             except subprocess.TimeoutExpired:
                 os.killpg(proc.pid, signal.SIGKILL)
                 proc.wait()
+
+
+def test_devtools_client_protobuf_round_trip():
+    # The browser test's Viewer Control messages: multi-byte varints (300 = 0xAC 0x02), a
+    # string, a nested message, a long field, read back field for field.
+    long = "x" * 200
+    wire = pb_encode([(1, 300), (2, "hi"), (3, [(1, True), (2, "tab")]), (15, long)])
+    assert wire[:3] == bytes([0x08, 0xAC, 0x02])
+    got = pb_fields(wire)
+    assert got == [(1, 300), (2, b"hi"), (3, pb_encode([(1, True), (2, "tab")])), (15, long.encode())]
+    assert pb_fields(got[2][1]) == [(1, 1), (2, b"tab")]
+
