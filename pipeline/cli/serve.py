@@ -29,7 +29,6 @@ DEFAULT_PORT = 8765
 def _models() -> dict[str, type]:
     """The params models of `whyfail serve`, built on first use: `whyfail serve --help`
     imports no pydantic (the module `__getattr__` below)."""
-    from pydantic import Field
     from pipeline.cli.predict import Params as AdviseParams
 
     class Params(AdviseParams):
