@@ -346,7 +346,8 @@ def simulate_chunk(plan: RunPlan, index: int, provenance: dict[str, str]) -> Chu
     for k in order:
         rng, values = draws.pop(k)
         record = _records(plan, k)
-        res = sim.run_trial(values, rng, record=record)
+        # the values come from the task's own sampler: no need to check them again
+        res = sim.run_trial(values, rng, record=record, check=False)
         ok = bool(res.outcome) in goal
         keep = record and not (plan.trajectories == "failures" and ok)
         results[k] = (res, keep)
@@ -355,7 +356,7 @@ def simulate_chunk(plan: RunPlan, index: int, provenance: dict[str, str]) -> Chu
         steps += int(res.steps)
     for k in ks:
         res, keep = results.pop(k)
-        writer.write_trial(trial_message(plan, spec, k, res), res.trajectory if keep else None)
+        writer.write_trial(trial_message(plan, spec, k, res), res.poses if keep else None)
     writer.add_metadata(
         schema.CHUNK_METADATA,
         {

@@ -33,3 +33,36 @@ class Trajectory:
     @property
     def duration(self) -> float:
         return float(self.t[-1]) if len(self.t) else 0.0
+
+
+@dataclass(frozen=True)
+class PoseSamples:
+    """Poses as the simulator samples them, before they are packed into a Trajectory.
+
+    steps: the physics step of each sample (its time is steps[i] * dt, in seconds since
+    release); samples: one flat tuple per sample, 7 numbers per body in `bodies` order
+    (x, y, z, qx, qy, qz, qw). The writer reads this form directly (no array round trip);
+    `to_trajectory()` gives the same numbers as a Trajectory.
+    """
+
+    bodies: tuple[str, ...]
+    steps: list[int]
+    dt: float
+    samples: list[tuple]
+
+    def __len__(self) -> int:
+        return len(self.steps)
+
+    @property
+    def duration(self) -> float:
+        return self.steps[-1] * self.dt if self.steps else 0.0
+
+    def to_trajectory(self) -> Trajectory:
+        n, m = len(self.samples), len(self.bodies)
+        arr = np.array(self.samples, dtype=np.float64).reshape(n, m, 7).transpose(1, 0, 2)
+        return Trajectory(
+            bodies=tuple(self.bodies),
+            t=np.asarray(self.steps, dtype=np.float64) * self.dt,
+            positions=np.ascontiguousarray(arr[:, :, :3]),
+            quaternions=np.ascontiguousarray(arr[:, :, 3:]),
+        )

@@ -11,7 +11,7 @@ from mcap.writer import CompressionType, Writer
 
 from pipeline import schema
 from pipeline.tasks import TaskSpec
-from pipeline.trajectory import Trajectory
+from pipeline.trajectory import PoseSamples, Trajectory
 
 
 def _meta(d: dict[str, Any]) -> dict[str, str]:
@@ -59,8 +59,9 @@ class TrialWriter:
         self._clock_ns = 0
         self._count = 0
 
-    def write_trial(self, trial: dict[str, Any], trajectory: Trajectory | None = None) -> None:
-        """Append one trial (a dict with schema.TRIAL_FIELDS' keys, the variables, the outcome)."""
+    def write_trial(self, trial: dict[str, Any], trajectory: Trajectory | PoseSamples | None = None) -> None:
+        """Append one trial (a dict with schema.TRIAL_FIELDS' keys, the variables, the outcome)
+        and its trajectory (as a Trajectory, or as the simulator's PoseSamples: same bytes)."""
         start = self._clock_ns
         duration_ns = int(round(trajectory.duration * 1e9)) if trajectory is not None else 0
         record = dict(trial)
@@ -79,22 +80,28 @@ class TrialWriter:
         self._clock_ns = start + duration_ns + schema.TRIAL_GAP_NS
         self._count += 1
 
-    def _write_trajectory(self, traj: Trajectory, start_ns: int, sequence: int) -> None:
+    def _write_trajectory(self, traj: Trajectory | PoseSamples, start_ns: int, sequence: int) -> None:
         # One FrameTransforms message per trial at the trial's start: every sample's transforms,
         # each stamped with its sample time (earlier files: one message per sample, ~10 a cube
         # failure; readers place poses by timestamp, so both layouts read alike).
         bodies = traj.bodies
-        pos = traj.positions.tolist()
-        quat = traj.quaternions.tolist()
+        m = len(bodies)
+        if isinstance(traj, PoseSamples):
+            # The simulator's flat samples as they are (the same floats a Trajectory holds).
+            dt = traj.dt
+            times = [step * dt for step in traj.steps]
+            poses = [[flat[7 * b: 7 * b + 7] for b in range(m)] for flat in traj.samples]
+        else:
+            times = traj.t.tolist()
+            pos, quat = traj.positions.tolist(), traj.quaternions.tolist()
+            poses = [[(*pos[b][i], *quat[b][i]) for b in range(m)] for i in range(len(times))]
         world = schema.WORLD_FRAME
         transforms = []
         append = transforms.append
-        for i, t in enumerate(traj.t.tolist()):
+        for t, sample in zip(times, poses):
             ns = start_ns + int(round(t * 1e9))
             stamp = {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
-            for b, body in enumerate(bodies):
-                px, py, pz = pos[b][i]
-                qx, qy, qz, qw = quat[b][i]
+            for body, (px, py, pz, qx, qy, qz, qw) in zip(bodies, sample):
                 append(
                     {
                         "timestamp": stamp,

@@ -107,6 +107,8 @@ class World:
         self.solver_iterations = solver_iterations
         self.gravity = gravity
         self.restitution_threshold = restitution_threshold
+        # Physics steps one stepSimulation call advances (see `use_block`).
+        self._block = 1
         self._configure()
         self.plane = self._make_plane()
 
@@ -121,6 +123,28 @@ class World:
             restitutionVelocityThreshold=self.restitution_threshold,
             physicsClientId=c,
         )
+
+    def use_block(self, k: int) -> None:
+        """Make each stepSimulation call advance `k` physics steps of `time_step` (a power of 2).
+
+        Bullet then runs k internal steps per call (fixedTimeStep = k * time_step, numSubSteps
+        = k): dividing by a power of two is exact, so each internal step is the same
+        time_step and the state after the call is bit for bit that of k single calls (tested
+        on every task), while pybullet's per-call cost (~3 us a call, a third of a sphere
+        step) is paid once. k = 1 is the single-step setting every other call of this World
+        relies on (`forget_contacts`, `step`).
+        """
+        if k == self._block:
+            return
+        if k < 1 or k & (k - 1):
+            raise ValueError(f"steps per call must be a power of 2, got {k}")
+        if k == 1:
+            p.setPhysicsEngineParameter(fixedTimeStep=self.time_step, numSubSteps=0, physicsClientId=self.client)
+        else:
+            p.setPhysicsEngineParameter(
+                fixedTimeStep=self.time_step * k, numSubSteps=k, physicsClientId=self.client
+            )
+        self._block = k
 
     def _make_plane(self) -> int:
         shape = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=self.client)
@@ -186,6 +210,7 @@ class World:
         """
         for body, pos in parking.items():
             self.place(body, pos)
+        self.use_block(1)
         p.stepSimulation(physicsClientId=self.client)
         for body, pos in parking.items():
             self.place(body, pos)
@@ -215,11 +240,14 @@ class World:
         p.resetBaseVelocity(body, linear, angular, physicsClientId=self.client)
 
     # ---- stepping and queries -------------------------------------------------------------
-    def step_function(self):
-        """A zero-argument callable advancing the world one time step (the hot loop's call)."""
+    def step_function(self, block: int = 1):
+        """A zero-argument callable advancing the world `block` time steps per call (the hot
+        loop's call; see `use_block`)."""
+        self.use_block(block)
         return functools.partial(p.stepSimulation, physicsClientId=self.client)
 
     def step(self, n: int = 1) -> None:
+        self.use_block(1)
         c = self.client
         for _ in range(n):
             p.stepSimulation(physicsClientId=c)
@@ -229,17 +257,22 @@ class World:
         memo = self.memo
         if memo is not None and body in memo:
             return memo[body]
-        return p.getBasePositionAndOrientation(body, physicsClientId=self.client)
+        # The client id positionally: pybullet parses keywords ~0.7 us slower a call.
+        return p.getBasePositionAndOrientation(body, self.client)
+
+    def pose_now(self, body: int) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:
+        """`pose` asked of pybullet whatever `memo` holds (the simulator's sampling call)."""
+        return p.getBasePositionAndOrientation(body, self.client)
 
     def position(self, body: int) -> tuple[float, float, float]:
         memo = self.memo
         if memo is not None and body in memo:
             return memo[body][0]
-        return p.getBasePositionAndOrientation(body, physicsClientId=self.client)[0]
+        return p.getBasePositionAndOrientation(body, self.client)[0]
 
     def velocity(self, body: int) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
         """(linear m/s, angular rad/s), world frame."""
-        return p.getBaseVelocity(body, physicsClientId=self.client)
+        return p.getBaseVelocity(body, self.client)
 
     def contacts(self, a: int, b: int) -> list[Contact]:
         """Contact points between bodies a and b after the last step, separated by at most

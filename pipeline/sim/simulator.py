@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import importlib
 import math
 from dataclasses import dataclass
@@ -12,7 +13,7 @@ from pipeline.errors import ParamsError, SpecError
 from pipeline.sim.bullet import World
 from pipeline.sim.physics import PhysicsProfile
 from pipeline.tasks import TaskSpec
-from pipeline.trajectory import Trajectory
+from pipeline.trajectory import PoseSamples, Trajectory
 
 
 @dataclass(frozen=True)
@@ -28,11 +29,16 @@ class TrialResult:
     sim_seconds: float
     # True if the time cap was reached before rest (the outcome is then measured there).
     capped: bool
-    # Poses of spec.bodies at record_hz (plus the final pose), None if not recorded.
-    trajectory: Trajectory | None
+    # Poses of spec.bodies at record_hz (plus the final pose) as sampled, None if not
+    # recorded; `trajectory` is the same as a Trajectory (built on first use).
+    poses: PoseSamples | None
     # Multi-action scenes: the simulated time (s) at which each action ended (its outcome
     # decided; the next action is released then), in action order.
     action_end_seconds: tuple[float, ...] = ()
+
+    @functools.cached_property
+    def trajectory(self) -> Trajectory | None:
+        return self.poses.to_trajectory() if self.poses is not None else None
 
 
 def load_scene_module(scene: str):
@@ -74,10 +80,23 @@ class Simulator:
         # are then taken at the first step at or after each multiple of 1/record_hz).
         self._steps_per_sample = max(1.0, 1.0 / (record_hz * dt))
         self._cap_steps = max(1, math.ceil(physics.time_cap_s / dt - 1e-9))
+        # Physics steps per stepSimulation call: the largest power of two (at most MAX_BLOCK)
+        # that divides the check interval and the time cap, and, for a recorded trial, the
+        # sample interval, so every check, sample and the cap fall on a call's last step, as
+        # when stepping one at a time; the physics is bit for bit the same (World.use_block).
+        self._block = _pow2_divisor(math.gcd(self._check_every, self._cap_steps))
+        spacing = round(self._steps_per_sample)
+        exact = abs(self._steps_per_sample - spacing) < 1e-9
+        self._block_recorded = _pow2_divisor(math.gcd(self._block, spacing)) if exact else 1
 
-    def run_trial(self, values: dict, rng: np.random.Generator, record: bool = True) -> TrialResult:
-        """Simulate one trial with the sampled `values`; `rng` draws the release perturbation only."""
-        check_values(self.spec, values)
+    def run_trial(
+        self, values: dict, rng: np.random.Generator, record: bool = True, check: bool = True
+    ) -> TrialResult:
+        """Simulate one trial with the sampled `values`; `rng` draws the release perturbation only.
+
+        `check=False` skips `check_values` (for values the task's own sampler drew)."""
+        if check:
+            check_values(self.spec, values)
         ph, w, scene = self.physics, self.world, self.scene
         early_exit = self.early_exit
         w.memo = None
@@ -88,7 +107,8 @@ class Simulator:
                 f"scene {self.spec.scene!r} built {len(setup.bodies)} bodies; "
                 f"task {self.spec.name!r} names {len(self.spec.bodies)}: {', '.join(self.spec.bodies)}"
             )
-        step = w.step_function()
+        block = self._block_recorded if record else self._block
+        step = w.step_function(block)
         velocity = w.velocity
         moving = setup.moving
         check_every, per_sample = self._check_every, self._steps_per_sample
@@ -99,7 +119,7 @@ class Simulator:
         need = ph.rest_checks
 
         # One flat tuple per sample: (x, y, z, qx, qy, qz, qw) for each body in turn.
-        pose = w.pose
+        pose = w.pose_now
         bodies = setup.bodies
         samples: list[tuple] = []
         times: list[int] = []
@@ -128,7 +148,7 @@ class Simulator:
         multi = getattr(scene, "actions", 1) > 1
         while True:
             step()
-            n += 1
+            n += block
             if record and n >= next_sample:
                 times.append(n)
                 samples.append(sample())
@@ -166,12 +186,12 @@ class Simulator:
         if outcome is None or multi:
             outcome = scene.final_outcome()
 
-        trajectory = None
+        poses = None
         if record:
             if times[-1] != n:
                 times.append(n)
                 samples.append(sample())
-            trajectory = _trajectory(self.spec.bodies, times, samples, ph.time_step)
+            poses = PoseSamples(tuple(self.spec.bodies), times, ph.time_step, samples)
         out_values = dict(values)
         out_values.update(setup.measured)
         return TrialResult(
@@ -180,7 +200,7 @@ class Simulator:
             steps=n,
             sim_seconds=n * ph.time_step,
             capped=capped,
-            trajectory=trajectory,
+            poses=poses,
             action_end_seconds=tuple(k * ph.time_step for k in self._ends),
         )
 
@@ -212,6 +232,18 @@ class Simulator:
         self.close()
 
 
+# The most physics steps one stepSimulation call advances (Simulator._block).
+MAX_BLOCK = 8
+
+
+def _pow2_divisor(n: int) -> int:
+    """The largest power of two dividing n, at most MAX_BLOCK."""
+    k = 1
+    while k < MAX_BLOCK and n % (2 * k) == 0:
+        k *= 2
+    return k
+
+
 def check_values(spec: TaskSpec, values: dict) -> None:
     """ParamsError unless `values` holds every sampled variable of `spec` with a valid value:
     a category of the variable, or a finite number inside its physical range."""
@@ -233,14 +265,3 @@ def check_values(spec: TaskSpec, values: dict) -> None:
             raise ParamsError(
                 f"task {spec.name!r}, variable {var.name!r}: {x!r} is not one of {', '.join(var.categories)}"
             )
-
-
-def _trajectory(bodies, times: list[int], samples: list[tuple], dt: float) -> Trajectory:
-    """Pack flat per-sample tuples (7 numbers per body: position, quaternion) into a Trajectory."""
-    arr = np.array(samples, dtype=np.float64).reshape(len(samples), len(bodies), 7).transpose(1, 0, 2)
-    return Trajectory(
-        bodies=tuple(bodies),
-        t=np.asarray(times, dtype=np.float64) * dt,
-        positions=np.ascontiguousarray(arr[:, :, :3]),
-        quaternions=np.ascontiguousarray(arr[:, :, 3:]),
-    )
