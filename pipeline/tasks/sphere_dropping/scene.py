@@ -21,6 +21,14 @@ the rim radius horizontally, and its lowest contact with the container is below 
 rim height (it is held by the inside, not balanced on the rim of a too-narrow glass).
 Decided early (False) as soon as the sphere lies on the table outside the rim (its centre
 lower than the container's floor would allow, horizontally beyond the rim radius).
+Decided early (True) once the sphere can no longer leave: its centre lies within the rim
+radius and its mechanical energy per unit mass, e = |v|^2/2 + (I/m)|w|^2/2 + g z (a solid
+sphere, I/m = 2R^2/5, Bullet's inertia), is below g * 0.9 * rim height. Contacts and damping
+only take energy away, so its centre never again rises above 0.9 of the rim height: it cannot
+pass over the rim (that needs the centre a radius above the rim) and comes to rest touching
+the container, held from below (its lowest contact lower than its centre), not the table:
+inCont. Checked against full runs to rest (tests/test_simulate_early.py); the trial's `steps`
+then count to that moment rather than to rest.
 """
 
 from __future__ import annotations
@@ -44,6 +52,10 @@ DROP_HEIGHT = 0.4
 # collision shape (not even on disconnect; ~30-110 KB each), so the number of distinct meshes
 # a process makes must be bounded: at most 301 per type over U[0.4, 1], ~50 MB in all.
 SCALE_STEP = 2e-3
+# inCont needs the lowest contact below this share of the rim height (final_outcome).
+_HELD = 0.9
+# Rotational kinetic energy per unit mass and squared spin: I / (2 m) = R^2 / 5.
+_SPIN_ENERGY = RADIUS * RADIUS / 5
 # Segments around the axis of every container mesh.
 _SEGMENTS = 24
 
@@ -240,10 +252,20 @@ class Scene:
 
     def early_outcome(self) -> bool | None:
         x, y, z = self.world.position(self.sphere)
+        r2, rim2 = x * x + y * y, self._rim_radius**2
         # At table level outside the rim: on the table. (Inside the rim, a fast sphere can
         # dip below the container's floor for a step while the impact is resolved.)
-        if z < RADIUS + 0.5 * self._floor and x * x + y * y > self._rim_radius**2:
+        if z < RADIUS + 0.5 * self._floor and r2 > rim2:
             return False
+        # Inside, and too little energy ever to lift its centre to 0.9 of the rim height:
+        # in the container for good (see the module docstring).
+        ceiling = _HELD * self._height
+        if r2 < rim2 and z < ceiling:
+            (vx, vy, vz), (wx, wy, wz) = self.world.velocity(self.sphere)
+            g = self.physics.gravity
+            e = 0.5 * (vx * vx + vy * vy + vz * vz) + _SPIN_ENERGY * (wx * wx + wy * wy + wz * wz) + g * z
+            if e < g * ceiling:
+                return True
         return None
 
     def final_outcome(self) -> bool:
@@ -252,4 +274,4 @@ class Scene:
         if math.hypot(x, y) >= self._rim_radius or w.touching(self.sphere, w.plane):
             return False
         pts = w.contacts(self.sphere, self.container)
-        return bool(pts) and min(c.position_on_b[2] for c in pts) < 0.9 * self._height
+        return bool(pts) and min(c.position_on_b[2] for c in pts) < _HELD * self._height
