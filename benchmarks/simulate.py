@@ -30,6 +30,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 from pipeline import schema
 from pipeline.cli.simulate import Params, provenance
 from pipeline.recording.reader import read_recording
@@ -65,11 +67,14 @@ def stage_round(plan, prov, workers: int = 1) -> tuple[float, list[int]]:
     return seconds, [steps[plan.trial_id(k)] for k in range(plan.trials)]
 
 
-def bare_round(plan, steps: list[int]) -> float:
-    """Seconds to reset each trial's scene and step it steps[k] times, nothing else."""
+def bare_round(plan, steps: list[int], blocked: bool = False) -> float:
+    """Seconds to reset each trial's scene and step it steps[k] times, nothing else: one
+    stepSimulation call a step (the bare pybullet loop), or (`blocked`) as many steps a call
+    as the stage's simulator takes (World.use_block: the same physics, fewer calls)."""
     sim = Simulator(plan.spec, plan.physics, record_hz=plan.record_hz)
+    block = sim._block if blocked else 1
     try:
-        scene, step = sim.scene, sim.world.step_function()
+        scene, world = sim.scene, sim.world
         t0 = time.process_time()
         # the same per-chunk order as the stage (by container mesh for spheres): the limit
         # gets the same body reuse
@@ -84,7 +89,11 @@ def bare_round(plan, steps: list[int]) -> float:
             for k in order:
                 rng, values = draws[k]
                 scene.reset(values, rng)
-                for _ in range(steps[k]):
+                step = world.step_function(block)
+                for _ in range(steps[k] // block):
+                    step()
+                step = world.step_function(1)
+                for _ in range(steps[k] % block):
                     step()
         return time.process_time() - t0
     finally:
@@ -93,13 +102,14 @@ def bare_round(plan, steps: list[int]) -> float:
 
 def per_core(task: str, trials: int, rounds: int, prov, trajectories: str | None = None) -> dict:
     plan = plan_for(task, trials, trajectories=trajectories)
-    stage_s, bare_s = [], []
+    stage_s, bare_s, blocked_s = [], [], []
     steps: list[int] = []
     for _ in range(rounds):
         s, steps = stage_round(plan, prov)
         stage_s.append(s)
         bare_s.append(bare_round(plan, steps))
-    stage, bare = trials / min(stage_s), trials / min(bare_s)
+        blocked_s.append(bare_round(plan, steps, blocked=True))
+    stage, bare, blocked = trials / min(stage_s), trials / min(bare_s), trials / min(blocked_s)
     # Each round's stage and bare loop run back to back (the same load): their ratio, and the
     # median over rounds, is steadier on a shared host than the best of each side.
     paired = sorted(b / s for s, b in zip(stage_s, bare_s))
@@ -114,6 +124,11 @@ def per_core(task: str, trials: int, rounds: int, prov, trajectories: str | None
         "median_paired_ratio": paired[len(paired) // 2] if len(paired) % 2 else (paired[len(paired) // 2 - 1] + paired[len(paired) // 2]) / 2,
         "stage_rounds_s": [round(x, 3) for x in stage_s],
         "bare_rounds_s": [round(x, 3) for x in bare_s],
+        # the same physics stepped as the stage steps it (several steps a call): the limit
+        # of the stage's own stepping, for the share of its overhead above physics
+        "bare_blocked_per_s": blocked,
+        "ratio_to_blocked": stage / blocked,
+        "median_paired_ratio_to_blocked": float(np.median([b / s for s, b in zip(stage_s, blocked_s)])),
     }
 
 
@@ -209,25 +224,30 @@ def main() -> None:
     print(f"load average {os.getloadavg()[0]:.1f} on {cores} cores; rates below use CPU time")
     print(f"one core, best of {args.rounds} alternating rounds, trajectories: {args.trajectories or 'params default'}")
     print(f"{'task':16} {'trials':>7} {'steps':>6} {'stage/s':>8} {'bare/s':>8} {'ratio':>6}")
+    figures: dict = {"load_average": round(os.getloadavg()[0], 2)}
     for task, n in (("cube_stacking", args.cube), ("sphere_dropping", args.sphere)):
         if n <= 0:
             continue
         r = per_core(task, n, args.rounds, prov, args.trajectories)
+        figures[task] = r
         print(f"{task:16} {n:7d} {r['mean_steps']:6.0f} {r['stage_per_s']:8.0f} {r['bare_per_s']:8.0f} "
               f"{r['ratio']:6.2f}   rounds stage {r['stage_rounds_s']} s, bare {r['bare_rounds_s']} s; "
               f"per-round ratios {r['paired_ratios']}, median {r['median_paired_ratio']:.2f}")
+        print(f"{'':16} bare loop in the stage's blocks of steps: {r['bare_blocked_per_s']:.0f}/s, "
+              f"stage/that {r['ratio_to_blocked']:.2f} (median of rounds {r['median_paired_ratio_to_blocked']:.2f})")
 
     if args.tower > 0:
         r = tower_per_core(args.tower, args.rounds, prov)
         print(f"{TOWER:16} {args.tower:7d} {r['mean_steps']:6.0f} {r['stage_per_s']:8.0f} {r['bare_per_s']:8.0f} "
               f"{r['ratio']:6.2f}   rounds stage {r['stage_rounds_s']} s, bare {r['bare_rounds_s']} s")
-        print(json.dumps({"benchmark": "simulate_tower_per_core", **r, "goal": "tower trials/s per core next to the bare loop"}))
+        figures[TOWER] = r
 
     print(f"\nall {cores} cores (fresh process, pool of {cores})")
     for task, n in (("cube_stacking", args.parallel_cube), ("sphere_dropping", args.parallel_sphere)):
         if n <= 0:
             continue
         r = all_cores(task, n)
+        figures[f"{task}_all_cores"] = r
         est = PAPER[task] / r["trials_per_s"]
         # CPU time of the driver and every worker: what the run costs whatever else loads the host.
         cpu_rate = n / r["cpu_s"]
@@ -240,8 +260,11 @@ def main() -> None:
         print("\npeak RSS against trial count (cube_stacking, all cores)")
     for n in counts:
         r = all_cores("cube_stacking", n)
+        figures.setdefault("rss", []).append(r)
         print(f"{n:7d} trials: {r['trials_per_s']:6.0f} trials/s wall, {n / r['cpu_s']:.0f} per CPU-second, peak RSS driver {r['driver_mb']:.0f} MB, "
               f"worker {r['worker_mb']:.0f} MB")
+    print(json.dumps({"benchmark": "simulate", "figures": figures,
+                      "goal": {"cube_stage_over_bare_loop_per_core": 0.85, "sphere_stage_over_bare_loop_per_core": 0.85}}))
 
 
 if __name__ == "__main__":
