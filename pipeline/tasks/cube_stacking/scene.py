@@ -99,7 +99,9 @@ class Scene:
         n = rng.standard_normal(RELEASE_DRAWS)
         w.place(self.down, (0.0, 0.0, _HALF))
         fall = release(w, ph, self.up, n, float(values["xOff"]), float(values["yOff"]), EDGE, float(values["dropOff"]))
-        return Setup(bodies=(self.down, self.up), moving=(self.down, self.up), settle_after_s=fall + 0.02)
+        # moving: the released cube first, the one most often still moving (the rest check stops
+        # at the first moving body)
+        return Setup(bodies=(self.down, self.up), moving=(self.up, self.down), settle_after_s=fall + 0.02)
 
     def early_outcome(self) -> bool | None:
         z_up = self.world.position(self.up)[2]

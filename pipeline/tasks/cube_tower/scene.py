@@ -83,7 +83,8 @@ class Scene:
         fall = release(w, self.physics, self.cubes[i - 1], n, bx + float(v[f"xOff_{i}"]),
                        by + float(v[f"yOff_{i}"]), top, float(v[f"dropOff_{i}"]))
         self._action = i
-        moving = self.stack[: i + 1]
+        # the cube just released first: the rest check stops at the first moving body
+        moving = self.stack[i::-1]
         return Setup(bodies=self.stack, moving=moving, settle_after_s=fall + 0.02, measured=self._measured)
 
     def _on(self, i: int) -> bool:
