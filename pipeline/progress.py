@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 import shutil
 import sys
+import threading
 from contextlib import contextmanager
 from typing import Callable, Iterable, Iterator, TypeVar
 
@@ -31,12 +32,18 @@ def show_progress(stream=None) -> bool:
     return tty and os.environ.get("CI", "").strip().lower() not in _TRUE
 
 
+# tqdm's formats with the unit named after the count ("120/500 episode"), not only in the rate.
+_BAR = "{l_bar}{bar}| {n_fmt}/{total_fmt} {unit} [{elapsed}<{remaining}, {rate_fmt}{postfix}]"
+_COUNTER = "{desc}: {n_fmt} {unit} [{elapsed}, {rate_fmt}{postfix}]"
+
+
 def _tqdm(total: int | None, desc: str, unit: str):
     from tqdm import tqdm
 
     # A pty without a size reports 0 x 0, and tqdm then draws nothing: fall back to 100 x 24.
     size = shutil.get_terminal_size((100, 24))
     return tqdm(total=total, desc=desc, unit=unit, smoothing=0.1, file=sys.stderr, dynamic_ncols=False,
+                bar_format=_BAR if total else _COUNTER,
                 ncols=size.columns if size.columns > 20 else 100, nrows=size.lines if size.lines > 2 else 24,
                 mininterval=0.2, leave=True)
 
@@ -48,10 +55,22 @@ def progress(total: int | None, desc: str, unit: str = "it") -> Iterator[Callabl
         yield lambda n=1: None
         return
     bar = _tqdm(total, desc, unit)
+    # Redrawn every second between updates, so that the elapsed time moves while a long unit
+    # of work (a task in a worker process) runs.
+    stop = threading.Event()
+    ticker = threading.Thread(target=_tick, args=(bar, stop), daemon=True)
+    ticker.start()
     try:
         yield bar.update
     finally:
+        stop.set()
+        ticker.join()
         bar.close()
+
+
+def _tick(bar, stop: threading.Event, every: float = 1.0) -> None:
+    while not stop.wait(every):
+        bar.refresh()
 
 
 def track(items: Iterable[T], total: int | None, desc: str, unit: str = "it") -> Iterator[T]:

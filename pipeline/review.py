@@ -428,7 +428,7 @@ def trial_number(trial_id: str) -> int | None:
         return None
 
 
-def with_replays(review: Review, rate_hz: float, physics_for=None) -> Review:
+def with_replays(review: Review, rate_hz: float, physics_for=None, progress=None) -> Review:
     """The review with every simulated trial re-simulated in pybullet to rest, recording at
     `rate_hz`, from its row (sampled values, seed, physics of its recording or profile): the
     trial as run (its outcome checked against the recorded one) and, when the explanation has a
@@ -438,6 +438,7 @@ def with_replays(review: Review, rate_hz: float, physics_for=None) -> Review:
     Deterministic: the same inputs give the same poses. Real trials and trials without a
     row, seed or trial number are left as they are. `physics_for(row, task)` defaults to the
     closed loop's (the run's physics from the recording, else the named profile).
+    `progress(1)` is called as each trial is done (re-simulated or left as it is).
     """
     from pipeline.explain import closed_loop
     from pipeline.sim import Simulator
@@ -450,7 +451,7 @@ def with_replays(review: Review, rate_hz: float, physics_for=None) -> Review:
     sims: dict[str, Any] = {}
     out = []
     try:
-        for t in review.trials:
+        for t in _each(review.trials, progress):
             row, k = t.row, trial_number(t.trial_id)
             if t.source != "sim" or row is None or k is None or not _present(row.get("seed")):
                 out.append(t)
@@ -1502,8 +1503,17 @@ def review_blueprint(review: Review) -> rrb.Blueprint:
     )
 
 
-def log_review(rec: rr.RecordingStream, review: Review, per_pose: bool = False) -> None:
-    """Log a whole review into `rec`: the scene, the model, the index and every trial."""
+def _each(items, progress):
+    """`items`, calling `progress(1)` (if given) as the work on each one is done."""
+    for item in items:
+        yield item
+        if progress:
+            progress(1)
+
+
+def log_review(rec: rr.RecordingStream, review: Review, per_pose: bool = False, progress=None) -> None:
+    """Log a whole review into `rec`: the scene, the model, the index and every trial
+    (`progress(1)` as each trial is logged)."""
     log_scene(rec)
     log_model(rec, review.cpt)
     rec.log(
@@ -1511,7 +1521,7 @@ def log_review(rec: rr.RecordingStream, review: Review, per_pose: bool = False) 
         rr.TextDocument(index_markdown(review.spec, review.trials), media_type=rr.MediaType.MARKDOWN),
         static=True,
     )
-    for t in review.trials:
+    for t in _each(review.trials, progress):
         log_trial(rec, review.spec, t, review.intervals, per_pose=per_pose, max_tree_nodes=review.max_tree_nodes, cpt=review.cpt)
 
 
@@ -1525,13 +1535,14 @@ def new_recording(spec: TaskSpec, recording_id: str | None = None) -> rr.Recordi
     )
 
 
-def save_review(path, review: Review, per_pose: bool = False) -> None:
+def save_review(path, review: Review, per_pose: bool = False, progress=None) -> None:
     """Write `review` with its blueprint to the .rrd file `path` (the caller makes it atomic).
 
-    per_pose=True logs the trajectories one pose per call (the slow way, for the benchmark)."""
+    per_pose=True logs the trajectories one pose per call (the slow way, for the benchmark);
+    `progress(1)` as each trial is logged."""
     rec = new_recording(review.spec)
     rec.save(str(path), default_blueprint=review_blueprint(review))
-    log_review(rec, review, per_pose=per_pose)
+    log_review(rec, review, per_pose=per_pose, progress=progress)
     rec.flush()
     rec.disconnect()
 

@@ -32,12 +32,13 @@ def _env(**extra):
     return {**env, **extra}
 
 
-def _run_in_pty(cmd, env, timeout=180.0):
-    """Run `cmd` with stdin, stdout and stderr on a new pseudo-terminal; (exit code, output)."""
+def _run_in_pty(cmd, env, timeout=180.0, stdout=None, cwd=None):
+    """Run `cmd` with stdin, stdout and stderr on a new pseudo-terminal (stdout into the open
+    file `stdout` if given); (exit code, what the terminal received)."""
     import pty  # noqa: F401 (POSIX only; os.openpty is its primitive)
 
     master, slave = os.openpty()
-    proc = subprocess.Popen(cmd, stdin=slave, stdout=slave, stderr=slave, env=env, close_fds=True)
+    proc = subprocess.Popen(cmd, stdin=slave, stdout=stdout or slave, stderr=slave, env=env, close_fds=True, cwd=cwd)
     os.close(slave)
     out, deadline = b"", time.monotonic() + timeout
     try:
@@ -103,3 +104,110 @@ def test_show_progress_rules(monkeypatch):
     assert show_progress(Pipe())
     monkeypatch.setenv("WHYFAIL_PROGRESS", "0")
     assert not show_progress(Tty())
+
+
+# --- the long stages on small inputs: prevent, sim2real, review ----------------------------
+WHYFAIL = [sys.executable, "-c", "import sys; from pipeline.cli import main; sys.exit(main())"]
+
+
+@pytest.fixture(scope="module")
+def stage_inputs(tmp_path_factory):
+    """A cube model (planted rows), a trials table with real rows at 8 points of one robot,
+    and 40 simulated trials (pybullet, MCAP, Parquet) with their trajectories."""
+    import pandas as pd
+    import yaml
+
+    from pipeline.causal.model import fit_model
+    from pipeline.cli import main
+    from planted import write_trials
+
+    root = tmp_path_factory.mktemp("stages")
+    sim = cube_frame(3000, seed=8)
+    fit_model(sim, CUBE).save(root / "model")
+    real = cube_frame(24, seed=9)
+    grid = [(x, y, d) for x in (0.0, 0.01) for y in (0.0, 0.01) for d in (0.005, 0.05)]
+    real[["xOff", "yOff", "dropOff"]] = [grid[i % 8] for i in range(24)]
+    real = real.assign(source="real", robot="tiago", trial_id=[f"real-{i}" for i in range(24)])
+    write_trials(root / "trials.parquet", pd.concat([sim, real], ignore_index=True), CUBE)
+    assert main(["simulate", "cube_stacking", "--trials", "40", "--out", str(root / "rec"), "--workers", "1",
+                 "--trajectories", "all"]) == 0
+    assert main(["tabulate", str(root / "rec"), "--out", str(root / "data")]) == 0
+    ids = pd.read_parquet(root / "data" / "trials.parquet")["trial_id"].head(3).tolist()
+    (root / "params.yaml").write_text(yaml.safe_dump({
+        "prevent": {"resamples": 50},
+        "advise": {"min_support": 5},
+        "sim2real": {"resamples": 100, "sim_trials_per_point": 2, "adapted": False},
+        "review": {"replay_hz": 60.0, "rate_hz": 15.0},
+    }))
+    return root, ids
+
+
+def _stage_case(name, root, ids, out):
+    """(command, [(bar description, total, unit)], the output files) of a stage on small inputs."""
+    model, params = str(root / "model"), str(root / "params.yaml")
+    if name == "prevent":
+        # 6 episodes in each of 2 physics profiles: 2 parts, run on 2 worker processes.
+        return ([*WHYFAIL, "prevent", model, "--episodes", "6", "--workers", "2", "--params", params,
+                 "--out", str(out / "prevention.json")], [("prevent", 12, "episode")], ["prevention.json"])
+    if name == "sim2real":
+        # The task twice: 2 tasks on 2 worker processes.
+        pair = [model, str(root / "trials.parquet")]
+        return ([*WHYFAIL, "sim2real", *pair, *pair, "--workers", "2", "--params", params, "--out", str(out / "m")],
+                [("sim2real", 2, "task")], ["m/sim2real.json", "m/sim2real_cube_stacking.csv"])
+    assert name == "review"
+    trials = [a for i in ids for a in ("--trial", i)]
+    return ([*WHYFAIL, "review", model, "--data", str(root / "data"), *trials, "--params", params,
+             "--save", str(out / "r.rrd")],
+            [("cube_stacking: replay", 3, "trial"), ("cube_stacking: write r.rrd", 3, "trial")], ["r.rrd"])
+
+
+def _same_output(name, a, b, files):
+    """The files two runs wrote are the same (an .rrd: the same content, rerun's ids aside)."""
+    for f in files:
+        if f.endswith(".rrd"):
+            from pipeline.rrd_digest import rrd_content
+
+            assert rrd_content(a / f) == rrd_content(b / f), f
+        else:
+            assert (a / f).read_bytes() == (b / f).read_bytes(), f"{name}: {f} differs with the bar on"
+
+
+def _last_line(out, desc):
+    lines = [x for x in out.replace("\r", "\n").split("\n") if x.startswith(desc + ":")]
+    assert lines, f"no bar {desc!r} drawn:\n{out}"
+    return lines[-1]
+
+
+@pytest.mark.parametrize("name", ["prevent", "sim2real", "review"])
+def test_long_stage_bars_count_their_units_and_change_no_output(name, stage_inputs, tmp_path):
+    root, ids = stage_inputs
+    on, off = tmp_path / "on", tmp_path / "off"
+    cmd, bars, files = _stage_case(name, root, ids, on)
+    on.mkdir()
+    with open(tmp_path / "stdout_on", "wb") as so:
+        rc, term = _run_in_pty(cmd, _env(), stdout=so, cwd=tmp_path)
+    assert rc == 0, term
+    for desc, total, unit in bars:
+        last = _last_line(term, desc)
+        assert "100%" in last and f"| {total}/{total} {unit} [" in last, last
+    stdout_on = (tmp_path / "stdout_on").read_bytes()
+    assert b"\r" not in stdout_on and b"%|" not in stdout_on
+    # The same command, stderr a pipe: no bar, and the same outputs byte for byte.
+    cmd, _, _ = _stage_case(name, root, ids, off)
+    off.mkdir()
+    r = subprocess.run(cmd, env=_env(), capture_output=True, timeout=180, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr.decode()
+    assert b"%|" not in r.stderr and b"\r" not in r.stderr and b" episode [" not in r.stderr
+    assert r.stdout.replace(bytes(off), bytes(on)) == stdout_on
+    _same_output(name, on, off, files)
+
+
+@pytest.mark.parametrize("name", ["prevent", "sim2real", "review"])
+def test_long_stage_draws_no_bar_in_ci_on_a_terminal(name, stage_inputs, tmp_path):
+    root, ids = stage_inputs
+    cmd, bars, _ = _stage_case(name, root, ids, tmp_path)
+    rc, term = _run_in_pty(cmd, _env(CI="true"), cwd=tmp_path)
+    assert rc == 0, term
+    assert "%|" not in term and "\r" not in term.replace("\r\n", "\n")
+    for desc, total, unit in bars:
+        assert f"{total}/{total} {unit}" not in term

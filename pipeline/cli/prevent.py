@@ -114,14 +114,26 @@ def run(args: argparse.Namespace, params: Params) -> int:
              for i, (model, task, profile, n) in enumerate(jobs) for lo in range(0, n, PART_EPISODES)]
     workers = min(len(parts), args.workers or os.cpu_count() or 1)
     t0 = time.perf_counter()
-    if workers <= 1:
-        done = [_part(p, adv_params, params.seed) for p in parts]
-    else:
-        import concurrent.futures as cf
-        import multiprocessing as mp
+    from pipeline.progress import progress
 
-        with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-            done = list(pool.map(_part, parts, [adv_params] * len(parts), [params.seed] * len(parts)))
+    # The bar counts episodes and advances as each part's results arrive; `done` keeps the
+    # parts' order whatever order they finish in.
+    with progress(sum(hi - lo for *_, lo, hi in parts), "prevent", "episode") as advance:
+        if workers <= 1:
+            done = []
+            for p in parts:
+                done.append(_part(p, adv_params, params.seed))
+                advance(p[5] - p[4])
+        else:
+            import concurrent.futures as cf
+            import multiprocessing as mp
+
+            with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+                futures = {pool.submit(_part, p, adv_params, params.seed): p for p in parts}
+                for f in cf.as_completed(futures):
+                    f.result()  # a worker's error now, not after every other part
+                    advance(futures[f][5] - futures[f][4])
+                done = [f.result() for f in futures]
     episodes: list[list] = [[] for _ in jobs]
     for (i, *_), eps in zip(parts, done):
         episodes[i].extend(eps)

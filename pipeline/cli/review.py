@@ -292,7 +292,10 @@ def run(args: argparse.Namespace, params: Params) -> int:
         intervals=intervals, cpt=cpt, rate_hz=params.rate_hz, max_tree_nodes=params.max_tree_nodes,
     )
     if params.replay_hz:
-        review = rv.with_replays(review, params.replay_hz)
+        from pipeline.progress import progress
+
+        with progress(len(review.trials), f"{spec.name}: replay", "trial") as advance:
+            review = rv.with_replays(review, params.replay_hz, progress=advance)
         for t in review.trials:
             if t.replay is not None and t.replay.matches is False:
                 log.warning("trial %s: the re-simulation gives outcome %s, not the recorded one", t.trial_id, t.replay.outcome)
@@ -313,8 +316,11 @@ def run(args: argparse.Namespace, params: Params) -> int:
 
 
 def _save(rv, review, path: Path) -> None:
-    with atomic_path(path, ".rrd") as tmp:
-        rv.save_review(tmp, review)
+    from pipeline.progress import progress
+
+    with progress(len(review.trials), f"{review.spec.name}: write {path.name}", "trial") as advance:
+        with atomic_path(path, ".rrd") as tmp:
+            rv.save_review(tmp, review, progress=advance)
 
 
 class _Stop(BaseException):

@@ -177,14 +177,26 @@ def run(args: argparse.Namespace, params: Params) -> int:
     # come from its own seeded streams, so they are the same whatever the worker count.
     jobs = [(m, t, params, adapt_params, args.plots) for m, t in pairs]
     workers = min(len(jobs), args.workers or os.cpu_count() or 1)
-    if workers <= 1:
-        done = [_task(*j) for j in jobs]
-    else:
-        import concurrent.futures as cf
-        import multiprocessing as mp
+    from pipeline.progress import progress
 
-        with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-            done = list(pool.map(_task, *zip(*jobs)))
+    # The bar counts tasks and advances as each one's result arrives; `done` keeps the
+    # inputs' order whatever order the tasks finish in.
+    with progress(len(jobs), "sim2real", "task") as advance:
+        if workers <= 1:
+            done = []
+            for j in jobs:
+                done.append(_task(*j))
+                advance(1)
+        else:
+            import concurrent.futures as cf
+            import multiprocessing as mp
+
+            with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+                futures = [pool.submit(_task, *j) for j in jobs]
+                for f in cf.as_completed(futures):
+                    f.result()  # a task's error now, not after the others
+                    advance(1)
+                done = [f.result() for f in futures]
     args.out.mkdir(parents=True, exist_ok=True)
     for d in done:
         for line in d["lines"]:
