@@ -125,14 +125,20 @@ def run_episode(sim, advisor, k: int, seed: int, scene_module: Any) -> Episode:
     return run_advised(sim, advisor, k, seed, res, ok, scene_module)
 
 
-def run_episodes(spec: TaskSpec, advisor, physics, episodes: Iterable[int], seed: int) -> list[Episode]:
-    """The episodes `episodes` (indices) of a run seeded `seed`, in one pybullet process."""
+def run_episodes(spec: TaskSpec, advisor, physics, episodes: Iterable[int], seed: int, progress=None) -> list[Episode]:
+    """The episodes `episodes` (indices) of a run seeded `seed`, in one pybullet process;
+    `progress(1)` is called as each one is done."""
     from pipeline.sim import Simulator
     from pipeline.sim.simulator import load_scene_module
 
     scene_module = load_scene_module(spec.scene)
+    out = []
     with Simulator(spec, physics) as sim:
-        return [run_episode(sim, advisor, k, seed, scene_module) for k in episodes]
+        for k in episodes:
+            out.append(run_episode(sim, advisor, k, seed, scene_module))
+            if progress:
+                progress(1)
+    return out
 
 
 def bootstrap_reduction(fail_planned: np.ndarray, fail_advised: np.ndarray, resamples: int, seed: int,

@@ -145,9 +145,11 @@ def stage_inputs(tmp_path_factory):
 def _stage_case(name, root, ids, out):
     """(command, [(bar description, total, unit)], the output files) of a stage on small inputs."""
     model, params = str(root / "model"), str(root / "params.yaml")
-    if name == "prevent":
-        # 6 episodes in each of 2 physics profiles: 2 parts, run on 2 worker processes.
-        return ([*WHYFAIL, "prevent", model, "--episodes", "6", "--workers", "2", "--params", params,
+    if name.startswith("prevent"):
+        # 6 episodes in each of 2 physics profiles: 2 parts, run on 2 worker processes (or, in
+        # one process, the bar advancing episode by episode).
+        workers = "1" if name == "prevent_in_one_process" else "2"
+        return ([*WHYFAIL, "prevent", model, "--episodes", "6", "--workers", workers, "--params", params,
                  "--out", str(out / "prevention.json")], [("prevent", 12, "episode")], ["prevention.json"])
     if name == "sim2real":
         # The task twice: 2 tasks on 2 worker processes.
@@ -178,7 +180,7 @@ def _last_line(out, desc):
     return lines[-1]
 
 
-@pytest.mark.parametrize("name", ["prevent", "sim2real", "review"])
+@pytest.mark.parametrize("name", ["prevent", "prevent_in_one_process", "sim2real", "review"])
 def test_long_stage_bars_count_their_units_and_change_no_output(name, stage_inputs, tmp_path):
     root, ids = stage_inputs
     on, off = tmp_path / "on", tmp_path / "off"
@@ -211,3 +213,15 @@ def test_long_stage_draws_no_bar_in_ci_on_a_terminal(name, stage_inputs, tmp_pat
     assert "%|" not in term and "\r" not in term.replace("\r\n", "\n")
     for desc, total, unit in bars:
         assert f"{total}/{total} {unit}" not in term
+
+
+def test_prevent_episodes_advance_one_by_one(stage_inputs):
+    from pipeline.cli.predict import Params, make_advisor
+    from pipeline.prevent import run_episodes
+    from pipeline.sim import resolve_profile
+
+    root, _ = stage_inputs
+    advisor = make_advisor(str(root / "model"), Params(min_support=5))
+    calls = []
+    eps = run_episodes(CUBE, advisor, resolve_profile("default", CUBE.name), range(3, 6), 1000, progress=calls.append)
+    assert calls == [1, 1, 1] and len(eps) == 3

@@ -120,10 +120,7 @@ def run(args: argparse.Namespace, params: Params) -> int:
     # parts' order whatever order they finish in.
     with progress(sum(hi - lo for *_, lo, hi in parts), "prevent", "episode") as advance:
         if workers <= 1:
-            done = []
-            for p in parts:
-                done.append(_part(p, adv_params, params.seed))
-                advance(p[5] - p[4])
+            done = [_part(p, adv_params, params.seed, advance) for p in parts]  # episode by episode
         else:
             import concurrent.futures as cf
             import multiprocessing as mp
@@ -156,15 +153,16 @@ def run(args: argparse.Namespace, params: Params) -> int:
     return 0
 
 
-def _part(part: tuple[int, str, str, str, int, int], adv_params, seed: int) -> list:
-    """Episodes lo..hi-1 of one (model folder, task, profile) job (runs in a worker)."""
+def _part(part: tuple[int, str, str, str, int, int], adv_params, seed: int, progress=None) -> list:
+    """Episodes lo..hi-1 of one (model folder, task, profile) job (runs in a worker);
+    `progress(1)` as each episode is done."""
     from pipeline.cli.predict import make_advisor
     from pipeline.prevent import run_episodes
     from pipeline.sim import resolve_profile
 
     _, model, task, profile, lo, hi = part
     advisor = make_advisor(model, adv_params)
-    return run_episodes(advisor.spec_, advisor, resolve_profile(profile, task), range(lo, hi), seed)
+    return run_episodes(advisor.spec_, advisor, resolve_profile(profile, task), range(lo, hi), seed, progress)
 
 
 def _pct(x: float | None) -> str:
