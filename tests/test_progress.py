@@ -225,3 +225,21 @@ def test_prevent_episodes_advance_one_by_one(stage_inputs):
     calls = []
     eps = run_episodes(CUBE, advisor, resolve_profile("default", CUBE.name), range(3, 6), 1000, progress=calls.append)
     assert calls == [1, 1, 1] and len(eps) == 3
+
+
+def test_bar_shows_under_dvc_repro_on_a_terminal(stage_inputs, tmp_path):
+    """`dvc repro` hands the stage's command the terminal: the stage's bar shows there."""
+    import yaml
+
+    root, _ = stage_inputs
+    (tmp_path / "run.py").write_text("import sys\nfrom pipeline.cli import main\nsys.exit(main())\n")
+    cmd = (f"{sys.executable} run.py prevent {root / 'model'} --episodes 3 --workers 1 "
+           f"--params {root / 'params.yaml'} --out out.json")
+    (tmp_path / "dvc.yaml").write_text(yaml.safe_dump({"stages": {"prevent": {"cmd": cmd, "outs": ["out.json"]}}}))
+    r = subprocess.run([sys.executable, "-m", "dvc", "init", "--no-scm", "-q"], cwd=tmp_path, env=_env(),
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    rc, term = _run_in_pty([sys.executable, "-m", "dvc", "repro"], _env(), cwd=tmp_path)
+    assert rc == 0, term
+    assert "100%" in _last_line(term, "prevent") and "| 6/6 episode [" in _last_line(term, "prevent")
+    assert (tmp_path / "out.json").exists()
