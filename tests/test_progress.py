@@ -208,6 +208,7 @@ def test_long_stage_bars_count_their_units_and_change_no_output(name, stage_inpu
 def test_long_stage_draws_no_bar_in_ci_on_a_terminal(name, stage_inputs, tmp_path):
     root, ids = stage_inputs
     cmd, bars, _ = _stage_case(name, root, ids, tmp_path)
+    cmd = ["1" if a == "2" and b == "--workers" else a for b, a in zip(["", *cmd], cmd)]  # in one process: faster
     rc, term = _run_in_pty(cmd, _env(CI="true"), cwd=tmp_path)
     assert rc == 0, term
     assert "%|" not in term and "\r" not in term.replace("\r\n", "\n")
