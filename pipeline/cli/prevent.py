@@ -114,14 +114,23 @@ def run(args: argparse.Namespace, params: Params) -> int:
              for i, (model, task, profile, n) in enumerate(jobs) for lo in range(0, n, PART_EPISODES)]
     workers = min(len(parts), args.workers or os.cpu_count() or 1)
     t0 = time.perf_counter()
-    if workers <= 1:
-        done = [_part(p, adv_params, params.seed) for p in parts]
-    else:
-        import concurrent.futures as cf
-        import multiprocessing as mp
+    from pipeline.progress import progress
 
-        with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-            done = list(pool.map(_part, parts, [adv_params] * len(parts), [params.seed] * len(parts)))
+    # The bar counts episodes and advances as each part's results arrive; `done` keeps the
+    # parts' order whatever order they finish in.
+    with progress(sum(hi - lo for *_, lo, hi in parts), "prevent", "episode") as advance:
+        if workers <= 1:
+            done = [_part(p, adv_params, params.seed, advance) for p in parts]  # episode by episode
+        else:
+            import concurrent.futures as cf
+            import multiprocessing as mp
+
+            with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+                futures = {pool.submit(_part, p, adv_params, params.seed): p for p in parts}
+                for f in cf.as_completed(futures):
+                    f.result()  # a worker's error now, not after every other part
+                    advance(futures[f][5] - futures[f][4])
+                done = [f.result() for f in futures]
     episodes: list[list] = [[] for _ in jobs]
     for (i, *_), eps in zip(parts, done):
         episodes[i].extend(eps)
@@ -144,15 +153,16 @@ def run(args: argparse.Namespace, params: Params) -> int:
     return 0
 
 
-def _part(part: tuple[int, str, str, str, int, int], adv_params, seed: int) -> list:
-    """Episodes lo..hi-1 of one (model folder, task, profile) job (runs in a worker)."""
+def _part(part: tuple[int, str, str, str, int, int], adv_params, seed: int, progress=None) -> list:
+    """Episodes lo..hi-1 of one (model folder, task, profile) job (runs in a worker);
+    `progress(1)` as each episode is done."""
     from pipeline.cli.predict import make_advisor
     from pipeline.prevent import run_episodes
     from pipeline.sim import resolve_profile
 
     _, model, task, profile, lo, hi = part
     advisor = make_advisor(model, adv_params)
-    return run_episodes(advisor.spec_, advisor, resolve_profile(profile, task), range(lo, hi), seed)
+    return run_episodes(advisor.spec_, advisor, resolve_profile(profile, task), range(lo, hi), seed, progress)
 
 
 def _pct(x: float | None) -> str:
