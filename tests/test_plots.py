@@ -36,9 +36,9 @@ def test_cpt_png_size_follows_panel_grid(tmp_path):
     # 7 panels -> 2 rows x 4 columns: (2.6 * 4 + 1.2) x (2.5 * 2 + 0.9) inches at DPI.
     assert img.shape[:2] == (round((2.5 * 2 + 0.9) * plots.DPI), round((2.6 * 4 + 1.2) * plots.DPI))
     assert not has_colour(img, plots.NO_DATA, min_pixels=500)
-    # 25 panels of a 5 x 5 grid.
-    out25 = plots.plot_cpt(tmp_path / "cpt25.png", [panels[0]] * 25, "x", "y", "t", cols=5)
-    assert read_png(out25).shape[:2] == (round((2.5 * 5 + 0.9) * plots.DPI), round((2.6 * 5 + 1.2) * plots.DPI))
+    # 13 panels in 5 columns (more than 12: no cell values) -> 3 rows, the last one partly empty.
+    out13 = plots.plot_cpt(tmp_path / "cpt13.png", [panels[0]] * 13, "x", "y", "t", cols=5)
+    assert read_png(out13).shape[:2] == (round((2.5 * 3 + 0.9) * plots.DPI), round((2.6 * 5 + 1.2) * plots.DPI))
 
 
 def test_cpt_marks_cells_without_data_and_the_evaluated_range(tmp_path):
