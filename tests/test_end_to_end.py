@@ -70,18 +70,61 @@ def _copy_tracked(work: Path) -> None:
             shutil.copy2(src, work / rel)
 
 
-@pytest.fixture(scope="module")
-def pipeline_run(tmp_path_factory):
-    if shutil.which("git") is None:
-        pytest.skip("git is needed by DVC")
-    work = tmp_path_factory.mktemp("repo")
+def _fresh_clone(work: Path, message: str) -> None:
+    """A fresh copy of the tracked files at `work`, with the tiny params, committed."""
     _copy_tracked(work)
     _tiny_params(work / "params.yaml")
     _run(["git", "init", "-q"], work)
     _run(["git", "add", "-A"], work)
-    _run(["git", "commit", "-qm", "tiny params"], work)
-    log = _run(["dvc", "repro"], work)
-    return work, log
+    _run(["git", "commit", "-qm", message], work)
+
+
+def _repro_both(works: list[Path]) -> list[str]:
+    """`dvc repro` in each fresh clone, the clones at the same time (each its own process
+    tree, repository and DVC cache; nothing is shared): their logs."""
+    outs = [(w.parent / f"{w.name}.repro.log").open("w+") for w in works]  # files: no pipe fills up
+    try:
+        procs = [subprocess.Popen(["dvc", "repro"], cwd=w, env=_env(), stdout=f, stderr=subprocess.STDOUT, text=True)
+                 for w, f in zip(works, outs)]
+        try:
+            codes = [p.wait() for p in procs]
+        finally:
+            for p in procs:
+                if p.poll() is None:
+                    p.kill()
+                    p.wait()
+        logs = []
+        for f in outs:
+            f.seek(0)
+            logs.append(f.read())
+    finally:
+        for f in outs:
+            f.close()
+    for w, code, log in zip(works, codes, logs):
+        assert code == 0, f"dvc repro in {w} failed ({code}):\n{log[-8000:]}"
+    return logs
+
+
+@pytest.fixture(scope="module")
+def clones(tmp_path_factory):
+    """Two fresh copies of the repository at two paths, committed with two messages (so two
+    HEADs), each running its own `dvc repro` of the same tiny params."""
+    if shutil.which("git") is None:
+        pytest.skip("git is needed by DVC")
+    first = tmp_path_factory.mktemp("repo")
+    second = tmp_path_factory.mktemp("clone2") / "whyfail"
+    _fresh_clone(first, "tiny params")
+    _fresh_clone(second, "the same tiny params, another commit")
+    heads = [_run(["git", "rev-parse", "HEAD"], w).strip() for w in (first, second)]
+    assert heads[0] != heads[1]
+    log, _ = _repro_both([first, second])
+    return first, second, log
+
+
+@pytest.fixture(scope="module")
+def pipeline_run(clones):
+    first, _, log = clones
+    return first, log
 
 
 def test_every_stage_ran(pipeline_run):
@@ -184,20 +227,10 @@ def test_explanations_metrics_plots_review(pipeline_run):
 
 
 @pytest.fixture(scope="module")
-def second_clone(pipeline_run, tmp_path_factory):
-    """Another fresh copy at another path, committed with another message (so another HEAD),
-    and its own `dvc repro` of the same params."""
-    first, _ = pipeline_run
-    work = tmp_path_factory.mktemp("clone2") / "whyfail"
-    _copy_tracked(work)
-    shutil.copy2(first / "params.yaml", work / "params.yaml")
-    _run(["git", "init", "-q"], work)
-    _run(["git", "add", "-A"], work)
-    _run(["git", "commit", "-qm", "the same tiny params, another commit"], work)
-    heads = [_run(["git", "rev-parse", "HEAD"], w).strip() for w in (first, work)]
-    assert heads[0] != heads[1]
-    _run(["dvc", "repro"], work)
-    return first, work
+def second_clone(clones):
+    """The other fresh copy (another path, another HEAD) and its own `dvc repro`."""
+    first, second, _ = clones
+    return first, second
 
 
 # Runs before the next test, which changes a param in the first clone.
