@@ -191,7 +191,11 @@ def main() -> int:
     print(f"{' '.join(cmd)}   (in {work})", flush=True)
     marks: list[tuple[str, float]] = []
     t0 = time.perf_counter()
-    p = subprocess.Popen(cmd, cwd=work, env=git_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    # The copy's own code, whatever whyfail the environment has installed (an editable install
+    # of another checkout would otherwise be what is timed).
+    env = git_env()
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, (str(work), env.get("PYTHONPATH", ""))))
+    p = subprocess.Popen(cmd, cwd=work, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     tail: list[str] = []
     for line in p.stdout:
         tail = (tail + [line])[-40:]
