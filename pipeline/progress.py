@@ -79,3 +79,27 @@ def track(items: Iterable[T], total: int | None, desc: str, unit: str = "it") ->
         for item in items:
             yield item
             advance(1)
+
+
+def map_in_order(fn: Callable[..., T], jobs: list[tuple], workers: int,
+                 done: Callable[[int], None] | None = None) -> list[T]:
+    """`fn(*job)` for every job, in this process (`workers` <= 1) or on `workers` spawned
+    processes; the results in the jobs' order whatever order they finish in, `done(i)` called
+    here as job i finishes (to advance a bar), and a job's error raised as soon as it arrives."""
+    if workers <= 1:
+        out = []
+        for i, job in enumerate(jobs):
+            out.append(fn(*job))
+            if done:
+                done(i)
+        return out
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+        futures = {pool.submit(fn, *job): i for i, job in enumerate(jobs)}
+        for f in cf.as_completed(futures):
+            f.result()
+            if done:
+                done(futures[f])
+        return [f.result() for f in futures]

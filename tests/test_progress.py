@@ -244,3 +244,16 @@ def test_bar_shows_under_dvc_repro_on_a_terminal(stage_inputs, tmp_path):
     assert rc == 0, term
     assert "100%" in _last_line(term, "prevent") and "| 6/6 episode [" in _last_line(term, "prevent")
     assert (tmp_path / "out.json").exists()
+
+
+def test_map_in_order_keeps_the_jobs_order_and_reports_each_job_once():
+    from pipeline.progress import map_in_order
+
+    # job 0 takes far longer than the others, so on two workers it finishes last
+    jobs = [(range(20_000_000),), (range(10),), (range(20),), (range(30),)]
+    want = [sum(*j) for j in jobs]
+    for workers in (1, 2):
+        seen: list[int] = []
+        assert map_in_order(sum, jobs, workers, seen.append) == want
+        assert sorted(seen) == [0, 1, 2, 3]
+    assert seen[-1] == 0  # finished last on the pool: the results were still put back in order

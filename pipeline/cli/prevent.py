@@ -114,23 +114,16 @@ def run(args: argparse.Namespace, params: Params) -> int:
              for i, (model, task, profile, n) in enumerate(jobs) for lo in range(0, n, PART_EPISODES)]
     workers = min(len(parts), args.workers or os.cpu_count() or 1)
     t0 = time.perf_counter()
-    from pipeline.progress import progress
+    from pipeline.progress import map_in_order, progress
 
-    # The bar counts episodes and advances as each part's results arrive; `done` keeps the
-    # parts' order whatever order they finish in.
+    # The bar counts episodes: one at a time in this process, a part's worth as each part
+    # arrives from a worker; `done` keeps the parts' order whatever order they finish in.
     with progress(sum(hi - lo for *_, lo, hi in parts), "prevent", "episode") as advance:
         if workers <= 1:
-            done = [_part(p, adv_params, params.seed, advance) for p in parts]  # episode by episode
+            done = [_part(p, adv_params, params.seed, advance) for p in parts]
         else:
-            import concurrent.futures as cf
-            import multiprocessing as mp
-
-            with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-                futures = {pool.submit(_part, p, adv_params, params.seed): p for p in parts}
-                for f in cf.as_completed(futures):
-                    f.result()  # a worker's error now, not after every other part
-                    advance(futures[f][5] - futures[f][4])
-                done = [f.result() for f in futures]
+            done = map_in_order(_part, [(p, adv_params, params.seed) for p in parts], workers,
+                                lambda i: advance(parts[i][5] - parts[i][4]))
     episodes: list[list] = [[] for _ in jobs]
     for (i, *_), eps in zip(parts, done):
         episodes[i].extend(eps)

@@ -177,26 +177,11 @@ def run(args: argparse.Namespace, params: Params) -> int:
     # come from its own seeded streams, so they are the same whatever the worker count.
     jobs = [(m, t, params, adapt_params, args.plots) for m, t in pairs]
     workers = min(len(jobs), args.workers or os.cpu_count() or 1)
-    from pipeline.progress import progress
+    from pipeline.progress import map_in_order, progress
 
-    # The bar counts tasks and advances as each one's result arrives; `done` keeps the
-    # inputs' order whatever order the tasks finish in.
+    # The bar counts tasks as each one's result arrives; `done` keeps the inputs' order.
     with progress(len(jobs), "sim2real", "task") as advance:
-        if workers <= 1:
-            done = []
-            for j in jobs:
-                done.append(_task(*j))
-                advance(1)
-        else:
-            import concurrent.futures as cf
-            import multiprocessing as mp
-
-            with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-                futures = [pool.submit(_task, *j) for j in jobs]
-                for f in cf.as_completed(futures):
-                    f.result()  # a task's error now, not after the others
-                    advance(1)
-                done = [f.result() for f in futures]
+        done = map_in_order(_task, jobs, workers, lambda i: advance(1))
     args.out.mkdir(parents=True, exist_ok=True)
     for d in done:
         for line in d["lines"]:
