@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -83,7 +84,10 @@ def test_the_energy_bound_counts_height_speed_and_spin(sims):
     scene, w = early.scene, early.world
     rng = np.random.default_rng(0)
     scene.reset(_values(0.0, 0.0, "Bowl", 1.0), rng)
-    ceiling = 0.9 * scene._height  # 0.09 m
+    # 0.9 * 0.10 + R * 0.4819 - 0.001 m: the bowl's top wall segment runs from r = 0.1083 m,
+    # z = 0.0606 m to the rim (0.13 m, 0.10 m), its normal's upward part 0.0217 / 0.0450
+    ceiling = scene._ceiling
+    assert ceiling == pytest.approx(0.09 + 0.033 * 0.4819 - 0.001, abs=1e-4)
     z = 0.05
     margin = G * (ceiling - z)  # energy per kg left below the ceiling
 
@@ -106,3 +110,92 @@ def test_the_energy_bound_counts_height_speed_and_spin(sims):
     assert decide((rim + 0.001, 0.0, z)) is None
     # on the table outside the rim: decided False, as before
     assert decide((rim + 0.05, 0.0, r)) is False
+
+
+def test_the_ceiling_counts_the_steepest_wall_above_nine_tenths_of_the_rim():
+    # Hand-worked from the base profiles: Plate wall (0.06, 0.006) -> (0.10, 0.022):
+    # 0.04 / hypot(0.04, 0.016) = 0.9285; Glass wall (0.052, 0.01) -> (0.062, 0.15):
+    # 0.01 / hypot(0.01, 0.14) = 0.0712.
+    assert sphere_scene.wall_lift("Plate") == pytest.approx(0.92848, abs=1e-5)
+    assert sphere_scene.wall_lift("Glass") == pytest.approx(0.071247, abs=1e-5)
+    assert sphere_scene.early_ceiling("Plate", 0.022) == pytest.approx(0.0198 + 0.033 * 0.92848 - 0.001, abs=1e-6)
+    # only segments reaching above `top` count: a steep step low down, then a gentle slope
+    prof = np.array([[0.0, 0.0], [0.01, 0.0], [0.011, 0.05], [0.1, 0.06]])
+    gentle = 0.089 / math.hypot(0.089, 0.01)
+    assert sphere_scene.lift_of(prof, 0.054) == pytest.approx(gentle)
+    assert sphere_scene.lift_of(prof, 0.04) == pytest.approx(0.001 / math.hypot(0.001, 0.05))
+    # the ceiling is always below the height the centre needs to pass over the rim
+    for t, d in sphere_scene.BASE_DIMENSIONS.items():
+        for s in (0.4, 1.0):
+            h = d.height * s
+            assert sphere_scene.early_ceiling(t, h) < h + sphere_scene.RADIUS - sphere_scene.PENETRATION
+
+
+def test_a_sphere_rolling_on_a_plate_is_decided_once_it_cannot_climb_the_rim(sims):
+    # The plate's rim (2.2 cm) is below a resting sphere's centre (3.9 cm): only the wall's
+    # slope bounds it. A drop off the axis lands on the floor and rolls; the full run waits for
+    # the roll to stop, the early one ends once the energy left cannot lift the centre to the
+    # ceiling (4.94 cm).
+    early, full = sims
+    a = early.run_trial(_values(0.03, -0.02, "Plate", 1.0), trial_rng(4, 0))
+    b = full.run_trial(_values(0.03, -0.02, "Plate", 1.0), trial_rng(4, 0), record=False)
+    assert a.outcome and b.outcome
+    # (164 against 208 steps: before the 48 steps of the rest check's streak began)
+    assert a.steps + 40 <= b.steps
+    traj = a.trajectory
+    x, y, z = traj.positions[traj.bodies.index("sphere"), -1]
+    assert math.hypot(x, y) < 0.10 and z < 0.0494
+    # on the plate's floor with a little speed: decided; with enough to climb the rim: not
+    scene, w = early.scene, early.world
+    scene.reset(_values(0.0, 0.0, "Plate", 1.0), np.random.default_rng(0))
+    rest = 0.006 + sphere_scene.RADIUS
+    margin = G * (scene._ceiling - rest)
+    # rolling without slipping: v^2/2 + R^2 w^2 / 5 with w = v / R is 0.7 v^2
+    for share, want in ((0.9, True), (1.1, None)):
+        v = math.sqrt(share * margin / 0.7)
+        w.place(scene.sphere, (0.0, 0.0, rest))
+        w.set_velocity(scene.sphere, (v, 0.0, 0.0), (0.0, v / sphere_scene.RADIUS, 0.0))
+        assert scene.early_outcome() is want, share
+
+
+def test_skipping_the_checks_during_the_fall_changes_nothing():
+    # The scene promises early_outcome() would answer None until the sphere's lowest point
+    # reaches the rim height (Setup.undecided_until_s); the simulator skips those checks.
+    physics = resolve_profile("default", "sphere_dropping")
+    skip, ask = Simulator(SPHERE, physics), Simulator(SPHERE, physics)
+    asked_early = []
+    reset, early_outcome = ask.scene.reset, ask.scene.early_outcome
+
+    def reset_asking_from_the_start(values, rng):
+        setup = reset(values, rng)
+        assert setup.undecided_until_s == setup.settle_after_s > 0.2
+        return dataclasses.replace(setup, undecided_until_s=0.0)
+
+    def spy():
+        asked_early.append(early_outcome())
+        return asked_early[-1]
+
+    ask.scene.reset, ask.scene.early_outcome = reset_asking_from_the_start, spy
+    calls = {"skip": 0}
+    skip_early = skip.scene.early_outcome
+
+    def counted():
+        calls["skip"] += 1
+        return skip_early()
+
+    skip.scene.early_outcome = counted
+    try:
+        for k in range(60):
+            rng = trial_rng(9, k)
+            values = sample_values(SPHERE, rng)
+            a = skip.run_trial(values, rng)
+            rng = trial_rng(9, k)
+            sample_values(SPHERE, rng)
+            b = ask.run_trial(values, rng)
+            assert (a.outcome, a.steps, a.capped) == (b.outcome, b.steps, b.capped), (k, values)
+            assert a.poses.samples == b.poses.samples
+        # the skip is real: about 16 of ~34 checks a trial are the fall's
+        assert calls["skip"] < 0.7 * len(asked_early)
+    finally:
+        skip.close()
+        ask.close()

@@ -26,3 +26,7 @@ class Setup:
     settle_after_s: float
     # Measured task variables, SI units.
     measured: dict = field(default_factory=dict)
+    # early_outcome() is not asked before this much simulated time (s): the scene's promise
+    # that it would answer None until then (the sphere: still falling above the rim), so
+    # skipping those checks changes nothing. 0: asked from the first check.
+    undecided_until_s: float = 0.0

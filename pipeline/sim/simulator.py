@@ -115,6 +115,9 @@ class Simulator:
         k_sample = 1
         next_sample = math.ceil(per_sample - 1e-9)
         settle_steps = math.ceil(setup.settle_after_s / ph.time_step)
+        # checks strictly before the scene's undecided_until_s are skipped (floor: never one
+        # at or after it)
+        early_from = math.floor(setup.undecided_until_s / ph.time_step) if early_exit else math.inf
         speed2, spin2 = ph.rest_speed**2, ph.rest_spin**2
         need = ph.rest_checks
 
@@ -157,12 +160,13 @@ class Simulator:
                 if n % check_every == 0:
                     w.memo = memo
             if n % check_every == 0:
-                early = scene.early_outcome() if early_exit else None
+                early = scene.early_outcome() if n >= early_from else None
                 w.memo = None
                 if early is not None:
                     outcome = early
                     if multi and self._next_action(early, n):
                         outcome, streak, moving, settle_steps = None, 0, self._setup.moving, n + self._settle
+                        early_from = n + self._undecided
                         continue
                     break
                 if n >= settle_steps:
@@ -176,6 +180,7 @@ class Simulator:
                     if streak >= need:
                         if multi and self._next_action(None, n):
                             streak, moving, settle_steps = 0, self._setup.moving, n + self._settle
+                            early_from = n + self._undecided
                             continue
                         break
             if n >= self._cap_steps:
@@ -206,13 +211,15 @@ class Simulator:
 
     def _next_action(self, early: bool | None, n: int) -> bool:
         """End a multi-action scene's current action at step `n`; True if it released another
-        one (kept in self._setup, with its settling time in steps in self._settle)."""
+        one (kept in self._setup, with its settling time and the steps before its first early
+        check in self._settle and self._undecided)."""
         self._ends.append(n)
         nxt = self.scene.next_action(early)
         if nxt is None:
             return False
         self._setup = nxt
         self._settle = math.ceil(nxt.settle_after_s / self.physics.time_step)
+        self._undecided = math.floor(nxt.undecided_until_s / self.physics.time_step) if self.early_exit else math.inf
         return True
 
     def order_key(self, values: dict):

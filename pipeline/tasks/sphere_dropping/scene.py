@@ -23,12 +23,21 @@ Decided early (False) as soon as the sphere lies on the table outside the rim (i
 lower than the container's floor would allow, horizontally beyond the rim radius).
 Decided early (True) once the sphere can no longer leave: its centre lies within the rim
 radius and its mechanical energy per unit mass, e = |v|^2/2 + (I/m)|w|^2/2 + g z (a solid
-sphere, I/m = 2R^2/5, Bullet's inertia), is below g * 0.9 * rim height. Contacts and damping
-only take energy away, so its centre never again rises above 0.9 of the rim height: it cannot
-pass over the rim (that needs the centre a radius above the rim) and comes to rest touching
-the container, held from below (its lowest contact lower than its centre), not the table:
-inCont. Checked against full runs to rest (tests/test_simulate_early.py); the trial's `steps`
-then count to that moment rather than to rest.
+sphere, I/m = 2R^2/5, Bullet's inertia), is below g * ceiling, with
+  ceiling = 0.9 * rim height + R * lift - PENETRATION,
+lift the smallest upward component of the inner surface's normal where the surface reaches
+above 0.9 of the rim height (the steepest wall there: Glass 0.07, Bowl 0.48, Plate 0.93).
+Contacts and damping only take energy away, so the centre never again rises above the
+ceiling. Then (1) it cannot pass over the rim: crossing the rim's circle puts the centre
+straight above the rim, at least a radius (less PENETRATION) above the rim height, which is
+higher than the ceiling; (2) it comes to rest on the container, not the table (the container
+lies between them), with its lowest contact below 0.9 of the rim height: a contact at or above
+that height lies on the wall or the rim's edge, with the centre at least R * lift above it
+(a contact normal on the edge of a concave rim is no flatter than the wall below it), so the
+centre would be above the ceiling. inCont. On a plate the rim is lower than a resting
+sphere's centre, so this bound, not a bound below the rim, is what decides it. Checked
+against full runs to rest (tests/test_simulate_early.py); the trial's `steps` then count to
+that moment rather than to rest.
 """
 
 from __future__ import annotations
@@ -56,6 +65,9 @@ SCALE_STEP = 2e-3
 _HELD = 0.9
 # Rotational kinetic energy per unit mass and squared spin: I / (2 m) = R^2 / 5.
 _SPIN_ENERGY = RADIUS * RADIUS / 5
+# The early decision's allowance for the sphere sinking into the container at a contact (m):
+# Bullet resolves contacts after they penetrate, by well under a millimetre at these speeds.
+PENETRATION = 1e-3
 # Segments around the axis of every container mesh.
 _SEGMENTS = 24
 
@@ -160,6 +172,30 @@ def _unit_mesh(cont_type: str) -> tuple[np.ndarray, np.ndarray]:
     return verts, tris
 
 
+def lift_of(profile: np.ndarray, top: float) -> float:
+    """The smallest upward component of the inner surface's unit normal over the segments of
+    `profile` ((k, 2) points (radius, z) from the floor's centre out to the rim) that reach
+    above `top`: the steepest wall there."""
+    lift = 1.0
+    for (r0, z0), (r1, z1) in zip(profile[:-1], profile[1:]):
+        if z1 > top:
+            # the segment's inward normal is (-dz, dr) / length; its upward part dr / length
+            lift = min(lift, float((r1 - r0) / math.hypot(r1 - r0, z1 - z0)))
+    return lift
+
+
+@functools.lru_cache(maxsize=None)
+def wall_lift(cont_type: str) -> float:
+    """`lift_of` a container type's profile above 0.9 of its rim height (scale-free)."""
+    return lift_of(container_profile(cont_type), _HELD * _check_type(cont_type).height)
+
+
+def early_ceiling(cont_type: str, height: float) -> float:
+    """The height (m) below which a sphere's centre must stay for good, counting its energy,
+    for the early True decision on a `cont_type` container of rim height `height`."""
+    return _HELD * height + RADIUS * wall_lift(cont_type) - PENETRATION
+
+
 def container_mesh(cont_type: str, scale: float) -> tuple[np.ndarray, np.ndarray]:
     """The container's mesh (inner surface plus foot) scaled uniformly by `scale`."""
     _check_type(cont_type)
@@ -204,6 +240,7 @@ class Scene:
         self._rim_radius = 0.0
         self._height = 0.0
         self._floor = 0.0
+        self._ceiling = 0.0
 
     def _container_shape(self, key: tuple[str, int]) -> tuple[int, float, float]:
         if key not in self._shapes:
@@ -237,17 +274,23 @@ class Scene:
         w.place(self.container, (0.0, 0.0, 0.0))
         self._rim_radius, self._height = size / 2, height
         self._floor = dims.floor * key[1] * SCALE_STEP
+        self._ceiling = early_ceiling(cont_type, height)
 
         w.place(self.sphere, (float(values["xOff"]), float(values["yOff"]), DROP_HEIGHT + RADIUS))
         v = ph.lateral_speed_std * n[0:2]
         spin = ph.spin_std * n[2:5]
         w.set_velocity(self.sphere, (float(v[0]), float(v[1]), 0.0), tuple(float(a) for a in spin))
+        # The time its lowest point takes to fall to the rim height, released at rest
+        # vertically (damping only slows the fall). Until then its centre is more than a
+        # radius above the rim: above the table-level test and above the early ceiling
+        # (below rim height + radius), so early_outcome would answer None.
         fall = math.sqrt(2 * max(DROP_HEIGHT - height, 0.0) / ph.gravity)
         return Setup(
             bodies=(self.sphere, self.container),
             moving=(self.sphere,),
             settle_after_s=fall,
             measured={"contSize": size, "contHeight": height, "contCurvature": dims.curvature},
+            undecided_until_s=fall,
         )
 
     def early_outcome(self) -> bool | None:
@@ -257,9 +300,9 @@ class Scene:
         # dip below the container's floor for a step while the impact is resolved.)
         if z < RADIUS + 0.5 * self._floor and r2 > rim2:
             return False
-        # Inside, and too little energy ever to lift its centre to 0.9 of the rim height:
-        # in the container for good (see the module docstring).
-        ceiling = _HELD * self._height
+        # Inside, and too little energy ever to lift its centre to the ceiling: in the
+        # container for good (see the module docstring).
+        ceiling = self._ceiling
         if r2 < rim2 and z < ceiling:
             (vx, vy, vz), (wx, wy, wz) = self.world.velocity(self.sphere)
             g = self.physics.gravity
