@@ -7,8 +7,10 @@ simulate:
   seed: 0
   # Physics profile: default | reality-gap (a stand-in for a real robot).
   profile: default
-  # Trials per MCAP file (the unit of resume and of parallel work).
-  chunk_size: 1000
+  # Trials per MCAP file (the unit of resume and of parallel work), per task. A worker builds
+  # each sphere container body once per chunk (~0.3 ms a body): the paper run's 800,000
+  # spheres go in chunks of 10,000 (README, the paper run).
+  chunk_size: {cube_stacking: 1000, sphere_dropping: 1000, cube_tower: 1000}
   # Worker processes (0 = all cores); process (local pool) | ray (RAY_ADDRESS, else local).
   workers: 0
   executor: process

@@ -6,7 +6,8 @@
 In a temporary copy of the repository (the files git tracks, a fresh git repository, no DVC
 cache) it runs the README's command,
 
-    dvc exp run -S simulate.trials.cube_stacking=20000 -S simulate.trials.sphere_dropping=800000
+    dvc exp run -S simulate.trials.cube_stacking=20000 -S simulate.trials.sphere_dropping=800000 \
+        -S simulate.chunk_size.sphere_dropping=10000
 
 with the counts multiplied by --scale, and times each stage from DVC's "Running stage" lines
 (wall time from one stage's start to the next's; the last stage ends when the command
@@ -44,6 +45,10 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = {"cube_stacking": 20_000, "sphere_dropping": 800_000}
+# The paper run's chunks (README): a worker builds each sphere container body once per chunk
+# (~0.3 ms a body), so 1000-trial chunks build one for 60 % of the trials, 10,000-trial ones
+# for 9 %.
+PAPER_CHUNKS = {"sphere_dropping": 10_000}
 STAGE = re.compile(r"Running stage '([^']+)'")
 
 
@@ -187,7 +192,8 @@ def main() -> int:
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="whyfail-paper-run-"))
     work.mkdir(parents=True, exist_ok=True)
     copy_repo(work)
-    cmd = ["dvc", "exp", "run", *[x for t, n in trials.items() for x in ("-S", f"simulate.trials.{t}={n}")]]
+    cmd = ["dvc", "exp", "run", *[x for t, n in trials.items() for x in ("-S", f"simulate.trials.{t}={n}")],
+           *[x for t, n in PAPER_CHUNKS.items() for x in ("-S", f"simulate.chunk_size.{t}={n}")]]
     print(f"{' '.join(cmd)}   (in {work})", flush=True)
     marks: list[tuple[str, float]] = []
     t0 = time.perf_counter()
@@ -222,6 +228,8 @@ def main() -> int:
                                   "met": bool(full and sim["cube_stacking"] and sim["cube_stacking"] < 60.0)},
         "sphere_800000_simulate_s": {"goal": 2700.0, "value": sim["sphere_dropping"] if full else None,
                                      "met": bool(full and sim["sphere_dropping"] and sim["sphere_dropping"] < 2700.0)},
+        "paper_run_total_min": {"goal": 15.0, "value": round(total / 60, 2) if full else None,
+                                "met": bool(full and total / 60 <= 15.0)},
     }
     print(json.dumps({
         "benchmark": "paper_run", "scale": args.scale, "trials": trials, "command": " ".join(cmd),

@@ -14,6 +14,9 @@ from pipeline.provenance import write_provenance
 from pipeline.schema import EXECUTORS, TRAJECTORY_MODES
 from pipeline.tasks import list_tasks, task_defaults
 
+# Trials per MCAP file unless params.yaml says otherwise.
+DEFAULT_CHUNK_SIZE = 1000
+
 HELP = "simulate trials of a task in pybullet and record them to MCAP (chunked, resumable, parallel)"
 
 
@@ -32,8 +35,8 @@ def _models() -> dict[str, type]:
         seed: NonNegativeInt = 0
         # Physics profile: default | reality-gap.
         profile: str = "default"
-        # Trials per MCAP file.
-        chunk_size: PositiveInt = 1000
+        # Trials per MCAP file, one number or per task (a task left out: DEFAULT_CHUNK_SIZE).
+        chunk_size: PositiveInt | dict[str, PositiveInt] = DEFAULT_CHUNK_SIZE
         # Worker processes; 0 = all cores.
         workers: NonNegativeInt = 0
         # process (a local pool) or ray (RAY_ADDRESS, else a local Ray).
@@ -95,7 +98,9 @@ def provenance() -> dict[str, str]:
 def _check_task_keys(params: Params) -> None:
     """Per-task params must name known tasks (a typo would otherwise be ignored)."""
     known = list_tasks()
-    for key, value in (("trials", params.trials), ("trajectory_fraction", params.trajectory_fraction)):
+    per_task = (("trials", params.trials), ("trajectory_fraction", params.trajectory_fraction),
+                ("chunk_size", params.chunk_size))
+    for key, value in per_task:
         for t in value if isinstance(value, dict) else {}:
             if t not in known:
                 raise ParamsError(f"simulate.{key}: unknown task {t!r}; valid tasks: {', '.join(known)}")
@@ -116,12 +121,15 @@ def run(args: argparse.Namespace, params: Params) -> int:
     fraction = params.trajectory_fraction
     if isinstance(fraction, dict):
         fraction = fraction.get(task, 1.0)
+    chunk_size = params.chunk_size
+    if isinstance(chunk_size, dict):
+        chunk_size = chunk_size.get(task, DEFAULT_CHUNK_SIZE)
     plan = make_plan(
         task,
         trials,
         seed=_pick(args.seed, params.seed),
         profile=_pick(args.profile, params.profile),
-        chunk_size=_pick(args.chunk_size, params.chunk_size),
+        chunk_size=_pick(args.chunk_size, chunk_size),
         record_hz=params.record_hz,
         trajectories=_pick(args.trajectories, params.trajectories),
         trajectory_fraction=fraction,
