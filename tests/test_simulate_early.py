@@ -158,22 +158,24 @@ def test_a_sphere_rolling_on_a_plate_is_decided_once_it_cannot_climb_the_rim(sim
         assert scene.early_outcome() is want, share
 
 
-def test_skipping_the_checks_during_the_fall_changes_nothing():
-    # The scene promises early_outcome() would answer None until the sphere's lowest point
-    # reaches the rim height (Setup.undecided_until_s); the simulator skips those checks.
-    physics = resolve_profile("default", "sphere_dropping")
-    skip, ask = Simulator(SPHERE, physics), Simulator(SPHERE, physics)
-    asked_early = []
+@pytest.mark.parametrize("task,share", [("sphere_dropping", 0.7), ("cube_stacking", 0.9)])
+def test_skipping_the_checks_during_the_fall_changes_nothing(task, share):
+    # The scene promises early_outcome() would answer None until its released body can first
+    # touch something (Setup.undecided_until_s); the simulator skips those checks.
+    spec = load_task(task)
+    physics = resolve_profile("default", task)
+    skip, ask = Simulator(spec, physics), Simulator(spec, physics)
+    asked = []
     reset, early_outcome = ask.scene.reset, ask.scene.early_outcome
 
     def reset_asking_from_the_start(values, rng):
         setup = reset(values, rng)
-        assert setup.undecided_until_s == setup.settle_after_s > 0.2
+        assert 0 <= setup.undecided_until_s <= setup.settle_after_s
         return dataclasses.replace(setup, undecided_until_s=0.0)
 
     def spy():
-        asked_early.append(early_outcome())
-        return asked_early[-1]
+        asked.append(early_outcome())
+        return asked[-1]
 
     ask.scene.reset, ask.scene.early_outcome = reset_asking_from_the_start, spy
     calls = {"skip": 0}
@@ -187,15 +189,26 @@ def test_skipping_the_checks_during_the_fall_changes_nothing():
     try:
         for k in range(60):
             rng = trial_rng(9, k)
-            values = sample_values(SPHERE, rng)
+            values = sample_values(spec, rng)
             a = skip.run_trial(values, rng)
             rng = trial_rng(9, k)
-            sample_values(SPHERE, rng)
+            sample_values(spec, rng)
             b = ask.run_trial(values, rng)
             assert (a.outcome, a.steps, a.capped) == (b.outcome, b.steps, b.capped), (k, values)
             assert a.poses.samples == b.poses.samples
-        # the skip is real: about 16 of ~34 checks a trial are the fall's
-        assert calls["skip"] < 0.7 * len(asked_early)
+        # the skip is real (sphere: about 16 of ~34 checks a trial are the fall's)
+        assert calls["skip"] < share * len(asked)
     finally:
         skip.close()
         ask.close()
+
+
+def test_a_released_cube_is_untouched_until_its_lowest_possible_point_reaches_the_top():
+    from pipeline.tasks.cube_stacking import scene as cube_scene
+
+    # drop 5 cm, half edge 2.5 cm: the centre starts >= 7.5 cm above the lower cube's top and
+    # a corner can lie 2.5 * sqrt(3) = 4.33 cm below it: 3.17 cm of free fall, 0.0804 s
+    assert cube_scene._untouched_s(0.05, 9.81) == pytest.approx(math.sqrt(2 * 0.0316987 / 9.81), abs=1e-6)
+    assert cube_scene._untouched_s(0.05, 9.81) == pytest.approx(0.08039, abs=1e-4)
+    # a drop below 1.83 cm: a tilted cube may touch at once
+    assert cube_scene._untouched_s(0.015, 9.81) == 0.0

@@ -75,6 +75,15 @@ def lowest_vertex_offset(q: tuple[float, float, float, float]) -> float:
     return _lowest_vertex_offset(q)
 
 
+def _untouched_s(drop: float, gravity: float) -> float:
+    """A time (s) before which the released cube touches nothing: its centre starts at least
+    `drop` + a half edge above the lower cube's top (its lowest corner `drop` above it) and
+    falls freely from rest vertically (damping only slows it), and no point of a cube lies more
+    than half an edge times sqrt(3) below its centre. Until then the lower cube rests and the
+    upper centre stays above its top: early_outcome would answer None."""
+    return math.sqrt(2 * max(drop - (math.sqrt(3) - 1) * _HALF, 0.0) / gravity)
+
+
 class Scene:
     """Two cubes on a table; one World reused across trials."""
 
@@ -98,10 +107,14 @@ class Scene:
         w.forget_contacts({self.down: _PARKING[0], self.up: _PARKING[1]})
         n = rng.standard_normal(RELEASE_DRAWS)
         w.place(self.down, (0.0, 0.0, _HALF))
-        fall = release(w, ph, self.up, n, float(values["xOff"]), float(values["yOff"]), EDGE, float(values["dropOff"]))
+        drop = float(values["dropOff"])
+        fall = release(w, ph, self.up, n, float(values["xOff"]), float(values["yOff"]), EDGE, drop)
         # moving: the released cube first, the one most often still moving (the rest check stops
         # at the first moving body)
-        return Setup(bodies=(self.down, self.up), moving=(self.up, self.down), settle_after_s=fall + 0.02)
+        return Setup(
+            bodies=(self.down, self.up), moving=(self.up, self.down), settle_after_s=fall + 0.02,
+            undecided_until_s=_untouched_s(drop, ph.gravity),
+        )
 
     def early_outcome(self) -> bool | None:
         z_up = self.world.position(self.up)[2]
