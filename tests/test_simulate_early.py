@@ -212,3 +212,37 @@ def test_a_released_cube_is_untouched_until_its_lowest_possible_point_reaches_th
     assert cube_scene._untouched_s(0.05, 9.81) == pytest.approx(0.08039, abs=1e-4)
     # a drop below 1.83 cm: a tilted cube may touch at once
     assert cube_scene._untouched_s(0.015, 9.81) == 0.0
+
+
+def test_a_check_asks_pybullet_for_a_velocity_once(monkeypatch):
+    # The sphere's energy bound and the rest check of the same step want the same velocity:
+    # World.velocities keeps it for that check only. Against a simulator asking pybullet each
+    # time: the same trials, fewer queries.
+    from pipeline.sim import bullet
+
+    physics = resolve_profile("default", "sphere_dropping")
+    memo, plain = Simulator(SPHERE, physics), Simulator(SPHERE, physics)
+    plain.world.velocity = lambda body: bullet.p.getBaseVelocity(body, plain.world.client)
+    calls = {memo.world.client: 0, plain.world.client: 0}
+    real = bullet.p.getBaseVelocity
+
+    def counting(body, client):
+        calls[client] += 1
+        return real(body, client)
+
+    monkeypatch.setattr(bullet.p, "getBaseVelocity", counting)
+    try:
+        for k in range(60):
+            rng = trial_rng(12, k)
+            values = sample_values(SPHERE, rng)
+            a = memo.run_trial(values, rng)
+            rng = trial_rng(12, k)
+            sample_values(SPHERE, rng)
+            b = plain.run_trial(values, rng)
+            assert (a.outcome, a.steps, a.capped) == (b.outcome, b.steps, b.capped), (k, values)
+            assert a.poses.samples == b.poses.samples
+        assert calls[memo.world.client] < 0.9 * calls[plain.world.client]  # 1155 against 1427
+        assert memo.world.velocities is None  # nothing kept after a trial
+    finally:
+        memo.close()
+        plain.close()

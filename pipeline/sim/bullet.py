@@ -103,6 +103,10 @@ class World:
         # the simulator between a trajectory sample and the check of the same step, None
         # otherwise: the scene's check reads them instead of asking pybullet again.
         self.memo: dict | None = None
+        # Velocities already queried at the current step ({body: (linear, angular)}), kept by
+        # the simulator from a check's early decision to its rest check (the sphere's energy
+        # bound and the rest check ask for the same velocity), None otherwise.
+        self.velocities: dict | None = None
         self.time_step = time_step
         self.solver_iterations = solver_iterations
         self.gravity = gravity
@@ -272,7 +276,13 @@ class World:
 
     def velocity(self, body: int) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
         """(linear m/s, angular rad/s), world frame."""
-        return p.getBaseVelocity(body, self.client)
+        memo = self.velocities
+        if memo is None:
+            return p.getBaseVelocity(body, self.client)
+        v = memo.get(body)
+        if v is None:
+            v = memo[body] = p.getBaseVelocity(body, self.client)
+        return v
 
     def contacts(self, a: int, b: int) -> list[Contact]:
         """Contact points between bodies a and b after the last step, separated by at most

@@ -99,7 +99,7 @@ class Simulator:
             check_values(self.spec, values)
         ph, w, scene = self.physics, self.world, self.scene
         early_exit = self.early_exit
-        w.memo = None
+        w.memo = w.velocities = None
         setup = scene.reset(values, rng)
         self._ends: list[int] = []
         if len(setup.bodies) != len(self.spec.bodies):
@@ -127,6 +127,8 @@ class Simulator:
         samples: list[tuple] = []
         times: list[int] = []
         memo: dict = {}
+        # the velocities a check asked for (w.velocities), from its early decision to its rest check
+        velocities: dict = {}
 
         def sample() -> tuple:
             # The poses stay in `memo` for the check of the same step (w.memo): the same
@@ -160,9 +162,12 @@ class Simulator:
                 if n % check_every == 0:
                     w.memo = memo
             if n % check_every == 0:
+                velocities.clear()
+                w.velocities = velocities
                 early = scene.early_outcome() if n >= early_from else None
                 w.memo = None
                 if early is not None:
+                    w.velocities = None
                     outcome = early
                     if multi and self._next_action(early, n):
                         outcome, streak, moving, settle_steps = None, 0, self._setup.moving, n + self._settle
@@ -177,17 +182,21 @@ class Simulator:
                             still = False
                             break
                     streak = streak + 1 if still else 0
+                    w.velocities = None
                     if streak >= need:
                         if multi and self._next_action(None, n):
                             streak, moving, settle_steps = 0, self._setup.moving, n + self._settle
                             early_from = n + self._undecided
                             continue
                         break
+                else:
+                    w.velocities = None
             if n >= self._cap_steps:
                 capped = True
                 if multi:
                     self._next_action(False, n)
                 break
+        w.velocities = None
         if outcome is None or multi:
             outcome = scene.final_outcome()
 
