@@ -264,10 +264,6 @@ class World:
         # The client id positionally: pybullet parses keywords ~0.7 us slower a call.
         return p.getBasePositionAndOrientation(body, self.client)
 
-    def pose_now(self, body: int) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:
-        """`pose` asked of pybullet whatever `memo` holds (the simulator's sampling call)."""
-        return p.getBasePositionAndOrientation(body, self.client)
-
     def position(self, body: int) -> tuple[float, float, float]:
         memo = self.memo
         if memo is not None and body in memo:

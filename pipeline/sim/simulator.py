@@ -122,7 +122,7 @@ class Simulator:
         need = ph.rest_checks
 
         # One flat tuple per sample: (x, y, z, qx, qy, qz, qw) for each body in turn.
-        pose = w.pose_now
+        pose = w.pose  # w.memo is None whenever a sample is taken
         bodies = setup.bodies
         samples: list[tuple] = []
         times: list[int] = []
