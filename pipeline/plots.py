@@ -4,6 +4,12 @@
 they are handed, in the units they are handed (the callers pass centimetres, like the
 paper). `write_task_figures` turns a model and a sim2real result into those inputs (through
 the builders in pipeline.sim2real) and writes every figure of one task.
+
+Layout: every figure here is a grid of panels of known structure, so its margins and gaps
+are computed, in inches, from the sizes of the texts around the panels (tick labels, axis
+labels, titles, the colour bar), each string measured once on the figure's own renderer,
+and the figure is drawn once (matplotlib's constrained layout measured every axes' extents
+in two passes plus a drawing pass before the real one: ~60 % of the sim2real stage's CPU).
 """
 
 from __future__ import annotations
@@ -16,11 +22,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
+import matplotlib as mpl
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
 from matplotlib.patches import Rectangle
+from matplotlib.text import Text
+from PIL import Image
 
 from pipeline.atomic import atomic_path
 
@@ -79,11 +88,142 @@ class Comparison:
 
 
 def _save(fig: Figure, path: str | Path) -> Path:
-    FigureCanvasAgg(fig)
+    """Draw `fig` once on its Agg canvas (at its own dpi, no layout engine, no tight bbox)
+    and write it as an RGB PNG: the figure is opaque, and the alpha channel of the RGBA
+    buffer only cost encoding time and bytes."""
+    canvas = fig.canvas if isinstance(fig.canvas, FigureCanvasAgg) else FigureCanvasAgg(fig)
+    canvas.draw()
+    img = Image.frombuffer("RGBA", canvas.get_width_height(), canvas.buffer_rgba(), "raw", "RGBA", 0, 1)
     path = Path(path)
     with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp, format="png", dpi=DPI)
+        img.convert("RGB").save(tmp, format="png", dpi=(fig.dpi, fig.dpi))
     return path
+
+
+# --- fixed layout -------------------------------------------------------------------------------
+# Lengths in inches. PAD is kept at the canvas' edge and on each side of every block of text
+# (constrained layout's default pad); tick lengths, tick pads, label and title pads are the
+# rc values matplotlib draws with.
+PAD = 3 / 72
+
+
+def _pt(points: float) -> float:
+    return points / 72.0
+
+
+def _rc_pt(key: str) -> float:
+    return _pt(mpl.rcParams[key])
+
+
+def _tick_depth(axis: str) -> float:
+    """How far tick marks and the gap to their labels reach out of an axes."""
+    return _rc_pt(f"{axis}tick.major.size") + _rc_pt(f"{axis}tick.major.pad")
+
+
+class _Sizes:
+    """Width and height (inches) of a string at a font size on `fig`'s renderer (the one
+    the figure is drawn with), each (string, size) measured once."""
+
+    def __init__(self, fig: Figure):
+        FigureCanvasAgg(fig)
+        self._fig = fig
+        self._renderer = fig.canvas.get_renderer()
+        self._cache: dict[tuple[str, float | str], tuple[float, float]] = {}
+
+    def __call__(self, text: str | None, fontsize: float | str) -> tuple[float, float]:
+        if not text:
+            return 0.0, 0.0
+        key = (text, fontsize)
+        if key not in self._cache:
+            t = Text(0, 0, text, fontsize=fontsize)
+            t.set_figure(self._fig)
+            bb = t.get_window_extent(self._renderer)
+            self._cache[key] = (bb.width / self._fig.dpi, bb.height / self._fig.dpi)
+        return self._cache[key]
+
+    def widest(self, texts, fontsize: float | str) -> float:
+        return max((self(t, fontsize)[0] for t in texts), default=0.0)
+
+    def tallest(self, texts, fontsize: float | str) -> float:
+        return max((self(t, fontsize)[1] for t in texts), default=0.0)
+
+
+def _tick_labels(axis) -> list[str]:
+    """The major tick labels `axis` will draw at its current length and limits: its locator
+    and formatter run as at drawing time, without making tick artists."""
+    locs = np.asarray(axis.get_major_locator()(), float)
+    labels = axis.get_major_formatter().format_ticks(locs)
+    lo, hi = sorted(axis.get_view_interval())
+    tol = 1e-10 * max(hi - lo, 1e-300)
+    return [t for v, t in zip(locs, labels) if t and lo - tol <= v <= hi + tol]
+
+
+def _tick_size(sizes: _Sizes, axes, which: str, fontsize: float | str) -> tuple[float, float]:
+    """Width of the widest and height of the tallest tick label of the `which` ("x" or "y")
+    axis of `axes`, their aspect applied first (the tick count follows the axis length)."""
+    texts: set[str] = set()
+    for ax in axes:
+        ax.apply_aspect()
+        texts.update(_tick_labels(ax.xaxis if which == "x" else ax.yaxis))
+    return sizes.widest(texts, fontsize), sizes.tallest(texts, fontsize)
+
+
+def _place_grid(fig: Figure, left: float, right: float, bottom: float, top: float,
+                wspace: float, hspace: float, rows: int, cols: int) -> float:
+    """Set the subplot grid's margins and gaps, given in inches; returns the panel width."""
+    W, H = fig.get_size_inches()
+    pw = (W - left - right - (cols - 1) * wspace) / cols
+    ph = (H - bottom - top - (rows - 1) * hspace) / rows
+    if pw <= 0 or ph <= 0:
+        raise ValueError(f"a {W:.1f} x {H:.1f} in figure is too small for {rows} x {cols} panels and their labels")
+    fig.subplots_adjust(left=left / W, right=1 - right / W, bottom=bottom / H, top=1 - top / H,
+                        wspace=wspace / pw, hspace=hspace / ph)
+    return pw
+
+
+def _fit_titles(W: float, cols: int, left: float, right: float, wspace: float,
+                titles: Sequence[float], edge: float = PAD) -> tuple[float, float, float]:
+    """Widen the margins and the column gap where a column's title (its width in `titles`)
+    is wider than its panel: the titles stay PAD inside the canvas on the left, `edge` from
+    its right side (what stands right of the grid, and its gap), 2 PAD apart."""
+    for _ in range(4):  # only grows; converges in two or three rounds
+        pw = (W - left - right - (cols - 1) * wspace) / cols
+        over = [max(t - pw, 0.0) / 2 for t in titles]  # a title's reach past each side of its panel
+        wspace = max([wspace] + [over[c] + over[c + 1] + 2 * PAD for c in range(cols - 1)])
+        left = max(left, PAD + over[0])
+        right = max(right, edge + over[-1])
+    return left, right, wspace
+
+
+class _Colorbar:
+    """A colour bar right of the panels, `shrink` of their height and centred on them, a
+    twentieth as wide as long (matplotlib's default aspect), flush with the right margin."""
+
+    def __init__(self, fig: Figure, mesh, sizes: _Sizes, label: str, shrink: float, bottom: float, top: float):
+        W, H = fig.get_size_inches()
+        self.length = shrink * (top - bottom)
+        self.width = self.length / 20.0
+        y0 = bottom + (top - bottom - self.length) / 2
+        self.ax = fig.add_axes((0.0, y0 / H, self.width / W, self.length / H), label="<colorbar>")
+        fig.colorbar(mesh, cax=self.ax, label=label)
+        tick_w = sizes.widest(_tick_labels(self.ax.yaxis), mpl.rcParams["ytick.labelsize"])
+        label_h = sizes(label, mpl.rcParams["axes.labelsize"])[1]
+        # The bar, its ticks and labels, its label, PAD at the canvas' edge.
+        self.block = self.width + _tick_depth("y") + tick_w + _rc_pt("axes.labelpad") + label_h + PAD
+        self._fig = fig
+
+    def place(self) -> None:
+        W, _ = self._fig.get_size_inches()
+        pos = self.ax.get_position()
+        self.ax.set_position((1 - self.block / W, pos.y0, pos.width, pos.height))
+
+
+def _suptitles(fig: Figure, title: str, note: str | None, title_size: float, note_size: float) -> None:
+    """The figure's title at the top and its note at the bottom, PAD from the edges."""
+    _, H = fig.get_size_inches()
+    fig.suptitle(title, fontsize=title_size, y=1 - PAD / H, va="top")
+    if note:
+        fig.supxlabel(note, fontsize=note_size, y=PAD / H, va="bottom")
 
 
 def _grid_shape(n: int, cols: int | None) -> tuple[int, int]:
@@ -127,10 +267,12 @@ def plot_cpt(
         raise ValueError("plot_cpt: no panels")
     rows, cols = _grid_shape(len(panels), cols)
     annotate = len(panels) <= 12
-    fig = Figure(figsize=(2.6 * cols + 1.2, 2.5 * rows + 0.9), layout="constrained")
+    fig = Figure(figsize=(2.6 * cols + 1.2, 2.5 * rows + 0.9), dpi=DPI)
     axes = np.atleast_2d(fig.subplots(rows, cols, squeeze=False, sharex=True, sharey=True))
     norm = Normalize(0.0, 1.0)
+    title_size, label_size, tick_size = (8 if cols <= 4 else 6.5), 8, 7
     mesh = None
+    inner_xlabel = False  # a panel above the bottom row with none below it has an x label
     for k, ax in enumerate(axes.flat):
         if k >= len(panels):
             ax.set_axis_off()
@@ -140,17 +282,42 @@ def plot_cpt(
         if rect is not None:
             x0, y0, x1, y1 = rect
             ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, edgecolor=EVALUATED, linewidth=1.6))
-        ax.set_title(hm.title, fontsize=8 if cols <= 4 else 6.5)
+        # y=1: the title's pad above the axes (the ticks are below); spares matplotlib's
+        # search, at every draw, for a place above each shared axes' tick labels.
+        ax.set_title(hm.title, fontsize=title_size, y=1.0)
         ax.set_aspect("equal")
         if k % cols == 0:
-            ax.set_ylabel(y_label, fontsize=8)
+            ax.set_ylabel(y_label, fontsize=label_size)
         if k // cols == rows - 1 or k + cols >= len(panels):
-            ax.set_xlabel(x_label, fontsize=8)
-        ax.tick_params(labelsize=7)
-    fig.colorbar(mesh, ax=axes.ravel().tolist(), shrink=0.8, label="P(success)")
-    fig.suptitle(title, fontsize=10)
+            ax.set_xlabel(x_label, fontsize=label_size)
+            inner_xlabel = inner_xlabel or k // cols < rows - 1
+        ax.tick_params(labelsize=tick_size)
+    note = None
     if any(np.isnan(np.asarray(hm.grid, float)).any() for hm in panels):
-        fig.supxlabel("beige: no training data behind the cell (a combination the simulation never produced)", fontsize=7)
+        note = "beige: no training data behind the cell (a combination the simulation never produced)"
+
+    # The layout in inches, from the texts around the panels (inner panels show no tick labels).
+    sizes = _Sizes(fig)
+    W, H = fig.get_size_inches()
+    titles = [hm.title for hm in panels]
+    title_h = sizes.tallest(titles, title_size) + _rc_pt("axes.titlepad")
+    xlabel_h = sizes(x_label, label_size)[1] + _rc_pt("axes.labelpad")
+    ylabel_h = sizes(y_label, label_size)[1] + _rc_pt("axes.labelpad")
+    firsts, labelled = axes[:, 0], [ax for ax in axes.flat if ax.get_xlabel()]
+    top = PAD + sizes(title, 10)[1] + 2 * PAD + title_h
+    bottom = PAD + (sizes(note, 7)[1] + 2 * PAD if note else 0.0) + xlabel_h + _tick_depth("x") \
+        + _tick_size(sizes, labelled, "x", tick_size)[1]
+    hspace = 2 * PAD + title_h + (_rc_pt("xtick.major.size") + xlabel_h if inner_xlabel else 0.0)
+    cbar = _Colorbar(fig, mesh, sizes, "P(success)", 0.8, bottom, H - top)
+    left, wspace = PAD, _rc_pt("ytick.major.size") + 2 * PAD
+    for _ in range(2):  # the y ticks follow the panels' height, which follows the margins
+        _place_grid(fig, left, cbar.block + 2 * PAD, bottom, top, wspace, hspace, rows, cols)
+        left = PAD + ylabel_h + _tick_depth("y") + _tick_size(sizes, firsts, "y", tick_size)[0]
+        left, right, wspace = _fit_titles(W, cols, left, cbar.block + 2 * PAD, wspace,
+                                          [sizes.widest(titles, title_size)] * cols, cbar.block + 2 * PAD)
+    _place_grid(fig, left, right, bottom, top, wspace, hspace, rows, cols)
+    cbar.place()
+    _suptitles(fig, title, note, 10, 7)
     return _save(fig, path)
 
 
@@ -222,11 +389,13 @@ def plot_sim_vs_real(
     if not rows:
         raise ValueError("plot_sim_vs_real: no rows")
     n = len(rows)
-    fig = Figure(figsize=(7.6, 2.9 * n + 0.8), layout="constrained")
+    fig = Figure(figsize=(7.6, 2.9 * n + 0.8), dpi=DPI)
     axes = fig.subplots(n, 2, squeeze=False)
     norm = Normalize(0.0, 1.0)
+    title_size, label_size, tick_size = 8, 8, 7
     mesh = None
     any_outside = False
+    titles: list[tuple[str, str]] = []
     for r, row in enumerate(rows):
         ax_m, ax_r = axes[r]
         mesh = _draw_heatmap(ax_m, row.model, norm, annotate=False)
@@ -246,18 +415,36 @@ def plot_sim_vs_real(
         ax_m.set_aspect("equal")
         ax_r.set_aspect("equal")
         wrapped = textwrap.fill(row.title, 48)
-        ax_m.set_title(f"model: {wrapped}", fontsize=8)
-        ax_r.set_title(f"real: {wrapped}", fontsize=8)
-        for ax in (ax_m, ax_r):
-            ax.set_xlabel(x_label, fontsize=8)
-            ax.set_ylabel(y_label, fontsize=8)
-            ax.tick_params(labelsize=7)
-    fig.colorbar(mesh, ax=axes.ravel().tolist(), shrink=0.6, label="P(success)")
-    fig.suptitle(title, fontsize=10)
+        titles.append((f"model: {wrapped}", f"real: {wrapped}"))
+        for ax, t in zip((ax_m, ax_r), titles[-1]):
+            ax.set_title(t, fontsize=title_size, y=1.0)  # the pad above the axes (ticks below)
+            ax.set_xlabel(x_label, fontsize=label_size)
+            ax.set_ylabel(y_label, fontsize=label_size)
+            ax.tick_params(labelsize=tick_size)
     note = "red box: the range evaluated on the robot; labels: successes/trials"
     if any_outside:
         note += "; triangle, *: a value outside the model's trained range (end interval used)"
-    fig.supxlabel(note, fontsize=7)
+
+    # The layout in inches, from the texts around the panels; every panel has its own ticks.
+    sizes = _Sizes(fig)
+    W, H = fig.get_size_inches()
+    title_h = sizes.tallest([t for pair in titles for t in pair], title_size) + _rc_pt("axes.titlepad")
+    xlabel_h = sizes(x_label, label_size)[1] + _rc_pt("axes.labelpad")
+    ylabel_h = sizes(y_label, label_size)[1] + _rc_pt("axes.labelpad")
+    xtick_h = _tick_size(sizes, axes.flat, "x", tick_size)[1]
+    top = PAD + sizes(title, 10)[1] + 2 * PAD + title_h
+    bottom = PAD + sizes(note, 7)[1] + 2 * PAD + xlabel_h + _tick_depth("x") + xtick_h
+    hspace = xlabel_h + _tick_depth("x") + xtick_h + 2 * PAD + title_h
+    cbar = _Colorbar(fig, mesh, sizes, "P(success)", 0.6, bottom, H - top)
+    title_w = [sizes.widest([t[c] for t in titles], title_size) for c in (0, 1)]
+    left, right, wspace = PAD, cbar.block + 2 * PAD, 2 * PAD
+    for _ in range(2):  # the y ticks follow the panels' height, which follows the margins
+        _place_grid(fig, left, right, bottom, top, wspace, hspace, n, 2)
+        ylab = [ylabel_h + _tick_depth("y") + _tick_size(sizes, axes[:, c], "y", tick_size)[0] for c in (0, 1)]
+        left, right, wspace = _fit_titles(W, 2, PAD + ylab[0], right, 2 * PAD + ylab[1], title_w, cbar.block + 2 * PAD)
+    _place_grid(fig, left, right, bottom, top, wspace, hspace, n, 2)
+    cbar.place()
+    _suptitles(fig, title, note, 10, 7)
     return _save(fig, path)
 
 
@@ -339,7 +526,7 @@ def plot_learning_curve(curve, task: str, path: str | Path) -> Path:
     """Held-out sim2real accuracy against the number of real points adapted on, per robot:
     the adapted model (mean over the repeats, with each repeat as a dot) and the
     simulation-only model on the same held-out points (dashed)."""
-    fig = Figure(figsize=(6.4, 4.0), layout="constrained")
+    fig = Figure(figsize=(6.4, 4.0), dpi=DPI)
     ax = fig.add_subplot()
     colors = ["tab:blue", "tab:orange", "tab:green", "tab:red"]
     for i, (robot, g) in enumerate(sorted(curve.groupby("robot"), key=lambda kv: kv[0])):
@@ -349,9 +536,27 @@ def plot_learning_curve(curve, task: str, path: str | Path) -> Path:
         ax.plot(m.index, m["accuracy_adapted"], "-o", color=c, label=f"{robot}: adapted")
         ax.plot(m.index, m["accuracy_sim"], "--", color=c, label=f"{robot}: simulation only")
     ax.set_xscale("log", base=2)
-    ax.set_xlabel("real evaluation points adapted on")
-    ax.set_ylabel("sim2real accuracy on the other points")
-    ax.set_title(f"{task}: learning curve (held-out points)")
+    xlabel, ylabel, title = "real evaluation points adapted on", "sim2real accuracy on the other points", \
+        f"{task}: learning curve (held-out points)"
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, y=1.0)  # the pad above the axes (the ticks are below)
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
+
+    # One panel: margins from its tick labels, axis labels and title.
+    sizes = _Sizes(fig)
+    W, H = fig.get_size_inches()
+    rc = mpl.rcParams
+    label = lambda t: sizes(t, rc["axes.labelsize"])[1] + _rc_pt("axes.labelpad")  # noqa: E731
+    xticks = _tick_labels(ax.xaxis)
+    top = PAD + sizes(title, rc["axes.titlesize"])[1] + _rc_pt("axes.titlepad")
+    bottom = PAD + label(xlabel) + _tick_depth("x") + sizes.tallest(xticks, rc["xtick.labelsize"])
+    # The last x tick label is centred on the axes' right end: half of it reaches past.
+    right = PAD + (sizes(xticks[-1], rc["xtick.labelsize"])[0] / 2 if xticks else 0.0)
+    left = PAD
+    for _ in range(2):  # the y ticks follow the axes' height
+        _place_grid(fig, left, right, bottom, top, 0.0, 0.0, 1, 1)
+        left = PAD + label(ylabel) + _tick_depth("y") + _tick_size(sizes, [ax], "y", rc["ytick.labelsize"])[0]
+    _place_grid(fig, left, right, bottom, top, 0.0, 0.0, 1, 1)
     return _save(fig, path)
