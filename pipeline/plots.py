@@ -268,7 +268,10 @@ def plot_cpt(
     rows, cols = _grid_shape(len(panels), cols)
     annotate = len(panels) <= 12
     fig = Figure(figsize=(2.6 * cols + 1.2, 2.5 * rows + 0.9), dpi=DPI)
-    axes = np.atleast_2d(fig.subplots(rows, cols, squeeze=False, sharex=True, sharey=True))
+    # Not shared axes (matplotlib visits every sibling of a shared axes at each look-up of
+    # its limits: a quarter of drawing 25 panels) but the same limits and the outer panels'
+    # tick labels only, as sharing draws them (the same pixels).
+    axes = np.atleast_2d(fig.subplots(rows, cols, squeeze=False))
     norm = Normalize(0.0, 1.0)
     title_size, label_size, tick_size = (8 if cols <= 4 else 6.5), 8, 7
     mesh = None
@@ -291,7 +294,13 @@ def plot_cpt(
         if k // cols == rows - 1 or k + cols >= len(panels):
             ax.set_xlabel(x_label, fontsize=label_size)
             inner_xlabel = inner_xlabel or k // cols < rows - 1
-        ax.tick_params(labelsize=tick_size)
+        ax.tick_params(labelsize=tick_size, labelbottom=k // cols == rows - 1, labelleft=k % cols == 0)
+        ax.xaxis.offsetText.set_visible(k // cols == rows - 1)
+        ax.yaxis.offsetText.set_visible(k % cols == 0)
+    last = panels[-1]  # shared axes would show the limits set last
+    for ax in axes.flat[:len(panels)]:
+        ax.set_xlim(last.x_edges[0], last.x_edges[-1])
+        ax.set_ylim(last.y_edges[0], last.y_edges[-1])
     note = None
     if any(np.isnan(np.asarray(hm.grid, float)).any() for hm in panels):
         note = "beige: no training data behind the cell (a combination the simulation never produced)"
