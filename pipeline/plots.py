@@ -183,16 +183,27 @@ def _place_grid(fig: Figure, left: float, right: float, bottom: float, top: floa
 
 def _fit_titles(W: float, cols: int, left: float, right: float, wspace: float,
                 titles: Sequence[float], edge: float = PAD) -> tuple[float, float, float]:
-    """Widen the margins and the column gap where a column's title (its width in `titles`)
-    is wider than its panel: the titles stay PAD inside the canvas on the left, `edge` from
-    its right side (what stands right of the grid, and its gap), 2 PAD apart."""
-    for _ in range(4):  # only grows; converges in two or three rounds
-        pw = (W - left - right - (cols - 1) * wspace) / cols
-        over = [max(t - pw, 0.0) / 2 for t in titles]  # a title's reach past each side of its panel
-        wspace = max([wspace] + [over[c] + over[c + 1] + 2 * PAD for c in range(cols - 1)])
-        left = max(left, PAD + over[0])
-        right = max(right, edge + over[-1])
-    return left, right, wspace
+    """Margins and column gap (inches) widened from the given ones where the columns' titles
+    (their widths in `titles`) are wider than their panels: the titles stay PAD inside the
+    canvas on the left, `edge` from its right side (what stands right of the grid, and its
+    gap), 2 PAD apart, if the panels keep at least half their width that way; otherwise
+    the given margins (titles that long overlap rather than squeeze the panels)."""
+    pw0 = (W - left - right - (cols - 1) * wspace) / cols
+    lo, ro, wo = left, right, wspace
+    for _ in range(12):  # only grows, each round half the last one's growth or less
+        gw = W - lo - ro
+        # Titles are centred on panels a pitch (gw + wspace) / cols apart.
+        need = max([(titles[c] + titles[c + 1]) / 2 + 2 * PAD for c in range(cols - 1)], default=0.0)
+        ws = max(wspace, cols * need - gw)
+        pw = (gw - (cols - 1) * ws) / cols
+        lf = max(left, PAD + (titles[0] - pw) / 2)
+        rt = max(right, edge + (titles[-1] - pw) / 2)
+        if (W - lf - rt - (cols - 1) * ws) / cols < pw0 / 2:
+            return left, right, wspace
+        if (lf, rt, ws) == (lo, ro, wo):
+            break
+        lo, ro, wo = lf, rt, ws
+    return lo, ro, wo
 
 
 class _Colorbar:
@@ -263,6 +274,18 @@ def plot_cpt(
     `rect` = (x0, y0, x1, y1) draws a black rectangle (the range evaluated on the real robot)
     on every panel (red). Cell values are written in when there are at most 12 panels.
     """
+    return _save(cpt_figure(panels, x_label, y_label, title, cols, rect), path)
+
+
+def cpt_figure(
+    panels: Sequence[Heatmap],
+    x_label: str,
+    y_label: str,
+    title: str,
+    cols: int | None = None,
+    rect: tuple[float, float, float, float] | None = None,
+) -> Figure:
+    """The figure `plot_cpt` writes, laid out, not drawn."""
     if not panels:
         raise ValueError("plot_cpt: no panels")
     rows, cols = _grid_shape(len(panels), cols)
@@ -275,7 +298,6 @@ def plot_cpt(
     norm = Normalize(0.0, 1.0)
     title_size, label_size, tick_size = (8 if cols <= 4 else 6.5), 8, 7
     mesh = None
-    inner_xlabel = False  # a panel above the bottom row with none below it has an x label
     for k, ax in enumerate(axes.flat):
         if k >= len(panels):
             ax.set_axis_off()
@@ -293,7 +315,6 @@ def plot_cpt(
             ax.set_ylabel(y_label, fontsize=label_size)
         if k // cols == rows - 1 or k + cols >= len(panels):
             ax.set_xlabel(x_label, fontsize=label_size)
-            inner_xlabel = inner_xlabel or k // cols < rows - 1
         ax.tick_params(labelsize=tick_size, labelbottom=k // cols == rows - 1, labelleft=k % cols == 0)
         ax.xaxis.offsetText.set_visible(k // cols == rows - 1)
         ax.yaxis.offsetText.set_visible(k % cols == 0)
@@ -316,18 +337,19 @@ def plot_cpt(
     top = PAD + sizes(title, 10)[1] + 2 * PAD + title_h
     bottom = PAD + (sizes(note, 7)[1] + 2 * PAD if note else 0.0) + xlabel_h + _tick_depth("x") \
         + _tick_size(sizes, labelled, "x", tick_size)[1]
-    hspace = 2 * PAD + title_h + (_rc_pt("xtick.major.size") + xlabel_h if inner_xlabel else 0.0)
+    # A panel above the bottom row with none below it has an x label: over the empty slot.
+    hspace = 2 * PAD + title_h
     cbar = _Colorbar(fig, mesh, sizes, "P(success)", 0.8, bottom, H - top)
-    left, wspace = PAD, _rc_pt("ytick.major.size") + 2 * PAD
+    left, right, wspace = PAD, cbar.block + 2 * PAD, _rc_pt("ytick.major.size") + 2 * PAD
     for _ in range(2):  # the y ticks follow the panels' height, which follows the margins
-        _place_grid(fig, left, cbar.block + 2 * PAD, bottom, top, wspace, hspace, rows, cols)
+        _place_grid(fig, left, right, bottom, top, wspace, hspace, rows, cols)
         left = PAD + ylabel_h + _tick_depth("y") + _tick_size(sizes, firsts, "y", tick_size)[0]
-        left, right, wspace = _fit_titles(W, cols, left, cbar.block + 2 * PAD, wspace,
+        left, right, wspace = _fit_titles(W, cols, left, cbar.block + 2 * PAD, _rc_pt("ytick.major.size") + 2 * PAD,
                                           [sizes.widest(titles, title_size)] * cols, cbar.block + 2 * PAD)
     _place_grid(fig, left, right, bottom, top, wspace, hspace, rows, cols)
     cbar.place()
     _suptitles(fig, title, note, 10, 7)
-    return _save(fig, path)
+    return fig
 
 
 def _full_grid(x: np.ndarray, y: np.ndarray) -> bool:
@@ -395,6 +417,11 @@ def plot_sim_vs_real(
     (contours when the points form a full grid), each labelled successes/trials; points
     outside the model's trained range are triangles and their label has a `*`.
     """
+    return _save(sim_vs_real_figure(rows, x_label, y_label, title), path)
+
+
+def sim_vs_real_figure(rows: Sequence[Comparison], x_label: str, y_label: str, title: str) -> Figure:
+    """The figure `plot_sim_vs_real` writes, laid out, not drawn."""
     if not rows:
         raise ValueError("plot_sim_vs_real: no rows")
     n = len(rows)
@@ -450,11 +477,12 @@ def plot_sim_vs_real(
     for _ in range(2):  # the y ticks follow the panels' height, which follows the margins
         _place_grid(fig, left, right, bottom, top, wspace, hspace, n, 2)
         ylab = [ylabel_h + _tick_depth("y") + _tick_size(sizes, axes[:, c], "y", tick_size)[0] for c in (0, 1)]
-        left, right, wspace = _fit_titles(W, 2, PAD + ylab[0], right, 2 * PAD + ylab[1], title_w, cbar.block + 2 * PAD)
+        left, right, wspace = _fit_titles(W, 2, PAD + ylab[0], cbar.block + 2 * PAD, 2 * PAD + ylab[1], title_w,
+                                          cbar.block + 2 * PAD)
     _place_grid(fig, left, right, bottom, top, wspace, hspace, n, 2)
     cbar.place()
     _suptitles(fig, title, note, 10, 7)
-    return _save(fig, path)
+    return fig
 
 
 # --- the figures of one task, from a model and its sim2real result ------------------------------
@@ -535,6 +563,11 @@ def plot_learning_curve(curve, task: str, path: str | Path) -> Path:
     """Held-out sim2real accuracy against the number of real points adapted on, per robot:
     the adapted model (mean over the repeats, with each repeat as a dot) and the
     simulation-only model on the same held-out points (dashed)."""
+    return _save(learning_curve_figure(curve, task), path)
+
+
+def learning_curve_figure(curve, task: str) -> Figure:
+    """The figure `plot_learning_curve` writes, laid out, not drawn."""
     fig = Figure(figsize=(6.4, 4.0), dpi=DPI)
     ax = fig.add_subplot()
     colors = ["tab:blue", "tab:orange", "tab:green", "tab:red"]
@@ -568,4 +601,4 @@ def plot_learning_curve(curve, task: str, path: str | Path) -> Path:
         _place_grid(fig, left, right, bottom, top, 0.0, 0.0, 1, 1)
         left = PAD + label(ylabel) + _tick_depth("y") + _tick_size(sizes, [ax], "y", rc["ytick.labelsize"])[0]
     _place_grid(fig, left, right, bottom, top, 0.0, 0.0, 1, 1)
-    return _save(fig, path)
+    return fig

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pandas as pd
 import pytest
 from matplotlib.colors import to_rgb
 from PIL import Image
@@ -68,3 +69,105 @@ def test_no_half_written_png_on_error(tmp_path):
     with pytest.raises(ValueError):
         plots.plot_cpt(tmp_path / "x.png", [], "x", "y", "t")
     assert list(tmp_path.iterdir()) == []
+
+
+# --- the fixed layout: every text on the canvas, clear of the other panels --------------------
+
+
+def drawn_texts(fig):
+    """(axes or None, what, window extent) of every text the drawn figure shows."""
+    r = fig.canvas.get_renderer()
+    out = [(None, f"figure text {t.get_text()[:40]!r}", t.get_window_extent(r))
+           for t in fig.texts if t.get_visible() and t.get_text()]
+    for ax in fig.axes:
+        if not (ax.get_visible() and ax.axison):
+            continue
+        for axis in (ax.xaxis, ax.yaxis):
+            for tick in axis._update_ticks():  # the ticks the axis draws (inside its limits)
+                out += [(ax, f"tick label {lab.get_text()!r}", lab.get_window_extent(r))
+                        for lab in (tick.label1, tick.label2) if lab.get_visible() and lab.get_text()]
+            if axis.label.get_text():
+                out.append((ax, f"axis label {axis.label.get_text()!r}", axis.label.get_window_extent(r)))
+        if ax.title.get_text():
+            out.append((ax, f"title {ax.title.get_text()[:40]!r}", ax.title.get_window_extent(r)))
+        out += [(ax, f"text {t.get_text()!r}", t.get_window_extent(r)) for t in ax.texts if t.get_text()]
+    return out
+
+
+def layout_problems(fig) -> list[str]:
+    """Texts past the canvas, over another axes (panel or colour bar), or over a text of
+    another axes or of the figure; from the extents of the drawn figure."""
+    fig.canvas.draw()
+    w, h = fig.canvas.get_width_height()
+    tol = 0.5  # pixels
+    inner = lambda b: b.from_extents(b.x0 + tol, b.y0 + tol, b.x1 - tol, b.y1 - tol)  # noqa: E731
+    texts = drawn_texts(fig)
+    boxes = [(ax, ax.get_window_extent()) for ax in fig.axes if ax.get_visible() and ax.axison]
+    out = []
+    for owner, what, bb in texts:
+        if bb.x0 < -tol or bb.y0 < -tol or bb.x1 > w + tol or bb.y1 > h + tol:
+            out.append(f"{what} past the {w} x {h} canvas: {bb.extents.round(1)}")
+        out += [f"{what} over another axes at {ab.extents.round(1)}"
+                for ax, ab in boxes if ax is not owner and inner(bb).overlaps(ab)]
+    for i, (o1, w1, b1) in enumerate(texts):
+        out += [f"{w1} over {w2}" for o2, w2, b2 in texts[i + 1:]
+                if (o1 is not o2 or o1 is None) and inner(b1).overlaps(inner(b2))]
+    return out
+
+
+def two_line_panels(n: int, edges=EDGES) -> list:
+    return [plots.Heatmap(f"contSize s{k // 5 + 1}: [5.0, 8.9] cm\ncontHeight h{k % 5 + 1}: [0.9, 1.7] cm",
+                          grid(3.0), edges, edges) for k in range(n)]
+
+
+def test_cpt_layout_keeps_every_text_on_the_canvas_and_off_other_panels():
+    g = grid(3.0)
+    g[0, 0] = np.nan  # the note under the panels
+    wide = EDGES * 100  # tick labels -300 ... 300: the margins follow the labels' width
+    cases = [
+        plots.cpt_figure([plots.Heatmap(f"dropOff z{k + 1}: [0.4, 1.8] cm", g, EDGES, EDGES) for k in range(7)],
+                         "xOff (cm)", "yOff (cm)", "cube: P(onTop | xOff, yOff, dropOff)", rect=(0, 0, 2, 2)),
+        plots.cpt_figure(two_line_panels(10), "xOff (cm)", "yOff (cm)", "sphere: P(inCont | ...)", cols=5),
+        plots.cpt_figure(two_line_panels(6, wide), "a much longer x label (cm)", "a long y label (mm)", "t", cols=3),
+        # Titles wider than their panels: the gaps between the columns widen.
+        plots.cpt_figure([plots.Heatmap("dropOff z1: [0.4, 1.8] cm, contHeight h1: [0.9, 1]", g, EDGES, EDGES)] * 4,
+                         "x", "y", "t", cols=2),
+    ]
+    for fig in cases:
+        assert layout_problems(fig) == []
+    r = cases[-1].canvas.get_renderer()
+    assert cases[-1].axes[0].title.get_window_extent(r).width > cases[-1].axes[0].get_window_extent().width * 1.1
+    # The 7-panel figure keeps its size (2 rows x 4 columns) and the empty slot stays blank.
+    assert tuple(cases[0].get_size_inches()) == (2.6 * 4 + 1.2, 2.5 * 2 + 0.9)
+
+
+def test_sim_vs_real_and_curve_layouts_keep_every_text_on_the_canvas():
+    px, py = (a.ravel().astype(float) for a in np.meshgrid([0, 3, 6], [0, 3, 6]))
+    long_title = "contType = Bowl, contSize = 26.0 cm (s5), contHeight = 10.0 cm (h5)"  # wraps to 2 lines
+    rows = [plots.Comparison(long_title, plots.Heatmap("m", grid(3.0), EDGES * 2, EDGES * 2),
+                             plots.Measured(px, py, np.arange(9) % 6, np.full(9, 5),
+                                            np.r_[np.zeros(8, bool), True]), np.linspace(0, 1, 9))
+            for _ in range(3)]
+    assert layout_problems(plots.sim_vs_real_figure(rows, "xOff (cm)", "yOff (cm)", "sphere, tiago: model vs real")) == []
+    # Short titles, panels twice as wide as high (they fill their columns): the gap between
+    # the columns holds the right panel's y labels.
+    short = [plots.Comparison("z1", plots.Heatmap("m", grid(3.0), EDGES * 100, EDGES * 50),
+                              plots.Measured(px * 40, py * 20, np.ones(9), np.full(9, 5)), np.ones(9))] * 2
+    assert layout_problems(plots.sim_vs_real_figure(short, "x (mm)", "y (mm)", "cube, ur3")) == []
+    one = [plots.Comparison("all points", plots.Heatmap("m", grid(3.0), EDGES, EDGES),
+                            plots.Measured(px / 6, py / 3, np.ones(9), np.full(9, 5)), np.ones(9))]
+    assert layout_problems(plots.sim_vs_real_figure(one, "xOff_1 (cm)", "xOff_2 (cm)", "tower")) == []
+    curve = pd.DataFrame([{"robot": r, "points_adapted": 2 ** k, "repeat": i, "accuracy_adapted": 0.5 + 0.05 * k + 0.01 * i,
+                           "accuracy_sim": 0.6} for r in ("tiago", "ur3") for k in range(6) for i in range(3)])
+    assert layout_problems(plots.learning_curve_figure(curve, "cube_stacking")) == []
+
+
+def test_layout_check_sees_a_text_past_the_canvas_and_over_a_panel():
+    # The checker itself: a margin too small or a gap too narrow is reported.
+    fig = plots.cpt_figure([plots.Heatmap("p", grid(3.0), EDGES, EDGES)] * 2, "x", "y", "t", cols=2)
+    fig.subplots_adjust(left=0.0)  # the y tick labels and label now start left of the canvas
+    assert any("past the" in p and "tick label" in p for p in layout_problems(fig))
+    fig = plots.cpt_figure([plots.Heatmap("a title wider than its panel, " * 3, grid(3.0), EDGES, EDGES)] * 2,
+                           "x", "y", "t", cols=2)
+    fig.subplots_adjust(wspace=0.05)
+    assert any(p.startswith("title") and " over title" in p for p in layout_problems(fig))
