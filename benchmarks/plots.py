@@ -9,12 +9,12 @@ and the whole `whyfail sim2real` command before and after.
    alternate figure by figure in each round; CPU time of this process (other work on the
    machine inflates wall time more than CPU time), the median round of each.
 2. Command (`--command`): `whyfail sim2real` on the run's three tasks as the stage runs it
-   (`stages/sim2real.py`, the run's params.yaml), as a child process from start to its metrics written, this tree against a
-   `git worktree` of BASELINE (PYTHONPATH set to each), alternating; wall time and the
-   child's CPU time. `--workers 1` by default, so CPU time is the stage's and the two runs
-   do not compete with each other.
+   (`stages/sim2real.py` with the run's params.yaml), a child process from start to its
+   metrics written: this tree against a copy of BASELINE's tree (`git archive`), PYTHONPATH
+   set to each, alternating; wall time and the child's CPU time. `--workers 1` by default,
+   so the CPU time is the whole stage's and the two never run at once.
 
-    python benchmarks/plots.py [--run DIR] [--rounds 5] [--command] [--command-rounds 2]
+    python benchmarks/plots.py [--run DIR] [--rounds 3] [--command] [--command-rounds 2]
 
 DIR holds the default run's outputs (models/, data/, metrics/adapt_curve_*.csv, params.yaml;
 default: this repository). Ends with one JSON line of the figures and goals.
@@ -138,31 +138,31 @@ def bench_drawing(run: Path, rounds: int) -> dict:
 
 
 def bench_command(run: Path, rounds: int, workers: int) -> dict:
-    """`whyfail sim2real` of the run's tasks, this tree against a worktree of BASELINE."""
+    """`whyfail sim2real` of the run's tasks, this tree against a copy of BASELINE's tree."""
     with tempfile.TemporaryDirectory() as tmp:
-        base = Path(tmp, "baseline")
-        subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", "-q", str(base), BASELINE], check=True)
-        try:
-            results: dict[str, list[tuple[float, float]]] = {"constrained": [], "fixed": []}
-            for r in range(rounds):
-                for label, tree in (("constrained", base), ("fixed", REPO))[:: 1 if r % 2 == 0 else -1]:
-                    out = Path(tmp, f"{label}-{r}")
-                    # The stage's own entry point (as `dvc repro` runs it: the run's params.yaml).
-                    args = [sys.executable, str(tree / "stages" / "sim2real.py")]
-                    for task in TASKS:
-                        args += [str(run / "models" / task), str(run / "data" / task / "trials.parquet")]
-                    args += ["--out", str(out / "metrics"), "--plots", str(out / "plots"), "--workers", str(workers)]
-                    env = dict(os.environ, PYTHONPATH=str(tree), MPLBACKEND="Agg", CI="1")
-                    before = resource.getrusage(resource.RUSAGE_CHILDREN)
-                    t0 = time.perf_counter()
-                    subprocess.run(args, cwd=run, env=env, check=True, stdout=subprocess.DEVNULL)
-                    wall = time.perf_counter() - t0
-                    after = resource.getrusage(resource.RUSAGE_CHILDREN)
-                    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
-                    results[label].append((wall, cpu))
-                    print(f"command round {r + 1}, {label}: {wall:.1f} s wall, {cpu:.1f} CPU-s")
-        finally:
-            subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(base)], check=False)
+        base = Path(tmp, "baseline")  # a copy of the baseline's tree (git archive)
+        base.mkdir()
+        archive = subprocess.run(["git", "-C", str(REPO), "archive", BASELINE, "pipeline", "stages"],
+                                 check=True, capture_output=True).stdout
+        subprocess.run(["tar", "-x", "-C", str(base)], input=archive, check=True)
+        results: dict[str, list[tuple[float, float]]] = {"constrained": [], "fixed": []}
+        for r in range(rounds):
+            for label, tree in (("constrained", base), ("fixed", REPO))[:: 1 if r % 2 == 0 else -1]:
+                out = Path(tmp, f"{label}-{r}")
+                # The stage's own entry point (as `dvc repro` runs it: the run's params.yaml).
+                args = [sys.executable, str(tree / "stages" / "sim2real.py")]
+                for task in TASKS:
+                    args += [str(run / "models" / task), str(run / "data" / task / "trials.parquet")]
+                args += ["--out", str(out / "metrics"), "--plots", str(out / "plots"), "--workers", str(workers)]
+                env = dict(os.environ, PYTHONPATH=str(tree), MPLBACKEND="Agg", CI="1")
+                before = resource.getrusage(resource.RUSAGE_CHILDREN)
+                t0 = time.perf_counter()
+                subprocess.run(args, cwd=run, env=env, check=True, stdout=subprocess.DEVNULL)
+                wall = time.perf_counter() - t0
+                after = resource.getrusage(resource.RUSAGE_CHILDREN)
+                cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+                results[label].append((wall, cpu))
+                print(f"command round {r + 1}, {label}: {wall:.1f} s wall, {cpu:.1f} CPU-s")
     med = {k: (statistics.median(w for w, _ in v), statistics.median(c for _, c in v)) for k, v in results.items()}
     ratio_wall, ratio_cpu = med["constrained"][0] / med["fixed"][0], med["constrained"][1] / med["fixed"][1]
     print(f"whyfail sim2real (--workers {workers}): constrained {med['constrained'][0]:.1f} s / "
@@ -177,7 +177,7 @@ def bench_command(run: Path, rounds: int, workers: int) -> dict:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--run", type=Path, default=REPO, help="folder of the default run's outputs")
-    ap.add_argument("--rounds", type=int, default=5, help="rounds of drawing every figure both ways")
+    ap.add_argument("--rounds", type=int, default=3, help="rounds of drawing every figure both ways")
     ap.add_argument("--command", action="store_true", help="also time the whole whyfail sim2real command")
     ap.add_argument("--command-rounds", type=int, default=2)
     ap.add_argument("--workers", type=int, default=1, help="--workers of the timed command")
