@@ -444,8 +444,14 @@ def sim_vs_real_figure(rows: Sequence[Comparison], x_label: str, y_label: str, t
             # Points outside the trained range widen the axes: they sit off the model's cells.
             hm = row.model
             _limits(ax_m, m.x, m.y, (hm.x_edges[0], hm.x_edges[-1], hm.y_edges[0], hm.y_edges[-1]))
+            (xlo, xhi), (ylo, yhi) = ax_m.get_xlim(), ax_m.get_ylim()
             for x, y, p in zip(m.x, m.y, row.p_model):
-                ax_m.annotate(f"{p:.2f}", (x, y), xytext=(3, 3), textcoords="offset points", fontsize=6.5,
+                # Above right of its point; below or left of a point at the top or right
+                # edge, so that it stays inside the panel (off the title and the gap).
+                top, right = y > yhi - 0.06 * (yhi - ylo), x > xhi - 0.12 * (xhi - xlo)
+                ax_m.annotate(f"{p:.2f}", (x, y), xytext=(-3 if right else 3, -3 if top else 3),
+                              textcoords="offset points", fontsize=6.5, ha="right" if right else "left",
+                              va="top" if top else "baseline",
                               bbox=dict(boxstyle="round,pad=0.1", fc="white", ec="none", alpha=0.7))
             _draw_real(ax_r, m, norm)
         ax_m.set_aspect("equal")

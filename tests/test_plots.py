@@ -95,8 +95,9 @@ def drawn_texts(fig):
 
 
 def layout_problems(fig) -> list[str]:
-    """Texts past the canvas, over another axes (panel or colour bar), or over a text of
-    another axes or of the figure; from the extents of the drawn figure."""
+    """Texts past the canvas, over another axes (panel or colour bar), over a text of
+    another axes or of the figure, or over their own axes' title; from the extents of the
+    drawn figure."""
     fig.canvas.draw()
     w, h = fig.canvas.get_width_height()
     tol = 0.5  # pixels
@@ -110,8 +111,9 @@ def layout_problems(fig) -> list[str]:
         out += [f"{what} over another axes at {ab.extents.round(1)}"
                 for ax, ab in boxes if ax is not owner and inner(bb).overlaps(ab)]
     for i, (o1, w1, b1) in enumerate(texts):
+        # Texts of one axes may meet (a cell value on its cell), except over its title.
         out += [f"{w1} over {w2}" for o2, w2, b2 in texts[i + 1:]
-                if (o1 is not o2 or o1 is None) and inner(b1).overlaps(inner(b2))]
+                if (o1 is not o2 or o1 is None or "title" in (w1[:5], w2[:5])) and inner(b1).overlaps(inner(b2))]
     return out
 
 
