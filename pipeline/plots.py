@@ -9,7 +9,8 @@ Layout: every figure here is a grid of panels of known structure, so its margins
 are computed, in inches, from the sizes of the texts around the panels (tick labels, axis
 labels, titles, the colour bar), each string measured once on the figure's own renderer,
 and the figure is drawn once (matplotlib's constrained layout measured every axes' extents
-in two passes plus a drawing pass before the real one: ~60 % of the sim2real stage's CPU).
+in two passes and drew the figure once more before the real drawing: 31 % of the sim2real
+stage's CPU in a profile of the default run, half the time of drawing its figures).
 """
 
 from __future__ import annotations
@@ -168,14 +169,25 @@ def _tick_size(sizes: _Sizes, axes, which: str, fontsize: float | str) -> tuple[
     return sizes.widest(texts, fontsize), sizes.tallest(texts, fontsize)
 
 
+def _squeeze(size: float, n: int, a: float, b: float, gap: float) -> tuple[float, float, float]:
+    """Margins `a`, `b` and `n - 1` gaps along a side of `size` inches, scaled down if they
+    leave the panels less than a tenth of it (the texts then overlap, nothing fails)."""
+    used = a + b + (n - 1) * gap
+    if size - used >= 0.1 * size:
+        return a, b, gap
+    log.warning("figure too small for its panels' labels (%.1f of %.1f in): they overlap", used, size)
+    k = 0.9 * size / used
+    return a * k, b * k, gap * k
+
+
 def _place_grid(fig: Figure, left: float, right: float, bottom: float, top: float,
                 wspace: float, hspace: float, rows: int, cols: int) -> float:
     """Set the subplot grid's margins and gaps, given in inches; returns the panel width."""
     W, H = fig.get_size_inches()
+    left, right, wspace = _squeeze(W, cols, left, right, wspace)
+    bottom, top, hspace = _squeeze(H, rows, bottom, top, hspace)
     pw = (W - left - right - (cols - 1) * wspace) / cols
     ph = (H - bottom - top - (rows - 1) * hspace) / rows
-    if pw <= 0 or ph <= 0:
-        raise ValueError(f"a {W:.1f} x {H:.1f} in figure is too small for {rows} x {cols} panels and their labels")
     fig.subplots_adjust(left=left / W, right=1 - right / W, bottom=bottom / H, top=1 - top / H,
                         wspace=wspace / pw, hspace=hspace / ph)
     return pw

@@ -173,3 +173,11 @@ def test_layout_check_sees_a_text_past_the_canvas_and_over_a_panel():
                            "x", "y", "t", cols=2)
     fig.subplots_adjust(wspace=0.05)
     assert any(p.startswith("title") and " over title" in p for p in layout_problems(fig))
+
+
+def test_labels_too_large_for_the_figure_overlap_rather_than_fail(tmp_path, caplog):
+    # A y label of 60 lines cannot fit beside 2 columns: a warning and a PNG, not an error.
+    tall = "\n".join(["y"] * 60)
+    out = plots.plot_cpt(tmp_path / "c.png", [plots.Heatmap("p", grid(3.0), EDGES, EDGES)] * 2, "x", tall, "t", cols=2)
+    assert read_png(out).shape[:2] == (round(3.4 * plots.DPI), round(6.4 * plots.DPI))
+    assert "too small" in caplog.text
