@@ -139,7 +139,7 @@ def test_cpt_layout_keeps_every_text_on_the_canvas_and_off_other_panels():
         assert layout_problems(fig) == []
     r = cases[-1].canvas.get_renderer()
     assert cases[-1].axes[0].title.get_window_extent(r).width > cases[-1].axes[0].get_window_extent().width * 1.1
-    # The 7-panel figure keeps its size (2 rows x 4 columns) and the empty slot stays blank.
+    # The 7-panel figure keeps its size (2 rows x 4 columns).
     assert tuple(cases[0].get_size_inches()) == (2.6 * 4 + 1.2, 2.5 * 2 + 0.9)
 
 
@@ -164,7 +164,7 @@ def test_sim_vs_real_and_curve_layouts_keep_every_text_on_the_canvas():
     assert layout_problems(plots.learning_curve_figure(curve, "cube_stacking")) == []
 
 
-def test_layout_check_sees_a_text_past_the_canvas_and_over_a_panel():
+def test_layout_check_sees_a_text_past_the_canvas_and_titles_that_meet():
     # The checker itself: a margin too small or a gap too narrow is reported.
     fig = plots.cpt_figure([plots.Heatmap("p", grid(3.0), EDGES, EDGES)] * 2, "x", "y", "t", cols=2)
     fig.subplots_adjust(left=0.0)  # the y tick labels and label now start left of the canvas
