@@ -20,17 +20,18 @@ import io
 import json
 import logging
 import os
+import pickle
 import re
 import signal
 import socket
 import struct
 import time
+import traceback
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from multiprocessing import get_context
+from multiprocessing.connection import wait as wait_any
 from pathlib import Path
 from typing import Any
 
@@ -563,99 +564,226 @@ def _exit_words(code: int | None) -> str:
     return f" (exit code {code})"
 
 
-# Set in each pool worker by _init_worker: where the worker says which chunk it starts.
-_started_events: Any = None
+# --- the process pool -------------------------------------------------------------------------
+#
+# Each worker has its own pipe to the driver and runs one chunk at a time; nothing is shared
+# between workers. The driver waits on every busy worker's pipe and process sentinel together,
+# so a worker that dies at any moment (starting up, mid-chunk, half-way through sending its
+# result) breaks only its own pipe: the driver sees its sentinel, or the end of file of a
+# half-sent message (only the worker holds the other end), and never blocks on it.
+# concurrent.futures' pool was not kept: its workers share one result pipe, and a worker
+# killed while writing its result there left a partial message that the pool's manager thread
+# waited to complete forever (CPython 3.11; reproduced by SIGKILL of a worker blocked writing
+# its chunk), so the run hung with no error.
+
+# Seconds a worker told to stop (or whose pipe closed) may take to exit before it is killed.
+_EXIT_GRACE = 10.0
 
 
-def _init_worker(events) -> None:
-    global _started_events
-    _started_events = events
+class _RemoteTraceback(Exception):
+    """A pool worker's traceback: the cause of the error its chunk raised."""
+
+    def __str__(self) -> str:
+        return str(self.args[0])
 
 
-def _pool_chunk(plan: RunPlan, index: int, provenance: dict[str, str]) -> ChunkResult:
-    """simulate_chunk in a pool worker, telling the parent first which chunk this process runs."""
-    if _started_events is not None:
-        _started_events.put((index, os.getpid()))
-    return simulate_chunk(plan, index, provenance)
+@dataclass
+class _Worker:
+    """A pool worker: its process, the driver's end of its own pipe, the chunk it runs."""
+
+    process: Any
+    conn: Any
+    # The chunk it was given and has not answered yet (None: idle).
+    index: int | None = None
+
+
+def _pool_worker(conn: Any) -> None:
+    """A pool worker's loop: a task (plan, chunk index, provenance) from `conn`, then
+    ("done", index, ChunkResult) or ("error", index, (pickled exception or None, traceback))
+    back on it; ends on None, or when the driver's end closes."""
+    # Ctrl-C reaches the whole process group: the driver stops the workers itself.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        while True:
+            try:
+                task = conn.recv()
+            except (EOFError, OSError):
+                return
+            if task is None:
+                return
+            plan, index, provenance = task
+            try:
+                msg: tuple = ("done", index, simulate_chunk(plan, index, provenance))
+            except Exception as e:
+                tb = "".join(traceback.format_exception(e))
+                try:
+                    exc = pickle.dumps(e)
+                except Exception:
+                    exc = None
+                msg = ("error", index, (exc, tb))
+            try:
+                conn.send(msg)
+            except OSError:  # the driver is gone
+                return
+            del msg
+    finally:
+        close_simulator()
+
+
+def _start_worker(ctx: Any) -> _Worker:
+    """A new spawned worker with its own pipe (OSError if it could not be started)."""
+    mine, theirs = ctx.Pipe(duplex=True)
+    process = ctx.Process(target=_pool_worker, args=(theirs,), daemon=True, name="whyfail-simulate-worker")
+    try:
+        process.start()
+    except BaseException:
+        mine.close()
+        raise
+    finally:
+        # Only the worker holds its end now: once it dies, a read here ends at once.
+        theirs.close()
+    return _Worker(process, mine)
+
+
+def _end_worker(process: Any, grace: float) -> int | None:
+    """Wait up to `grace` s for a worker process to exit, then kill it; its exit code."""
+    process.join(grace)
+    if process.exitcode is None:
+        process.kill()
+        process.join(_EXIT_GRACE)
+    return process.exitcode
+
+
+def _remote_error(payload: tuple[bytes | None, str]) -> BaseException:
+    """The exception a worker's chunk raised, its traceback as the cause."""
+    data, tb = payload
+    try:
+        exc = pickle.loads(data) if data is not None else None
+    except Exception:
+        exc = None
+    if not isinstance(exc, BaseException):
+        last = tb.strip().splitlines()[-1] if tb.strip() else "unknown error"
+        exc = SimulationError(f"a simulate worker failed: {last}")
+    exc.__cause__ = _RemoteTraceback(tb)
+    return exc
 
 
 def _iter_pool(
     plan: RunPlan, todo: list[int], provenance: dict[str, str], workers: int, retries: int = 2
 ) -> Iterator[ChunkResult]:
-    """Run chunks on a process pool, yielding each finished chunk.
+    """Run chunks on `workers` spawned processes, yielding each finished chunk.
 
-    A worker that dies (SIGKILL, a segfault in the physics engine) breaks the pool: the pool is
-    rebuilt and the chunks it was running are retried. The death counts against the chunks a
-    worker had started (every chunk in flight if none had started); a chunk with a death runs
-    alone until it completes, so a chunk that kills its worker again is known for sure. After
-    `retries` retries of one chunk, SimulationError names it and its trial range; chunks
-    already yielded stay written.
+    Each worker has its own pipe and runs one chunk at a time (memory stays flat with the
+    trial count). A worker that dies (SIGKILL, the OOM killer, a segfault in the physics
+    engine), at whatever moment, is replaced and the chunk it was given is retried; the other
+    workers run on. After `retries` retries of one chunk, SimulationError names it and its
+    trial range; chunks already yielded stay written. A Python error in a chunk is raised
+    here at once, with the worker's traceback as its cause.
     """
     # spawn: workers start without the parent's state (no pybullet client, no threads).
     ctx = get_context("spawn")
     queue = deque(todo)
-    deaths: dict[int, int] = {}  # chunk -> times its worker died
-    while queue:
-        # A new queue per pool: a worker killed while writing to one may leave its lock held.
-        events = ctx.SimpleQueue()
-        started: dict[int, int] = {}  # chunk -> pid of the worker that started it
-        pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker, initargs=(events,))
-        running: dict[Any, int] = {}
-        broken = False
-        processes: dict[int, Any] = {}
-        try:
-            while (queue or running) and not broken:
-                # At most two chunks per worker in flight (memory stays flat with the trial
-                # count); a chunk on probation (its worker died) runs alone.
-                while queue and len(running) < 2 * workers:
-                    if running and (deaths.get(queue[0]) or any(deaths.get(i) for i in running.values())):
-                        break
-                    index = queue.popleft()
-                    running[pool.submit(_pool_chunk, plan, index, provenance)] = index
-                done, _ = wait(running, return_when=FIRST_COMPLETED)
-                while not events.empty():
-                    index, pid = events.get()
-                    started[index] = pid
-                for fut in done:
-                    try:
-                        result = fut.result()
-                    except BrokenProcessPool:
-                        broken = True
-                        # the workers (a private attribute; without it every started chunk is blamed)
-                        processes = dict(getattr(pool, "_processes", None) or {})
-                        continue
-                    running.pop(fut)
-                    yield result
-        finally:
-            pool.shutdown(wait=True, cancel_futures=True)
-        if not broken:
-            continue
-        while not events.empty():
-            index, pid = events.get()
-            started[index] = pid
-        lost = sorted(running.values())
-        # Once one worker has died the pool SIGTERMs the others: the one that died by itself
-        # has another exit code (SIGKILL, SIGSEGV, an exit status).
-        exits = {pid: p.exitcode for pid, p in processes.items()}
-        died = {pid for pid, code in exits.items() if code not in (None, 0, -signal.SIGTERM)}
-        blamed = ([i for i in lost if started.get(i) in died] or [i for i in lost if i in started] or lost)
-        for i in blamed:
-            deaths[i] = deaths.get(i, 0) + 1
-        for i in blamed:
-            if deaths[i] > retries:
-                raise SimulationError(
-                    f"{plan.task}: {_chunk_range(plan, i)}: the worker process simulating it died "
-                    f"{deaths[i]} times (killed, or crashed in the physics engine); gave up after "
-                    f"{retries} retr{'y' if retries == 1 else 'ies'} (simulate.retries). The complete "
-                    f"chunks in the folder are kept; a re-run resumes from them"
-                )
-        for i in blamed:
-            who = f"worker pid {started[i]}{_exit_words(exits.get(started[i]))}" if i in started else "a worker"
-            log.warning(
-                "%s: %s died while simulating %s; rebuilding the pool, retry %d of %d",
-                plan.task, who, _chunk_range(plan, i), deaths[i], retries,
+    deaths: dict[int, int] = {}  # chunk -> times the worker running it died
+    pool: list[_Worker] = []  # the workers with a chunk
+    idle: list[_Worker] = []  # alive, waiting for a chunk
+    stopping: list[Any] = []  # processes told to stop
+    finished: list[ChunkResult] = []
+
+    failure: BaseException | None = None
+
+    def died(index: int, who: str) -> None:
+        nonlocal failure
+        deaths[index] = deaths.get(index, 0) + 1
+        if deaths[index] > retries:
+            failure = SimulationError(
+                f"{plan.task}: {_chunk_range(plan, index)}: the worker process simulating it died "
+                f"{deaths[index]} times (killed, or crashed in the physics engine); gave up after "
+                f"{retries} retr{'y' if retries == 1 else 'ies'} (simulate.retries). The complete "
+                f"chunks in the folder are kept; a re-run resumes from them"
             )
-        queue.extendleft(reversed(lost))
+            return
+        log.warning(
+            "%s: %s died while simulating %s; starting a new worker, retry %d of %d",
+            plan.task, who, _chunk_range(plan, index), deaths[index], retries,
+        )
+        queue.appendleft(index)
+
+    def give(w: _Worker) -> None:
+        w.index = queue.popleft()
+        pool.append(w)
+        with contextlib.suppress(OSError):  # it died: its sentinel tells at the next wait
+            w.conn.send((plan, w.index, provenance))
+
+    try:
+        while True:
+            # Every chunk left goes to an idle worker, else to a new one (up to `workers`).
+            while queue and idle and failure is None:
+                w = idle.pop()
+                if w.process.exitcode is None:
+                    give(w)
+                else:  # died after its result: nothing of it is lost
+                    w.conn.close()
+                    _end_worker(w.process, 0)
+            while queue and len(pool) < workers and failure is None:
+                try:
+                    w = _start_worker(ctx)
+                except OSError as e:  # e.g. the new process died before it read its start-up data
+                    died(queue.popleft(), f"a new worker ({type(e).__name__}: {e})")
+                    continue
+                give(w)
+            # Workers still idle have nothing left to do: they stop (closing their simulator).
+            for w in idle:
+                with contextlib.suppress(OSError):
+                    w.conn.send(None)
+                w.conn.close()
+                stopping.append(w.process)
+            idle.clear()
+            # Results are handed on only now, so each worker already has its next chunk; the
+            # complete ones are handed on before a failure is raised.
+            while finished:
+                yield finished.pop(0)
+            if failure is not None:
+                raise failure
+            if not pool:
+                break
+            ready = set(wait_any([w.conn for w in pool] + [w.process.sentinel for w in pool]))
+            for w in list(pool):
+                if w.conn not in ready and w.process.sentinel not in ready:
+                    continue
+                msg = None
+                try:
+                    # A dead worker's pipe reads its last complete message, else end of file
+                    # (also half-way through a message): never a wait.
+                    if w.conn.poll():
+                        msg = w.conn.recv()
+                except (EOFError, OSError):
+                    msg = None
+                if msg is not None:
+                    kind, index, payload = msg
+                    pool.remove(w)
+                    w.index = None
+                    if kind == "error":
+                        failure = failure or _remote_error(payload)
+                    else:
+                        finished.append(payload)
+                    if w.process.sentinel not in ready:
+                        idle.append(w)
+                        continue
+                # The worker died (its sentinel, or the end of its pipe), after its result if
+                # it had sent one.
+                if w in pool:
+                    pool.remove(w)
+                w.conn.close()
+                code = _end_worker(w.process, _EXIT_GRACE)
+                if w.index is not None:
+                    died(w.index, f"worker pid {w.process.pid}{_exit_words(code)}")
+    finally:
+        for w in pool + idle:
+            if w.index is not None and w.process.exitcode is None:
+                w.process.terminate()  # mid-chunk: the run is failing or was stopped
+            w.conn.close()  # an idle worker sees the end of its pipe and exits
+        for p in [w.process for w in pool + idle] + stopping:
+            _end_worker(p, _EXIT_GRACE)
 
 
 def _import_ray():

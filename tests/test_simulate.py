@@ -348,7 +348,7 @@ def test_a_killed_worker_is_replaced_and_its_chunk_retried(tmp_path, prov):
     assert proc.returncode == 0, stderr
     assert "600 trials (600 simulated, 0 resumed)" in stdout
     m = re.search(r"worker pid (\d+) \(SIG\w+\) died while simulating chunk (\d+) \(trials (\d+)-(\d+), "
-                  r"cube_stacking-default-s8-\d{7} to cube_stacking-default-s8-\d{7}\); rebuilding the pool, retry 1 of 2", stderr)
+                  r"cube_stacking-default-s8-\d{7} to cube_stacking-default-s8-\d{7}\); starting a new worker, retry 1 of 2", stderr)
     assert m, stderr
     index = int(m.group(2))
     assert (int(m.group(3)), int(m.group(4))) == (75 * index, 75 * index + 74)
