@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import platform
 import re
 import signal
 import socket
@@ -395,6 +396,173 @@ def test_a_chunk_whose_worker_keeps_dying_is_an_error_naming_it(tmp_path):
     time.sleep(0.5)
     assert len(killed) >= 2 and not [w for w in killed if Path(f"/proc/{w}").exists()
                                      and " Z " not in Path(f"/proc/{w}/stat").read_text()]
+
+
+# Kills of a pool worker at chosen moments. Each run is a real `whyfail simulate` on two
+# pybullet workers; the moments are made exact by stopping processes (SIGSTOP) and reading
+# /proc/PID/syscall: which system call a sleeping or stopped process is in (-1: user code).
+_SYSCALLS = {  # write, writev, sendto, sendmsg / read, readv, recvfrom, recvmsg / poll, ppoll
+    "x86_64": ({"1", "20", "44", "46"}, {"0", "19", "45", "47"}, {"7", "271"}),
+    "aarch64": ({"64", "66", "206", "211"}, {"63", "65", "207", "212"}, {"73"}),
+}
+# moment -> (trials, chunk size, trajectories, record_hz): "mid-send" needs a chunk's result
+# larger than a socket's buffer (~460 KB here); "result-sent" one that fits in it (~5 KB).
+# Each run has chunks left to give when the kill lands (no worker is stopping then).
+KILL_RUNS = {
+    "start-up": (40, 10, "none", 30.0),
+    "mid-chunk": (160, 40, "all", 240.0),
+    "mid-send": (160, 40, "all", 240.0),
+    "result-sent": (80, 10, "none", 30.0),
+}
+
+
+def _in_syscall(pid: int) -> tuple[str, str, int]:
+    """(process state, what it sleeps in, CPU ticks): "write" / "read" on a socket (a worker's
+    pipe to the driver), "poll" (the driver's wait), "user" (its own code), or ""."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        call = Path(f"/proc/{pid}/syscall").read_text().split()
+    except OSError:
+        return "", "", 0
+    writes, reads, polls = _SYSCALLS.get(platform.machine(), (set(), set(), set()))
+    kind = "user" if call[:1] == ["-1"] else "poll" if call[:1] and call[0] in polls else ""
+    if call[:1] and call[0] in writes | reads:
+        with contextlib.suppress(OSError, IndexError, ValueError):
+            if os.readlink(f"/proc/{pid}/fd/{int(call[1], 16)}").startswith("socket:"):
+                kind = "write" if call[0] in writes else "read"
+    return stat[0], kind, int(stat[11]) + int(stat[12])
+
+
+def _until(what: str, proc: subprocess.Popen, check, timeout: float = 60.0):
+    """check()'s first true value, polled; fails (not hangs) after `timeout` s."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, f"the run ended before {what}"
+        if got := check():
+            return got
+        time.sleep(0.002)
+    pytest.fail(f"no {what} within {timeout} s")
+
+
+def _kill_worker_at(moment: str, proc: subprocess.Popen, out: Path) -> set[int]:
+    """SIGKILL pool worker(s) of the run `proc` at `moment`; the pids killed."""
+    if moment == "start-up":
+        # each of the first two workers the moment it exists (starting Python, importing)
+        # (a replacement is started only after both, so the first two pids are the two)
+        killed: set[int] = set()
+        while len(killed) < 2:
+            new = _until("new worker", proc, lambda: sorted(set(_pool_workers(proc.pid)) - killed), 60)
+            for w in new[: 2 - len(killed)]:
+                os.kill(w, signal.SIGKILL)
+                killed.add(w)
+        return killed
+    _until("chunk file", proc, lambda: list(out.glob("chunk-*.mcap")), 120)
+    if moment == "mid-chunk":
+        # a worker frozen (SIGSTOP) in its own code, not in a system call: simulating
+        def frozen_in_user_code():
+            for w in _pool_workers(proc.pid):
+                os.kill(w, signal.SIGSTOP)
+                time.sleep(0.01)
+                if _in_syscall(w)[1] == "user":
+                    return w
+                os.kill(w, signal.SIGCONT)
+            return None
+
+        w = _until("worker in its own code", proc, frozen_in_user_code)
+        os.kill(w, signal.SIGKILL)
+        return {w}
+    # the driver stopped, so nothing reads the workers' results; for "result-sent" stopped
+    # waiting on its workers (so every chunk it gave was sent in full)
+    def driver_stopped():
+        os.kill(proc.pid, signal.SIGSTOP)
+        time.sleep(0.01)
+        if moment == "mid-send" or _in_syscall(proc.pid)[1] == "poll":
+            return True
+        os.kill(proc.pid, signal.SIGCONT)
+        return False
+
+    _until("driver stopped waiting", proc, driver_stopped)
+    try:
+        if moment == "mid-send":
+            # blocked writing a result the socket cannot hold whole: killed half-way through it
+            def blocked(w):
+                return _in_syscall(w)[:2] == ("S", "write")
+        else:
+            # "result-sent": its result written whole, waiting (no CPU used) for the next chunk
+            def blocked(w):
+                a = _in_syscall(w)
+                time.sleep(0.2)
+                return a[:2] == ("S", "read") and _in_syscall(w) == a
+
+        w = _until(f"worker {moment}", proc,
+                   lambda: next((w for w in _pool_workers(proc.pid) if blocked(w)), None), 60)
+        os.kill(w, signal.SIGKILL)
+    finally:
+        os.kill(proc.pid, signal.SIGCONT)
+    return {w}
+
+
+@pytest.fixture(scope="module")
+def undisturbed_chunks(prov):
+    """Per KILL_RUNS entry: the chunk files (name -> bytes) an undisturbed run writes."""
+    out = {}
+    for key in set(KILL_RUNS.values()):
+        trials, chunk, trajectories, hz = key
+        plan = make_plan("cube_stacking", trials, seed=6, chunk_size=chunk, trajectories=trajectories, record_hz=hz)
+        out[key] = {schema.chunk_name(i): simulate_chunk(plan, i, prov).data for i in range(plan.n_chunks)}
+    close_simulator()
+    return out
+
+
+def _syscalls_readable() -> bool:
+    try:
+        return bool(Path(f"/proc/{os.getpid()}/syscall").read_text())
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(platform.machine() not in _SYSCALLS or not _syscalls_readable(),
+                    reason="needs /proc/PID/syscall, with the system call numbers of x86_64 or aarch64")
+@pytest.mark.parametrize("moment", list(KILL_RUNS))
+def test_a_worker_killed_at_any_moment_neither_hangs_nor_changes_a_byte(moment, tmp_path, undisturbed_chunks):
+    """A worker killed starting up, mid-chunk, half-way through sending its result (the
+    moment that used to hang the run forever), or after sending it whole: the run completes,
+    retries exactly the chunks whose result was lost, and writes the undisturbed run's bytes."""
+    trials, chunk, trajectories, hz = KILL_RUNS[moment]
+    out = tmp_path / "run"
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump({"simulate": {"record_hz": hz}}))
+    proc = subprocess.Popen(
+        [sys.executable, "-c", CLI, "simulate", "cube_stacking", "--trials", str(trials), "--chunk-size", str(chunk),
+         "--seed", "6", "--workers", "2", "--trajectories", trajectories, "--params", str(tmp_path / "params.yaml"),
+         "--out", str(out)],
+        env={**os.environ, "CI": "true"}, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        start_new_session=True)
+    stdout = stderr = ""
+    try:
+        killed = _kill_worker_at(moment, proc, out)
+        stdout, stderr = proc.communicate(timeout=90)
+    except subprocess.TimeoutExpired:
+        pytest.fail(f"whyfail simulate hung after a worker was killed {moment}")
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate()
+    assert proc.returncode == 0, stderr
+    assert f"{trials} trials ({trials} simulated, 0 resumed)" in stdout
+    doing = "starting up, before simulating" if moment == "start-up" else "while simulating"
+    retried = {int(pid): int(index) for pid, index in re.findall(
+        rf"worker pid (\d+) \(SIGKILL\) died {doing} chunk (\d+) \(trials \d+-\d+, [^)]*\); "
+        r"starting a new worker, retry 1 of 2", stderr)}
+    # a lost result is retried once; a result sent whole before the death is kept, not redone
+    assert set(retried) == (set() if moment == "result-sent" else killed), stderr
+    assert stderr.count(" died ") == len(killed), stderr
+    if moment == "result-sent":
+        assert re.search(rf"worker pid {min(killed)} \(SIGKILL\) died between chunks \(nothing lost\)", stderr), stderr
+    want = undisturbed_chunks[KILL_RUNS[moment]]
+    assert {p.name: p.read_bytes() for p in out.glob("chunk-*.mcap")} == want
+    assert sorted(p.name for p in out.iterdir()) == sorted(want)  # no temporary file, no lock
+    for w in killed:
+        assert not Path(f"/proc/{w}").exists() or " Z " in Path(f"/proc/{w}/stat").read_text()
 
 
 def test_a_second_run_on_a_folder_refuses_and_a_dead_runs_lock_is_taken_over(tmp_path, capsys, caplog):
