@@ -574,8 +574,8 @@ def _exit_words(code: int | None) -> str:
 # concurrent.futures' pool was not kept: its workers share one result pipe, and a worker
 # killed while writing its result there left a partial message that the pool's manager thread
 # waited to complete forever (CPython 3.11; reproduced by SIGKILL of a worker blocked writing
-# its chunk), so the run hung with no error; a worker it spawned while it was tearing down a
-# broken pool was never stopped and was joined forever (reproduced by kills at start-up).
+# its chunk), so the run hung with no error; and a worker it spawned while it tore down a
+# broken pool was never stopped, and joined forever (reproduced by kills at start-up).
 
 # Seconds a worker told to stop (or whose pipe closed) may take to exit before it is killed.
 _EXIT_GRACE = 10.0
@@ -590,21 +590,18 @@ class _RemoteTraceback(Exception):
 
 @dataclass
 class _Worker:
-    """A pool worker: its process, the driver's end of its own pipe, the chunk it was given."""
+    """A pool worker: its process, the driver's end of its own pipe, the chunk it runs."""
 
     process: Any
     conn: Any
     # The chunk it was given and has not answered yet (None: idle).
     index: int | None = None
-    # Whether it said it started that chunk; how many chunks it finished.
-    started: bool = False
-    finished: int = 0
 
 
 def _pool_worker(conn: Any) -> None:
-    """A pool worker's loop: a task (plan, chunk index, provenance) from `conn`; ("start",
-    index, None) back at once, then ("done", index, ChunkResult) or ("error", index, (pickled
-    exception or None, traceback)). Ends on None, or when the driver's end closes."""
+    """A pool worker's loop: a task (plan, chunk index, provenance) from `conn`, then
+    ("done", index, ChunkResult) or ("error", index, (pickled exception or None, traceback))
+    back on it; ends on None, or when the driver's end closes."""
     # Ctrl-C reaches the whole process group: the driver stops the workers itself.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
@@ -617,16 +614,15 @@ def _pool_worker(conn: Any) -> None:
                 return
             plan, index, provenance = task
             try:
-                conn.send(("start", index, None))
+                msg: tuple = ("done", index, simulate_chunk(plan, index, provenance))
+            except Exception as e:
+                tb = "".join(traceback.format_exception(e))
                 try:
-                    msg: tuple = ("done", index, simulate_chunk(plan, index, provenance))
-                except Exception as e:
-                    tb = "".join(traceback.format_exception(e))
-                    try:
-                        exc = pickle.dumps(e)
-                    except Exception:
-                        exc = None
-                    msg = ("error", index, (exc, tb))
+                    exc = pickle.dumps(e)
+                except Exception:
+                    exc = None
+                msg = ("error", index, (exc, tb))
+            try:
                 conn.send(msg)
             except OSError:  # the driver is gone
                 return
@@ -680,12 +676,11 @@ def _iter_pool(
 
     Each worker has its own pipe and runs one chunk at a time (memory stays flat with the
     trial count). A worker that dies (SIGKILL, the OOM killer, a segfault in the physics
-    engine), at whatever moment, is replaced; the other workers run on. Its death counts
-    against the chunk it had started, or was given when it died starting up; a worker that
-    dies between chunks (its result delivered, the next chunk not yet taken) costs nothing
-    and that chunk goes to another worker. After `retries` retries of one chunk,
-    SimulationError names it and its trial range; complete chunks are yielded first. A
-    Python error in a chunk is raised here, with the worker's traceback as its cause.
+    engine), at whatever moment, is replaced and the chunk it was given is retried (the
+    death counts against that chunk); a result it sent whole before dying is kept; the other
+    workers run on. After `retries` retries of one chunk, SimulationError names it and its
+    trial range; complete chunks are yielded first. A Python error in a chunk is raised
+    here, with the worker's traceback as its cause.
     """
     # spawn: workers start without the parent's state (no pybullet client, no threads).
     ctx = get_context("spawn")
@@ -695,17 +690,11 @@ def _iter_pool(
     idle: list[_Worker] = []  # alive, waiting for a chunk
     stopping: list[Any] = []  # processes told to stop
     finished: list[ChunkResult] = []
+
     failure: BaseException | None = None
 
-    def died(w: _Worker | None, index: int | None, who: str) -> None:
-        """A worker's death: charge its chunk (or not) and put the chunk back in the queue."""
+    def died(index: int, who: str) -> None:
         nonlocal failure
-        if index is None or (w is not None and w.finished and not w.started):
-            then = "" if index is None else f"; {_chunk_range(plan, index)} goes to another worker"
-            log.warning("%s: %s died between chunks (nothing lost)%s", plan.task, who, then)
-            if index is not None:
-                queue.appendleft(index)
-            return
         deaths[index] = deaths.get(index, 0) + 1
         if deaths[index] > retries:
             failure = SimulationError(
@@ -715,15 +704,14 @@ def _iter_pool(
                 f"chunks in the folder are kept; a re-run resumes from them"
             )
             return
-        doing = "while simulating" if w is not None and w.started else "starting up, before simulating"
         log.warning(
-            "%s: %s died %s %s; starting a new worker, retry %d of %d",
-            plan.task, who, doing, _chunk_range(plan, index), deaths[index], retries,
+            "%s: %s died while simulating %s; starting a new worker, retry %d of %d",
+            plan.task, who, _chunk_range(plan, index), deaths[index], retries,
         )
         queue.appendleft(index)
 
     def give(w: _Worker) -> None:
-        w.index, w.started = queue.popleft(), False
+        w.index = queue.popleft()
         pool.append(w)
         with contextlib.suppress(OSError):  # it died: its sentinel tells at the next wait
             w.conn.send((plan, w.index, provenance))
@@ -732,12 +720,18 @@ def _iter_pool(
         while True:
             # Every chunk left goes to an idle worker, else to a new one (up to `workers`).
             while queue and idle and failure is None:
-                give(idle.pop())
+                w = idle.pop()
+                if w.process.exitcode is None:
+                    give(w)
+                else:
+                    w.conn.close()
+                    log.warning("%s: worker pid %d%s died after sending its chunk (nothing lost)",
+                                plan.task, w.process.pid, _exit_words(_end_worker(w.process, 0)))
             while queue and len(pool) < workers and failure is None:
                 try:
                     w = _start_worker(ctx)
                 except OSError as e:  # e.g. the new process died before it read its start-up data
-                    died(None, queue.popleft(), f"a new worker ({type(e).__name__}: {e})")
+                    died(queue.popleft(), f"a new worker ({type(e).__name__}: {e})")
                     continue
                 give(w)
             # Workers still idle have nothing left to do: they stop (closing their simulator).
@@ -765,35 +759,37 @@ def _iter_pool(
                     # Reaped first: a dying process closes its sentinel and its pipe one after
                     # the other; once reaped, every descriptor of it is closed.
                     code = _end_worker(w.process, _EXIT_GRACE)
-                # What it sent: a dead worker's pipe reads its complete messages, then end of
-                # file (also half-way through a message, or ECONNRESET): never a wait.
-                broken = False
+                msg = None
                 try:
-                    while w.index is not None and w.conn.poll():
-                        kind, index, payload = w.conn.recv()
-                        if kind == "start":
-                            w.started = True
-                            continue
-                        pool.remove(w)
-                        w.index, w.started = None, False
-                        w.finished += 1
-                        if kind == "error":
-                            failure = failure or _remote_error(payload)
-                        else:
-                            finished.append(payload)
+                    # A dead worker's pipe reads its last complete message, else end of file
+                    # (also half-way through a message): never a wait.
+                    if w.conn.poll():
+                        msg = w.conn.recv()
                 except (EOFError, OSError):
-                    broken = True
-                if not dead and not broken:
-                    if w.index is None:
+                    msg = None
+                if msg is not None:
+                    kind, index, payload = msg
+                    pool.remove(w)
+                    w.index = None
+                    if kind == "error":
+                        failure = failure or _remote_error(payload)
+                    else:
+                        finished.append(payload)
+                    if not dead:
                         idle.append(w)
-                    continue
-                # The worker died (its sentinel, or the end of its pipe).
+                        continue
+                # The worker died (its sentinel, or the end of its pipe), after its result if
+                # it had sent one.
                 if w in pool:
                     pool.remove(w)
                 w.conn.close()
                 if not dead:
                     code = _end_worker(w.process, _EXIT_GRACE)
-                died(w, w.index, f"worker pid {w.process.pid}{_exit_words(code)}")
+                who = f"worker pid {w.process.pid}{_exit_words(code)}"
+                if w.index is not None:
+                    died(w.index, who)
+                else:
+                    log.warning("%s: %s died after sending its chunk (nothing lost)", plan.task, who)
     finally:
         for w in pool + idle:
             if w.index is not None and w.process.exitcode is None:

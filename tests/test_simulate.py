@@ -341,16 +341,14 @@ def test_a_killed_worker_is_replaced_and_its_chunk_retried(tmp_path, prov):
     args = ["simulate", "cube_stacking", "--trials", "600", "--chunk-size", "75", "--seed", "8",
             "--workers", "2", "--out", str(out)]
     proc = _start(args)
-    _wait_for_chunk(proc, out, timeout=120)
-    workers = _pool_workers(proc.pid)
-    assert len(workers) == 2, workers
-    os.kill(workers[0], signal.SIGKILL)  # a real pybullet worker, in the middle of a chunk
+    _until("two workers", proc, lambda: len(_pool_workers(proc.pid)) == 2)
+    (killed,) = _kill_worker_at("mid-chunk", proc, out)  # a real pybullet worker, in the middle of a chunk
     stdout, stderr = proc.communicate(timeout=300)
     assert proc.returncode == 0, stderr
     assert "600 trials (600 simulated, 0 resumed)" in stdout
     m = re.search(r"worker pid (\d+) \(SIG\w+\) died while simulating chunk (\d+) \(trials (\d+)-(\d+), "
                   r"cube_stacking-default-s8-\d{7} to cube_stacking-default-s8-\d{7}\); starting a new worker, retry 1 of 2", stderr)
-    assert m, stderr
+    assert m and int(m.group(1)) == killed, stderr
     index = int(m.group(2))
     assert (int(m.group(3)), int(m.group(4))) == (75 * index, 75 * index + 74)
     trials, _ = read_folder(out)
@@ -417,8 +415,9 @@ KILL_RUNS = {
 
 
 def _in_syscall(pid: int) -> tuple[str, str, int]:
-    """(process state, what it sleeps in, CPU ticks): "write" / "read" on a socket (a worker's
-    pipe to the driver), "poll" (the driver's wait), "user" (its own code), or ""."""
+    """(process state, what it sleeps in, CPU ticks): "write" / "read" on a pipe or socket other
+    than stdin, stdout, stderr (a worker's to the driver), "poll" (the driver's wait), "user"
+    (its own code), or ""."""
     try:
         stat = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
         call = Path(f"/proc/{pid}/syscall").read_text().split()
@@ -428,9 +427,18 @@ def _in_syscall(pid: int) -> tuple[str, str, int]:
     kind = "user" if call[:1] == ["-1"] else "poll" if call[:1] and call[0] in polls else ""
     if call[:1] and call[0] in writes | reads:
         with contextlib.suppress(OSError, IndexError, ValueError):
-            if os.readlink(f"/proc/{pid}/fd/{int(call[1], 16)}").startswith("socket:"):
+            fd = int(call[1], 16)
+            if fd > 2 and os.readlink(f"/proc/{pid}/fd/{fd}").startswith(("socket:", "pipe:")):
                 kind = "write" if call[0] in writes else "read"
     return stat[0], kind, int(stat[11]) + int(stat[12])
+
+
+def _state(pid: int) -> str:
+    """Process state letter (R, S, T, Z, ...), "" if the process is gone."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return ""
 
 
 def _until(what: str, proc: subprocess.Popen, check, timeout: float = 60.0):
@@ -461,9 +469,12 @@ def _kill_worker_at(moment: str, proc: subprocess.Popen, out: Path) -> set[int]:
         # a worker frozen (SIGSTOP) in its own code, not in a system call: simulating
         def frozen_in_user_code():
             for w in _pool_workers(proc.pid):
+                before = _in_syscall(w)[2]
+                time.sleep(0.03)
                 os.kill(w, signal.SIGSTOP)
                 time.sleep(0.01)
-                if _in_syscall(w)[1] == "user":
+                _, kind, ticks = _in_syscall(w)
+                if kind == "user" and ticks > before:  # and it was running just before
                     return w
                 os.kill(w, signal.SIGCONT)
             return None
@@ -497,6 +508,9 @@ def _kill_worker_at(moment: str, proc: subprocess.Popen, out: Path) -> set[int]:
         w = _until(f"worker {moment}", proc,
                    lambda: next((w for w in _pool_workers(proc.pid) if blocked(w)), None), 60)
         os.kill(w, signal.SIGKILL)
+        # dead (a zombie: every descriptor closed) before the driver runs on, so it sees the
+        # death before it could give the dead worker another chunk
+        _until("killed worker gone", proc, lambda: _state(w) in ("Z", "X", ""), 30)
     finally:
         os.kill(proc.pid, signal.SIGCONT)
     return {w}
@@ -549,15 +563,14 @@ def test_a_worker_killed_at_any_moment_neither_hangs_nor_changes_a_byte(moment, 
             proc.communicate()
     assert proc.returncode == 0, stderr
     assert f"{trials} trials ({trials} simulated, 0 resumed)" in stdout
-    doing = "starting up, before simulating" if moment == "start-up" else "while simulating"
     retried = {int(pid): int(index) for pid, index in re.findall(
-        rf"worker pid (\d+) \(SIGKILL\) died {doing} chunk (\d+) \(trials \d+-\d+, [^)]*\); "
+        r"worker pid (\d+) \(SIGKILL\) died while simulating chunk (\d+) \(trials \d+-\d+, [^)]*\); "
         r"starting a new worker, retry 1 of 2", stderr)}
     # a lost result is retried once; a result sent whole before the death is kept, not redone
     assert set(retried) == (set() if moment == "result-sent" else killed), stderr
     assert stderr.count(" died ") == len(killed), stderr
     if moment == "result-sent":
-        assert re.search(rf"worker pid {min(killed)} \(SIGKILL\) died between chunks \(nothing lost\)", stderr), stderr
+        assert f"worker pid {min(killed)} (SIGKILL) died after sending its chunk (nothing lost)" in stderr, stderr
     want = undisturbed_chunks[KILL_RUNS[moment]]
     assert {p.name: p.read_bytes() for p in out.glob("chunk-*.mcap")} == want
     assert sorted(p.name for p in out.iterdir()) == sorted(want)  # no temporary file, no lock
