@@ -25,7 +25,8 @@ from pipeline.cli import main
 from pipeline.cli.simulate import provenance
 from pipeline.errors import FolderLockedError, ParamsError, RecordingError, SimulationError, SpecError
 from pipeline.recording.reader import read_metadata, read_recording
-from pipeline.simulate import (LOCK_FILE, check_folder, close_simulator, folder_lock, make_plan, run_simulation,
+from pipeline.simulate import (LOCK_FILE, _iter_pool, _RemoteTraceback, check_folder, close_simulator, folder_lock,
+                               make_plan, run_simulation,
                                simulate_chunk)
 
 CLI = "import sys; from pipeline.cli import main; sys.exit(main(sys.argv[1:]))"
@@ -576,6 +577,20 @@ def test_a_worker_killed_at_any_moment_neither_hangs_nor_changes_a_byte(moment, 
     assert sorted(p.name for p in out.iterdir()) == sorted(want)  # no temporary file, no lock
     for w in killed:
         assert not Path(f"/proc/{w}").exists() or " Z " in Path(f"/proc/{w}/stat").read_text()
+
+
+def test_a_python_error_in_a_pool_chunk_is_raised_with_the_workers_traceback(prov):
+    """A chunk that raises in a worker (here: a chunk index beyond the plan, so its trial range
+    is empty) raises the same exception in the driver, the worker's traceback as its cause;
+    the chunks finished before it are still handed on."""
+    plan = make_plan("cube_stacking", 8, seed=2, chunk_size=4)
+    got = []
+    with pytest.raises(KeyError) as e:
+        for res in _iter_pool(plan, [0, 1, 99], prov, workers=2):
+            got.append(res.index)
+    assert isinstance(e.value.__cause__, _RemoteTraceback)
+    assert "in simulate_chunk" in str(e.value.__cause__) and "KeyError" in str(e.value.__cause__)
+    assert set(got) <= {0, 1}
 
 
 def test_a_second_run_on_a_folder_refuses_and_a_dead_runs_lock_is_taken_over(tmp_path, capsys, caplog):
