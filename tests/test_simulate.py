@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import platform
 import re
 import signal
 import socket
@@ -24,7 +25,8 @@ from pipeline.cli import main
 from pipeline.cli.simulate import provenance
 from pipeline.errors import FolderLockedError, ParamsError, RecordingError, SimulationError, SpecError
 from pipeline.recording.reader import read_metadata, read_recording
-from pipeline.simulate import (LOCK_FILE, check_folder, close_simulator, folder_lock, make_plan, run_simulation,
+from pipeline.simulate import (LOCK_FILE, _iter_pool, _RemoteTraceback, check_folder, close_simulator, folder_lock,
+                               make_plan, run_simulation,
                                simulate_chunk)
 
 CLI = "import sys; from pipeline.cli import main; sys.exit(main(sys.argv[1:]))"
@@ -340,16 +342,14 @@ def test_a_killed_worker_is_replaced_and_its_chunk_retried(tmp_path, prov):
     args = ["simulate", "cube_stacking", "--trials", "600", "--chunk-size", "75", "--seed", "8",
             "--workers", "2", "--out", str(out)]
     proc = _start(args)
-    _wait_for_chunk(proc, out, timeout=120)
-    workers = _pool_workers(proc.pid)
-    assert len(workers) == 2, workers
-    os.kill(workers[0], signal.SIGKILL)  # a real pybullet worker, in the middle of a chunk
+    _until("two workers", proc, lambda: len(_pool_workers(proc.pid)) == 2)
+    (killed,) = _kill_worker_at("mid-chunk", proc, out)  # a real pybullet worker, in the middle of a chunk
     stdout, stderr = proc.communicate(timeout=300)
     assert proc.returncode == 0, stderr
     assert "600 trials (600 simulated, 0 resumed)" in stdout
     m = re.search(r"worker pid (\d+) \(SIG\w+\) died while simulating chunk (\d+) \(trials (\d+)-(\d+), "
-                  r"cube_stacking-default-s8-\d{7} to cube_stacking-default-s8-\d{7}\); rebuilding the pool, retry 1 of 2", stderr)
-    assert m, stderr
+                  r"cube_stacking-default-s8-\d{7} to cube_stacking-default-s8-\d{7}\); starting a new worker, retry 1 of 2", stderr)
+    assert m and int(m.group(1)) == killed, stderr
     index = int(m.group(2))
     assert (int(m.group(3)), int(m.group(4))) == (75 * index, 75 * index + 74)
     trials, _ = read_folder(out)
@@ -395,6 +395,202 @@ def test_a_chunk_whose_worker_keeps_dying_is_an_error_naming_it(tmp_path):
     time.sleep(0.5)
     assert len(killed) >= 2 and not [w for w in killed if Path(f"/proc/{w}").exists()
                                      and " Z " not in Path(f"/proc/{w}/stat").read_text()]
+
+
+# Kills of a pool worker at chosen moments. Each run is a real `whyfail simulate` on two
+# pybullet workers; the moments are made exact by stopping processes (SIGSTOP) and reading
+# /proc/PID/syscall: which system call a sleeping or stopped process is in (-1: user code).
+_SYSCALLS = {  # write, writev, sendto, sendmsg / read, readv, recvfrom, recvmsg / poll, ppoll
+    "x86_64": ({"1", "20", "44", "46"}, {"0", "19", "45", "47"}, {"7", "271"}),
+    "aarch64": ({"64", "66", "206", "211"}, {"63", "65", "207", "212"}, {"73"}),
+}
+# moment -> (trials, chunk size, trajectories, record_hz): "mid-send" needs a chunk's result
+# larger than a socket's buffer (~460 KB here); "result-sent" one that fits in it (~5 KB).
+# Each run has chunks left to give when the kill lands (no worker is stopping then).
+KILL_RUNS = {
+    "start-up": (40, 10, "none", 30.0),
+    "mid-chunk": (160, 40, "all", 240.0),
+    "mid-send": (160, 40, "all", 240.0),
+    "result-sent": (80, 10, "none", 30.0),
+}
+
+
+def _in_syscall(pid: int) -> tuple[str, str, int]:
+    """(process state, what it sleeps in, CPU ticks): "write" / "read" on a pipe or socket other
+    than stdin, stdout, stderr (a worker's to the driver), "poll" (the driver's wait), "user"
+    (its own code), or ""."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        call = Path(f"/proc/{pid}/syscall").read_text().split()
+    except OSError:
+        return "", "", 0
+    writes, reads, polls = _SYSCALLS.get(platform.machine(), (set(), set(), set()))
+    kind = "user" if call[:1] == ["-1"] else "poll" if call[:1] and call[0] in polls else ""
+    if call[:1] and call[0] in writes | reads:
+        with contextlib.suppress(OSError, IndexError, ValueError):
+            fd = int(call[1], 16)
+            if fd > 2 and os.readlink(f"/proc/{pid}/fd/{fd}").startswith(("socket:", "pipe:")):
+                kind = "write" if call[0] in writes else "read"
+    return stat[0], kind, int(stat[11]) + int(stat[12])
+
+
+def _state(pid: int) -> str:
+    """Process state letter (R, S, T, Z, ...), "" if the process is gone."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return ""
+
+
+def _until(what: str, proc: subprocess.Popen, check, timeout: float = 60.0):
+    """check()'s first true value, polled; fails (not hangs) after `timeout` s."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, f"the run ended before {what}"
+        if got := check():
+            return got
+        time.sleep(0.002)
+    pytest.fail(f"no {what} within {timeout} s")
+
+
+def _kill_worker_at(moment: str, proc: subprocess.Popen, out: Path) -> set[int]:
+    """SIGKILL pool worker(s) of the run `proc` at `moment`; the pids killed."""
+    if moment == "start-up":
+        # each of the first two workers the moment it exists (starting Python, importing)
+        # (a replacement is started only after both, so the first two pids are the two)
+        killed: set[int] = set()
+        while len(killed) < 2:
+            new = _until("new worker", proc, lambda: sorted(set(_pool_workers(proc.pid)) - killed), 60)
+            for w in new[: 2 - len(killed)]:
+                os.kill(w, signal.SIGKILL)
+                killed.add(w)
+        return killed
+    _until("chunk file", proc, lambda: list(out.glob("chunk-*.mcap")), 120)
+    if moment == "mid-chunk":
+        # a worker frozen (SIGSTOP) in its own code, not in a system call: simulating
+        def frozen_in_user_code():
+            for w in _pool_workers(proc.pid):
+                before = _in_syscall(w)[2]
+                time.sleep(0.03)
+                os.kill(w, signal.SIGSTOP)
+                time.sleep(0.01)
+                _, kind, ticks = _in_syscall(w)
+                if kind == "user" and ticks > before:  # and it was running just before
+                    return w
+                os.kill(w, signal.SIGCONT)
+            return None
+
+        w = _until("worker in its own code", proc, frozen_in_user_code)
+        os.kill(w, signal.SIGKILL)
+        return {w}
+    # the driver stopped, so nothing reads the workers' results; for "result-sent" stopped
+    # waiting on its workers (so every chunk it gave was sent in full)
+    def driver_stopped():
+        os.kill(proc.pid, signal.SIGSTOP)
+        time.sleep(0.01)
+        if moment == "mid-send" or _in_syscall(proc.pid)[1] == "poll":
+            return True
+        os.kill(proc.pid, signal.SIGCONT)
+        return False
+
+    _until("driver stopped waiting", proc, driver_stopped)
+    try:
+        if moment == "mid-send":
+            # blocked writing a result the socket cannot hold whole: killed half-way through it
+            def blocked(w):
+                return _in_syscall(w)[:2] == ("S", "write")
+        else:
+            # "result-sent": its result written whole, waiting (no CPU used) for the next chunk
+            def blocked(w):
+                a = _in_syscall(w)
+                time.sleep(0.2)
+                return a[:2] == ("S", "read") and _in_syscall(w) == a
+
+        w = _until(f"worker {moment}", proc,
+                   lambda: next((w for w in _pool_workers(proc.pid) if blocked(w)), None), 60)
+        os.kill(w, signal.SIGKILL)
+        # dead (a zombie: every descriptor closed) before the driver runs on, so it sees the
+        # death before it could give the dead worker another chunk
+        _until("killed worker gone", proc, lambda: _state(w) in ("Z", "X", ""), 30)
+    finally:
+        os.kill(proc.pid, signal.SIGCONT)
+    return {w}
+
+
+@pytest.fixture(scope="module")
+def undisturbed_chunks(prov):
+    """Per KILL_RUNS entry: the chunk files (name -> bytes) an undisturbed run writes."""
+    out = {}
+    for key in set(KILL_RUNS.values()):
+        trials, chunk, trajectories, hz = key
+        plan = make_plan("cube_stacking", trials, seed=6, chunk_size=chunk, trajectories=trajectories, record_hz=hz)
+        out[key] = {schema.chunk_name(i): simulate_chunk(plan, i, prov).data for i in range(plan.n_chunks)}
+    close_simulator()
+    return out
+
+
+def _syscalls_readable() -> bool:
+    try:
+        return bool(Path(f"/proc/{os.getpid()}/syscall").read_text())
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(platform.machine() not in _SYSCALLS or not _syscalls_readable(),
+                    reason="needs /proc/PID/syscall, with the system call numbers of x86_64 or aarch64")
+@pytest.mark.parametrize("moment", list(KILL_RUNS))
+def test_a_worker_killed_at_any_moment_neither_hangs_nor_changes_a_byte(moment, tmp_path, undisturbed_chunks):
+    """A worker killed starting up, mid-chunk, half-way through sending its result (the
+    moment that used to hang the run forever), or after sending it whole: the run completes,
+    retries exactly the chunks whose result was lost, and writes the undisturbed run's bytes."""
+    trials, chunk, trajectories, hz = KILL_RUNS[moment]
+    out = tmp_path / "run"
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump({"simulate": {"record_hz": hz}}))
+    proc = subprocess.Popen(
+        [sys.executable, "-c", CLI, "simulate", "cube_stacking", "--trials", str(trials), "--chunk-size", str(chunk),
+         "--seed", "6", "--workers", "2", "--trajectories", trajectories, "--params", str(tmp_path / "params.yaml"),
+         "--out", str(out)],
+        env={**os.environ, "CI": "true"}, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        start_new_session=True)
+    stdout = stderr = ""
+    try:
+        killed = _kill_worker_at(moment, proc, out)
+        stdout, stderr = proc.communicate(timeout=90)
+    except subprocess.TimeoutExpired:
+        pytest.fail(f"whyfail simulate hung after a worker was killed {moment}")
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate()
+    assert proc.returncode == 0, stderr
+    assert f"{trials} trials ({trials} simulated, 0 resumed)" in stdout
+    retried = {int(pid): int(index) for pid, index in re.findall(
+        r"worker pid (\d+) \(SIGKILL\) died while simulating chunk (\d+) \(trials \d+-\d+, [^)]*\); "
+        r"starting a new worker, retry 1 of 2", stderr)}
+    # a lost result is retried once; a result sent whole before the death is kept, not redone
+    assert set(retried) == (set() if moment == "result-sent" else killed), stderr
+    assert stderr.count(" died ") == len(killed), stderr
+    if moment == "result-sent":
+        assert f"worker pid {min(killed)} (SIGKILL) died after sending its chunk (nothing lost)" in stderr, stderr
+    want = undisturbed_chunks[KILL_RUNS[moment]]
+    assert {p.name: p.read_bytes() for p in out.glob("chunk-*.mcap")} == want
+    assert sorted(p.name for p in out.iterdir()) == sorted(want)  # no temporary file, no lock
+    for w in killed:
+        assert not Path(f"/proc/{w}").exists() or " Z " in Path(f"/proc/{w}/stat").read_text()
+
+
+def test_a_python_error_in_a_pool_chunk_is_raised_with_the_workers_traceback(prov):
+    """A chunk that raises in a worker (here: a chunk index beyond the plan, so its trial range
+    is empty) raises the same exception in the driver, the worker's traceback as its cause;
+    the chunks finished before it are still handed on."""
+    plan = make_plan("cube_stacking", 8, seed=2, chunk_size=4)
+    got = []
+    with pytest.raises(KeyError) as e:
+        for res in _iter_pool(plan, [0, 1, 99], prov, workers=2):
+            got.append(res.index)
+    assert isinstance(e.value.__cause__, _RemoteTraceback)
+    assert "in simulate_chunk" in str(e.value.__cause__) and "KeyError" in str(e.value.__cause__)
+    assert set(got) <= {0, 1}
 
 
 def test_a_second_run_on_a_folder_refuses_and_a_dead_runs_lock_is_taken_over(tmp_path, capsys, caplog):
