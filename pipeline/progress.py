@@ -95,8 +95,13 @@ def map_in_order(fn: Callable[..., T], jobs: list[tuple], workers: int,
         return out
     import concurrent.futures as cf
     import multiprocessing as mp
+    import os
 
-    with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+    from pipeline.workers import die_with_parent
+
+    # the workers end with this process, even if it is killed (pipeline.workers)
+    with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
+                                initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
         futures = {pool.submit(fn, *job): i for i, job in enumerate(jobs)}
         for f in cf.as_completed(futures):
             f.result()

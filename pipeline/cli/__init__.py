@@ -113,19 +113,25 @@ def main(argv: list[str] | None = None) -> int:
     )
     mod = args._module
     from pipeline.params import load_section  # pydantic and yaml: not needed for --help
+    from pipeline.workers import Terminated, sigterm_unwinds
 
     try:
-        if args.params:
-            params = load_section(args.params, args._section, mod.Params)
-        else:
-            params = mod.Params()
-        return int(mod.run(args, params) or 0)
+        with sigterm_unwinds():
+            if args.params:
+                params = load_section(args.params, args._section, mod.Params)
+            else:
+                params = mod.Params()
+            return int(mod.run(args, params) or 0)
     except WhyfailError as e:
         print(f"whyfail {args.command}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"whyfail {args.command}: interrupted", file=sys.stderr)
         return 130
+    except Terminated:
+        # like a shell's 128 + SIGTERM; every finally block and context manager has run
+        print(f"whyfail {args.command}: terminated (SIGTERM)", file=sys.stderr)
+        return 143
 
 
 def stage_main(name: str, params_file: str = "params.yaml") -> int:

@@ -1,0 +1,62 @@
+"""Worker processes that end with the command that started them, and a command that ends
+cleanly on SIGTERM.
+
+A `kill PID`, a job scheduler's time limit or `dvc exp` stopping a stage sends SIGTERM to the
+command's process alone. By default Python dies at once: no `finally` runs, so a pool's
+workers live on, orphaned, until their chunk is done, and the folder lock stays. The CLI turns
+SIGTERM into `Terminated` (the command unwinds like Ctrl-C, exit 143), and every worker asks
+the kernel to kill it when its parent dies (Linux `prctl(PR_SET_PDEATHSIG)`), which also
+covers a driver killed with SIGKILL.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import sys
+import threading
+from collections.abc import Iterator
+
+# prctl option: the signal a process receives when its parent dies (linux/prctl.h).
+_PR_SET_PDEATHSIG = 1
+
+
+class Terminated(BaseException):
+    """SIGTERM reached the command (raised in its main thread, like KeyboardInterrupt)."""
+
+
+def die_with_parent(parent: int) -> None:
+    """Have the kernel SIGKILL this process when its parent process `parent` dies (Linux; a
+    no-op elsewhere). If `parent` is already gone, exit now."""
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    except (OSError, AttributeError):
+        return
+    # the parent may have died before the call: then this process was already re-parented
+    if os.getppid() != parent:
+        os._exit(1)
+
+
+def _raise_terminated(signum, frame) -> None:
+    raise Terminated()
+
+
+@contextlib.contextmanager
+def sigterm_unwinds() -> Iterator[None]:
+    """While inside, SIGTERM raises `Terminated` in the main thread (so `finally` blocks and
+    context managers run); the previous handler is restored on exit. Does nothing outside
+    the main thread (signal handlers can only be set there)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
