@@ -47,6 +47,7 @@ from pipeline.params import parse_params
 from pipeline.recording.reader import read_metadata
 from pipeline.recording.writer import TrialWriter
 from pipeline.tasks import TaskSpec, load_task, sample_values, trial_rng
+from pipeline.workers import die_with_parent
 
 log = logging.getLogger(__name__)
 
@@ -598,12 +599,14 @@ class _Worker:
     index: int | None = None
 
 
-def _pool_worker(conn: Any) -> None:
+def _pool_worker(conn: Any, parent: int) -> None:
     """A pool worker's loop: a task (plan, chunk index, provenance) from `conn`, then
     ("done", index, ChunkResult) or ("error", index, (pickled exception or None, traceback))
     back on it; ends on None, or when the driver's end closes."""
     # Ctrl-C reaches the whole process group: the driver stops the workers itself.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # a driver killed outright (SIGKILL, the OOM killer) takes its workers along
+    die_with_parent(parent)
     try:
         while True:
             try:
@@ -634,7 +637,7 @@ def _pool_worker(conn: Any) -> None:
 def _start_worker(ctx: Any) -> _Worker:
     """A new spawned worker with its own pipe (OSError if it could not be started)."""
     mine, theirs = ctx.Pipe(duplex=True)
-    process = ctx.Process(target=_pool_worker, args=(theirs,), daemon=True, name="whyfail-simulate-worker")
+    process = ctx.Process(target=_pool_worker, args=(theirs, os.getpid()), daemon=True, name="whyfail-simulate-worker")
     try:
         process.start()
     except BaseException:
