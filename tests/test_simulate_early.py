@@ -20,6 +20,19 @@ def _values(x, y, cont_type, scale):
     return {"xOff": x, "yOff": y, "contType": cont_type, "scalingFactor": scale, "contColor": "Red"}
 
 
+def assert_same_trials(one: Simulator, other: Simulator, spec, seed: int, n: int) -> None:
+    """Trials 0..n-1 of `seed` give the same outcome, steps, cap and poses on both simulators."""
+    for k in range(n):
+        rng = trial_rng(seed, k)
+        values = sample_values(spec, rng)
+        a = one.run_trial(values, rng)
+        rng = trial_rng(seed, k)
+        sample_values(spec, rng)
+        b = other.run_trial(values, rng)
+        assert (a.outcome, a.steps, a.capped) == (b.outcome, b.steps, b.capped), (k, values)
+        assert a.poses.samples == b.poses.samples
+
+
 @pytest.fixture(scope="module")
 def sims():
     early = Simulator(SPHERE, resolve_profile("default", "sphere_dropping"))
@@ -187,15 +200,7 @@ def test_skipping_the_checks_during_the_fall_changes_nothing(task, share):
 
     skip.scene.early_outcome = counted
     try:
-        for k in range(60):
-            rng = trial_rng(9, k)
-            values = sample_values(spec, rng)
-            a = skip.run_trial(values, rng)
-            rng = trial_rng(9, k)
-            sample_values(spec, rng)
-            b = ask.run_trial(values, rng)
-            assert (a.outcome, a.steps, a.capped) == (b.outcome, b.steps, b.capped), (k, values)
-            assert a.poses.samples == b.poses.samples
+        assert_same_trials(skip, ask, spec, seed=9, n=60)
         # the skip is real (sphere: about 16 of ~34 checks a trial are the fall's)
         assert calls["skip"] < share * len(asked)
     finally:
@@ -232,15 +237,7 @@ def test_a_check_asks_pybullet_for_a_velocity_once(monkeypatch):
 
     monkeypatch.setattr(bullet.p, "getBaseVelocity", counting)
     try:
-        for k in range(60):
-            rng = trial_rng(12, k)
-            values = sample_values(SPHERE, rng)
-            a = memo.run_trial(values, rng)
-            rng = trial_rng(12, k)
-            sample_values(SPHERE, rng)
-            b = plain.run_trial(values, rng)
-            assert (a.outcome, a.steps, a.capped) == (b.outcome, b.steps, b.capped), (k, values)
-            assert a.poses.samples == b.poses.samples
+        assert_same_trials(memo, plain, SPHERE, seed=12, n=60)
         assert calls[memo.world.client] < 0.9 * calls[plain.world.client]  # 1155 against 1427
         assert memo.world.velocities is None  # nothing kept after a trial
     finally:

@@ -54,6 +54,12 @@ def wait_for(cond, timeout: float, what: str) -> None:
         time.sleep(0.05)
 
 
+def kill_all(pids: list[int]) -> None:
+    for pid in pids:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGKILL)
+
+
 def spawned_workers(pid: int, n: int) -> list[int]:
     """The `n` spawned worker processes of `pid` (multiprocessing's resource tracker aside)."""
     def workers() -> list[int]:
@@ -62,23 +68,27 @@ def spawned_workers(pid: int, n: int) -> list[int]:
     return workers()
 
 
-def test_map_in_order_workers_die_with_a_killed_parent(tmp_path):
-    # a parent running two long jobs on two spawned workers, then SIGKILLed: the kernel ends
-    # the workers too (without die_with_parent they sleep on for a minute)
-    code = ("import time; from pipeline.progress import map_in_order; "
-            "map_in_order(time.sleep, [(60,), (60,)], workers=2)")
-    parent = subprocess.Popen([sys.executable, "-c", code], cwd=tmp_path)
+def assert_killing_takes_the_workers(parent: subprocess.Popen, settle: float) -> None:
+    """SIGKILL `parent` once its two spawned workers run (and `settle` s more): the workers
+    must end within 10 s."""
     workers: list[int] = []
     try:
         workers = spawned_workers(parent.pid, 2)
+        time.sleep(settle)
         parent.kill()
         parent.wait(10)
         wait_for(lambda: not any(alive(w) for w in workers), 10, "the workers to end")
     finally:
         parent.kill()
-        for w in workers:  # orphans, should the check above have failed
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(w, signal.SIGKILL)
+        kill_all(workers)  # orphans, should the check above have failed
+
+
+def test_map_in_order_workers_die_with_a_killed_parent(tmp_path):
+    # a parent running two long jobs on two spawned workers, then SIGKILLed: the kernel ends
+    # the workers too (without die_with_parent they sleep on for a minute)
+    code = ("import time; from pipeline.progress import map_in_order; "
+            "map_in_order(time.sleep, [(60,), (60,)], workers=2)")
+    assert_killing_takes_the_workers(subprocess.Popen([sys.executable, "-c", code], cwd=tmp_path), settle=0.0)
 
 
 def _simulate(tmp_path: Path, trials: int, chunk: int) -> subprocess.Popen:
@@ -116,16 +126,4 @@ def test_sigterm_unwinds_simulate_its_workers_and_its_lock(tmp_path):
 
 
 def test_a_killed_simulate_driver_takes_its_workers_along(tmp_path):
-    run = _simulate(tmp_path, 6000, 3000)
-    workers: list[int] = []
-    try:
-        workers = spawned_workers(run.pid, 2)
-        time.sleep(1.0)
-        run.kill()
-        run.wait(10)
-        wait_for(lambda: not any(alive(w) for w in workers), 10, "the workers to end")
-    finally:
-        run.kill()
-        for w in workers:  # orphans, should the check above have failed
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(w, signal.SIGKILL)
+    assert_killing_takes_the_workers(_simulate(tmp_path, 6000, 3000), settle=1.0)
