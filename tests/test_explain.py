@@ -489,3 +489,29 @@ def test_stage_keeps_a_record_for_a_failure_it_cannot_explain(cube_model_dir):
     r0, r1 = by_id[df.loc[0, "trial_id"]], by_id[df.loc[1, "trial_id"]]
     assert not r0["found"] and r0["sentence"].startswith("Not explained: the trial has no value for dropOff")
     assert not r1["found"] and "Pink" in r1["sentence"]
+
+
+def test_column_states_equal_to_states_one_at_a_time_at_and_around_the_edges(cube_model_dir):
+    from pipeline.causal.model import CausalModel
+
+    m = CausalModel.load(cube_model_dir)
+    checked = 0
+    for var, iv in m.intervals.items():
+        e = np.asarray(iv.edges)
+        # every edge, the floats just either side of it, midpoints, and far outside the range
+        xs = [float(x) for x in np.concatenate([e, np.nextafter(e, -np.inf), np.nextafter(e, np.inf), (e[1:] + e[:-1]) / 2])]
+        xs += [float(e[0] - 1.0), float(e[-1] + 1.0), 0, float("inf"), float("nan")]
+        got = m.column_states(var, xs)
+        for x, g in zip(xs, got):
+            try:
+                st, outside = m.to_states({var: x})
+                want = (st[var], var in outside)
+            except QueryError:
+                want = None
+            assert g == want, (var, x)
+            checked += 1
+        assert got[-1] is None and got[-2] is None and got[-4] == (iv.labels[-1], True) and got[-5] == (iv.labels[0], True)
+    assert checked > 50
+    # categories and the outcome go through to_states: an unknown category is None
+    assert m.column_states("colorUp", ["Red", "Pink", "Red"]) == [("Red", False), None, ("Red", False)]
+    assert m.column_states(m.outcome, [True, False]) == [("True", False), ("False", False)]

@@ -192,6 +192,35 @@ class CausalModel:
                 out[var] = s
         return out, outside
 
+    def column_states(self, var: str, values: list) -> list[tuple[str, bool] | None]:
+        """`to_states` of one model variable over many values at once: (state, outside the
+        trained range) per value, the same as `to_states({var: value})` gives; None where
+        that raises (a missing, non-finite or unknown value). Interval variables are binned
+        in one vectorized step (`Intervals.codes`, the bins of `Intervals.index`)."""
+        self._check_node(var)
+        iv = self.intervals.get(var) if var != self.outcome else None
+        if iv is not None and all(type(x) in (float, int) for x in values):
+            arr = np.asarray(values, dtype=np.float64)
+            idx, off = iv.codes(arr)
+            names = self.state_names[var]
+            finite = np.isfinite(arr)
+            return [
+                (names[i], o) if ok else None
+                for i, o, ok in zip(idx.tolist(), off.tolist(), finite.tolist())
+            ]
+        seen: dict = {}
+        out: list[tuple[str, bool] | None] = []
+        for x in values:
+            key = (type(x), x)
+            if key not in seen:
+                try:
+                    st, outside = self.to_states({var: x})
+                    seen[key] = (st[var], var in outside)
+                except (QueryError, TypeError):
+                    seen[key] = None
+            out.append(seen[key])
+        return out
+
     # --- probabilities ------------------------------------------------------------------
     def p_goal(self, evidence: dict[str, str] | None = None, do: dict[str, str] | None = None) -> float:
         """P(outcome in X_goal | evidence, do(do)); states as in `states(var)`.

@@ -71,11 +71,23 @@ def explain_failures(explainer: Explainer, failed: pd.DataFrame, trees: str = "r
             views[j] = ex
         return ex, up_to_action(spec, values, j, ex.model.outcome)
 
-    for row in failed.to_dict("records"):
+    # Every column's states at once (CausalModel.column_states, vectorized for intervals);
+    # a row with a value it cannot bin goes through to_states, which names the problem.
+    binned = {n: m.column_states(n, [_value(x) for x in failed[n].tolist()]) for n in names if n in failed.columns}
+
+    for r, row in enumerate(failed.to_dict("records")):
         meta = {k: _value(row.get(k)) for k in ("trial_id", "source", "robot")}
         values = {n: _value(row.get(n)) for n in names}
         values = {n: v for n, v in values.items() if v is not None}
         ex, values = for_row(values)
+        known = None
+        if ex is explainer:
+            cells = [binned[n][r] for n in values]
+            if all(c is not None for c in cells):
+                known = (
+                    {n: c[0] for n, c in zip(values, cells)},
+                    [n for n, c in zip(values, cells) if c[1]],
+                )
         # A variable of an action that was not attempted has no value by design: it is inferred.
         required = [p for p in ex.model.parents(ex.model.outcome) if spec.absent_when(p) is None]
         missing = [n for n in required if n not in values]
@@ -91,7 +103,7 @@ def explain_failures(explainer: Explainer, failed: pd.DataFrame, trees: str = "r
             trees == "reviewable" and (meta["source"] == "real" or bool(_value(row.get("has_trajectory"))))
         )
         try:
-            yield explanation_record(ex, values, with_tree=keep, **meta)
+            yield explanation_record(ex, values, with_tree=keep, states=known, **meta)
         except QueryError as e:
             log.warning("trial %s: %s; not explained", meta["trial_id"], e)
             yield unexplained_record(spec, meta, values, f"Not explained: {e}.")

@@ -91,8 +91,12 @@ def explanation_record(
     source: str | None = None,
     robot: str | None = None,
     with_tree: bool = True,
+    states: tuple[Mapping[str, str], list[str]] | None = None,
 ) -> dict[str, Any]:
     """The explanation record of one failure given by its variable values.
+
+    `states`, when given, is what `model.to_states(values)` returns, computed beforehand
+    (the batch bins every failure's values at once, CausalModel.column_states).
 
     `intervals` holds every given model variable; the search (and the tree's intervals) only
     the variables connected to the outcome in the graph; solution intervals are the failure's
@@ -100,7 +104,7 @@ def explanation_record(
     """
     t0 = time.perf_counter()
     m = explainer.model
-    states, outside = m.to_states(dict(values))
+    states, outside = states if states is not None else m.to_states(dict(values))
     given = {v: states[v] for v in m.nodes if v in states and v != m.outcome}
     start = {v: s for v, s in given.items() if v in explainer.relevant}
     result, sentence = explain_states(explainer, start)
