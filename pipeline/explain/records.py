@@ -58,9 +58,15 @@ def explanation_paths(task: str, root: str = EXPLANATIONS_DIR) -> tuple[str, str
 
 
 def _sentence(explainer: Explainer, start: Mapping[str, str], sol: Solution) -> str:
-    m = explainer.model
-    states = {v: m.states(v) for v in sol.changed}
-    return contrast_sentence(m.spec, states, start, sol.states, sol.changed)
+    key = (tuple(start.items()), tuple(sol.states.items()), sol.changed) if explainer.remember else None
+    text = explainer.sentences.get(key) if key else None
+    if text is None:
+        m = explainer.model
+        states = {v: m.states(v) for v in sol.changed}
+        text = contrast_sentence(m.spec, states, start, sol.states, sol.changed)
+        if key:
+            explainer.sentences[key] = text
+    return text
 
 
 def explain_states(explainer: Explainer, start: Mapping[str, str]) -> tuple[SearchResult, str]:
