@@ -73,11 +73,18 @@ def explain_failures(explainer: Explainer, failed: pd.DataFrame, trees: str = "r
 
     # Every column's states at once (CausalModel.column_states, vectorized for intervals);
     # a row with a value it cannot bin goes through to_states, which names the problem.
-    binned = {n: m.column_states(n, [_value(x) for x in failed[n].tolist()]) for n in names if n in failed.columns}
+    # The rows are read column by column (Series.tolist: the Python values to_dict gives).
+    wanted = ["trial_id", "source", "robot", "has_trajectory", *names]
+    cols = {c: [_value(x) for x in failed[c].tolist()] for c in dict.fromkeys(wanted) if c in failed.columns}
+    binned = {n: m.column_states(n, cols[n]) for n in names if n in cols}
+    nothing = [None] * len(failed)
+    meta_cols = [(k, cols.get(k, nothing)) for k in ("trial_id", "source", "robot")]
+    value_cols = [(n, cols[n]) for n in names if n in cols]
+    trajectory = cols.get("has_trajectory", nothing)
 
-    for r, row in enumerate(failed.to_dict("records")):
-        meta = {k: _value(row.get(k)) for k in ("trial_id", "source", "robot")}
-        values = {n: _value(row.get(n)) for n in names}
+    for r in range(len(failed)):
+        meta = {k: c[r] for k, c in meta_cols}
+        values = {n: c[r] for n, c in value_cols}
         values = {n: v for n, v in values.items() if v is not None}
         ex, values = for_row(values)
         known = None
@@ -100,7 +107,7 @@ def explain_failures(explainer: Explainer, failed: pd.DataFrame, trees: str = "r
             )
             continue
         keep = trees == "all" or (
-            trees == "reviewable" and (meta["source"] == "real" or bool(_value(row.get("has_trajectory"))))
+            trees == "reviewable" and (meta["source"] == "real" or bool(trajectory[r]))
         )
         try:
             yield explanation_record(ex, values, with_tree=keep, states=known, **meta)
