@@ -191,10 +191,16 @@ def _json_default(x: Any) -> Any:
     raise TypeError(f"not JSON serializable: {type(x).__name__}")
 
 
+# The encoder json.dumps would build per call, built once. (orjson is not used here: it
+# prints some floats differently, 9.036240915170218e-05 as 0.00009036240915170218 and
+# -6.946841897767508e-06 as -6.946841897767508e-6, which would change the files' bytes.)
+_ENCODER = json.JSONEncoder(default=_json_default, separators=(",", ":"))
+
+
 def record_json(record: Mapping[str, Any]) -> str:
     """One record as a JSON line (NaN written as null)."""
     clean = {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in record.items()}
-    return json.dumps(clean, default=_json_default, separators=(",", ":"))
+    return _ENCODER.encode(clean)
 
 
 # Fields of a record kept in memory after it is written (for counts and the closed loop).
