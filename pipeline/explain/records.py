@@ -71,7 +71,18 @@ def _sentence(explainer: Explainer, start: Mapping[str, str], sol: Solution) -> 
 
 def explain_states(explainer: Explainer, start: Mapping[str, str]) -> tuple[SearchResult, str]:
     """Search from `start` (only the failure is evaluated when it already reaches epsilon):
-    the result and its sentence. Searches are remembered by the explainer."""
+    the result and its sentence. Searches are remembered by the explainer, and so are these
+    answers (Explainer.sentences, keyed by the states)."""
+    key = ("explained", tuple(start.items())) if explainer.remember else None
+    hit = explainer.sentences.get(key) if key else None
+    if hit is None:
+        hit = _explain_states(explainer, start)
+        if key:
+            explainer.sentences[key] = hit
+    return hit
+
+
+def _explain_states(explainer: Explainer, start: Mapping[str, str]) -> tuple[SearchResult, str]:
     s = explainer.settings
     p_now, _ = explainer.query(start, start)
     if p_now > s.epsilon:

@@ -281,9 +281,10 @@ class Explainer:
         self._grids: dict[tuple[str, ...], tuple | None] = {}
         self._grid_cache: dict[tuple, list[tuple[float, int]]] = {}
         self.queries = 0  # model.p_goal calls (cache misses)
-        # A solution's sentence per (failure states, solution): filled by pipeline/explain/records.py
-        # when searches are remembered (failures with the same states share their words too).
-        self.sentences: dict[tuple, str] = {}
+        # A solution's sentence per (failure states, solution), and a failure's (search, sentence)
+        # per states: filled by pipeline/explain/records.py when searches are remembered
+        # (failures with the same states share their words too).
+        self.sentences: dict[tuple, object] = {}
 
     # -- probabilities -------------------------------------------------------------------
     def query(self, start: Mapping[str, str], states: Mapping[str, str]) -> tuple[float, dict[str, str]]:
