@@ -58,14 +58,31 @@ def explanation_paths(task: str, root: str = EXPLANATIONS_DIR) -> tuple[str, str
 
 
 def _sentence(explainer: Explainer, start: Mapping[str, str], sol: Solution) -> str:
-    m = explainer.model
-    states = {v: m.states(v) for v in sol.changed}
-    return contrast_sentence(m.spec, states, start, sol.states, sol.changed)
+    key = (tuple(start.items()), tuple(sol.states.items()), sol.changed) if explainer.remember else None
+    text = explainer.sentences.get(key) if key else None
+    if text is None:
+        m = explainer.model
+        states = {v: m.states(v) for v in sol.changed}
+        text = contrast_sentence(m.spec, states, start, sol.states, sol.changed)
+        if key:
+            explainer.sentences[key] = text
+    return text
 
 
 def explain_states(explainer: Explainer, start: Mapping[str, str]) -> tuple[SearchResult, str]:
     """Search from `start` (only the failure is evaluated when it already reaches epsilon):
-    the result and its sentence. Searches are remembered by the explainer."""
+    the result and its sentence. Searches are remembered by the explainer, and so are these
+    answers (Explainer.sentences, keyed by the states)."""
+    key = ("explained", tuple(start.items())) if explainer.remember else None
+    hit = explainer.sentences.get(key) if key else None
+    if hit is None:
+        hit = _explain_states(explainer, start)
+        if key:
+            explainer.sentences[key] = hit
+    return hit
+
+
+def _explain_states(explainer: Explainer, start: Mapping[str, str]) -> tuple[SearchResult, str]:
     s = explainer.settings
     p_now, _ = explainer.query(start, start)
     if p_now > s.epsilon:
@@ -91,8 +108,12 @@ def explanation_record(
     source: str | None = None,
     robot: str | None = None,
     with_tree: bool = True,
+    states: tuple[Mapping[str, str], list[str]] | None = None,
 ) -> dict[str, Any]:
     """The explanation record of one failure given by its variable values.
+
+    `states`, when given, is what `model.to_states(values)` returns, computed beforehand
+    (the batch bins every failure's values at once, CausalModel.column_states).
 
     `intervals` holds every given model variable; the search (and the tree's intervals) only
     the variables connected to the outcome in the graph; solution intervals are the failure's
@@ -100,7 +121,7 @@ def explanation_record(
     """
     t0 = time.perf_counter()
     m = explainer.model
-    states, outside = m.to_states(dict(values))
+    states, outside = states if states is not None else m.to_states(dict(values))
     given = {v: states[v] for v in m.nodes if v in states and v != m.outcome}
     start = {v: s for v, s in given.items() if v in explainer.relevant}
     result, sentence = explain_states(explainer, start)
@@ -181,10 +202,16 @@ def _json_default(x: Any) -> Any:
     raise TypeError(f"not JSON serializable: {type(x).__name__}")
 
 
+# The encoder json.dumps would build per call, built once. (orjson is not used here: it
+# prints some floats differently, 9.036240915170218e-05 as 0.00009036240915170218 and
+# -6.946841897767508e-06 as -6.946841897767508e-6, which would change the files' bytes.)
+_ENCODER = json.JSONEncoder(default=_json_default, separators=(",", ":"))
+
+
 def record_json(record: Mapping[str, Any]) -> str:
     """One record as a JSON line (NaN written as null)."""
     clean = {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in record.items()}
-    return json.dumps(clean, default=_json_default, separators=(",", ":"))
+    return _ENCODER.encode(clean)
 
 
 # Fields of a record kept in memory after it is written (for counts and the closed loop).
