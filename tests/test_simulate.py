@@ -644,24 +644,36 @@ def test_ray_retries_are_simulate_retries(tmp_path, prov, monkeypatch):
     monkeypatch.delenv("RAY_ADDRESS", raising=False)
     killed = []
 
+    def running_a_chunk() -> set[int]:
+        out = set()
+        for p in Path("/proc").iterdir():
+            try:
+                if p.name.isdigit() and (p / "cmdline").read_bytes().startswith(b"ray::simulate_chunk"):
+                    out.add(int(p.name))
+            except OSError:
+                continue
+        return out
+
     def kill_a_ray_worker():
+        # a worker seen running a chunk twice, 50 ms apart: well inside its chunk (~1 s), not
+        # at its end (a worker killed just as its task returned fails nothing)
         deadline = time.monotonic() + 120
         while not killed and time.monotonic() < deadline:
-            for p in Path("/proc").iterdir():
-                try:
-                    if p.name.isdigit() and (p / "cmdline").read_bytes().startswith(b"ray::simulate_chunk"):
-                        os.kill(int(p.name), signal.SIGKILL)
-                        killed.append(int(p.name))
-                        return
-                except OSError:
-                    continue
+            first = running_a_chunk()
+            time.sleep(0.05)
+            both = first & running_a_chunk()
+            if both:
+                pid = min(both)
+                os.kill(pid, signal.SIGKILL)
+                killed.append(pid)
+                return
             time.sleep(0.01)
 
     killer = threading.Thread(target=kill_a_ray_worker, daemon=True)
     killer.start()
     with pytest.raises(SimulationError, match=r"cube_stacking: chunk \d+ \(trials \d+-\d+, .*\): its Ray worker died 1 times "
                                               r"\(WorkerCrashedError\); gave up after 0 retries"):
-        run_simulation(make_plan("cube_stacking", 4000, seed=3, chunk_size=500), tmp_path, prov,
+        run_simulation(make_plan("cube_stacking", 4000, seed=3, chunk_size=1000), tmp_path, prov,
                        executor="ray", workers=2, retries=0)
     killer.join(timeout=5)
     assert killed
