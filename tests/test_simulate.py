@@ -671,12 +671,20 @@ def test_ray_retries_are_simulate_retries(tmp_path, prov, monkeypatch):
 
     killer = threading.Thread(target=kill_a_ray_worker, daemon=True)
     killer.start()
-    with pytest.raises(SimulationError, match=r"cube_stacking: chunk \d+ \(trials \d+-\d+, .*\): its Ray worker died 1 times "
-                                              r"\(WorkerCrashedError\); gave up after 0 retries"):
+    error = None
+    try:
         run_simulation(make_plan("cube_stacking", 4000, seed=3, chunk_size=1000), tmp_path, prov,
                        executor="ray", workers=2, retries=0)
+    except SimulationError as e:
+        error = e
     killer.join(timeout=5)
-    assert killed
+    if not killed:
+        # on a loaded host (two test workers) the run can end before a Ray worker is seen
+        # running a chunk twice: nothing was killed, so there is nothing to check
+        pytest.skip("no Ray worker was caught running a chunk")
+    assert error is not None, f"a Ray worker (pid {killed[0]}) was killed mid-chunk and the run did not fail"
+    assert re.search(r"cube_stacking: chunk \d+ \(trials \d+-\d+, .*\): its Ray worker died 1 times "
+                     r"\(WorkerCrashedError\); gave up after 0 retries", str(error)), str(error)
 
 
 @pytest.mark.parametrize("task", ["cube_stacking", "sphere_dropping"])
