@@ -344,10 +344,13 @@ def simulate_chunk(plan: RunPlan, index: int, provenance: dict[str, str]) -> Chu
     order = list(ks)
     if sim.order_key(draws[ks.start][1]) is not None:
         order.sort(key=lambda k: sim.order_key(draws[k][1]))
+    records = {k: _records(plan, k) for k in order}
+    # what the scene can do for the whole chunk at once (the sphere's free fall)
+    sim.prepare([(draws[k][1], draws[k][0], records[k]) for k in order])
     results = {}
     for k in order:
         rng, values = draws.pop(k)
-        record = _records(plan, k)
+        record = records[k]
         # the values come from the task's own sampler: no need to check them again
         res = sim.run_trial(values, rng, record=record, check=False)
         ok = bool(res.outcome) in goal

@@ -243,6 +243,16 @@ class World:
     def set_velocity(self, body: int, linear, angular=(0.0, 0.0, 0.0)) -> None:
         p.resetBaseVelocity(body, linear, angular, physicsClientId=self.client)
 
+    def set_state(self, body: int, position, orientation, linear, angular) -> None:
+        """Put a body in a state (pose, velocities), e.g. one `pipeline.sim.ballistic` computed."""
+        c = self.client
+        p.resetBasePositionAndOrientation(body, position, orientation, physicsClientId=c)
+        p.resetBaseVelocity(body, linear, angular, physicsClientId=c)
+
+    def local_inertia(self, body: int) -> tuple[float, float, float]:
+        """The diagonal of a body's local inertia as Bullet holds it (kg m^2)."""
+        return tuple(p.getDynamicsInfo(body, -1, physicsClientId=self.client)[2])
+
     # ---- stepping and queries -------------------------------------------------------------
     def step_function(self, block: int = 1):
         """A zero-argument callable advancing the world `block` time steps per call (the hot

@@ -6,6 +6,11 @@
   early_outcome() -> bool|None  the outcome if it is already decided mid-run (e.g. the body
                                 fell on the table), else None;
   final_outcome() -> bool       the outcome once everything is at rest.
+and may define
+  prepare(trials)               given the trials about to run, in run order, as (values, rng,
+                                recorded) tuples, work out in one batch what it can before
+                                their resets (the sphere: its free fall, `Setup.elapsed_steps`);
+                                a reset whose trial was not prepared works as without it.
 Scenes touch pybullet only through `pipeline.sim.bullet.World`.
 """
 
@@ -30,3 +35,9 @@ class Setup:
     # that it would answer None until then (the sphere: still falling above the rim), so
     # skipping those checks changes nothing. 0: asked from the first check.
     undecided_until_s: float = 0.0
+    # Physics steps the scene has already advanced the trial by (the sphere's free fall,
+    # computed in a batch by `pipeline.sim.ballistic` and placed in the world as pybullet's
+    # own stepping would have left it): the simulator counts steps, checks and the time cap
+    # from here. A multiple of the simulator's check interval; 0 for a trial that must be
+    # stepped from its release (a recorded one, whose every sample comes from pybullet).
+    elapsed_steps: int = 0

@@ -146,7 +146,12 @@ class Simulator:
 
         streak = 0
         outcome: bool | None = None
-        n = 0
+        n = setup.elapsed_steps
+        if n and (record or n % check_every or n % block):
+            raise SpecError(
+                f"scene {self.spec.scene!r} advanced a trial by {n} steps: only an unrecorded trial, "
+                f"by a multiple of the check interval ({check_every} steps)"
+            )
         capped = False
         # A multi-action scene (`actions` > 1) ends each action with next_action(early), which
         # releases the next one (a new Setup: rest is checked afresh) or ends the trial.
@@ -230,6 +235,14 @@ class Simulator:
         self._settle = math.ceil(nxt.settle_after_s / self.physics.time_step)
         self._undecided = math.floor(nxt.undecided_until_s / self.physics.time_step) if self.early_exit else math.inf
         return True
+
+    def prepare(self, trials: list[tuple[dict, np.random.Generator, bool]]) -> None:
+        """Tell the scene which trials run next, in run order ((values, rng, recorded) each),
+        so that it can do in one batch what it would do trial by trial (the sphere's free
+        fall); results are the same bit for bit either way (tests/test_ballistic.py)."""
+        fn = getattr(self.scene, "prepare", None)
+        if fn is not None:
+            fn(trials, self._check_every)
 
     def order_key(self, values: dict):
         """A sort key under which a batch of trials runs fastest (the scene's `order_key`, e.g.

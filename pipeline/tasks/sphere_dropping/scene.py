@@ -70,6 +70,10 @@ _SPIN_ENERGY = RADIUS * RADIUS / 5
 PENETRATION = 1e-3
 # Segments around the axis of every container mesh.
 _SEGMENTS = 24
+# The free fall computed in a batch (Scene.prepare) ends before the sphere's lowest point
+# comes this close to the rim's height (m): far beyond Bullet's contact distances (its
+# contact breaking threshold is 2 cm), so pybullet would generate no contact in those steps.
+FREE_FALL_CLEARANCE = 0.1
 
 
 @dataclass(frozen=True)
@@ -233,6 +237,9 @@ class Scene:
         w.set_material(self.sphere, ph.friction, ph.restitution, ph.rolling_friction, ph.spinning_friction)
         w.set_damping(self.sphere, ph.linear_damping, ph.angular_damping)
         w.never_sleep(self.sphere)
+        self._inertia = w.local_inertia(self.sphere)
+        # (contType, quantised scale) -> (floor height, contSize, contHeight), see _dims
+        self._measured: dict[tuple[str, int], tuple[float, float, float]] = {}
         # (contType, quantised scale) -> (mesh shape id, contSize, contHeight)
         self._shapes: dict[tuple[str, int], tuple[int, float, float]] = {}
         self._key: tuple[str, int] | None = None
@@ -241,6 +248,9 @@ class Scene:
         self._height = 0.0
         self._floor = 0.0
         self._ceiling = 0.0
+        # Scene.prepare's work per trial, by id of the trial's rng: (rng, values, the five
+        # release normals, (steps, position, orientation, linear, angular) of the fall or None).
+        self._prepared: dict[int, tuple] = {}
 
     def _container_shape(self, key: tuple[str, int]) -> tuple[int, float, float]:
         if key not in self._shapes:
@@ -256,9 +266,92 @@ class Scene:
         the order."""
         return (str(values["contType"]), int(round(float(values["scalingFactor"]) / SCALE_STEP)))
 
+    def _release(self, values: dict, n: np.ndarray) -> tuple[tuple, tuple, tuple]:
+        """The sphere's release: position, linear and angular velocity."""
+        ph = self.physics
+        v = ph.lateral_speed_std * n[0:2]
+        spin = ph.spin_std * n[2:5]
+        return (
+            (float(values["xOff"]), float(values["yOff"]), DROP_HEIGHT + RADIUS),
+            (float(v[0]), float(v[1]), 0.0),
+            tuple(float(a) for a in spin),
+        )
+
+    def free_fall_steps(self, height: float, multiple: int) -> int:
+        """Steps (a multiple of `multiple`) the released sphere surely falls without coming
+        within FREE_FALL_CLEARANCE of a rim `height` high: Bullet's semi-implicit Euler
+        drops a body released at rest vertically by g dt^2 k (k + 1) / 2 in k steps, and
+        damping only slows it."""
+        ph = self.physics
+        room = DROP_HEIGHT - height - FREE_FALL_CLEARANCE
+        if room <= 0:
+            return 0
+        per = ph.gravity * ph.time_step * ph.time_step / 2
+        k = int((math.sqrt(1 + 8 * room / per) - 1) / 2)
+        while k > 0 and per * k * (k + 1) > room:
+            k -= 1
+        return k - k % multiple
+
+    def prepare(self, trials: list[tuple[dict, np.random.Generator, bool]], multiple: int) -> None:
+        """Draw each trial's release normals now (from its own rng, as reset would) and
+        compute the free fall of the unrecorded ones in one batch (`pipeline.sim.ballistic`),
+        `free_fall_steps` steps each; their resets then place the sphere where pybullet's
+        stepping would have brought it, bit for bit (tests/test_ballistic.py)."""
+        from pipeline.sim.ballistic import BodyState, free_fall
+
+        falls = []
+        for values, rng, recorded in trials:
+            # a trial prepared twice keeps the draws it was first prepared with
+            old = self._prepared.get(id(rng))
+            n = old[2] if old is not None and old[0] is rng else rng.standard_normal(5)
+            k = 0
+            if not recorded:
+                _, _, height = self._dims(self.order_key(values))
+                k = self.free_fall_steps(height, multiple)
+            self._prepared[id(rng)] = (rng, values, n, None)
+            if k:
+                falls.append((rng, values, n, k))
+        if not falls:
+            return
+        ph = self.physics
+        starts = [self._release(values, n) for _, values, n, _ in falls]
+        state = BodyState(
+            position=np.array([s[0] for s in starts]),
+            orientation=np.tile(np.array([0.0, 0.0, 0.0, 1.0]), (len(falls), 1)),
+            linear=np.array([s[1] for s in starts]),
+            angular=np.array([s[2] for s in starts]),
+        )
+        end = free_fall(
+            state, np.array([k for *_, k in falls]), time_step=ph.time_step, gravity=ph.gravity,
+            inv_mass=1.0 / ph.body_mass, inertia=self._inertia, linear_damping=ph.linear_damping,
+            angular_damping=ph.angular_damping,
+        )
+        for i, (rng, values, n, k) in enumerate(falls):
+            fall = (k, tuple(end.position[i].tolist()), tuple(end.orientation[i].tolist()),
+                    tuple(end.linear[i].tolist()), tuple(end.angular[i].tolist()))
+            self._prepared[id(rng)] = (rng, values, n, fall)
+
+    def _dims(self, key: tuple[str, int]) -> tuple[float, float, float]:
+        """(floor height, contSize, contHeight) of a container mesh, without building it."""
+        got = self._measured.get(key)
+        if got is None:
+            verts, _ = container_mesh(key[0], key[1] * SCALE_STEP)
+            size, height = measure_container(verts)
+            got = self._measured[key] = (_check_type(key[0]).floor * key[1] * SCALE_STEP, size, height)
+        return got
+
     def reset(self, values: dict, rng: np.random.Generator) -> Setup:
         ph, w = self.physics, self.world
-        n = rng.standard_normal(5)
+        # A prepared trial: its rng's draws were taken then (and its fall computed, when
+        # these are the values it was prepared with).
+        got = self._prepared.pop(id(rng), None)
+        prepared = None
+        if got is not None and got[0] is rng:
+            n = got[2]
+            if got[1] is values:
+                prepared = got[3]
+        else:
+            n = rng.standard_normal(5)
         cont_type = str(values["contType"])
         dims = _check_type(cont_type)
         key = self.order_key(values)
@@ -276,10 +369,12 @@ class Scene:
         self._floor = dims.floor * key[1] * SCALE_STEP
         self._ceiling = early_ceiling(cont_type, height)
 
-        w.place(self.sphere, (float(values["xOff"]), float(values["yOff"]), DROP_HEIGHT + RADIUS))
-        v = ph.lateral_speed_std * n[0:2]
-        spin = ph.spin_std * n[2:5]
-        w.set_velocity(self.sphere, (float(v[0]), float(v[1]), 0.0), tuple(float(a) for a in spin))
+        if prepared is None:
+            position, linear, angular = self._release(values, n)
+            w.place(self.sphere, position)
+            w.set_velocity(self.sphere, linear, angular)
+        else:
+            w.set_state(self.sphere, *prepared[1:])
         # The time its lowest point takes to fall to the rim height, released at rest
         # vertically (damping only slows the fall). Until then its centre is more than a
         # radius above the rim: above the table-level test and above the early ceiling
@@ -291,6 +386,7 @@ class Scene:
             settle_after_s=fall,
             measured={"contSize": size, "contHeight": height, "contCurvature": dims.curvature},
             undecided_until_s=fall,
+            elapsed_steps=0 if prepared is None else prepared[0],
         )
 
     def early_outcome(self) -> bool | None:
