@@ -46,7 +46,7 @@ from pipeline.errors import FolderLockedError, ParamsError, RecordingError, Simu
 from pipeline.params import parse_params
 from pipeline.recording.reader import read_metadata
 from pipeline.recording.writer import TrialWriter
-from pipeline.tasks import TaskSpec, load_task, sample_values, trial_rng
+from pipeline.tasks import TaskSpec, load_task, sampler, trial_rngs
 from pipeline.workers import die_with_parent
 
 log = logging.getLogger(__name__)
@@ -286,10 +286,27 @@ def _records(plan: RunPlan, k: int) -> bool:
     return bool(rng.random() < plan.trajectory_fraction)
 
 
+def _records_for(plan: RunPlan, ks: range) -> list[bool]:
+    """`_records(plan, k)` for every k of `ks`, the per-trial streams built together."""
+    mode = plan.trajectories
+    if mode == "all" or (mode != "none" and plan.trajectory_fraction >= 1.0):
+        return [True] * len(ks)
+    if mode == "none":
+        return [False] * len(ks)
+    fraction = plan.trajectory_fraction
+    return [rng.random() < fraction for rng in trial_rngs(plan.seed, ks, (_KEEP_STREAM,))]
+
+
 def trial_message(plan: RunPlan, spec: TaskSpec, k: int, result: Any) -> dict[str, Any]:
     """The trial channel's message of trial k (schema.TRIAL_FIELDS, every variable, outcome)."""
-    msg: dict[str, Any] = {
-        "trial_id": plan.trial_id(k),
+    return message_maker(plan, spec)(k, result)
+
+
+def message_maker(plan: RunPlan, spec: TaskSpec) -> Callable[[int, Any], dict[str, Any]]:
+    """`trial_message(plan, spec, k, result)` as a function of (k, result), with what every
+    trial of the run shares (its fields in order, the variables' kinds) read once."""
+    head: dict[str, Any] = {
+        "trial_id": None,
         "task": spec.name,
         "source": "sim",
         "robot": None,
@@ -298,18 +315,28 @@ def trial_message(plan: RunPlan, spec: TaskSpec, k: int, result: Any) -> dict[st
         "profile": plan.profile,
         "timestamp": None,
         "notes": None,
-        "steps": int(result.steps),
-        "sim_seconds": float(result.sim_seconds),
-        "capped": bool(result.capped),
     }
-    for v in spec.variables:
-        if v.name not in result.values:
-            raise RecordingError(f"trial {msg['trial_id']}: the simulator returned no value for {v.name!r}")
-        x = result.values[v.name]
-        # None: not recorded (e.g. an action that was not attempted).
-        msg[v.name] = None if x is None else float(x) if v.is_continuous else str(x)
-    msg[spec.outcome.name] = bool(result.outcome)
-    return msg
+    columns = [(v.name, v.is_continuous) for v in spec.variables]
+    outcome = spec.outcome.name
+    trial_id = plan.trial_id
+
+    def make(k: int, result: Any) -> dict[str, Any]:
+        msg = head.copy()
+        msg["trial_id"] = trial_id(k)
+        msg["steps"] = int(result.steps)
+        msg["sim_seconds"] = float(result.sim_seconds)
+        msg["capped"] = bool(result.capped)
+        values = result.values
+        for name, continuous in columns:
+            if name not in values:
+                raise RecordingError(f"trial {msg['trial_id']}: the simulator returned no value for {name!r}")
+            x = values[name]
+            # None: not recorded (e.g. an action that was not attempted).
+            msg[name] = None if x is None else float(x) if continuous else str(x)
+        msg[outcome] = bool(result.outcome)
+        return msg
+
+    return make
 
 
 def run_metadata_for(plan: RunPlan, provenance: dict[str, str]) -> dict[str, Any]:
@@ -336,29 +363,35 @@ def simulate_chunk(plan: RunPlan, index: int, provenance: dict[str, str]) -> Chu
     successes = capped = steps = 0
     # Trials are simulated in the scene's preferred order (sphere: by container mesh, which
     # saves building a container body per trial) and written in trial order; each trial's
-    # outcome depends on its own (seed, k) alone, whatever the order (tested).
-    draws = {}
-    for k in ks:
-        rng = trial_rng(plan.seed, k)
-        draws[k] = (rng, sample_values(spec, rng))
-    order = list(ks)
-    if sim.order_key(draws[ks.start][1]) is not None:
-        order.sort(key=lambda k: sim.order_key(draws[k][1]))
-    results = {}
-    for k in order:
-        rng, values = draws.pop(k)
-        record = _records(plan, k)
+    # outcome depends on its own (seed, k) alone, whatever the order (tested). The trials'
+    # streams (trial_rng(seed, k) and the keep stream of _records) are built for the chunk
+    # at once: the same numbers, a sixth of the cost.
+    draw = sampler(spec)
+    rngs = trial_rngs(plan.seed, ks)
+    values = [draw(rng) for rng in rngs]
+    records = _records_for(plan, ks)
+    order = range(len(ks))
+    if sim.order_key(values[0]) is not None:
+        key = sim.order_key
+        order = sorted(order, key=lambda i: key(values[i]))
+    results: list[Any] = [None] * len(ks)
+    failures_only = plan.trajectories == "failures"
+    run_trial = sim.run_trial
+    for i in order:
+        record = records[i]
         # the values come from the task's own sampler: no need to check them again
-        res = sim.run_trial(values, rng, record=record, check=False)
+        res = run_trial(values[i], rngs[i], record=record, check=False)
+        rngs[i] = values[i] = None
         ok = bool(res.outcome) in goal
-        keep = record and not (plan.trajectories == "failures" and ok)
-        results[k] = (res, keep)
+        results[i] = (res, record and not (failures_only and ok))
         successes += ok
         capped += bool(res.capped)
         steps += int(res.steps)
-    for k in ks:
-        res, keep = results.pop(k)
-        writer.write_trial(trial_message(plan, spec, k, res), res.poses if keep else None)
+    message = message_maker(plan, spec)
+    for i, k in enumerate(ks):
+        res, keep = results[i]
+        results[i] = None
+        writer.write_trial(message(k, res), res.poses if keep else None)
     writer.add_metadata(
         schema.CHUNK_METADATA,
         {
