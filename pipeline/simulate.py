@@ -46,7 +46,7 @@ from pipeline.errors import FolderLockedError, ParamsError, RecordingError, Simu
 from pipeline.params import parse_params
 from pipeline.recording.reader import read_metadata
 from pipeline.recording.writer import TrialWriter
-from pipeline.tasks import TaskSpec, load_task, sampler, trial_rngs
+from pipeline.tasks import TaskSpec, first_randoms, load_task, sampler, trial_rngs
 from pipeline.workers import die_with_parent
 
 log = logging.getLogger(__name__)
@@ -287,14 +287,15 @@ def _records(plan: RunPlan, k: int) -> bool:
 
 
 def _records_for(plan: RunPlan, ks: range) -> list[bool]:
-    """`_records(plan, k)` for every k of `ks`, the per-trial streams built together."""
+    """`_records(plan, k)` for every k of `ks`: each keep stream's first draw computed without
+    building its generator (`first_randoms`, the same doubles)."""
     mode = plan.trajectories
     if mode == "all" or (mode != "none" and plan.trajectory_fraction >= 1.0):
         return [True] * len(ks)
     if mode == "none":
         return [False] * len(ks)
     fraction = plan.trajectory_fraction
-    return [rng.random() < fraction for rng in trial_rngs(plan.seed, ks, (_KEEP_STREAM,))]
+    return [x < fraction for x in first_randoms(plan.seed, ks, (_KEEP_STREAM,))]
 
 
 def trial_message(plan: RunPlan, spec: TaskSpec, k: int, result: Any) -> dict[str, Any]:

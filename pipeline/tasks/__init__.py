@@ -503,12 +503,33 @@ def trial_rngs(seed: int, trials: Sequence[int], tail: tuple[int, ...] = ()) -> 
     ]
 
 
+def first_randoms(seed: int, trials: Sequence[int], tail: tuple[int, ...] = ()) -> list[float]:
+    """The first ``random()`` of each generator `trial_rngs(seed, trials, tail)` would return,
+    without building them: PCG64's seeding and one step in Python integers (numpy's
+    pcg64_set_seed, its 128-bit LCG and XSL-RR output, and next_double; bit for bit, tested)."""
+    out = []
+    for w0, w1, w2, w3 in spawned_seed_state(seed, trials, tail).tolist():
+        inc = ((((w2 << 64) | w3) << 1) | 1) & _M128
+        # srandom: state 0, one step, add the initial state, one step; then the draw's step
+        s = (((inc + ((w0 << 64) | w1)) & _M128) * _PCG_MULT + inc) & _M128
+        s = (s * _PCG_MULT + inc) & _M128
+        rot = s >> 122
+        x = ((s >> 64) ^ s) & _M64
+        raw = ((x >> rot) | (x << (-rot & 63))) & _M64
+        out.append((raw >> 11) * _DOUBLE_UNIT)
+    return out
+
+
 # numpy.random.SeedSequence's hash constants (O'Neill's seed_seq_fe, numpy/random/bit_generator.pyx).
 _INIT_A, _MULT_A = 0x43B0D7E5, 0x931E8875
 _INIT_B, _MULT_B = 0x8B51F9DD, 0x58F38DED
 _MIX_L, _MIX_R = 0xCA01F9DD, 0x4973F715
 _M32 = 0xFFFFFFFF
 _POOL = 4
+# PCG64 (numpy): the 128-bit LCG's multiplier; next_double's scale 2**-53.
+_PCG_MULT = 0x2360ED051FC65DA44385DF649FCCF645
+_M64, _M128 = (1 << 64) - 1, (1 << 128) - 1
+_DOUBLE_UNIT = 1.0 / 9007199254740992.0
 
 
 def _words32(n: int) -> list[int]:
