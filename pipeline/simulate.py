@@ -355,6 +355,8 @@ def simulate_chunk(plan: RunPlan, index: int, provenance: dict[str, str]) -> Chu
 
     Runs in a worker (process pool or Ray task); touches no file.
     """
+    if not 0 <= index < plan.n_chunks:
+        raise IndexError(f"{plan.task}: chunk {index} is outside the run's chunks 0-{plan.n_chunks - 1}")
     spec = plan.spec
     sim = _simulator(plan)
     goal = set(spec.outcome.goal)

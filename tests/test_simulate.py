@@ -585,16 +585,16 @@ def test_a_worker_killed_at_any_moment_neither_hangs_nor_changes_a_byte(moment, 
 
 
 def test_a_python_error_in_a_pool_chunk_is_raised_with_the_workers_traceback(prov):
-    """A chunk that raises in a worker (here: a chunk index beyond the plan, so its trial range
-    is empty) raises the same exception in the driver, the worker's traceback as its cause;
-    the chunks finished before it are still handed on."""
+    """A chunk that raises in a worker (here: a chunk index beyond the plan) raises the same
+    exception in the driver, the worker's traceback as its cause; the chunks finished before
+    it are still handed on."""
     plan = make_plan("cube_stacking", 8, seed=2, chunk_size=4)
     got = []
-    with pytest.raises(KeyError) as e:
+    with pytest.raises(IndexError, match="chunk 99 is outside the run's chunks 0-1") as e:
         for res in _iter_pool(plan, [0, 1, 99], prov, workers=2):
             got.append(res.index)
     assert isinstance(e.value.__cause__, _RemoteTraceback)
-    assert "in simulate_chunk" in str(e.value.__cause__) and "KeyError" in str(e.value.__cause__)
+    assert "in simulate_chunk" in str(e.value.__cause__) and "IndexError" in str(e.value.__cause__)
     assert set(got) <= {0, 1}
 
 
