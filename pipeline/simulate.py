@@ -173,6 +173,8 @@ def make_plan(
         raise ParamsError(f"chunk size must be a positive integer, got {chunk_size!r}")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ParamsError(f"seed must be a non-negative integer, got {seed!r}")
+    if seed >= 2**63:  # the trials table's seed column is int64 (schema), the message JSON's
+        raise ParamsError(f"seed must be below 2**63 (the trials table stores it as a 64-bit integer), got {seed}")
     if not record_hz > 0:
         raise ParamsError(f"record_hz must be > 0 Hz, got {record_hz!r}")
     if trajectories not in TRAJECTORY_MODES:

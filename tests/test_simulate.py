@@ -281,6 +281,9 @@ def test_plan_errors_are_typed():
         make_plan("juggling", 5)
     with pytest.raises(ParamsError, match="trajectories must be one of"):
         make_plan("cube_stacking", 5, trajectories="some")
+    with pytest.raises(ParamsError, match=r"seed must be below 2\*\*63"):
+        make_plan("cube_stacking", 5, seed=2**63)
+    assert make_plan("cube_stacking", 5, seed=2**63 - 1).seed == 2**63 - 1
     with pytest.raises(ParamsError, match="executor must be one of"):
         run_simulation(make_plan("cube_stacking", 1), "unused", {}, executor="dask")
 
