@@ -20,7 +20,7 @@ the rest, CPU time of this process:
 
 Both MCAP files must be byte-identical to the physics run's chunk (checked every round). The
 best round of each side is compared; the parts of this code's overhead (streams and
-sampling, messages, MCAP writing) are timed alone. `--physics-rounds` rounds of the whole
+sampling, messages, MCAP writing) are timed alone (best of as many rounds). `--physics-rounds` rounds of the whole
 chunk with real physics, both sides alternating, give the stage's CPU per trial. Ends with
 one JSON line.
 """
@@ -35,8 +35,6 @@ import sys
 import time
 from pathlib import Path
 from typing import Any
-
-import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -205,7 +203,8 @@ def main() -> int:
             t, got = cpu(lambda: previous_chunk(plan, 0, prov, replay))
             assert got.data == reference.data, "the previous code's chunk differs from this code's"
             old_s.append(t)
-        part = parts(plan, prov, replay)
+        runs = [parts(plan, prov, replay) for _ in range(args.rounds)]
+        part = {k: min(r[k] for r in runs) for k in runs[0]}
         whole_new, whole_old = [], []
         for _ in range(args.physics_rounds):
             t, got = cpu(lambda: this_chunk(plan, prov, sim))
