@@ -65,6 +65,8 @@ def test_trial_rngs_are_trial_rng_draw_for_draw():
 def test_a_fast_stream_seed_seq_behaves_as_the_seedsequence():
     fast, ref = trial_rngs(11, [42])[0], trial_rng(11, 42)
     seq = fast.bit_generator.seed_seq
+    # PCG64 seeded itself from the state computed for the chunk: no SeedSequence was built
+    assert object.__getattribute__(seq, "_real") is None
     assert (seq.entropy, seq.spawn_key, seq.pool_size) == (11, (42,), 4)
     assert np.array_equal(seq.generate_state(8), ref.bit_generator.seed_seq.generate_state(8))
     # spawning goes on from the same counter as the SeedSequence's
