@@ -101,8 +101,12 @@ def phases(n: int) -> int:
     draws.sort(key=lambda d: sim.order_key(d[1]))  # the stage's order (by container mesh)
 
     def stage() -> tuple[float, list]:
+        # as the stage's chunk does: the scene prepares the whole batch (the free fall), then
+        # each trial runs
         t0 = time.process_time()
-        out = [sim.run_trial(v, trial_rng(plan.seed, k), record=_records(plan, k)) for k, v in draws]
+        batch = [(k, v, trial_rng(plan.seed, k), _records(plan, k)) for k, v in draws]
+        sim.prepare([(v, rng, rec) for _, v, rng, rec in batch])
+        out = [sim.run_trial(v, rng, record=rec) for _, v, rng, rec in batch]
         return time.process_time() - t0, out
 
     def bare(steps: list[int]) -> float:
