@@ -204,9 +204,13 @@ class World:
 
     def forget_contacts(self, parking: dict[int, tuple[float, float, float]]) -> None:
         """Leave no trace of the previous trial on the given bodies: move each to its parking
-        position (far from everything else), take one step there, which drops the pairs and
-        contact points (warm-start impulses) that no longer touch and overwrites the bodies'
-        per-step state, then park them again at rest.
+        position (far from everything else), make one stepSimulation call there, which drops
+        the pairs and contact points (warm-start impulses) that no longer touch and overwrites
+        the bodies' per-step state, then park them again at rest. The call advances the
+        current block's steps (1 or the simulator's k): after the first step there is nothing
+        left to drop, and the bodies are parked again, so the trials that follow are the same
+        bit for bit either way (tested on all three tasks), and no `use_block` switch (two
+        ~9 us `setPhysicsEngineParameter` calls a trial) is needed.
 
         pybullet leaks ~0.9 KB per created body, so scenes reuse their bodies across trials
         and call this between trials. (Collision detection alone left differences of 1e-15 m
@@ -214,7 +218,6 @@ class World:
         """
         for body, pos in parking.items():
             self.place(body, pos)
-        self.use_block(1)
         p.stepSimulation(physicsClientId=self.client)
         for body, pos in parking.items():
             self.place(body, pos)
