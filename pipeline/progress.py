@@ -108,3 +108,42 @@ def map_in_order(fn: Callable[..., T], jobs: list[tuple], workers: int,
             if done:
                 done(futures[f])
         return [f.result() for f in futures]
+
+
+def imap_in_order(fn: Callable[..., T], jobs: list[tuple], workers: int, ahead: int | None = None) -> Iterator[T]:
+    """`fn(*job)` for every job, yielded one by one in the jobs' order: in this process
+    (`workers` <= 1) or on `workers` spawned processes with at most `ahead` (default
+    2 x workers) jobs running or done ahead of the one awaited, so memory holds a few results,
+    not all. A job's error is raised when its turn comes, after every earlier job's result:
+    the first error in the jobs' order, the same as in one process. Stopping early (an error,
+    the caller's) cancels the jobs not started and waits for the running ones."""
+    if workers <= 1:
+        for job in jobs:
+            yield fn(*job)
+        return
+    import concurrent.futures as cf
+    import multiprocessing as mp
+    import os
+    from collections import deque
+
+    from pipeline.workers import die_with_parent
+
+    todo = iter(jobs)
+    pool = cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
+                                  initializer=die_with_parent, initargs=(os.getpid(),))
+    pending: deque = deque()
+    try:
+        for job in todo:
+            pending.append(pool.submit(fn, *job))
+            if len(pending) >= (ahead or 2 * workers):
+                break
+        while pending:
+            result = pending.popleft().result()
+            job = next(todo, None)
+            if job is not None:
+                pending.append(pool.submit(fn, *job))
+            yield result
+    finally:
+        for f in pending:
+            f.cancel()
+        pool.shutdown(wait=True, cancel_futures=True)

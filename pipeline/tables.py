@@ -201,21 +201,24 @@ def _trial_arrow_schema(spec: TaskSpec) -> pa.Schema:
     return pa.schema(fields)
 
 
-def _read_json(datas: list[bytes], arrow_schema: pa.Schema) -> pa.Table:
+def _read_json(datas: list[bytes], arrow_schema: pa.Schema, threads: bool = True) -> pa.Table:
+    """One table of the JSON messages `datas`; `threads` False keeps Arrow's reader on this
+    thread (worker processes: the cores are already busy), with the same result."""
+    read = pj.ReadOptions(use_threads=threads)
     opts = pj.ParseOptions(explicit_schema=arrow_schema, unexpected_field_behavior="ignore")
-    table = pj.read_json(io.BytesIO(b"\n".join(datas)), parse_options=opts)
+    table = pj.read_json(io.BytesIO(b"\n".join(datas)), read_options=read, parse_options=opts)
     if table.num_rows != len(datas):  # a message with raw newlines: parse it the slow way
         opts = pj.ParseOptions(
             explicit_schema=arrow_schema, unexpected_field_behavior="ignore", newlines_in_values=True
         )
-        table = pa.concat_tables([pj.read_json(io.BytesIO(d), parse_options=opts) for d in datas])
+        table = pa.concat_tables([pj.read_json(io.BytesIO(d), read_options=read, parse_options=opts) for d in datas])
     return table
 
 
-def decode_trials(spec: TaskSpec, msgs: TopicMessages, where: str) -> pa.Table:
+def decode_trials(spec: TaskSpec, msgs: TopicMessages, where: str, threads: bool = True) -> pa.Table:
     """Decode and check trial messages: task, source, required fields, categories."""
     try:
-        t = _read_json(msgs.data, _trial_arrow_schema(spec))
+        t = _read_json(msgs.data, _trial_arrow_schema(spec), threads)
     except pa.ArrowInvalid as e:
         raise RecordingError(f"{where}: a trial message does not match the {spec.name} trial schema: {e}") from None
     ids = t.column("trial_id")
@@ -256,14 +259,16 @@ def trials_table(spec: TaskSpec, decoded: pa.Table, label: str) -> pa.Table:
     return pa.Table.from_arrays(cols, schema=target)
 
 
-def trajectory_table(msgs: TopicMessages, trial_ids: list, t0_ns: list, where: str, strict: bool) -> pa.Table:
+def trajectory_table(
+    msgs: TopicMessages, trial_ids: list, t0_ns: list, where: str, strict: bool, threads: bool = True
+) -> pa.Table:
     """Trajectory messages -> rows of trajectories.parquet.
 
     trial_ids/t0_ns are indexed by the trial's MCAP sequence (None / -1 when unknown or
     dropped); rows of unknown trials raise when `strict`, else are dropped.
     """
     try:
-        t = _read_json(msgs.data, _TF_ARROW)
+        t = _read_json(msgs.data, _TF_ARROW, threads)
     except pa.ArrowInvalid as e:
         raise RecordingError(f"{where}: a trajectory message is not a FrameTransforms message: {e}") from None
     lists = t.column("transforms").combine_chunks()
@@ -352,17 +357,103 @@ def _first_task(sources: list[Source], salvage: bool) -> str:
     raise RecordingError("no trial messages in any of the recordings: nothing to tabulate")
 
 
+@dataclass
+class FileTables:
+    """What one file gave: its report and its rows, one table per MCAP chunk that had rows (the
+    parent writes them in this order, so row groups fall where one process puts them)."""
+
+    report: FileReport
+    trials: list[pa.Table]
+    trajectories: list[pa.Table]
+
+
+def tabulate_file(spec: TaskSpec, src: Source, salvage: bool = False, threads: bool = True) -> FileTables:
+    """Decode and check one file's trial and trajectory messages (see `tabulate`); `threads`
+    lets Arrow's JSON reader use a thread pool."""
+    rep = FileReport(file=src.label)
+    out = FileTables(rep, [], [])
+    scan = scan_recording(src.path) if salvage else None
+    lost: list[tuple[int, int]] = []
+    if scan is not None and scan.damaged:
+        rep.damage = [d.describe() for d in scan.damage]
+        rep.intact_chunks = len(scan.good)
+        lost = scan.lost_intervals
+        rep.lost_seconds = [(lo / 1e9, None if hi >= 2**63 else hi / 1e9) for lo, hi in lost]
+        rep.truncated_tail = any(hi >= 2**63 for _, hi in lost)
+        expected = scan.metadata.get(schema.CHUNK_METADATA, {}).get("trials")
+        rep.trials_expected = int(expected) if expected and expected.isdigit() else None
+        log.warning("%s: damaged, salvaging %d intact chunk(s): %s", src.label, len(scan.good), "; ".join(rep.damage))
+    trial_ids: list[str | None] = []
+    t0_ns: list[int] = []
+    dropped_seqs: set[int] = set()
+    for chunk in iter_chunks(src.path, _TOPICS, salvage=scan):
+        where = f"{src.label}, chunk {chunk.index} (byte offset {chunk.offset})"
+        tm = chunk.topics.get(schema.TRIAL_TOPIC)
+        if tm:
+            decoded = decode_trials(spec, tm, where, threads)
+            ids = decoded.column("trial_id").to_pylist()
+            starts = decoded.column("t_start_ns").to_numpy(zero_copy_only=False)
+            ends = decoded.column("t_end_ns").to_numpy(zero_copy_only=False)
+            if lost:
+                drop = np.array([interval_lost(int(a), int(b), lost) for a, b in zip(starts, ends)])
+                drop &= decoded.column("has_trajectory").to_numpy(zero_copy_only=False).astype(bool)
+                for i in np.flatnonzero(drop):
+                    rep.dropped_incomplete.append(ids[i])
+            else:
+                drop = np.zeros(len(ids), dtype=bool)
+            for seq, tid, start, dropped in zip(tm.sequence, ids, starts, drop):
+                if seq >= len(trial_ids):
+                    grow = seq + 1 - len(trial_ids)
+                    trial_ids.extend([None] * grow)
+                    t0_ns.extend([-1] * grow)
+                if dropped:
+                    dropped_seqs.add(seq)
+                else:
+                    trial_ids[seq], t0_ns[seq] = tid, int(start)
+            if drop.any():
+                decoded = decoded.filter(pa.array(~drop))
+            rows = trials_table(spec, decoded, src.label)
+            if rows.num_rows:
+                out.trials.append(rows)
+            rep.trials += rows.num_rows
+        tf = chunk.topics.get(schema.TRAJECTORY_TOPIC)
+        if tf:
+            rows = trajectory_table(tf, trial_ids, t0_ns, where, strict=scan is None, threads=threads)
+            if rows.num_rows:
+                out.trajectories.append(rows)
+            rep.trajectory_rows += rows.num_rows
+    if not trial_ids and not (scan is not None and scan.damaged):
+        raise RecordingError(
+            f"{src.label}: holds no trial messages (topic {schema.TRIAL_TOPIC}); a robot's ROS 2 bag "
+            "goes through `whyfail ingest` first"
+        )
+    if scan is not None and scan.damaged:
+        # Trial indexes never seen (the dropped-incomplete ones are listed by id instead).
+        missing = [i for i, tid in enumerate(trial_ids) if tid is None and i not in dropped_seqs]
+        rep.missing_trial_indexes = _ranges(np.array(missing, dtype=np.int64))
+    return out
+
+
+def _file_job(task: str, src: Source, salvage: bool, threads: bool) -> FileTables:
+    """`tabulate_file` by task name (a job for a worker process)."""
+    return tabulate_file(load_task(task), src, salvage, threads)
+
+
 def tabulate(
     sources: list[Source], sink: Sink, batch_rows: int = 65536, salvage: bool = False, task: str | None = None,
-    progress: Callable[[int], None] | None = None,
+    progress: Callable[[int], None] | None = None, workers: int = 1,
 ) -> TabulateResult:
     """Stream every trial and trajectory sample of `sources` into `sink`.
 
     Raises RecordingError on damage (unless `salvage`), on a trial of another task and on a
     trial_id that appears twice (naming both files). With `salvage`, intact chunks are kept and
     trials that touch a lost interval are dropped; the result records what was lost.
-    `progress(1)` is called as each source is done.
+    `progress(1)` is called as each source is done. With `workers` > 1 the files are decoded
+    on that many processes and written here in the sources' order: the same bytes and the
+    same first error as with one.
     """
+    from pipeline.progress import imap_in_order
+
     spec = load_task(task or _first_task(sources, salvage))
     sink.start(spec)
     trials_buf = _Buffer(sink.write_trials, batch_rows)
@@ -371,71 +462,19 @@ def tabulate(
     owners: list[np.ndarray] = []
     reports: list[FileReport] = []
     total_trials = total_rows = 0
-    for file_no, src in enumerate(sources):
-        rep = FileReport(file=src.label)
-        scan = scan_recording(src.path) if salvage else None
-        lost: list[tuple[int, int]] = []
-        if scan is not None and scan.damaged:
-            rep.damage = [d.describe() for d in scan.damage]
-            rep.intact_chunks = len(scan.good)
-            lost = scan.lost_intervals
-            rep.lost_seconds = [(lo / 1e9, None if hi >= 2**63 else hi / 1e9) for lo, hi in lost]
-            rep.truncated_tail = any(hi >= 2**63 for _, hi in lost)
-            expected = scan.metadata.get(schema.CHUNK_METADATA, {}).get("trials")
-            rep.trials_expected = int(expected) if expected and expected.isdigit() else None
-            log.warning("%s: damaged, salvaging %d intact chunk(s): %s", src.label, len(scan.good), "; ".join(rep.damage))
-        trial_ids: list[str | None] = []
-        t0_ns: list[int] = []
-        dropped_seqs: set[int] = set()
-        for chunk in iter_chunks(src.path, _TOPICS, salvage=scan):
-            where = f"{src.label}, chunk {chunk.index} (byte offset {chunk.offset})"
-            tm = chunk.topics.get(schema.TRIAL_TOPIC)
-            if tm:
-                decoded = decode_trials(spec, tm, where)
-                ids = decoded.column("trial_id").to_pylist()
-                starts = decoded.column("t_start_ns").to_numpy(zero_copy_only=False)
-                ends = decoded.column("t_end_ns").to_numpy(zero_copy_only=False)
-                if lost:
-                    drop = np.array([interval_lost(int(a), int(b), lost) for a, b in zip(starts, ends)])
-                    drop &= decoded.column("has_trajectory").to_numpy(zero_copy_only=False).astype(bool)
-                    for i in np.flatnonzero(drop):
-                        rep.dropped_incomplete.append(ids[i])
-                else:
-                    drop = np.zeros(len(ids), dtype=bool)
-                for seq, tid, start, dropped in zip(tm.sequence, ids, starts, drop):
-                    if seq >= len(trial_ids):
-                        grow = seq + 1 - len(trial_ids)
-                        trial_ids.extend([None] * grow)
-                        t0_ns.extend([-1] * grow)
-                    if dropped:
-                        dropped_seqs.add(seq)
-                    else:
-                        trial_ids[seq], t0_ns[seq] = tid, int(start)
-                if drop.any():
-                    decoded = decoded.filter(pa.array(~drop))
-                    ids = [i for i, d in zip(ids, drop) if not d]
-                rows = trials_table(spec, decoded, src.label)
-                trials_buf.add(rows)
-                rep.trials += rows.num_rows
-                hashes.append(_hashes(ids))
-                owners.append(np.full(len(ids), file_no, dtype=np.int32))
-            tf = chunk.topics.get(schema.TRAJECTORY_TOPIC)
-            if tf:
-                rows = trajectory_table(tf, trial_ids, t0_ns, where, strict=scan is None)
-                traj_buf.add(rows)
-                rep.trajectory_rows += rows.num_rows
-        if not trial_ids and not (scan is not None and scan.damaged):
-            raise RecordingError(
-                f"{src.label}: holds no trial messages (topic {schema.TRIAL_TOPIC}); a robot's ROS 2 bag "
-                "goes through `whyfail ingest` first"
-            )
-        if scan is not None and scan.damaged:
-            # Trial indexes never seen (the dropped-incomplete ones are listed by id instead).
-            missing = [i for i, tid in enumerate(trial_ids) if tid is None and i not in dropped_seqs]
-            rep.missing_trial_indexes = _ranges(np.array(missing, dtype=np.int64))
-        total_trials += rep.trials
-        total_rows += rep.trajectory_rows
-        reports.append(rep)
+    workers = min(workers, len(sources))
+    jobs = [(spec.name, src, salvage, workers <= 1) for src in sources]
+    for file_no, done in enumerate(imap_in_order(_file_job, jobs, workers)):
+        for rows in done.trials:
+            trials_buf.add(rows)
+            ids = rows.column("trial_id").to_pylist()
+            hashes.append(_hashes(ids))
+            owners.append(np.full(len(ids), file_no, dtype=np.int32))
+        for rows in done.trajectories:
+            traj_buf.add(rows)
+        total_trials += done.report.trials
+        total_rows += done.report.trajectory_rows
+        reports.append(done.report)
         if progress:
             progress(1)
     trials_buf.flush()

@@ -5,12 +5,13 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 from pathlib import Path
 
 from pipeline import schema
 from pipeline.atomic import atomic_path, write_text
 from pipeline.cli import lazy_models
-from pipeline.errors import RecordingError
+from pipeline.errors import ParamsError, RecordingError
 from pipeline.progress import progress
 
 HELP = "turn MCAP recordings (sim and real, one task) into trials.parquet and trajectories.parquet"
@@ -42,18 +43,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help=f"keep the intact chunks of damaged files and write {schema.SALVAGE_REPORT_FILE} saying what was lost",
     )
+    parser.add_argument("--workers", type=int, default=0, metavar="W",
+                        help="processes decoding files in parallel (0: all cores); the tables do not depend on it")
 
 
 def run(args: argparse.Namespace, params: Params) -> int:
     from pipeline.tables import SALVAGE_REPORT_FILE, ParquetSink, find_recordings, tabulate
 
+    if args.workers < 0:
+        raise ParamsError(f"--workers {args.workers}: must be 0 (all cores) or more")
     sources = find_recordings(args.recordings)
+    workers = min(len(sources), args.workers or os.cpu_count() or 1)
     out = Path(args.out)
     with atomic_path(out / schema.TRIALS_FILE) as trials_tmp, atomic_path(out / schema.TRAJECTORIES_FILE) as traj_tmp:
         sink = ParquetSink(trials_tmp, traj_tmp)
         try:
             with progress(len(sources), "tabulate", "file") as advance:
-                result = tabulate(sources, sink, batch_rows=params.batch_rows, salvage=args.salvage, task=args.task, progress=advance)
+                result = tabulate(sources, sink, batch_rows=params.batch_rows, salvage=args.salvage, task=args.task,
+                                  progress=advance, workers=workers)
         except RecordingError as e:
             if "damaged MCAP" in str(e) and not args.salvage:
                 raise RecordingError(f"{e}\n(nothing was written; --salvage keeps the intact chunks' trials)") from None
@@ -67,8 +74,8 @@ def run(args: argparse.Namespace, params: Params) -> int:
             report.unlink(missing_ok=True)  # a report of an earlier run would describe other tables
     damaged = sum(1 for f in result.files if f.damage)
     log.info(
-        "%s: %d trials, %d trajectory rows from %d file(s)%s -> %s",
-        result.task, result.trials, result.trajectory_rows, len(sources),
+        "%s: %d trials, %d trajectory rows from %d file(s) on %d worker(s)%s -> %s",
+        result.task, result.trials, result.trajectory_rows, len(sources), workers,
         f", {damaged} damaged (salvaged, see {out / SALVAGE_REPORT_FILE})" if damaged else "", out,
     )
     return 0
