@@ -14,6 +14,10 @@ from pipeline.cli import lazy_models
 from pipeline.errors import ParamsError, RecordingError
 from pipeline.progress import progress
 
+# With --workers 0, recordings smaller than this in all are read in this process: starting a
+# worker (a Python with pyarrow) costs about a second, the work of this many bytes about two.
+POOL_MIN_BYTES = 8_000_000
+
 HELP = "turn MCAP recordings (sim and real, one task) into trials.parquet and trajectories.parquet"
 log = logging.getLogger("whyfail.tabulate")
 
@@ -44,7 +48,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"keep the intact chunks of damaged files and write {schema.SALVAGE_REPORT_FILE} saying what was lost",
     )
     parser.add_argument("--workers", type=int, default=0, metavar="W",
-                        help="processes decoding files in parallel (0: all cores); the tables do not depend on it")
+                        help=f"processes decoding files in parallel (0: all cores, or one for under {POOL_MIN_BYTES // 1_000_000} MB "
+                        "of recordings); the tables do not depend on it")
 
 
 def run(args: argparse.Namespace, params: Params) -> int:
@@ -54,6 +59,8 @@ def run(args: argparse.Namespace, params: Params) -> int:
         raise ParamsError(f"--workers {args.workers}: must be 0 (all cores) or more")
     sources = find_recordings(args.recordings)
     workers = min(len(sources), args.workers or os.cpu_count() or 1)
+    if not args.workers and sum(s.path.stat().st_size for s in sources) < POOL_MIN_BYTES:
+        workers = 1
     out = Path(args.out)
     with atomic_path(out / schema.TRIALS_FILE) as trials_tmp, atomic_path(out / schema.TRAJECTORIES_FILE) as traj_tmp:
         sink = ParquetSink(trials_tmp, traj_tmp)
