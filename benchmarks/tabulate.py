@@ -11,10 +11,17 @@ RSS are measured the same way:
 - reference (not a limit): mcap's pure-Python reader with CRCs validated plus json.loads of
   every message, a slower implementation of the same reading;
 - whyfail tabulate as a command (process start to Parquet files written), and
-  pipeline.tables.tabulate alone (without the CLI's start-up).
+  pipeline.tables.tabulate alone (without the CLI's start-up);
+- the command of the code before `--workers` (`--baseline`, a commit exported with
+  `git archive` into a temporary folder and run with PYTHONPATH there) against this code on
+  every core (`--workers 0`), side by side on the same files, the tables compared byte for
+  byte (goal: 1.8x faster on 2 cores, the same bytes).
 
     .venv/bin/python benchmarks/tabulate.py                      # 100k and 800k trials
     .venv/bin/python benchmarks/tabulate.py --trials 100000 --traj-trials 5000
+    # only baseline against this code, on given recordings (labels relative to --cwd):
+    .venv/bin/python benchmarks/tabulate.py --cwd /work/paperrun --task sphere_dropping \
+        --recordings recordings/sim/sphere_dropping recordings/real/sphere_dropping
 
 Inputs are synthetic trials written with TrialWriter (10,000 trials a file, like simulate's
 chunks), cached under --work. Two sets: trials only (the ratio for trial rows) and trials
@@ -38,6 +45,9 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 PER_FILE = 10_000
+# The last commit before tabulate ran on worker processes.
+BASELINE_REV = "c144a9b9ed73fbc5c79ce3079c2bb144a8974596"
+CLI = "import sys; from pipeline.cli import main; sys.exit(main())"
 
 BASELINE = r"""
 import json, sys
@@ -189,10 +199,11 @@ def make_files(folder: Path, trials: int, with_traj: bool) -> None:
     done.write_text("ok\n")
 
 
-def measure(cmd: list[str]) -> tuple[float, float, float, str]:
-    """Wall seconds, CPU seconds, peak RSS (MB, from wait4) and stdout of a child process."""
+def measure(cmd: list[str], cwd: Path = ROOT, env: dict | None = None) -> tuple[float, float, float, str]:
+    """Wall seconds, CPU seconds (the child's and its worker processes'), peak RSS (MB, from
+    wait4) and stdout of a child process."""
     t0 = time.perf_counter()
-    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, cwd=ROOT)
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, cwd=cwd, env=env)
     out = p.stdout.read()
     _, status, ru = os.wait4(p.pid, 0)
     p.returncode = os.waitstatus_to_exitcode(status)
@@ -202,26 +213,90 @@ def measure(cmd: list[str]) -> tuple[float, float, float, str]:
     return wall, ru.ru_utime + ru.ru_stime, ru.ru_maxrss / 1024.0, out.decode()
 
 
+def export_baseline(rev: str, into: Path) -> Path:
+    """The repository at `rev`, exported with `git archive` into `into` (replaced)."""
+    shutil.rmtree(into, ignore_errors=True)
+    into.mkdir(parents=True)
+    archive = subprocess.run(["git", "-C", str(ROOT), "archive", rev], check=True, capture_output=True).stdout
+    subprocess.run(["tar", "-x", "-C", str(into)], input=archive, check=True)
+    return into
+
+
+def compare(name: str, inputs: list[str], cwd: Path, baseline: Path, work: Path, task: str | None,
+            workers: list[int], repeat: int, params: Path) -> dict:
+    """The baseline's command against this code's (each `workers` count), alternated `repeat`
+    times on the same files; the best wall time of each, the tables compared byte for byte."""
+    py = sys.executable
+    env = {**os.environ, "WHYFAIL_PROGRESS": "0"}
+    sides = [("baseline", baseline, [])] + [(f"workers {w}", ROOT, ["--workers", str(w)]) for w in workers]
+    extra = ["--task", task] if task else []
+    runs: dict[str, list[tuple[float, float, float]]] = {label: [] for label, _, _ in sides}
+    outs = {}
+    for _ in range(repeat):
+        for label, code, flags in sides:
+            out = work / f"cmp-{name}-{label.replace(' ', '')}"
+            shutil.rmtree(out, ignore_errors=True)
+            cmd = [py, "-c", CLI, "tabulate", "--params", str(params), *inputs, *extra, "--out", str(out), *flags]
+            wall, cpu, mb, _ = measure(cmd, cwd=cwd, env={**env, "PYTHONPATH": str(code)})
+            runs[label].append((wall, cpu, mb))
+            outs[label] = out
+    files = ("trials.parquet", "trajectories.parquet")
+    ref = [(outs["baseline"] / f).read_bytes() for f in files]
+    identical = all([(outs[label] / f).read_bytes() for f in files] == ref for label in outs)
+    best = {label: min(r) for label, r in runs.items()}
+    b = best["baseline"]
+    fig = {"set": name, "identical_bytes": identical, "repeat": repeat,
+           "baseline": {"wall_s": round(b[0], 3), "cpu_s": round(b[1], 3), "rss_mb": round(b[2])}}
+    for w in workers:
+        x = best[f"workers {w}"]
+        fig[f"workers_{w}"] = {"wall_s": round(x[0], 3), "cpu_s": round(x[1], 3), "rss_mb": round(x[2]),
+                               "speedup_wall": round(b[0] / x[0], 2), "cpu_ratio": round(x[1] / b[1], 2)}
+        print(f"{name}: baseline {b[0]:.2f} s wall ({b[1]:.2f} s CPU, {b[2]:.0f} MB) | --workers {w}: {x[0]:.2f} s wall "
+              f"({x[1]:.2f} s CPU, {x[2]:.0f} MB) | speed-up {b[0] / x[0]:.2f}x | same bytes: {identical}", flush=True)
+    for label in outs.values():
+        shutil.rmtree(label, ignore_errors=True)
+    return fig
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--trials", type=int, nargs="+", default=[100_000, 800_000])
     ap.add_argument("--traj-trials", type=int, default=20_000, help="trials with trajectories in the second set")
     ap.add_argument("--work", default="/tmp/whyfail-bench-tabulate")
     ap.add_argument("--batch-rows", type=int, default=65536)
+    ap.add_argument("--baseline", default=BASELINE_REV, help="git revision of the code compared against")
+    ap.add_argument("--recordings", nargs="+", help="only compare baseline and this code on these MCAP files/folders")
+    ap.add_argument("--cwd", default=str(ROOT), help="working folder of the commands (the recording labels)")
+    ap.add_argument("--task", help="--task of the commands")
+    ap.add_argument("--workers", type=int, nargs="+", default=[0], help="worker counts of this code to time")
+    ap.add_argument("--repeat", type=int, default=1, help="runs of each side (alternated; the best is kept)")
     args = ap.parse_args()
     work = Path(args.work)
+    work.mkdir(parents=True, exist_ok=True)
+    baseline = export_baseline(args.baseline, work / "baseline-code")
+    params = work / "params.yaml"
+    params.write_text(f"tabulate:\n  batch_rows: {args.batch_rows}\n")
+    goal = {"speedup_wall_2_cores": 1.8}
+    if args.recordings:
+        fig = compare("recordings", args.recordings, Path(args.cwd), baseline, work, args.task, args.workers,
+                      args.repeat, params)
+        key = f"workers_{args.workers[0]}"
+        sp = fig[key]["speedup_wall"]
+        print(json.dumps({"benchmark": "tabulate", "baseline": args.baseline, "compare": [fig], "goals": {
+            "speedup_wall": {"goal": goal["speedup_wall_2_cores"], "value": sp, "met": sp >= 1.8, "cores": os.cpu_count()},
+            "identical_bytes": {"goal": True, "value": fig["identical_bytes"], "met": fig["identical_bytes"]}}}))
+        return
     py = sys.executable
     whyfail = [py, "-c", "import sys; from pipeline.cli import main; sys.exit(main())"]
     sets = [(f"trials-{n}", n, False) for n in args.trials] + [(f"traj-{args.traj_trials}", args.traj_trials, True)]
     rows = []
     figures: list[dict] = []
+    compared: list[dict] = []
     for name, n, with_traj in sets:
         folder = work / name
         t0 = time.perf_counter()
         make_files(folder, n, with_traj)
         print(f"{name}: inputs ready ({time.perf_counter() - t0:.1f} s; {sum(f.stat().st_size for f in folder.glob('*.mcap')) / 1e6:.1f} MB)", flush=True)
-        params = work / "params.yaml"
-        params.write_text(f"tabulate:\n  batch_rows: {args.batch_rows}\n")
         lim1_s, lim1_cpu, lim1_mb, lim1_out = measure([py, "-c", DECOMPRESS, str(folder)])
         lim2_s, lim2_cpu, lim2_mb, lim2_out = measure([py, "-c", ARROW_JSON, str(folder)])
         base_s, base_cpu, base_mb, base_out = measure([py, "-c", BASELINE, str(folder)])
@@ -262,6 +337,7 @@ def main() -> None:
             flush=True,
         )
         shutil.rmtree(out, ignore_errors=True)
+        compared.append(compare(name, [str(folder)], ROOT, baseline, work, None, args.workers, args.repeat, params))
     print("\nset | rows | reference (mcap + json.loads) wall/CPU s | whyfail tabulate wall/CPU s | ratio wall/CPU | "
           "tables.tabulate alone wall/CPU s | ratio wall/CPU | peak RSS limit/CLI/alone MB")
     for name, unit, count, bc, b, s, bm, sm, sc, xs, xc, xm in rows:
@@ -276,7 +352,14 @@ def main() -> None:
         "trials_800000_wall_s": {"goal": 60.0, "value": big["tabulate_command"]["wall_s"] if big and big["trials"] >= 800_000 else None,
                                  "met": bool(big) and big["trials"] >= 800_000 and big["tabulate_command"]["wall_s"] < 60.0},
     }
-    print(json.dumps({"benchmark": "tabulate", "sets": figures, "goals": goals}))
+    key = f"workers_{args.workers[0]}"
+    worst_sp = min((c[key]["speedup_wall"] for c in compared), default=None)
+    goals["speedup_wall_vs_baseline"] = {"goal": goal["speedup_wall_2_cores"], "value": worst_sp, "cores": os.cpu_count(),
+                                         "met": worst_sp is not None and worst_sp >= 1.8}
+    goals["identical_bytes"] = {"goal": True, "value": all(c["identical_bytes"] for c in compared),
+                                "met": all(c["identical_bytes"] for c in compared)}
+    print(json.dumps({"benchmark": "tabulate", "baseline": args.baseline, "sets": figures, "compare": compared,
+                      "goals": goals}))
 
 
 if __name__ == "__main__":

@@ -435,8 +435,28 @@ def tabulate_file(spec: TaskSpec, src: Source, salvage: bool = False, threads: b
 
 
 def _file_job(task: str, src: Source, salvage: bool, threads: bool) -> FileTables:
-    """`tabulate_file` by task name (a job for a worker process)."""
-    return tabulate_file(load_task(task), src, salvage, threads)
+    """`tabulate_file` by task name, its tables packed to go back to this process (a job for
+    a worker process)."""
+    done = tabulate_file(load_task(task), src, salvage, threads)
+    done.trials = [_pack(t) for t in done.trials]
+    done.trajectories = [_pack(t) for t in done.trajectories]
+    return done
+
+
+def _pack(table: pa.Table) -> bytes | pa.Table:
+    """A table as Arrow IPC stream bytes (a few times cheaper to send than a pickled table);
+    a table whose columns are cut into several chunks goes as it is, so that it arrives with
+    the same chunks (they place the Parquet pages)."""
+    if any(c.num_chunks != 1 for c in table.columns):
+        return table
+    sink = pa.BufferOutputStream()
+    with pa.ipc.new_stream(sink, table.schema) as w:
+        w.write_table(table)
+    return sink.getvalue().to_pybytes()
+
+
+def _unpack(packed: bytes | pa.Table) -> pa.Table:
+    return packed if isinstance(packed, pa.Table) else pa.ipc.open_stream(packed).read_all()
 
 
 def tabulate(
@@ -463,14 +483,17 @@ def tabulate(
     reports: list[FileReport] = []
     total_trials = total_rows = 0
     workers = min(workers, len(sources))
-    jobs = [(spec.name, src, salvage, workers <= 1) for src in sources]
-    for file_no, done in enumerate(imap_in_order(_file_job, jobs, workers)):
-        for rows in done.trials:
+    if workers > 1:
+        files = imap_in_order(_file_job, [(spec.name, src, salvage, False) for src in sources], workers)
+    else:
+        files = (tabulate_file(spec, src, salvage) for src in sources)
+    for file_no, done in enumerate(files):
+        for rows in map(_unpack, done.trials):
             trials_buf.add(rows)
             ids = rows.column("trial_id").to_pylist()
             hashes.append(_hashes(ids))
             owners.append(np.full(len(ids), file_no, dtype=np.int32))
-        for rows in done.trajectories:
+        for rows in map(_unpack, done.trajectories):
             traj_buf.add(rows)
         total_trials += done.report.trials
         total_rows += done.report.trajectory_rows

@@ -175,3 +175,15 @@ def test_imap_in_order_keeps_the_jobs_order():
     got = list(imap_in_order(int, jobs, 2, ahead=3))
     assert got == list(range(9))
     assert list(imap_in_order(abs, [(-3,), (4,)], 1)) == [3, 4]
+
+
+def test_tables_sent_back_keep_their_chunks():
+    import pyarrow as pa
+
+    from pipeline.tables import _pack, _unpack
+
+    one = pa.table({"a": [1, 2, 3], "b": pa.array(["x", "y", "x"]).dictionary_encode()})
+    assert isinstance(_pack(one), bytes) and _unpack(_pack(one)).equals(one)
+    two = pa.concat_tables([one, one])  # columns of two chunks: sent as they are
+    back = _unpack(_pack(two))
+    assert back.equals(two) and [c.num_chunks for c in back.columns] == [2, 2]
