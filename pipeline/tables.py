@@ -215,10 +215,13 @@ def _read_json(datas: list[bytes], arrow_schema: pa.Schema, threads: bool = True
     return table
 
 
-def decode_trials(spec: TaskSpec, msgs: TopicMessages, where: str, threads: bool = True) -> pa.Table:
-    """Decode and check trial messages: task, source, required fields, categories."""
+def decode_trials(
+    spec: TaskSpec, msgs: TopicMessages, where: str, threads: bool = True, arrow_schema: pa.Schema | None = None
+) -> pa.Table:
+    """Decode and check trial messages: task, source, required fields, categories
+    (`arrow_schema`: `_trial_arrow_schema(spec)`, when the caller has it already)."""
     try:
-        t = _read_json(msgs.data, _trial_arrow_schema(spec), threads)
+        t = _read_json(msgs.data, arrow_schema or _trial_arrow_schema(spec), threads)
     except pa.ArrowInvalid as e:
         raise RecordingError(f"{where}: a trial message does not match the {spec.name} trial schema: {e}") from None
     ids = t.column("trial_id")
@@ -245,9 +248,9 @@ def decode_trials(spec: TaskSpec, msgs: TopicMessages, where: str, threads: bool
     return t
 
 
-def trials_table(spec: TaskSpec, decoded: pa.Table, label: str) -> pa.Table:
-    """Decoded trial messages -> rows of trials.parquet (schema.trials_schema(spec))."""
-    target = schema.trials_schema(spec)
+def trials_table(spec: TaskSpec, decoded: pa.Table, label: str, target: pa.Schema | None = None) -> pa.Table:
+    """Decoded trial messages -> rows of trials.parquet (`target`: schema.trials_schema(spec))."""
+    target = target or schema.trials_schema(spec)
     cols = []
     for f in target:
         if f.name == schema.RECORDING_COLUMN[0]:
@@ -383,6 +386,7 @@ def tabulate_file(spec: TaskSpec, src: Source, salvage: bool = False, threads: b
         expected = scan.metadata.get(schema.CHUNK_METADATA, {}).get("trials")
         rep.trials_expected = int(expected) if expected and expected.isdigit() else None
         log.warning("%s: damaged, salvaging %d intact chunk(s): %s", src.label, len(scan.good), "; ".join(rep.damage))
+    arrow_schema, target = _trial_arrow_schema(spec), schema.trials_schema(spec)
     trial_ids: list[str | None] = []
     t0_ns: list[int] = []
     dropped_seqs: set[int] = set()
@@ -390,7 +394,7 @@ def tabulate_file(spec: TaskSpec, src: Source, salvage: bool = False, threads: b
         where = f"{src.label}, chunk {chunk.index} (byte offset {chunk.offset})"
         tm = chunk.topics.get(schema.TRIAL_TOPIC)
         if tm:
-            decoded = decode_trials(spec, tm, where, threads)
+            decoded = decode_trials(spec, tm, where, threads, arrow_schema)
             ids = decoded.column("trial_id").to_pylist()
             starts = decoded.column("t_start_ns").to_numpy(zero_copy_only=False)
             ends = decoded.column("t_end_ns").to_numpy(zero_copy_only=False)
@@ -401,7 +405,7 @@ def tabulate_file(spec: TaskSpec, src: Source, salvage: bool = False, threads: b
                     rep.dropped_incomplete.append(ids[i])
             else:
                 drop = np.zeros(len(ids), dtype=bool)
-            for seq, tid, start, dropped in zip(tm.sequence, ids, starts, drop):
+            for seq, tid, start, dropped in zip(tm.sequence, ids, starts.tolist(), drop.tolist()):
                 if seq >= len(trial_ids):
                     grow = seq + 1 - len(trial_ids)
                     trial_ids.extend([None] * grow)
@@ -409,10 +413,10 @@ def tabulate_file(spec: TaskSpec, src: Source, salvage: bool = False, threads: b
                 if dropped:
                     dropped_seqs.add(seq)
                 else:
-                    trial_ids[seq], t0_ns[seq] = tid, int(start)
+                    trial_ids[seq], t0_ns[seq] = tid, start
             if drop.any():
                 decoded = decoded.filter(pa.array(~drop))
-            rows = trials_table(spec, decoded, src.label)
+            rows = trials_table(spec, decoded, src.label, target)
             if rows.num_rows:
                 out.trials.append(rows)
             rep.trials += rows.num_rows
