@@ -187,3 +187,10 @@ def test_tables_sent_back_keep_their_chunks():
     two = pa.concat_tables([one, one])  # columns of two chunks: sent as they are
     back = _unpack(_pack(two))
     assert back.equals(two) and [c.num_chunks for c in back.columns] == [2, 2]
+
+
+def test_the_bar_counts_every_file_with_workers(recs, tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("WHYFAIL_PROGRESS", "1")
+    assert _run(recs, tmp_path / "data", 2, str(recs / "sim"), str(recs / "real")) == 0
+    err = capsys.readouterr().err
+    assert "tabulate: 100%" in err and "5/5 file" in err
