@@ -236,7 +236,8 @@ def compare(name: str, inputs: list[str], cwd: Path, baseline: Path, work: Path,
         for label, code, flags in sides:
             out = work / f"cmp-{name}-{label.replace(' ', '')}"
             shutil.rmtree(out, ignore_errors=True)
-            cmd = [py, "-c", CLI, "tabulate", "--params", str(params), *inputs, *extra, "--out", str(out), *flags]
+            # -P: a `pipeline` folder in the working folder (a checkout) must not shadow PYTHONPATH
+            cmd = [py, "-P", "-c", CLI, "tabulate", "--params", str(params), *inputs, *extra, "--out", str(out), *flags]
             wall, cpu, mb, _ = measure(cmd, cwd=cwd, env={**env, "PYTHONPATH": str(code)})
             runs[label].append((wall, cpu, mb))
             outs[label] = out
