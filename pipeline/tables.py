@@ -385,7 +385,6 @@ def tabulate_file(spec: TaskSpec, src: Source, salvage: bool = False, threads: b
         rep.truncated_tail = any(hi >= 2**63 for _, hi in lost)
         expected = scan.metadata.get(schema.CHUNK_METADATA, {}).get("trials")
         rep.trials_expected = int(expected) if expected and expected.isdigit() else None
-        log.warning("%s: damaged, salvaging %d intact chunk(s): %s", src.label, len(scan.good), "; ".join(rep.damage))
     arrow_schema, target = _trial_arrow_schema(spec), schema.trials_schema(spec)
     trial_ids: list[str | None] = []
     t0_ns: list[int] = []
@@ -499,6 +498,9 @@ def tabulate(
             owners.append(np.full(len(ids), file_no, dtype=np.int32))
         for rows in map(_unpack, done.trajectories):
             traj_buf.add(rows)
+        if done.report.damage:  # logged here: a worker process has no log handler
+            log.warning("%s: damaged, salvaged %d intact chunk(s): %s", done.report.file, done.report.intact_chunks,
+                        "; ".join(done.report.damage))
         total_trials += done.report.trials
         total_rows += done.report.trajectory_rows
         reports.append(done.report)

@@ -72,7 +72,7 @@ def test_same_bytes_whatever_the_workers(recs, tmp_path, task, monkeypatch):
     assert traj.num_row_groups >= 2 and traj.metadata.num_rows > 0
 
 
-def test_salvage_same_bytes_and_report(recs, tmp_path):
+def test_salvage_same_bytes_and_report(recs, tmp_path, caplog):
     data = bytearray((recs / "sim" / schema.chunk_name(1)).read_bytes())
     data[scan_recording(recs / "sim" / schema.chunk_name(1)).good[1][1] + 500] ^= 0xFF
     folder = tmp_path / "rec"
@@ -83,6 +83,10 @@ def test_salvage_same_bytes_and_report(recs, tmp_path):
         out = tmp_path / f"w{w}"
         assert _run(recs, out, w, str(folder), extra=["--salvage"]) == 0
         outs.append(_bytes(out, (*OUTPUTS, schema.SALVAGE_REPORT_FILE)))
+        # the warning is logged by this process (a worker has no log handler), once
+        warned = [r.getMessage() for r in caplog.records if "damaged, salvaged" in r.getMessage()]
+        assert len(warned) == 1 and f"{schema.chunk_name(1)}: damaged, salvaged 1 intact chunk(s): chunk 1 at byte offset" in warned[0], (w, warned)
+        caplog.clear()
     assert outs[0] == outs[1]
     assert b'"damaged_files": 1' in outs[1][2] and schema.chunk_name(1).encode() in outs[1][2]
     assert 0 < pq.read_metadata(tmp_path / "w2" / schema.TRIALS_FILE).num_rows < 160
