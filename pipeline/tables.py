@@ -5,6 +5,8 @@ decoded in bulk by Arrow's JSON reader; rows are buffered up to `batch_rows` and
 sink, so memory is bounded by the batch size and the largest chunk, not the number of trials.
 The per-file map from a trial's MCAP sequence to its id is the only state that grows with a
 file (one entry per trial of that file), plus 8 bytes a trial for the duplicate check.
+With `workers` > 1, whole files are decoded on worker processes (`tabulate_file`) and their
+per-chunk tables written here in the files' order, so the bytes do not depend on the count.
 """
 
 from __future__ import annotations
@@ -490,22 +492,25 @@ def tabulate(
         files = imap_in_order(_file_job, [(spec.name, src, salvage, False) for src in sources], workers)
     else:
         files = (tabulate_file(spec, src, salvage) for src in sources)
-    for file_no, done in enumerate(files):
-        for rows in map(_unpack, done.trials):
-            trials_buf.add(rows)
-            ids = rows.column("trial_id").to_pylist()
-            hashes.append(_hashes(ids))
-            owners.append(np.full(len(ids), file_no, dtype=np.int32))
-        for rows in map(_unpack, done.trajectories):
-            traj_buf.add(rows)
-        if done.report.damage:  # logged here: a worker process has no log handler
-            log.warning("%s: damaged, salvaged %d intact chunk(s): %s", done.report.file, done.report.intact_chunks,
-                        "; ".join(done.report.damage))
-        total_trials += done.report.trials
-        total_rows += done.report.trajectory_rows
-        reports.append(done.report)
-        if progress:
-            progress(1)
+    try:  # on an error here, the workers stop now (not when the traceback is freed)
+        for file_no, done in enumerate(files):
+            for rows in map(_unpack, done.trials):
+                trials_buf.add(rows)
+                ids = rows.column("trial_id").to_pylist()
+                hashes.append(_hashes(ids))
+                owners.append(np.full(len(ids), file_no, dtype=np.int32))
+            for rows in map(_unpack, done.trajectories):
+                traj_buf.add(rows)
+            if done.report.damage:  # logged here: a worker process has no log handler
+                log.warning("%s: damaged, salvaged %d intact chunk(s): %s", done.report.file, done.report.intact_chunks,
+                            "; ".join(done.report.damage))
+            total_trials += done.report.trials
+            total_rows += done.report.trajectory_rows
+            reports.append(done.report)
+            if progress:
+                progress(1)
+    finally:
+        files.close()
     trials_buf.flush()
     traj_buf.flush()
     _check_duplicates(sources, hashes, owners, salvage)
