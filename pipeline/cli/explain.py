@@ -107,6 +107,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--trials", metavar="FILE", help="trials table (default: data/TASK/trials.parquet)")
     parser.add_argument("--out", metavar="FILE", help="output .parquet (default: explanations/TASK.parquet; .jsonl beside it)")
     parser.add_argument("--metrics", metavar="DIR", help=f"also write DIR/{METRICS_NAME} per task (failures, explained); default: none")
+    parser.add_argument("--workers", type=int, default=0, metavar="W",
+                        help="processes explaining a task's failures in parts (0: all cores); the outputs do not depend on it")
     # Accepted for older scripts; explain no longer re-simulates (see whyfail prevent).
     parser.add_argument("--no-closed-loop", action="store_true", help=argparse.SUPPRESS)
 
@@ -220,62 +222,103 @@ def run(args: argparse.Namespace, params: Params) -> int:
     return run_stage(args, params, places or list_tasks())
 
 
+# Records per Parquet row group of the explanations, and per part given to a worker.
+BATCH_ROWS = 5000
+
+
 def run_stage(args: argparse.Namespace, params: Params, places: list[str]) -> int:
-    """Explain every failed trial of each task; write only the outputs named (or defaulted)."""
+    """Explain every failed trial of each task; write only the outputs named (or defaulted).
+    With more than one worker, a task's failures are explained in parts of BATCH_ROWS on a
+    pool of worker processes (pipeline/explain/parts.py): the same bytes."""
+    import contextlib
+    import os
+
     import pandas as pd
 
-    from pipeline.explain.batch import explain_failures, failed_trials
+    from pipeline.explain.batch import explain_failures, failed_trials, failure_columns
     from pipeline.explain.records import explanation_paths, write_explanations
     from pipeline.explain.search import Explainer
+    from pipeline.progress import progress, track
     from pipeline.provenance import write_provenance
 
     if (args.trials or args.out) and len(places) != 1:
         raise ParamsError("--trials and --out name the files of one task; give one model folder or task")
-    for place in places:
-        m = load_model(place)
-        spec = m.spec
-        trials_path = Path(args.trials or Path(DATA_DIR) / spec.name / schema.TRIALS_FILE)
-        if not trials_path.exists():
-            raise TableError(f"{trials_path}: trials table not found (run tabulate for {spec.name})")
-        df = pd.read_parquet(trials_path)
-        for col in ("trial_id", "source", m.outcome):
-            if col not in df.columns:
-                raise TableError(f"{trials_path}: no column {col!r}")
-        failed = failed_trials(df, m.outcome, spec.outcome.goal)
-        ex = Explainer(m, search_settings(params, spec))
-        if args.out:
-            out_parquet = Path(args.out)
-            out_jsonl = out_parquet.with_suffix(".jsonl")
-        else:
-            p, j = explanation_paths(spec.name)
-            out_parquet, out_jsonl = Path(p), Path(j)
-        from pipeline.progress import track
+    workers = getattr(args, "workers", 1)
+    if workers < 0:
+        raise ParamsError(f"--workers {workers}: must be 0 (all cores) or more")
+    workers = workers or os.cpu_count() or 1
+    with contextlib.ExitStack() as stack:
+        pool = None
+        for place in places:
+            m = load_model(place)
+            spec = m.spec
+            trials_path = Path(args.trials or Path(DATA_DIR) / spec.name / schema.TRIALS_FILE)
+            if not trials_path.exists():
+                raise TableError(f"{trials_path}: trials table not found (run tabulate for {spec.name})")
+            df = pd.read_parquet(trials_path)
+            for col in ("trial_id", "source", m.outcome):
+                if col not in df.columns:
+                    raise TableError(f"{trials_path}: no column {col!r}")
+            failed = failed_trials(df, m.outcome, spec.outcome.goal)
+            settings = search_settings(params, spec)
+            if args.out:
+                out_parquet = Path(args.out)
+                out_jsonl = out_parquet.with_suffix(".jsonl")
+            else:
+                p, j = explanation_paths(spec.name)
+                out_parquet, out_jsonl = Path(p), Path(j)
+            # What the counts below need of each record (the rest stays in the worker).
+            kept = ("found", "search_ms", *(("intervals", "changed") if spec.actions else ()))
+            where = f"{trials_path}: "
+            desc = f"{spec.name}: explain"
+            if workers > 1 and len(failed) > BATCH_ROWS:
+                from pipeline.explain.parts import explain_in_parts
 
-        batch = track(explain_failures(ex, failed, params.trees), len(failed), f"{spec.name}: explain", "failure")
-        records = write_explanations(spec, batch, out_parquet, out_jsonl)
-        found = sum(r["found"] for r in records)
-        ms = sorted(r["search_ms"] for r in records)
-        write_provenance(out_parquet.with_suffix(""), "explain", {
-            "failures": len(records),
-            "search_ms": {
-                "total": round(sum(ms), 3),
-                "median": ms[len(ms) // 2] if ms else None,
-                "p99": ms[min(len(ms) - 1, int(0.99 * len(ms)))] if ms else None,
-                "max": ms[-1] if ms else None,
-            },
-        })
-        log.info(
-            "%s: %d failed trials of %d, %d explained (P > %g), %d without a solution, median search %.3f ms -> %s",
-            spec.name, len(records), len(df), found, params.epsilon, len(records) - found,
-            ms[len(ms) // 2] if ms else 0.0, out_parquet,
-        )
-        if args.metrics:
-            # Deterministic numbers only (a DVC metric): no timings. One file per task.
-            path = Path(args.metrics) / METRICS_NAME.format(task=spec.name)
-            figures = {"failures": len(records), "explained": found}
-            if spec.actions:
-                from pipeline.explain.actions import action_counts
+                if pool is None:
+                    pool = stack.enter_context(_pool(min(workers, -(-len(failed) // BATCH_ROWS))))
+                rows = failed[failure_columns(m, failed)]
+                with progress(len(failed), desc, "failure") as advance:
+                    records = explain_in_parts(pool, str(model_dir(place).resolve()), spec, settings, params.trees,
+                                               rows, out_parquet, out_jsonl, BATCH_ROWS, kept, where, advance)
+            else:
+                ex = Explainer(m, settings)
+                batch = track(explain_failures(ex, failed, params.trees), len(failed), desc, "failure")
+                records = write_explanations(spec, batch, out_parquet, out_jsonl, BATCH_ROWS, kept, where)
+            found = sum(r["found"] for r in records)
+            ms = sorted(r["search_ms"] for r in records)
+            write_provenance(out_parquet.with_suffix(""), "explain", {
+                "failures": len(records),
+                "search_ms": {
+                    "total": round(sum(ms), 3),
+                    "median": ms[len(ms) // 2] if ms else None,
+                    "p99": ms[min(len(ms) - 1, int(0.99 * len(ms)))] if ms else None,
+                    "max": ms[-1] if ms else None,
+                },
+            })
+            log.info(
+                "%s: %d failed trials of %d, %d explained (P > %g), %d without a solution, median search %.3f ms -> %s",
+                spec.name, len(records), len(df), found, params.epsilon, len(records) - found,
+                ms[len(ms) // 2] if ms else 0.0, out_parquet,
+            )
+            if args.metrics:
+                # Deterministic numbers only (a DVC metric): no timings. One file per task.
+                path = Path(args.metrics) / METRICS_NAME.format(task=spec.name)
+                figures = {"failures": len(records), "explained": found}
+                if spec.actions:
+                    from pipeline.explain.actions import action_counts
 
-                figures.update(action_counts(spec, records))
-            write_text(path, json.dumps(figures, indent=2, sort_keys=True) + "\n")
+                    figures.update(action_counts(spec, records))
+                write_text(path, json.dumps(figures, indent=2, sort_keys=True) + "\n")
     return 0
+
+
+def _pool(workers: int):
+    """A pool of `workers` spawned processes that end with this one (pipeline.workers)."""
+    import concurrent.futures as cf
+    import multiprocessing as mp
+    import os
+
+    from pipeline.workers import die_with_parent
+
+    return cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
+                                  initializer=die_with_parent, initargs=(os.getpid(),))

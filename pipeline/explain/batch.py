@@ -45,6 +45,13 @@ def unexplained_record(spec, meta: Mapping[str, Any], values: Mapping[str, Any],
     return rec
 
 
+def failure_columns(model, failed: pd.DataFrame) -> list[str]:
+    """The columns of a failed-trials frame that explain_failures reads."""
+    names = [v.name for v in model.spec.model_variables if v.name in model.nodes]
+    wanted = ["trial_id", "source", "robot", "has_trajectory", *names]
+    return [c for c in dict.fromkeys(wanted) if c in failed.columns]
+
+
 def explain_failures(explainer: Explainer, failed: pd.DataFrame, trees: str = "reviewable") -> Iterator[dict[str, Any]]:
     """One explanation record per row of `failed` (trials-table columns), in row order.
 
@@ -74,8 +81,7 @@ def explain_failures(explainer: Explainer, failed: pd.DataFrame, trees: str = "r
     # Every column's states at once (CausalModel.column_states, vectorized for intervals);
     # a row with a value it cannot bin goes through to_states, which names the problem.
     # The rows are read column by column (Series.tolist: the Python values to_dict gives).
-    wanted = ["trial_id", "source", "robot", "has_trajectory", *names]
-    cols = {c: [_value(x) for x in failed[c].tolist()] for c in dict.fromkeys(wanted) if c in failed.columns}
+    cols = {c: [_value(x) for x in failed[c].tolist()] for c in failure_columns(m, failed)}
     binned = {n: m.column_states(n, cols[n]) for n in names if n in cols}
     nothing = [None] * len(failed)
     meta_cols = [(k, cols.get(k, nothing)) for k in ("trial_id", "source", "robot")]

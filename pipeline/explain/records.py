@@ -27,10 +27,12 @@ Fields, in order:
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+import shutil
 import time
-from typing import Any, Iterable, Mapping
+from typing import Any, Callable, Iterable, Iterator, Mapping
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -218,35 +220,106 @@ def record_json(record: Mapping[str, Any]) -> str:
 SUMMARY_FIELDS = ("trial_id", "source", "found", "intervals", "solution_intervals", "changed", "search_ms")
 
 
+def _table(rows: list[dict[str, Any]], schema: pa.Schema, where: str) -> pa.Table:
+    """The Arrow table of a batch of written rows; TableError naming the first trial whose
+    record does not fit the schema (e.g. a trials column of the wrong type)."""
+    try:
+        return pa.Table.from_pylist(rows, schema=schema)
+    except (pa.ArrowInvalid, pa.ArrowTypeError):
+        for row in rows:
+            try:
+                pa.Table.from_pylist([row], schema=schema)
+            except (pa.ArrowInvalid, pa.ArrowTypeError) as e:
+                raise TableError(
+                    f"{where}trial {row.get('trial_id')!r}: its explanation does not fit the explanations schema ({e})"
+                ) from None
+        raise
+
+
+def _write_rows(spec: TaskSpec, records: Iterable[Mapping[str, Any]], write_table, f, batch_rows: int,
+                summary_fields: tuple[str, ...], where: str) -> list[dict[str, Any]]:
+    """Write `records` as JSON lines to `f` and as Arrow tables of `batch_rows` rows to
+    `write_table` (an empty table if there are none); returns each record's summary_fields."""
+    schema = explanations_schema(spec)
+    summary: list[dict[str, Any]] = []
+    batch: list[dict[str, Any]] = []
+
+    def flush() -> None:
+        write_table(_table(batch, schema, where))
+        batch.clear()
+
+    for r in records:
+        row = {k: r[k] for k in WRITTEN_FIELDS}
+        f.write(record_json(row) + "\n")
+        batch.append(row)
+        summary.append({k: r[k] for k in summary_fields})
+        if len(batch) >= batch_rows:
+            flush()
+    if batch or not summary:
+        flush()
+    return summary
+
+
 def write_explanations(
     spec: TaskSpec,
     records: Iterable[Mapping[str, Any]],
     parquet_path,
     jsonl_path,
     batch_rows: int = 5000,
+    summary_fields: tuple[str, ...] = SUMMARY_FIELDS,
+    where: str = "",
 ) -> list[dict[str, Any]]:
     """Stream `records` to both files atomically (neither is left half-written), in batches
-    of `batch_rows`; returns each record's SUMMARY_FIELDS."""
+    of `batch_rows` (one Parquet row group each); returns each record's `summary_fields`.
+    `where` prefixes the message of a record that cannot be written (the trials file)."""
     schema = explanations_schema(spec)
-    summary: list[dict[str, Any]] = []
     with atomic_path(parquet_path, ".parquet") as tp, atomic_path(jsonl_path, ".jsonl") as tj:
         with pq.ParquetWriter(tp, schema) as writer, open(tj, "w") as f:
-            batch: list[dict[str, Any]] = []
+            return _write_rows(spec, records, writer.write_table, f, batch_rows, summary_fields, where)
 
-            def flush() -> None:
-                writer.write_table(pa.Table.from_pylist(batch, schema=schema))
-                batch.clear()
 
-            for r in records:
-                row = {k: r[k] for k in WRITTEN_FIELDS}
-                f.write(record_json(row) + "\n")
-                batch.append(row)
-                summary.append({k: r[k] for k in SUMMARY_FIELDS})
-                if len(batch) >= batch_rows:
-                    flush()
-            if batch or not summary:
-                flush()
-    return summary
+# -- parts: the same files written by several processes ---------------------------------
+# A part is a contiguous run of records written to its own .jsonl and an Arrow IPC stream
+# (one record batch per `batch_rows` records); joined in order, parts whose sizes are
+# multiples of batch_rows give the files write_explanations writes, byte for byte: the JSON
+# lines are concatenated, each batch becomes the same Parquet row group.
+def write_part(
+    spec: TaskSpec,
+    records: Iterable[Mapping[str, Any]],
+    jsonl_path,
+    arrow_path,
+    batch_rows: int = 5000,
+    summary_fields: tuple[str, ...] = SUMMARY_FIELDS,
+    where: str = "",
+) -> list[dict[str, Any]]:
+    """Write one part of an explanations file: `records` to `jsonl_path` (JSON lines) and
+    `arrow_path` (Arrow IPC stream, a batch per `batch_rows` records); returns each
+    record's `summary_fields`."""
+    import pyarrow.ipc as ipc
+
+    schema = explanations_schema(spec)
+    with pa.OSFile(str(arrow_path), "wb") as sink, ipc.new_stream(sink, schema) as stream, open(jsonl_path, "w") as f:
+        return _write_rows(spec, records, stream.write_table, f, batch_rows, summary_fields, where)
+
+
+@contextlib.contextmanager
+def joined_explanations(spec: TaskSpec, parquet_path, jsonl_path) -> Iterator[Callable[[Any, Any], None]]:
+    """A context giving `add(jsonl_part, arrow_part)`, which appends a part (write_part) to
+    both outputs; the outputs are written atomically when the block ends without error,
+    and nothing is left when it fails."""
+    import pyarrow.ipc as ipc
+
+    schema = explanations_schema(spec)
+    with atomic_path(parquet_path, ".parquet") as tp, atomic_path(jsonl_path, ".jsonl") as tj:
+        with pq.ParquetWriter(tp, schema) as writer, open(tj, "wb") as f:
+            def add(jsonl_part, arrow_part) -> None:
+                with open(jsonl_part, "rb") as src:
+                    shutil.copyfileobj(src, f, 1 << 20)
+                with pa.memory_map(str(arrow_part)) as source:
+                    for batch in ipc.open_stream(source):
+                        writer.write_table(pa.Table.from_batches([batch], schema=schema))
+
+            yield add
 
 
 def read_explanations_jsonl(path, task: str | None = None) -> list[dict[str, Any]]:

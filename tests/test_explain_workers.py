@@ -1,0 +1,88 @@
+"""The explain stage on several worker processes writes the same bytes as on one, and a part
+that fails leaves nothing behind (pipeline/explain/parts.py)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from tests.test_explain import cube_model_dir, planted_cube_trials  # noqa: F401 (the fixture)
+
+# Parts (and Parquet row groups) of 150 records: the 2000-trial table's failures make several.
+BATCH = 150
+
+
+@pytest.fixture
+def small_batches(monkeypatch):
+    import pipeline.cli.explain as cli
+
+    monkeypatch.setattr(cli, "BATCH_ROWS", BATCH)
+
+
+def run_stage(model_dir, trials, out, workers, capsys, *extra):
+    from pipeline.cli import main
+
+    code = main(["explain", str(model_dir), "--trials", str(trials), "--out", str(out),
+                 "--metrics", str(out.parent / "metrics"), "--workers", str(workers), *extra])
+    return code, capsys.readouterr().err
+
+
+def test_outputs_are_the_same_bytes_whatever_the_number_of_workers(cube_model_dir, small_batches, tmp_path, capsys,
+                                                                     monkeypatch):
+    trials = cube_model_dir.parent / "trials.parquet"
+    monkeypatch.setenv("WHYFAIL_PROGRESS", "1")  # the bar, drawn to stderr, counts every failure
+    outs = {}
+    for w in (1, 2, 3):
+        out = tmp_path / f"w{w}" / "cube_stacking.parquet"
+        code, err = run_stage(cube_model_dir, trials, out, w, capsys)
+        assert code == 0, err
+        outs[w] = out
+        n = len(out.with_suffix(".jsonl").read_text().splitlines())
+        assert f"{n}/{n} failure" in err
+    n = pq.ParquetFile(outs[1]).metadata.num_rows
+    assert n > 3 * BATCH  # several parts, the last one short
+    for w in (2, 3):
+        for name in ("cube_stacking.parquet", "cube_stacking.jsonl", "metrics/explain_cube_stacking.json"):
+            assert (outs[w].parent / name).read_bytes() == (outs[1].parent / name).read_bytes(), (w, name)
+        # only the outputs and the side log: no part files left
+        assert sorted(p.name for p in outs[w].parent.iterdir()) == [
+            "cube_stacking.jsonl", "cube_stacking.parquet", "cube_stacking.provenance.json", "metrics"]
+    meta = pq.ParquetFile(outs[2]).metadata
+    assert [meta.row_group(i).num_rows for i in range(meta.num_row_groups)] == [
+        min(BATCH, n - lo) for lo in range(0, n, BATCH)]
+    # in trial_id order, every failure once, trees where the one-process run has them
+    t = pq.read_table(outs[2], columns=["trial_id", "tree"]).to_pylist()
+    ids = [r["trial_id"] for r in t]
+    assert ids == sorted(ids) and len(set(ids)) == n
+    assert any(r["tree"] for r in t) and not all(r["tree"] for r in t)
+    counts = json.loads((outs[2].parent / "metrics/explain_cube_stacking.json").read_text())
+    assert counts["failures"] == n
+
+
+def test_a_part_that_fails_leaves_no_output_and_keeps_the_old_one(cube_model_dir, small_batches, tmp_path, capsys):
+    df = planted_cube_trials(n=2000, seed=4)
+    failed = df.index[~df["onTop"]]
+    bad = failed[3 * BATCH + 7]  # in the fourth part
+    # a robot column of numbers: null (None) for simulated trials fits, a number does not
+    df["robot"] = np.nan
+    df.loc[bad, "robot"] = 3.0
+    trials = tmp_path / "trials.parquet"
+    df.to_parquet(trials)
+    for w in (1, 2):
+        out = tmp_path / f"w{w}" / "cube_stacking.parquet"
+        out.parent.mkdir()
+        out.write_bytes(b"an earlier run's output")
+        code, err = run_stage(cube_model_dir, trials, out, w, capsys)
+        assert code == 2, err
+        assert f"{trials}: trial {df.loc[bad, 'trial_id']!r}: its explanation does not fit" in err
+        # the earlier output is kept, and nothing else is left (no jsonl, no part files)
+        assert [p.name for p in out.parent.iterdir()] == ["cube_stacking.parquet"]
+        assert out.read_bytes() == b"an earlier run's output"
+
+
+def test_workers_must_not_be_negative(cube_model_dir, tmp_path, capsys):
+    code, err = run_stage(cube_model_dir, cube_model_dir.parent / "trials.parquet", tmp_path / "e.parquet", -1, capsys)
+    assert code == 2 and "--workers -1" in err and not (tmp_path / "e.parquet").exists()
