@@ -22,6 +22,20 @@ process (a shared machine inflates wall time; wall is printed beside it).
 Without --model, a sphere model with the paper's DAG (xOff, yOff, contSize, contHeight ->
 inCont, held by `required` arcs) is fitted on the planted sphere table of the tests
 (tests/planted.py). Ends with one JSON line of the figures and goals.
+
+The whole stage command, old code against new (`--stage`):
+
+    .venv/bin/python benchmarks/explain.py --stage RUN_DIR --baseline-commit REV [--workers 0]
+                                          [--rows N] [--rounds 1] [--tasks cube_stacking ...]
+
+RUN_DIR holds models/<task>/, data/<task>/trials.parquet and params.yaml (e.g. a finished
+paper run). Both sides run `whyfail explain TASK ... --params params.yaml --metrics metrics`
+(process start to every output written) in their own scratch folder on the same inputs
+(with --rows, the first N rows of each trials table): the baseline from `git archive REV`
+(PYTHONPATH on that tree, default --workers), this tree with `--workers W`. Wall and CPU
+(user + sys of the command and its workers) per side, rounds alternating, the ratio of the
+medians, and whether every output (explanations/*.parquet, *.jsonl, metrics/explain_*.json)
+is the same bytes. Goal: the new command >= 2x faster (wall) on 2 cores.
 """
 
 from __future__ import annotations
@@ -132,8 +146,127 @@ def same(a: list[dict], b: list[dict]) -> bool:
 PAPER_PARENTS = ["xOff", "yOff", "contSize", "contHeight"]
 
 
+STAGE_GOAL = 2.0
+
+
+def _stage_inputs(run_dir: Path, tasks: list[str], rows: int | None, into: Path) -> None:
+    """models/, data/<task>/trials.parquet (the first `rows` rows) and params.yaml of
+    `run_dir`, linked or written into `into`."""
+    import shutil
+
+    import pyarrow.parquet as pq
+
+    into.mkdir(parents=True)
+    shutil.copy(run_dir / "params.yaml", into / "params.yaml")
+    for task in tasks:
+        (into / "models").mkdir(exist_ok=True)
+        (into / "models" / task).symlink_to((run_dir / "models" / task).resolve())
+        d = into / "data" / task
+        d.mkdir(parents=True)
+        src = run_dir / "data" / task / "trials.parquet"
+        if rows is None:
+            (d / "trials.parquet").symlink_to(src.resolve())
+        else:
+            pq.write_table(pq.read_table(src).slice(0, rows), d / "trials.parquet")
+
+
+def _run_command(src: Path, cwd: Path, args: list[str]) -> tuple[float, float]:
+    """(wall s, CPU s of it and its children) of `whyfail explain ARGS` on the code in `src`."""
+    import os
+    import resource
+    import shutil
+    import subprocess
+
+    for out in ("explanations", "metrics"):
+        shutil.rmtree(cwd / out, ignore_errors=True)
+    env = {**os.environ, "PYTHONPATH": str(src), "CI": "true"}
+    env.pop("WHYFAIL_PROGRESS", None)
+    cmd = [sys.executable, "-c", "import sys; from pipeline.cli import main; sys.exit(main(sys.argv[1:]))",
+           "explain", *args]
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, cwd=cwd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if proc.returncode:
+        raise SystemExit(f"{src}: whyfail explain failed ({proc.returncode}):\n{proc.stderr[-2000:]}")
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return wall, cpu
+
+
+def _outputs(cwd: Path) -> dict[str, Path]:
+    files = sorted((cwd / "explanations").glob("*.parquet")) + sorted((cwd / "explanations").glob("*.jsonl"))
+    files += sorted((cwd / "metrics").glob("explain_*.json"))
+    return {str(p.relative_to(cwd)): p for p in files}
+
+
+def _same_files(a: dict[str, Path], b: dict[str, Path]) -> bool:
+    import filecmp
+
+    return sorted(a) == sorted(b) and all(filecmp.cmp(a[k], b[k], shallow=False) for k in a)
+
+
+def stage_main(args) -> int:
+    """The whole stage command at a given scale: the code of --baseline-commit vs this tree."""
+    import subprocess
+    import tempfile
+
+    run_dir = Path(args.stage)
+    tasks = args.tasks or ["cube_stacking", "sphere_dropping", "cube_tower"]
+    scratch = Path(tempfile.mkdtemp(prefix="explain-stage-", dir=args.scratch))
+    try:
+        base_src = scratch / "baseline-src"
+        base_src.mkdir()
+        rev = subprocess.run(["git", "-C", str(ROOT), "rev-parse", args.baseline_commit], check=True,
+                             capture_output=True, text=True).stdout.strip()
+        tar = subprocess.run(["git", "-C", str(ROOT), "archive", rev], check=True, capture_output=True).stdout
+        subprocess.run(["tar", "-x", "-C", str(base_src)], input=tar, check=True)
+        sides = {"baseline": (base_src, scratch / "baseline"), "new": (ROOT, scratch / "new")}
+        for _, cwd in sides.values():
+            _stage_inputs(run_dir, tasks, args.rows, cwd)
+        common = [*tasks, "--params", "params.yaml", "--metrics", "metrics"]
+        argv = {"baseline": common, "new": [*common, "--workers", str(args.workers)]}
+        times: dict[str, list[tuple[float, float]]] = {"baseline": [], "new": []}
+        same = True
+        for r in range(args.rounds):
+            for name in ("baseline", "new") if r % 2 == 0 else ("new", "baseline"):
+                src, cwd = sides[name]
+                wall, cpu = _run_command(src, cwd, argv[name])
+                times[name].append((wall, cpu))
+                print(f"round {r + 1} {name:<9} wall {wall:8.2f} s  CPU {cpu:8.2f} s", flush=True)
+            outs = {name: _outputs(cwd) for name, (_, cwd) in sides.items()}
+            same = same and bool(outs["new"]) and _same_files(outs["baseline"], outs["new"])
+        med = {k: (float(np.median([w for w, _ in v])), float(np.median([c for _, c in v]))) for k, v in times.items()}
+        ratio = med["baseline"][0] / med["new"][0]
+        n_out = len(outs["new"])
+        print(f"baseline {rev[:10]}: wall {med['baseline'][0]:.2f} s, CPU {med['baseline'][1]:.2f} s; "
+              f"new (--workers {args.workers}): wall {med['new'][0]:.2f} s, CPU {med['new'][1]:.2f} s")
+        print(f"ratio (baseline / new, wall): {ratio:.2f}x; the {n_out} outputs the same bytes: {same}")
+        print(json.dumps({
+            "benchmark": "explain_stage", "run_dir": str(run_dir), "tasks": tasks, "rows": args.rows,
+            "baseline_commit": rev, "workers": args.workers, "rounds": args.rounds,
+            "baseline": {"wall_s": round(med["baseline"][0], 2), "cpu_s": round(med["baseline"][1], 2)},
+            "new": {"wall_s": round(med["new"][0], 2), "cpu_s": round(med["new"][1], 2)},
+            "ratio_wall": round(ratio, 3), "same_bytes": same,
+            "goals": {"ratio_wall": {"goal": STAGE_GOAL, "value": round(ratio, 3), "met": ratio >= STAGE_GOAL}},
+        }))
+        return 0 if same else 1
+    finally:
+        import shutil
+
+        shutil.rmtree(scratch, ignore_errors=True)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--stage", metavar="RUN_DIR", help="time the whole stage command on RUN_DIR's models and data "
+                    "(with --baseline-commit)")
+    ap.add_argument("--baseline-commit", default="HEAD", help="the old code's commit (with --stage)")
+    ap.add_argument("--workers", type=int, default=0, help="--workers of the new side (with --stage; 0: all cores)")
+    ap.add_argument("--rows", type=int, help="the first N rows of each trials table (with --stage; default: all)")
+    ap.add_argument("--rounds", type=int, default=1, help="runs of each side, alternating (with --stage)")
+    ap.add_argument("--tasks", nargs="+", help="tasks (with --stage; default: cube_stacking sphere_dropping cube_tower)")
+    ap.add_argument("--scratch", help="folder for the two sides' outputs (with --stage; default: the system's temp)")
     ap.add_argument("--model", help="a model folder (default: fit the planted sphere table, paper's DAG)")
     ap.add_argument("--trials", help="the trials table whose failures are explained (with --model)")
     ap.add_argument("--planted-rows", type=int, default=60000, help="rows of the planted table (without --model)")
@@ -141,6 +274,8 @@ def main() -> int:
     ap.add_argument("--baseline-cached", type=int, default=1000, help="failures explained by the cached baseline")
     ap.add_argument("--baseline-cold", type=int, default=10, help="failures explained by both sides without a cache")
     args = ap.parse_args()
+    if args.stage:
+        return stage_main(args)
 
     spec = load_task("sphere_dropping")
     if args.model:
