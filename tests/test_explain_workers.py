@@ -86,3 +86,29 @@ def test_a_part_that_fails_leaves_no_output_and_keeps_the_old_one(cube_model_dir
 def test_workers_must_not_be_negative(cube_model_dir, tmp_path, capsys):
     code, err = run_stage(cube_model_dir, cube_model_dir.parent / "trials.parquet", tmp_path / "e.parquet", -1, capsys)
     assert code == 2 and "--workers -1" in err and not (tmp_path / "e.parquet").exists()
+
+
+def test_a_line_from_shared_parts_is_the_full_encoding(cube_model_dir):
+    """Records of failures with the same states share their fields' JSON; each line is still
+    exactly record_json of the record, and a record whose shared field is replaced is written
+    as it now is."""
+    from pipeline.causal.model import CausalModel
+    from pipeline.explain.records import WRITTEN_FIELDS, _written_line, explanation_record, record_json
+    from pipeline.explain.search import Explainer, SearchSettings
+
+    ex = Explainer(CausalModel.load(cube_model_dir), SearchSettings())
+    a = explanation_record(ex, {"xOff": 0.015, "yOff": 0.0, "dropOff": 0.05, "colorUp": "Red"}, trial_id="t1",
+                           source="sim")
+    # dropOff beyond the trained range: the end interval, flagged
+    b = explanation_record(ex, {"xOff": 0.0151, "yOff": 0.0001, "dropOff": 0.5, "colorUp": "Red"}, trial_id="t2",
+                           source="real", robot="tiago", with_tree=True)
+    for r in (a, b, explanation_record(ex, {"xOff": 0.015, "yOff": 0.0, "dropOff": 0.05}, with_tree=False)):
+        assert _written_line(r) == record_json({k: r[k] for k in WRITTEN_FIELDS})
+    assert b["outside_range"] == ["dropOff"] and '"outside_range":["dropOff"]' in _written_line(b)
+    c = explanation_record(ex, {"xOff": 0.015, "yOff": 0.0, "dropOff": 0.05, "colorUp": "Red"}, trial_id="t3")
+    assert c.shared is a.shared and c["other_solutions"] is a["other_solutions"]
+    c["sentence"] = "changed after the search"
+    c["p_now"] = float("nan")
+    assert _written_line(c) == record_json({k: c[k] for k in WRITTEN_FIELDS})
+    assert '"sentence":"changed after the search"' in _written_line(c) and '"p_now":null' in _written_line(c)
+    assert '"sentence":"changed after the search"' not in _written_line(a)

@@ -65,6 +65,7 @@ def explain_failures(explainer: Explainer, failed: pd.DataFrame, trees: str = "r
     names = [v.name for v in spec.model_variables if v.name in m.nodes]
     across = per_action(m)
     views: dict = {}
+    needed: dict = {}  # per explainer: the outcome parents a failure must give
 
     def for_row(values: dict) -> tuple[Explainer, dict]:
         # A multi-action task with action outcome nodes: the failed action's own outcome
@@ -102,7 +103,9 @@ def explain_failures(explainer: Explainer, failed: pd.DataFrame, trees: str = "r
                     [n for n, c in zip(values, cells) if c[1]],
                 )
         # A variable of an action that was not attempted has no value by design: it is inferred.
-        required = [p for p in ex.model.parents(ex.model.outcome) if spec.absent_when(p) is None]
+        required = needed.get(ex)
+        if required is None:
+            required = needed[ex] = [p for p in ex.model.parents(ex.model.outcome) if spec.absent_when(p) is None]
         missing = [n for n in required if n not in values]
         if missing:
             log.warning("trial %s: no value for %s; not explained", meta["trial_id"], ", ".join(missing))

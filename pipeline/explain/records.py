@@ -102,6 +102,31 @@ def tree_records(result: SearchResult) -> list[dict[str, Any]]:
     return result.tree_dicts()
 
 
+class Record(dict):
+    """An explanation record: a dict of FIELDS. `shared`, when set, holds the fields it has in
+    common with every record of the same failure states (the same objects: intervals, P,
+    solutions, sentences, tree), and their JSON once encoded, so that the writer encodes them
+    once; a record whose shared fields are replaced is written in full (dict(rec) is a
+    plain copy)."""
+
+    __slots__ = ("shared",)
+
+
+class _Shared:
+    """The fields of a record that depend only on the failure's states (and the tree mode)."""
+
+    __slots__ = ("fields", "json")
+
+    def __init__(self, fields: dict[str, Any]):
+        self.fields = fields
+        self.json: tuple[str, str] | None = None
+
+
+# The fields a _Shared holds, besides intervals (in FIELDS order, search_ms between the last two).
+_SHARED_TAIL = ("p_now", "found", "solution_intervals", "p_solution", "changed", "sentence", "other_solutions",
+                "best_p", "nodes_expanded", "tree")
+
+
 def explanation_record(
     explainer: Explainer,
     values: Mapping[str, Any],
@@ -119,23 +144,41 @@ def explanation_record(
 
     `intervals` holds every given model variable; the search (and the tree's intervals) only
     the variables connected to the outcome in the graph; solution intervals are the failure's
-    with the solution's changes applied.
+    with the solution's changes applied. When the explainer remembers its searches, records
+    of failures with the same states share the objects of those fields (Record.shared):
+    treat a record as read-only.
     """
     t0 = time.perf_counter()
     m = explainer.model
     states, outside = states if states is not None else m.to_states(dict(values))
     given = {v: states[v] for v in m.nodes if v in states and v != m.outcome}
+    key = ("record", tuple(given.items()), with_tree) if explainer.remember else None
+    shared = explainer.sentences.get(key) if key else None
+    if shared is None:
+        shared = _Shared(_shared_fields(explainer, given, with_tree))
+        if key:
+            explainer.sentences[key] = shared
+    f = shared.fields
+    rec = Record(
+        trial_id=trial_id, task=m.spec.name, source=source, robot=robot,
+        values={v: values[v] for v in given}, intervals=f["intervals"],
+        outside_range=[v for v in given if v in outside] if outside else [],
+    )
+    for k in _SHARED_TAIL[:-1]:
+        rec[k] = f[k]
+    rec["search_ms"] = 0.0
+    rec["tree"] = f["tree"]
+    rec.shared = shared
+    rec["search_ms"] = (time.perf_counter() - t0) * 1000.0
+    return rec
+
+
+def _shared_fields(explainer: Explainer, given: dict[str, str], with_tree: bool) -> dict[str, Any]:
     start = {v: s for v, s in given.items() if v in explainer.relevant}
     result, sentence = explain_states(explainer, start)
     sol = result.solution
-    rec = {
-        "trial_id": trial_id,
-        "task": m.spec.name,
-        "source": source,
-        "robot": robot,
-        "values": {v: values[v] for v in given},
+    return {
         "intervals": given,
-        "outside_range": [v for v in given if v in set(outside)],
         "p_now": result.p_now,
         "found": result.found,
         "solution_intervals": {**given, **sol.states} if sol else None,
@@ -148,11 +191,8 @@ def explanation_record(
         ],
         "best_p": result.best_p,
         "nodes_expanded": result.nodes_expanded,
-        "search_ms": 0.0,
         "tree": tree_records(result) if with_tree else [],
     }
-    rec["search_ms"] = (time.perf_counter() - t0) * 1000.0
-    return rec
 
 
 # -- writing ---------------------------------------------------------------------------
@@ -216,6 +256,33 @@ def record_json(record: Mapping[str, Any]) -> str:
     return _ENCODER.encode(clean)
 
 
+def _clean(v: Any) -> Any:
+    return None if isinstance(v, float) and math.isnan(v) else v
+
+
+_KEY = {k: _ENCODER.encode(k) + ":" for k in FIELDS}
+_HEAD = ("trial_id", "task", "source", "robot", "values")
+
+
+def _written_line(record: Mapping[str, Any]) -> str:
+    """record_json of the record's WRITTEN_FIELDS, the same text; a Record's shared fields
+    encoded once (the JSON encoder writes an object as its members' encodings joined by
+    ',' and ':', so the line is assembled from the encodings of its parts)."""
+    shared = getattr(record, "shared", None)
+    if shared is None or any(record[k] is not shared.fields[k] for k in ("intervals", *_SHARED_TAIL)):
+        return record_json({k: record[k] for k in WRITTEN_FIELDS})
+    if shared.json is None:
+        f = shared.fields
+        shared.json = (
+            "," + _KEY["intervals"] + _ENCODER.encode(f["intervals"]) + "," + _KEY["outside_range"],
+            "".join("," + _KEY[k] + _ENCODER.encode(_clean(f[k])) for k in _SHARED_TAIL) + "}",
+        )
+    middle, tail = shared.json
+    head = _ENCODER.encode({k: _clean(record[k]) for k in _HEAD})
+    outside = record["outside_range"]
+    return head[:-1] + middle + (_ENCODER.encode(outside) if outside else "[]") + tail
+
+
 # Fields of a record kept in memory after it is written (for counts and the closed loop).
 SUMMARY_FIELDS = ("trial_id", "source", "found", "intervals", "solution_intervals", "changed", "search_ms")
 
@@ -249,9 +316,8 @@ def _write_rows(spec: TaskSpec, records: Iterable[Mapping[str, Any]], write_tabl
         batch.clear()
 
     for r in records:
-        row = {k: r[k] for k in WRITTEN_FIELDS}
-        f.write(record_json(row) + "\n")
-        batch.append(row)
+        f.write(_written_line(r) + "\n")
+        batch.append(r)  # (the Arrow conversion reads the schema's fields only: no search_ms)
         summary.append({k: r[k] for k in summary_fields})
         if len(batch) >= batch_rows:
             flush()
