@@ -35,7 +35,9 @@ paper run). Both sides run `whyfail explain TASK ... --params params.yaml --metr
 (PYTHONPATH on that tree, default --workers), this tree with `--workers W`. Wall and CPU
 (user + sys of the command and its workers) per side, rounds alternating, the ratio of the
 medians, and whether every output (explanations/*.parquet, *.jsonl, metrics/explain_*.json)
-is the same bytes. Goal: the new command >= 2x faster (wall) on 2 cores.
+is the same bytes. Goal: the new command >= 2x faster (wall) on 2 cores; the wall ratio
+means it only when the two cores are free (CPU is printed too: on a loaded host it is the
+figure that compares).
 """
 
 from __future__ import annotations
@@ -238,16 +240,17 @@ def stage_main(args) -> int:
             same = same and bool(outs["new"]) and _same_files(outs["baseline"], outs["new"])
         med = {k: (float(np.median([w for w, _ in v])), float(np.median([c for _, c in v]))) for k, v in times.items()}
         ratio = med["baseline"][0] / med["new"][0]
+        ratio_cpu = med["baseline"][1] / med["new"][1]
         n_out = len(outs["new"])
         print(f"baseline {rev[:10]}: wall {med['baseline'][0]:.2f} s, CPU {med['baseline'][1]:.2f} s; "
               f"new (--workers {args.workers}): wall {med['new'][0]:.2f} s, CPU {med['new'][1]:.2f} s")
-        print(f"ratio (baseline / new, wall): {ratio:.2f}x; the {n_out} outputs the same bytes: {same}")
+        print(f"ratio (baseline / new): wall {ratio:.2f}x, CPU {ratio_cpu:.2f}x; the {n_out} outputs the same bytes: {same}")
         print(json.dumps({
             "benchmark": "explain_stage", "run_dir": str(run_dir), "tasks": tasks, "rows": args.rows,
             "baseline_commit": rev, "workers": args.workers, "rounds": args.rounds,
             "baseline": {"wall_s": round(med["baseline"][0], 2), "cpu_s": round(med["baseline"][1], 2)},
             "new": {"wall_s": round(med["new"][0], 2), "cpu_s": round(med["new"][1], 2)},
-            "ratio_wall": round(ratio, 3), "same_bytes": same,
+            "ratio_wall": round(ratio, 3), "ratio_cpu": round(ratio_cpu, 3), "same_bytes": same,
             "goals": {"ratio_wall": {"goal": STAGE_GOAL, "value": round(ratio, 3), "met": ratio >= STAGE_GOAL}},
         }))
         return 0 if same else 1
