@@ -4,11 +4,13 @@ that fails leaves nothing behind (pipeline/explain/parts.py)."""
 from __future__ import annotations
 
 import json
+import logging
 
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+from pipeline.cli.explain import MIN_PARTS
 from tests.test_explain import cube_model_dir, planted_cube_trials  # noqa: F401 (the fixture)
 
 # Parts (and Parquet row groups) of 150 records: the 2000-trial table's failures make several.
@@ -31,9 +33,10 @@ def run_stage(model_dir, trials, out, workers, capsys, *extra):
 
 
 def test_outputs_are_the_same_bytes_whatever_the_number_of_workers(cube_model_dir, small_batches, tmp_path, capsys,
-                                                                     monkeypatch):
+                                                                     monkeypatch, caplog):
     trials = cube_model_dir.parent / "trials.parquet"
     monkeypatch.setenv("WHYFAIL_PROGRESS", "1")  # the bar, drawn to stderr, counts every failure
+    caplog.set_level(logging.INFO, logger="whyfail.explain")
     outs = {}
     for w in (1, 2, 3):
         out = tmp_path / f"w{w}" / "cube_stacking.parquet"
@@ -42,8 +45,11 @@ def test_outputs_are_the_same_bytes_whatever_the_number_of_workers(cube_model_di
         outs[w] = out
         n = len(out.with_suffix(".jsonl").read_text().splitlines())
         assert f"{n}/{n} failure" in err
+        parts = -(-n // BATCH)
+        assert (f"{n} failures in {parts} parts on {w} worker processes" in caplog.text) == (w > 1)
+        caplog.clear()
     n = pq.ParquetFile(outs[1]).metadata.num_rows
-    assert n > 3 * BATCH  # several parts, the last one short
+    assert n > MIN_PARTS * BATCH and n % BATCH  # enough parts for the workers, the last one short
     for w in (2, 3):
         for name in ("cube_stacking.parquet", "cube_stacking.jsonl", "metrics/explain_cube_stacking.json"):
             assert (outs[w].parent / name).read_bytes() == (outs[1].parent / name).read_bytes(), (w, name)

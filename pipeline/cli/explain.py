@@ -224,12 +224,16 @@ def run(args: argparse.Namespace, params: Params) -> int:
 
 # Records per Parquet row group of the explanations, and per part given to a worker.
 BATCH_ROWS = 5000
+# Parts a task needs before it goes to worker processes: a worker's start (imports, the
+# model, its own caches) costs a few CPU-s; the cube task's 14,865 failures (3 parts) took
+# 8.1 CPU-s in one process and 13.8 on two.
+MIN_PARTS = 8
 
 
 def run_stage(args: argparse.Namespace, params: Params, places: list[str]) -> int:
     """Explain every failed trial of each task; write only the outputs named (or defaulted).
-    With more than one worker, a task's failures are explained in parts of BATCH_ROWS on a
-    pool of worker processes (pipeline/explain/parts.py): the same bytes."""
+    With more than one worker, a task of at least MIN_PARTS parts of BATCH_ROWS failures is
+    explained on a pool of worker processes (pipeline/explain/parts.py): the same bytes."""
     import contextlib
     import os
 
@@ -271,12 +275,14 @@ def run_stage(args: argparse.Namespace, params: Params, places: list[str]) -> in
             kept = ("found", "search_ms", *(("intervals", "changed") if spec.actions else ()))
             where = f"{trials_path}: "
             desc = f"{spec.name}: explain"
-            if workers > 1 and len(failed) > BATCH_ROWS:
+            if workers > 1 and len(failed) > (MIN_PARTS - 1) * BATCH_ROWS:
                 from pipeline.explain.parts import explain_in_parts
 
                 if pool is None:
                     pool = stack.enter_context(_pool(min(workers, -(-len(failed) // BATCH_ROWS))))
                 rows = failed[failure_columns(m, failed)]
+                log.info("%s: %d failures in %d parts on %d worker processes", spec.name, len(failed),
+                         -(-len(failed) // BATCH_ROWS), pool._max_workers)
                 with progress(len(failed), desc, "failure") as advance:
                     records = explain_in_parts(pool, str(model_dir(place).resolve()), spec, settings, params.trees,
                                                rows, out_parquet, out_jsonl, BATCH_ROWS, kept, where, advance)
