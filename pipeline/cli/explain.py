@@ -279,10 +279,11 @@ def run_stage(args: argparse.Namespace, params: Params, places: list[str]) -> in
                 from pipeline.explain.parts import explain_in_parts
 
                 if pool is None:
-                    pool = stack.enter_context(_pool(min(workers, -(-len(failed) // BATCH_ROWS))))
+                    pool_size = min(workers, -(-len(failed) // BATCH_ROWS))
+                    pool = stack.enter_context(_pool(pool_size))
                 rows = failed[failure_columns(m, failed)]
                 log.info("%s: %d failures in %d parts on %d worker processes", spec.name, len(failed),
-                         -(-len(failed) // BATCH_ROWS), pool._max_workers)
+                         -(-len(failed) // BATCH_ROWS), pool_size)
                 with progress(len(failed), desc, "failure") as advance:
                     records = explain_in_parts(pool, str(model_dir(place).resolve()), spec, settings, params.trees,
                                                rows, out_parquet, out_jsonl, BATCH_ROWS, kept, where, advance)
