@@ -48,5 +48,10 @@ class SimulationError(WhyfailError):
     """A simulation could not complete (a chunk's worker died more times than allowed)."""
 
 
+class WorkerDiedError(WhyfailError):
+    """A worker process of a parallel stage (explain, tabulate, prevent, sim2real) died: killed
+    by a signal or out of memory. Nothing of the run was written."""
+
+
 class FolderLockedError(WhyfailError):
     """Another run holds the output folder's lock."""

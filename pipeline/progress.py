@@ -103,11 +103,26 @@ def map_in_order(fn: Callable[..., T], jobs: list[tuple], workers: int,
     with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
                                 initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
         futures = {pool.submit(fn, *job): i for i, job in enumerate(jobs)}
-        for f in cf.as_completed(futures):
-            f.result()
-            if done:
-                done(futures[f])
+        finished = 0
+        try:
+            for f in cf.as_completed(futures):
+                f.result()
+                finished += 1
+                if done:
+                    done(futures[f])
+        except cf.process.BrokenProcessPool:
+            raise _died(finished, len(jobs)) from None
         return [f.result() for f in futures]
+
+
+def _died(finished: int, jobs: int) -> Exception:
+    from pipeline.errors import WorkerDiedError
+
+    return WorkerDiedError(
+        f"a worker process died (killed by a signal, or out of memory) with {jobs - finished} of "
+        f"{jobs} jobs unfinished; nothing was written: run the command again (--workers 1 runs in "
+        "this process)"
+    )
 
 
 def imap_in_order(fn: Callable[..., T], jobs: list[tuple], workers: int, ahead: int | None = None) -> Iterator[T]:
@@ -137,8 +152,13 @@ def imap_in_order(fn: Callable[..., T], jobs: list[tuple], workers: int, ahead: 
             pending.append(pool.submit(fn, *job))
             if len(pending) >= (ahead or 2 * workers):
                 break
+        finished = 0
         while pending:
-            result = pending.popleft().result()
+            try:
+                result = pending.popleft().result()
+            except cf.process.BrokenProcessPool:
+                raise _died(finished, len(jobs)) from None
+            finished += 1
             job = next(todo, None)
             if job is not None:
                 pending.append(pool.submit(fn, *job))

@@ -257,3 +257,19 @@ def test_map_in_order_keeps_the_jobs_order_and_reports_each_job_once():
         assert map_in_order(sum, jobs, workers, seen.append) == want
         assert sorted(seen) == [0, 1, 2, 3]
     assert seen[-1] == 0  # finished last on the pool: the results were still put back in order
+
+
+@pytest.mark.parametrize("ordered", ["map_in_order", "imap_in_order"])
+def test_a_worker_that_dies_is_a_named_error(ordered):
+    """A worker killed mid-run (here it exits at once, as under SIGKILL or the OOM killer) is a
+    WorkerDiedError (exit 2 in the CLI), not concurrent.futures' BrokenProcessPool."""
+    import pipeline.progress as progress
+    from pipeline.errors import WhyfailError, WorkerDiedError
+
+    jobs = [("2",), ("__import__('os')._exit(9)",), ("3",)]
+    with pytest.raises(WorkerDiedError, match=r"a worker process died .* with [23] of 3 jobs unfinished") as e:
+        out = getattr(progress, ordered)(eval, jobs, 2)
+        list(out)
+    assert isinstance(e.value, WhyfailError)
+    # the same jobs without the dying one run to the end, in order
+    assert list(getattr(progress, ordered)(eval, [jobs[0], jobs[2]], 2)) == [2, 3]
