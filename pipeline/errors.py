@@ -50,7 +50,7 @@ class SimulationError(WhyfailError):
 
 class WorkerDiedError(WhyfailError):
     """A worker process of a parallel stage (explain, tabulate, prevent, sim2real) died: killed
-    by a signal or out of memory. Nothing of the run was written."""
+    by a signal or out of memory. The command did not finish."""
 
 
 class FolderLockedError(WhyfailError):

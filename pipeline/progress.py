@@ -120,7 +120,7 @@ def _died(finished: int, jobs: int) -> Exception:
 
     return WorkerDiedError(
         f"a worker process died (killed by a signal, or out of memory) with {jobs - finished} of "
-        f"{jobs} jobs unfinished; nothing was written: run the command again (--workers 1 runs in "
+        f"{jobs} jobs unfinished; the command did not finish: run it again (--workers 1 runs in "
         "this process)"
     )
 
