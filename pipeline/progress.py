@@ -94,14 +94,11 @@ def map_in_order(fn: Callable[..., T], jobs: list[tuple], workers: int,
                 done(i)
         return out
     import concurrent.futures as cf
-    import multiprocessing as mp
-    import os
 
-    from pipeline.workers import die_with_parent
+    from pipeline.workers import spawn_pool, worker_died
 
     # the workers end with this process, even if it is killed (pipeline.workers)
-    with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
-                                initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
+    with spawn_pool(workers) as pool:
         futures = {pool.submit(fn, *job): i for i, job in enumerate(jobs)}
         finished = 0
         try:
@@ -111,18 +108,8 @@ def map_in_order(fn: Callable[..., T], jobs: list[tuple], workers: int,
                 if done:
                     done(futures[f])
         except cf.process.BrokenProcessPool:
-            raise _died(finished, len(jobs)) from None
+            raise worker_died(len(jobs) - finished, len(jobs)) from None
         return [f.result() for f in futures]
-
-
-def _died(finished: int, jobs: int) -> Exception:
-    from pipeline.errors import WorkerDiedError
-
-    return WorkerDiedError(
-        f"a worker process died (killed by a signal, or out of memory) with {jobs - finished} of "
-        f"{jobs} jobs unfinished; the command did not finish: run it again (--workers 1 runs in "
-        "this process)"
-    )
 
 
 def imap_in_order(fn: Callable[..., T], jobs: list[tuple], workers: int, ahead: int | None = None) -> Iterator[T]:
@@ -137,15 +124,12 @@ def imap_in_order(fn: Callable[..., T], jobs: list[tuple], workers: int, ahead: 
             yield fn(*job)
         return
     import concurrent.futures as cf
-    import multiprocessing as mp
-    import os
     from collections import deque
 
-    from pipeline.workers import die_with_parent
+    from pipeline.workers import spawn_pool, worker_died
 
     todo = iter(jobs)
-    pool = cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
-                                  initializer=die_with_parent, initargs=(os.getpid(),))
+    pool = spawn_pool(workers)
     pending: deque = deque()
     try:
         for job in todo:
@@ -157,7 +141,7 @@ def imap_in_order(fn: Callable[..., T], jobs: list[tuple], workers: int, ahead: 
             try:
                 result = pending.popleft().result()
             except cf.process.BrokenProcessPool:
-                raise _died(finished, len(jobs)) from None
+                raise worker_died(len(jobs) - finished, len(jobs)) from None
             finished += 1
             job = next(todo, None)
             if job is not None:

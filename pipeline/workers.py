@@ -43,6 +43,27 @@ def die_with_parent(parent: int) -> None:
         os._exit(1)
 
 
+def spawn_pool(workers: int):
+    """A pool of `workers` spawned processes that end with this one (`die_with_parent`): the
+    pool of every parallel stage but simulate (which has its own, pipeline/simulate.py)."""
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    return cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
+                                  initializer=die_with_parent, initargs=(os.getpid(),))
+
+
+def worker_died(unfinished: int, jobs: int) -> Exception:
+    """The error of a pool whose worker process died (concurrent.futures' BrokenProcessPool)."""
+    from pipeline.errors import WorkerDiedError
+
+    return WorkerDiedError(
+        f"a worker process died (killed by a signal, or out of memory) with {unfinished} of "
+        f"{jobs} jobs unfinished; the command did not finish: run it again (--workers 1 runs in "
+        "this process)"
+    )
+
+
 def _raise_terminated(signum, frame) -> None:
     raise Terminated()
 

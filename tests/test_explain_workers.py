@@ -118,3 +118,25 @@ def test_a_line_from_shared_parts_is_the_full_encoding(cube_model_dir):
     assert _written_line(c) == record_json({k: c[k] for k in WRITTEN_FIELDS})
     assert '"sentence":"changed after the search"' in _written_line(c) and '"p_now":null' in _written_line(c)
     assert '"sentence":"changed after the search"' not in _written_line(a)
+
+
+def test_a_worker_that_dies_is_a_named_error_and_leaves_no_output(cube_model_dir, small_batches, tmp_path, capsys,
+                                                                   monkeypatch):
+    """A worker process that dies (here: at start-up, as under SIGKILL or the OOM killer) ends
+    the stage with exit 2 and WorkerDiedError's message, not a BrokenProcessPool traceback."""
+    import concurrent.futures as cf
+    import multiprocessing as mp
+    import os
+
+    import pipeline.cli.explain as cli
+
+    monkeypatch.setattr(cli, "_pool", lambda n: cf.ProcessPoolExecutor(
+        n, mp_context=mp.get_context("spawn"), initializer=os._exit, initargs=(9,)))
+    trials = cube_model_dir.parent / "trials.parquet"
+    out = tmp_path / "dead" / "cube_stacking.parquet"
+    code, err = run_stage(cube_model_dir, trials, out, 2, capsys)
+    assert code == 2, err
+    assert "a worker process died" in err and "jobs unfinished" in err and "Traceback" not in err
+    assert not out.exists() and not out.with_suffix(".jsonl").exists()
+    # no part folder left beside the outputs
+    assert not [p for p in out.parent.glob("*") if ".parts." in p.name]

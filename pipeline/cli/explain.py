@@ -320,12 +320,7 @@ def run_stage(args: argparse.Namespace, params: Params, places: list[str]) -> in
 
 
 def _pool(workers: int):
-    """A pool of `workers` spawned processes that end with this one (pipeline.workers)."""
-    import concurrent.futures as cf
-    import multiprocessing as mp
-    import os
+    """The explain stage's pool (pipeline.workers.spawn_pool)."""
+    from pipeline.workers import spawn_pool
 
-    from pipeline.workers import die_with_parent
-
-    return cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
-                                  initializer=die_with_parent, initargs=(os.getpid(),))
+    return spawn_pool(workers)

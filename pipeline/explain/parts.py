@@ -21,6 +21,7 @@ import pandas as pd
 from pipeline.explain.batch import explain_failures
 from pipeline.explain.records import SUMMARY_FIELDS, joined_explanations, write_part
 from pipeline.explain.search import Explainer, SearchSettings
+from pipeline.workers import worker_died
 
 # Per worker process: the Explainer of each (model folder, settings) it was given parts of.
 _EXPLAINERS: dict[tuple[str, SearchSettings], Explainer] = {}
@@ -84,7 +85,10 @@ def explain_in_parts(
                 while joined < len(futures):
                     done, pending = cf.wait(pending, return_when=cf.FIRST_COMPLETED)
                     for f in done:
-                        f.result()  # a part's error: at once
+                        try:
+                            f.result()  # a part's error: at once
+                        except cf.process.BrokenProcessPool:
+                            raise worker_died(len(futures) - joined, len(futures)) from None
                         if advance:
                             advance(min(batch_rows, len(failed) - starts[position[f]]))
                         finished.add(f)
