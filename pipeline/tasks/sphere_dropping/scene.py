@@ -238,8 +238,8 @@ class Scene:
         w.set_damping(self.sphere, ph.linear_damping, ph.angular_damping)
         w.never_sleep(self.sphere)
         self._inertia = w.local_inertia(self.sphere)
-        # (contType, quantised scale) -> (floor height, contSize, contHeight), see _dims
-        self._measured: dict[tuple[str, int], tuple[float, float, float]] = {}
+        # (contType, quantised scale) -> (contSize, contHeight), see _size_height
+        self._sizes: dict[tuple[str, int], tuple[float, float]] = {}
         # (contType, quantised scale) -> (mesh shape id, contSize, contHeight)
         self._shapes: dict[tuple[str, int], tuple[int, float, float]] = {}
         self._key: tuple[str, int] | None = None
@@ -255,9 +255,16 @@ class Scene:
     def _container_shape(self, key: tuple[str, int]) -> tuple[int, float, float]:
         if key not in self._shapes:
             verts, tris = container_mesh(key[0], key[1] * SCALE_STEP)
-            size, height = measure_container(verts)
-            self._shapes[key] = (self.world.mesh_shape(verts, tris), size, height)
+            self._shapes[key] = (self.world.mesh_shape(verts, tris), *self._size_height(key))
         return self._shapes[key]
+
+    def _size_height(self, key: tuple[str, int]) -> tuple[float, float]:
+        """(contSize, contHeight) of a container mesh, measured once per mesh (no pybullet
+        shape needed: prepare asks before the mesh is built)."""
+        got = self._sizes.get(key)
+        if got is None:
+            got = self._sizes[key] = measure_container(container_mesh(key[0], key[1] * SCALE_STEP)[0])
+        return got
 
     @staticmethod
     def order_key(values: dict) -> tuple[str, int]:
@@ -306,7 +313,7 @@ class Scene:
             n = old[2] if old is not None and old[0] is rng else rng.standard_normal(5)
             k = 0
             if not recorded:
-                _, _, height = self._dims(self.order_key(values))
+                _, height = self._size_height(self.order_key(values))
                 k = self.free_fall_steps(height, multiple)
             self._prepared[id(rng)] = (rng, values, n, None)
             if k:
@@ -330,15 +337,6 @@ class Scene:
             fall = (k, tuple(end.position[i].tolist()), tuple(end.orientation[i].tolist()),
                     tuple(end.linear[i].tolist()), tuple(end.angular[i].tolist()))
             self._prepared[id(rng)] = (rng, values, n, fall)
-
-    def _dims(self, key: tuple[str, int]) -> tuple[float, float, float]:
-        """(floor height, contSize, contHeight) of a container mesh, without building it."""
-        got = self._measured.get(key)
-        if got is None:
-            verts, _ = container_mesh(key[0], key[1] * SCALE_STEP)
-            size, height = measure_container(verts)
-            got = self._measured[key] = (_check_type(key[0]).floor * key[1] * SCALE_STEP, size, height)
-        return got
 
     def reset(self, values: dict, rng: np.random.Generator) -> Setup:
         ph, w = self.physics, self.world
