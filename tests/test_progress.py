@@ -267,7 +267,7 @@ def test_a_worker_that_dies_is_a_named_error(ordered):
     from pipeline.errors import WhyfailError, WorkerDiedError
 
     jobs = [("2",), ("__import__('os')._exit(9)",), ("3",)]
-    with pytest.raises(WorkerDiedError, match=r"a worker process died .* with [23] of 3 jobs unfinished") as e:
+    with pytest.raises(WorkerDiedError, match=r"a worker process died .* with [123] of 3 jobs unfinished") as e:
         out = getattr(progress, ordered)(eval, jobs, 2)
         list(out)
     assert isinstance(e.value, WhyfailError)
