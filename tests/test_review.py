@@ -779,7 +779,11 @@ def _threads_taking(pid: int, sig: int) -> list[int]:
     kernel may deliver a signal sent to the process)."""
     out = []
     for t in Path(f"/proc/{pid}/task").iterdir():
-        blocked = next(int(line.split()[1], 16) for line in (t / "status").read_text().splitlines() if line.startswith("SigBlk:"))
+        try:  # a thread may end between the listing and the read (seen in CI)
+            status = (t / "status").read_text()
+        except FileNotFoundError:
+            continue
+        blocked = next(int(line.split()[1], 16) for line in status.splitlines() if line.startswith("SigBlk:"))
         if int(t.name) != pid and not blocked >> (int(sig) - 1) & 1:
             out.append(int(t.name))
     return out
