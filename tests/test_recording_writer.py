@@ -171,3 +171,42 @@ def test_a_transform_without_timestamp_is_an_error_naming_the_file_and_trial(tmp
     assert "c.mcap" in err and "trial index 1" in err and "no timestamp" in err
     out = tmp_path / "out"
     assert not out.exists() or list(out.glob("*")) == []  # nothing half-written
+
+
+def _frame_transforms_as_dicts(bodies, start_ns, times, samples):
+    """The trajectory message as nested dicts through orjson (the writer's earlier encoder)."""
+    import orjson
+
+    transforms = []
+    for t, flat in zip(times, samples):
+        ns = start_ns + int(round(t * 1e9))
+        stamp = {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
+        for b, body in enumerate(bodies):
+            px, py, pz, qx, qy, qz, qw = flat[7 * b: 7 * b + 7]
+            transforms.append({"timestamp": stamp, "parent_frame_id": schema.WORLD_FRAME, "child_frame_id": body,
+                               "translation": {"x": px, "y": py, "z": pz},
+                               "rotation": {"x": qx, "y": qy, "z": qz, "w": qw}})
+    return orjson.dumps({"transforms": transforms})
+
+
+@pytest.mark.parametrize("bodies", [("cube_down", "cube_up"), ("sphere",), ('od"d %s%%b é', "b\\n", "c")])
+def test_trajectory_template_writes_the_bytes_orjson_writes_for_the_dicts(bodies):
+    from pipeline.recording.writer import frame_transforms_json
+
+    rng = np.random.default_rng(7)
+    # every kind of number orjson spells differently: exponents both ways, -0.0, the extremes,
+    # values that need all 17 digits, non-finite ones (null)
+    special = [0.0, -0.0, 1e-7, -2.5e-5, 1e16, 1.2345678901234567e22, 5e-324, 1.7976931348623157e308,
+               0.1, 1 / 3, -123.456, float("nan"), float("inf"), 100.0, 1e15]
+    m = len(bodies)
+    for n in (0, 1, 2, 13):
+        times = sorted(rng.uniform(0, 5, n).tolist())
+        if n:
+            times[0] = 0.0
+        pool = special + rng.normal(scale=10.0 ** rng.integers(-8, 8), size=7 * m * n).tolist()
+        samples = [tuple(rng.choice(np.array(pool, dtype=object), 7 * m).tolist()) for _ in range(n)]
+        for start in (0, 3 * schema.TRIAL_GAP_NS + 17, 2**62):
+            got = frame_transforms_json(bodies, start, times, samples)
+            assert got == _frame_transforms_as_dicts(bodies, start, times, samples)
+            if n:
+                assert [tf["child_frame_id"] for tf in json.loads(got)["transforms"]] == list(bodies) * n
