@@ -99,9 +99,11 @@ class World:
         restitution_threshold: float = 0.2,
     ):
         self.client = p.connect(p.DIRECT)
-        # Poses already queried at the current step ({body: (position, quaternion)}), set by
-        # the simulator between a trajectory sample and the check of the same step, None
-        # otherwise: the scene's check reads them instead of asking pybullet again.
+        # Poses already queried at the current step ({body: (position, quaternion)}): a dict
+        # the simulator sets for a trial and empties after each step, None otherwise. Every
+        # pose or position asked for again at the same step (a trajectory sample, the check,
+        # the final outcome, the last sample) is read from it instead of asking pybullet; the
+        # calls that move a body (place, set_velocity, set_state, forget_contacts, step) empty it.
         self.memo: dict | None = None
         # Velocities already queried at the current step ({body: (linear, angular)}), kept by
         # the simulator from a check's early decision to its rest check (the sphere's energy
@@ -196,8 +198,16 @@ class World:
         """Keep a dynamic body awake (Bullet deactivates bodies resting for 2 s otherwise)."""
         p.changeDynamics(body, -1, activationState=p.ACTIVATION_STATE_DISABLE_SLEEPING, physicsClientId=self.client)
 
+    def _moved(self) -> None:
+        """Forget the poses and velocities kept for the current step (a body was moved)."""
+        if self.memo:
+            self.memo.clear()
+        if self.velocities:
+            self.velocities.clear()
+
     def place(self, body: int, position, orientation=(0.0, 0.0, 0.0, 1.0)) -> None:
         """Teleport a body to a pose and stop it."""
+        self._moved()
         c = self.client
         p.resetBasePositionAndOrientation(body, position, orientation, physicsClientId=c)
         p.resetBaseVelocity(body, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), physicsClientId=c)
@@ -219,6 +229,7 @@ class World:
         for body, pos in parking.items():
             self.place(body, pos)
         p.stepSimulation(physicsClientId=self.client)
+        self._moved()
         for body, pos in parking.items():
             self.place(body, pos)
 
@@ -244,10 +255,12 @@ class World:
         p.changeDynamics(body, -1, linearDamping=linear, angularDamping=angular, physicsClientId=self.client)
 
     def set_velocity(self, body: int, linear, angular=(0.0, 0.0, 0.0)) -> None:
+        self._moved()
         p.resetBaseVelocity(body, linear, angular, physicsClientId=self.client)
 
     def set_state(self, body: int, position, orientation, linear, angular) -> None:
         """Put a body in a state (pose, velocities), e.g. one `pipeline.sim.ballistic` computed."""
+        self._moved()
         c = self.client
         p.resetBasePositionAndOrientation(body, position, orientation, physicsClientId=c)
         p.resetBaseVelocity(body, linear, angular, physicsClientId=c)
@@ -259,7 +272,8 @@ class World:
     # ---- stepping and queries -------------------------------------------------------------
     def step_function(self, block: int = 1):
         """A zero-argument callable advancing the world `block` time steps per call (the hot
-        loop's call; see `use_block`)."""
+        loop's call; see `use_block`). It leaves `memo` and `velocities` as they are: the
+        caller empties them after each call."""
         self.use_block(block)
         return functools.partial(p.stepSimulation, physicsClientId=self.client)
 
@@ -268,20 +282,27 @@ class World:
         c = self.client
         for _ in range(n):
             p.stepSimulation(physicsClientId=c)
+        self._moved()
 
     def pose(self, body: int) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:
         """(position, quaternion xyzw) of the body's centre of mass, world frame."""
         memo = self.memo
-        if memo is not None and body in memo:
-            return memo[body]
-        # The client id positionally: pybullet parses keywords ~0.7 us slower a call.
-        return p.getBasePositionAndOrientation(body, self.client)
+        if memo is None:
+            # The client id positionally: pybullet parses keywords ~0.7 us slower a call.
+            return p.getBasePositionAndOrientation(body, self.client)
+        pose = memo.get(body)
+        if pose is None:
+            pose = memo[body] = p.getBasePositionAndOrientation(body, self.client)
+        return pose
 
     def position(self, body: int) -> tuple[float, float, float]:
         memo = self.memo
-        if memo is not None and body in memo:
-            return memo[body][0]
-        return p.getBasePositionAndOrientation(body, self.client)[0]
+        if memo is None:
+            return p.getBasePositionAndOrientation(body, self.client)[0]
+        pose = memo.get(body)
+        if pose is None:
+            pose = memo[body] = p.getBasePositionAndOrientation(body, self.client)
+        return pose[0]
 
     def velocity(self, body: int) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
         """(linear m/s, angular rad/s), world frame."""

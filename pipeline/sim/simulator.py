@@ -97,6 +97,12 @@ class Simulator:
         `check=False` skips `check_values` (for values the task's own sampler drew)."""
         if check:
             check_values(self.spec, values)
+        try:
+            return self._run(values, rng, record)
+        finally:
+            self.world.memo = self.world.velocities = None
+
+    def _run(self, values: dict, rng: np.random.Generator, record: bool) -> TrialResult:
         ph, w, scene = self.physics, self.world, self.scene
         early_exit = self.early_exit
         w.memo = w.velocities = None
@@ -122,24 +128,25 @@ class Simulator:
         need = ph.rest_checks
 
         # One flat tuple per sample: (x, y, z, qx, qy, qz, qw) for each body in turn.
-        pose = w.pose  # w.memo is None whenever a sample is taken
+        pose = w.pose
         bodies = setup.bodies
         samples: list[tuple] = []
         times: list[int] = []
+        # The poses queried at the current step (w.memo, emptied after each step): a sample,
+        # the check of the same step, the final outcome and the last sample share them, the
+        # same numbers pybullet would return again.
         memo: dict = {}
         # the velocities a check asked for (w.velocities), from its early decision to its rest check
         velocities: dict = {}
 
         def sample() -> tuple:
-            # The poses stay in `memo` for the check of the same step (w.memo): the same
-            # numbers pybullet would return again, two queries fewer per sample.
             out: tuple = ()
-            memo.clear()
             for b in bodies:
-                position, orientation = memo[b] = pose(b)
+                position, orientation = pose(b)
                 out += position + orientation
             return out
 
+        w.memo = memo
         if record:
             times.append(0)
             samples.append(sample())
@@ -158,19 +165,17 @@ class Simulator:
         multi = getattr(scene, "actions", 1) > 1
         while True:
             step()
+            memo.clear()
             n += block
             if record and n >= next_sample:
                 times.append(n)
                 samples.append(sample())
                 k_sample += 1
                 next_sample = math.ceil(k_sample * per_sample - 1e-9)
-                if n % check_every == 0:
-                    w.memo = memo
             if n % check_every == 0:
                 velocities.clear()
                 w.velocities = velocities
                 early = scene.early_outcome() if n >= early_from else None
-                w.memo = None
                 if early is not None:
                     w.velocities = None
                     outcome = early
