@@ -227,3 +227,32 @@ def test_sphere_outcome_same_whether_the_container_is_reused_or_new():
     for k in range(8):
         assert grouped[k].outcome == alternating[k].outcome
         np.testing.assert_array_equal(grouped[k].trajectory.positions, alternating[k].trajectory.positions)
+
+
+def test_poses_kept_for_a_step_are_forgotten_when_a_body_moves(cube_sim):
+    # World.memo serves a pose asked for again at the same step; every call that moves a body
+    # (or steps the world) must empty it, or a scene would read a pose from before the move.
+    from pipeline.sim.bullet import p
+
+    w, up = cube_sim.world, cube_sim.scene.up
+    moves = [
+        ("place", lambda: w.place(up, (1.0, 2.0, 0.5))),
+        ("set_state", lambda: w.set_state(up, (3.0, 2.0, 0.5), (0.0, 0.0, 0.0, 1.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))),
+        ("set_velocity", lambda: w.set_velocity(up, (0.0, 0.0, 5.0))),
+        ("step", lambda: w.step()),
+        ("forget_contacts", lambda: w.forget_contacts({up: (-10.0, 2.0, 1.0)})),
+    ]
+    try:
+        w.memo = {}
+        for name, move in moves:
+            w.pose(up)
+            w.velocities = {}
+            w.velocity(up)
+            assert w.memo and w.velocities, name
+            move()
+            assert not w.memo and not w.velocities, name
+            assert w.pose(up) == p.getBasePositionAndOrientation(up, w.client), name
+            assert w.position(up) == p.getBasePositionAndOrientation(up, w.client)[0], name
+            assert w.velocity(up) == p.getBaseVelocity(up, w.client), name
+    finally:
+        w.memo = w.velocities = None
