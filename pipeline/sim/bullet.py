@@ -105,9 +105,9 @@ class World:
         # the final outcome, the last sample) is read from it instead of asking pybullet; the
         # calls that move a body (place, set_velocity, set_state, forget_contacts, step) empty it.
         self.memo: dict | None = None
-        # Velocities already queried at the current step ({body: (linear, angular)}), kept by
-        # the simulator from a check's early decision to its rest check (the sphere's energy
-        # bound and the rest check ask for the same velocity), None otherwise.
+        # Velocities already queried at the current step ({body: (linear, angular)}), kept
+        # like `memo` (the sphere's energy bound and the rest check ask for the same
+        # velocity), None otherwise.
         self.velocities: dict | None = None
         self.time_step = time_step
         self.solver_iterations = solver_iterations

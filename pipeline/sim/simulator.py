@@ -132,11 +132,11 @@ class Simulator:
         bodies = setup.bodies
         samples: list[tuple] = []
         times: list[int] = []
-        # The poses queried at the current step (w.memo, emptied after each step): a sample,
-        # the check of the same step, the final outcome and the last sample share them, the
-        # same numbers pybullet would return again.
+        # The poses and velocities queried at the current step (w.memo, w.velocities, emptied
+        # after each step): a sample, the check of the same step (its early decision and its
+        # rest check), the final outcome and the last sample share them, the same numbers
+        # pybullet would return again.
         memo: dict = {}
-        # the velocities a check asked for (w.velocities), from its early decision to its rest check
         velocities: dict = {}
 
         def sample() -> tuple:
@@ -146,7 +146,7 @@ class Simulator:
                 out += position + orientation
             return out
 
-        w.memo = memo
+        w.memo, w.velocities = memo, velocities
         if record:
             times.append(0)
             samples.append(sample())
@@ -166,6 +166,7 @@ class Simulator:
         while True:
             step()
             memo.clear()
+            velocities.clear()
             n += block
             if record and n >= next_sample:
                 times.append(n)
@@ -173,11 +174,8 @@ class Simulator:
                 k_sample += 1
                 next_sample = math.ceil(k_sample * per_sample - 1e-9)
             if n % check_every == 0:
-                velocities.clear()
-                w.velocities = velocities
                 early = scene.early_outcome() if n >= early_from else None
                 if early is not None:
-                    w.velocities = None
                     outcome = early
                     if multi and self._next_action(early, n):
                         outcome, streak, moving, settle_steps = None, 0, self._setup.moving, n + self._settle
@@ -192,21 +190,17 @@ class Simulator:
                             still = False
                             break
                     streak = streak + 1 if still else 0
-                    w.velocities = None
                     if streak >= need:
                         if multi and self._next_action(None, n):
                             streak, moving, settle_steps = 0, self._setup.moving, n + self._settle
                             early_from = n + self._undecided
                             continue
                         break
-                else:
-                    w.velocities = None
             if n >= self._cap_steps:
                 capped = True
                 if multi:
                     self._next_action(False, n)
                 break
-        w.velocities = None
         if outcome is None or multi:
             outcome = scene.final_outcome()
 
