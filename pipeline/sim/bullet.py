@@ -296,13 +296,7 @@ class World:
         return pose
 
     def position(self, body: int) -> tuple[float, float, float]:
-        memo = self.memo
-        if memo is None:
-            return p.getBasePositionAndOrientation(body, self.client)[0]
-        pose = memo.get(body)
-        if pose is None:
-            pose = memo[body] = p.getBasePositionAndOrientation(body, self.client)
-        return pose[0]
+        return self.pose(body)[0]
 
     def velocity(self, body: int) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
         """(linear m/s, angular rad/s), world frame."""
