@@ -58,6 +58,9 @@ class Recorder:
     def order_key(self, values: dict):
         return self.sim.order_key(values)
 
+    def prepare(self, trials) -> None:
+        self.sim.prepare(trials)
+
     def run_trial(self, values: dict, rng, record: bool = True, check: bool = True):
         res = self.sim.run_trial(values, rng, record=record, check=check)
         self.results[tuple(values.values()), record] = res
@@ -65,7 +68,11 @@ class Recorder:
 
 
 class Replay(Recorder):
-    """Returns the recorded result of the same values: no physics."""
+    """Returns the recorded result of the same values: no physics (the sphere's free fall,
+    computed in `prepare`, is physics too: not replayed)."""
+
+    def prepare(self, trials) -> None:
+        pass
 
     def run_trial(self, values: dict, rng, record: bool = True, check: bool = True):
         return self.results[tuple(values.values()), record]
