@@ -128,8 +128,7 @@ class ChunkedWriter:
             if log_time > self._chunk_end:
                 self._chunk_end = log_time
         else:
-            self._chunk_start = log_time
-            self._chunk_end = max(log_time, self._chunk_end)
+            self._chunk_start = self._chunk_end = log_time
         self._messages += 1
         if self._message_count:
             if log_time < self._start_time:

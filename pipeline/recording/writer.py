@@ -3,7 +3,6 @@ FrameTransforms. The caller opens the file; `TrialWriter` is handed the binary s
 
 from __future__ import annotations
 
-import functools
 import json
 from typing import IO, Any
 
@@ -17,46 +16,6 @@ from pipeline.trajectory import PoseSamples, Trajectory
 
 def _meta(d: dict[str, Any]) -> dict[str, str]:
     return {str(k): v if isinstance(v, str) else json.dumps(v, sort_keys=True) for k, v in d.items()}
-
-
-@functools.lru_cache(maxsize=64)
-def _transform_template(bodies: tuple[str, ...], n: int) -> bytes:
-    """The FrameTransforms JSON of n samples of `bodies` with a %b slot for each number (sec,
-    nsec, then x, y, z, qx, qy, qz, qw of each transform): the bytes orjson writes for the
-    nested dicts, keys in the same order."""
-    def text(name: str) -> bytes:  # a JSON string, its % doubled for the template
-        return orjson.dumps(name).replace(b"%", b"%%")
-
-    one = [
-        b'{"timestamp":{"sec":%b,"nsec":%b},"parent_frame_id":' + text(schema.WORLD_FRAME) + b',"child_frame_id":'
-        + text(body) + b',"translation":{"x":%b,"y":%b,"z":%b},"rotation":{"x":%b,"y":%b,"z":%b,"w":%b}}'
-        for body in bodies
-    ]
-    return b'{"transforms":[' + b",".join(one * n) + b"]}"
-
-
-def frame_transforms_json(bodies: tuple[str, ...], start_ns: int, times: list[float], samples: list[tuple]) -> bytes:
-    """One FrameTransforms message (JSON) of every sample: samples[i] holds 7 numbers per body
-    (x, y, z, qx, qy, qz, qw, bodies in order), stamped start_ns + times[i] s; parent frame
-    schema.WORLD_FRAME.
-
-    The same bytes as `orjson.dumps({"transforms": [{"timestamp": {"sec", "nsec"},
-    "parent_frame_id", "child_frame_id", "translation": {x, y, z}, "rotation": {x, y, z, w}},
-    ...]})` (tests/test_recording_writer.py): every number is written by orjson itself (one
-    list of all of them, cut at its commas) and put into a template of the structure, which
-    saves building ~5 dicts a transform (~3x faster for a cube failure)."""
-    m = len(bodies)
-    numbers: list = []
-    extend = numbers.extend
-    for t, flat in zip(times, samples):
-        ns = start_ns + int(round(t * 1e9))
-        stamp = (ns // 1_000_000_000, ns % 1_000_000_000)
-        for b in range(m):
-            extend(stamp)
-            extend(flat[7 * b: 7 * b + 7])
-    if not numbers:
-        return b'{"transforms":[]}'
-    return _transform_template(tuple(bodies), len(times)) % tuple(orjson.dumps(numbers)[1:-1].split(b","))
 
 
 class TrialWriter:
@@ -130,17 +89,34 @@ class TrialWriter:
             # The simulator's flat samples as they are (the same floats a Trajectory holds).
             dt = traj.dt
             times = [step * dt for step in traj.steps]
-            samples = traj.samples
+            poses = [[flat[7 * b: 7 * b + 7] for b in range(m)] for flat in traj.samples]
         else:
             times = traj.t.tolist()
             pos, quat = traj.positions.tolist(), traj.quaternions.tolist()
-            samples = [tuple(x for b in range(m) for x in (*pos[b][i], *quat[b][i])) for i in range(len(times))]
+            poses = [[(*pos[b][i], *quat[b][i]) for b in range(m)] for i in range(len(times))]
+        world = schema.WORLD_FRAME
+        transforms = []
+        append = transforms.append
+        for t, sample in zip(times, poses):
+            ns = start_ns + int(round(t * 1e9))
+            stamp = {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
+            for body, (px, py, pz, qx, qy, qz, qw) in zip(bodies, sample):
+                append(
+                    {
+                        "timestamp": stamp,
+                        "parent_frame_id": world,
+                        "child_frame_id": body,
+                        "translation": {"x": px, "y": py, "z": pz},
+                        "rotation": {"x": qx, "y": qy, "z": qz, "w": qw},
+                    }
+                )
         self._writer.add_message(
             channel_id=self._tf_channel,
             log_time=start_ns,
             publish_time=start_ns,
             sequence=sequence,
-            data=frame_transforms_json(bodies, start_ns, times, samples),
+            # orjson: exact shortest float repr like json.dumps, ~8x faster
+            data=orjson.dumps({"transforms": transforms}),
         )
 
     def add_metadata(self, name: str, data: dict[str, Any]) -> None:

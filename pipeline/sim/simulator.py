@@ -105,7 +105,6 @@ class Simulator:
     def _run(self, values: dict, rng: np.random.Generator, record: bool) -> TrialResult:
         ph, w, scene = self.physics, self.world, self.scene
         early_exit = self.early_exit
-        w.memo = w.velocities = None
         setup = scene.reset(values, rng)
         self._ends: list[int] = []
         if len(setup.bodies) != len(self.spec.bodies):
