@@ -37,6 +37,9 @@ ingest:
 tabulate:
   # Rows buffered per Parquet row group: bounds memory whatever the number of trials.
   batch_rows: 65536
+  # Simulate runs one task's table holds on purpose (a physics family), task -> [PROFILE/sSEED, ...];
+  # a task not listed takes exactly one complete run.
+  mix: {}
 learn:
   # Per task; keys (all optional): bins, labels, algorithm (gs|pc), alpha, knowledge, orient, required,
   # forbidden, estimator (mle|bdeu), ess, cv {folds, seed}, missing (fail|drop), batch_size.

@@ -110,6 +110,12 @@ FRAME_TRANSFORMS_JSON_SCHEMA = {
 
 # --- Parquet ----------------------------------------------------------------------------
 TRIALS_FILE = "trials.parquet"
+# trials.parquet's column naming each row's run (pipeline.runs): a simulate run's fingerprint,
+# or the SHA-256 of a real trial's operator sheet (16 hex digits each).
+RUN_COLUMN = "run"
+# Schema metadata key of a table made from incomplete runs (tabulate --partial): JSON, each
+# incomplete run's name -> its fingerprint, planned trials and chunks, missing chunk indexes.
+PARTIAL_METADATA = "whyfail.partial"
 # A model folder (models/<task>/): its format version and network files. XMLBIF under the
 # suffix pyAgrum knows; BIF for bnlearn's read.bif (and pgmpy, pyAgrum).
 MODEL_FORMAT_VERSION = 2  # 2: network.bifxml + network.bif (1: network.xmlbif)
@@ -137,6 +143,7 @@ def _arrow_names() -> dict:
         ("operator", pa.string()),
         ("seed", pa.int64()),
         ("profile", pa.string()),
+        (RUN_COLUMN, pa.string()),
         ("timestamp", pa.string()),
         ("notes", pa.string()),
         ("steps", pa.int64()),

@@ -29,6 +29,7 @@ import time
 import traceback
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
+from itertools import islice
 from dataclasses import dataclass
 from multiprocessing import get_context
 from multiprocessing.connection import wait as wait_any
@@ -46,6 +47,7 @@ from pipeline.errors import FolderLockedError, ParamsError, RecordingError, Simu
 from pipeline.params import parse_params
 from pipeline.recording.reader import read_metadata
 from pipeline.recording.writer import TrialWriter
+from pipeline.runs import LOCK_FILE
 from pipeline.tasks import TaskSpec, first_randoms, load_task, sampler, trial_rngs
 from pipeline.workers import die_with_parent
 
@@ -82,6 +84,8 @@ class RunPlan:
     trajectory_fraction: float
     # The resolved physics profile (a pipeline.sim.PhysicsProfile).
     physics: Any
+    # The simulating code: versions and content hash (pipeline.provenance.simulating_code).
+    code: dict[str, str] = dataclasses.field(default_factory=dict)
 
     @property
     def task(self) -> str:
@@ -113,6 +117,7 @@ class RunPlan:
             ),
             "physics": physics_dict(self.physics),
             "ranges": {v.name: list(v.sample_range) for v in self.spec.variables if v.sample_range},
+            "code": dict(self.code),
         }
 
     def fingerprint(self) -> str:
@@ -203,6 +208,9 @@ def make_plan(
         narrowed = with_ranges(load_task(t), by_var or {})
         if narrowed.name == spec.name:
             spec = narrowed
+    from pipeline.provenance import simulating_code
+    from pipeline.tasks import get_task
+
     return RunPlan(
         spec=spec,
         profile=profile,
@@ -213,6 +221,7 @@ def make_plan(
         trajectories=trajectories,
         trajectory_fraction=float(trajectory_fraction),
         physics=physics,
+        code=simulating_code(get_task(spec.name).package),
     )
 
 
@@ -842,59 +851,41 @@ def _iter_pool(
             _end_worker(p, _EXIT_GRACE)
 
 
-def _import_ray():
-    try:
-        import ray
-    except ImportError:
-        raise ParamsError(
-            "--executor ray needs the 'ray' package: pip install 'whyfail[ray]' (or pip install ray)"
-        ) from None
-    return ray
-
-
 def _iter_ray(
     plan: RunPlan, todo: list[int], provenance: dict[str, str], workers: int, retries: int = 2
 ) -> Iterator[ChunkResult]:
-    """Run chunks as Ray tasks; Ray retries a chunk whose worker died `retries` times."""
-    ray = _import_ray()
-    started = False
-    if not ray.is_initialized():
-        if os.environ.get("RAY_ADDRESS"):
-            ray.init(log_to_driver=False)  # joins the cluster RAY_ADDRESS names
-        else:
-            # a new local instance (not a cluster `ray start` may have left on this machine)
-            ray.init(address="local", include_dashboard=False, log_to_driver=False)
-        started = True
-    try:
+    """Run chunks as Ray tasks (at most `cluster.window` in flight), yielding each as it
+    finishes; Ray retries a chunk whose worker or node died `retries` times."""
+    from pipeline import cluster
+
+    with cluster.connected() as ray:
         # max_retries: re-run on a worker or node death only (retry_exceptions stays off, so a
         # Python error in a chunk is raised at once).
         task = ray.remote(num_cpus=1, max_retries=retries)(simulate_chunk)
-        window = max(2 * workers, 2 * int(ray.cluster_resources().get("CPU", 1)))
         pending = iter(todo)
-        running = {task.remote(plan, index, provenance): index for index, _ in zip(pending, range(window))}
-        while running:
-            done, _ = ray.wait(list(running), num_returns=1)
-            index = running.pop(done[0])
-            for nxt in pending:
-                running[task.remote(plan, nxt, provenance)] = nxt
-                break
-            try:
-                result = ray.get(done[0])
-            except (ray.exceptions.WorkerCrashedError, ray.exceptions.NodeDiedError, ray.exceptions.ObjectLostError) as e:
-                raise SimulationError(
-                    f"{plan.task}: {_chunk_range(plan, index)}: its Ray worker died {retries + 1} times "
-                    f"({type(e).__name__}); gave up after {retries} retries (simulate.retries). The complete "
-                    f"chunks in the folder are kept; a re-run resumes from them"
-                ) from None
-            yield result
-    finally:
-        if started:
-            ray.shutdown()
+        running = {task.remote(plan, index, provenance): index
+                   for index in islice(pending, cluster.window(ray, workers))}
+        try:
+            while running:
+                done, _ = ray.wait(list(running), num_returns=1)
+                index = running.pop(done[0])
+                for nxt in islice(pending, 1):
+                    running[task.remote(plan, nxt, provenance)] = nxt
+                try:
+                    result = cluster.get(ray, done[0], f"{plan.task}: {_chunk_range(plan, index)}", retries)
+                except SimulationError as e:
+                    raise SimulationError(f"{e}. The complete chunks in the folder are kept; a re-run resumes "
+                                          "from them") from None
+                yield result
+        finally:
+            for ref in running:
+                with contextlib.suppress(Exception):
+                    ray.cancel(ref, force=True)
 
 
-# Lock file of a folder a simulate run is writing: JSON {"pid", "host"} of the owner, held with
-# flock(2) for the run, so the kernel releases it when the owner dies, however it dies.
-LOCK_FILE = ".whyfail-simulate.lock"
+# The lock file of a folder a simulate run is writing (pipeline.runs.LOCK_FILE): JSON {"pid",
+# "host"} of the owner, held with flock(2) for the run, so the kernel releases it when the
+# owner dies, however it dies; tabulate refuses a folder whose lock is held.
 
 
 def _lock_owner(fd: int) -> str:
@@ -982,7 +973,9 @@ def run_simulation(
     if retries < 0:
         raise ParamsError(f"retries must be >= 0, got {retries}")
     if executor == "ray":
-        _import_ray()
+        from pipeline.cluster import import_ray
+
+        import_ray()
     out_dir = Path(out_dir)
     with folder_lock(out_dir):
         return _run_in_locked_folder(plan, out_dir, provenance, workers, executor, overwrite, progress, retries)
@@ -1004,6 +997,13 @@ def _run_in_locked_folder(
         log.info("%s: removed %d temporary file(s) of an interrupted run", out_dir, n)
     summary = RunSummary(task=plan.task)
     done: set[int] = set()
+    # --overwrite: another run's chunks go before anything is written, so that an interrupted
+    # run leaves a folder of this run's chunks alone (incomplete, which tabulate refuses),
+    # never two runs mixed.
+    for c in checks:
+        if c.status == "other" or (c.status == "damaged" and c.index >= plan.n_chunks):
+            log.warning("%s: removing (%s: %s)", c.path, c.status, c.reason)
+            c.path.unlink()
     for c in checks:
         if c.status == "complete":
             done.add(c.index)
@@ -1011,11 +1011,7 @@ def _run_in_locked_folder(
             summary.successes += c.successes
             summary.capped += c.capped
             summary.chunks_resumed += 1
-        elif c.index >= plan.n_chunks:
-            # beyond this run: damaged (nothing to redo), or other params with --overwrite
-            log.warning("%s: removing (%s: %s)", c.path, c.status, c.reason)
-            c.path.unlink()
-        else:
+        elif c.status in ("damaged", "stale"):
             log.warning("%s: will be redone (%s: %s)", c.path, c.status, c.reason)
     if progress and summary.trials:
         progress(summary.trials)
@@ -1041,7 +1037,24 @@ def _run_in_locked_folder(
         summary.capped += res.capped
         summary.steps += res.steps
         summary.chunks_written += 1
+        done.add(res.index)
         if progress:
             progress(res.trials)
     summary.seconds = time.perf_counter() - t0
+    check_complete(plan, out_dir, done)
     return summary
+
+
+def check_complete(plan: RunPlan, out_dir: Path, done: set[int]) -> None:
+    """SimulationError naming every chunk of `plan` that is not in `out_dir`, with its trial
+    range: never handed back by the executor (`done`), or gone from the folder since. The
+    complete chunks stay; a re-run resumes and simulates only the missing ones."""
+    missing = [i for i in range(plan.n_chunks) if i not in done or not (out_dir / schema.chunk_name(i)).is_file()]
+    if missing:
+        shown = "; ".join(_chunk_range(plan, i) for i in missing[:10])
+        more = f"; and {len(missing) - 10} more" if len(missing) > 10 else ""
+        raise SimulationError(
+            f"{plan.task}: the run is incomplete: {len(missing)} of {plan.n_chunks} chunks missing from "
+            f"{out_dir}: {shown}{more}. The complete chunks are kept; run the same command again to "
+            "simulate the missing ones"
+        )

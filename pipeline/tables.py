@@ -11,6 +11,7 @@ per-chunk tables written here in the files' order, so the bytes do not depend on
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import logging
@@ -27,7 +28,8 @@ import pyarrow.parquet as pq
 
 from pipeline import schema
 from pipeline.errors import RecordingError, TableError
-from pipeline.recording.reader import TopicMessages, interval_lost, iter_chunks, scan_recording
+from pipeline import runs
+from pipeline.recording.reader import TopicMessages, interval_lost, iter_chunks, read_metadata, scan_recording
 from pipeline.tasks import TaskSpec, load_task
 
 log = logging.getLogger(__name__)
@@ -65,12 +67,15 @@ class Source:
 
     path: Path
     label: str
+    # The run the file belongs to, for the `run` column: a simulate run's fingerprint, a
+    # sheet's SHA-256 (first 16 hex digits) for a real recording (set by `tabulate`).
+    run: str | None = None
 
 
 class Sink(Protocol):
     """Receives the tables batch by batch (see ParquetSink)."""
 
-    def start(self, spec: TaskSpec) -> None: ...
+    def start(self, spec: TaskSpec, metadata: dict[str, str] | None = None) -> None: ...
     def write_trials(self, table: pa.Table) -> None: ...
     def write_trajectories(self, table: pa.Table) -> None: ...
 
@@ -82,9 +87,13 @@ class ParquetSink:
         self._paths = (Path(trials_path), Path(trajectories_path))
         self._writers: tuple[pq.ParquetWriter, pq.ParquetWriter] | None = None
 
-    def start(self, spec: TaskSpec) -> None:
+    def start(self, spec: TaskSpec, metadata: dict[str, str] | None = None) -> None:
+        """Open both files; `metadata` is added to the trials table's schema metadata."""
+        trials = schema.trials_schema(spec)
+        if metadata:
+            trials = trials.with_metadata({**trials.metadata, **{k.encode(): v.encode() for k, v in metadata.items()}})
         self._writers = (
-            pq.ParquetWriter(self._paths[0], schema.trials_schema(spec), compression="zstd"),
+            pq.ParquetWriter(self._paths[0], trials, compression="zstd"),
             pq.ParquetWriter(self._paths[1], schema.TRAJECTORIES_SCHEMA, compression="zstd"),
         )
 
@@ -193,10 +202,11 @@ def find_recordings(paths: list[str | Path], cwd: str | Path | None = None) -> l
 
 
 def _trial_arrow_schema(spec: TaskSpec) -> pa.Schema:
-    """Arrow schema to decode trial messages (categories as plain strings, no recording)."""
+    """Arrow schema to decode trial messages (categories as plain strings; no recording and
+    no run: they come from the file)."""
     fields = []
     for f in schema.trials_schema(spec):
-        if f.name == schema.RECORDING_COLUMN[0]:
+        if f.name in (schema.RECORDING_COLUMN[0], schema.RUN_COLUMN):
             continue
         fields.append(pa.field(f.name, pa.string() if pa.types.is_dictionary(f.type) else f.type))
     fields += [pa.field("t_start_ns", pa.int64()), pa.field("t_end_ns", pa.int64())]
@@ -250,13 +260,18 @@ def decode_trials(
     return t
 
 
-def trials_table(spec: TaskSpec, decoded: pa.Table, label: str, target: pa.Schema | None = None) -> pa.Table:
-    """Decoded trial messages -> rows of trials.parquet (`target`: schema.trials_schema(spec))."""
+def trials_table(
+    spec: TaskSpec, decoded: pa.Table, label: str, target: pa.Schema | None = None, run: str | None = None
+) -> pa.Table:
+    """Decoded trial messages -> rows of trials.parquet (`target`: schema.trials_schema(spec));
+    `label` fills the recording column, `run` the run column."""
     target = target or schema.trials_schema(spec)
     cols = []
     for f in target:
         if f.name == schema.RECORDING_COLUMN[0]:
             cols.append(pa.array([label] * decoded.num_rows, pa.string()))
+        elif f.name == schema.RUN_COLUMN:
+            cols.append(pa.array([run] * decoded.num_rows, pa.string()))
         elif pa.types.is_dictionary(f.type):
             cols.append(decoded.column(f.name).combine_chunks().dictionary_encode())
         else:
@@ -417,7 +432,7 @@ def tabulate_file(spec: TaskSpec, src: Source, salvage: bool = False, threads: b
                     trial_ids[seq], t0_ns[seq] = tid, start
             if drop.any():
                 decoded = decoded.filter(pa.array(~drop))
-            rows = trials_table(spec, decoded, src.label, target)
+            rows = trials_table(spec, decoded, src.label, target, src.run)
             if rows.num_rows:
                 out.trials.append(rows)
             rep.trials += rows.num_rows
@@ -464,11 +479,49 @@ def _unpack(packed: bytes | pa.Table) -> pa.Table:
     return packed if isinstance(packed, pa.Table) else pa.ipc.open_stream(packed).read_all()
 
 
+def survey_sources(
+    sources: list[Source], salvage: bool = False, partial: bool = False, mix: list[str] | None = None
+) -> tuple[list[Source], runs.Survey | None]:
+    """The sources with their `run` set, and the simulate runs among them, checked
+    (`runs.check_runs`: complete unless `partial`, not being written, one run unless `mix`
+    declares them). A file whose metadata cannot be read is left to the decoding, which
+    names its damage (with `salvage`, the metadata of its intact part is used); then the runs
+    are not checked (None)."""
+    metadata: dict[Path, dict[str, dict[str, str]]] = {}
+    unreadable = False
+    for src in sources:
+        try:
+            metadata[src.path] = read_metadata(src.path)
+        except RecordingError:
+            if not salvage:
+                unreadable = True
+                continue
+            metadata[src.path] = scan_recording(src.path).metadata
+    if unreadable:
+        return sources, None
+    found = runs.survey([(s.path, s.label) for s in sources], metadata)
+    folders = sorted({s.path.parent for s in sources if (s.path.parent / runs.LOCK_FILE).exists()})
+    runs.check_runs(found, folders, mix, partial)
+    labelled = []
+    for src in sources:
+        meta = metadata[src.path].get(schema.RUN_METADATA, {})
+        sha = meta.get("sheet_sha256")
+        run = meta.get("fingerprint") or (sha[:16] if sha else None)
+        labelled.append(dataclasses.replace(src, run=run))
+    return labelled, found
+
+
 def tabulate(
     sources: list[Source], sink: Sink, batch_rows: int = 65536, salvage: bool = False, task: str | None = None,
-    progress: Callable[[int], None] | None = None, workers: int = 1,
+    progress: Callable[[int], None] | None = None, workers: int = 1, partial: bool = False,
+    mix: list[str] | dict[str, list[str]] | None = None,
 ) -> TabulateResult:
     """Stream every trial and trajectory sample of `sources` into `sink`.
+
+    The simulate runs among the sources are checked first (`survey_sources`): a run that is
+    incomplete (unless `partial`: the table's metadata then names what is missing), still
+    being written, or mixed with another that `mix` does not declare (names PROFILE/sSEED, or
+    task -> names) is a TableError and nothing is written.
 
     Raises RecordingError on damage (unless `salvage`), on a trial of another task and on a
     trial_id that appears twice (naming both files). With `salvage`, intact chunks are kept and
@@ -480,7 +533,14 @@ def tabulate(
     from pipeline.progress import imap_in_order
 
     spec = load_task(task or _first_task(sources, salvage))
-    sink.start(spec)
+    declared = mix.get(spec.name) if isinstance(mix, dict) else mix
+    sources, found = survey_sources(sources, salvage, partial, declared)
+    incomplete = found.partial() if found is not None else {}
+    sink.start(spec, {schema.PARTIAL_METADATA: json.dumps(incomplete, sort_keys=True)} if incomplete else None)
+    if incomplete:
+        log.warning("partial table: %s", "; ".join(
+            f"run {name}: {len(r['missing_chunks'])} of {r['chunks_planned']} chunks missing"
+            for name, r in incomplete.items()))
     trials_buf = _Buffer(sink.write_trials, batch_rows)
     traj_buf = _Buffer(sink.write_trajectories, batch_rows)
     hashes: list[np.ndarray] = []

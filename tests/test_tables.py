@@ -15,7 +15,7 @@ import pytest
 from pipeline import schema
 from pipeline.cli import main
 from pipeline.errors import RecordingError, TableError
-from pipeline.recording.reader import iter_chunks, read_recording, scan_recording
+from pipeline.recording.reader import iter_chunks, read_metadata, read_recording, scan_recording
 from pipeline.recording.writer import TrialWriter
 from pipeline.simulate import make_plan, run_simulation
 from pipeline.tables import ParquetSink, find_recordings, tabulate
@@ -38,12 +38,17 @@ def _files(sim: Path) -> list[Path]:
     return [sim / "big" / schema.chunk_name(0), sim / "small" / schema.chunk_name(0)]
 
 
-def _tabulate(tmp_path, files, salvage=False, batch_rows=65536, name="out"):
+# The two runs of the fixture, declared as a mix (a table holds one run unless declared).
+MIX = ["default/s7", "default/s8"]
+
+
+def _tabulate(tmp_path, files, salvage=False, batch_rows=65536, name="out", mix=None):
     out = tmp_path / name
     out.mkdir(exist_ok=True)
     sink = ParquetSink(out / schema.TRIALS_FILE, out / schema.TRAJECTORIES_FILE)
     try:
-        result = tabulate(find_recordings(files, cwd=tmp_path), sink, batch_rows=batch_rows, salvage=salvage)
+        result = tabulate(find_recordings(files, cwd=tmp_path), sink, batch_rows=batch_rows, salvage=salvage,
+                          mix=mix)
     finally:
         sink.close()
     return result, pd.read_parquet(out / schema.TRIALS_FILE), pd.read_parquet(out / schema.TRAJECTORIES_FILE)
@@ -52,7 +57,7 @@ def _tabulate(tmp_path, files, salvage=False, batch_rows=65536, name="out"):
 @pytest.fixture(scope="module")
 def clean(sim, tmp_path_factory):
     tmp = tmp_path_factory.mktemp("clean")
-    return _tabulate(tmp, _files(sim))
+    return _tabulate(tmp, _files(sim), mix=MIX)
 
 
 def test_round_trip_matches_the_recordings(sim, clean):
@@ -68,6 +73,9 @@ def test_round_trip_matches_the_recordings(sim, clean):
     assert trials.onTop.tolist() == [t["onTop"] for t in expected]
     assert set(trials.source) == {"sim"} and set(trials.task) == {"cube_stacking"}
     assert trials.seed.tolist() == [t["seed"] for t in expected]
+    # each row names its run: the fingerprint its chunk's metadata carries
+    runs = [read_metadata(f)[schema.RUN_METADATA]["fingerprint"] for f in _files(sim)]
+    assert trials.run.tolist() == [runs[0]] * 300 + [runs[1]] * 60 and runs[0] != runs[1]
     # every trajectory sample of one trial, exactly
     tid = expected[123]["trial_id"]
     tr = recs[0].trajectories[tid]
@@ -83,7 +91,7 @@ def test_round_trip_matches_the_recordings(sim, clean):
 
 def test_schemas_and_other_readers(tmp_path, sim):
     out = tmp_path / "data"
-    assert main(["tabulate", *map(str, _files(sim)), "--out", str(out)]) == 0
+    assert main(["tabulate", *map(str, _files(sim)), "--out", str(out), "--mix", *MIX]) == 0
     spec = load_task("cube_stacking")
     assert pq.read_schema(out / schema.TRIALS_FILE).remove_metadata().equals(schema.trials_schema(spec).remove_metadata())
     assert pq.read_schema(out / schema.TRAJECTORIES_FILE).equals(schema.TRAJECTORIES_SCHEMA)
@@ -98,7 +106,7 @@ def test_schemas_and_other_readers(tmp_path, sim):
 
 def test_batches_do_not_change_the_tables(tmp_path, sim, clean):
     _, trials, traj = clean
-    result, t2, j2 = _tabulate(tmp_path, _files(sim), batch_rows=50)
+    result, t2, j2 = _tabulate(tmp_path, _files(sim), batch_rows=50, mix=MIX)
     pd.testing.assert_frame_equal(trials, t2)
     pd.testing.assert_frame_equal(traj, j2)
     assert pq.ParquetFile(tmp_path / "out" / schema.TRIALS_FILE).num_row_groups > 3

@@ -31,6 +31,9 @@ def _models() -> dict[str, type]:
     class Params(StrictModel):
         # Rows buffered before a Parquet row group is written (bounds memory).
         batch_rows: int = Field(65536, gt=0)
+        # Simulate runs that may share one task's table on purpose (a physics family: several
+        # profiles or seeds), task -> [PROFILE/sSEED, ...]; a task not listed takes one run.
+        mix: dict[str, list[str]] = {}
 
     return {"Params": Params}
 
@@ -47,6 +50,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help=f"keep the intact chunks of damaged files and write {schema.SALVAGE_REPORT_FILE} saying what was lost",
     )
+    parser.add_argument(
+        "--partial", action="store_true",
+        help="tabulate incomplete simulate runs too (the table's metadata names the missing chunks)",
+    )
+    parser.add_argument(
+        "--mix", nargs="+", metavar="PROFILE/sSEED",
+        help="the simulate runs this table holds on purpose, e.g. default/s0 reality-gap/s1 "
+             "(default: params tabulate.mix.TASK; else exactly one run)",
+    )
     parser.add_argument("--workers", type=int, default=0, metavar="W",
                         help=f"processes decoding files in parallel (0: all cores, or one for under {POOL_MIN_BYTES // 1_000_000} MB "
                         "of recordings); the tables do not depend on it")
@@ -57,7 +69,13 @@ def run(args: argparse.Namespace, params: Params) -> int:
 
     if args.workers < 0:
         raise ParamsError(f"--workers {args.workers}: must be 0 (all cores) or more")
+    from pipeline.runs import parse_declared
+
     sources = find_recordings(args.recordings)
+    if args.mix:
+        mix: list[str] | dict[str, list[str]] = parse_declared(args.mix, "--mix")
+    else:
+        mix = {t: parse_declared(names, f"tabulate.mix.{t}") for t, names in params.mix.items()}
     workers = min(len(sources), args.workers or os.cpu_count() or 1)
     if not args.workers and sum(s.path.stat().st_size for s in sources) < POOL_MIN_BYTES:
         workers = 1
@@ -67,7 +85,7 @@ def run(args: argparse.Namespace, params: Params) -> int:
         try:
             with progress(len(sources), "tabulate", "file") as advance:
                 result = tabulate(sources, sink, batch_rows=params.batch_rows, salvage=args.salvage, task=args.task,
-                                  progress=advance, workers=workers)
+                                  progress=advance, workers=workers, partial=args.partial, mix=mix or None)
         except RecordingError as e:
             if "damaged MCAP" in str(e) and not args.salvage:
                 raise RecordingError(f"{e}\n(nothing was written; --salvage keeps the intact chunks' trials)") from None
