@@ -336,25 +336,36 @@ def ingested_outcomes(out_dir: str | Path) -> dict[str, tuple[bool, str]]:
     return out
 
 
-def check_against_ingested(sheet: Sheet, ingested: dict[str, tuple[bool, str]]) -> None:
+def check_against_ingested(
+    sheet: Sheet, ingested: dict[str, tuple[bool, str]], overwrite: bool = False
+) -> list[str]:
     """SheetError for trials already ingested with another outcome, or from another sheet.
 
     Trials already in this sheet's own output file with the same outcome are fine: re-ingesting
-    a sheet replaces its file with the same trials (idempotent).
+    a sheet replaces its file with the same trials (idempotent). A trial of its own output
+    whose outcome the sheet corrects is refused unless `overwrite`; then the correction
+    replaces it, and the corrected rows are returned (one line each, for a warning). A trial
+    ingested from another sheet is refused either way (it would be held twice).
     """
     problems = []
+    corrected = []
     outcome = sheet.spec.outcome.name
     for rt in sheet.trials:
         tid = rt.trial["trial_id"]
         if tid not in ingested:
             continue
         old, file = ingested[tid]
-        if old != rt.trial[outcome]:
-            problems.append((rt.line, outcome, f"trial {tid!r} was already ingested in {file} with {outcome}={old}; this sheet says {rt.trial[outcome]}"))
-        elif file != sheet.output_name:
+        if file != sheet.output_name:
             problems.append((rt.line, "trial_id", f"trial {tid!r} was already ingested from another sheet, in {file}"))
+        elif old != rt.trial[outcome]:
+            change = f"trial {tid!r}: {outcome} {old} in {file}, {rt.trial[outcome]} in this sheet"
+            if overwrite:
+                corrected.append(f"line {rt.line}: {change}")
+            else:
+                problems.append((rt.line, outcome, f"{change}; pass --overwrite to replace the ingested outcome"))
     if problems:
         raise SheetError(sheet.path, problems)
+    return corrected
 
 
 def check_output(sheet: Sheet, sheet_ref: str, existing: dict[str, str] | None, existing_trials: set[str]) -> None:

@@ -148,10 +148,29 @@ def test_different_outcome_already_ingested_is_rejected(sheet_dir, tmp_path, cap
     flipped = [HEADER, ROWS[0], ROWS[1].replace("Failure", "success")]
     # the same sheet re-ingested with r2's outcome changed
     assert main(["ingest", str(_write(sheet_dir / "a.csv", flipped)), "--out", str(out), *ALLOW_ARGS]) == 2
-    assert "line 3, column 'onTop': trial 'r2' was already ingested in a.mcap with onTop=False" in capsys.readouterr().err
+    assert ("line 3, column 'onTop': trial 'r2': onTop False in a.mcap, True in this sheet; pass --overwrite "
+            "to replace the ingested outcome") in capsys.readouterr().err
     # another sheet repeating r1 (same outcome) would duplicate it
     assert main(["ingest", str(_write(sheet_dir / "b.csv", [HEADER, ROWS[0]])), "--out", str(out), *ALLOW_ARGS]) == 2
     assert "already ingested from another sheet, in a.mcap" in capsys.readouterr().err
+    assert (out / "a.mcap").read_bytes() == before and not (out / "b.mcap").exists()
+
+
+def test_a_corrected_outcome_replaces_its_own_output_with_overwrite(sheet_dir, tmp_path, caplog):
+    out = tmp_path / "real"
+    assert main(["ingest", str(_write(sheet_dir / "a.csv", [HEADER, *ROWS])), "--out", str(out), *ALLOW_ARGS]) == 0
+    assert [t["onTop"] for t in read_recording(out / "a.mcap").trials] == [True, False, False, True]
+    # the operator fixes r2's outcome in the same sheet at the same path
+    fixed = _write(sheet_dir / "a.csv", [HEADER, ROWS[0], ROWS[1].replace("Failure", "success"), *ROWS[2:]])
+    with caplog.at_level("WARNING"):
+        assert main(["ingest", str(fixed), "--out", str(out), "--overwrite", *ALLOW_ARGS]) == 0
+    assert [t["onTop"] for t in read_recording(out / "a.mcap").trials] == [True, True, False, True]
+    warned = [r.getMessage() for r in caplog.records if "outcome corrected" in r.getMessage()]
+    assert len(warned) == 1 and "a.csv: line 3: trial 'r2': onTop False in a.mcap, True in this sheet" in warned[0]
+    # a trial of another sheet's output is not this sheet's to correct, even with --overwrite
+    other = _write(sheet_dir / "b.csv", [HEADER, ROWS[2].replace(",blue,0,", ",blue,1,")])
+    before = (out / "a.mcap").read_bytes()
+    assert main(["ingest", str(other), "--out", str(out), "--overwrite", *ALLOW_ARGS]) == 2
     assert (out / "a.mcap").read_bytes() == before and not (out / "b.mcap").exists()
 
 

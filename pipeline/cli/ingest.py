@@ -41,7 +41,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="a model variable the sheets have no column for (not recorded: stored as missing); "
              "repeat it or give a comma-separated list",
     )
-    parser.add_argument("--overwrite", action="store_true", help="replace outputs written from another sheet")
+    parser.add_argument("--overwrite", action="store_true", help="replace outputs written from another sheet, and outcomes a sheet corrects")
 
 
 def _sheet_ref(sheet_path: str | Path, out: Path) -> str:
@@ -58,13 +58,15 @@ def run(args: argparse.Namespace, params: Params) -> int:
     ingested = ingested_outcomes(out)
     sheets, errors = [], []
     names: dict[str, str] = {}
+    corrected: list[str] = []
     for path in args.sheets:
         try:
             sheet = parse_sheet(path, params.frames, params.world_frame, allow_missing=allow)
             if sheet.output_name in names:
                 raise SheetError(path, [(0, "", f"has the same file name as {names[sheet.output_name]}: both would write {sheet.output_name}")])
             names[sheet.output_name] = path
-            check_against_ingested(sheet, ingested)
+            for line in check_against_ingested(sheet, ingested, overwrite=args.overwrite):
+                corrected.append(f"{path}: {line}")
             target = out / sheet.output_name
             if target.exists() and not args.overwrite:
                 own = {tid for tid, (_, f) in ingested.items() if f == sheet.output_name}
@@ -78,6 +80,8 @@ def run(args: argparse.Namespace, params: Params) -> int:
     if errors:
         # All sheets are checked before anything is written: one bad sheet writes nothing.
         raise errors[0] if len(errors) == 1 else WhyfailError("\n".join(str(e) for e in errors))
+    for line in corrected:
+        log.warning("outcome corrected (--overwrite): %s", line)
     for sheet in sheets:
         for warning in sheet.warnings:
             log.warning("%s: %s", sheet.path, warning)
