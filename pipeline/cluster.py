@@ -111,44 +111,58 @@ def window(ray: Any, workers: int) -> int:
     return max(2 * workers, 2 * int(ray.cluster_resources().get("CPU", 1)))
 
 
-def _missing_on_node(ray: Any, node_ip: str | None) -> str:
-    """Which of NEEDED_MODULES a worker on `node_ip` cannot import (a probe task defined here
-    by value, so that it runs even where whyfail is not installed)."""
+def _probe(names):
+    """(host, [modules that fail to import, with why]) on the worker running it."""
+    import importlib
+    import socket as s
 
-    def probe(names):
-        import importlib
-        import socket as s
+    out = []
+    for n in names:
+        try:
+            importlib.import_module(n)
+        except Exception as e:  # noqa: BLE001 - reported, whatever it is
+            out.append(f"{n} ({type(e).__name__}: {e})")
+    return s.gethostname(), out
 
-        out = []
-        for n in names:
-            try:
-                importlib.import_module(n)
-            except Exception as e:  # noqa: BLE001 - reported, whatever it is
-                out.append(f"{n} ({type(e).__name__}: {e})")
-        return s.gethostname(), out
 
-    probe.__module__ = "__main__"  # cloudpickle sends it by value
-    opts: dict[str, Any] = {"num_cpus": 0, "max_retries": 0}
-    if node_ip:
-        opts["resources"] = {f"node:{node_ip}": 0.001}
-    try:
-        host, missing = ray.get(ray.remote(**opts)(probe).remote(NEEDED_MODULES), timeout=60)
-    except Exception:  # noqa: BLE001 - the probe itself could not run
-        return ""
-    return f"{', '.join(missing)} on host {host}" if missing else ""
+_probe.__module__ = "__main__"  # cloudpickle sends it by value: it runs where whyfail is missing
+
+
+def missing_on_nodes(ray: Any) -> list[str]:
+    """"<modules> on node <ip> (id <node id>, host <host>)" for every alive node whose
+    workers cannot import NEEDED_MODULES (one probe task pinned to each node)."""
+    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+    probes = {}
+    for node in ray.nodes():
+        if not node.get("Alive"):
+            continue
+        strategy = NodeAffinitySchedulingStrategy(node["NodeID"], soft=False)
+        ref = ray.remote(num_cpus=0, max_retries=0, scheduling_strategy=strategy)(_probe).remote(NEEDED_MODULES)
+        probes[ref] = node
+    out = []
+    for ref, node in probes.items():
+        try:
+            host, missing = ray.get(ref, timeout=60)
+        except Exception as e:  # noqa: BLE001 - the probe itself could not run there
+            host, missing = "?", [f"(the probe failed: {type(e).__name__})"]
+        if missing:
+            out.append(f"{', '.join(missing)} on node {node.get('NodeManagerAddress')} "
+                       f"(id {str(node['NodeID'])[:12]}, host {host})")
+    return out
 
 
 def task_error(ray: Any, e: BaseException, what: str) -> BaseException:
     """The error to raise for a Ray task that failed: a missing module on a node becomes a
-    SimulationError naming the node and the module; a Python error in the job is the job's
+    SimulationError naming the nodes and the modules; a Python error in the job is the job's
     own exception."""
     cause = getattr(e, "cause", None)
-    ip = getattr(e, "ip", None)
     if isinstance(cause, ImportError) or isinstance(e, ImportError) or "ModuleNotFoundError" in str(e):
-        missing = _missing_on_node(ray, ip) or str(cause or e).strip().splitlines()[-1]
+        found = missing_on_nodes(ray)
+        missing = "; ".join(found) if found else str(cause or e).strip().splitlines()[-1]
         return SimulationError(
-            f"{what}: a Ray worker on node {ip or '?'} cannot run whyfail's jobs: missing {missing}; "
-            "install whyfail and its dependencies (pip install 'whyfail[ray]') on every node of the cluster"
+            f"{what}: a Ray worker cannot run whyfail's jobs: missing {missing}; install whyfail and its "
+            "dependencies (pip install 'whyfail[ray]') on every node of the cluster"
         )
     if isinstance(cause, BaseException):
         return cause

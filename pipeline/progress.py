@@ -82,10 +82,17 @@ def track(items: Iterable[T], total: int | None, desc: str, unit: str = "it") ->
 
 
 def map_in_order(fn: Callable[..., T], jobs: list[tuple], workers: int,
-                 done: Callable[[int], None] | None = None) -> list[T]:
+                 done: Callable[[int], None] | None = None, executor: str = "process",
+                 retries: int = 2) -> list[T]:
     """`fn(*job)` for every job, in this process (`workers` <= 1) or on `workers` spawned
-    processes; the results in the jobs' order whatever order they finish in, `done(i)` called
-    here as job i finishes (to advance a bar), and a job's error raised as soon as it arrives."""
+    processes, or as Ray tasks (`executor` "ray": pipeline.cluster, a job whose worker died
+    retried `retries` times); the results in the jobs' order whatever order they finish in,
+    `done(i)` called here as job i finishes (to advance a bar), and a job's error raised as
+    soon as it arrives."""
+    if executor == "ray":
+        from pipeline.cluster import map_in_order as ray_map
+
+        return list(ray_map(fn, jobs, workers, retries, done))
     if workers <= 1:
         out = []
         for i, job in enumerate(jobs):

@@ -63,6 +63,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--episodes", type=int, help="episodes per task (overrides the params)")
     parser.add_argument("--workers", type=int, default=0,
                         help="processes running (task, profile) jobs in parallel (0: all cores); results do not depend on it")
+    parser.add_argument("--executor", choices=("process", "ray"), default="process",
+                        help="a local process pool, or Ray tasks on RAY_ADDRESS (else a local Ray); the same results")
 
 
 def _merge(path: Path, metrics: dict[str, Any]) -> dict[str, Any]:
@@ -119,11 +121,11 @@ def run(args: argparse.Namespace, params: Params) -> int:
     # The bar counts episodes: one at a time in this process, a part's worth as each part
     # arrives from a worker; `done` keeps the parts' order whatever order they finish in.
     with progress(sum(hi - lo for *_, lo, hi in parts), "prevent", "episode") as advance:
-        if workers <= 1:
+        if workers <= 1 and args.executor == "process":
             done = [_part(p, adv_params, params.seed, advance) for p in parts]
         else:
             done = map_in_order(_part, [(p, adv_params, params.seed) for p in parts], workers,
-                                lambda i: advance(parts[i][5] - parts[i][4]))
+                                lambda i: advance(parts[i][5] - parts[i][4]), executor=args.executor)
     episodes: list[list] = [[] for _ in jobs]
     for (i, *_), eps in zip(parts, done):
         episodes[i].extend(eps)

@@ -73,6 +73,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--plots", type=Path, help="write the PNG figures into this folder")
     parser.add_argument("--workers", type=int, default=0,
                         help="processes, one task each (0 = all cores; the results are the same whatever the number)")
+    parser.add_argument("--executor", choices=("process", "ray"), default="process",
+                        help="a local process pool, or Ray tasks on RAY_ADDRESS (else a local Ray); the same results")
 
 
 def axes_of(params: Params, spec) -> tuple[str, str]:
@@ -181,7 +183,7 @@ def run(args: argparse.Namespace, params: Params) -> int:
 
     # The bar counts tasks as each one's result arrives; `done` keeps the inputs' order.
     with progress(len(jobs), "sim2real", "task") as advance:
-        done = map_in_order(_task, jobs, workers, lambda i: advance(1))
+        done = map_in_order(_task, jobs, workers, lambda i: advance(1), executor=args.executor)
     args.out.mkdir(parents=True, exist_ok=True)
     for d in done:
         for line in d["lines"]:
