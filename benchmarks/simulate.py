@@ -10,6 +10,8 @@ Rounds alternate stage and bare so both see the same load on a shared machine; t
 round of each is compared. Then the stage on every core (trials/s, the paper profile's
 time estimate: 20,000 cubes, 800,000 spheres) and peak RSS at growing trial counts.
 
+    .venv/bin/python benchmarks/simulate.py --executor ray [...]   (Ray against the pool:
+        benchmarks/simulate_ray.py)
     .venv/bin/python benchmarks/simulate.py [--cube 2000] [--sphere 1000] [--rounds 3]
         [--trajectories all|failures|fraction|none]
         [--parallel-cube 8000] [--parallel-sphere 4000] [--rss 10000,100000] [--tower 300]
@@ -207,6 +209,11 @@ def tower_per_core(trials: int, rounds: int, prov) -> dict:
 
 
 def main() -> None:
+    if "--executor" in sys.argv[1:]:  # Ray against the pool, whole commands (benchmarks/simulate_ray.py)
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        from simulate_ray import main as executors
+
+        sys.exit(executors(sys.argv[1:]))
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cube", type=int, default=2000, help="cube trials per round (one core)")
     ap.add_argument("--sphere", type=int, default=1000, help="sphere trials per round (one core)")
