@@ -11,6 +11,10 @@ stages:
         - pipeline/cli/simulate.py
         - pipeline/sim
         - pipeline/recording/writer.py
+        - pipeline/recording/chunked.py
+        - pipeline/provenance.py
+        - pipeline/cluster.py
+        - pipeline/runs.py
         - pipeline/tasks
       params:
         - simulate.trials.${item}
@@ -61,6 +65,7 @@ stages:
         - pipeline/tables.py
         - pipeline/cli/tabulate.py
         - pipeline/recording/reader.py
+        - pipeline/runs.py
         - pipeline/schema.py
         - recordings/sim/${item}
         - recordings/real/${item}

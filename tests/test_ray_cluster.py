@@ -20,6 +20,8 @@ from pipeline.errors import ParamsError, SimulationError
 from pipeline.simulate import make_plan, run_simulation
 
 ray = pytest.importorskip("ray")
+# Each test starts a cluster of its own (a head and a worker node): the slowest file.
+pytestmark = pytest.mark.slow
 cluster_utils = pytest.importorskip("ray.cluster_utils")
 
 PROV = {"whyfail_version": "test"}
@@ -86,8 +88,8 @@ def _simulate_chunk_pids() -> set[int]:
 
 
 def test_a_worker_killed_mid_chunk_is_retried_and_changes_no_byte(cluster, tmp_path):
-    # chunks of 150 trials (~0.3-1 s each): long enough to be caught running
-    plan = make_plan("cube_stacking", 1800, seed=6, chunk_size=150)
+    # chunks of 100 trials (~0.2-1 s each): long enough to be caught running
+    plan = make_plan("cube_stacking", 1000, seed=6, chunk_size=100)
     ref = tmp_path / "pool"
     run_simulation(plan, ref, PROV, workers=2)
     killed: list[int] = []
@@ -115,7 +117,7 @@ def test_a_worker_killed_mid_chunk_is_retried_and_changes_no_byte(cluster, tmp_p
 
 def test_a_node_removed_mid_run_moves_its_chunks_to_the_others(cluster, tmp_path):
     c, node = cluster
-    plan = make_plan("cube_stacking", 1800, seed=7, chunk_size=150)
+    plan = make_plan("cube_stacking", 1000, seed=7, chunk_size=100)
     ref = tmp_path / "pool"
     run_simulation(plan, ref, PROV, workers=2)
     removed = []
@@ -134,7 +136,7 @@ def test_a_node_removed_mid_run_moves_its_chunks_to_the_others(cluster, tmp_path
     summary = run_simulation(plan, tmp_path / "ray", PROV, executor="ray", workers=2, retries=3)
     t.join(timeout=30)
     assert removed, "the node was not removed during the run"
-    assert summary.chunks_written == 12
+    assert summary.chunks_written == 10
     assert _files(tmp_path / "ray") == _files(ref)
 
 
