@@ -7,7 +7,7 @@ stages:
       cmd: python stages/simulate.py ${item} --out recordings/sim/${item}
       deps:
         - stages/simulate.py
-        - pipeline/simulate.py
+        - pipeline/simulate
         - pipeline/cli/simulate.py
         - pipeline/sim
         - pipeline/recording/writer.py

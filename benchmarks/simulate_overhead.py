@@ -38,7 +38,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import pipeline.simulate as simulate  # noqa: E402
+import pipeline.simulate.chunk as simulate  # noqa: E402 - the worker's simulator lives there
 from benchmarks.simulate import PAPER, plan_for  # noqa: E402
 from pipeline import schema  # noqa: E402
 from pipeline.cli.simulate import provenance  # noqa: E402

@@ -72,7 +72,7 @@ def write_provenance(output: str | Path, stage: str, record: dict[str, Any]) -> 
 # What decides a simulated trial's bytes, relative to the package: the physics and scenes, the
 # task registry's generic modules, the recording writer and the run logic. A task's own folder
 # is added by `simulating_code`; other tasks' folders are not (adding a task changes no run).
-_SIMULATING_CODE = ("sim", "recording", "simulate.py", "schema.py", "trajectory.py", "cluster.py")
+_SIMULATING_CODE = ("sim", "recording", "simulate", "schema.py", "trajectory.py", "cluster.py")
 
 
 def _files(root: Path) -> list[Path]:

@@ -26,7 +26,7 @@ from typing import Any
 from pipeline import schema
 from pipeline.errors import RecordingError, TableError
 
-# Lock file of a folder a simulate run is writing (pipeline/simulate.py holds it with flock).
+# Lock file of a folder a simulate run is writing (pipeline/simulate/folder.py holds it with flock).
 LOCK_FILE = ".whyfail-simulate.lock"
 
 

@@ -45,7 +45,7 @@ def die_with_parent(parent: int) -> None:
 
 def spawn_pool(workers: int):
     """A pool of `workers` spawned processes that end with this one (`die_with_parent`): the
-    pool of every parallel stage but simulate (which has its own, pipeline/simulate.py)."""
+    pool of every parallel stage but simulate (which has its own, pipeline/simulate/pool.py)."""
     import concurrent.futures as cf
     import multiprocessing as mp
 
