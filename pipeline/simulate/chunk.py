@@ -13,8 +13,9 @@ import numpy as np
 from pipeline import schema
 from pipeline.errors import RecordingError
 from pipeline.recording.writer import TrialWriter
+from pipeline.seeding import first_randoms, trial_rngs
 from pipeline.simulate.plan import RunPlan
-from pipeline.tasks import TaskSpec, first_randoms, sampler, trial_rngs
+from pipeline.tasks import TaskSpec, sampler
 
 # Second spawn-key element of the per-trial stream that decides "fraction" keeping; kept
 # apart from trial_rng(seed, k) so the choice never perturbs the physics' randomness.
