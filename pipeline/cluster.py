@@ -215,3 +215,62 @@ def get(ray: Any, ref: Any, what: str, retries: int) -> Any:
         raise task_error(ray, e, what) from None
     except ray.exceptions.RaySystemError as e:
         raise task_error(ray, e, what) from None
+
+
+class Shipped:
+    """A file or folder carried inside a job to a node that may not share this file system:
+    its bytes travel with the pickled job, and `path()` on the node writes them once to a
+    content-addressed folder under the temporary directory (written whole, then renamed) and
+    returns where the file or folder is there."""
+
+    def __init__(self, path: str | os.PathLike):
+        from pathlib import Path
+
+        p = Path(path)
+        if p.is_dir():
+            self.files = {f.relative_to(p).as_posix(): f.read_bytes() for f in sorted(p.rglob("*")) if f.is_file()}
+        else:
+            self.files = {"": p.read_bytes()}
+        self.name = p.name
+
+    def digest(self) -> str:
+        import hashlib
+
+        h = hashlib.sha256(self.name.encode() + b"\0")
+        for rel, data in sorted(self.files.items()):
+            h.update(rel.encode() + b"\0" + data + b"\0")
+        return h.hexdigest()[:20]
+
+    def path(self):
+        """The shipped file or folder on this node (written on first use)."""
+        import tempfile
+        from pathlib import Path
+
+        root = Path(tempfile.gettempdir()) / f"whyfail-shipped-{self.digest()}"
+        target = root / self.name
+        if not root.is_dir():
+            tmp = Path(tempfile.mkdtemp(prefix=".whyfail-shipping-", dir=tempfile.gettempdir()))
+            for rel, data in self.files.items():
+                f = tmp / self.name / rel if rel else tmp / self.name
+                f.parent.mkdir(parents=True, exist_ok=True)
+                f.write_bytes(data)
+            try:
+                os.rename(tmp, root)
+            except OSError:  # another worker of this node wrote it first: the same bytes
+                import shutil
+
+                shutil.rmtree(tmp, ignore_errors=True)
+        return target
+
+
+def local(path_or_shipped: Any):
+    """A path as it is, or a Shipped file or folder materialized on this node."""
+    return path_or_shipped.path() if isinstance(path_or_shipped, Shipped) else path_or_shipped
+
+
+def collect_files(folder: str | os.PathLike) -> dict[str, bytes]:
+    """Every file under `folder` by its relative path (a job's outputs, sent back to the driver)."""
+    from pathlib import Path
+
+    root = Path(folder)
+    return {f.relative_to(root).as_posix(): f.read_bytes() for f in sorted(root.rglob("*")) if f.is_file()}

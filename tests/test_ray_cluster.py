@@ -224,6 +224,31 @@ def test_sim2real_reference_trials_on_the_cluster_give_the_pools_bytes(cluster, 
     for name, extra in (("pool", ["--workers", "1"]), ("ray", ["--executor", "ray"])):
         out = tmp_path / name
         assert main(["sim2real", str(root / "model"), str(root / "data" / schema.TRIALS_FILE), "--out", str(out),
-                     "--params", str(params), *extra]) == 0
-        got[name] = {p.name: p.read_bytes() for p in sorted(out.iterdir())}
+                     "--plots", str(out / "plots"), "--params", str(params), *extra]) == 0
+        got[name] = {p.relative_to(out).as_posix(): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+    # the figures drawn on the nodes came back to the driver's folder, the same bytes
     assert got["ray"] == got["pool"] and "sim2real.json" in got["ray"]
+    assert any(name.startswith("plots/") and name.endswith(".png") for name in got["ray"])
+
+
+def test_a_shipped_folder_arrives_whole_where_the_original_is_gone(tmp_path):
+    import pickle
+
+    from pipeline.cluster import Shipped, local
+
+    src = tmp_path / "model"
+    (src / "sub").mkdir(parents=True)
+    (src / "network.bif").write_bytes(b"net")
+    (src / "sub" / "x.json").write_bytes(b"{}")
+    sent = pickle.dumps(Shipped(src))
+    for f in sorted(src.rglob("*"), reverse=True):
+        f.unlink() if f.is_file() else f.rmdir()
+    got = local(pickle.loads(sent))
+    assert got.name == "model" and got != src
+    assert {p.relative_to(got).as_posix(): p.read_bytes() for p in got.rglob("*") if p.is_file()} == {
+        "network.bif": b"net", "sub/x.json": b"{}"}
+    assert local(pickle.loads(sent)) == got  # written once, found again
+    assert local(src) == src  # a plain path is left as it is
+    one = tmp_path / "t.parquet"
+    one.write_bytes(b"PAR1")
+    assert local(pickle.loads(pickle.dumps(Shipped(one)))).read_bytes() == b"PAR1"

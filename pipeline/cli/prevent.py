@@ -124,8 +124,9 @@ def run(args: argparse.Namespace, params: Params) -> int:
         if workers <= 1 and args.executor == "process":
             done = [_part(p, adv_params, params.seed, advance) for p in parts]
         else:
-            done = map_in_order(_part, [(p, adv_params, params.seed) for p in parts], workers,
-                                lambda i: advance(parts[i][5] - parts[i][4]), executor=args.executor)
+            ship = _shipper(args.executor)
+            done = map_in_order(_part, [((*p[:1], ship(p[1]), *p[2:]), adv_params, params.seed) for p in parts],
+                                workers, lambda i: advance(parts[i][5] - parts[i][4]), executor=args.executor)
     episodes: list[list] = [[] for _ in jobs]
     for (i, *_), eps in zip(parts, done):
         episodes[i].extend(eps)
@@ -148,15 +149,28 @@ def run(args: argparse.Namespace, params: Params) -> int:
     return 0
 
 
-def _part(part: tuple[int, str, str, str, int, int], adv_params, seed: int, progress=None) -> list:
-    """Episodes lo..hi-1 of one (model folder, task, profile) job (runs in a worker);
-    `progress(1)` as each episode is done."""
+def _shipper(executor: str):
+    """How a job carries a model folder: its path (this machine's workers), or its bytes
+    (Ray: a node need not share this file system), one copy per folder."""
+    if executor != "ray":
+        return lambda path: path
+    from functools import cache
+
+    from pipeline.cluster import Shipped
+
+    return cache(Shipped)
+
+
+def _part(part: tuple, adv_params, seed: int, progress=None) -> list:
+    """Episodes lo..hi-1 of one (model folder, task, profile) job (runs in a worker; the
+    folder a path or a pipeline.cluster.Shipped); `progress(1)` as each episode is done."""
     from pipeline.cli.predict import make_advisor
+    from pipeline.cluster import local
     from pipeline.prevent import run_episodes
     from pipeline.sim import resolve_profile
 
     _, model, task, profile, lo, hi = part
-    advisor = make_advisor(model, adv_params)
+    advisor = make_advisor(local(model), adv_params)
     return run_episodes(advisor.spec_, advisor, resolve_profile(profile, task), range(lo, hi), seed, progress)
 
 

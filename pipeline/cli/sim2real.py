@@ -183,7 +183,17 @@ def run(args: argparse.Namespace, params: Params) -> int:
 
     # The bar counts tasks as each one's result arrives; `done` keeps the inputs' order.
     with progress(len(jobs), "sim2real", "task") as advance:
-        done = map_in_order(_task, jobs, workers, lambda i: advance(1), executor=args.executor)
+        if args.executor == "ray":  # a node need not share this file system: inputs and figures travel as bytes
+            from pipeline.cluster import Shipped
+
+            shipped = [(Shipped(m), Shipped(t), p, a, plots is not None) for m, t, p, a, plots in jobs]
+            done = map_in_order(_task_shipped, shipped, workers, lambda i: advance(1), executor="ray")
+            for d in done:
+                for name, data in d.pop("figures").items():
+                    with atomic_path(args.plots / name) as tmp:
+                        tmp.write_bytes(data)
+        else:
+            done = map_in_order(_task, jobs, workers, lambda i: advance(1))
     args.out.mkdir(parents=True, exist_ok=True)
     for d in done:
         for line in d["lines"]:
@@ -200,6 +210,19 @@ def run(args: argparse.Namespace, params: Params) -> int:
     write_text(args.out / METRICS_FILE, json.dumps(metrics, indent=2, sort_keys=False) + "\n")
     print(f"wrote {args.out / METRICS_FILE}")
     return 0
+
+
+def _task_shipped(model, trials, params: Params, adapt_params, plots: bool) -> dict:
+    """`_task` on a Ray node: the model folder and the trials table are pipeline.cluster.Shipped,
+    and the figures come back as bytes (`figures`: file name -> PNG) for the driver to write."""
+    import tempfile
+
+    from pipeline.cluster import collect_files
+
+    with tempfile.TemporaryDirectory(prefix="whyfail-sim2real-") as d:
+        out = _task(model.path(), trials.path(), params, adapt_params, Path(d) if plots else None)
+        out["figures"] = collect_files(d)
+    return out
 
 
 def _task(model_dir: Path, trials_path: Path, params: Params, adapt_params, plots: Path | None) -> dict:
