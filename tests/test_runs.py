@@ -272,3 +272,33 @@ def test_tabulate_errors_write_nothing(six, tmp_path):
         out.mkdir()
         tabulate(find_recordings([folder]), sink, task="cube_stacking")
     assert list(out.iterdir()) == []
+
+
+RELEASE_BEFORE = "7bde440"  # the last release whose chunks carried no code identity
+
+
+def test_chunks_of_the_release_before_are_refused_on_resume(tmp_path):
+    """The previous release's own code simulates half a run; this release refuses to resume it."""
+    import subprocess
+    import sys
+
+    repo = Path(__file__).resolve().parents[1]
+    old = tmp_path / "old"
+    old.mkdir()
+    archive = subprocess.run(["git", "-C", str(repo), "archive", RELEASE_BEFORE, "pipeline"], capture_output=True)
+    if archive.returncode != 0:
+        pytest.skip(f"commit {RELEASE_BEFORE} is not in this clone's history")
+    subprocess.run(["tar", "-x", "-C", str(old)], input=archive.stdout, check=True)
+    out = tmp_path / "rec"
+    code = ("import sys; from pipeline.cli import main; "
+            "sys.exit(main(['simulate', 'cube_stacking', '--trials', '4', '--chunk-size', '2', '--workers', '1', "
+            f"'--out', {str(out)!r}]))")
+    subprocess.run([sys.executable, "-c", code], cwd=old, env={"PYTHONPATH": str(old), "PATH": "/usr/bin:/bin",
+                                                             "CI": "true"}, check=True, capture_output=True)
+    assert _chunks(out) == [schema.chunk_name(0), schema.chunk_name(1)]
+    with pytest.raises(RecordingError, match=r"refusing to mix them.*code: None in the file"):
+        run_simulation(make_plan("cube_stacking", 8, seed=0, chunk_size=2), out, PROV, workers=1)
+    # and tabulate names the old run's chunks as a run of their own only with the new one beside them
+    new = tmp_path / "new"
+    run_simulation(make_plan("cube_stacking", 4, seed=0, chunk_size=2), new, PROV, workers=1)
+    assert _tabulate(tmp_path / "data", out, new) == 2
