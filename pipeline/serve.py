@@ -7,26 +7,79 @@ Routes (all answers are JSON objects):
                   physical_range}]}]}
   POST /advise   body {"model": NAME (optional when one model is served), "plan": {var: value},
                   "history": {var: value} (optional)} -> the Advice (pipeline.advise.Advice)
-Errors: {"error": message}; 400 bad JSON, unknown variables, values outside the physical
-range (the message `whyfail predict` prints), 404 unknown route or model, 405 wrong method,
-411 no Content-Length, 413 body above the limit, 503 a model that failed to load, 500 an
-unexpected error in one request (logged; the server keeps serving).
+Errors: {"error": message}; 400 bad JSON (a number literal above MAX_NUMBER_CHARS characters
+or arrays/objects nested deeper than MAX_DEPTH included), unknown variables, values outside
+the physical range (the message `whyfail predict` prints), 404 unknown route or model, 405
+wrong method, 503 a model that failed to load, 500 an unexpected error in one request
+(logged; the server keeps serving). The HTTP layer (pipeline/serve_http.py) adds its own:
+400 malformed HTTP, 401 no or wrong token, 403 Host or Origin not allowed, 408 timeouts,
+411 no Content-Length, 413 body above the limit, 501 unknown method, 503 over the connection
+cap or shutting down. `AccessPolicy` (Host allow-list, Origin, token) is plain logic too.
 """
 
 from __future__ import annotations
 
+import hmac
 import json
 import logging
+import re
 import threading
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
 
-from pipeline.errors import WhyfailError
+from pipeline.errors import ParamsError, WhyfailError
 
 log = logging.getLogger("whyfail.serve")
 
 # Largest request body accepted (bytes); a plan is a few hundred bytes.
 MAX_BODY_BYTES = 65536
+# Longest JSON number literal accepted (characters): a float64 needs at most 17 significant
+# digits and an exponent; int() of a longer literal is quadratic and stops at 4300 digits.
+MAX_NUMBER_CHARS = 64
+# Deepest nesting of arrays and objects in a request body; a request uses 2 ({"plan": {...}}),
+# and json.loads recurses in C (a RecursionError at about a thousand).
+MAX_DEPTH = 16
+
+_STRING = re.compile(rb'"(?:[^"\\]|\\.)*"')
+_BRACKET = re.compile(rb"[\[\]{}]")
+
+
+class BodyRefused(Exception):
+    """A request body outside the limits (number size, nesting depth); the message says which."""
+
+
+def nesting_depth(body: bytes) -> int:
+    """The deepest nesting of JSON arrays and objects in `body`, brackets inside strings not
+    counted (an upper bound for malformed JSON, which json.loads refuses anyway)."""
+    depth = deepest = 0
+    for m in _BRACKET.finditer(_STRING.sub(b'""', body)):
+        if m.group() in (b"[", b"{"):
+            depth += 1
+            deepest = max(deepest, depth)
+        else:
+            depth -= 1
+    return deepest
+
+
+def parse_json_body(body: bytes, max_depth: int = MAX_DEPTH, max_number: int = MAX_NUMBER_CHARS) -> Any:
+    """json.loads of a request body within the limits: raises BodyRefused for a number literal
+    longer than `max_number` characters or nesting deeper than `max_depth`, ValueError
+    (UnicodeDecodeError, JSONDecodeError) for a body that is not UTF-8 JSON."""
+    # Counting brackets is C-fast; only a body with many of them is scanned properly.
+    if body.count(b"[") + body.count(b"{") > max_depth:
+        depth = nesting_depth(body)
+        if depth > max_depth:
+            raise BodyRefused(f"request body nests arrays/objects {depth} deep; at most {max_depth}")
+
+    def number(kind: type) -> Callable[[str], Any]:
+        def parse(text: str) -> Any:
+            if len(text) > max_number:
+                raise BodyRefused(f"number literal of {len(text)} characters ({text[:12]}...); at most {max_number}")
+            return kind(text)
+
+        return parse
+
+    return json.loads(body.decode("utf-8"), parse_int=number(int), parse_float=number(float))
 
 
 @dataclass
@@ -79,9 +132,12 @@ def load_models(places: list[str], make: Callable[[str], Any]) -> list[ServedMod
 class AdviceService:
     """Routes requests to the served models; `handle` never raises."""
 
-    def __init__(self, models: list[ServedModel], max_body: int = MAX_BODY_BYTES):
+    def __init__(self, models: list[ServedModel], max_body: int = MAX_BODY_BYTES, max_depth: int = MAX_DEPTH,
+                 max_number: int = MAX_NUMBER_CHARS):
         self.models = {m.name: m for m in models}
         self.max_body = max_body
+        self.max_depth = max_depth
+        self.max_number = max_number
 
     def handle(self, method: str, path: str, body: bytes | None) -> tuple[int, dict[str, Any]]:
         """(HTTP status, JSON object) of one request."""
@@ -107,7 +163,9 @@ class AdviceService:
 
     def advise(self, body: bytes) -> tuple[int, dict[str, Any]]:
         try:
-            req = json.loads(body.decode("utf-8"))
+            req = parse_json_body(body, self.max_depth, self.max_number)
+        except BodyRefused as e:
+            return 400, {"error": str(e)}
         except (UnicodeDecodeError, json.JSONDecodeError) as e:
             return 400, {"error": f"request body is not valid JSON: {e}"}
         if not isinstance(req, dict):
@@ -135,3 +193,77 @@ class AdviceService:
         except WhyfailError as e:
             return 400, {"error": str(e)}
         return 200, {"model": name, **advice.to_json()}
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Timeouts (seconds) and caps of the HTTP layer."""
+
+    # Connections open at once; one more closes the longest-idle one (or gets a 503).
+    max_connections: int = 256
+    # Wait for the first byte of a request (after connecting or after the previous answer).
+    idle_timeout: float = 15.0
+    # From the first byte of a request to the end of its head (request line and headers): 408.
+    header_timeout: float = 5.0
+    # From the end of the head to the end of the body: 408.
+    body_timeout: float = 5.0
+    # Answers in flight at SIGTERM get this long before their tasks are cancelled.
+    shutdown_timeout: float = 0.5
+    # Largest request head (bytes): above, 431.
+    max_head: int = 8192
+
+    def __post_init__(self) -> None:
+        if self.max_connections < 1:
+            raise ParamsError(f"--max-connections {self.max_connections}: must be at least 1")
+        for name in ("idle_timeout", "header_timeout", "body_timeout"):
+            if not getattr(self, name) > 0:
+                raise ParamsError(f"--{name.replace('_', '-')} {getattr(self, name)}: must be a positive number of seconds")
+
+
+
+# Host names that always reach a loopback server (the Host header's name, without the port).
+LOOPBACK_HOSTS = ("localhost", "127.0.0.1", "[::1]")
+
+
+def host_name(host: str) -> str:
+    """The name part of a Host header value, lowercased: `127.0.0.1:8765` -> `127.0.0.1`,
+    `[::1]:8765` -> `[::1]`, `Localhost` -> `localhost`."""
+    host = host.strip().lower()
+    if host.startswith("["):
+        return host.split("]", 1)[0] + "]"
+    return host.rsplit(":", 1)[0] if host.count(":") == 1 else host
+
+
+@dataclass(frozen=True)
+class AccessPolicy:
+    """Who may use the server, checked before any route: the Host header must name one of
+    `hosts` (DNS rebinding: a page under another name that resolves here is refused), a
+    request carrying an Origin must come from one of `origins` (no other web page can use the
+    server; those origins get CORS headers), and with a `token` every request must carry
+    `Authorization: Bearer <token>`."""
+
+    hosts: frozenset[str] = frozenset(LOOPBACK_HOSTS)
+    origins: frozenset[str] = frozenset()
+    token: str | None = None
+
+    def refuse(self, method: str, host: str | None, origin: str | None, authorization: str | None) -> tuple[int, dict[str, Any]] | None:
+        """(status, JSON object) refusing the request, or None when it may go on. A CORS
+        preflight (OPTIONS from an allowed origin) is not refused here (the caller answers it)
+        and needs no token (browsers send none)."""
+        if host is None:
+            return 400, {"error": "no Host header"}
+        if host_name(host) not in self.hosts:
+            return 403, {"error": f"Host {host!r} not allowed; this server answers to {', '.join(sorted(self.hosts))}"
+                                  " (--allow-host NAME adds one)"}
+        if origin is not None and origin.lower() not in self.origins:
+            return 403, {"error": f"Origin {origin!r} not allowed (requests from web pages are refused unless "
+                                  "--allow-origin names their origin)"}
+        if method == "OPTIONS" and origin is not None:
+            return None
+        if self.token is not None:
+            given = authorization or ""
+            scheme, _, value = given.partition(" ")
+            if scheme.lower() != "bearer" or not hmac.compare_digest(value.strip().encode(), self.token.encode()):
+                what = "no Authorization header" if not given else "wrong token"
+                return 401, {"error": f"{what}: send Authorization: Bearer <token>"}
+        return None
