@@ -58,6 +58,42 @@ def _raw_response(status: int, obj: dict[str, Any]) -> bytes:
     return head.encode() + body
 
 
+class _CoalescingTransport:
+    """An asyncio transport whose writes made in one turn of the event loop go out in one
+    send: uvicorn writes an answer's head and its body separately, two sends that wake the
+    client twice (each wake-up can hand the core to the client in the middle of the
+    server's work; on 2 shared cores that doubled the tail latency). Everything else is
+    the transport's own."""
+
+    __slots__ = ("_transport", "_loop", "_pending")
+
+    def __init__(self, transport: asyncio.Transport, loop: asyncio.AbstractEventLoop):
+        self._transport = transport
+        self._loop = loop
+        self._pending: list[bytes] = []
+
+    def write(self, data: bytes) -> None:
+        if not data:
+            return
+        if not self._pending:
+            self._loop.call_soon(self._flush)
+        self._pending.append(bytes(data))
+
+    def _flush(self) -> None:
+        if self._pending:
+            data = b"".join(self._pending)
+            self._pending = []
+            if not self._transport.is_closing():
+                self._transport.write(data)
+
+    def close(self) -> None:
+        self._flush()
+        self._transport.close()
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._transport, name)
+
+
 class AdvisorProtocol(H11Protocol):
     """uvicorn's h11 protocol with the idle and header timeouts, the connection cap and JSON
     errors (the module docstring). `limits` is set on a subclass by `serve`."""
@@ -65,7 +101,7 @@ class AdvisorProtocol(H11Protocol):
     limits: Limits = Limits()
 
     def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
-        super().connection_made(transport)
+        super().connection_made(_CoalescingTransport(transport, self.loop))  # type: ignore[arg-type]
         self._head_timer: asyncio.TimerHandle | None = None
         self._refused = False
         self._idle_since = 0.0
