@@ -170,11 +170,18 @@ def _answers(port: int) -> list[bytes]:
     return out
 
 
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds of process `pid` so far (/proc; Linux)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def run_load(kind: str, model: str, clients: int, requests: int, tmp: Path) -> dict:
     """Latency figures of one server under `clients` x `requests`."""
     proc, port = _start(kind, model, tmp)
     try:
         answers = _answers(port)  # also warms the advisor's caches
+        cpu0 = _cpu_s(proc.pid)
         ctx = multiprocessing.get_context("spawn")
         pipes, procs = [], []
         start = time.time() + 1.5
@@ -193,6 +200,7 @@ def run_load(kind: str, model: str, clients: int, requests: int, tmp: Path) -> d
             bad += b
             p.join(10)
         wall = time.time() - start
+        cpu = _cpu_s(proc.pid) - cpu0
     finally:
         proc.send_signal(signal.SIGTERM)
         try:
@@ -203,7 +211,8 @@ def run_load(kind: str, model: str, clients: int, requests: int, tmp: Path) -> d
     lat.sort()
     q = lambda f: lat[min(len(lat) - 1, int(f * len(lat)))] * 1e3  # noqa: E731
     return {"p50_ms": round(q(0.50), 2), "p99_ms": round(q(0.99), 2), "max_ms": round(lat[-1] * 1e3, 2),
-            "requests": len(lat), "non_200": bad, "throughput_rps": round(len(lat) / wall, 1), "answers": answers}
+            "requests": len(lat), "non_200": bad,
+            "server_cpu_ms_per_request": round(cpu / len(lat) * 1e3, 3), "throughput_rps": round(len(lat) / wall, 1), "answers": answers}
 
 
 def _model(tmp: Path) -> str:
@@ -236,7 +245,8 @@ def main() -> None:
                 res = run_load(kind, model, args.clients, args.requests, tmp)
                 runs[kind].append(res)
                 print(f"round {r + 1} {kind:3}: p50 {res['p50_ms']:6.2f} ms  p99 {res['p99_ms']:6.2f} ms  max {res['max_ms']:7.2f} ms"
-                      f"  {res['throughput_rps']:7.1f} req/s  non-200 {res['non_200']}", flush=True)
+                      f"  {res['throughput_rps']:7.1f} req/s  server CPU {res['server_cpu_ms_per_request']:.3f} ms/req"
+                      f"  non-200 {res['non_200']}", flush=True)
     same = all(o["answers"] == n["answers"] for o, n in zip(runs["old"], runs["new"]))
     best = {k: min(v, key=lambda x: x["p99_ms"]) for k, v in runs.items()}
     ratio_p99 = best["old"]["p99_ms"] / best["new"]["p99_ms"]

@@ -339,7 +339,6 @@ def serve(service: AdviceService, policy: AccessPolicy, limits: Limits, sock: so
         access_log=access_log, server_header=False, proxy_headers=False, timeout_keep_alive=limits.idle_timeout,
         timeout_graceful_shutdown=limits.shutdown_timeout, h11_max_incomplete_event_size=limits.max_head,
     )
-    for name in ("uvicorn.error", "uvicorn"):
-        if not access_log:
-            logging.getLogger(name).setLevel(logging.WARNING)
+    if not access_log:  # uvicorn's warnings repeat this module's (a malformed request is logged here with its reason)
+        logging.getLogger("uvicorn.error").setLevel(logging.ERROR)
     AdvisorServer(config, app, on_started).run(sockets=[sock])
