@@ -184,6 +184,36 @@ def test_access_policy_host_origin_token():
     assert AccessPolicy().refuse("POST", "127.0.0.1", None, None) is None  # no token configured
 
 
+def test_command_line_policy(monkeypatch):
+    import argparse
+
+    from pipeline.cli.serve import is_loopback, policy_of
+    from pipeline.errors import ParamsError
+
+    monkeypatch.delenv("WHYFAIL_SERVE_TOKEN", raising=False)
+    assert [is_loopback(b) for b in ("127.0.0.1", "127.0.0.2", "::1", "[::1]", "localhost", "0.0.0.0", "::", "192.168.1.5")] == \
+        [True, True, True, True, True, False, False, False]
+
+    def ns(bind="127.0.0.1", token=None, hosts=(), origins=()):
+        return argparse.Namespace(bind=bind, token=token, allow_host=list(hosts), allow_origin=list(origins))
+
+    p = policy_of(ns(hosts=["Robot-PC.local", "fe80::1"], origins=["http://LOCALHOST:3000/"]))
+    assert p.hosts == {"localhost", "127.0.0.1", "[::1]", "robot-pc.local", "[fe80::1]"} and p.token is None
+    assert p.origins == {"http://localhost:3000"}
+    for bad in ("http://localhost:3000/page", "*", "ftp://localhost", "localhost:3000"):
+        with pytest.raises(ParamsError, match="--allow-origin"):
+            policy_of(ns(origins=[bad]))
+    with pytest.raises(ParamsError, match="WHYFAIL_SERVE_TOKEN"):
+        policy_of(ns(bind="192.168.1.5"))
+    p = policy_of(ns(bind="192.168.1.5", token="x" * 16))
+    assert "192.168.1.5" in p.hosts and p.token == "x" * 16
+    assert "0.0.0.0" not in policy_of(ns(bind="0.0.0.0", token="x" * 16)).hosts
+    monkeypatch.setenv("WHYFAIL_SERVE_TOKEN", "y" * 16)
+    assert policy_of(ns(bind="0.0.0.0")).token == "y" * 16
+    with pytest.raises(ParamsError, match="at least 16"):
+        policy_of(ns(token="x" * 15))
+
+
 # --- the real server ----------------------------------------------------------------------------
 
 def test_sigterm_stops_with_idle_and_half_sent_clients(serve):

@@ -128,7 +128,7 @@ def policy_of(args: argparse.Namespace):
     for name in args.allow_host:
         if not name or "/" in name or name != name.strip():
             raise ParamsError(f"--allow-host {name!r}: give a host name or address (no scheme, no path)")
-        hosts.add(host_name(name))
+        hosts.add(host_name(f"[{name}]" if name.count(":") > 1 and not name.startswith("[") else name))
     return AccessPolicy(hosts=frozenset(hosts), origins=frozenset(_origin(u) for u in args.allow_origin), token=token)
 
 
