@@ -236,6 +236,7 @@ def main() -> None:
     ap.add_argument("--requests", type=int, default=2000, help="requests per client")
     ap.add_argument("--rounds", type=int, default=1, help="rounds of (old, new)")
     args = ap.parse_args()
+    load_before = os.getloadavg()
     with tempfile.TemporaryDirectory(prefix="whyfail-serve-load-") as d:
         tmp = Path(d)
         model = args.model or _model(tmp)
@@ -247,16 +248,20 @@ def main() -> None:
                 print(f"round {r + 1} {kind:3}: p50 {res['p50_ms']:6.2f} ms  p99 {res['p99_ms']:6.2f} ms  max {res['max_ms']:7.2f} ms"
                       f"  {res['throughput_rps']:7.1f} req/s  server CPU {res['server_cpu_ms_per_request']:.3f} ms/req"
                       f"  non-200 {res['non_200']}", flush=True)
+    load_after = os.getloadavg()
     same = all(o["answers"] == n["answers"] for o, n in zip(runs["old"], runs["new"]))
     best = {k: min(v, key=lambda x: x["p99_ms"]) for k, v in runs.items()}
     ratio_p99 = best["old"]["p99_ms"] / best["new"]["p99_ms"]
     ratio_p50 = best["old"]["p50_ms"] / best["new"]["p50_ms"]
     print(f"best p99: old {best['old']['p99_ms']:.2f} ms, new {best['new']['p99_ms']:.2f} ms (old/new {ratio_p99:.2f}); "
           f"p50 old/new {ratio_p50:.2f}; same answers: {same}; goal p99 <= {GOAL_P99_MS:g} ms: "
-          f"{'met' if best['new']['p99_ms'] <= GOAL_P99_MS else 'not met'}")
+          f"{'met' if best['new']['p99_ms'] <= GOAL_P99_MS else 'not met'}; 1-min load average {load_before[0]:.1f} before, "
+          f"{load_after[0]:.1f} after (other work on the machine weighs on both servers, on the single event-loop "
+          "thread more)")
     figures = {k: [{f: x[f] for f in x if f != "answers"} for x in v] for k, v in runs.items()}
     print(json.dumps({"benchmark": "serve_load", "clients": args.clients, "requests_per_client": args.requests,
-                      "cpus": os.cpu_count(), "figures": figures, "best_p99_ms": {k: v["p99_ms"] for k, v in best.items()},
+                      "cpus": os.cpu_count(), "load_average_before": round(load_before[0], 2),
+                      "load_average_after": round(load_after[0], 2), "figures": figures, "best_p99_ms": {k: v["p99_ms"] for k, v in best.items()},
                       "p99_ratio_old_to_new": round(ratio_p99, 2), "p50_ratio_old_to_new": round(ratio_p50, 2),
                       "same_answers": same, "goal_p99_ms": GOAL_P99_MS,
                       "goal_met": best["new"]["p99_ms"] <= GOAL_P99_MS}))
