@@ -228,8 +228,17 @@ def test_sigterm_stops_with_idle_and_half_sent_clients(serve):
     half_body = connect(srv.port)
     half_body.sendall(post(json.dumps({"plan": PLAN}).encode())[:-5])
     time.sleep(0.5)  # the server has read what was sent
+    # Requests whole in the server's socket when the signal comes: answered, then closed.
+    plans = [{**PLAN, "xOff": 0.01 * k} for k in range(4)]
+    in_flight = [connect(srv.port) for _ in plans]
+    for s, plan in zip(in_flight, plans):
+        s.sendall(post(json.dumps({"plan": plan}).encode()))
     t = time.monotonic()
     srv.proc.send_signal(signal.SIGTERM)
+    for s, plan in zip(in_flight, plans):
+        status, _, body = read_answer(s)
+        assert status == 200 and json.loads(body)["plan"] == plan, body
+        assert closed_by_server(s)
     status, _, body = read_answer(half_body)
     assert status == 503 and "shutting down" in json.loads(body)["error"]
     for s in (keep_alive, fresh, half_head):
@@ -237,7 +246,7 @@ def test_sigterm_stops_with_idle_and_half_sent_clients(serve):
     out, _ = srv.proc.communicate(timeout=HANG_S)
     took = time.monotonic() - t
     assert srv.proc.returncode == 0 and "stopped" in out, srv.stderr()
-    print(f"stopped {took:.2f} s after SIGTERM with 4 clients connected")
+    print(f"stopped {took:.2f} s after SIGTERM with 8 clients connected (4 answered in flight)")
     with pytest.raises(OSError):
         connect(srv.port)
 
