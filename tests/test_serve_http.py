@@ -275,18 +275,23 @@ def test_short_body_and_slow_head_get_408(serve):
         status, _, body = read_answer(s)
         assert status == 408 and "request head" in json.loads(body)["error"]
     # A head sent a byte at a time gets no more time than one sent at once (the timer is not
-    # restarted by each byte).
+    # restarted by each byte): the 408 comes while the trickle (8 s) is still going.
+    import select
+
+    head = b"GET /health HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Slow: " + b"a" * 40
     with connect(srv.port) as s:
-        t = time.monotonic()
-        status = None
-        for b in b"GET /health HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Slow: " + b"a" * 40:
+        sent = 0
+        for b in head:
+            if select.select([s], [], [], 0)[0]:
+                break  # the server answered
             try:
                 s.sendall(bytes([b]))
             except OSError:
                 break
+            sent += 1
             time.sleep(0.1)
-        status = read_answer(s)[0]
-        assert status == 408 and time.monotonic() - t < 5.0
+        assert sent < len(head)
+        assert read_answer(s)[0] == 408
     # The server answers normally afterwards.
     assert ask(srv.port, get("/health", extra="Connection: close\r\n"))[0] == 200
 
