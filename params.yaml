@@ -119,7 +119,7 @@ sim2real:
   point_variables:
     cube_stacking: [xOff, yOff, dropOff]
     sphere_dropping: [contType, contSize, contHeight, xOff, yOff]
-    cube_tower: [xOff_1, xOff_2]
+    cube_tower: [xOff_1, xOff_2, xOff_3]
   # Heatmap axes per task, and the variables with one CPT panel per interval (Fig. 6 and 9).
   axes: {cube_stacking: [xOff, yOff], sphere_dropping: [xOff, yOff], cube_tower: [xOff_1, xOff_2]}
   cpt_panels:

@@ -466,6 +466,12 @@ def sim_vs_real_figure(rows: Sequence[Comparison], x_label: str, y_label: str, t
                               va="top" if top else "baseline",
                               bbox=dict(boxstyle="round,pad=0.1", fc="white", ec="none", alpha=0.7))
             _draw_real(ax_r, m, norm)
+        else:  # no real point on these axes in this panel: say so (no limits from no data)
+            ax_r.text(0.5, 0.5, "no real point on these axes", transform=ax_r.transAxes, ha="center",
+                      va="center", fontsize=7)
+            hm = row.model
+            ax_r.set_xlim(hm.x_edges[0], hm.x_edges[-1])
+            ax_r.set_ylim(hm.y_edges[0], hm.y_edges[-1])
         ax_m.set_aspect("equal")
         ax_r.set_aspect("equal")
         wrapped = textwrap.fill(row.title, 48)
@@ -544,6 +550,7 @@ def write_task_figures(model, result, out_dir: str | Path, axes: Sequence[str], 
                             cols=cols, rect=rect))
     if all(v in result.point_vars for v in axes):
         (fx, _), (fy, _) = (sim2real.display_factor(model, v) for v in axes)
+        views: dict = {}
         for robot in sorted(pts["robot"].unique()):
             mine = pts[pts["robot"] == robot]
             rows = []
@@ -551,12 +558,24 @@ def write_task_figures(model, result, out_dir: str | Path, axes: Sequence[str], 
                 first = panel.iloc[0]
                 evidence = {v: first[f"{v}_interval"] for v in result.point_vars
                             if v not in axes and first[f"{v}_interval"] is not None}
-                grid = sim2real.cpt_grid(model, axes[0], axes[1], evidence)
-                title = sim2real.panel_title(model, panel, result.point_vars, axes)
-                real = Measured(panel[axes[0]].to_numpy(float) * fx, panel[axes[1]].to_numpy(float) * fy,
-                                panel["successes"].to_numpy(), panel["trials"].to_numpy(),
-                                (panel["outside"] != "").to_numpy())
-                rows.append(Comparison(title, _heatmap(model, title, grid, axes), real, panel["p_model"].to_numpy()))
+                rated, title = model, sim2real.panel_title(model, panel, result.point_vars, axes)
+                if "action" in panel:  # a sequence task: the action's own outcome, earlier ones standing
+                    from pipeline.explain.actions import action_model
+                    from pipeline.sim2real_actions import earlier_successes
+
+                    a = int(first["action"])
+                    rated = action_model(model, a, views)
+                    evidence.update(earlier_successes(model.spec, model, a))
+                    title = f"action {a} ({rated.outcome}), {title}"
+                grid = sim2real.cpt_grid(rated, axes[0], axes[1], evidence)
+                # A point without a value on an axis (an action not attempted) has no place
+                # in the panel: it is left out (and a panel left without points says so).
+                on = (panel[axes[0]].notna() & panel[axes[1]].notna()).to_numpy()
+                drawn = panel[on]
+                real = Measured(drawn[axes[0]].to_numpy(float) * fx, drawn[axes[1]].to_numpy(float) * fy,
+                                drawn["successes"].to_numpy(), drawn["trials"].to_numpy(),
+                                (drawn["outside"] != "").to_numpy())
+                rows.append(Comparison(title, _heatmap(model, title, grid, axes), real, drawn["p_model"].to_numpy()))
             acc = result.summary["accuracy"][robot]
             head = (f"{task}, {robot}: model vs real, sim2real accuracy {acc['value']:.2f} "
                     f"[{acc['ci_low']:.2f}, {acc['ci_high']:.2f}]")

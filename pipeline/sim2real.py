@@ -30,6 +30,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline.errors import QueryError, TableError
+from pipeline.sim2real_actions import ACTION, SUCCESS
 from pipeline.tasks import TaskSpec
 
 log = logging.getLogger(__name__)
@@ -268,7 +269,9 @@ def evaluation_points(
         return pd.DataFrame(columns=[*POINT_COLUMNS[:3], *point_vars, *POINT_COLUMNS[3:]])
     robots = real["robot"].astype(object).where(real["robot"].notna(), "unknown").astype(str)
     keys = point_keys(real, point_vars)
-    ok = success_of(real[spec.outcome.name], spec)
+    # Scored rows of a sequence task (pipeline/sim2real_actions.py) carry the success of
+    # the action they score; else the task's outcome.
+    ok = real[SUCCESS].to_numpy(bool) if SUCCESS in real else success_of(real[spec.outcome.name], spec)
     ids = point_ids(keys)
     counts: dict[tuple[str, tuple], list[int]] = {}
     for robot, key, s in zip(robots, keys, ok):
@@ -279,6 +282,8 @@ def evaluation_points(
     for (robot, key), (n, k) in sorted(counts.items(), key=lambda it: (it[0][0], ids[it[0][1]])):
         row = {"task": spec.name, "robot": robot, "point": ids[key]}
         row.update(dict(zip(point_vars, key)))
+        if ACTION in real:
+            row[ACTION] = _action_of_key(spec, point_vars, key)
         row.update({"trials": n, "successes": k, "p_real": k / n})
         rows.append(row)
     out = pd.DataFrame(rows)
@@ -287,13 +292,20 @@ def evaluation_points(
     return out
 
 
+def _action_of_key(spec: TaskSpec, point_vars: Sequence[str], key: tuple) -> int:
+    """The action a scored point is about: the latest action among its given values."""
+    acts = [spec.variable(v).action or 0 for v, x in zip(point_vars, key) if x is not None]
+    return max(acts) if acts else 0
+
+
 def _point_values(row: pd.Series, point_vars: Sequence[str]) -> dict[str, Any]:
     return {v: row[v] for v in point_vars if _key_value(row[v]) is not None}
 
 
-def predict_points(model, points: pd.DataFrame, point_vars: Sequence[str]) -> pd.DataFrame:
+def predict_points(model, points: pd.DataFrame, point_vars: Sequence[str], rate=None) -> pd.DataFrame:
     """Add the model's view of each point: `<var>_interval` (state), p_model, `outside` and
     `query` ("evidence", or "do" when the point's states have probability 0, see p_model_at).
+    `rate(point_row, states) -> (p, how)` replaces p_model_at (a sequence task's action).
 
     `outside` lists (';'-joined) the variables whose value lies outside the model's trained
     range: such a point is still computed, in the end interval, and flagged.
@@ -304,10 +316,10 @@ def predict_points(model, points: pd.DataFrame, point_vars: Sequence[str]) -> pd
     cache: dict[tuple, tuple[dict, list, float, str]] = {}
     for _, row in points.iterrows():
         values = _point_values(row, point_vars)
-        key = tuple(sorted((k, _key_value(v)) for k, v in values.items()))
+        key = tuple(sorted((k, _key_value(v)) for k, v in values.items())) + ((row.get(ACTION),) if rate else ())
         if key not in cache:
             states, out_vars = model.to_states(values)
-            cache[key] = (states, list(out_vars), *p_model_at(model, states))
+            cache[key] = (states, list(out_vars), *(rate(row, states) if rate else p_model_at(model, states)))
         states, out_vars, p, how = cache[key]
         query.append(how)
         beyond.append(", ".join(_beyond(model, v, values[v]) for v in out_vars))
@@ -426,7 +438,7 @@ def summarize(
 
 def unique_points(points: pd.DataFrame, point_vars: Iterable[str]) -> pd.DataFrame:
     """One row per point id with its values, intervals, p_model and outside flag."""
-    keep = ["point", *point_vars, *[f"{v}_interval" for v in point_vars], "p_model", "outside", "query"]
+    keep = ["point", ACTION, *point_vars, *[f"{v}_interval" for v in point_vars], "p_model", "outside", "query"]
     keep = [c for c in keep if c in points]
     return points[keep].drop_duplicates("point").sort_values("point", ignore_index=True)
 
@@ -509,6 +521,8 @@ def point_panels(points: pd.DataFrame, point_vars: Sequence[str], axes: Sequence
     """The points of one robot split by the values of the point variables other than the axes
     (e.g. one panel per drop height, or per container), in point order."""
     others = [v for v in point_vars if v not in axes]
+    if ACTION in points:  # a sequence task: one panel per action (and further values)
+        others = [ACTION, *others]
     if not others:
         return [points]
     keys = points[others].astype(object).apply(lambda r: tuple(_key_value(v) for v in r), axis=1)
@@ -550,6 +564,7 @@ def simulate_points(
     trials_per_point: int,
     seed: int,
     scene_module=None,
+    score=None,
 ) -> pd.DataFrame:
     """Fresh simulated trials at each point (never seen by the model): P_sim per point.
 
@@ -559,6 +574,8 @@ def simulate_points(
     generator seeded by (seed, task, the point's settings, i), so results do not depend on
     point order. A trial whose measured point variables (e.g. a container's size)
     fall in other intervals than the point's is discarded and counted.
+    `score(point, values, outcome) -> bool | None` decides a trial's success (default: the
+    task's outcome in X_goal); None discards it (a sequence task's action not attempted).
     """
     from pipeline.tasks import sample_values
 
@@ -577,12 +594,13 @@ def simulate_points(
             if scene_module is not None:
                 values.update(measured_knobs(spec, scene_module, fixed))
             out_values, outcome = run_trial(values, rng)
-            got, _ = model.to_states({v: out_values[v] for v in want if v in out_values})
-            if any(got.get(v, want[v]) != s for v, s in want.items()):
+            ok = score(point, out_values, outcome) if score else outcome in spec.outcome.goal
+            got, _ = model.to_states({v: out_values[v] for v in want if out_values.get(v) is not None})
+            if ok is None or any(got.get(v, want[v]) != s for v, s in want.items()):
                 dropped += 1
                 continue
             n += 1
-            k += int(outcome in spec.outcome.goal)
+            k += int(ok)
         rows.append({"point": pid, "sim_trials": n, "sim_successes": k, "sim_discarded": dropped,
                      "p_sim": k / n if n else math.nan})
     return pd.DataFrame(rows, columns=REFERENCE_COLUMNS)
@@ -619,12 +637,14 @@ def table_reference(model, trials: pd.DataFrame, spec: TaskSpec, points: pd.Data
     an in-sample check of the model's arithmetic, not a held-out figure.
     """
     sim = trials[trials["source"] == "sim"]
-    ok = success_of(sim[spec.outcome.name], spec)
+    ok = sim[SUCCESS].to_numpy(bool) if SUCCESS in sim else success_of(sim[spec.outcome.name], spec)
     states = {v: table_states(model, sim, v) for v in point_vars if v in sim}
     rows = []
     for _, point in points.iterrows():
         want = _point_interval_states(point, point_vars)
         mask = np.ones(len(sim), bool)
+        if ACTION in sim:  # a sequence task: the rows scoring the point's action
+            mask &= sim[ACTION].to_numpy() == point[ACTION]
         for v, s in want.items():
             mask &= states[v] == s
         n, k = int(mask.sum()), int(ok[mask].sum())
@@ -684,12 +704,27 @@ def evaluate_task(
     `reference` is "resimulate" (fresh trials through `run_trial` at each point), "table"
     (the table's own simulated trials in the point's intervals) or "none".
     """
+    from pipeline import sim2real_actions as seq
+
     spec = model.spec
     unknown = [v for v in point_vars if v not in spec.model_nodes]
     if unknown:
         raise TableError(f"point variables {unknown} are not nodes of the {spec.name!r} model ({', '.join(spec.model_nodes)})")
+    rate = score = None
+    if seq.sequence_task(model):
+        # Points follow the actions (pipeline/sim2real_actions.py): one scored row per
+        # attempted action, every planned offset kept, P of the action's own outcome.
+        point_vars = seq.with_planned(spec, model.nodes, point_vars)
+        trials = seq.scored_rows(trials, spec, point_vars)
+        views: dict = {}
+
+        def rate(row, states):
+            return seq.action_rate(model, views, int(row[ACTION]), states)
+
+        def score(point, values, outcome):
+            return seq.simulated_score(spec, int(point[ACTION]), values, outcome)
     points = evaluation_points(trials, spec, point_vars, level)
-    points = predict_points(model, points, point_vars)
+    points = predict_points(model, points, point_vars, rate)
     points["note"] = notes_for(points)
     uniq = unique_points(points, point_vars)
     ref = None
@@ -697,7 +732,8 @@ def evaluate_task(
         if run_trial is None:
             raise ValueError("evaluate_task: reference='resimulate' needs run_trial")
         settings = point_settings(trials, spec, point_vars)
-        ref = simulate_points(run_trial, model, spec, uniq, point_vars, settings, sim_trials_per_point, seed, scene_module)
+        ref = simulate_points(run_trial, model, spec, uniq, point_vars, settings, sim_trials_per_point, seed, scene_module,
+                              score)
     elif reference == "table":
         ref = table_reference(model, trials, spec, uniq, point_vars)
     elif reference != "none":
@@ -720,7 +756,8 @@ def evaluate_task(
 def points_csv_frame(result: TaskResult) -> pd.DataFrame:
     """The per-point table as written to sim2real_<task>.csv (column order fixed)."""
     pv = result.point_vars
-    cols = ["task", "robot", "point", *pv, *[f"{v}_interval" for v in pv], "trials", "successes",
+    cols = ["task", "robot", "point", *([ACTION] if ACTION in result.points else []), *pv,
+            *[f"{v}_interval" for v in pv], "trials", "successes",
             "p_real", "p_real_low", "p_real_high", "p_model", "difference", "abs_difference",
             "outside", "outside_by", "query", "note"]
     if result.reference is not None:
@@ -906,6 +943,13 @@ def evaluate_adapted(
     """The adapted model's held-out figures per robot, next to the simulation model's
     (`points`: evaluate_task's per-point table, with p_model of the simulation model)."""
     spec = model.spec
+    if ACTION in points:
+        # A sequence task's points score its actions one by one; the adaptation refits the
+        # task's network on whole trials and is not scored per action (docs/tower.md).
+        note = "not scored: the points of a sequence task score its actions one by one"
+        return AdaptedScores(spec.name, {r: {"skipped": note} for r in sorted(points["robot"].unique())}, [],
+                             pd.DataFrame(columns=["task", "robot", "point", "p_adapted"]),
+                             pd.DataFrame(columns=CURVE_COLUMNS))
     rows_all = real_rows_with_points(trials, spec, point_vars)
     summary: dict[str, Any] = {}
     folds: list[Fold] = []

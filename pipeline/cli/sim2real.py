@@ -252,7 +252,7 @@ def _task(model_dir: Path, trials_path: Path, params: Params, adapt_params, plot
                              f"{sp['sim_only']['value']:.3f} on the same trials)")
     out["warnings"] = list(result.warnings)
     entry = dict(result.summary)
-    entry["point_variables"] = point_vars
+    entry["point_variables"] = result.point_vars  # a sequence task: every planned offset
     entry["warnings"] = result.warnings
     out["entry"] = entry
     for robot, fig in result.summary["accuracy"].items():

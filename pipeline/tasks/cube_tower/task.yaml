@@ -21,7 +21,7 @@ defaults:
   simulate: {trials: 60000, trajectory_fraction: 0.05}
   explain: {priority: [xOff_1, yOff_1, dropOff_1, xOff_2, yOff_2, dropOff_2, xOff_3, yOff_3, dropOff_3]}
   prevent: {episodes: 1000}
-  sim2real: {point_variables: [xOff_1, xOff_2], axes: [xOff_1, xOff_2], cpt_panels: [xOff_3]}
+  sim2real: {point_variables: [xOff_1, xOff_2, xOff_3], axes: [xOff_1, xOff_2], cpt_panels: [xOff_3]}
 bodies: [cube_base, cube_1, cube_2, cube_3]
 outcome:
   name: towerStands
