@@ -93,8 +93,9 @@ class Advice:
     task: str
     # Index of the action advised (0 for a single-action task).
     action: int
-    # P(outcome in X_goal | plan, history) and the threshold.
-    p_success: float
+    # P(outcome in X_goal | plan, history) and the threshold; None when no training trial has
+    # the plan's outcome-parent configuration ("no support": the model has no estimate there).
+    p_success: float | None
     epsilon: float
     # Whether the plan needed a correction (P not above epsilon), and whether one was found.
     correct: bool
@@ -240,6 +241,12 @@ class Advisor:
         start = {v: s for v, s in states.items() if v in ex.relevant}
         result, sentence = explain_states(ex, start)
         support = self._support(states, rated)
+        p_now = result.p_now
+        if support == 0:
+            # The model's P there is the uniform placeholder of a cell never seen in training.
+            p_now = None
+            sentence = no_support_sentence(rated, {p: states[p] for p in rated.parents(rated.outcome)}) + (
+                " " + sentence if result.found else "")
         changeable = list(result.searchable)
         correct = not (result.p_now > self.epsilon)
         advised = dict(plan)
@@ -268,7 +275,7 @@ class Advisor:
         return Advice(
             task=spec.name,
             action=action,
-            p_success=result.p_now,
+            p_success=p_now,
             epsilon=self.epsilon,
             correct=correct,
             found=bool(correct and result.found),
@@ -295,6 +302,12 @@ class Advisor:
         if any(p not in states for p in parents):
             return None
         return int(model.support(model.outcome, {p: states[p] for p in parents}))
+
+
+def no_support_sentence(model, config: Mapping[str, str]) -> str:
+    """What a plan in a cell without training trials reads as (instead of the placeholder P)."""
+    cell = ", ".join(f"{k} = {v}" for k, v in config.items())
+    return f"No support: no training trial has {cell}; P({model.outcome}) is not estimated there."
 
 
 def change_size(advice: Advice) -> dict[str, float]:

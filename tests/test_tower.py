@@ -130,7 +130,7 @@ def test_query_with_action_3_but_not_action_1_says_what_is_missing():
     values = parse_assignments(TOWER, ["xOff_3=0.01", "xOff_2=0"])
     with pytest.raises(QueryError, match=r"action 3 are given \(xOff_3\).*missing xOff_1"):
         check_complete(TOWER, values, ["xOff_3", "towerX_2"])
-    ok = parse_assignments(TOWER, ["xOff_1=0.01", "xOff_2=0", "xOff_3=0.01"])
+    ok = parse_assignments(TOWER, ["xOff_1=0.01", "xOff_2=0", "xOff_3=0.01", "onTop_1=success", "onTop_2=success"])
     check_complete(TOWER, ok, ["xOff_3", "towerX_2"])  # measured parents are inferred
 
 

@@ -144,11 +144,29 @@ def query_record(place: str, items: list[str], params: Params) -> tuple[Any, dic
     from pipeline.explain.records import explanation_record
     from pipeline.explain.search import Explainer
 
+    from pipeline.explain.actions import given_conditions, p_sequence
+
     m = load_model(place)
     values = parse_assignments(m.spec, items)
     check_complete(m.spec, values, m.parents(m.outcome))
     ex = Explainer(m, search_settings(params, m.spec))
-    return m, explanation_record(ex, values)
+    rec = dict(explanation_record(ex, values))
+    parents = m.parents(m.outcome)
+    if all(p in rec["intervals"] for p in parents):
+        config = {p: rec["intervals"][p] for p in parents}
+        if m.support(m.outcome, config) == 0:
+            from pipeline.advise import no_support_sentence
+
+            # A cell never seen in training: its P is a placeholder, not an answer.
+            rec["p_now"] = None
+            rec["sentence"] = no_support_sentence(m, config) + (" " + rec["sentence"] if rec["found"] else "")
+    if m.spec.actions:
+        # A sequence task's query: the earlier outcomes it gives are conditions (said so), and
+        # the plan's own chance, action by action, never above its first action's.
+        rec["conditions"] = given_conditions(m.spec, values)
+        states, _ = m.to_states(values)
+        rec["p_sequence"] = dict(p_sequence(m, states)) or None
+    return m, rec
 
 
 _LABEL = re.compile(r"(\S+): ([\[(][^\]]*\])")
@@ -181,7 +199,14 @@ def format_record(m, rec: dict[str, Any], epsilon: float) -> str:
         unit = m.spec.variable(v).unit
         flag = "  (outside the trained range)" if v in rec["outside_range"] else ""
         lines.append(f"  {v:<14}{shown + (' ' + unit if unit else ''):>12}  {s:<9}{interval_text(m, v, s)}{flag}")
-    lines.append(f"P(success) now: {rec['p_now']:.3f}")
+    lines.append("P(success) now: " + ("no support" if rec["p_now"] is None else f"{rec['p_now']:.3f}"))
+    if rec.get("conditions"):
+        lines.append("  given as conditions (not predicted): "
+                     + ", ".join(f"{k} = {v}" for k, v in rec["conditions"].items()))
+    if rec.get("p_sequence"):
+        seq = rec["p_sequence"]
+        parts = " x ".join(f"P({k}) {p:.3f}" for k, p in seq.items() if k != "all")
+        lines.append(f"P(the whole plan succeeds, each action given the earlier ones stood): {seq['all']:.3f} = {parts}")
     if rec["found"]:
         lines.append(
             f"closest solution: {_states_line(m, rec['solution_intervals'], rec['intervals'])}"

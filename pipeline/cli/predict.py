@@ -93,7 +93,8 @@ def format_advice(m, a) -> str:
     """The human-readable form of an Advice."""
     verdict = "go ahead" if not a.correct else ("correct" if a.found else "no correction found")
     lines = [
-        f"task {a.task}, action {a.action}: P({m.outcome} in X_goal) = {a.p_success:.3f}, "
+        f"task {a.task}, action {a.action}: P({m.outcome} in X_goal) = "
+        f"{'no support' if a.p_success is None else f'{a.p_success:.3f}'}, "
         f"epsilon {a.epsilon:g}: {verdict}"
     ]
     for v, x in a.history.items():

@@ -93,3 +93,36 @@ def action_counts(spec: TaskSpec, records: Iterable[Mapping[str, Any]]) -> dict[
             if any((spec.variable(v).action or a) < a for v in r.get("changed") or ()):
                 earlier += 1
     return {"failures_by_action": failures, "explained_by_action": explained, "explained_by_an_earlier_action": earlier}
+
+
+def given_conditions(spec: TaskSpec, values: Mapping[str, Any]) -> dict[str, Any]:
+    """The outcomes of earlier actions given in a query (`onTop_1=success`): its conditions."""
+    outcomes = {a.outcome for a in spec.actions}
+    return {k: v for k, v in values.items() if k in outcomes}
+
+
+def p_sequence(model, states: Mapping[str, str], cache: dict | None = None) -> list[tuple[str, float]]:
+    """The plan's chance action by action: [(outcome node, P(action i succeeds | the planned
+    states of actions 1..i, every earlier action succeeded))] up to the latest action with a
+    planned state, and last ("all") their product, P(the whole plan succeeds): never above
+    the first action's P. Measured states and given outcomes in `states` are not used (the
+    plan is what the robot sets; what the actions leave follows from it)."""
+    spec = model.spec
+    planned = {k: s for k, s in states.items()
+               if k in spec.variable_names and spec.variable(k).action and not spec.variable(k).is_measured
+               and k not in {a.outcome for a in spec.actions}}
+    if not planned:
+        return []
+    last = max(spec.variable(k).action for k in planned)
+    out, total = [], 1.0
+    for a in spec.actions:
+        if a.index > last:
+            break
+        view = action_model(model, a.index, cache)
+        ev = {k: s for k, s in planned.items() if spec.variable(k).action <= a.index}
+        ev.update({b.outcome: ACTION_SUCCESS for b in spec.actions if b.index < a.index and b.outcome in model.nodes})
+        p = float(view.p_goal(ev))
+        total *= p
+        out.append((view.outcome, p))
+    out.append(("all", total))
+    return out

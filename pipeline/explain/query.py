@@ -6,7 +6,7 @@ import math
 from typing import Any, Iterable, Mapping, Sequence
 
 from pipeline.errors import QueryError
-from pipeline.tasks import TaskSpec
+from pipeline.tasks import ACTION_SUCCESS, NOT_ATTEMPTED, TaskSpec
 
 
 def parse_assignments(spec: TaskSpec, items: Iterable[str]) -> dict[str, Any]:
@@ -85,4 +85,41 @@ def check_action_order(spec: TaskSpec, values: Mapping[str, Any], where: str = "
         raise QueryError(
             f"{where}: values of action {last} are given ({', '.join(later)}) but not those of the actions "
             f"before it: missing {', '.join(missing)}"
+        )
+    check_history(spec, values, where)
+
+
+def check_history(spec: TaskSpec, values: Mapping[str, Any], where: str = "query") -> None:
+    """QueryError unless the outcomes of the actions before the latest action given are given
+    and successes. Action i is attempted only when every earlier action succeeded, so a value
+    of action i without those outcomes would silently assume them (the network's `na` states
+    make a given later value imply every earlier success), and one after a failed (or not
+    attempted) action describes something that never happens."""
+    model_vars = {v.name for v in spec.model_variables}
+    outcomes = {a.outcome: a.index for a in spec.actions if a.outcome in model_vars}
+    acts = [spec.variable(v).action for v in values if v in spec.variable_names and spec.variable(v).action]
+    # An action's own outcome given as a success or failure means the action happened.
+    acts += [outcomes[v] for v, x in values.items() if v in outcomes and x != NOT_ATTEMPTED]
+    if not acts:
+        return
+    last = max(acts)
+    for a in spec.actions:
+        if a.index >= last or a.outcome not in outcomes or a.outcome not in values:
+            continue
+        if values[a.outcome] != ACTION_SUCCESS:
+            later = [v for v in values if v in spec.variable_names and (spec.variable(v).action or 0) > a.index
+                     and v != a.outcome]
+            raise QueryError(
+                f"{where}: impossible history: {a.outcome}={values[a.outcome]}, yet {', '.join(later)} of a later "
+                f"action are given; an action after one that did not succeed is never attempted"
+            )
+    if any(values.get(o) == NOT_ATTEMPTED and i == 1 for o, i in outcomes.items()):
+        raise QueryError(f"{where}: impossible history: the first action is always attempted")
+    missing = [o for o, i in outcomes.items() if i < last and o not in values]
+    if missing:
+        later = [v for v in values if v in spec.variable_names and spec.variable(v).action == last]
+        raise QueryError(
+            f"{where}: values of action {last} are given ({', '.join(later)}) but not the outcome of the actions "
+            f"before it; action {last} is attempted only if they succeeded: give "
+            f"{' '.join(f'{o}={ACTION_SUCCESS}' for o in missing)} (missing history: {', '.join(missing)})"
         )

@@ -1,0 +1,103 @@
+"""Tower queries mean what they say: a later action's values need the earlier outcomes as
+explicit history, an impossible history is an error naming it, a cell without training
+trials answers "no support", and the whole plan's chance never exceeds its first action's."""
+
+from __future__ import annotations
+
+import itertools
+
+import pytest
+
+from pipeline.advise import Advisor
+from pipeline.causal.model import fit_model
+from pipeline.errors import QueryError
+from pipeline.explain.actions import action_model, p_sequence
+from pipeline.explain.query import check_complete, check_history, parse_assignments
+from pipeline.tasks import load_task
+from tests.tower_planted import tower_frame
+
+TOWER = load_task("cube_tower")
+
+
+@pytest.fixture(scope="module")
+def model():
+    return fit_model(tower_frame(20000, seed=5), TOWER)
+
+
+def test_later_values_without_history_name_the_missing_outcomes():
+    v = parse_assignments(TOWER, ["xOff_1=0.024", "xOff_2=0", "xOff_3=0"])
+    with pytest.raises(QueryError, match=r"give onTop_1=success onTop_2=success \(missing history: onTop_1, onTop_2\)"):
+        check_complete(TOWER, v, ["xOff_3"])
+    # Only the outcomes before the latest action given are needed.
+    with pytest.raises(QueryError, match=r"missing history: onTop_1\)"):
+        check_history(TOWER, parse_assignments(TOWER, ["xOff_1=0.01", "xOff_2=0"]))
+    check_history(TOWER, parse_assignments(TOWER, ["xOff_1=0.01", "xOff_2=0", "onTop_1=success"]))
+    check_history(TOWER, parse_assignments(TOWER, ["xOff_1=0.01"]))
+
+
+def test_an_impossible_history_is_an_error_naming_it():
+    for items, bad in [(["xOff_1=0", "xOff_2=0", "xOff_3=0", "onTop_1=success", "onTop_2=failure"], "onTop_2=failure"),
+                       (["xOff_1=0", "xOff_2=0", "onTop_1=failure"], "onTop_1=failure"),
+                       (["xOff_1=0", "onTop_1=failure", "onTop_2=success"], "onTop_1=failure"),
+                       (["xOff_1=0", "xOff_2=0", "onTop_1=not_attempted"], "onTop_1=not_attempted")]:
+        with pytest.raises(QueryError, match=f"impossible history: {bad}"):
+            check_history(TOWER, parse_assignments(TOWER, items))
+
+
+def test_the_advisor_refuses_an_action_after_a_failed_one(model):
+    adv = Advisor(model, epsilon=0.9, min_support=5)
+    hist = {"xOff_1": 0.0, "onTop_1": "success", "towerX_1": 0.0, "xOff_2": 0.0, "onTop_2": "failure", "towerX_2": 0.0}
+    with pytest.raises(QueryError, match="impossible history: onTop_2=failure"):
+        adv.advise({"xOff_3": 0.0}, hist)
+    with pytest.raises(QueryError, match="missing history: onTop_1"):
+        adv.advise({"xOff_2": 0.0}, {"xOff_1": 0.0, "towerX_1": 0.0})
+    a = adv.advise({"xOff_2": 0.0}, {"xOff_1": 0.0, "towerX_1": 0.0, "onTop_1": "success"})
+    assert a.p_success is not None and 0 < a.p_success < 1
+
+
+def test_the_whole_plan_never_exceeds_its_first_action(model):
+    cache: dict = {}
+    first = action_model(model, 1, cache)
+    labels = [model.states(f"xOff_{i}")[:-1] for i in (1, 2, 3)]  # the intervals, not na
+    checked = 0
+    for x1, x2, x3 in itertools.product(*labels):
+        seq = dict(p_sequence(model, {"xOff_1": x1, "xOff_2": x2, "xOff_3": x3}, cache))
+        p1 = first.p_goal({"xOff_1": x1})
+        assert seq["onTop_1"] == pytest.approx(p1)
+        assert seq["all"] <= p1 + 1e-12
+        assert seq["all"] == pytest.approx(seq["onTop_1"] * seq["onTop_2"] * seq["towerStands"])
+        # Each later factor is conditioned on the earlier successes, given explicitly.
+        p2 = action_model(model, 2, cache).p_goal({"xOff_1": x1, "xOff_2": x2, "onTop_1": "success"})
+        assert seq["onTop_2"] == pytest.approx(p2)
+        checked += 1
+    assert checked == len(labels[0]) * len(labels[1]) * len(labels[2])
+    # Measured states given with the plan do not enter its chance (the plan is what is set).
+    assert dict(p_sequence(model, {"xOff_1": labels[0][0], "towerX_1": model.states("towerX_1")[2]})) == dict(
+        p_sequence(model, {"xOff_1": labels[0][0]}))
+
+
+def test_a_cell_without_training_trials_answers_no_support():
+    # Training trials without a third cube placed far left on a tower leaning left: that cell
+    # of the third action's parents is never seen.
+    df = tower_frame(20000, seed=2)
+    small = fit_model(df[~((df["xOff_3"] < -0.015) & (df["towerX_2"] < -0.025))], TOWER)
+    adv = Advisor(small, epsilon=0.9, min_support=5)
+    view = adv.model_for(3)
+    parents = view.parents(view.outcome)
+    assert set(parents) >= {"onTop_2", "xOff_3"}
+    measured = [p for p in parents if p not in ("onTop_2", "xOff_3")]
+    found = None
+    for cfg in itertools.product(*[small.states(p)[:-1] for p in [*measured, "xOff_3"]]):
+        config = {**dict(zip([*measured, "xOff_3"], cfg)), "onTop_2": "success"}
+        if view.support(view.outcome, config) == 0:
+            found = config
+            break
+    assert found is not None
+    mid = {p: small.intervals[p].midpoint(small.states(p).index(s)) for p, s in found.items() if p in small.intervals}
+    hist = {"xOff_1": 0.0, "onTop_1": "success", "xOff_2": 0.0, "onTop_2": "success",
+            **{p: mid[p] for p in measured}}
+    a = adv.advise({"xOff_3": mid["xOff_3"]}, hist)
+    assert a.support == 0 and a.p_success is None and a.sentence.startswith("No support: no training trial has")
+    # A supported cell answers a probability.
+    ok = adv.advise({"xOff_3": 0.0}, {**hist, **{p: 0.0 for p in measured}})
+    assert ok.support > 0 and ok.p_success is not None
