@@ -33,6 +33,7 @@ from pipeline.explain.actions import action_model, per_action
 from pipeline.explain.query import check_complete, parse_assignments
 from pipeline.explain.records import explain_states
 from pipeline.explain.search import Explainer, SearchSettings
+from pipeline.explain.words import plan_sentence, plan_success_sentence
 from pipeline.tasks import TaskSpec
 
 
@@ -245,8 +246,6 @@ class Advisor:
         if support == 0:
             # The model's P there is the uniform placeholder of a cell never seen in training.
             p_now = None
-            sentence = no_support_sentence(rated, {p: states[p] for p in rated.parents(rated.outcome)}) + (
-                " " + sentence if result.found else "")
         changeable = list(result.searchable)
         correct = not (result.p_now > self.epsilon)
         advised = dict(plan)
@@ -272,6 +271,18 @@ class Advisor:
                 raise AssertionError(f"advised values {advised} leave the solution's intervals {sol.states}")
             others = [{"intervals": {v: o.states[v] for v in o.changed}, "p": o.p, "changed": list(o.changed)}
                       for o in result.others]
+            # Before acting the words are of the plan (the spec's `plan` words), not the past.
+            sizes = {v: abs(advised[v] - plan[v]) for v in changed
+                     if isinstance(advised[v], float) and isinstance(plan[v], float)}
+            said = plan_sentence(spec, {v: m.states(v) for v in changed}, states, sol.states, changed, sizes,
+                                 action if spec.actions else None, p_now)
+            sentence = said or sentence
+        elif not correct:
+            sentence = plan_success_sentence(spec, result.p_now, self.epsilon, action if spec.actions else None,
+                                             rated.outcome)
+        if support == 0:
+            sentence = no_support_sentence(rated, {p: states[p] for p in rated.parents(rated.outcome)}) + (
+                " " + sentence if correct and result.found else "")
         return Advice(
             task=spec.name,
             action=action,

@@ -101,3 +101,46 @@ def test_a_cell_without_training_trials_answers_no_support():
     # A supported cell answers a probability.
     ok = adv.advise({"xOff_3": 0.0}, {**hist, **{p: 0.0 for p in measured}})
     assert ok.support > 0 and ok.p_success is not None
+
+
+# --- words: the past for explanations, the plan for advice, from the same spec words ------------
+
+
+def test_plan_and_past_sentences_come_from_the_spec_words():
+    import dataclasses
+
+    from pipeline.explain.words import contrast_sentence, plan_sentence, plan_success_sentence
+
+    order = {"xOff_1": ["x1", "x2", "x3", "x4", "x5", "x6", "x7"]}
+    past = contrast_sentence(TOWER, order, {"xOff_1": "x7", "onTop_1": "failure"}, {"xOff_1": "x5"}, ["xOff_1"])
+    assert past == "The first cube fell because the first cube was stacked too far to the right of the base cube."
+    plan = plan_sentence(TOWER, order, {"xOff_1": "x7"}, {"xOff_1": "x5"}, ["xOff_1"], {"xOff_1": 0.0123}, 1, 0.25)
+    assert plan == "Place the first cube 1.2 cm further to the left: as planned, the first cube would fall with P = 0.75."
+    # The correction's direction is the move from plan to advice (up: further to the right).
+    up = plan_sentence(TOWER, order, {"xOff_1": "x2"}, {"xOff_1": "x3"}, ["xOff_1"], {"xOff_1": 0.004}, 1)
+    assert up == "Place the first cube 0.4 cm further to the right: as planned, the first cube would fall."
+    assert plan_success_sentence(TOWER, 0.97, 0.95, 3) == "Go ahead as planned: the third cube would stay on top (P = 0.970 > 0.95)."
+    # The words are the spec's: other plan words, another sentence; none, no plan sentence.
+    var = TOWER.variable("xOff_1")
+    other = dataclasses.replace(var, words=dataclasses.replace(var.words, plan=dataclasses.replace(
+        var.words.plan, subject="Put cube one", down="more to the left")))
+    spec2 = dataclasses.replace(TOWER, variables=tuple(other if v.name == "xOff_1" else v for v in TOWER.variables))
+    assert plan_sentence(spec2, order, {"xOff_1": "x7"}, {"xOff_1": "x5"}, ["xOff_1"], {}, 1).startswith(
+        "Put cube one more to the left:")
+    bare = dataclasses.replace(var, words=dataclasses.replace(var.words, plan=None))
+    spec3 = dataclasses.replace(TOWER, variables=tuple(bare if v.name == "xOff_1" else v for v in TOWER.variables))
+    assert plan_sentence(spec3, order, {"xOff_1": "x7"}, {"xOff_1": "x5"}, ["xOff_1"], {}, 1) is None
+
+
+def test_the_advisor_speaks_of_the_plan(model):
+    adv = Advisor(model, epsilon=0.9, min_support=5, margin=0.5)
+    far = model.intervals["xOff_1"].edges[-1] - 1e-4
+    a = adv.advise({"xOff_1": far})
+    assert a.correct and a.found and a.changed == ["xOff_1"]
+    size = abs(a.advised["xOff_1"] - far) * 100
+    assert a.sentence == (f"Place the first cube {size:.1f} cm further to the left: as planned, the first cube "
+                          f"would fall with P = {1 - a.p_success:.2f}.")
+    assert " was " not in a.sentence and "fell" not in a.sentence
+    ok = adv.advise({"xOff_1": 0.0})
+    if not ok.correct:
+        assert ok.sentence.startswith("Go ahead as planned: the first cube would stay on top")

@@ -165,4 +165,5 @@ def test_a_plan_rated_above_epsilon_reads_as_its_own_action(planted):
     from pipeline.advise import Advisor
 
     a = Advisor(planted, epsilon=0.5, min_support=1, margin=0.5).advise({"xOff_1": 0.0})
-    assert not a.correct and "the first cube stayed on top" in a.sentence
+    # Before acting, the words are of the plan (the spec's `plan` words), not the past.
+    assert not a.correct and a.sentence == f"Go ahead as planned: the first cube would stay on top (P = {a.p_success:.3f} > 0.5)."

@@ -131,3 +131,75 @@ def success_sentence(spec: TaskSpec, p: float, epsilon: float, outcome: str | No
     """The result when the given parametrization already reaches epsilon (`outcome`: the
     node rated, default the task's outcome)."""
     return f"Nothing to correct: P({success_words(spec, outcome)}) = {p:.3f} > {epsilon:g}."
+
+
+# --- before acting: the Advisor speaks of the plan (the variables' `plan` words) ---------------
+
+
+def _outcome_words(spec: TaskSpec, action: int | None) -> Variable | None:
+    """The outcome variable whose words name what action `action` would do (its own outcome
+    variable, also when the task's outcome plays it in the model)."""
+    if action is None or not spec.actions:
+        return None
+    return spec.variable(spec.action(action).outcome)
+
+
+def _amount(var: Variable, size: float | None) -> str:
+    """'1.2 cm ' for a length in metres (as the intervals print), '' when no size is known."""
+    if size is None:
+        return ""
+    if var.unit == "m":
+        return f"{size * 100:.1f} cm "
+    return f"{size:.3g} {var.unit} ".replace("  ", " ") if var.unit else f"{size:.3g} "
+
+
+def plan_sentence(
+    spec: TaskSpec,
+    states: Mapping[str, Sequence[str]],
+    planned: Mapping[str, str],
+    advised: Mapping[str, str],
+    changed: Sequence[str],
+    sizes: Mapping[str, float],
+    action: int | None,
+    p_planned: float | None = None,
+) -> str | None:
+    """The Advisor's correction in the words of the plan: "Place the first cube 1.2 cm further
+    to the left: as planned, the first cube would fall with P = 0.38." (`sizes`: |advised -
+    planned| per changed continuous variable, SI units; `p_planned`: P(success) of the plan,
+    its complement said). None when a changed variable has no `plan` words
+    (the caller then uses the explanation's words)."""
+    groups: list[tuple[str, list[str]]] = []
+    for name in changed:
+        var = spec.variable(name)
+        pw = var.words.plan
+        if pw is None or not pw.subject:
+            return None
+        if var.kind in ("continuous", "ordinal"):
+            order = states[name]
+            up = order.index(advised[name]) > order.index(planned[name])
+            phrase = (pw.up if up else pw.down) or f"{'higher' if up else 'lower'} in {name}"
+            text = f"{_amount(var, sizes.get(name))}{phrase}".strip()
+        else:
+            text = pw.names.get(advised[name], var.words.names.get(advised[name], advised[name]))
+        if groups and groups[-1][0] == pw.subject:
+            groups[-1][1].append(text)
+        else:
+            groups.append((pw.subject, [text]))
+    body = "; ".join(f"{subject} {_join(texts)}" for subject, texts in groups)
+    out = _outcome_words(spec, action)
+    fall = out.words.plan.names.get(ACTION_FAILURE) if out is not None and out.words.plan else None
+    if fall:
+        chance = f" with P = {1.0 - p_planned:.2f}" if p_planned is not None else ""
+        return f"{body}: as planned, {out.words.plan.subject} {fall}{chance}."
+    return f"{body}."
+
+
+def plan_success_sentence(spec: TaskSpec, p: float, epsilon: float, action: int | None, outcome: str | None = None) -> str:
+    """A plan rated above epsilon, in the words of the plan: "Go ahead as planned: the first
+    cube would stay on top (P = 0.970 > 0.95)."; the explanation's words when the task has no
+    plan words for the action's outcome."""
+    out = _outcome_words(spec, action)
+    stay = out.words.plan.names.get(ACTION_SUCCESS) if out is not None and out.words.plan else None
+    if not stay:
+        return success_sentence(spec, p, epsilon, outcome)
+    return f"Go ahead as planned: {out.words.plan.subject} {stay} (P = {p:.3f} > {epsilon:g})."

@@ -49,6 +49,23 @@ class Words:
     relation: str = ""
     # Category -> noun phrase ("Glass" -> "a glass").
     names: dict[str, str] = field(default_factory=dict)
+    # The same words before acting (the Advisor speaks of the plan): "Place the first cube",
+    # "further to the left" (`up`: the correction moves the value up), "would fall"; None: the
+    # task has no plan words for this variable (the Advisor then uses the words above).
+    plan: "Words | None" = None
+
+
+def _words(words: dict) -> Words:
+    """A variable's `words` mapping of task.yaml (with its optional `plan` words)."""
+    plan = words.get("plan")
+    return Words(
+        subject=words.get("subject", ""),
+        up=words.get("up", ""),
+        down=words.get("down", ""),
+        relation=words.get("relation", ""),
+        names={str(k): str(v) for k, v in (words.get("names") or {}).items()},
+        plan=_words(plan) if isinstance(plan, dict) else None,
+    )
 
 
 @dataclass(frozen=True)
@@ -253,13 +270,7 @@ def _parse_variable(task: str, raw: dict[str, Any]) -> Variable:
         bins=raw.get("bins"),
         physical_range=(float(pr[0]), float(pr[1])) if pr else None,
         categories=cats,
-        words=Words(
-            subject=words.get("subject", ""),
-            up=words.get("up", ""),
-            down=words.get("down", ""),
-            relation=words.get("relation", ""),
-            names={str(k): str(v) for k, v in (words.get("names") or {}).items()},
-        ),
+        words=_words(words),
         action=int(raw["action"]) if raw.get("action") is not None else None,
         knob=(str(knob["variable"]), str(knob["selector"]), str(knob["inverse"])) if knob else None,
         determined_by=det,

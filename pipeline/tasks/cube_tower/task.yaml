@@ -13,6 +13,9 @@
 # onTop_i: cube i rests on the cube below and everything below still stands; an action after a
 # failed one is not attempted (its variables are null, onTop_i = not_attempted); the
 # learner models such a null as the state `na` of the variable (docs/tower.md).
+# Words: explain speaks of the past ("The third cube fell because the first cube was stacked
+# too far to the right of the base cube."), the Advisor of the plan, from the `plan` words
+# ("Place the first cube 1.2 cm further to the left: as planned, the first cube would fall.").
 name: cube_tower
 description: Stack three cubes on a base cube, one after the other.
 scene: scene
@@ -41,7 +44,8 @@ variables:
     actionable: true
     bins: 7
     physical_range: [-0.15, 0.15]
-    words: {subject: The first cube was stacked, up: too far to the right, down: too far to the left, relation: of the base cube}
+    words: {subject: The first cube was stacked, up: too far to the right, down: too far to the left, relation: of the base cube,
+            plan: {subject: Place the first cube, up: further to the right, down: further to the left}}
   - name: yOff_1
     kind: continuous
     unit: m
@@ -67,7 +71,8 @@ variables:
     action: 1
     categories: [success, failure, not_attempted]
     sample: {measured: cube 1 at rest on cube 0 with everything below standing}
-    words: {subject: The first cube, names: {success: stayed on top, failure: fell, not_attempted: was not stacked}}
+    words: {subject: The first cube, names: {success: stayed on top, failure: fell, not_attempted: was not stacked},
+            plan: {subject: the first cube, names: {success: would stay on top, failure: would fall}}}
   - name: towerX_1
     kind: continuous
     unit: m
@@ -100,7 +105,8 @@ variables:
     actionable: true
     bins: 7
     physical_range: [-0.15, 0.15]
-    words: {subject: The second cube was stacked, up: too far to the right, down: too far to the left, relation: of the first cube}
+    words: {subject: The second cube was stacked, up: too far to the right, down: too far to the left, relation: of the first cube,
+            plan: {subject: Place the second cube, up: further to the right, down: further to the left}}
   - name: yOff_2
     kind: continuous
     unit: m
@@ -126,7 +132,8 @@ variables:
     action: 2
     categories: [success, failure, not_attempted]
     sample: {measured: cube 2 at rest on cube 1 with everything below standing}
-    words: {subject: The second cube, names: {success: stayed on top, failure: fell, not_attempted: was not stacked}}
+    words: {subject: The second cube, names: {success: stayed on top, failure: fell, not_attempted: was not stacked},
+            plan: {subject: the second cube, names: {success: would stay on top, failure: would fall}}}
   - name: towerX_2
     kind: continuous
     unit: m
@@ -159,7 +166,8 @@ variables:
     actionable: true
     bins: 7
     physical_range: [-0.15, 0.15]
-    words: {subject: The third cube was stacked, up: too far to the right, down: too far to the left, relation: of the second cube}
+    words: {subject: The third cube was stacked, up: too far to the right, down: too far to the left, relation: of the second cube,
+            plan: {subject: Place the third cube, up: further to the right, down: further to the left}}
   - name: yOff_3
     kind: continuous
     unit: m
@@ -186,7 +194,8 @@ variables:
     model: false
     categories: [success, failure, not_attempted]
     sample: {measured: cube 3 at rest on cube 2 with everything below standing}
-    words: {subject: The third cube, names: {success: stayed on top, failure: fell, not_attempted: was not stacked}}
+    words: {subject: The third cube, names: {success: stayed on top, failure: fell, not_attempted: was not stacked},
+            plan: {subject: the third cube, names: {success: would stay on top, failure: would fall}}}
   - name: tilt_3
     kind: continuous
     unit: rad
