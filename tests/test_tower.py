@@ -77,8 +77,11 @@ def test_temporal_tiers_forbid_later_causes_and_gate_later_actions():
     assert ("towerX_1", "xOff_2") in forbidden and ("xOff_1", "xOff_2") in forbidden
     assert ("onTop_1", "xOff_2") not in forbidden
     assert ("towerX_2", "xOff_2") in forbidden
-    # An action's outcome causes nothing of its own action; its measured state may cause it.
-    assert ("onTop_1", "towerX_1") in forbidden and ("towerX_1", "onTop_1") not in forbidden
+    # An action's outcome causes no setting of its own action; the state measured after the
+    # action is its result, never its outcome's cause (the outcome decides where the cube rests).
+    assert ("onTop_1", "xOff_1") in forbidden and ("towerX_1", "onTop_1") in forbidden
+    assert ("onTop_1", "towerX_1") not in forbidden and ("towerX_2", "onTop_2") in forbidden
+    assert ("towerX_1", "onTop_2") not in forbidden  # where the cube below rests may
     assert ("xOff_1", "towerX_2") not in forbidden and ("towerX_2", "towerStands") not in forbidden
     assert required == [("onTop_1", "xOff_2"), ("onTop_2", "xOff_3")]
     k = knowledge_of(TOWER, LearnParams())
@@ -106,6 +109,11 @@ def test_planted_tower_graph_is_recovered_with_the_tiers():
     bins = {v: 5 for v in ("xOff_1", "xOff_2", "xOff_3", "towerX_1", "towerX_2")}
     m = fit_model(tower_frame(60_000, seed=3), TOWER, LearnParams(bins=bins, cv={"folds": 0}))
     assert set(m.edges) == TOWER_TRUTH
+    # The overhang over the cube below decides: the second cube's outcome has its own offset
+    # and where the first cube rests as parents, never where the second came to rest (a
+    # result of the action: the outcome decides it).
+    assert set(m.parents("onTop_2")) == {"onTop_1", "xOff_2", "towerX_1"}
+    assert "onTop_2" in m.parents("towerX_2") and m.parents("onTop_1") == ["xOff_1"]
     assert m.states("xOff_2")[-1] == ABSENT and len(m.states("xOff_2")) == 6
     assert ABSENT not in m.states("xOff_1")
     # Nothing later points at anything earlier.

@@ -50,16 +50,23 @@ def test_an_action_view_gives_the_action_outcome_by_hand(planted):
     m = planted
     v = m.for_outcome("onTop_1", ("success",))
     assert v.outcome == "onTop_1" and v.goal_states == ["success"] and m.outcome == "towerStands"
-    # P(onTop_1 = success | do(xOff_1 = x)) = sum_t P(t | x) P(success | t), from the CPTs
-    # (the planted onTop_1 depends on where cube 1 rests only).
+    # P(onTop_1 = success | do(xOff_1 = x)) is its CPT (the planted onTop_1 depends on the
+    # first cube's offset over the base cube); where the cube came to rest is its child.
     t1, o1 = m.cpt("towerX_1"), m.cpt("onTop_1")
-    assert t1.parents == ("xOff_1",) and o1.parents == ("towerX_1",)
+    assert set(t1.parents) == {"xOff_1", "onTop_1"} and o1.parents == ("xOff_1",)
     ok = m.states("onTop_1").index("success")
     for i, x in enumerate(m.states("xOff_1")):
-        by_hand = float(sum(t1.table[t, i] * o1.table[ok, t] for t in range(len(m.states("towerX_1")))))
-        assert v.p_goal({}, {"xOff_1": x}) == pytest.approx(by_hand, abs=1e-12)
-        # Evidence on a later node than the target: P(onTop_1 | towerX_1 = t) is its CPT.
-        assert v.p_goal({"towerX_1": "t1"}, {}) == pytest.approx(float(o1.table[ok, 0]), abs=1e-12)
+        assert v.p_goal({}, {"xOff_1": x}) == pytest.approx(float(o1.table[ok, i]), abs=1e-12)
+    # Evidence on the later node (where the cube lies) reads backwards by Bayes' rule:
+    # P(ok | t1) = sum_x P(x) P(ok | x) P(t1 | x, ok) / sum_x,o P(x) P(o | x) P(t1 | x, o).
+    px = m.cpt("xOff_1").table
+    def p_t(x, o):  # P(towerX_1 = t1 | xOff_1 = x, onTop_1 = o), parents in the CPT's order
+        cfg = {"xOff_1": x, "onTop_1": o}
+        return t1.table[(0, *[cfg[p] for p in t1.parents])]
+    num = sum(px[x] * o1.table[ok, x] * p_t(x, ok) for x in range(len(m.states("xOff_1"))))
+    den = sum(px[x] * o1.table[o, x] * p_t(x, o) for x in range(len(m.states("xOff_1")))
+              for o in range(len(m.states("onTop_1"))))
+    assert v.p_goal({"towerX_1": "t1"}, {}) == pytest.approx(float(num / den), abs=1e-12)
     # The task's own outcome is unchanged by the view.
     assert m.p_goal({}, {"xOff_1": "x3"}) == pytest.approx(m.for_outcome("towerStands", ("True",)).p_goal({}, {"xOff_1": "x3"}))
     with pytest.raises(Exception, match="not saved"):
@@ -72,7 +79,8 @@ def test_failed_action_and_the_values_it_is_explained_with():
     assert failed_action(TOWER, row) == 3
     assert failed_action(TOWER, {**row, "onTop_2": "failure", "onTop_3": "not_attempted"}) == 2
     assert failed_action(TOWER, {**row, "onTop_3": "success"}) is None
-    assert set(up_to_action(TOWER, row, 2, "onTop_2")) == {"xOff_1", "onTop_1", "towerX_1", "xOff_2", "towerX_2"}
+    # Where the second cube came to rest is the failure's result, not evidence about its cause.
+    assert set(up_to_action(TOWER, row, 2, "onTop_2")) == {"xOff_1", "onTop_1", "towerX_1", "xOff_2"}
 
 
 def test_action_counts_hand_worked():
@@ -106,6 +114,12 @@ def test_learned_from_simulation_action_1_reaches_the_outcome_through_the_tower(
     assert m.arc_origin[("onTop_1", "onTop_2")] == "gate"
     assert all(TOWER.tier(a) <= TOWER.tier(b) for a, b in edges)
     assert m.parents("xOff_2") == ["onTop_1"] and m.parents("xOff_1") == []
+    # The physics' causes of each outcome: its own offset over the cube below (the overhang)
+    # and where that cube rests; never where the cube itself came to rest (that follows from
+    # whether it fell).
+    assert {"xOff_1"} <= set(m.parents("onTop_1")) and "towerX_1" not in m.parents("onTop_1")
+    assert {"xOff_2", "towerX_1"} <= set(m.parents("onTop_2")) and "towerX_2" not in m.parents("onTop_2")
+    assert {"xOff_3", "towerX_2"} <= set(m.parents("towerStands"))
 
 
 @pytest.mark.slow

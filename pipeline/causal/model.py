@@ -478,7 +478,12 @@ def knowledge_of(spec: TaskSpec, params: LearnParams) -> Knowledge:
 def temporal_arcs(spec: TaskSpec) -> tuple[list[tuple[str, str]], list[tuple[str, str]]]:
     """(required, forbidden) arcs of a multi-action task's temporal tiers, over model nodes:
     nothing of a later action causes anything of an earlier one; an action's outcome causes
-    nothing of its own action (the next action may depend on it); a randomized variable of
+    no setting of its own action (the next action may depend on it), and a state measured
+    after an action (where its cube came to rest, also when it fell) does not cause that
+    action's outcome: both are results of the action, and the outcome decides the state
+    (a cube that fell rests on the table), so the arc may only run outcome -> state. The
+    outcome's candidates are then the action's own settings (its offset relative to the cube
+    below) and the states the earlier actions left (where the cube below rests); a randomized variable of
     action i > 1 is drawn at random when the action is attempted, so its only parents are
     what decides whether it is (its `na` state): the previous action's outcome if that is a
     model node (required), else variables of the previous action. Empty for a single-action
@@ -498,11 +503,20 @@ def temporal_arcs(spec: TaskSpec) -> tuple[list[tuple[str, str]], list[tuple[str
                 continue
             if spec.tier(a) > spec.tier(b):
                 forbidden.append((a, b))
-            elif a in outcomes and spec.tier(a) == spec.tier(b):
+            elif a in outcomes and spec.tier(a) == spec.tier(b) and not _measured(spec, b):
+                forbidden.append((a, b))
+            elif b in outcomes and spec.tier(a) == spec.tier(b) and _measured(spec, a):
                 forbidden.append((a, b))
             elif gated and (a != gate if gate in nodes else spec.tier(a) != spec.tier(b) - 1):
                 forbidden.append((a, b))
     return required, forbidden
+
+
+def _measured(spec: TaskSpec, name: str) -> bool:
+    """A measured state variable (not an action's outcome, not the task's outcome)."""
+    if name == spec.outcome.name or name in {a.outcome for a in spec.actions}:
+        return False
+    return spec.variable(name).is_measured
 
 
 def learn_structure(marginals: Marginals, nodes: list[str], spec: TaskSpec, params: LearnParams) -> Structure:
@@ -590,31 +604,50 @@ def learn_by_context(marginals: Marginals, nodes: list[str], spec: TaskSpec, par
                and not (n in outcomes and gate is not None and spec.tier(n) <= spec.tier(gate))
                and not (spec.tier(n) < first and n in settings)]
         code = spec.variable(gate).categories.index(ACTION_SUCCESS) if gate is not None else 0
-        table, ctx = context_table(marginals, ctx, gate, code)
-        inner = Knowledge(
-            sink=know.sink if know.sink in ctx else None,
-            roots=tuple(v.name for v in spec.model_variables if v.randomized and v.name in ctx),
-            required=tuple(a for a in know.required if a[0] in ctx and a[1] in ctx),
-            forbidden=tuple(a for a in know.forbidden if a[0] in ctx and a[1] in ctx),
-            orient=tuple(a for a in know.orient if a[0] in ctx and a[1] in ctx),
-        )
-        s = _learner(params)(Marginals(table, ctx), ctx, inner, params.alpha)
-        out.n_tests += s.n_tests
-        for (a, b), how in s.arcs.items():
-            if b in members:
-                out.arcs[(a, b)] = how
-        out.undirected += [e for e in s.undirected if set(e) & set(members)]
-        out.removed += [e for e in s.removed if set(e) & set(members)]
-        out.orient_unused += s.orient_unused
+        # The action's outcome is learned without the states measured after its own action:
+        # where its cube came to rest follows from whether it fell (a near-copy of the outcome
+        # that would stand in for its causes, the offset over the cube below and where that
+        # cube rests). Those states get their parents (the outcome among them) from the whole
+        # context.
+        ending = [n for n in members if n in outcomes or n == spec.outcome.name]
+        results = {n for n in ctx if spec.tier(n) == last and _measured(spec, n)}
+        runs = [(ctx, [m_ for m_ in members if m_ not in ending or not results])]
+        if ending and results:
+            runs.append(([n for n in ctx if n not in results], ending))
+        for nodes_, targets in runs:
+            s = _context_run(marginals, nodes_, gate, code, know, spec, params)
+            out.n_tests += s.n_tests
+            for (a, b), how in s.arcs.items():
+                if b in targets:
+                    out.arcs[(a, b)] = how
+            out.undirected += [e for e in s.undirected if set(e) & set(targets)]
+            out.removed += [e for e in s.removed if set(e) & set(targets)]
+            out.orient_unused += s.orient_unused
+            for m_ in targets:
+                if m_ in s.markov_blankets:
+                    out.markov_blankets[m_] = s.markov_blankets[m_]
+                if m_ in s.deterministic:
+                    out.deterministic[m_] = s.deterministic[m_]
         for m_ in members:
-            if m_ in s.markov_blankets:
-                out.markov_blankets[m_] = s.markov_blankets[m_]
-            if m_ in s.deterministic:
-                out.deterministic[m_] = s.deterministic[m_]
             if gate is not None:
                 out.arcs[(gate, m_)] = "gate"
     check_acyclic(out.nodes, list(out.arcs))
     return out
+
+
+def _context_run(marginals: Marginals, ctx: list[str], gate: str | None, code: int, know: Knowledge, spec: TaskSpec,
+                 params: LearnParams) -> Structure:
+    """The learner on the rows where `gate` is in state `code`, over `ctx` (the knowledge
+    restricted to it, every randomized variable a root)."""
+    table, ctx = context_table(marginals, ctx, gate, code)
+    inner = Knowledge(
+        sink=know.sink if know.sink in ctx else None,
+        roots=tuple(v.name for v in spec.model_variables if v.randomized and v.name in ctx),
+        required=tuple(a for a in know.required if a[0] in ctx and a[1] in ctx),
+        forbidden=tuple(a for a in know.forbidden if a[0] in ctx and a[1] in ctx),
+        orient=tuple(a for a in know.orient if a[0] in ctx and a[1] in ctx),
+    )
+    return _learner(params)(Marginals(table, ctx), ctx, inner, params.alpha)
 
 
 def require_dag(s: Structure, spec: TaskSpec) -> None:

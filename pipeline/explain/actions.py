@@ -58,12 +58,16 @@ def failed_action(spec: TaskSpec, values: Mapping[str, Any]) -> int | None:
 
 def up_to_action(spec: TaskSpec, values: Mapping[str, Any], index: int, outcome: str) -> dict[str, Any]:
     """The values of the variables of action `index` and earlier (the later ones were not
-    attempted), less `outcome` itself."""
+    attempted), less `outcome` itself and the states measured after action `index` (where its
+    cube came to rest is a result of the failure, not evidence about its cause)."""
     out = {}
     for k, v in values.items():
         if k == outcome or k == spec.outcome.name:
             continue
-        a = spec.variable(k).action
+        var = spec.variable(k)
+        a = var.action
+        if a == index and var.is_measured and k not in {x.outcome for x in spec.actions}:
+            continue
         if a is None or a <= index:
             out[k] = v
     return out
