@@ -70,6 +70,10 @@ learn:
 explain:
   # Success threshold: a solution has P(outcome in X_goal | do(solution)) > epsilon.
   epsilon: 0.8
+  # Per task, in place of epsilon. The tower's explanations at 0.8 fixed 75 % of the second
+  # cube's failures when applied and re-simulated (a failed trial's own unmodelled noise is
+  # worse than average, so a solution just above 0.8 is too thin); at 0.9, 98 % (docs/explain.md).
+  task_epsilon: {cube_tower: 0.9}
   # A solution's outcome-parent configuration needs at least this many training rows.
   min_support: 20
   # Search limit: single-interval steps from the failure, nodes generated.
@@ -83,6 +87,11 @@ explain:
     cube_tower: [xOff_1, xOff_2, xOff_3]
   # Search trees kept in the outputs: all | reviewable (real, or with a trajectory) | none.
   trees: reviewable
+  # Explanation validity (docs/explain.md): per physics profile, up to per_action explained
+  # failures of each failed action re-simulated with their change and the same random
+  # numbers (default: the table's failed trials; another profile: `plans` fresh plans run in
+  # it, physics the model never saw). per_action 0: not measured.
+  validity: {per_action: 60, plans: 150, seed: 0, profiles: [default, reality-gap]}
 advise:
   # The Advisor (whyfail predict, whyfail serve, the prevent stage): a plan is executed as it
   # is when P(success | plan, history) > epsilon; else the closest correction whose

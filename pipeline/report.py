@@ -99,6 +99,14 @@ ROWS: tuple[Row, ...] = (
     Row("adapted, leave one point out", "sim2real.json", "tasks/{task}/adapted/*/leave_one_point_out", fmt_interval),
     Row("failed trials", "explain_{task}.json", "failures", fmt_count),
     Row("failures explained", "explain_{task}.json", "explained", fmt_count),
+    # Explanation validity: the share of explained failures whose change, re-simulated with
+    # the same random numbers, succeeds (per failed action of a sequence task).
+    Row("explanations that fix the failure (default physics)", "explain_{task}.json", "validity/profiles/default/share", fmt_share),
+    Row("  ... action", "explain_{task}.json", "validity/profiles/default/by_action/*/share", fmt_share),
+    Row("explanations that fix the failure (reality-gap)", "explain_{task}.json", "validity/profiles/reality-gap/share", fmt_share),
+    Row("  ... action", "explain_{task}.json", "validity/profiles/reality-gap/by_action/*/share", fmt_share),
+    Row("blamed earlier cube stays (default physics)", "explain_{task}.json", "validity/profiles/default/earlier_stayed_share", fmt_share),
+    Row("blamed earlier cube stays (reality-gap)", "explain_{task}.json", "validity/profiles/reality-gap/earlier_stayed_share", fmt_share),
     Row("error reduction, advised (default physics)", "prevention.json", "{task}/default", fmt_reduction),
     Row("error reduction, advised (reality-gap)", "prevention.json", "{task}/reality-gap", fmt_reduction),
 )

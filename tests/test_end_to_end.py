@@ -53,6 +53,7 @@ def _tiny_params(path: Path) -> None:
     p["advise"]["min_support"] = 3
     # 1,200 cubes put ~7 rows in each of the 175 outcome-parent configurations
     p["explain"]["min_support"] = 3
+    p["explain"]["validity"] = {"per_action": 4, "plans": 12, "seed": 0, "profiles": ["default", "reality-gap"]}
     p["sim2real"]["sim_trials_per_point"] = 4
     p["sim2real"]["resamples"] = 100
     p["sim2real"]["curve_repeats"] = 2
@@ -200,6 +201,10 @@ def test_explanations_metrics_plots_review(pipeline_run):
         records = [json.loads(line) for line in lines]
         assert len(records) == counts["failures"] > 0
         assert sum(r["found"] for r in records) == counts["explained"] > 0
+        # Explanation validity per physics profile: a share of the re-simulated failures.
+        for profile in ("default", "reality-gap"):
+            v = counts["validity"]["profiles"][profile]
+            assert 0 < v["sampled"] and 0 <= v["succeed"] <= v["sampled"] - v["unrealizable"]
         for profile in ("default", "reality-gap"):
             fig = prevention[task][profile]
             assert fig["episodes"] == 40 and fig["failures_planned"] > 0

@@ -37,11 +37,20 @@ def _models() -> dict[str, type]:
     from pydantic import Field, field_validator
     from pipeline.params import StrictModel
 
+    class Validity(StrictModel):
+        per_action: int = Field(60, ge=0)
+        plans: int = Field(150, ge=0)
+        seed: int = 0
+        profiles: list[str] = Field(default_factory=lambda: ["default", "reality-gap"])
+
     class Params(StrictModel):
         """The `explain` section of params.yaml (also read by `whyfail predict`)."""
 
         # Success threshold: a solution has P(outcome in X_goal | do(solution)) > epsilon.
         epsilon: float = Field(0.8, gt=0, lt=1)
+        # Per task, a threshold in place of `epsilon` (docs/explain.md, explanation validity).
+        # Default: the task folders' `defaults.explain.epsilon`.
+        task_epsilon: dict[str, float] = Field(default_factory=lambda: task_defaults("explain", "epsilon"))
         # A solution's outcome-parent configuration needs at least this many training rows.
         min_support: int = Field(20, ge=0)
         # Search limit: most single-interval steps from the failure, and most nodes generated.
@@ -54,6 +63,11 @@ def _models() -> dict[str, type]:
         # Which records keep their search tree: all | reviewable (real trials and simulated trials
         # with a recorded trajectory) | none.
         trees: str = "reviewable"
+        # Explanation validity (pipeline/explain/validity.py): per physics profile, up to
+        # `per_action` explained failures per failed action are re-simulated with their change
+        # and the same random numbers; `default` takes the table's failed trials, another
+        # profile `plans` fresh plans run in it. per_action 0: not measured.
+        validity: Validity = Field(default_factory=Validity)
 
         @field_validator("trees")
         @classmethod
@@ -64,10 +78,10 @@ def _models() -> dict[str, type]:
                 raise ValueError(f"trees must be one of {', '.join(TREE_MODES)}")
             return v
 
-    return {"Params": Params}
+    return {"Params": Params, "Validity": Validity}
 
 
-__getattr__ = lazy_models(__name__, _models, "Params")
+__getattr__ = lazy_models(__name__, _models, "Params", "Validity")
 
 
 def search_settings(params: Params, spec) -> "Any":
@@ -81,8 +95,11 @@ def search_settings(params: Params, spec) -> "Any":
             f"explain.priority.{spec.name}: unknown variable(s) {', '.join(unknown)}; "
             f"valid: {', '.join(v.name for v in spec.model_variables)}"
         )
+    eps = getattr(params, "task_epsilon", {}).get(spec.name, params.epsilon)  # (advise params have none)
+    if not 0.0 < eps < 1.0:
+        raise ParamsError(f"explain.task_epsilon.{spec.name}: {eps} is not in (0, 1)")
     return SearchSettings(
-        epsilon=params.epsilon,
+        epsilon=eps,
         min_support=params.min_support,
         max_changes=params.max_changes,
         max_nodes=params.max_nodes,
@@ -242,7 +259,7 @@ def run(args: argparse.Namespace, params: Params) -> int:
         if args.json:
             print_json(rec)
         else:
-            print(format_record(m, rec, params.epsilon))
+            print(format_record(m, rec, search_settings(params, m.spec).epsilon))
         return 0
     return run_stage(args, params, places or list_tasks())
 
@@ -297,7 +314,9 @@ def run_stage(args: argparse.Namespace, params: Params, places: list[str]) -> in
                 p, j = explanation_paths(spec.name)
                 out_parquet, out_jsonl = Path(p), Path(j)
             # What the counts below need of each record (the rest stays in the worker).
-            kept = ("found", "search_ms", *(("intervals", "changed") if spec.actions else ()))
+            validity = params.validity.per_action > 0 and bool(params.validity.profiles)
+            kept = ("found", "search_ms", *(("intervals", "changed") if spec.actions or validity else ()),
+                    *(("trial_id", "solution_intervals") if validity else ()))
             where = f"{trials_path}: "
             desc = f"{spec.name}: explain"
             if workers > 1 and len(failed) > (MIN_PARTS - 1) * BATCH_ROWS:
@@ -329,7 +348,7 @@ def run_stage(args: argparse.Namespace, params: Params, places: list[str]) -> in
             })
             log.info(
                 "%s: %d failed trials of %d, %d explained (P > %g), %d without a solution, median search %.3f ms -> %s",
-                spec.name, len(records), len(df), found, params.epsilon, len(records) - found,
+                spec.name, len(records), len(df), found, settings.epsilon, len(records) - found,
                 ms[len(ms) // 2] if ms else 0.0, out_parquet,
             )
             if args.metrics:
@@ -340,6 +359,12 @@ def run_stage(args: argparse.Namespace, params: Params, places: list[str]) -> in
                     from pipeline.explain.actions import action_counts
 
                     figures.update(action_counts(spec, records))
+                if validity:
+                    from pipeline.explain.validity import measure_validity
+
+                    v = params.validity
+                    figures["validity"] = measure_validity(m, settings, failed, records, v.per_action, v.plans,
+                                                           v.seed, v.profiles)
                 write_text(path, json.dumps(figures, indent=2, sort_keys=True) + "\n")
     return 0
 

@@ -22,7 +22,9 @@ scene: scene
 # Defaults per stage (params.yaml overrides them).
 defaults:
   simulate: {trials: 60000, trajectory_fraction: 0.05}
-  explain: {priority: [xOff_1, yOff_1, dropOff_1, xOff_2, yOff_2, dropOff_2, xOff_3, yOff_3, dropOff_3]}
+  # epsilon: the explanations' threshold (0.8 fixed 75 % of the second cube's failures when
+  # re-simulated, 0.9 98 %: docs/explain.md, explanation validity).
+  explain: {priority: [xOff_1, yOff_1, dropOff_1, xOff_2, yOff_2, dropOff_2, xOff_3, yOff_3, dropOff_3], epsilon: 0.9}
   prevent: {episodes: 1000}
   sim2real: {point_variables: [xOff_1, xOff_2, xOff_3], axes: [xOff_1, xOff_2], cpt_panels: [xOff_3]}
 bodies: [cube_base, cube_1, cube_2, cube_3]
