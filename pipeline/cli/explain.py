@@ -38,8 +38,8 @@ def _models() -> dict[str, type]:
     from pipeline.params import StrictModel
 
     class Validity(StrictModel):
-        per_action: int = Field(60, ge=0)
-        plans: int = Field(150, ge=0)
+        per_action: int = Field(100, ge=0)
+        plans: int = Field(300, ge=0)
         seed: int = 0
         profiles: list[str] = Field(default_factory=lambda: ["default", "reality-gap"])
 

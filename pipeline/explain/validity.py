@@ -187,16 +187,14 @@ def validity_figures(spec: TaskSpec, reruns: Sequence[Rerun], explained: Mapping
     def block(rs: Sequence[Rerun]) -> dict[str, Any]:
         done = [r for r in rs if r.success is not None]
         ok = sum(bool(r.success) for r in done)
-        blamed = [r for r in done if r.earlier_stayed is not None]
-        return {
-            "sampled": len(rs),
-            "unrealizable": len(rs) - len(done),
-            "succeed": ok,
-            "share": round(ok / len(done), 6) if done else None,
-            "blame_earlier": len(blamed),
-            "earlier_stayed": sum(bool(r.earlier_stayed) for r in blamed),
-            "earlier_stayed_share": round(sum(bool(r.earlier_stayed) for r in blamed) / len(blamed), 6) if blamed else None,
-        }
+        out = {"sampled": len(rs), "unrealizable": len(rs) - len(done), "succeed": ok,
+               "share": round(ok / len(done), 6) if done else None}
+        if spec.actions:  # only a sequence task can blame an earlier action
+            blamed = [r for r in done if r.earlier_stayed is not None]
+            stayed = sum(bool(r.earlier_stayed) for r in blamed)
+            out.update(blame_earlier=len(blamed), earlier_stayed=stayed,
+                       earlier_stayed_share=round(stayed / len(blamed), 6) if blamed else None)
+        return out
 
     out = {"explained": int(sum(explained.values())), **block(reruns)}
     if spec.actions:
