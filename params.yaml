@@ -61,7 +61,7 @@ learn:
     cube_tower:
       # Temporal tiers come from the spec's actions (docs/tower.md); null values of actions
       # that were not attempted are the state na, not missing.
-      bins: {xOff_1: 7, xOff_2: 7, xOff_3: 7, towerX_1: 7, towerX_2: 7}
+      bins: {xOff_1: 7, xOff_2: 7, xOff_3: 7, towerX_1: 5, towerX_2: 5}
       labels: {xOff_1: x, xOff_2: x, xOff_3: x, towerX_1: t, towerX_2: t}
       alpha: 0.05
       estimator: mle
@@ -91,7 +91,7 @@ explain:
   # failures of each failed action re-simulated with their change and the same random
   # numbers (default: the table's failed trials; another profile: `plans` fresh plans run in
   # it, physics the model never saw). per_action 0: not measured.
-  validity: {per_action: 100, plans: 300, seed: 0, profiles: [default, reality-gap]}
+  validity: {per_action: 100, plans: 600, seed: 0, profiles: [default, reality-gap]}
 advise:
   # The Advisor (whyfail predict, whyfail serve, the prevent stage): a plan is executed as it
   # is when P(success | plan, history) > epsilon; else the closest correction whose

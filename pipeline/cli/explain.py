@@ -39,7 +39,7 @@ def _models() -> dict[str, type]:
 
     class Validity(StrictModel):
         per_action: int = Field(100, ge=0)
-        plans: int = Field(300, ge=0)
+        plans: int = Field(600, ge=0)
         seed: int = 0
         profiles: list[str] = Field(default_factory=lambda: ["default", "reality-gap"])
 

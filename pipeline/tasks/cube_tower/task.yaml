@@ -80,7 +80,7 @@ variables:
     unit: m
     action: 1
     sample: {measured: x of cube 1's resting centre relative to the base cube's}
-    bins: 7
+    bins: 5
     physical_range: [-0.3, 0.3]
     words: {subject: The tower was, up: leaning to the right, down: leaning to the left}
   - name: towerY_1
@@ -141,7 +141,7 @@ variables:
     unit: m
     action: 2
     sample: {measured: x of cube 2's resting centre relative to the base cube's}
-    bins: 7
+    bins: 5
     physical_range: [-0.3, 0.3]
     words: {subject: The tower was, up: leaning to the right, down: leaning to the left}
   - name: towerY_2
