@@ -146,3 +146,17 @@ def test_a_failure_at_exactly_epsilon_is_explained_not_called_a_success(tmp_path
     assert rec["p_now"] == 0.8 and rec["found"] and rec["changed"] == ["dropOff"]
     assert rec["solution_intervals"] == {"xOff": "x2", "yOff": "y2", "dropOff": "z1"} and rec["p_solution"] == 0.9
     assert rec["sentence"] == "The upper cube was stacked too high."
+
+
+def test_fewest_variables_prefers_one_variable_moved_twice(tmp_path):
+    # From (x1, y2, z1): two solutions at depth 2, (x2, y2, z2) changing two variables, found
+    # first in breadth-first order (dropOff tried first), and (x3, y2, z1) changing xOff alone.
+    m = hand_model(tmp_path, {("x2", "y2", "z2"): (18, 20), ("x3", "y2", "z1"): (17, 20)})
+    plain = Explainer(m, SearchSettings(epsilon=0.8, min_support=20, priority=("dropOff", "xOff", "yOff")))
+    r = plain.search(start("x1", "y2", "z1"))
+    assert r.solution.changed == ("dropOff", "xOff") and r.solution.depth == 2
+    fewest = Explainer(m, SearchSettings(epsilon=0.8, min_support=20, priority=("dropOff", "xOff", "yOff"),
+                                         fewest_variables=True))
+    r = fewest.search(start("x1", "y2", "z1"))
+    assert r.solution.changed == ("xOff",) and r.solution.states["xOff"] == "x3" and r.solution.p == 0.85
+    assert [o.changed for o in r.others] == [("dropOff", "xOff")]

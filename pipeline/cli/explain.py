@@ -104,6 +104,8 @@ def search_settings(params: Params, spec) -> "Any":
         max_changes=params.max_changes,
         max_nodes=params.max_nodes,
         priority=tuple(priority),
+        # A sequence task: an earlier action is blamed only when needed (SearchSettings).
+        fewest_variables=bool(spec.actions),
     )
 
 

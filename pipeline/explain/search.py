@@ -70,6 +70,10 @@ class SearchSettings:
     # Variables never changed, whatever the spec says (held as evidence): e.g. the history
     # of earlier actions when advising the next one.
     fixed: tuple[str, ...] = ()
+    # Among the solutions at the minimal depth, the first is one changing the fewest
+    # variables (then breadth-first order): a sequence task's explanation blames an earlier
+    # action only when the failed action's own change does not suffice as well.
+    fewest_variables: bool = False
 
 
 @dataclass(frozen=True)
@@ -538,6 +542,8 @@ class Explainer:
             Solution(frame.states(y), p, tuple(v for v, a, b in zip(order, x0, y) if a != b), d, cid)
             for cid, y, p, d in solutions
         ]
+        if s.fewest_variables:
+            sols.sort(key=lambda x: len(x.changed))  # stable: breadth-first order within
         first = sols[0] if sols else None
         others = tuple(sorted(sols[1:], key=lambda x: -x.p))
         return SearchResult(
