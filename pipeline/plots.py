@@ -556,8 +556,9 @@ def write_task_figures(model, result, out_dir: str | Path, axes: Sequence[str], 
             rows = []
             for panel in sim2real.point_panels(mine, result.point_vars, axes):
                 first = panel.iloc[0]
+                # (A blank value, a later action's offset at an earlier action's point, is no state.)
                 evidence = {v: first[f"{v}_interval"] for v in result.point_vars
-                            if v not in axes and first[f"{v}_interval"] is not None}
+                            if v not in axes and isinstance(first[f"{v}_interval"], str)}
                 rated, title = model, sim2real.panel_title(model, panel, result.point_vars, axes)
                 if "action" in panel:  # a sequence task: the action's own outcome, earlier ones standing
                     from pipeline.explain.actions import action_model
@@ -567,7 +568,9 @@ def write_task_figures(model, result, out_dir: str | Path, axes: Sequence[str], 
                     rated = action_model(model, a, views)
                     evidence.update(earlier_successes(model.spec, model, a))
                     title = f"action {a} ({rated.outcome}), {title}"
-                grid = sim2real.cpt_grid(rated, axes[0], axes[1], evidence)
+                    grid = _action_grid(rated, axes, evidence)
+                else:
+                    grid = sim2real.cpt_grid(rated, axes[0], axes[1], evidence)
                 # A point without a value on an axis (an action not attempted) has no place
                 # in the panel: it is left out (and a panel left without points says so).
                 on = (panel[axes[0]].notna() & panel[axes[1]].notna()).to_numpy()
@@ -583,6 +586,28 @@ def write_task_figures(model, result, out_dir: str | Path, axes: Sequence[str], 
             written.append(plot_sim_vs_real(out_dir / f"sim2real_{task}_{safe}.png", rows, x_label, y_label, head))
     written.append(_write_dag(model, out_dir, task))
     return written
+
+
+def _action_grid(view, axes: Sequence[str], evidence: dict) -> np.ndarray:
+    """P(an action succeeds | do(the axes' intervals), evidence) as grid[j, i], the view of
+    that action's outcome (a later action's offset on an axis does not act on an earlier
+    action: its row is flat); NaN where the model has no data behind the cell."""
+    from pipeline.errors import QueryError
+
+    x_var, y_var = axes
+    xs, ys = (list(view.intervals[v].labels) for v in axes)
+    parents = view.parents(view.outcome)
+    grid = np.full((len(ys), len(xs)), np.nan)
+    for j, y in enumerate(ys):
+        for i, x in enumerate(xs):
+            given = {**evidence, x_var: x, y_var: y}
+            if all(p in given for p in parents) and not view.supported(None, {p: given[p] for p in parents}):
+                continue
+            try:
+                grid[j, i] = view.p_goal(evidence, {x_var: x, y_var: y})
+            except QueryError:
+                pass
+    return grid
 
 
 def _write_dag(model, out_dir: Path, task: str) -> Path:
