@@ -632,6 +632,12 @@ def learning_curve_figure(curve, task: str) -> Figure:
     """The figure `plot_learning_curve` writes, laid out, not drawn."""
     fig = Figure(figsize=(6.4, 4.0), dpi=DPI)
     ax = fig.add_subplot()
+    if not len(curve):  # nothing scored (a sequence task's adaptation is not): say so
+        ax.text(0.5, 0.5, "no learning curve: the adapted model was not scored", transform=ax.transAxes,
+                ha="center", va="center", fontsize=9)
+        ax.set_axis_off()
+        ax.set_title(f"{task}: learning curve (held-out points)", fontsize=10)
+        return fig
     colors = ["tab:blue", "tab:orange", "tab:green", "tab:red"]
     for i, (robot, g) in enumerate(sorted(curve.groupby("robot"), key=lambda kv: kv[0])):
         c = colors[i % len(colors)]

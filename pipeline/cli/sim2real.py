@@ -271,7 +271,8 @@ def _task(model_dir: Path, trials_path: Path, params: Params, adapt_params, plot
 
         for path in write_task_figures(model, result, plots, axes_of(params, model.spec), params.cpt_panels.get(task)):
             lines.append(f"wrote {path}")
-        if scores is not None and len(scores.curve):
+        # (An empty curve, a sequence task's, still gets its figure: it says why it is empty.)
+        if scores is not None and (len(scores.curve) or not scores.folds):
             lines.append(f"wrote {plot_learning_curve(scores.curve, task, plots / CURVE_PNG.format(task=task))}")
     frame = sim2real.points_csv_frame(result)
     if scores is not None:

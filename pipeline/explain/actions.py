@@ -100,7 +100,7 @@ def action_counts(spec: TaskSpec, records: Iterable[Mapping[str, Any]]) -> dict[
 
 
 def given_conditions(spec: TaskSpec, values: Mapping[str, Any]) -> dict[str, Any]:
-    """The outcomes of earlier actions given in a query (`onTop_1=success`): its conditions."""
+    """The outcomes of earlier actions given in a query (`<outcome>=success`): its conditions."""
     outcomes = {a.outcome for a in spec.actions}
     return {k: v for k, v in values.items() if k in outcomes}
 

@@ -101,7 +101,7 @@ def sample_cases(spec: TaskSpec, rows: Mapping[str, Mapping[str, Any]], records:
     by_action: dict[int, list[tuple[str, Mapping[str, Any]]]] = {}
     for r in records:
         tid = str(r.get("trial_id"))
-        if r.get("found") and tid in rows:
+        if r.get("found") and tid in rows and _rerunnable(rows[tid], tid):
             by_action.setdefault(failed_action_of(spec, r), []).append((tid, r))
     rng = np.random.default_rng(seed)
     out = []
@@ -115,6 +115,20 @@ def sample_cases(spec: TaskSpec, rows: Mapping[str, Mapping[str, Any]], records:
                             {v.name: _clean(row.get(v.name)) for v in spec.sampled_variables},
                             dict(r["solution_intervals"]), tuple(r["changed"])))
     return out
+
+
+def _rerunnable(row: Mapping[str, Any], trial_id: str) -> bool:
+    """Whether a table row says how to run its trial again: its run seed and a trial id
+    ending in its number (a simulated trial of the simulate stage)."""
+    from pipeline.explain.closed_loop import trial_number
+
+    if _clean(row.get("seed")) is None:
+        return False
+    try:
+        trial_number(trial_id)
+    except ValueError:
+        return False
+    return True
 
 
 def _clean(x: Any) -> Any:
