@@ -95,6 +95,7 @@ stages:
       - pipeline/explain
       - pipeline/cli/explain.py
       - pipeline/tasks
+      - pipeline/sim
       - models/cube_stacking
       - models/sphere_dropping
       - models/cube_tower
@@ -147,6 +148,8 @@ stages:
     deps:
       - stages/sim2real.py
       - pipeline/sim2real.py
+      - pipeline/sim2real_actions.py
+      - pipeline/explain/actions.py
       - pipeline/plots.py
       - pipeline/cli/sim2real.py
       - pipeline/adapt.py
