@@ -144,6 +144,9 @@ def test_adapted_models_load_and_sim2real_scores_them_held_out(pipeline_run):
     s2r = json.loads((work / "metrics/sim2real.json").read_text())
     for task in TASKS:
         for robot, e in s2r["tasks"][task]["adapted"].items():
+            if task == "cube_tower":  # a sequence task's points score its actions: not adapted
+                assert "not scored" in e["skipped"]
+                continue
             assert {"leave_one_point_out", "split_by_iteration", "learning_curve"} <= set(e)
         assert (work / f"metrics/adapt_curve_{task}.csv").stat().st_size > 0
         assert (work / f"plots/adapt_curve_{task}.png").read_bytes()[:4] == b"\x89PNG"

@@ -144,3 +144,22 @@ def test_the_advisor_speaks_of_the_plan(model):
     ok = adv.advise({"xOff_1": 0.0})
     if not ok.correct:
         assert ok.sentence.startswith("Go ahead as planned: the first cube would stay on top")
+
+
+def test_an_explanation_blaming_an_earlier_cube_counts_on_it_staying(model):
+    # Explaining the second cube's failure by a change of the first cube's offset: P is that
+    # of the first cube staying AND the second (the first action's outcome is released, not
+    # held as the evidence "success" it was in the failed trial).
+    from pipeline.explain.search import Explainer, SearchSettings
+
+    v1, v2 = action_model(model, 1), action_model(model, 2)
+    ex = Explainer(v2, SearchSettings(epsilon=0.9, min_support=5))
+    labels = model.states("xOff_1")
+    start = {"xOff_1": labels[3], "onTop_1": "success", "towerX_1": model.states("towerX_1")[2], "xOff_2": labels[5]}
+    start = {k: s for k, s in start.items() if k in ex.relevant}
+    for far in (labels[0], labels[6]):
+        p, _ = ex.query(start, {**start, "xOff_1": far})
+        p1 = v1.p_goal({}, {"xOff_1": far})
+        p2_given = v2.p_goal({"xOff_2": labels[5], "onTop_1": "success"}, {"xOff_1": far})
+        assert p == pytest.approx(p1 * p2_given, abs=1e-9)
+        assert p <= p1 + 1e-12 and p < p2_given  # a first cube that falls there costs the second

@@ -135,8 +135,11 @@ def test_the_third_cube_fell_because_of_the_first(simulated):
            "onTop_3": "failure", "towerStands": False}
     ex = Explainer(m, SearchSettings(epsilon=0.8, min_support=20, priority=("xOff_1", "xOff_2", "xOff_3")))
     (rec,) = list(explain_failures(ex, pd.DataFrame([row]), trees="none"))
-    assert rec["sentence"] == "The third cube fell because the first cube was stacked too far to the right of the base cube."
-    assert rec["changed"] == ["xOff_1"] and rec["p_solution"] > 0.8 > rec["p_now"]
+    # Moving the first cube alone would have to count on it staying on top where it is moved
+    # (P is of both cubes below staying and the third): the second cube's offset goes too.
+    assert rec["sentence"] == ("The third cube fell because the first cube was stacked too far to the right of the "
+                               "base cube. The second cube was stacked too far to the right of the first cube.")
+    assert rec["changed"] == ["xOff_1", "xOff_2"] and rec["p_solution"] > 0.8 > rec["p_now"]
     # Every failed action of the simulated trials is explained by its own outcome: most are.
     failed = df[~df.towerStands.astype(bool)].head(600)
     recs = list(explain_failures(ex, failed, trees="none"))

@@ -28,7 +28,7 @@ from functools import cached_property
 from typing import Mapping, NamedTuple, Protocol, Sequence
 
 from pipeline.errors import QueryError
-from pipeline.tasks import ABSENT, TaskSpec
+from pipeline.tasks import ABSENT, ACTION_SUCCESS, TaskSpec
 
 # Largest grid of searched-variable states precomputed for the fast path (above: nodes are
 # tuples, as in the general path).
@@ -276,6 +276,13 @@ class Explainer:
             if tuple(cpt_parents) == self.outcome_parents:
                 self._cpt = table
         self._support_cache: dict[tuple, int] = {}
+        # The model's action-outcome nodes before its outcome, in time order, and the views
+        # rating them (a sequence task; see _p_sequence).
+        spec = model.spec
+        last = spec.tier(model.outcome) if getattr(spec, "actions", ()) else 0
+        self._action_outcomes = tuple(a.outcome for a in getattr(spec, "actions", ())
+                                      if a.outcome in model.nodes and spec.tier(a.outcome) < last)
+        self._views: dict[str, object] = {}
         # Outcome-parent configuration (state indices) -> (P, support), and the best supported
         # P over the configurations reachable with some parents held (see _reachable_best).
         self._cfg_cache: dict[tuple, tuple[float, int]] = {}
@@ -302,17 +309,25 @@ class Explainer:
         # non-actionable consequences of a change are released; the rest is evidence.
         do = {v: s for v, s in states.items() if v in changed or (v in below and v in self._actionable)}
         evidence = {v: s for v, s in states.items() if v not in do and v not in below}
+        # An earlier action's outcome that the change releases (it succeeded in the failure):
+        # the fix counts on it succeeding again (see _p_sequence).
+        held = tuple(o for o in self._action_outcomes if o in below and states.get(o) == ACTION_SUCCESS)
         fixed = {**evidence, **do}
         config = {p: fixed[p] for p in self.outcome_parents if p in fixed}
         if len(config) == len(self.outcome_parents):
             key: tuple = ("cpt", tuple(config[p] for p in self.outcome_parents))
         else:
-            key = ("q", tuple(sorted(evidence.items())), tuple(sorted(do.items())))
+            key = ("q", tuple(sorted(evidence.items())), tuple(sorted(do.items())), held)
         p = self._p_cache.get(key) if self.cache else None
         if p is None:
             self.queries += 1
             if key[0] == "cpt" and self._cpt is not None and self.cache:
                 p = float(self._cpt[tuple(self._index[v][config[v]] for v in self.outcome_parents)])
+            elif held:
+                try:
+                    p = self._p_sequence(evidence, do, held)
+                except QueryError:  # evidence of probability 0: the given settings as interventions
+                    p = self._p_sequence({}, {**evidence, **do}, held)
             else:
                 try:
                     p = float(self.model.p_goal(evidence, do))
@@ -324,6 +339,23 @@ class Explainer:
             if self.cache:
                 self._p_cache[key] = p
         return p, config
+
+    def _p_sequence(self, evidence: dict[str, str], do: dict[str, str], held: tuple[str, ...]) -> float:
+        """P(every earlier action in `held` succeeds, then the outcome | do, evidence): the
+        product P(o_1 | do, ev) P(o_2 | do, ev, o_1) ... P(goal | do, ev, o_1, ...), in time
+        order. Marginalizing a released earlier outcome instead would weigh in its failure,
+        after which the later actions never happen (`na`): a configuration never seen, whose
+        CPT is the uniform placeholder."""
+        p, cond = 1.0, dict(evidence)
+        for o in held:
+            view = self._views.get(o)
+            if view is None:
+                view = self._views[o] = self.model.for_outcome(o, (ACTION_SUCCESS,))
+            p *= float(view.p_goal(dict(cond), dict(do)))
+            if p == 0.0:  # the earlier action never succeeds there: nor does the rest
+                return 0.0
+            cond[o] = ACTION_SUCCESS
+        return p * float(self.model.p_goal(cond, dict(do)))
 
     def support(self, config: Mapping[str, str]) -> int:
         """Training rows with this outcome-parent configuration (cached)."""
