@@ -33,6 +33,7 @@ from pipeline.explain.actions import action_model, per_action
 from pipeline.explain.query import check_complete, parse_assignments
 from pipeline.explain.records import explain_states
 from pipeline.explain.search import Explainer, SearchSettings
+from pipeline.explain.words import plan_sentence, plan_success_sentence
 from pipeline.tasks import TaskSpec
 
 
@@ -93,8 +94,9 @@ class Advice:
     task: str
     # Index of the action advised (0 for a single-action task).
     action: int
-    # P(outcome in X_goal | plan, history) and the threshold.
-    p_success: float
+    # P(outcome in X_goal | plan, history) and the threshold; None when no training trial has
+    # the plan's outcome-parent configuration ("no support": the model has no estimate there).
+    p_success: float | None
     epsilon: float
     # Whether the plan needed a correction (P not above epsilon), and whether one was found.
     correct: bool
@@ -240,6 +242,10 @@ class Advisor:
         start = {v: s for v, s in states.items() if v in ex.relevant}
         result, sentence = explain_states(ex, start)
         support = self._support(states, rated)
+        p_now = result.p_now
+        if support == 0:
+            # The model's P there is the uniform placeholder of a cell never seen in training.
+            p_now = None
         changeable = list(result.searchable)
         correct = not (result.p_now > self.epsilon)
         advised = dict(plan)
@@ -265,10 +271,22 @@ class Advisor:
                 raise AssertionError(f"advised values {advised} leave the solution's intervals {sol.states}")
             others = [{"intervals": {v: o.states[v] for v in o.changed}, "p": o.p, "changed": list(o.changed)}
                       for o in result.others]
+            # Before acting the words are of the plan (the spec's `plan` words), not the past.
+            sizes = {v: abs(advised[v] - plan[v]) for v in changed
+                     if isinstance(advised[v], float) and isinstance(plan[v], float)}
+            said = plan_sentence(spec, {v: m.states(v) for v in changed}, states, sol.states, changed, sizes,
+                                 action if spec.actions else None, p_now)
+            sentence = said or sentence
+        elif not correct:
+            sentence = plan_success_sentence(spec, result.p_now, self.epsilon, action if spec.actions else None,
+                                             rated.outcome)
+        if support == 0:
+            sentence = no_support_sentence(rated, {p: states[p] for p in rated.parents(rated.outcome)}) + (
+                " " + sentence if correct and result.found else "")
         return Advice(
             task=spec.name,
             action=action,
-            p_success=result.p_now,
+            p_success=p_now,
             epsilon=self.epsilon,
             correct=correct,
             found=bool(correct and result.found),
@@ -295,6 +313,12 @@ class Advisor:
         if any(p not in states for p in parents):
             return None
         return int(model.support(model.outcome, {p: states[p] for p in parents}))
+
+
+def no_support_sentence(model, config: Mapping[str, str]) -> str:
+    """What a plan in a cell without training trials reads as (instead of the placeholder P)."""
+    cell = ", ".join(f"{k} = {v}" for k, v in config.items())
+    return f"No support: no training trial has {cell}; P({model.outcome}) is not estimated there."
 
 
 def change_size(advice: Advice) -> dict[str, float]:

@@ -466,6 +466,12 @@ def sim_vs_real_figure(rows: Sequence[Comparison], x_label: str, y_label: str, t
                               va="top" if top else "baseline",
                               bbox=dict(boxstyle="round,pad=0.1", fc="white", ec="none", alpha=0.7))
             _draw_real(ax_r, m, norm)
+        else:  # no real point on these axes in this panel: say so (no limits from no data)
+            ax_r.text(0.5, 0.5, "no real point on these axes", transform=ax_r.transAxes, ha="center",
+                      va="center", fontsize=7)
+            hm = row.model
+            ax_r.set_xlim(hm.x_edges[0], hm.x_edges[-1])
+            ax_r.set_ylim(hm.y_edges[0], hm.y_edges[-1])
         ax_m.set_aspect("equal")
         ax_r.set_aspect("equal")
         wrapped = textwrap.fill(row.title, 48)
@@ -544,19 +550,35 @@ def write_task_figures(model, result, out_dir: str | Path, axes: Sequence[str], 
                             cols=cols, rect=rect))
     if all(v in result.point_vars for v in axes):
         (fx, _), (fy, _) = (sim2real.display_factor(model, v) for v in axes)
+        views: dict = {}
         for robot in sorted(pts["robot"].unique()):
             mine = pts[pts["robot"] == robot]
             rows = []
             for panel in sim2real.point_panels(mine, result.point_vars, axes):
                 first = panel.iloc[0]
+                # (A blank value, a later action's offset at an earlier action's point, is no state.)
                 evidence = {v: first[f"{v}_interval"] for v in result.point_vars
-                            if v not in axes and first[f"{v}_interval"] is not None}
-                grid = sim2real.cpt_grid(model, axes[0], axes[1], evidence)
-                title = sim2real.panel_title(model, panel, result.point_vars, axes)
-                real = Measured(panel[axes[0]].to_numpy(float) * fx, panel[axes[1]].to_numpy(float) * fy,
-                                panel["successes"].to_numpy(), panel["trials"].to_numpy(),
-                                (panel["outside"] != "").to_numpy())
-                rows.append(Comparison(title, _heatmap(model, title, grid, axes), real, panel["p_model"].to_numpy()))
+                            if v not in axes and isinstance(first[f"{v}_interval"], str)}
+                rated, title = model, sim2real.panel_title(model, panel, result.point_vars, axes)
+                if "action" in panel:  # a sequence task: the action's own outcome, earlier ones standing
+                    from pipeline.explain.actions import action_model
+                    from pipeline.sim2real_actions import earlier_successes
+
+                    a = int(first["action"])
+                    rated = action_model(model, a, views)
+                    evidence.update(earlier_successes(model.spec, model, a))
+                    title = f"action {a} ({rated.outcome}), {title}"
+                    grid = _action_grid(rated, axes, evidence)
+                else:
+                    grid = sim2real.cpt_grid(rated, axes[0], axes[1], evidence)
+                # A point without a value on an axis (an action not attempted) has no place
+                # in the panel: it is left out (and a panel left without points says so).
+                on = (panel[axes[0]].notna() & panel[axes[1]].notna()).to_numpy()
+                drawn = panel[on]
+                real = Measured(drawn[axes[0]].to_numpy(float) * fx, drawn[axes[1]].to_numpy(float) * fy,
+                                drawn["successes"].to_numpy(), drawn["trials"].to_numpy(),
+                                (drawn["outside"] != "").to_numpy())
+                rows.append(Comparison(title, _heatmap(model, title, grid, axes), real, drawn["p_model"].to_numpy()))
             acc = result.summary["accuracy"][robot]
             head = (f"{task}, {robot}: model vs real, sim2real accuracy {acc['value']:.2f} "
                     f"[{acc['ci_low']:.2f}, {acc['ci_high']:.2f}]")
@@ -564,6 +586,28 @@ def write_task_figures(model, result, out_dir: str | Path, axes: Sequence[str], 
             written.append(plot_sim_vs_real(out_dir / f"sim2real_{task}_{safe}.png", rows, x_label, y_label, head))
     written.append(_write_dag(model, out_dir, task))
     return written
+
+
+def _action_grid(view, axes: Sequence[str], evidence: dict) -> np.ndarray:
+    """P(an action succeeds | do(the axes' intervals), evidence) as grid[j, i], the view of
+    that action's outcome (a later action's offset on an axis does not act on an earlier
+    action: its row is flat); NaN where the model has no data behind the cell."""
+    from pipeline.errors import QueryError
+
+    x_var, y_var = axes
+    xs, ys = (list(view.intervals[v].labels) for v in axes)
+    parents = view.parents(view.outcome)
+    grid = np.full((len(ys), len(xs)), np.nan)
+    for j, y in enumerate(ys):
+        for i, x in enumerate(xs):
+            given = {**evidence, x_var: x, y_var: y}
+            if all(p in given for p in parents) and not view.supported(None, {p: given[p] for p in parents}):
+                continue
+            try:
+                grid[j, i] = view.p_goal(evidence, {x_var: x, y_var: y})
+            except QueryError:
+                pass
+    return grid
 
 
 def _write_dag(model, out_dir: Path, task: str) -> Path:
@@ -588,6 +632,12 @@ def learning_curve_figure(curve, task: str) -> Figure:
     """The figure `plot_learning_curve` writes, laid out, not drawn."""
     fig = Figure(figsize=(6.4, 4.0), dpi=DPI)
     ax = fig.add_subplot()
+    if not len(curve):  # nothing scored (a sequence task's adaptation is not): say so
+        ax.text(0.5, 0.5, "no learning curve: the adapted model was not scored", transform=ax.transAxes,
+                ha="center", va="center", fontsize=9)
+        ax.set_axis_off()
+        ax.set_title(f"{task}: learning curve (held-out points)", fontsize=10)
+        return fig
     colors = ["tab:blue", "tab:orange", "tab:green", "tab:red"]
     for i, (robot, g) in enumerate(sorted(curve.groupby("robot"), key=lambda kv: kv[0])):
         c = colors[i % len(colors)]

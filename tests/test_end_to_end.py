@@ -53,6 +53,7 @@ def _tiny_params(path: Path) -> None:
     p["advise"]["min_support"] = 3
     # 1,200 cubes put ~7 rows in each of the 175 outcome-parent configurations
     p["explain"]["min_support"] = 3
+    p["explain"]["validity"] = {"per_action": 4, "plans": 12, "seed": 0, "profiles": ["default", "reality-gap"]}
     p["sim2real"]["sim_trials_per_point"] = 4
     p["sim2real"]["resamples"] = 100
     p["sim2real"]["curve_repeats"] = 2
@@ -143,6 +144,9 @@ def test_adapted_models_load_and_sim2real_scores_them_held_out(pipeline_run):
     s2r = json.loads((work / "metrics/sim2real.json").read_text())
     for task in TASKS:
         for robot, e in s2r["tasks"][task]["adapted"].items():
+            if task == "cube_tower":  # a sequence task's points score its actions: not adapted
+                assert "not scored" in e["skipped"]
+                continue
             assert {"leave_one_point_out", "split_by_iteration", "learning_curve"} <= set(e)
         assert (work / f"metrics/adapt_curve_{task}.csv").stat().st_size > 0
         assert (work / f"plots/adapt_curve_{task}.png").read_bytes()[:4] == b"\x89PNG"
@@ -200,6 +204,10 @@ def test_explanations_metrics_plots_review(pipeline_run):
         records = [json.loads(line) for line in lines]
         assert len(records) == counts["failures"] > 0
         assert sum(r["found"] for r in records) == counts["explained"] > 0
+        # Explanation validity per physics profile: a share of the re-simulated failures.
+        for profile in ("default", "reality-gap"):
+            v = counts["validity"]["profiles"][profile]
+            assert 0 < v["sampled"] and 0 <= v["succeed"] <= v["sampled"] - v["unrealizable"]
         for profile in ("default", "reality-gap"):
             fig = prevention[task][profile]
             assert fig["episodes"] == 40 and fig["failures_planned"] > 0
