@@ -153,6 +153,7 @@ stages:
     deps:
       - stages/sim2real.py
       - pipeline/sim2real.py
+      - pipeline/adapted.py
       - pipeline/sim2real_actions.py
       - pipeline/explain/actions.py
       - pipeline/plots.py

@@ -558,7 +558,7 @@ def predict_with(model, adaptation: Adaptation, states: dict[str, str]) -> float
         idx = tuple(model.states(p).index(states[p]) for p in pr.parents)
         c = int(np.ravel_multi_index(idx, pr.shape)) if pr.parents else 0
         return float(adaptation.p_adapted[c])
-    from pipeline.sim2real import p_model_at
+    from pipeline.explain.query import p_model_at
 
     m = adapted_model(model, adaptation, {ADAPTED_FROM: "", "robot": ""})
     try:

@@ -101,9 +101,9 @@ def earlier_successes(spec: TaskSpec, model, index: int) -> dict[str, str]:
 
 def action_rate(model, views: dict, index: int, states: Mapping[str, str]) -> tuple[float, str]:
     """P(action `index` succeeds | `states` of the plan, every earlier action succeeded),
-    with how it was read (see `pipeline.sim2real.p_model_at`)."""
+    with how it was read (see `pipeline.explain.query.p_model_at`)."""
     from pipeline.explain.actions import action_model
-    from pipeline.sim2real import p_model_at
+    from pipeline.explain.query import p_model_at
 
     view = action_model(model, index, views)
     return p_model_at(view, {**states, **earlier_successes(model.spec, model, index)})

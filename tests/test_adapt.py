@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 import yaml
 
-from pipeline import adapt, schema, sim2real
+from pipeline import adapt, adapted, schema, sim2real
 from pipeline.causal.model import CausalModel, fit_model
 from pipeline.cli import main
 import planted
@@ -298,7 +298,7 @@ def _scores(case, curve_repeats=2):
     trials = pd.read_parquet(case / "both.parquet")
     pv = ["xOff", "yOff", "dropOff"]
     res = sim2real.evaluate_task(model, trials, pv, 0, 200, 0.95, "none")
-    return model, trials, res, sim2real.evaluate_adapted(model, trials, res.points, pv, adapt.AdaptSettings(), 0, 200,
+    return model, trials, res, adapted.evaluate_adapted(model, trials, res.points, pv, adapt.AdaptSettings(), 0, 200,
                                                          0.95, 3, curve_repeats)
 
 
@@ -339,7 +339,7 @@ def test_adapted_scores_beat_simulation_on_the_planted_robot(scores):
         assert sp["value"] > sp["sim_only"]["value"]
     # The LOPO P of a point is the one a model adapted without that point predicts.
     pt = res.points[res.points["robot"] == "tiago"].iloc[0]
-    rows = sim2real.real_rows_with_points(trials, model.spec, ["xOff", "yOff", "dropOff"])
+    rows = adapted.real_rows_with_points(trials, model.spec, ["xOff", "yOff", "dropOff"])
     rows = rows[(rows["robot"] == "tiago") & (rows["point"] != pt["point"])]
     fit = adapt.fit_adaptation(adapt.prior_of(model), adapt.real_counts(model, rows), adapt.AdaptSettings())
     want = adapt.predict_with(model, fit, {v: pt[f"{v}_interval"] for v in ("xOff", "yOff", "dropOff")})
@@ -348,9 +348,9 @@ def test_adapted_scores_beat_simulation_on_the_planted_robot(scores):
 
 
 def test_learning_curve_sizes_and_rows(scores):
-    assert sim2real.curve_sizes(36) == [1, 2, 4, 8, 16, 32, 35]
-    assert sim2real.curve_sizes(3) == [1, 2]
-    assert sim2real.curve_sizes(9) == [1, 2, 4, 8]
+    assert adapted.curve_sizes(36) == [1, 2, 4, 8, 16, 32, 35]
+    assert adapted.curve_sizes(3) == [1, 2]
+    assert adapted.curve_sizes(9) == [1, 2, 4, 8]
     _, _, _, sc = scores
     c = sc.curve
     assert sorted(set(c["points_adapted"])) == [1, 2, 4, 8, 16, 32, 35]
@@ -372,7 +372,7 @@ def test_sim2real_cli_writes_adapted_figures_curve_and_plot(case, tmp_path):
     assert set(ad) == {"tiago", "ur3"}
     assert {"leave_one_point_out", "split_by_iteration", "learning_curve"} <= set(ad["tiago"])
     curve = pd.read_csv(tmp_path / "m" / "adapt_curve_cube_stacking.csv")
-    assert list(curve.columns) == sim2real.CURVE_COLUMNS and len(curve) == 2 * 7
+    assert list(curve.columns) == adapted.CURVE_COLUMNS and len(curve) == 2 * 7
     table = pd.read_csv(tmp_path / "m" / "sim2real_cube_stacking.csv")
     # The CSV's adapted P averaged into the figure gives the metrics' value.
     t = table[table["robot"] == "tiago"]

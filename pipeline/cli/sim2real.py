@@ -260,7 +260,9 @@ def _task(model_dir: Path, trials_path: Path, params: Params, adapt_params, plot
     if model.adaptation:
         _flag_in_sample(model, real, result)
     elif params.adapted:
-        scores = sim2real.evaluate_adapted(
+        from pipeline.adapted import evaluate_adapted
+
+        scores = evaluate_adapted(
             model, trials, result.points, point_vars, adapt_params.settings(), params.seed, params.resamples,
             params.level, params.split_trials, params.curve_repeats,
         )

@@ -123,3 +123,12 @@ def check_history(spec: TaskSpec, values: Mapping[str, Any], where: str = "query
             f"before it; action {last} is attempted only if they succeeded: give "
             f"{' '.join(f'{o}={ACTION_SUCCESS}' for o in missing)} (missing history: {', '.join(missing)})"
         )
+
+
+def p_model_at(model, states: dict[str, str]) -> tuple[float, str]:
+    """(P(goal | states), "evidence"); if those states have probability 0 under the model
+    (e.g. a container size never simulated for its type), (P(goal | do(states)), "do")."""
+    try:
+        return float(model.p_goal(dict(states))), "evidence"
+    except QueryError:
+        return float(model.p_goal({}, do=dict(states))), "do"
