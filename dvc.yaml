@@ -233,11 +233,10 @@ stages:
     do:
       # rerun stamps fresh ids into every .rrd, so DVC tracks its content digest (the same
       # for the same data) and the .rrd beside it is the viewer's file, git-ignored.
-      cmd: python stages/review.py models/${item} --save review/${item}.rrd && python -m pipeline.rrd_digest review/${item}.rrd
+      cmd: python stages/review.py models/${item} --save review/${item}.rrd && python -m pipeline.review.digest review/${item}.rrd
       deps:
         - stages/review.py
-        - pipeline/review.py
-        - pipeline/rrd_digest.py
+        - pipeline/review
         - pipeline/cli/review.py
         - pipeline/tasks
         - models/${item}

@@ -1,6 +1,6 @@
 """Benchmark: the review of N failures, as a kernel and as a command.
 
-1. Kernel: `pipeline.review.save_review` of a built review to .rrd with send_columns (the
+1. Kernel: `pipeline.review.log.save_review` of a built review to .rrd with send_columns (the
    stage's way) against one log call per pose (the baseline), side by side in one run.
 2. Command: `whyfail review MODEL --data DIR --explanations FILE.parquet --failures N --save
    FILE.rrd` as a child process, from process start to the .rrd written (start-up, model load,
@@ -35,7 +35,9 @@ os.environ.setdefault("RERUN_ANALYTICS", "0")
 
 import pandas as pd  # noqa: E402
 
-from pipeline import review as rv  # noqa: E402
+from pipeline.review.content import build_review, select_trials  # noqa: E402
+from pipeline.review.cpt import outcome_cpt  # noqa: E402
+from pipeline.review.log import save_review  # noqa: E402
 from pipeline.causal.model import fit_model  # noqa: E402
 from pipeline.explain.records import explanation_record  # noqa: E402
 from pipeline.explain.search import Explainer, SearchSettings  # noqa: E402
@@ -79,8 +81,8 @@ def main() -> int:
         explanation_record(ex, {v: r[v] for v in names}, trial_id=r["trial_id"], source="sim")
         for r in failed.to_dict("records")
     ]
-    ids = rv.select_trials(records, failures=args.failures)
-    review = rv.build_review(spec, ids, trials, trajs, records, intervals=model.intervals, cpt=rv.outcome_cpt(model))
+    ids = select_trials(records, failures=args.failures)
+    review = build_review(spec, ids, trials, trajs, records, intervals=model.intervals, cpt=outcome_cpt(model))
     poses = sum(len(t.trajectory) * len(t.trajectory.bodies) for t in review.trials if t.trajectory is not None)
     print(
         f"inputs: {len(trials)} simulated trials, {len(review.trials)} failures, {poses} poses "
@@ -96,7 +98,7 @@ def main() -> int:
             for name, per_pose in (("send_columns", False), ("per-pose log", True)):
                 path = Path(d) / f"{per_pose}.rrd"
                 t = time.perf_counter()
-                rv.save_review(path, review, per_pose=per_pose)
+                save_review(path, review, per_pose=per_pose)
                 times[name].append(time.perf_counter() - t)
                 sizes[name] = path.stat().st_size
     med = {k: statistics.median(v) for k, v in times.items()}

@@ -12,11 +12,12 @@ covers a driver killed with SIGKILL.
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 import signal
 import sys
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 # prctl option: the signal a process receives when its parent dies (linux/prctl.h).
 _PR_SET_PDEATHSIG = 1
@@ -26,21 +27,38 @@ class Terminated(BaseException):
     """SIGTERM reached the command (raised in its main thread, like KeyboardInterrupt)."""
 
 
-def die_with_parent(parent: int) -> None:
-    """Have the kernel SIGKILL this process when its parent process `parent` dies (Linux; a
-    no-op elsewhere). If `parent` is already gone, exit now."""
+@functools.cache
+def _prctl():
+    """libc's prctl (Linux), else None; looked up once, so that a child between fork and exec
+    (`die_with_parent_preexec`) imports and loads nothing."""
     if not sys.platform.startswith("linux"):
-        return
+        return None
     import ctypes
 
     try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+        return ctypes.CDLL(None, use_errno=True).prctl
     except (OSError, AttributeError):
+        return None
+
+
+def die_with_parent(parent: int, sig: int = signal.SIGKILL) -> None:
+    """Have the kernel send this process `sig` (SIGKILL by default) when its parent process
+    `parent` dies (Linux; a no-op elsewhere). If `parent` is already gone, exit now."""
+    prctl = _prctl()
+    if prctl is None:
         return
+    prctl(_PR_SET_PDEATHSIG, sig, 0, 0, 0)
     # the parent may have died before the call: then this process was already re-parented
     if os.getppid() != parent:
         os._exit(1)
+
+
+def die_with_parent_preexec(sig: int = signal.SIGKILL) -> Callable[[], None] | None:
+    """A `preexec_fn` for subprocess.Popen: the child gets `sig` when this process dies (even
+    by SIGKILL); None where the kernel has no such call."""
+    if _prctl() is None:
+        return None
+    return functools.partial(die_with_parent, os.getpid(), sig)
 
 
 def spawn_pool(workers: int):

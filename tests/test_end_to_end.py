@@ -253,7 +253,7 @@ def test_two_fresh_clones_write_the_same_dvc_lock(second_clone):
 
 
 def test_review_rrd_content_is_the_same_in_both_clones(second_clone):
-    from pipeline.rrd_digest import rrd_content
+    from pipeline.review.digest import rrd_content
 
     first, second = second_clone
     for task in TASKS:

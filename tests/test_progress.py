@@ -167,7 +167,7 @@ def _same_output(name, a, b, files):
     """The files two runs wrote are the same (an .rrd: the same content, rerun's ids aside)."""
     for f in files:
         if f.endswith(".rrd"):
-            from pipeline.rrd_digest import rrd_content
+            from pipeline.review.digest import rrd_content
 
             assert rrd_content(a / f) == rrd_content(b / f), f
         else:

@@ -13,7 +13,7 @@ from pipeline import schema
 from pipeline.cli import main
 from pipeline.provenance import SUFFIX, provenance_path, run_context
 from pipeline.recording.reader import read_metadata
-from pipeline.rrd_digest import RrdError, main as digest_main, rrd_content, write_digest
+from pipeline.review.digest import RrdError, main as digest_main, rrd_content, write_digest
 
 
 def test_side_log_sits_beside_the_output_with_the_suffix_git_ignores():

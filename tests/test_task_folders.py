@@ -37,7 +37,7 @@ def _names() -> set[str]:
 
 def test_generic_code_names_no_task_and_no_variable():
     files = _generic_files()
-    assert PIPELINE / "review.py" in files and PIPELINE / "tasks" / "__init__.py" in files
+    assert PIPELINE / "review" / "log.py" in files and PIPELINE / "tasks" / "views.py" in files and PIPELINE / "tasks" / "__init__.py" in files
     names = _names()
     assert {"cube_stacking", "sphere_dropping"} <= names and len(names) >= 15
     pattern = re.compile(r"(?<![A-Za-z0-9_])(" + "|".join(sorted(map(re.escape, names), key=len, reverse=True)) + r")(?![A-Za-z0-9_])")

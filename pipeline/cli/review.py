@@ -158,7 +158,7 @@ def read_selection(path: Path, task: str) -> list[dict[str, Any]]:
 def read_records(path: Path, task: str, ids: list[str] | None = None, select_only: bool = False) -> list[dict[str, Any]]:
     """Explanation records of `ids` (all when None) from a .parquet or .jsonl file;
     `select_only` reads just what `select_trials` needs."""
-    from pipeline import review as rv
+    from pipeline.review.content import clean_record
 
     if path.suffix == ".parquet":
         if select_only:
@@ -167,7 +167,7 @@ def read_records(path: Path, task: str, ids: list[str] | None = None, select_onl
             return []
         if not path.exists():
             raise TableError(f"{path}: explanations file not found (run `whyfail explain` first)")
-        return [rv.clean_record(r) for r in _read_parquet(path, "explanations", ids).to_pylist()]
+        return [clean_record(r) for r in _read_parquet(path, "explanations", ids).to_pylist()]
     from pipeline.explain.records import read_explanations_jsonl
 
     records = read_explanations_jsonl(path, task)
@@ -208,8 +208,8 @@ def read_review_model(directory) -> tuple[Any, dict[str, Any], Any]:
     building the network (the same numbers `CausalModel.load` gives)."""
     import numpy as np
 
-    from pipeline import review as rv
     from pipeline.causal.discretize import Intervals
+    from pipeline.review.cpt import OutcomeCPT
     from pipeline.tasks import load_task
 
     d = Path(directory)
@@ -230,7 +230,7 @@ def read_review_model(directory) -> tuple[Any, dict[str, Any], Any]:
     support = None
     if sup.get("parents") == parents:
         support = np.asarray(sup["support"], dtype=np.int64).reshape(sup["shape"])
-    return spec, intervals, rv.OutcomeCPT(outcome, tuple(parents), pstates, p_goal, support)
+    return spec, intervals, OutcomeCPT(outcome, tuple(parents), pstates, p_goal, support)
 
 
 # --- the command ----------------------------------------------------------------------------
@@ -263,7 +263,9 @@ def pyarrow_without_pandas() -> None:
 
 def run(args: argparse.Namespace, params: Params) -> int:
     pyarrow_without_pandas()
-    from pipeline import review as rv
+    from pipeline.review.content import _records, build_review, select_trials, trajectories_from_frame
+    from pipeline.review.log import connect_review
+    from pipeline.review.replay import trial_number, with_replays
 
     if args.failures is not None and args.failures < 0:
         raise ParamsError(f"--failures must be 0 or more, got {args.failures}")
@@ -274,20 +276,20 @@ def run(args: argparse.Namespace, params: Params) -> int:
     expl_path = _explanations_path(args.explanations, spec.name)
     failures = params.failures if args.failures is None else args.failures
     if args.trial:
-        ids = rv.select_trials([], args.trial)
+        ids = select_trials([], args.trial)
     else:
-        ids = rv.select_trials(read_records(expl_path, spec.name, select_only=True), None, failures, params.sources)
+        ids = select_trials(read_records(expl_path, spec.name, select_only=True), None, failures, params.sources)
     if not ids:
         log.warning("no failures to review in %s", expl_path)
     explanations = read_records(expl_path, spec.name, ids) if expl_path.exists() or not args.trial else []
     trials = _read_trials(data, ids)
     replayable = set()
     if params.replay_hz and ids:
-        replayable = {str(r["trial_id"]) for r in rv._records(trials) if r.get("source") == "sim" and rv.trial_number(r["trial_id"]) is not None}
+        replayable = {str(r["trial_id"]) for r in _records(trials) if r.get("source") == "sim" and trial_number(r["trial_id"]) is not None}
     need_traj = [i for i in ids if i not in replayable]
     frame = _read_trajectories(data, need_traj) if need_traj else None
-    trajectories = rv.trajectories_from_frame(frame, spec.bodies) if frame is not None else {}
-    review = rv.build_review(
+    trajectories = trajectories_from_frame(frame, spec.bodies) if frame is not None else {}
+    review = build_review(
         spec, ids, trials, trajectories, explanations,
         intervals=intervals, cpt=cpt, rate_hz=params.rate_hz, max_tree_nodes=params.max_tree_nodes,
     )
@@ -295,7 +297,7 @@ def run(args: argparse.Namespace, params: Params) -> int:
         from pipeline.progress import progress
 
         with progress(len(review.trials), f"{spec.name}: replay", "trial") as advance:
-            review = rv.with_replays(review, params.replay_hz, progress=advance)
+            review = with_replays(review, params.replay_hz, progress=advance)
         for t in review.trials:
             if t.replay is not None and t.replay.matches is False:
                 log.warning("trial %s: the re-simulation gives outcome %s, not the recorded one", t.trial_id, t.replay.outcome)
@@ -303,24 +305,25 @@ def run(args: argparse.Namespace, params: Params) -> int:
     log.info("%d trial(s) under review, %d with a trajectory", len(review.trials), shown)
 
     if args.connect:
-        rv.connect_review(args.connect, review)
+        connect_review(args.connect, review)
         print(f"streamed {len(review.trials)} trial(s) to {args.connect}")
         if not args.save:
             return 0
     if args.serve:
-        return _serve(rv, review, args, params)
+        return _serve(review, args, params)
     save = Path(args.save or f"review/{spec.name}.rrd")
-    _save(rv, review, save)
+    _save(review, save)
     print(f"wrote {save} ({len(review.trials)} trial(s)); open it with: rerun {save}")
     return 0
 
 
-def _save(rv, review, path: Path) -> None:
+def _save(review, path: Path) -> None:
     from pipeline.progress import progress
+    from pipeline.review.log import save_review
 
     with progress(len(review.trials), f"{review.spec.name}: write {path.name}", "trial") as advance:
         with atomic_path(path, ".rrd") as tmp:
-            rv.save_review(tmp, review, progress=advance)
+            save_review(tmp, review, progress=advance)
 
 
 class _Stop(BaseException):
@@ -334,12 +337,15 @@ def _stop_on(signum, frame):  # noqa: ARG001 (signal handler)
     raise _Stop(signum)
 
 
-def _serve(rv, review, args: argparse.Namespace, params: Params) -> int:
+def _serve(review, args: argparse.Namespace, params: Params) -> int:
     import threading
+
+    from pipeline.review.log import save_review
+    from pipeline.review.viewer import serve_web, stop_server, wait_listening
 
     web = args.web_port or params.web_port
     # Ctrl-C (SIGINT), SIGTERM and SIGHUP stop the review the same way: the server stopped, the
-    # folder removed. The server's threads block these signals (rv.STOP_SIGNALS), so the kernel
+    # folder removed. The server's threads block these signals (pipeline.review.viewer.STOP_SIGNALS), so the kernel
     # delivers them to this thread, and this thread never blocks in a call that a signal
     # delivered elsewhere would not interrupt: it waits in short steps.
     previous = {s: signal.signal(s, _stop_on) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
@@ -349,12 +355,12 @@ def _serve(rv, review, args: argparse.Namespace, params: Params) -> int:
             try:
                 if args.save:
                     rrd = Path(args.save)
-                    _save(rv, review, rrd)
+                    _save(review, rrd)
                 else:
                     rrd = Path(tmpdir) / f"{review.spec.name}.rrd"
-                    rv.save_review(rrd, review)
-                server = rv.serve_web(rrd, args.bind, web, Path(tmpdir) / "server")
-                rv.wait_listening(server, args.bind, params.serve_timeout_s)
+                    save_review(rrd, review)
+                server = serve_web(rrd, args.bind, web, Path(tmpdir) / "server")
+                wait_listening(server, args.bind, params.serve_timeout_s)
                 print(f"serving {len(review.trials)} trial(s) at {server.url}", flush=True)
                 print("press Ctrl-C to stop", file=sys.stderr, flush=True)
                 idle = threading.Event()
@@ -366,7 +372,7 @@ def _serve(rv, review, args: argparse.Namespace, params: Params) -> int:
                 return 0
             finally:
                 if server is not None:
-                    rv.stop_server(server)
+                    stop_server(server)
     finally:
         for s, h in previous.items():
             signal.signal(s, h)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any, Mapping
 
-from pipeline.review import BodyView, Shape, body_color, number
+from pipeline.tasks.views import BodyView, Shape, body_color, number
 from pipeline.tasks.cube_stacking import scene
 
 # Where the 3D view's camera starts: (eye position, look target), metres.

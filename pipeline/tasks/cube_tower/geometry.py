@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any, Mapping
 
-from pipeline.review import NEUTRAL, BodyView, Shape, number
+from pipeline.tasks.views import NEUTRAL, BodyView, Shape, number
 from pipeline.tasks.cube_tower.scene import ACTIONS, EDGE
 
 # Where the 3D view's camera starts: (eye position, look target), metres.

@@ -6,7 +6,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from pipeline.review import BodyView, Shape, body_color, number
+from pipeline.tasks.views import BodyView, Shape, body_color, number
 from pipeline.tasks.sphere_dropping import scene
 
 # Where the 3D view's camera starts: (eye position, look target), metres.

@@ -12,11 +12,14 @@ import pytest
 
 os.environ.setdefault("RERUN_ANALYTICS", "0")
 
-from test_review import column, read_rrd  # noqa: E402 (tests/test_review.py)
+from review_helpers import column, read_rrd  # noqa: E402 (tests/review/review_helpers.py)
 
-from pipeline import review as rv  # noqa: E402
 from pipeline.causal.discretize import make_intervals  # noqa: E402
 from pipeline.cli import main as whyfail  # noqa: E402
+from pipeline.review.content import build_review, release_index  # noqa: E402
+from pipeline.review.log import save_review, trial_root  # noqa: E402
+from pipeline.review.replay import with_replays  # noqa: E402
+from pipeline.review.viewer import rerun_executable  # noqa: E402
 from pipeline.tasks import ACTION_SUCCESS, load_task  # noqa: E402
 
 TOWER = load_task("cube_tower")
@@ -73,10 +76,10 @@ def tower_review(tower_trials, tmp_path_factory):
     second = _pick(trials, [ACTION_SUCCESS, "failure"])
     records = [_record(third, "xOff_1", "x2" if third["xOff_1"] > 0.01 else "x3"),
                _record(second, "xOff_2", "x2" if second["xOff_2"] > -0.01 else "x3")]
-    review = rv.build_review(TOWER, [third["trial_id"], second["trial_id"]], trials, {}, records, intervals=_intervals())
-    review = rv.with_replays(review, 240.0)
+    review = build_review(TOWER, [third["trial_id"], second["trial_id"]], trials, {}, records, intervals=_intervals())
+    review = with_replays(review, 240.0)
     path = tmp_path_factory.mktemp("rrd") / "tower.rrd"
-    rv.save_review(path, review)
+    save_review(path, review)
     return path, review, third, second
 
 
@@ -96,7 +99,7 @@ def test_replay_times_each_action(tower_review):
     traj = t3.replay.trajectory
     for i in (2, 3):  # cube i is parked (x = -10 m) until action i-1 ends, then above the tower
         b = traj.bodies.index(f"cube_{i}")
-        k = rv.release_index(traj, ends, i)
+        k = release_index(traj, ends, i)
         assert traj.t[k] > ends[i - 2] and traj.t[k - 1] <= ends[i - 2]
         assert traj.positions[b, k - 1, 0] < -5 and abs(traj.positions[b, k, 0]) < 0.2
     t2 = review.trials[1]
@@ -109,7 +112,7 @@ def test_action_markers_in_the_rrd(tower_review):
     path, review, *_ = tower_review
     ents = read_rrd(path)
     t3 = review.trials[0]
-    root = "/" + rv.trial_root(t3.trial_id)
+    root = "/" + trial_root(t3.trial_id)
     ends = t3.replay.action_ends
     logs = [r for r in ents[f"{root}/events"] if r.get("TextLog:text")]
     texts = [r["TextLog:text"][0] for r in logs]
@@ -130,7 +133,7 @@ def test_action_markers_in_the_rrd(tower_review):
     np.testing.assert_allclose(_t(decided), list(ends), atol=1e-6)
     assert [r["Scalars:scalars"][0] for r in decided] == [1.0, 1.0, 0.0]
     # The second trial: two actions decided (the third was not attempted: no marker for it).
-    r2 = "/" + rv.trial_root(review.trials[1].trial_id)
+    r2 = "/" + trial_root(review.trials[1].trial_id)
     assert [r["Scalars:scalars"][0] for r in ents[f"{r2}/series/outcome/decided"] if r.get("Scalars:scalars")] == [1.0, 0.0]
     assert not [r for r in ents[f"{r2}/events"] if (r.get("TextLog:text") or [""])[0].startswith("action 3")]
 
@@ -143,7 +146,7 @@ def test_ghost_of_the_corrected_action(tower_review):
     path, review, *_ = tower_review
     ents = read_rrd(path)
     for trial, corrected, ghosts in ((review.trials[0], 1, {"cube_1", "cube_2", "cube_3"}), (review.trials[1], 2, {"cube_2", "cube_3"})):
-        root = "/" + rv.trial_root(trial.trial_id) + "/world"
+        root = "/" + trial_root(trial.trial_id) + "/world"
         have = {k.rsplit("/", 1)[1] for k in ents if k.startswith(f"{root}/ghost/")}
         assert have == ghosts, (trial.trial_id, have)
         labelled = [k.rsplit("/", 1)[1] for k in ents if k.startswith(f"{root}/ghost/")
@@ -153,8 +156,8 @@ def test_ghost_of_the_corrected_action(tower_review):
         assert len(arrow["Arrows3D:origins"]) == 1  # one arrow: the corrected action's cube
         traj, fix = trial.replay.trajectory, trial.fix.trajectory
         b = traj.bodies.index(f"cube_{corrected}")
-        a0 = traj.positions[b, rv.release_index(traj, trial.replay.action_ends, corrected)]
-        g0 = fix.positions[b, rv.release_index(fix, trial.fix.action_ends, corrected)]
+        a0 = traj.positions[b, release_index(traj, trial.replay.action_ends, corrected)]
+        g0 = fix.positions[b, release_index(fix, trial.fix.action_ends, corrected)]
         np.testing.assert_allclose(arrow["Arrows3D:origins"][0], a0, atol=1e-5)
         np.testing.assert_allclose(np.add(arrow["Arrows3D:origins"][0], arrow["Arrows3D:vectors"][0]), g0, atol=1e-5)
         assert abs(a0[0]) < 0.2 and abs(g0[0]) < 0.2  # release poses above the tower, not parked
@@ -169,8 +172,8 @@ def test_ghost_of_the_corrected_action(tower_review):
 def test_rrd_print_shows_the_markers(tower_review):
     """Another tool reads them: `rerun rrd print` lists the events and marker entities."""
     path, review, *_ = tower_review
-    out = subprocess.run([rv.rerun_executable(), "rrd", "print", str(path)], capture_output=True, text=True, timeout=120)
+    out = subprocess.run([rerun_executable(), "rrd", "print", str(path)], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr[-500:]
-    root = rv.trial_root(review.trials[0].trial_id)
+    root = trial_root(review.trials[0].trial_id)
     for ent in ("events", "series/outcome/released", "series/outcome/decided"):
         assert f"{root}/{ent}" in out.stdout

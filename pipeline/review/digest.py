@@ -99,12 +99,12 @@ def write_digest(rrd: str | Path) -> Path:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """`python -m pipeline.rrd_digest FILE.rrd...`: write each file's digest beside it."""
+    """`python -m pipeline.review.digest FILE.rrd...`: write each file's digest beside it."""
     import sys
 
     paths = sys.argv[1:] if argv is None else argv
     if not paths:
-        print("usage: python -m pipeline.rrd_digest FILE.rrd...", file=sys.stderr)
+        print("usage: python -m pipeline.review.digest FILE.rrd...", file=sys.stderr)
         return 2
     try:
         for p in paths:
