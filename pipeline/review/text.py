@@ -81,13 +81,16 @@ def _relevant(spec: TaskSpec, e: Mapping[str, Any]) -> list[str]:
 
 
 def fix_label(spec: TaskSpec, e: Mapping[str, Any]) -> str | None:
-    """The ghost's label: `fix: x3 y3, P = 0.86` (the closest solution's configuration of the
-    variables the search moved, and its P(success)); None without a solution."""
+    """The ghost's label: `fix: dropOff → z4, P = 0.86` (each variable the closest solution
+    moves, in spec order, with its interval there, and its P(success)); None without a
+    solution."""
     if not e.get("found") or not e.get("solution_intervals"):
         return None
     sol = e["solution_intervals"]
-    names = _relevant(spec, e)
-    return f"fix: {configuration({k: sol.get(k) for k in names}, names)}, P = {float(e.get('p_solution') or 0):.2f}"
+    changed = set(e.get("changed") or ())
+    names = [v.name for v in spec.variables if v.name in changed] + sorted(changed - {v.name for v in spec.variables})
+    moves = ", ".join(f"{k} → {sol[k]}" for k in names if sol.get(k) is not None)
+    return f"fix: {moves or 'no change'}, P = {float(e.get('p_solution') or 0):.2f}"
 
 
 def outcome_text(spec: TaskSpec, trial: TrialReview) -> str:

@@ -6,7 +6,7 @@ import os
 
 os.environ.setdefault("RERUN_ANALYTICS", "0")
 
-from review_helpers import column, read_rrd  # noqa: E402 (tests/review/review_helpers.py)
+from review_helpers import CUBE, column, read_rrd  # noqa: E402 (tests/review/review_helpers.py)
 
 from pipeline.review.log import trial_root  # noqa: E402
 
@@ -31,3 +31,16 @@ def test_explanation_markdown(cube_review):
     nf = records[1]
     text_nf = column(ents["/" + trial_root(nf["trial_id"]) + "/explanation"], "TextDocument:text")[0][0]
     assert text_nf.startswith("# No parametrization reaches epsilon = 0.8.") and "0.310" in text_nf
+
+
+def test_the_ghost_label_lists_the_moved_variables_only():
+    """Only what the closest solution moves, by name, in spec order, with its interval there."""
+    from pipeline.review.text import fix_label
+
+    start = {"xOff": "x3", "yOff": "y3", "dropOff": "z5", "colorUp": "Red", "colorDown": "Blue"}
+    rec = {"found": True, "changed": ["dropOff"], "solution_intervals": {**start, "dropOff": "z4"}, "p_solution": 0.926,
+           "tree": [{"id": 0, "parent": None, "intervals": start}]}
+    assert fix_label(CUBE, rec) == "fix: dropOff → z4, P = 0.93"
+    rec.update(changed=["yOff", "xOff"], solution_intervals={**start, "xOff": "x2", "yOff": "y4"})
+    assert fix_label(CUBE, rec) == "fix: xOff → x2, yOff → y4, P = 0.93"
+    assert fix_label(CUBE, {"found": False}) is None
