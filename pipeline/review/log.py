@@ -37,9 +37,10 @@ import rerun.blueprint as rrb
 
 from pipeline.review.content import Review, TrialReview, _each, _eye, action_bodies, corrected_actions, release_index, scene_bodies
 from pipeline.review.cpt import CPT_CELL, OutcomeCPT, _cpt_grid, cpt_bounds, cpt_heatmap, cpt_cell, cpt_legend, _row_labels, viridis
-from pipeline.review.replay import action_events, moving_body
+from pipeline.review.replay import action_events
+from pipeline.review.series import OUTCOME_RANGE, legend_corners, trial_series
 from pipeline.review.shapes import _same_setup, mesh_wireframe, vertex_normals
-from pipeline.review.text import _fmt_p, explanation_markdown, fix_label, index_markdown, tab_name
+from pipeline.review.text import _fmt_p, explanation_markdown, fix_label, index_markdown, tab_name, tree_note
 from pipeline.review.tree import TREE_COLORS, TREE_DX, TREE_DY, TREE_LEGEND, TreeDrawing, tree_drawing
 from pipeline.schema import RERUN_APP_ID, RERUN_TIMELINE, RERUN_TRIALS, RERUN_WORLD
 from pipeline.tasks import TaskSpec
@@ -47,6 +48,8 @@ from pipeline.tasks.views import NEUTRAL, Shape
 from pipeline.trajectory import Trajectory
 
 MODEL_ROOT = "model"
+# Under a trial without a search tree: why there is none (markdown).
+TREE_NOTE = "tree_note"
 INDEX_ENTITY = "index"
 
 # The table top (metres) and its colour.
@@ -248,35 +251,23 @@ def _scalars(rec: rr.RecordingStream, path: str, t: np.ndarray, v: np.ndarray) -
 
 
 def log_series(rec: rr.RecordingStream, spec: TaskSpec, trial: TrialReview, root: str) -> None:
-    """Time series of the trial: the moving body's height (cm) as run and for the fix, and
-    the outcome (1 while the goal can still be reached, 0 once it failed) with a marker at
-    the moment it failed."""
-    traj = trial.replay.trajectory if trial.replay is not None else trial.trajectory
-    if traj is None or len(traj) == 0:
+    """Time series of the trial (`trial_series`): the failing body's height (cm) from its
+    release, as run and for the fix, and the outcome (1 while the goal can still be reached, 0
+    once it failed) with a marker at the moment it failed."""
+    s = trial_series(spec, trial)
+    if s is None:
         return
-    b = moving_body(traj)
-    body = traj.bodies[b]
-    t = np.asarray(traj.t, dtype=float)
-    z = traj.positions[b, :, 2] * 100.0
-    rec.log(f"{root}/series/height/actual", rr.SeriesLines(colors=[(0, 114, 178)], names=[f"{body} (this trial)"], widths=[2.0]), static=True)
-    _scalars(rec, f"{root}/series/height/actual", t, z)
-    if trial.fix is not None and body in trial.fix.trajectory.bodies:
-        f = trial.fix.trajectory
-        rec.log(f"{root}/series/height/fix", rr.SeriesLines(colors=[GHOST_COLOR], names=[f"{body} (the fix)"], widths=[2.0]), static=True)
-        _scalars(rec, f"{root}/series/height/fix", f.t, f.positions[f.bodies.index(body), :, 2] * 100.0)
+    rec.log(f"{root}/series/height/actual", rr.SeriesLines(colors=[(0, 114, 178)], names=[f"{s.body} (this trial)"], widths=[2.0]), static=True)
+    _scalars(rec, f"{root}/series/height/actual", s.t, s.height_cm)
+    if s.fix_t is not None:
+        rec.log(f"{root}/series/height/fix", rr.SeriesLines(colors=[GHOST_COLOR], names=[f"{s.body} (the fix)"], widths=[2.0]), static=True)
+        _scalars(rec, f"{root}/series/height/fix", s.fix_t, s.fix_height_cm)
     name = spec.outcome.name
-    failed = trial.outcome is not None and bool(trial.outcome) not in set(spec.outcome.goal)
-    decided = trial.replay.decided_s if trial.replay is not None else None
-    if decided is None:
-        decided = float(t[-1])
-    decided = min(max(decided, float(t[0])), float(t[-1]))
-    ok = np.where(t < decided, 1.0, 0.0) if failed else np.ones_like(t)
     rec.log(f"{root}/series/outcome/{name}", rr.SeriesLines(colors=[(213, 94, 0)], names=[f"{name} still reachable"], widths=[2.0]), static=True)
-    _scalars(rec, f"{root}/series/outcome/{name}", t, ok)
-    if failed:
-        k = int(np.searchsorted(t, decided))
-        k = min(k, len(t) - 1)
-        for path, value in ((f"{root}/series/height/failed", z[k]), (f"{root}/series/outcome/failed", 0.0)):
+    _scalars(rec, f"{root}/series/outcome/{name}", s.t_all, s.reachable)
+    if s.failed_k is not None:
+        k, t = s.failed_k, s.t
+        for path, value in ((f"{root}/series/height/failed", s.height_cm[k]), (f"{root}/series/outcome/failed", 0.0)):
             rec.log(path, rr.SeriesPoints(colors=[(213, 94, 0)], markers=["cross"], marker_sizes=[8.0], names=[f"failed ({t[k]:.2f} s)"]), static=True)
             _scalars(rec, path, t[k : k + 1], np.array([value]))
         rec.send_columns(  # (not `log`: that would stamp the row with the wall time)
@@ -401,6 +392,8 @@ def log_trial(
     drawing = tree_drawing(spec, e, max_tree_nodes)
     if drawing is not None:
         log_tree(rec, f"{root}/tree", drawing)
+    else:
+        rec.log(f"{root}/{TREE_NOTE}", rr.TextDocument(tree_note(e), media_type=rr.MediaType.MARKDOWN), static=True)
     if cpt is not None:
         cells = []
         for states, color, text in (
@@ -470,6 +463,9 @@ def review_blueprint(review: Review) -> rrb.Blueprint:
         root = trial_root(t.trial_id)
         name = tab_name(t)
         drawing = tree_drawing(review.spec, t.explanation or {}, review.max_tree_nodes)
+        series = trial_series(review.spec, t)
+        # The legends where they cover neither the failure's marker nor (most of) the lines.
+        corners = legend_corners(series) if series is not None else ("RightTop", "RightTop")
         tree_kw = {} if drawing is None else {"visual_bounds": rrb.VisualBounds2D(x_range=drawing.x_range, y_range=drawing.y_range)}
         left = rrb.Vertical(
             rrb.Spatial3DView(
@@ -479,15 +475,17 @@ def review_blueprint(review: Review) -> rrb.Blueprint:
                 eye_controls=rrb.EyeControls3D(position=eye, look_target=target, eye_up=(0.0, 0.0, 1.0)),
             ),
             rrb.Horizontal(
-                rrb.TimeSeriesView(origin=f"/{root}/series/height", name="height (cm)"),
+                rrb.TimeSeriesView(origin=f"/{root}/series/height", name="height (cm)",
+                                   plot_legend=rrb.PlotLegend(corner=corners[0])),
                 rrb.TimeSeriesView(origin=f"/{root}/series/outcome", name="outcome",
-                                   axis_y=rrb.ScalarAxis(range=(-0.1, 1.1))),
+                                   axis_y=rrb.ScalarAxis(range=OUTCOME_RANGE), plot_legend=rrb.PlotLegend(corner=corners[1])),
             ),
             row_shares=[3, 1],
         )
         right = [
             rrb.TextDocumentView(origin=f"/{root}/explanation", name="Explanation"),
-            rrb.Spatial2DView(origin=f"/{root}/tree", name="Search tree", **tree_kw),
+            rrb.Spatial2DView(origin=f"/{root}/tree", name="Search tree", **tree_kw) if drawing is not None
+            else rrb.TextDocumentView(origin=f"/{root}/{TREE_NOTE}", name="Search tree"),
         ]
         if with_cpt:
             right.append(_cpt_view(review, "P(success | parents)", t.trial_id))

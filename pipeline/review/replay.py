@@ -4,11 +4,11 @@ replays tell: the body that moved, the actions' release and decision times."""
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from pipeline.review.content import Replay, Review, _each, _present
+from pipeline.review.content import Replay, Review, TrialReview, _each, _present, action_bodies, release_index
 from pipeline.tasks import TaskSpec
 from pipeline.trajectory import Trajectory
 
@@ -106,6 +106,59 @@ def moving_body(traj: Trajectory) -> int:
     """Index of the body that moves most (largest range of height) in a trajectory."""
     z = np.asarray(traj.positions)[:, :, 2]
     return int(np.argmax(z.max(axis=1) - z.min(axis=1))) if len(traj) else 0
+
+
+# A body farther than this from the scene's origin (m, horizontally) is parked off the scene,
+# waiting for its action (the tower's cubes before their release), not part of the failure.
+PARKED_M = 1.0
+
+
+def failed_action(spec: TaskSpec, outcomes: Sequence[Any]) -> int | None:
+    """The index of the first action whose outcome state is not a success (None: no action
+    failed, or the task has no actions)."""
+    from pipeline.tasks import ACTION_SUCCESS
+
+    for a, state in zip(spec.actions, outcomes):
+        if state is not None and str(state) != ACTION_SUCCESS:
+            return a.index
+    return None
+
+
+def failing_body(spec: TaskSpec, traj: Trajectory, ends: Sequence[float] = (), outcomes: Sequence[Any] = ()) -> tuple[int, int]:
+    """(body index, index of its first pose) of the body a failure is about: of a multi-action
+    task, the body its first failed action released (the geometry's ACTION_BODIES), from that
+    release on; else the body whose height ranges most while on the scene (a body parked off
+    it, farther than PARKED_M, is left out), from the first pose."""
+    bodies = action_bodies(spec)
+    action = failed_action(spec, outcomes)
+    name = bodies.get(action) if action is not None else None
+    if name is not None and name in traj.bodies:
+        return traj.bodies.index(name), release_index(traj, ends, action)
+    if len(traj) == 0:
+        return 0, 0
+    pos = np.asarray(traj.positions, dtype=float)
+    on_scene = np.hypot(pos[:, :, 0], pos[:, :, 1]) <= PARKED_M
+    span = [float(np.ptp(pos[i, on_scene[i], 2])) if on_scene[i].any() else -1.0 for i in range(len(traj.bodies))]
+    b = int(np.argmax(span))
+    return b, int(np.argmax(on_scene[b])) if span[b] >= 0 else 0
+
+
+def trial_failing_body(spec: TaskSpec, trial: TrialReview) -> tuple[Trajectory, int, int] | None:
+    """(trajectory shown, body index, first pose) of `failing_body` for a reviewed trial: its
+    re-simulation (the actions' end times and outcomes from it), else its recorded trajectory
+    (the outcomes from its values); None without either."""
+    r = trial.replay
+    if r is not None:
+        traj, ends, outcomes = r.trajectory, r.action_ends, r.action_outcomes
+    elif trial.trajectory is not None:
+        traj, ends = trial.trajectory, ()
+        outcomes = tuple(trial.values.get(a.outcome) for a in spec.actions)
+    else:
+        return None
+    if len(traj) == 0:
+        return None
+    b, k = failing_body(spec, traj, ends, outcomes)
+    return traj, b, k
 
 
 def action_events(spec: TaskSpec, replay: Replay) -> list[tuple[float, str, str, int, Any]]:

@@ -9,7 +9,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 from pipeline.errors import WhyfailError
 from pipeline.review.content import TrialReview
-from pipeline.review.replay import moving_body
+from pipeline.review.replay import trial_failing_body
 from pipeline.tasks import TaskSpec
 
 
@@ -109,10 +109,10 @@ def outcome_text(spec: TaskSpec, trial: TrialReview) -> str:
     if r is not None:
         if r.decided_s is not None and trial.outcome is not None:
             text += f" The simulation decided it {r.decided_s:.2f} s after release."
-        b = moving_body(r.trajectory)
-        z0, z1 = r.trajectory.positions[b, 0, 2], r.trajectory.positions[b, -1, 2]
+        traj, b, k = trial_failing_body(spec, trial) or (r.trajectory, 0, 0)
+        z0, z1 = traj.positions[b, k, 2], traj.positions[b, -1, 2]
         text += (
-            f" Re-simulated to rest ({r.trajectory.duration:.2f} s): {r.trajectory.bodies[b]} fell from "
+            f" Re-simulated to rest ({r.trajectory.duration:.2f} s): {traj.bodies[b]} fell from "
             f"{z0 * 100:.1f} cm to {z1 * 100:.1f} cm above the table"
         )
         text += (
@@ -215,3 +215,18 @@ def index_markdown(spec: TaskSpec, trials: Sequence[TrialReview], root_of: Calla
 
 
 # --- the search tree ------------------------------------------------------------------------
+
+
+def tree_note(explanation: Mapping[str, Any] | None) -> str:
+    """Why a trial's tab has no search tree, as markdown (the tree pane shows it instead)."""
+    e = explanation or {}
+    if not e:
+        return "# No search tree\n\nThis trial has no explanation record, so no search to draw.\n"
+    n = e.get("nodes_expanded")
+    searched = f" This trial's search expanded {n} node(s)." if n is not None else ""
+    return (
+        "# No search tree kept for this trial\n\n"
+        "The explain stage keeps the search trees of real trials and of simulated trials with a "
+        "recorded trajectory (params `explain.trees: reviewable`; `all` keeps every tree, for a "
+        f"larger explanations file).{searched} The explanation beside it is complete.\n"
+    )

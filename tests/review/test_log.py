@@ -166,3 +166,31 @@ def test_sphere_setup_mesh_and_ghost(tmp_path):
     assert f"{root}/world/ghost/sphere" not in ents  # the sphere's release did not change
     sphere_z = column(ents[f"{root}/world/sphere"], "Transform3D:translation")[0][0][2]
     assert sphere_z == pytest.approx(scene.DROP_HEIGHT + scene.RADIUS)
+
+
+def _views(item) -> list:
+    """Every view under a blueprint container (recursively)."""
+    if hasattr(item, "origin"):
+        return [item]
+    return [v for c in getattr(item, "contents", None) or [] for v in _views(c)]
+
+
+def test_a_tab_without_a_tree_says_why(tmp_path):
+    """A record whose search tree was not kept: the tab's tree pane is a text saying why (and
+    how to keep the trees), not an empty 2D view; a tab with a tree keeps its 2D view."""
+    from pipeline.review.log import TREE_NOTE, review_blueprint
+
+    values = {"xOff": 0.01, "yOff": 0.0, "dropOff": 0.05, "colorUp": "Red", "colorDown": "Blue"}
+    base = {"values": values, "found": False, "changed": [], "p_now": 0.2, "intervals": {}, "sentence": "", "nodes_expanded": 17}
+    recs = [{"trial_id": "no-tree", **base, "tree": []},
+            {"trial_id": "tree", **base, "tree": [{"id": 0, "parent": None, "intervals": {"xOff": "x3"}, "p": 0.2}]}]
+    review = build_review(CUBE, ["no-tree", "tree"], pd.DataFrame(), {}, recs)
+    save_review(tmp_path / "t.rrd", review)
+    ents = read_rrd(tmp_path / "t.rrd")
+    bare, full = "/" + trial_root("no-tree"), "/" + trial_root("tree")
+    note = column(ents[f"{bare}/{TREE_NOTE}"], "TextDocument:text")[0][0]
+    assert "No search tree kept for this trial" in note and "explain.trees" in note and "17 node(s)" in note
+    assert f"{bare}/tree/nodes" not in ents and f"{full}/tree/nodes" in ents and f"{full}/{TREE_NOTE}" not in ents
+    views = {(type(v).__name__, str(v.origin)) for v in _views(review_blueprint(review).root_container)}
+    assert ("TextDocumentView", f"{bare}/{TREE_NOTE}") in views and ("Spatial2DView", f"{bare}/tree") not in views
+    assert ("Spatial2DView", f"{full}/tree") in views

@@ -10,12 +10,13 @@ import pytest
 
 os.environ.setdefault("RERUN_ANALYTICS", "0")
 
-from review_helpers import column, read_rrd  # noqa: E402 (tests/review/review_helpers.py)
+from review_helpers import CUBE, column, read_rrd  # noqa: E402 (tests/review/review_helpers.py)
 
 from pipeline.cli import main as whyfail  # noqa: E402
 from pipeline.review.content import build_review, select_trials, trajectories_from_frame  # noqa: E402
 from pipeline.review.log import trial_root  # noqa: E402
 from pipeline.review.replay import with_replays  # noqa: E402
+from pipeline.tasks import load_task  # noqa: E402
 from pipeline.review.text import explanation_markdown, short_id  # noqa: E402
 
 
@@ -73,3 +74,52 @@ def test_review_command_replays_and_reads_parquet(cube_data, cube_model, cube_ex
     # The index links each trial; tabs are short.
     index = column(ents["/index"], "TextDocument:text")[0][0]
     assert f"[#{short_id(picked[0])}](recording://{trial_root(picked[0])})" in index
+
+
+# --- the body a failure is about, on planted trajectories -----------------------------------
+def _tower_traj():
+    """A tower whose second cube fell: cube_3 parked at x = -10 m falls freely from 1 m (the
+    largest height range, never released); cube_2 released at 1.0 s (action 1 ended at 0.95 s)
+    from 12.5 cm, falling to the table (2.5 cm); cube_1 and the base stand."""
+    from pipeline.trajectory import Trajectory
+
+    t = np.round(np.arange(0, 2.0001, 0.05), 6)
+    n = len(t)
+    pos = np.zeros((4, n, 3))
+    pos[0, :, 2] = 0.025
+    pos[1, :, 2] = 0.075
+    pos[2, :, 0] = np.where(t < 1.0, -10.0, 0.01)
+    pos[2, :, 2] = np.where(t < 1.0, 0.5, np.interp(t, [1.0, 1.6], [0.125, 0.025]))
+    pos[3, :, 0] = -10.0
+    pos[3, :, 2] = np.interp(t, [0.0, 2.0], [1.0, 0.025])
+    quat = np.tile([0.0, 0.0, 0.0, 1.0], (4, n, 1))
+    return Trajectory(("cube_base", "cube_1", "cube_2", "cube_3"), t, pos, quat)
+
+
+def test_failing_body_is_the_failed_action_s_not_a_parked_one():
+    from pipeline.review.replay import failed_action, failing_body, moving_body
+
+    tower = load_task("cube_tower")
+    traj = _tower_traj()
+    assert traj.bodies[moving_body(traj)] == "cube_3"  # the largest height range: the parked cube
+    outcomes = ("success", "failure", "not_attempted")
+    assert failed_action(tower, outcomes) == 2 and failed_action(tower, ("success",) * 3) is None
+    b, k = failing_body(tower, traj, (0.95, 1.7), outcomes)
+    assert traj.bodies[b] == "cube_2" and traj.t[k] == pytest.approx(1.0)  # from its release on
+    # Without the actions' outcomes: the largest range among the bodies on the scene.
+    b, k = failing_body(tower, traj)
+    assert traj.bodies[b] == "cube_2" and traj.t[k] == pytest.approx(1.0)
+    # A single-action task: the body that moved most, from the first pose.
+    b, k = failing_body(CUBE, traj.__class__(("cube_down", "cube_up"), traj.t, traj.positions[1:3] * [0, 0, 1], traj.quaternions[:2]))
+    assert (b, k) == (1, 0)
+
+
+def test_outcome_text_names_the_failing_body_and_its_fall():
+    from pipeline.review.content import Replay, TrialReview
+    from pipeline.review.text import outcome_text
+
+    tower = load_task("cube_tower")
+    replay = Replay(_tower_traj(), False, {}, 1.7, True, (0.95, 1.7), ("success", "failure", "not_attempted"))
+    trial = TrialReview(trial_id="t", values={}, outcome=False, replay=replay)
+    text = outcome_text(tower, trial)
+    assert "cube_2 fell from 12.5 cm to 2.5 cm above the table" in text and "cube_3" not in text
