@@ -41,7 +41,7 @@ from pipeline.review.replay import action_events
 from pipeline.review.series import OUTCOME_RANGE, legend_corners, trial_series
 from pipeline.review.shapes import _same_setup, mesh_wireframe, vertex_normals
 from pipeline.review.text import _fmt_p, explanation_markdown, fix_label, index_markdown, tab_name, tree_note
-from pipeline.review.tree import TREE_COLORS, TREE_DX, TREE_DY, TREE_LEGEND, TreeDrawing, tree_drawing
+from pipeline.review.tree import TREE_COLORS, TREE_LEGEND, TreeDrawing, tree_drawing, tree_table
 from pipeline.schema import RERUN_APP_ID, RERUN_TIMELINE, RERUN_TRIALS, RERUN_WORLD
 from pipeline.tasks import TaskSpec
 from pipeline.tasks.views import NEUTRAL, Shape
@@ -50,6 +50,9 @@ from pipeline.trajectory import Trajectory
 MODEL_ROOT = "model"
 # Under a trial without a search tree: why there is none (markdown).
 TREE_NOTE = "tree_note"
+# The right column of a trial's tab: explanation, search tree, CPT (the tree and the CPT get the
+# room their labels need; the explanation scrolls).
+RIGHT_SHARES = (3, 4, 3)
 INDEX_ENTITY = "index"
 
 # The table top (metres) and its colour.
@@ -86,13 +89,10 @@ def log_tree(rec: rr.RecordingStream, root: str, drawing: TreeDrawing) -> None:
         ),
         static=True,
     )
-    rows = -(-len(TREE_LEGEND) // 2)
-    x0 = drawing.x_range[0] + 0.8 * TREE_DX  # room for the first column's labels (centred on the point)
-    y0 = max(p[1] for p in drawing.positions) + 0.9 * TREE_DY
     rec.log(
         f"{root}/legend",
         rr.Points2D(
-            [(x0 + (k // rows) * 1.6 * TREE_DX, y0 + (k % rows) * 0.45 * TREE_DY) for k in range(len(TREE_LEGEND))],
+            drawing.legend_positions,
             radii=[7.0],
             colors=[TREE_COLORS[k] for k, _ in TREE_LEGEND],
             labels=[text for _, text in TREE_LEGEND],
@@ -384,12 +384,13 @@ def log_trial(
             )
     log_series(rec, spec, trial, root)
     log_action_markers(rec, spec, trial, root)
+    drawing = tree_drawing(spec, e, max_tree_nodes)
+    table = tree_table(drawing) if drawing is not None else ""
     rec.log(
         f"{root}/explanation",
-        rr.TextDocument(explanation_markdown(spec, trial, intervals), media_type=rr.MediaType.MARKDOWN),
+        rr.TextDocument(explanation_markdown(spec, trial, intervals) + table, media_type=rr.MediaType.MARKDOWN),
         static=True,
     )
-    drawing = tree_drawing(spec, e, max_tree_nodes)
     if drawing is not None:
         log_tree(rec, f"{root}/tree", drawing)
     else:
@@ -492,7 +493,7 @@ def review_blueprint(review: Review) -> rrb.Blueprint:
         tabs.append(
             rrb.Horizontal(
                 left,
-                rrb.Vertical(*right, row_shares=[4, 3, 2] if with_cpt else [1, 1]),
+                rrb.Vertical(*right, row_shares=list(RIGHT_SHARES) if with_cpt else [1, 1]),
                 column_shares=[3, 2],
                 name=name,
             )

@@ -49,7 +49,11 @@ def test_review_command_end_to_end(cube_data, cube_model, tmp_path, capsys):
         assert rec["sentence"] in text
         assert f"P(success) now: **{rec['p_now']:.3f}**" in text
         labels = column(ents[f"{base}/tree/nodes"], "Points2D:labels")[0]
-        assert len(labels) == len(rec["tree"]) and labels[0].startswith("failure ")
+        # every node drawn, or counted in a "+k more" / "(+k)" label of a folded tree
+        folded = sum(int(x.split()[0][1:]) for x in labels if x.endswith(" more"))
+        folded += sum(int(x.rsplit("(+", 1)[1][:-1]) for x in labels if x.endswith(")"))
+        drawn = sum(1 for x in labels if not x.endswith(" more"))
+        assert drawn + folded == len(rec["tree"]) and labels[0].startswith("failure ")
         # 15 Hz: at most one pose per 1/15 s, plus the last one.
         rows = [r for r in ents[f"{base}/world/cube_up"] if not r["_static"]]
         t = [r["sim_time"].total_seconds() for r in rows]
