@@ -16,6 +16,14 @@ failure's explanation record from the search, written as the explain stage write
 
     .venv/bin/python benchmarks/review.py [--failures 100] [--record-hz 30] [--repeat 3] [--command-failures 5]
 
+3. Browser (`--browser`): `whyfail review --serve` of --browser-failures failures opened in
+   headless Chromium (tests/review/cdp.py), from the page's navigation to the viewer ready
+   (the review's recording active, nothing loading, every trial's views there), against the goal
+   of 20 s; side by side, interleaved, the same served by another checkout (`--baseline-root
+   DIR`, e.g. the release before: `git archive <commit> | tar -x -C DIR`), and their ratio.
+
+    .venv/bin/python benchmarks/review.py --browser --browser-failures 20 --baseline-root /tmp/old [--repeat 2]
+
 Ends with one JSON line of the figures and goals.
 """
 
@@ -69,7 +77,12 @@ def main() -> int:
     ap.add_argument("--record-hz", type=float, default=30.0)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--command-failures", type=int, default=5, help="failures the timed command reviews (the goal's 5)")
+    ap.add_argument("--browser", action="store_true", help="time the review served to headless Chromium instead")
+    ap.add_argument("--browser-failures", type=int, default=20)
+    ap.add_argument("--baseline-root", type=Path, help="another checkout served side by side (--browser)")
     args = ap.parse_args()
+    if args.browser:
+        return browser_main(args)
 
     t0 = time.perf_counter()
     spec, trials, trajs = simulate_failures(args.failures, args.record_hz)
@@ -123,27 +136,37 @@ def main() -> int:
     return 0
 
 
+CLI = [sys.executable, "-c", "import sys; from pipeline.cli import main; sys.exit(main())"]
+
+
+def write_inputs(d: Path, spec, trials, trajs, records, model) -> None:
+    """The review's inputs in `d` as the pipeline writes them: MCAP -> tabulate (d/data), the
+    model (d/model), the explanations (d/e.parquet, d/e.jsonl)."""
+    from pipeline.explain.records import write_explanations
+    from pipeline.recording.writer import TrialWriter
+
+    with open(d / "bench.mcap", "wb") as f:
+        w = TrialWriter(f, spec, {"benchmark": True})
+        for r in trials.to_dict("records"):
+            trial = {k: v for k, v in r.items() if k != "has_trajectory"}
+            w.write_trial({**trial, "task": spec.name}, trajs.get(r["trial_id"]))
+        w.finish()
+    subprocess.run([*CLI, "tabulate", str(d / "bench.mcap"), "--out", str(d / "data")], check=True,
+                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    model.save(d / "model")
+    write_explanations(spec, iter(records), d / "e.parquet", d / "e.jsonl")
+
+
 def time_command(spec, trials, trajs, records, model, failures: int, repeat: int) -> dict:
     """Median wall and CPU seconds of `whyfail review ... --save` over `repeat` runs, on the
     inputs written as the pipeline writes them (MCAP -> tabulate; explanations .jsonl)."""
     from pipeline import schema
-    from pipeline.explain.records import write_explanations
-    from pipeline.recording.writer import TrialWriter
 
     py = sys.executable
-    cli = [py, "-c", "import sys; from pipeline.cli import main; sys.exit(main())"]
+    cli = CLI
     with tempfile.TemporaryDirectory() as d:
         d = Path(d)
-        with open(d / "bench.mcap", "wb") as f:
-            w = TrialWriter(f, spec, {"benchmark": True})
-            for r in trials.to_dict("records"):
-                trial = {k: v for k, v in r.items() if k != "has_trajectory"}
-                w.write_trial({**trial, "task": spec.name}, trajs.get(r["trial_id"]))
-            w.finish()
-        subprocess.run([*cli, "tabulate", str(d / "bench.mcap"), "--out", str(d / "data")], check=True,
-                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        model.save(d / "model")
-        write_explanations(spec, iter(records), d / "e.parquet", d / "e.jsonl")
+        write_inputs(d, spec, trials, trajs, records, model)
         floors = {
             "import rerun": [py, "-c", "import rerun"],
             "imports a review needs": [py, "-c", "import rerun, rerun.blueprint, pyarrow.parquet, pydantic, pybullet"],
@@ -169,6 +192,86 @@ def time_command(spec, trials, trajs, records, model, failures: int, repeat: int
         return {"wall_s": round(statistics.median(walls), 3), "cpu_s": round(statistics.median(cpus), 3)}
 
     return {**med("review"), "runs": repeat, "floors": {k: med(k) for k in floors}}
+
+
+def browser_ready_s(root: Path, d: Path, failures: int, timeout_s: float = 900.0) -> float:
+    """Seconds from the page's navigation to the viewer ready, for the review served by the
+    checkout at `root` (its `pipeline` first on the path) of the inputs in `d`."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "review"))
+    from cdp import SOFTWARE_WEBGPU_ARGS, Browser, ViewerControl, find_chromium, one
+
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        web = sock.getsockname()[1]
+    env = {**os.environ, "PYTHONPATH": str(root), "RERUN_ANALYTICS": "0"}
+    cmd = [*CLI, "review", str(d / "model"), "--data", str(d / "data"), "--explanations", str(d / "e.parquet"),
+           "--failures", str(failures), "--serve", "--web-port", str(web)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env, cwd=root,
+                            start_new_session=True)
+    try:
+        line = proc.stdout.readline()
+        if not line.startswith("serving"):
+            raise SystemExit(f"{root}: the review did not serve: {line!r}")
+        url = line.split(" at ", 1)[1].strip()
+        with Browser(find_chromium(), extra_args=list(SOFTWARE_WEBGPU_ARGS)) as b:
+            vc = ViewerControl(b)
+            t0 = time.monotonic()
+            b.call("Page.navigate", url=url)
+            while True:
+                try:
+                    if vc.ready():
+                        st = vc.state()
+                        series = sum(one(v, "class") == "TimeSeries" for v in st["views"])
+                        if one(st, "active_store_id", "").startswith("Recording:") and not st["loading"] and series >= 2 * failures:
+                            return time.monotonic() - t0
+                except Exception:  # a busy page answers late: ask again
+                    pass
+                if time.monotonic() - t0 > timeout_s:
+                    raise SystemExit(f"{root}: not ready within {timeout_s:g} s")
+                b.pump(0.5)
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def browser_main(args) -> int:
+    """--browser: the review served to Chromium, this checkout against --baseline-root."""
+    spec, trials, trajs = simulate_failures(args.browser_failures, args.record_hz)
+    model = fit_model(trials, spec)
+    ex = Explainer(model, SearchSettings(epsilon=0.8, min_support=5))
+    names = [v.name for v in spec.model_variables]
+    records = [explanation_record(ex, {v: r[v] for v in names}, trial_id=r["trial_id"], source="sim")
+               for r in trials[~trials["onTop"]].to_dict("records")]
+    here = Path(__file__).resolve().parents[1]
+    roots = {"new": here, **({"old": args.baseline_root.resolve()} if args.baseline_root else {})}
+    times: dict[str, list[float]] = {k: [] for k in roots}
+    with tempfile.TemporaryDirectory() as d:
+        d = Path(d)
+        write_inputs(d, spec, trials, trajs, records, model)
+        for _ in range(args.repeat):  # interleaved, so that the machine's load weighs on each alike
+            for name, root in roots.items():
+                times[name].append(browser_ready_s(root, d, args.browser_failures))
+                print(f"{name}: ready in {times[name][-1]:.1f} s", flush=True)
+    med = {k: statistics.median(v) for k, v in times.items()}
+    ratio = med["old"] / med["new"] if "old" in med else None
+    load = os.getloadavg()[0]
+    print(f"review of {args.browser_failures} failures ready in Chromium: new {med['new']:.1f} s"
+          + (f", old {med['old']:.1f} s, old / new {ratio:.2f}x" if ratio else "")
+          + f" (medians of {args.repeat}; load average {load:.1f}; goal <= 20 s on an idle 2-core host)")
+    print(json.dumps({
+        "benchmark": "review_browser", "failures": args.browser_failures, "repeat": args.repeat,
+        "ready_s": {k: [round(x, 2) for x in v] for k, v in times.items()},
+        "median_ready_s": {k: round(v, 2) for k, v in med.items()},
+        "ratio_old_vs_new": None if ratio is None else round(ratio, 3), "load_average": round(load, 2),
+        "goals": {"ready_s": {"goal": 20.0, "value": round(med["new"], 2), "met": med["new"] <= 20.0}},
+    }))
+    return 0
 
 
 if __name__ == "__main__":

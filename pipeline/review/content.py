@@ -11,8 +11,8 @@ from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 import numpy as np
 
-from pipeline.errors import WhyfailError
-from pipeline.tasks import TaskSpec
+from pipeline.errors import SpecError, WhyfailError
+from pipeline.tasks import TaskSpec, get_task
 from pipeline.tasks.views import BodyView
 from pipeline.trajectory import Trajectory
 
@@ -65,22 +65,15 @@ class Review:
 
 def _eye(spec: TaskSpec):
     """The task geometry's camera start (eye, look target), else DEFAULT_EYE."""
-    from pipeline.errors import SpecError
-    from pipeline.tasks import get_task
-
     try:
         return getattr(get_task(spec.name).geometry(), "EYE", DEFAULT_EYE)
     except SpecError:
         return DEFAULT_EYE
 
 
-
 def action_bodies(spec: TaskSpec) -> dict[int, str]:
     """Action index -> the body that action releases, for a multi-action task whose geometry
     names them (`ACTION_BODIES`, in action order); empty otherwise."""
-    from pipeline.errors import SpecError
-    from pipeline.tasks import get_task
-
     if not spec.actions:
         return {}
     try:
@@ -113,15 +106,11 @@ def corrected_actions(spec: TaskSpec, explanation: Mapping[str, Any]) -> list[in
 
 def scene_bodies(spec: TaskSpec, values: Mapping[str, Any]) -> list[BodyView]:
     """The bodies of `spec`'s scene at the setup given by `values` (missing values: neutral)."""
-    from pipeline.errors import SpecError
-    from pipeline.tasks import get_task
-
     try:
         make = get_task(spec.name).geometry().bodies
     except SpecError as e:
         raise ReviewError(f"task {spec.name!r}: no review geometry ({e})") from None
     return make(values)
-
 
 
 def _columns(table) -> dict[str, np.ndarray]:

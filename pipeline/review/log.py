@@ -43,7 +43,7 @@ from pipeline.review.shapes import _same_setup, mesh_wireframe, vertex_normals
 from pipeline.review.text import _fmt_p, explanation_markdown, fix_label, index_markdown, tab_name, tree_note
 from pipeline.review.tree import TREE_COLORS, TREE_LEGEND, TreeDrawing, tree_drawing, tree_table
 from pipeline.schema import RERUN_APP_ID, RERUN_TIMELINE, RERUN_TRIALS, RERUN_WORLD
-from pipeline.tasks import TaskSpec
+from pipeline.tasks import ACTION_SUCCESS, TaskSpec
 from pipeline.tasks.views import NEUTRAL, Shape
 from pipeline.trajectory import Trajectory
 
@@ -101,7 +101,6 @@ def log_tree(rec: rr.RecordingStream, root: str, drawing: TreeDrawing) -> None:
         ),
         static=True,
     )
-
 
 
 def log_cpt(rec: rr.RecordingStream, root: str, cpt: OutcomeCPT, cell: int = CPT_CELL) -> None:
@@ -192,7 +191,7 @@ def log_scene(rec: rr.RecordingStream) -> None:
         static=True,
     )
     h = TABLE_HALF_SIZE[0]
-    o = (-0.45 * h, 0.25 * h, 0.0005)  # back left, clear of the bodies and of the camera
+    o = (-0.85 * h, 0.6 * h, 0.0005)  # the table's back left corner, clear of the bodies and their labels
     n = 0.2 * h
     rec.log(
         f"{RERUN_WORLD}/axes",
@@ -281,8 +280,6 @@ ACTION_MARKER_COLOR = (0, 158, 115)  # Okabe-Ito bluish green: released, stood
 ACTION_FAILED_COLOR = (213, 94, 0)  # vermillion: the action failed
 
 
-
-
 def log_action_markers(rec: rr.RecordingStream, spec: TaskSpec, trial: TrialReview, root: str) -> None:
     """Per-action markers on the sim_time timeline of a multi-action trial's replay: a text
     log event when each action was released and when its outcome was decided (WARN if it
@@ -291,8 +288,6 @@ def log_action_markers(rec: rr.RecordingStream, spec: TaskSpec, trial: TrialRevi
     if trial.replay is None or not spec.actions or not trial.replay.action_ends:
         return
     events = action_events(spec, trial.replay)
-    from pipeline.tasks import ACTION_SUCCESS
-
     rec.send_columns(
         f"{root}/events",
         indexes=[rr.TimeColumn(RERUN_TIMELINE, duration=[t for t, *_ in events])],
@@ -505,9 +500,6 @@ def review_blueprint(review: Review) -> rrb.Blueprint:
         rrb.TimePanel(state="collapsed", timeline=RERUN_TIMELINE),
         auto_views=False,
     )
-
-
-
 
 
 def log_review(rec: rr.RecordingStream, review: Review, per_pose: bool = False, progress=None) -> None:

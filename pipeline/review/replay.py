@@ -9,7 +9,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from pipeline.review.content import Replay, Review, TrialReview, _each, _present, action_bodies, release_index
-from pipeline.tasks import TaskSpec
+from pipeline.tasks import ACTION_SUCCESS, TaskSpec
 from pipeline.trajectory import Trajectory
 
 
@@ -116,8 +116,6 @@ PARKED_M = 1.0
 def failed_action(spec: TaskSpec, outcomes: Sequence[Any]) -> int | None:
     """The index of the first action whose outcome state is not a success (None: no action
     failed, or the task has no actions)."""
-    from pipeline.tasks import ACTION_SUCCESS
-
     for a, state in zip(spec.actions, outcomes):
         if state is not None and str(state) != ACTION_SUCCESS:
             return a.index

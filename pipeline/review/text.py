@@ -81,7 +81,7 @@ def _relevant(spec: TaskSpec, e: Mapping[str, Any]) -> list[str]:
 
 
 def fix_label(spec: TaskSpec, e: Mapping[str, Any]) -> str | None:
-    """The ghost's label: `fix: dropOff → z4, P = 0.86` (each variable the closest solution
+    """The ghost's label: `fix: height → z4, P = 0.86` (each variable the closest solution
     moves, in spec order, with its interval there, and its P(success)); None without a
     solution."""
     if not e.get("found") or not e.get("solution_intervals"):

@@ -187,7 +187,7 @@ def collapse_tree(tree: Sequence[Mapping[str, Any]], path: Sequence[str], keep: 
 
 
 def _move(n: Mapping[str, Any], parent: Mapping[str, Any] | None, names: Sequence[str]) -> str:
-    """A node's move from its parent: `dropOff→z4` (its changed variable and interval there)."""
+    """A node's move from its parent: `height→z4` (its changed variable and interval there)."""
     states = n.get("intervals") or {}
     var = n.get("changed_var")
     if var is None and parent is not None:
@@ -254,7 +254,7 @@ def tree_drawing(spec: TaskSpec, explanation: Mapping[str, Any], max_nodes: int 
     (pixels): the whole tree if its labels fit side by side, else with the siblings off the
     path to the fix folded into "+k more" nodes (`collapse_tree`, fewer kept each try). The
     root is labelled with its configuration and P, every other node with its move from its
-    parent (`dropOff→z4 P=0.93`); coloured by kind; the full configurations kept for a side
+    parent (`height→z4 P=0.93`); coloured by kind; the full configurations kept for a side
     table. None without a tree."""
     tree = prune_tree(explanation.get("tree") or [], max_nodes)
     if not tree:

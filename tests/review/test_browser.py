@@ -40,7 +40,8 @@ def _regions_of_a_trial_tab(img: np.ndarray) -> dict[str, int]:
     the 3D view and the series on the left three fifths, explanation, tree and CPT on the right)."""
     h, w, _ = img.shape
     left, right = img[int(0.08 * h):int(0.7 * h), int(0.02 * w):int(0.58 * w)], img[:, int(0.61 * w):int(0.99 * w)]
-    expl, tree, cpt = right[int(0.08 * h):int(0.42 * h)], right[int(0.47 * h):int(0.74 * h)], right[int(0.77 * h):int(0.98 * h)]
+    # The right column's rows share 3 : 4 : 3 (pipeline.review.log.RIGHT_SHARES).
+    expl, tree, cpt = right[int(0.09 * h):int(0.31 * h)], right[int(0.39 * h):int(0.67 * h)], right[int(0.75 * h):int(0.97 * h)]
     r, g, b = left[..., 0], left[..., 1], left[..., 2]
     table = int(((r - b > 25) & (r > 120) & (g > 100) & (b < 200) & (r < 240)).sum())
     ghost = int(((r > 110) & (b > 110) & (g < 90)).sum())
@@ -169,7 +170,7 @@ def test_review_in_headless_chromium(cube_data, cube_model, cube_explained, tmp_
 
             def explanation(a: np.ndarray) -> np.ndarray:
                 h, w, _ = a.shape
-                return a[int(0.08 * h):int(0.42 * h), int(0.61 * w):int(0.99 * w)]
+                return a[int(0.09 * h):int(0.31 * h), int(0.61 * w):int(0.99 * w)]
 
             shown = []
             for k, i in enumerate(ids):
