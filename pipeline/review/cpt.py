@@ -107,12 +107,6 @@ def _row_labels(cpt: OutcomeCPT) -> list[str]:
     return [" ".join(c) for c in itertools.product(*cpt.parent_states[:-1])]
 
 
-def cpt_bounds(cpt: OutcomeCPT, cell: int = CPT_CELL) -> tuple[tuple[float, float], tuple[float, float]]:
-    """2D bounds (x, y) that fit the heat map, its axis labels and the colour scale."""
-    p2, _ = _cpt_grid(cpt)
-    rows, cols = p2.shape
-    return (-3.4 * cell, (cols + 4.2) * cell), (-2.0 * cell, max(rows, 3) * cell + 1.6 * cell)
-
 def cpt_legend(cpt: OutcomeCPT) -> str:
     """Markdown naming the CPT's axes and the states along each."""
     lines = [f"# P({cpt.outcome} in X_goal | {', '.join(cpt.parents) or '∅'})", ""]
@@ -127,3 +121,85 @@ def cpt_legend(cpt: OutcomeCPT) -> str:
         lines.append(f"- **{par}**: {', '.join(states)}")
     return "\n".join(lines) + "\n"
 
+
+
+# The CPT's pane in a trial's tab of a 1600 x 1000 page (pixels, less its title bar).
+CPT_PANE_PX = (620.0, 240.0)
+
+
+@dataclass(frozen=True)
+class CPTLabels:
+    """The heat map's axis labels placed to be read in a pane: texts, their points (a label is
+    drawn centred under its point), the colour scale's x and the view's bounds."""
+
+    texts: list[str]
+    points: list[tuple[float, float]]
+    scale_x: float  # the colour scale's left edge
+    swatch: tuple[tuple[float, float], tuple[float, float]]  # the "no data" swatch: min, size
+    x_range: tuple[float, float]
+    y_range: tuple[float, float]
+
+
+def cpt_labels(cpt: OutcomeCPT, pane: tuple[float, float] = CPT_PANE_PX, cell: int = CPT_CELL) -> CPTLabels:
+    """Axis labels that do not overlap in `pane` (pixels): the heat map drawn as large as the
+    pane allows beside its row labels and colour scale; every k-th row and column labelled when
+    the cells are smaller than a label; one header line naming the axes; the scale's ticks."""
+    from pipeline.review.tree import LABEL_H_PX, label_px
+
+    p2, _ = _cpt_grid(cpt)
+    rows, cols = p2.shape
+    row_texts = _row_labels(cpt) if len(cpt.parents) > 1 else [""] * rows
+    col_texts = list(cpt.parent_states[-1]) if cpt.parents else [""]
+    last = cpt.parents[-1] if cpt.parents else cpt.outcome
+    header = (f"rows: {' '.join(cpt.parents[:-1])} ↓   " if len(cpt.parents) > 1 else "") + f"{last} →"
+    ticks = [f"P({cpt.outcome}) 1.0", "0.5", "0.0"]
+    w_rows = max((label_px(t) for t in row_texts if t), default=0.0)
+    w_ticks = max(label_px(t) for t in ticks)
+    h = max(rows, 3) * cell
+    # px per unit: the map, its row labels, the scale bar and ticks across; the header, the
+    # column labels, the map and the "no data" swatch down.
+    s = min((pane[0] - w_rows - w_ticks - 40.0) / ((cols + 1.5) * cell),
+            (pane[1] - 4 * LABEL_H_PX - 44.0) / h, 3.0)
+    s = max(s, 1e-3)
+    cell_px = cell * s
+    k_row = max(1, -(-int(LABEL_H_PX) // max(int(cell_px), 1)))
+    k_col = max(1, -(-int(max(label_px(t) for t in col_texts) + 4) // max(int(cell_px), 1)))
+    texts, points = [], []
+    for c, t in enumerate(col_texts):
+        if c % k_col == 0 and t:
+            texts.append(t), points.append(((c + 0.5) * cell, -(LABEL_H_PX + 13.0) / s))
+    for r, t in enumerate(row_texts):
+        if r % k_row == 0 and t:
+            texts.append(t), points.append((-(w_rows / 2 + 6.0) / s, (r + 0.5) * cell - (LABEL_H_PX / 2 + 2.0) / s))
+    left = -(w_rows + 12.0) / s
+    texts.append(header), points.append((left + (label_px(header) / 2) / s, -(2 * LABEL_H_PX + 16.0) / s))
+    bx = cols * cell + 0.5 * cell
+    for v, t in zip((1.0, 0.5, 0.0), ticks):
+        texts.append(t), points.append((bx + cell / 2 + (label_px(t) / 2 + 4.0) / s, (1 - v) * h - (LABEL_H_PX / 2 + 2.0) / s))
+    # The "no data" swatch under the scale, labelled beside it like a tick.
+    sy = h + (LABEL_H_PX + 6.0) / s
+    swatch = ((bx, sy - 6.0 / s), (cell / 2, 12.0 / s))
+    texts.append("no data"), points.append((bx + cell / 2 + (label_px("no data") / 2 + 4.0) / s, sy - (LABEL_H_PX / 2 + 2.0) / s))
+    right = bx + cell / 2 + (max(w_ticks, label_px("no data")) + 10.0) / s
+    top = -(2 * LABEL_H_PX + 20.0) / s
+    bottom = sy + (LABEL_H_PX / 2 + 6.0) / s
+    # The pane's aspect, centred (the view fits these bounds).
+    w, hh = max(right - left, pane[0] / s), max(bottom - top, pane[1] / s)
+    cx, cy = (left + right) / 2, (top + bottom) / 2
+    return CPTLabels(texts, points, bx, swatch, (cx - w / 2, cx + w / 2), (cy - hh / 2, cy + hh / 2))
+
+
+def label_boxes(lab: CPTLabels, pane: tuple[float, float] = CPT_PANE_PX) -> list[tuple[float, float, float, float]]:
+    """Where each label lands on screen (x0, y0, x1, y1 pixels in the pane) when the view shows
+    the labels' bounds fitted to `pane`: centred under its point."""
+    from pipeline.review.tree import LABEL_H_PX, label_px
+
+    (x0, x1), (y0, y1) = lab.x_range, lab.y_range
+    s = min(pane[0] / (x1 - x0), pane[1] / (y1 - y0))
+    ox, oy = (pane[0] - (x1 - x0) * s) / 2, (pane[1] - (y1 - y0) * s) / 2
+    out = []
+    for (x, y), text in zip(lab.points, lab.texts):
+        cx, cy = ox + (x - x0) * s, oy + (y - y0) * s
+        w = label_px(text)
+        out.append((cx - w / 2, cy + 2.0, cx + w / 2, cy + 2.0 + LABEL_H_PX))
+    return out

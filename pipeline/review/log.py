@@ -36,7 +36,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from pipeline.review.content import Review, TrialReview, _each, _eye, action_bodies, corrected_actions, release_index, scene_bodies
-from pipeline.review.cpt import CPT_CELL, OutcomeCPT, _cpt_grid, cpt_bounds, cpt_heatmap, cpt_cell, cpt_legend, _row_labels, viridis
+from pipeline.review.cpt import CPT_CELL, OutcomeCPT, _cpt_grid, cpt_cell, cpt_heatmap, cpt_labels, cpt_legend, viridis
 from pipeline.review.replay import action_events
 from pipeline.review.series import OUTCOME_RANGE, legend_corners, trial_series
 from pipeline.review.shapes import _same_setup, mesh_wireframe, vertex_normals
@@ -105,36 +105,22 @@ def log_tree(rec: rr.RecordingStream, root: str, drawing: TreeDrawing) -> None:
 
 def log_cpt(rec: rr.RecordingStream, root: str, cpt: OutcomeCPT, cell: int = CPT_CELL) -> None:
     """The heat map with its axes (the parents' states), a colour scale and the grey
-    'no data' swatch, under `root` (a 2D space, pixels, y down)."""
+    'no data' swatch, under `root` (a 2D space, pixels, y down), labelled to be read in a
+    trial tab's pane (`cpt_labels`)."""
     p2, _ = _cpt_grid(cpt)
     rows, cols = p2.shape
     img = cpt_heatmap(cpt, cell)
     rec.log(f"{root}/image", rr.Image(img), static=True)
-    # Colour scale: a bar one cell wide, 1 at the top, 0 at the bottom, then the grey swatch.
+    lab = cpt_labels(cpt, cell=cell)
+    # Colour scale: a bar half a cell wide, 1 at the top, 0 at the bottom, then the grey swatch.
     h = max(rows, 3) * cell
     bar = viridis(np.linspace(1.0, 0.0, h))[:, None, :].repeat(cell // 2, axis=1)
-    bx = (cols + 1) * cell
-    rec.log(f"{root}/scale", rr.Image(bar), rr.Transform3D(translation=(bx, 0.0, 0.0)), static=True)
-    rec.log(
-        f"{root}/no_data",
-        rr.Boxes2D(mins=[(bx, h + 0.3 * cell)], sizes=[(cell // 2, cell * 0.6)], colors=[NEUTRAL], labels=["no data"]),
-        static=True,
-    )
-    texts, points = [], []
-    last = cpt.parents[-1] if cpt.parents else cpt.outcome
-    for c, s in enumerate(cpt.parent_states[-1] if cpt.parents else [""]):
-        texts.append(s), points.append(((c + 0.5) * cell, -0.45 * cell))
-    texts.append(f"{last} →"), points.append((cols * cell / 2, -1.35 * cell))
-    for r, s in enumerate(_row_labels(cpt)):
-        texts.append(s), points.append((-0.9 * cell, (r + 0.5) * cell))
-    if len(cpt.parents) > 1:
-        texts.append(" ".join(cpt.parents[:-1]) + " ↓"), points.append((-2.4 * cell, -0.45 * cell))
-    for v in (1.0, 0.5, 0.0):
-        texts.append(f"{v:.1f}"), points.append((bx + 1.4 * cell, (1 - v) * h))
-    texts.append(f"P({cpt.outcome})"), points.append((bx + 0.25 * cell, -0.45 * cell))
+    rec.log(f"{root}/scale", rr.Image(bar), rr.Transform3D(translation=(lab.scale_x, 0.0, 0.0)), static=True)
+    (mx, my), (sx, sy) = lab.swatch
+    rec.log(f"{root}/no_data", rr.Boxes2D(mins=[(mx, my)], sizes=[(sx, sy)], colors=[NEUTRAL]), static=True)
     rec.log(
         f"{root}/labels",
-        rr.Points2D(points, radii=[0.01], colors=[(90, 90, 90)], labels=texts, show_labels=True),
+        rr.Points2D(lab.points, radii=[0.01], colors=[(90, 90, 90)], labels=lab.texts, show_labels=True),
         static=True,
     )
 
@@ -430,7 +416,8 @@ def log_model(rec: rr.RecordingStream, cpt: OutcomeCPT | None) -> None:
 
 
 def _cpt_view(review: Review, name: str, trial_id: str | None = None) -> rrb.Spatial2DView:
-    x, y = cpt_bounds(review.cpt)
+    lab = cpt_labels(review.cpt)
+    x, y = lab.x_range, lab.y_range
     contents = [f"+ /{CPT_ROOT}/image", f"+ /{CPT_ROOT}/scale", f"+ /{CPT_ROOT}/no_data", f"+ /{CPT_ROOT}/labels"]
     if trial_id is not None:
         contents.append(f"+ /{CPT_ROOT}/cells/{rr.escape_entity_path_part(str(trial_id))}")

@@ -5,13 +5,14 @@ from __future__ import annotations
 import os
 
 import numpy as np
+import pytest
 
 os.environ.setdefault("RERUN_ANALYTICS", "0")
 
 from rerun import escape_entity_path_part as rr_escape  # noqa: E402
 from review_helpers import CUBE, column, read_rrd  # noqa: E402 (tests/review/review_helpers.py)
 
-from pipeline.review.cpt import CPT_CELL, cpt_heatmap, outcome_cpt, viridis  # noqa: E402
+from pipeline.review.cpt import CPT_CELL, OutcomeCPT, cpt_heatmap, outcome_cpt, viridis  # noqa: E402
 from pipeline.tasks.views import NEUTRAL  # noqa: E402
 
 
@@ -22,7 +23,7 @@ def test_cpt_tensor_and_heatmap(cube_review):
     img = column(ents["/model/cpt_map/image"], "Image:format")[0][0]
     assert (img["width"], img["height"]) == (7 * CPT_CELL, 5 * CPT_CELL)
     axes = column(ents["/model/cpt_map/labels"], "Points2D:labels")[0]
-    assert {"z1", "z7", "x1", "x5", "dropOff →", "1.0", "0.5", "0.0", "P(onTop)"} <= set(axes)
+    assert {"z1", "z7", "x1", "x5", "P(onTop) 1.0", "0.5", "0.0", "no data", "rows: xOff ↓   dropOff →"} <= set(axes)
     data = column(ents["/model/cpt"], "Tensor:data")[0][0]
     assert data["shape"] == [5, 7]
     assert data["names"] == ["xOff", "dropOff"]
@@ -79,3 +80,30 @@ def test_model_files_read_without_pgmpy_match_the_model(cube_model):
     np.testing.assert_array_equal(cpt.p_goal, want.p_goal)  # the XMLBIF table in the right order
     np.testing.assert_array_equal(cpt.support, want.support)
     assert {v: iv.edges for v, iv in intervals.items()} == {v: iv.edges for v, iv in m.intervals.items()}
+
+
+def _overlaps(boxes) -> list[tuple[int, int]]:
+    return [(i, j) for i, a in enumerate(boxes) for j, b in enumerate(boxes) if i < j
+            and a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]]
+
+
+@pytest.mark.parametrize("shape", [(5, 7), (3, 8), (5, 5, 6)])
+def test_cpt_axis_labels_do_not_overlap_in_the_tab_s_pane(shape):
+    """The cube's 5 x 7, the tower's 3 x 8 and a sphere-like 25 x 6 map (three parents): every
+    label's box on screen in a trial tab's CPT pane overlaps no other and stays in the pane;
+    every row labelled while the rows are as tall as a label, every k-th when they are not."""
+    from pipeline.review.cpt import CPT_PANE_PX, cpt_labels, label_boxes
+
+    names = ("xOff", "yOff", "dropOff")[: len(shape)]
+    states = tuple(tuple(f"{n[0]}{k + 1}" for k in range(m)) for n, m in zip(names, shape))
+    cpt = OutcomeCPT("onTop", names, states, np.linspace(0, 1, int(np.prod(shape))).reshape(shape))
+    lab = cpt_labels(cpt)
+    boxes = label_boxes(lab)
+    assert _overlaps(boxes) == []
+    w, h = CPT_PANE_PX
+    assert all(-1 <= b[0] and b[2] <= w + 1 and -1 <= b[1] and b[3] <= h + 1 for b in boxes)
+    rows = int(np.prod(shape[:-1]))
+    row_labels = [t for t in lab.texts if " " in t and not t.startswith(("rows:", "P(")) and t != "no data"] if len(shape) > 2 else \
+        [t for t in lab.texts if t in states[0]]
+    assert 0 < len(row_labels) <= rows and (len(row_labels) == rows) == (rows <= 5)
+    assert "P(onTop) 1.0" in lab.texts and "no data" in lab.texts and any(t.endswith(f"{names[-1]} →") for t in lab.texts)
