@@ -22,7 +22,7 @@ failure's explanation record from the search, written as the explain stage write
    of 20 s; side by side, interleaved, the same served by another checkout (`--baseline-root
    DIR`, e.g. the release before: `git archive <commit> | tar -x -C DIR`), and their ratio.
 
-    .venv/bin/python benchmarks/review.py --browser --browser-failures 20 --baseline-root /tmp/old [--repeat 2]
+    .venv/bin/python benchmarks/review.py --browser --browser-failures 20 --baseline-root OLD_CHECKOUT [--repeat 2]
 
 Ends with one JSON line of the figures and goals.
 """
