@@ -55,3 +55,7 @@ class WorkerDiedError(WhyfailError):
 
 class FolderLockedError(WhyfailError):
     """Another run holds the output folder's lock."""
+
+
+class ReviewError(WhyfailError):
+    """The inputs of a review do not fit together (a trial without a row, a bad record)."""

@@ -7,26 +7,19 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from pipeline.errors import SpecError, WhyfailError
+from pipeline.errors import ReviewError, SpecError, WhyfailError  # noqa: F401 - ReviewError is named here too
 from pipeline.tasks import TaskSpec, get_task
 from pipeline.tasks.views import BodyView
 from pipeline.trajectory import Trajectory
-
-if TYPE_CHECKING:
-    from pipeline.review.cpt import OutcomeCPT
 
 # Where the 3D view's camera starts when the task's geometry sets no `EYE`: (eye, target), m.
 # Task geometries put the eye on the robot's side (-y) looking along +y, so +x reads right
 # and +y away ("front").
 DEFAULT_EYE = ((0.0, -0.7, 0.5), (0.0, 0.0, 0.1))
-
-
-class ReviewError(WhyfailError):
-    """The inputs of a review do not fit together (a trial without a row, a bad record)."""
 
 
 @dataclass(frozen=True)
@@ -57,7 +50,7 @@ class Review:
 
     spec: TaskSpec
     trials: tuple[TrialReview, ...]
-    cpt: OutcomeCPT | None = None
+    cpt: Any = None  # a pipeline.review.cpt.OutcomeCPT
     intervals: Mapping[str, Any] = field(default_factory=dict)
     # Most search-tree nodes drawn per trial (None: all).
     max_tree_nodes: int | None = None
@@ -223,7 +216,7 @@ def build_review(
     trajectories: Mapping[str, Trajectory],
     explanations: Sequence[Mapping[str, Any]],
     intervals: Mapping[str, Any] | None = None,
-    cpt: OutcomeCPT | None = None,
+    cpt: Any = None,  # a pipeline.review.cpt.OutcomeCPT
     rate_hz: float | None = None,
     max_tree_nodes: int | None = None,
 ) -> Review:

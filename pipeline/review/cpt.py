@@ -10,7 +10,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from pipeline.review.content import ReviewError
+from pipeline.errors import ReviewError
 from pipeline.tasks.views import NEUTRAL
 
 

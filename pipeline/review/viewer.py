@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any, Sequence
 from urllib.parse import quote
 
-from pipeline.review.content import ReviewError
+from pipeline.errors import ReviewError
 from pipeline.workers import die_with_parent_preexec
 
 # The files of rerun's web viewer (embedded in the rerun CLI of the rerun-sdk wheel) that the
