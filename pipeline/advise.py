@@ -30,7 +30,7 @@ from typing import Any, Mapping
 
 from pipeline.errors import QueryError
 from pipeline.explain.actions import action_model, per_action
-from pipeline.explain.query import check_complete, parse_assignments
+from pipeline.explain.query import check_complete, nearest_inside, parse_assignments  # noqa: F401 - nearest_inside: the Advisor's rule, named here too
 from pipeline.explain.records import explain_states
 from pipeline.explain.search import Explainer, SearchSettings
 from pipeline.explain.words import plan_sentence, plan_success_sentence
@@ -51,14 +51,6 @@ def results_of_actions(spec: TaskSpec) -> set[str]:
     next action inherits): unknown while that action is planned, evidence for later ones. A
     task without actions measures its setup before acting: none of its variables are results."""
     return {v.name for v in spec.model_variables if getattr(v, "action", None) and v.is_measured}
-
-
-def nearest_inside(x: float, lo: float, hi: float, margin: float) -> float:
-    """The point of [lo, hi] nearest to `x`, at least margin * (hi - lo) from both edges."""
-    if not 0.0 < margin <= 0.5:
-        raise ValueError(f"margin must be in (0, 0.5], got {margin}")
-    d = margin * (hi - lo)
-    return min(max(float(x), lo + d), hi - d)
 
 
 def values_from_json(spec: TaskSpec, raw: Any, where: str) -> dict[str, Any]:

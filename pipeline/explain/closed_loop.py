@@ -34,7 +34,7 @@ log = logging.getLogger(__name__)
 
 PLACEMENTS = ("midpoint", "draw")
 # realize() also takes "nearest": the point nearest to the trial's value, `margin` inside
-# (the Advisor's rule, pipeline.advise.nearest_inside); not one of the closed loop's PLACEMENTS.
+# (the Advisor's rule, pipeline.explain.query.nearest_inside); not one of the closed loop's PLACEMENTS.
 _ALL_PLACEMENTS = (*PLACEMENTS, "nearest")
 # Second spawn-key element of the closed loop's per-trial stream (value draws inside intervals).
 _DRAW_STREAM = 5
@@ -79,7 +79,7 @@ def realize(
 
     def place(lo: float, hi: float, x: float) -> float:
         if placement == "nearest":
-            from pipeline.advise import nearest_inside
+            from pipeline.explain.query import nearest_inside
 
             return nearest_inside(x, lo, hi, margin)
         return (lo + hi) / 2 if placement == "midpoint" else float(rng.uniform(lo, hi))

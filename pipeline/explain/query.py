@@ -132,3 +132,11 @@ def p_model_at(model, states: dict[str, str]) -> tuple[float, str]:
         return float(model.p_goal(dict(states))), "evidence"
     except QueryError:
         return float(model.p_goal({}, do=dict(states))), "do"
+
+
+def nearest_inside(x: float, lo: float, hi: float, margin: float) -> float:
+    """The point of [lo, hi] nearest to `x`, at least margin * (hi - lo) from both edges."""
+    if not 0.0 < margin <= 0.5:
+        raise ValueError(f"margin must be in (0, 0.5], got {margin}")
+    d = margin * (hi - lo)
+    return min(max(float(x), lo + d), hi - d)
