@@ -14,7 +14,7 @@ from pipeline import schema
 from pipeline.cli import COMMANDS
 
 # Every module under pipeline/cli, whoever added it, and every command `whyfail --help` lists.
-CLI_MODULES = sorted(m.name for m in pkgutil.iter_modules(pipeline.cli.__path__))
+CLI_MODULES = sorted(m.name for m in pkgutil.iter_modules(pipeline.cli.__path__) if m.name != "__main__")
 STAGES = sorted(set(COMMANDS) | set(CLI_MODULES))
 
 # Seconds of import each; none is needed to print a help text.
