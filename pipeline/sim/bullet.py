@@ -7,8 +7,10 @@ Quaternions are x, y, z, w (pybullet's order).
 from __future__ import annotations
 
 import functools
+import math
 import os
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -54,6 +56,7 @@ def _import_pybullet_quietly():
 
 
 p = _import_pybullet_quietly()
+_GEOM = {"box": p.GEOM_BOX, "sphere": p.GEOM_SPHERE, "cylinder": p.GEOM_CYLINDER}
 
 
 def pybullet_version() -> str:
@@ -84,11 +87,53 @@ class Contact:
     normal_force: float
 
 
+# Sizes each primitive takes (metres): box half extents; sphere radius; cylinder radius, height.
+_SIZES = {"box": 3, "sphere": 1, "cylinder": 2}
+
+
+def _check_size(kind: str, size: tuple[float, ...]) -> None:
+    if len(size) != _SIZES[kind] or not all(math.isfinite(v) and v > 0 for v in size):
+        raise ValueError(f"a {kind} takes {_SIZES[kind]} positive size(s) in metres, got {size}")
+
+
+@dataclass(frozen=True)
+class Part:
+    """One primitive of a compound shape, posed in the body's frame (metres; quaternion
+    x, y, z, w). Made by `Part.box`, `Part.sphere` or `Part.cylinder`."""
+
+    kind: str
+    size: tuple[float, ...]
+    position: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    orientation: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0)
+
+    def __post_init__(self) -> None:
+        if self.kind not in _SIZES:
+            raise ValueError(f"a part is a box, a sphere or a cylinder, not {self.kind!r}")
+        _check_size(self.kind, self.size)
+        if len(self.position) != 3 or len(self.orientation) != 4:
+            raise ValueError(f"a {self.kind} part's pose is (x, y, z) and (qx, qy, qz, qw), got {self.position}, {self.orientation}")
+
+    @classmethod
+    def box(cls, half_extents, position=(0.0, 0.0, 0.0), orientation=(0.0, 0.0, 0.0, 1.0)) -> "Part":
+        return cls("box", tuple(float(v) for v in half_extents), tuple(position), tuple(orientation))
+
+    @classmethod
+    def sphere(cls, radius: float, position=(0.0, 0.0, 0.0)) -> "Part":
+        return cls("sphere", (float(radius),), tuple(position))
+
+    @classmethod
+    def cylinder(cls, radius: float, height: float, position=(0.0, 0.0, 0.0),
+                 orientation=(0.0, 0.0, 0.0, 1.0)) -> "Part":
+        """A cylinder about the part's z axis, centred on its position."""
+        return cls("cylinder", (float(radius), float(height)), tuple(position), tuple(orientation))
+
+
 class World:
     """One pybullet DIRECT client: a plane at z = 0 and whatever bodies a scene adds.
 
     Collision shapes cannot be freed while used, so scenes keep the shape ids they make
-    (see `box_shape`, `sphere_shape`, `mesh_shape`) and reuse them.
+    (see `box_shape`, `sphere_shape`, `cylinder_shape`, `compound_shape`, `mesh_shape`)
+    and reuse them.
     """
 
     def __init__(
@@ -162,6 +207,30 @@ class World:
 
     def sphere_shape(self, radius: float) -> int:
         return p.createCollisionShape(p.GEOM_SPHERE, radius=radius, physicsClientId=self.client)
+
+    def cylinder_shape(self, radius: float, height: float) -> int:
+        """A solid cylinder about the body's z axis, centred on the body's origin (metres)."""
+        _check_size("cylinder", (radius, height))
+        return p.createCollisionShape(p.GEOM_CYLINDER, radius=radius, height=height, physicsClientId=self.client)
+
+    def compound_shape(self, parts: "Sequence[Part]") -> int:
+        """One shape made of several primitives, each at its own pose in the body's frame
+        (`Part.box`, `Part.sphere`, `Part.cylinder`): a ring of boxes, a cup of a cylinder
+        base and wall slabs, a dumbbell. The body's origin is its centre of mass (put the
+        parts around it); Bullet gives a compound the inertia of a solid box filling its
+        bounding box, whatever the parts (`local_inertia` tells what it holds)."""
+        parts = list(parts)
+        if not parts:
+            raise ValueError("a compound shape needs at least one part")
+        return p.createCollisionShapeArray(
+            shapeTypes=[_GEOM[q.kind] for q in parts],
+            radii=[q.size[0] if q.kind != "box" else 0.0 for q in parts],
+            halfExtents=[q.size if q.kind == "box" else (0.0, 0.0, 0.0) for q in parts],
+            lengths=[q.size[1] if q.kind == "cylinder" else 0.0 for q in parts],
+            collisionFramePositions=[q.position for q in parts],
+            collisionFrameOrientations=[q.orientation for q in parts],
+            physicsClientId=self.client,
+        )
 
     def mesh_shape(self, vertices: np.ndarray, indices: np.ndarray) -> int:
         """A static concave triangle mesh (vertices (n, 3) metres; indices (m, 3))."""
