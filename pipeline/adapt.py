@@ -54,6 +54,7 @@ import pandas as pd
 from pipeline.causal.citest import g_test
 from pipeline.causal.parameters import CPT
 from pipeline.errors import ModelError, QueryError, TableError
+from pipeline.fixedorder import matvec, rmatvec, solve, weighted_gram
 
 # Keys an adapted model's model.json carries (see CausalModel.adaptation).
 ADAPTED_FROM = "adapted_from"
@@ -253,7 +254,9 @@ def fit_recalibration(design: np.ndarray, k: np.ndarray, n: np.ndarray, l2: floa
     """theta minimizing the binomial negative log-likelihood of (k, n) under
     logit p = design @ theta, plus l2/2 |theta - theta_0|^2 (theta_0: a=0, b=1, w=0).
     Newton's method with step halving from `start` (default theta_0); rows with n = 0 do
-    not count. The objective is strictly convex, so the start changes only the speed."""
+    not count. The objective is strictly convex, so the start changes only the speed. The
+    products and the solve are `pipeline.fixedorder`'s (BLAS's kernels differ by CPU in the
+    last bits)."""
     use = n > 0
     X, kk, nn = design[use], k[use], n[use]
     theta0 = np.zeros(design.shape[1])
@@ -262,16 +265,16 @@ def fit_recalibration(design: np.ndarray, k: np.ndarray, n: np.ndarray, l2: floa
     eye = np.eye(X.shape[1])
 
     def objective(t: np.ndarray) -> float:
-        eta = X @ t
+        eta = matvec(X, t)
         # n log(1 + e^eta) - k eta, computed stably
         return float(np.sum(nn * np.logaddexp(0.0, eta) - kk * eta) + 0.5 * l2 * np.sum((t - theta0) ** 2))
 
     f = objective(theta)
     for _ in range(iterations):
-        p = _expit(X @ theta)
-        grad = X.T @ (nn * p - kk) + l2 * (theta - theta0)
-        hess = (X * (nn * p * (1 - p))[:, None]).T @ X + l2 * eye
-        step = np.linalg.solve(hess, grad)
+        p = _expit(matvec(X, theta))
+        grad = rmatvec(X, nn * p - kk) + l2 * (theta - theta0)
+        hess = weighted_gram(X, nn * p * (1 - p)) + l2 * eye
+        step = solve(hess, grad)
         t = 1.0
         while True:
             cand = theta - t * step
@@ -290,7 +293,7 @@ def recalibrated(prior: Prior, theta: np.ndarray | None) -> np.ndarray:
     """P_recal per configuration (theta None: the simulation's P as is)."""
     if theta is None:
         return prior.p_sim.copy()
-    return _expit(prior.design() @ theta)
+    return _expit(matvec(prior.design(), theta))
 
 
 def dirichlet(p_recal: np.ndarray, k: np.ndarray, n: np.ndarray, ess: float | None) -> np.ndarray:
@@ -327,7 +330,7 @@ def select_settings(prior: Prior, counts: RealCounts, settings: AdaptSettings) -
             kk, nn = k.copy(), n.copy()
             kk[g] = nn[g] = 0.0
             theta = None if l2 is None else fit_recalibration(design, kk, nn, float(l2), start=full)
-            p = prior.p_sim[g] if theta is None else float(_expit(design[g] @ theta))
+            p = prior.p_sim[g] if theta is None else float(_expit(matvec(design[g : g + 1], theta))[0])
             if settings.cv_loss == "deviance":
                 pc = min(max(p, 1e-6), 1 - 1e-6)
                 errs[i] = -(k[g] * math.log(pc) + (n[g] - k[g]) * math.log(1 - pc)) / n[g]

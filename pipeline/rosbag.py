@@ -9,6 +9,7 @@ latest transform at or before the sample time (static links: their one transform
 from __future__ import annotations
 
 import bisect
+import math
 import struct
 from pathlib import Path
 from typing import IO
@@ -116,7 +117,10 @@ def _read_links(path: Path) -> dict[str, _Link]:
                     q = tr.transform.rotation
                     pos = np.array([p.x, p.y, p.z], dtype=float)
                     quat = np.array([q.x, q.y, q.z, q.w], dtype=float)
-                    norm = np.linalg.norm(quat)
+                    # Python's float arithmetic, not np.linalg.norm (BLAS's dot kernel is
+                    # chosen by the CPU and rounds differently on some): the same bytes anywhere.
+                    qx, qy, qz, qw = (float(v) for v in quat)
+                    norm = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
                     if not np.isfinite(norm) or norm < 1e-9 or not np.isfinite(pos).all():
                         raise RecordingError(f"{path}: transform {parent} -> {child} at t={t} ns is not finite or has a zero quaternion")
                     link = links.setdefault(child, _Link())

@@ -63,9 +63,11 @@ def release(
     z = top_z + drop + _lowest_vertex_offset(q)
     w.place(body, (x, y, z), q)
     # The spin is about the tilt axis (the gripper fingers letting go unevenly).
-    axis = np.array([n[0], n[1], 0.0])
-    norm = float(np.linalg.norm(axis)) or 1.0
-    w.set_velocity(body, (float(vx), float(vy), 0.0), tuple(float(a) for a in spin * axis / norm))
+    ax, ay = float(n[0]), float(n[1])
+    # Python's float arithmetic, not np.linalg.norm: BLAS's dot kernel is chosen by the CPU
+    # and rounds differently on some (the same trials bit for bit on every machine).
+    norm = math.sqrt(ax * ax + ay * ay) or 1.0
+    w.set_velocity(body, (float(vx), float(vy), 0.0), tuple(float(spin) * a / norm for a in (ax, ay, 0.0)))
     return math.sqrt(2 * max(drop, 0.0) / ph.gravity)
 
 
