@@ -1,6 +1,14 @@
 """The whole mission through DVC on tiny params, in a temporary copy of the repository:
 every stage's command runs, every output exists and reads back, a second `dvc repro` does
-nothing, and a learn parameter re-runs learn and what follows it, nothing before."""
+nothing, and a learn parameter re-runs learn and what follows it, nothing before.
+
+Two fresh clones run at once, at two paths with two HEADs; the second stands in for another
+CPU. numpy dispatches its ufuncs (exp, log, power, ...) by the CPU's vector extensions and
+OpenBLAS picks its BLAS kernels by CPU model, and both round differently from one kernel to
+another: a clone on an AVX2 machine once rewrote 18 outputs of a dvc.lock made on an AVX-512
+one. The second clone runs with this CPU's newest numpy kernels switched off
+(NPY_DISABLE_CPU_FEATURES) and another OpenBLAS kernel forced (OPENBLAS_CORETYPE, one this
+CPU can run), and both must write the same dvc.lock."""
 
 from __future__ import annotations
 
@@ -33,6 +41,57 @@ def _env() -> dict[str, str]:
         GIT_COMMITTER_NAME="whyfail", GIT_COMMITTER_EMAIL="test@whyfail.invalid",
     )
     return env
+
+
+# OpenBLAS kernels, newest first, with the CPU flags each needs (/proc/cpuinfo names).
+CORETYPES = (
+    ("SkylakeX", {"avx512f", "avx512cd", "avx512bw", "avx512dq", "avx512vl"}),
+    ("Haswell", {"avx2", "fma"}),
+    ("Sandybridge", {"avx"}),
+    ("Nehalem", {"sse4_2"}),
+)
+
+PROBE = """
+import json, numpy as np, threadpoolctl
+from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+rng = np.random.default_rng(0)
+x = rng.normal(size=(200, 3))
+a = rng.normal(size=(40, 5))
+probe = [float(np.linalg.norm(r)) for r in x] + (a.T @ a).ravel().tolist() + np.exp(x[:, 0]).tolist()
+blas = [i.get("architecture") for i in threadpoolctl.threadpool_info() if i.get("internal_api") == "openblas"]
+print(json.dumps({"found": [f for f in __cpu_dispatch__ if __cpu_features__.get(f)], "blas": blas, "probe": probe}))
+"""
+
+
+def _probe(env: dict[str, str]) -> dict:
+    r = subprocess.run([sys.executable, "-c", PROBE], env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def _cpu_flags() -> set[str]:
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return set()
+    line = next((ln for ln in text.splitlines() if ln.startswith("flags")), "")
+    return set(line.partition(":")[2].split())
+
+
+def _other_kernels() -> dict[str, str]:
+    """The environment of a stand-in for another CPU: numpy's newest dispatch targets this
+    CPU has switched off (the oldest one kept, or the only one dropped), and an OpenBLAS
+    kernel other than the one it picks here that this CPU can still run."""
+    here = _probe(_env())
+    found = here["found"]
+    env = {"NPY_DISABLE_CPU_FEATURES": " ".join(found[1:] if len(found) > 1 else found)}
+    flags = _cpu_flags()
+    default = {b.lower() for b in here["blas"] if b}
+    for name, needs in CORETYPES:
+        if name.lower() not in default and needs <= flags:
+            env["OPENBLAS_CORETYPE"] = name
+            break
+    return {k: v for k, v in env.items() if v}
 
 
 def _run(cmd: list[str], cwd: Path) -> str:
@@ -80,13 +139,13 @@ def _fresh_clone(work: Path, message: str) -> None:
     _run(["git", "commit", "-qm", message], work)
 
 
-def _repro_both(works: list[Path]) -> list[str]:
-    """`dvc repro` in each fresh clone, the clones at the same time (each its own process
-    tree, repository and DVC cache; nothing is shared): their logs."""
+def _repro_both(works: list[Path], envs: list[dict[str, str]]) -> list[str]:
+    """`dvc repro` in each fresh clone with its environment, the clones at the same time (each
+    its own process tree, repository and DVC cache; nothing is shared): their logs."""
     outs = [(w.parent / f"{w.name}.repro.log").open("w+") for w in works]  # files: no pipe fills up
     try:
-        procs = [subprocess.Popen(["dvc", "repro"], cwd=w, env=_env(), stdout=f, stderr=subprocess.STDOUT, text=True)
-                 for w, f in zip(works, outs)]
+        procs = [subprocess.Popen(["dvc", "repro"], cwd=w, env=e, stdout=f, stderr=subprocess.STDOUT, text=True)
+                 for w, e, f in zip(works, envs, outs)]
         try:
             codes = [p.wait() for p in procs]
         finally:
@@ -118,13 +177,14 @@ def clones(tmp_path_factory):
     _fresh_clone(second, "the same tiny params, another commit")
     heads = [_run(["git", "rev-parse", "HEAD"], w).strip() for w in (first, second)]
     assert heads[0] != heads[1]
-    log, _ = _repro_both([first, second])
-    return first, second, log
+    other = _other_kernels()
+    log, _ = _repro_both([first, second], [_env(), {**_env(), **other}])
+    return first, second, log, other
 
 
 @pytest.fixture(scope="module")
 def pipeline_run(clones):
-    first, _, log = clones
+    first, _, log, _ = clones
     return first, log
 
 
@@ -236,16 +296,25 @@ def test_explanations_metrics_plots_review(pipeline_run):
 
 @pytest.fixture(scope="module")
 def second_clone(clones):
-    """The other fresh copy (another path, another HEAD) and its own `dvc repro`."""
-    first, second, _ = clones
-    return first, second
+    """The other fresh copy (another path, another HEAD, other numpy and BLAS kernels) and
+    its own `dvc repro`."""
+    first, second, _, other = clones
+    return first, second, other
+
+
+def test_the_second_clone_really_computes_with_other_kernels(second_clone):
+    *_, other = second_clone
+    if not other:
+        pytest.skip("this CPU offers numpy and OpenBLAS no other kernels to run")
+    # else the comparison of the two clones' outputs says nothing about another CPU
+    assert _probe(_env())["probe"] != _probe({**_env(), **other})["probe"], other
 
 
 # Runs before the next test, which changes a param in the first clone.
 def test_two_fresh_clones_write_the_same_dvc_lock(second_clone):
-    first, second = second_clone
+    first, second, other = second_clone
     a, b = ((w / "dvc.lock").read_text() for w in (first, second))
-    assert a == b, "dvc.lock differs between two clones: " + "; ".join(
+    assert a == b, f"dvc.lock differs between two clones (the second with {other}): " + "; ".join(
         f"{x.strip()} != {y.strip()}" for x, y in zip(a.splitlines(), b.splitlines()) if x != y
     )[:2000]
     # no new file shows in git: provenance went to git-ignored side logs; what changed is
@@ -263,7 +332,7 @@ def test_two_fresh_clones_write_the_same_dvc_lock(second_clone):
 def test_review_rrd_content_is_the_same_in_both_clones(second_clone):
     from pipeline.review.digest import rrd_content
 
-    first, second = second_clone
+    first, second, _ = second_clone
     for task in TASKS:
         a, b = (w / "review" / f"{task}.rrd" for w in (first, second))
         ca = rrd_content(a)
