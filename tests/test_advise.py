@@ -18,6 +18,7 @@ from pipeline.advise import Advisor, action_of, nearest_inside, values_from_json
 from pipeline.errors import QueryError
 from pipeline.explain.query import parse_assignments
 from pipeline.tasks import Variable, load_task
+from tests.factories import two_action_spec
 from tests.planted import cube_frame
 
 CUBE = load_task("cube_stacking")
@@ -104,15 +105,6 @@ def test_advice_never_changes_a_variable_the_robot_cannot_act_on():
     assert a.advised["xOff"] == BAD_X["xOff"] and a.advised_intervals["xOff"] == "x5"
     # Without xOff the best reachable P is 0.53 (x5 with y3, z1): no correction.
     assert a.correct and not a.found and a.advised == BAD_X
-
-
-def two_action_spec():
-    # A pretend two-action cube task: the x offset is decided (and executed) first.
-    acts = {"xOff": 0, "yOff": 1, "dropOff": 1, "colorUp": 1, "colorDown": 1}
-    return dataclasses.replace(
-        CUBE,
-        variables=tuple(dataclasses.replace(v, action=acts[v.name]) for v in CUBE.variables),
-    )
 
 
 def test_advice_never_changes_the_history():

@@ -177,7 +177,7 @@ def test_a_multi_action_task_is_advised_action_by_action_with_the_measured_histo
     from pipeline.cli.predict import Params, make_advisor
     from pipeline.prevent import run_episodes
     from pipeline.sim import resolve_profile
-    from tests.test_advise import two_action_spec
+    from tests.factories import two_action_spec
 
     spec = two_action_spec()  # xOff is action 0; yOff, dropOff and the colours action 1
     # Epsilon 0.3: P(onTop | xOff) marginalizes the later action (about 0.45 at the centre).

@@ -1,0 +1,328 @@
+"""Mutation testing, one module at a time: how many one-token bugs do the tests catch?
+
+    python benchmarks/mutation.py --module explain-words
+    python benchmarks/mutation.py --module words-tables
+    python benchmarks/mutation.py --all            # every module, one after the other
+    python benchmarks/mutation.py --list
+
+Python modules go through cosmic-ray (the `mutation` extra: `pip install -e '.[mutation]'`):
+each mutant (one operator applied at one place: `<` for `<=`, `+` for `-`, a number
+changed, `not` added or dropped, a loop run zero times, ...) is applied in a scratch copy of
+the repository (the files git knows, committed or not; the working tree is never touched),
+the module's own test files run (`-x`, the slow ones deselected), and the mutant is killed
+if they fail or time out. Only the operators that model a realistic one-token bug are kept
+(OPERATORS), and only the functions a module entry names when it names some (a scope).
+
+The task specs' word tables are YAML, which no mutation tester touches: `words-tables`
+swaps the up and down words of each ordered variable of each pipeline/tasks/*/task.yaml in
+turn (and the names of two categories of each categorical variable), runs the word tests,
+and restores the file.
+
+Each module prints its score (killed / (mutants - equivalent)), its survivors with their
+place and diff, and the run ends with one JSON line of every figure. Mutants listed in
+EQUIVALENT (they change no behaviour: the reason is given there and in docs/testing.md)
+are counted apart. CPU-heavy: run one module at a time on a shared machine; not part of
+.ci/run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+PYTEST = [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", "-m", "not slow"]
+
+
+@dataclass(frozen=True)
+class Module:
+    """A unit of mutation: a source file (or the word tables), the tests that cover it, and
+    optionally the functions mutated (the rest of the file is left alone)."""
+
+    path: str
+    tests: tuple[str, ...]
+    functions: tuple[str, ...] = ()
+    # Per-mutant timeout (s): a mutant whose tests run longer is counted killed (timeout).
+    timeout: float = 240.0
+    # pytest -k expression narrowing the test files (faster runs of a big file).
+    select: str = ""
+
+
+# Ordered by value: the modules that decide what a user reads first.
+MODULES: dict[str, Module] = {
+    "words-tables": Module("pipeline/tasks/*/task.yaml", ("tests/test_words_all.py", "tests/test_words.py"), timeout=120),
+    "explain-words": Module("pipeline/explain/words.py", ("tests/test_words_all.py", "tests/test_words.py"), timeout=120),
+    "causal-citest": Module("pipeline/causal/citest.py", ("tests/test_mutants_causal.py", "tests/test_gs.py"), timeout=180),
+    "causal-gs": Module("pipeline/causal/gs.py", ("tests/test_mutants_causal.py", "tests/test_gs.py"), timeout=240),
+    "causal-discretize": Module("pipeline/causal/discretize.py",
+                                ("tests/test_mutants_causal.py", "tests/test_discretize.py"), timeout=180),
+    "causal-cv": Module("pipeline/causal/cv.py", ("tests/test_mutants_causal.py", "tests/test_learn.py"), timeout=300),
+    "sim2real-bootstrap": Module(
+        "pipeline/sim2real.py", ("tests/test_mutants_sim2real.py", "tests/test_sim2real.py"),
+        functions=("agreement", "_resample_rates", "bootstrap_agreement", "noise_ceiling", "wilson_interval"),
+        timeout=240, select="bootstrap or wilson or hand or accuracy or noise or agreement",
+    ),
+    "prevent": Module("pipeline/prevent.py", ("tests/test_mutants_prevent.py", "tests/test_prevent.py"), timeout=600),
+    "adapt": Module("pipeline/adapt.py", ("tests/test_mutants_adapt.py", "tests/test_adapt.py"), timeout=600),
+    "advise": Module("pipeline/advise.py", ("tests/test_advise.py", "tests/test_prevent.py"), timeout=600),
+    "sim2real": Module("pipeline/sim2real.py", ("tests/test_mutants_sim2real.py", "tests/test_sim2real.py"), timeout=600),
+    "explain-search": Module("pipeline/explain/search.py", ("tests/test_explain.py", "tests/test_search_edges.py"), timeout=600),
+    "explain-closed-loop": Module("pipeline/explain/closed_loop.py", ("tests/test_closed_loop.py",), timeout=600),
+    "causal-model": Module("pipeline/causal/model.py", ("tests/test_learn.py", "tests/test_model_files.py"), timeout=600),
+    "ingest": Module("pipeline/ingest.py", ("tests/test_ingest.py",), timeout=600),
+    "serve": Module("pipeline/serve.py", ("tests/test_serve.py",), timeout=600),
+}
+
+# cosmic-ray operators kept: the one-token bugs a person makes. Dropped: the exotic binary
+# operators (`+` to `<<`, `|`, `**`...), decorator removal, exception replacement and the
+# variable inserter/replacer, which mostly make code that cannot run.
+OPERATORS = re.compile(
+    r"core/("
+    r"ReplaceComparisonOperator_(Lt_LtE|LtE_Lt|Gt_GtE|GtE_Gt|Lt_Gt|Gt_Lt|LtE_GtE|GtE_LtE|Eq_NotEq|NotEq_Eq"
+    r"|In_NotIn|NotIn_In|Is_IsNot|IsNot_Is)"
+    r"|ReplaceBinaryOperator_(Add_Sub|Sub_Add|Mul_Div|Div_Mul|FloorDiv_Div|Div_FloorDiv)"
+    r"|NumberReplacer|AddNot|ReplaceTrueWithFalse|ReplaceFalseWithTrue|ReplaceAndWithOr|ReplaceOrWithAnd"
+    r"|ReplaceBreakWithContinue|ReplaceContinueWithBreak|ZeroIterationForLoop"
+    r"|ReplaceUnaryOperator_(Delete_Not|Delete_USub|USub_UAdd)"
+    r")$"
+)
+
+# Mutants that change no behaviour, by module: (text of the source line, stripped; operator;
+# the reason). docs/testing.md lists the same.
+EQUIVALENT: dict[str, list[tuple[str, str, str]]] = {
+}
+
+
+@dataclass
+class Score:
+    module: str
+    mutants: int = 0
+    killed: int = 0
+    timeout: int = 0
+    survived: int = 0
+    equivalent: int = 0
+    incompetent: int = 0
+    seconds: float = 0.0
+    survivors: list[str] = field(default_factory=list)
+
+    @property
+    def score(self) -> float | None:
+        live = self.mutants - self.equivalent - self.incompetent
+        return (self.killed + self.timeout) / live if live > 0 else None
+
+    def line(self) -> str:
+        s = "n/a" if self.score is None else f"{self.score:.3f}"
+        return (f"{self.module}: {self.killed + self.timeout}/{self.mutants - self.equivalent - self.incompetent} killed "
+                f"(score {s}; killed {self.killed}, timeout {self.timeout}, survived {self.survived}, "
+                f"equivalent {self.equivalent}, incompetent {self.incompetent}) in {self.seconds:.0f} s")
+
+    def as_dict(self) -> dict:
+        return {"mutants": self.mutants, "killed": self.killed, "timeout": self.timeout, "survived": self.survived,
+                "equivalent": self.equivalent, "incompetent": self.incompetent,
+                "score": None if self.score is None else round(self.score, 4), "seconds": round(self.seconds, 1),
+                "survivors": self.survivors}
+
+
+def scratch_copy() -> Path:
+    """The files git knows (tracked, or new and not ignored), copied to a temporary folder."""
+    out = Path(tempfile.mkdtemp(prefix="whyfail-mutation-"))
+    files = subprocess.run(["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard"], cwd=ROOT,
+                           check=True, capture_output=True).stdout.decode().split("\0")
+    for f in files:
+        src = ROOT / f
+        if f and src.is_file():
+            dst = out / f
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src, dst)
+    return out
+
+
+def test_command(mod: Module) -> list[str]:
+    cmd = [*PYTEST, *mod.tests]
+    return cmd + (["-k", mod.select] if mod.select else [])
+
+
+def run_tests(cmd: list[str], cwd: Path, timeout: float) -> tuple[str, str]:
+    """('passed' | 'failed' | 'timeout', output tail)."""
+    env = {**os.environ, "PYTHONDONTWRITEBYTECODE": "1", "DVC_NO_ANALYTICS": "1", "RERUN_ANALYTICS": "0",
+           "MPLBACKEND": "Agg"}
+    try:
+        p = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout,
+                           start_new_session=True)
+    except subprocess.TimeoutExpired:
+        return "timeout", ""
+    return ("passed" if p.returncode == 0 else "failed"), (p.stdout + p.stderr)[-2000:]
+
+
+def function_lines(path: Path, names: tuple[str, ...]) -> list[tuple[int, int]]:
+    """Line spans (1-based, inclusive) of the top-level functions `names` in `path`."""
+    tree = ast.parse(path.read_text())
+    spans = [(n.lineno, n.end_lineno) for n in tree.body
+             if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)) and n.name in names]
+    missing = set(names) - {n.name for n in tree.body if hasattr(n, "name")}
+    if missing:
+        raise SystemExit(f"{path}: no top-level function {', '.join(sorted(missing))}")
+    return spans
+
+
+def run_python_module(name: str, mod: Module, work: Path) -> Score:
+    """One module through cosmic-ray in the scratch copy `work`."""
+    from cosmic_ray.work_db import WorkDB, use_db
+    from cosmic_ray.work_item import WorkerOutcome, WorkResult
+
+    score = Score(name)
+    t0 = time.perf_counter()
+    state, out = run_tests(test_command(mod), work, mod.timeout * 3)
+    if state != "passed":
+        raise SystemExit(f"{name}: the tests fail before any mutation ({state}):\n{out}")
+    cfg = work / f"mutation-{name}.toml"
+    session = work / f"mutation-{name}.sqlite"
+    cfg.write_text(
+        "[cosmic-ray]\n"
+        f"module-path = {json.dumps(mod.path)}\n"
+        f"timeout = {mod.timeout}\n"
+        "excluded-modules = []\n"
+        f"test-command = {json.dumps(' '.join(test_command(mod)))}\n"
+        "\n[cosmic-ray.distributor]\nname = \"local\"\n"
+    )
+    subprocess.run([sys.executable, "-m", "cosmic_ray.cli", "init", str(cfg), str(session)], cwd=work, check=True)
+    src_lines = (work / mod.path).read_text().splitlines()
+    spans = function_lines(work / mod.path, mod.functions) if mod.functions else None
+    equivalent = {(text, op) for text, op, _ in EQUIVALENT.get(name, [])}
+    skip, equiv = [], []
+    with use_db(str(session), WorkDB.Mode.open) as db:
+        for item in db.work_items:
+            m = item.mutations[0]
+            line = m.start_pos[0]
+            if not OPERATORS.match(m.operator_name) or (spans and not any(a <= line <= b for a, b in spans)):
+                skip.append(item.job_id)
+            elif (src_lines[line - 1].strip(), m.operator_name) in equivalent:
+                equiv.append(item.job_id)
+        db.set_multiple_results(skip + equiv, WorkResult(worker_outcome=WorkerOutcome.SKIPPED))
+        score.mutants = db.num_work_items - len(skip)
+        score.equivalent = len(equiv)
+    print(f"{name}: {score.mutants} mutants ({score.equivalent} listed equivalent), tests: {' '.join(mod.tests)}",
+          flush=True)
+    subprocess.run([sys.executable, "-m", "cosmic_ray.cli", "exec", str(cfg), str(session)], cwd=work, check=True)
+    skipped = set(skip) | set(equiv)
+    with use_db(str(session), WorkDB.Mode.open) as db:
+        items = {i.job_id: i for i in db.work_items}
+        for job_id, result in db.results:
+            if job_id in skipped:
+                continue
+            m = items[job_id].mutations[0]
+            where = f"{mod.path}:{m.start_pos[0]} {m.operator_name.removeprefix('core/')}#{m.occurrence}"
+            if result.worker_outcome != WorkerOutcome.NORMAL:
+                score.incompetent += 1
+            elif result.test_outcome.value == "survived":
+                score.survived += 1
+                diff = "".join(l for l in (result.diff or "").splitlines(True) if l[:1] in "+-" and l[:3] not in ("+++", "---"))
+                score.survivors.append(f"{where}: {' | '.join(diff.split(chr(10)))[:240]}")
+            elif result.output == "timeout":
+                score.timeout += 1
+            else:
+                score.killed += 1
+    score.seconds = time.perf_counter() - t0
+    return score
+
+
+def word_mutants(spec_text: str) -> list[tuple[str, dict]]:
+    """(label, mutated spec) for every up/down pair and every categorical name table."""
+    spec = yaml.safe_load(spec_text)
+    out = []
+    for i, var in enumerate(spec["variables"]):
+        words = var.get("words") or {}
+        if words.get("up") and words.get("down"):
+            m = yaml.safe_load(spec_text)
+            w = m["variables"][i]["words"]
+            w["up"], w["down"] = w["down"], w["up"]
+            out.append((f"{var['name']} up<->down", m))
+        names = words.get("names") or {}
+        if len(names) >= 2:
+            a, b = list(names)[:2]
+            m = yaml.safe_load(spec_text)
+            n = m["variables"][i]["words"]["names"]
+            n[a], n[b] = n[b], n[a]
+            out.append((f"{var['name']} names {a}<->{b}", m))
+    return out
+
+
+def run_word_tables(name: str, mod: Module, work: Path) -> Score:
+    """Swap each pair of words in each task spec in turn, run the word tests, restore."""
+    score = Score(name)
+    t0 = time.perf_counter()
+    cmd = test_command(mod)
+    state, out = run_tests(cmd, work, mod.timeout)
+    if state != "passed":
+        raise SystemExit(f"{name}: the word tests fail before any mutation ({state}):\n{out}")
+    for spec_path in sorted(work.glob(mod.path)):
+        text = spec_path.read_text()
+        for label, mutated in word_mutants(text):
+            spec_path.write_text(yaml.safe_dump(mutated, sort_keys=False))
+            try:
+                state, _ = run_tests(cmd, work, mod.timeout)
+            finally:
+                spec_path.write_text(text)
+            score.mutants += 1
+            where = f"{spec_path.relative_to(work)} {label}"
+            if state == "passed":
+                score.survived += 1
+                score.survivors.append(where)
+            elif state == "timeout":
+                score.timeout += 1
+            else:
+                score.killed += 1
+            print(f"  {where}: {'survived' if state == 'passed' else 'killed' if state == 'failed' else state}", flush=True)
+    score.seconds = time.perf_counter() - t0
+    return score
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--module", action="append", choices=sorted(MODULES), help="a module to mutate (repeatable)")
+    ap.add_argument("--all", action="store_true", help="every module, in MODULES order")
+    ap.add_argument("--list", action="store_true", help="print the modules and their tests")
+    ap.add_argument("--keep", action="store_true", help="keep the scratch copy (its cosmic-ray sessions)")
+    args = ap.parse_args(argv)
+    if args.list:
+        for name, mod in MODULES.items():
+            scope = f" [{', '.join(mod.functions)}]" if mod.functions else ""
+            print(f"{name}: {mod.path}{scope} <- {' '.join(mod.tests)} (timeout {mod.timeout:.0f} s)")
+        return 0
+    names = list(MODULES) if args.all else (args.module or [])
+    if not names:
+        ap.error("give --module NAME, --all or --list")
+    work = scratch_copy()
+    scores = []
+    try:
+        for name in names:
+            mod = MODULES[name]
+            run = run_word_tables if mod.path.endswith(".yaml") else run_python_module
+            s = run(name, mod, work)
+            scores.append(s)
+            print(s.line(), flush=True)
+            for line in s.survivors:
+                print(f"  survived: {line}")
+    finally:
+        if args.keep:
+            print(f"scratch copy: {work}")
+        else:
+            shutil.rmtree(work, ignore_errors=True)
+    print(json.dumps({"mutation": {s.module: s.as_dict() for s in scores}}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
