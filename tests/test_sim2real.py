@@ -84,7 +84,9 @@ def test_bootstrap_coverage_sanity():
         k = rng.binomial(n, p_true)
         fig = sim2real.bootstrap_agreement(np.random.default_rng(100 + r), p_model, (k, n), 400)
         covered += fig.low <= truth <= fig.high
-    assert 0.85 <= covered / reps <= 1.0
+    # Bounded on both sides: an interval too wide (one trial resampled per point instead of
+    # n) covers in every repetition.
+    assert 0.85 <= covered / reps <= 0.98
 
 
 def test_bootstrap_correspondence_resamples_both():
@@ -337,7 +339,7 @@ def test_bootstrap_covers_expected_figure_at_five_trials():
         fig = sim2real.bootstrap_agreement(np.random.default_rng(r), p_model, (rng.binomial(n, p_true), n), 300)
         covered += fig.low <= expected <= fig.high
         assert fig.low <= fig.value <= fig.high
-    assert covered / reps >= 0.85
+    assert 0.85 <= covered / reps <= 0.98
 
 
 # --- the sphere task: measured variables, impossible points, real re-simulation ----------------
