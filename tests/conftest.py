@@ -15,6 +15,21 @@ os.environ.setdefault("RAY_agent_register_timeout_ms", "120000")
 # while the other runs the rest, rather than last on a worker that has already done half.
 LONGEST_FIRST = ("test_end_to_end.py",)
 
+# Besides the tests marked in their files (the two fresh clones of test_end_to_end.py, the
+# headless browser, the tower's long physics), the slowest ones: each starts a local Ray
+# cluster or several worker processes over real data. `-m "not slow"` (a developer's quick
+# run) leaves them out; the README's full command, the CI gate, runs every test.
+SLOW = {
+    "test_simulate.py::test_ray_retries_are_simulate_retries",
+    "test_simulate.py::test_ray_executor_gives_the_same_trials",
+    "test_tower.py::test_tower_stage_mcap_determinism_resume_and_ray",
+    "test_sim2real.py::test_cli_the_same_whatever_the_workers",
+    "test_explain_workers.py::test_outputs_are_the_same_bytes_whatever_the_number_of_workers",
+    "test_adapt.py::test_sim2real_cli_writes_adapted_figures_curve_and_plot",
+    "test_progress.py::test_long_stage_bars_count_their_units_and_change_no_output",
+    "test_suggest.py::test_suggested_points_teach_the_model_more_than_random_points",
+}
+
 
 def pytest_configure(config):
     # pytest-xdist would order the files by their number of tests instead.
@@ -23,6 +38,11 @@ def pytest_configure(config):
 
 
 def pytest_collection_modifyitems(session, config, items):
+    import pytest
+
+    for item in items:
+        if f"{item.path.name}::{item.originalname}" in SLOW:
+            item.add_marker(pytest.mark.slow)
     first = [i for i in items if i.path.name in LONGEST_FIRST]
     if first:
         items[:] = first + [i for i in items if i.path.name not in LONGEST_FIRST]

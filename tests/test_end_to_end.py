@@ -19,6 +19,10 @@ from pipeline import schema
 from pipeline.causal.model import CausalModel
 from pipeline.recording.reader import read_recording
 
+# Two fresh clones each run the whole mission: minutes. `-m "not slow"` leaves them out of a
+# developer's quick run; the README's full command (the CI gate) runs them.
+pytestmark = pytest.mark.slow
+
 REPO = Path(__file__).resolve().parents[1]
 TASKS = ["cube_stacking", "sphere_dropping", "cube_tower"]
 TRIALS = {"cube_stacking": 1200, "sphere_dropping": 2000, "cube_tower": 1200}

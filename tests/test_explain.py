@@ -470,7 +470,11 @@ def test_stage_explains_every_failure_deterministically(cube_model_dir, tmp_path
     for suffix in (".parquet", ".jsonl"):
         assert outs[0].with_suffix(suffix).read_bytes() == outs[1].with_suffix(suffix).read_bytes()
     side = json.loads((outs[0].parent / "cube_stacking.provenance.json").read_text())
-    assert side["stage"] == "explain" and side["failures"] == len(t) and side["search_ms"]["max"] >= side["search_ms"]["median"] >= 0
+    assert side["stage"] == "explain" and side["failures"] == len(t)
+    # Each search's own time (not the record's 0.0 placeholder): every one takes some time, and
+    # half of them at least the median.
+    ms = side["search_ms"]
+    assert ms["median"] > 0 and ms["total"] >= ms["median"] * (len(t) - len(t) // 2)
 
 
 def test_stage_keeps_a_record_for_a_failure_it_cannot_explain(cube_model_dir):

@@ -83,7 +83,7 @@ def test_replay_an_unchanged_episode_reproduces_the_planned_one_bit_for_bit(task
             plan, rng = plan_of(spec, 1000, k)
             first = sim.run_trial(plan, rng, record=True)
             res0 = sim.run_trial(*plan_of(spec, 1000, k + 100), record=False)  # something in between
-            assert res0 is not None
+            assert res0.values != first.values  # another episode: other draws
             # The advised path with nothing changed: the same values, the same stream.
             values = realize(spec, {}, first.values, {}, [], "nearest", None, scene)
             assert values == plan
@@ -127,8 +127,11 @@ def test_advice_prevents_failures_in_real_physics_deterministically(cube_model_d
     eps = run_episodes(spec, adv, physics, range(60), 1000)
     f = prevention_metrics(eps, 100, 200, 0)
     assert f["failures_planned"] > 20 and f["failures_advised"] < f["failures_planned"] / 2
-    # Unchanged episodes keep their planned outcome; the advice never touched the colours.
-    assert all(e.success_advised == e.success_planned for e in eps if not e.changed)
+    # An episode is left alone only if its plan was rated above epsilon or no correction was
+    # found; a correction promises P above epsilon; the advice never touched the colours.
+    assert all(not e.correct or not e.found for e in eps if not e.changed)
+    assert all(e.correct == (e.p_planned <= 0.8) for e in eps)
+    assert all(e.p_advised > 0.8 for e in eps if e.changed and e.realizable)
     assert all(set(e.changed) <= {"xOff", "yOff", "dropOff"} for e in eps)
     assert eps == run_episodes(spec, adv, physics, range(60), 1000)
     # Any subset of episodes gives the same episodes (no state carries over).

@@ -338,7 +338,8 @@ def test_bootstrap_covers_expected_figure_at_five_trials():
     for r in range(reps):
         fig = sim2real.bootstrap_agreement(np.random.default_rng(r), p_model, (rng.binomial(n, p_true), n), 300)
         covered += fig.low <= expected <= fig.high
-        assert fig.low <= fig.value <= fig.high
+        # (low <= value <= high holds by construction; a spread of zero would not be strict.)
+        assert fig.low < fig.value < fig.high
     assert 0.85 <= covered / reps <= 0.98
 
 
