@@ -32,7 +32,9 @@ import ast
 import json
 import os
 import re
+import shlex
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -74,8 +76,11 @@ MODULES: dict[str, Module] = {
         functions=("agreement", "_resample_rates", "bootstrap_agreement", "noise_ceiling", "wilson_interval"),
         timeout=240, select="bootstrap or wilson or hand or accuracy or noise or agreement",
     ),
-    "prevent": Module("pipeline/prevent.py", ("tests/test_mutants_prevent.py", "tests/test_prevent.py"), timeout=600),
-    "adapt": Module("pipeline/adapt.py", ("tests/test_mutants_adapt.py", "tests/test_adapt.py"), timeout=600),
+    "prevent": Module("pipeline/prevent.py", ("tests/test_mutants_prevent.py", "tests/test_prevent.py"), timeout=300),
+    "adapt": Module("pipeline/adapt.py", ("tests/test_mutants_adapt.py", "tests/test_adapt.py"),
+                    functions=("fit_recalibration", "recalibrated", "dirichlet", "_theta", "select_settings", "_one_se",
+                               "fit_adaptation", "predict_with"), timeout=300),
+    "adapt-all": Module("pipeline/adapt.py", ("tests/test_mutants_adapt.py", "tests/test_adapt.py"), timeout=600),
     "advise": Module("pipeline/advise.py", ("tests/test_advise.py", "tests/test_prevent.py"), timeout=600),
     "sim2real": Module("pipeline/sim2real.py", ("tests/test_mutants_sim2real.py", "tests/test_sim2real.py"), timeout=600),
     "explain-search": Module("pipeline/explain/search.py", ("tests/test_explain.py", "tests/test_search_edges.py"), timeout=600),
@@ -99,9 +104,31 @@ OPERATORS = re.compile(
     r")$"
 )
 
-# Mutants that change no behaviour, by module: (text of the source line, stripped; operator;
-# the reason). docs/testing.md lists the same.
+# Mutants that change no behaviour, by module: (the source line, the mutated line, both
+# stripped; the reason). A survivor matching an entry counts as equivalent, not survived;
+# docs/testing.md lists the same.
+_CITEST_RATIO = "ratio = np.where(nz, t * n_z / np.where(expected > 0, expected, 1.0), 1.0)"
+_CITEST_IGNORED = ("ratio and expected are read only where the cell count is positive (t[nz], ratio[nz]); "
+                   "there n_xz, n_yz > 0, so expected >= 1: the guard and both fill values are never read")
 EQUIVALENT: dict[str, list[tuple[str, str, str]]] = {
+    "causal-citest": [
+        ("g = max(g, 0.0)", "g = max(g, -1.0)",
+         "G is >= 0 up to rounding (-1e-12): chdtrc(dof, x) is 1 for every x <= 0, so p is the same"),
+        ("n_z = n_xz.sum(axis=0, keepdims=True)", "n_z = n_xz.sum(axis=0, keepdims=False)",
+         "shape (1, qz) broadcasts against (rx, ry, qz) exactly as (1, 1, qz) does"),
+        ("n_yz = t.sum(axis=0, keepdims=True)", "n_yz = t.sum(axis=0, keepdims=False)",
+         "shape (ry, qz) broadcasts against (rx, ry, qz) exactly as (1, ry, qz) does"),
+        ("@dataclass(frozen=True)", "@dataclass(frozen=False)", "no code assigns to a TestResult"),
+        *[(_CITEST_RATIO, m, _CITEST_IGNORED) for m in (
+            _CITEST_RATIO.replace("expected > 0", "expected > 1"),
+            _CITEST_RATIO.replace("expected > 0", "expected > -1"),
+            _CITEST_RATIO.replace("expected > 0", "expected >= 0"),
+            _CITEST_RATIO.replace("expected, 1.0)", "expected, 2.0)"),
+            _CITEST_RATIO.replace("expected, 1.0)", "expected, 0.0)"),
+            _CITEST_RATIO.replace("1.0), 1.0)", "1.0), 2.0)"),
+            _CITEST_RATIO.replace("1.0), 1.0)", "1.0), 0.0)"),
+        )],
+    ],
 }
 
 
@@ -184,7 +211,10 @@ def run_python_module(name: str, mod: Module, work: Path) -> Score:
 
     score = Score(name)
     t0 = time.perf_counter()
-    state, out = run_tests(test_command(mod), work, mod.timeout * 3)
+    command = shlex.join(test_command(mod))
+    # The baseline: the command exactly as cosmic-ray will run it (shlex-split) passes on the
+    # unmutated code, or every mutant would count as killed.
+    state, out = run_tests(shlex.split(command), work, mod.timeout * 3)
     if state != "passed":
         raise SystemExit(f"{name}: the tests fail before any mutation ({state}):\n{out}")
     cfg = work / f"mutation-{name}.toml"
@@ -194,29 +224,24 @@ def run_python_module(name: str, mod: Module, work: Path) -> Score:
         f"module-path = {json.dumps(mod.path)}\n"
         f"timeout = {mod.timeout}\n"
         "excluded-modules = []\n"
-        f"test-command = {json.dumps(' '.join(test_command(mod)))}\n"
+        f"test-command = {json.dumps(command)}\n"
         "\n[cosmic-ray.distributor]\nname = \"local\"\n"
     )
     subprocess.run([sys.executable, "-m", "cosmic_ray.cli", "init", str(cfg), str(session)], cwd=work, check=True)
-    src_lines = (work / mod.path).read_text().splitlines()
     spans = function_lines(work / mod.path, mod.functions) if mod.functions else None
-    equivalent = {(text, op) for text, op, _ in EQUIVALENT.get(name, [])}
-    skip, equiv = [], []
+    equivalent = {(was, now) for was, now, _ in EQUIVALENT.get(name, [])}
+    skip = []
     with use_db(str(session), WorkDB.Mode.open) as db:
         for item in db.work_items:
             m = item.mutations[0]
             line = m.start_pos[0]
             if not OPERATORS.match(m.operator_name) or (spans and not any(a <= line <= b for a, b in spans)):
                 skip.append(item.job_id)
-            elif (src_lines[line - 1].strip(), m.operator_name) in equivalent:
-                equiv.append(item.job_id)
-        db.set_multiple_results(skip + equiv, WorkResult(worker_outcome=WorkerOutcome.SKIPPED))
+        db.set_multiple_results(skip, WorkResult(worker_outcome=WorkerOutcome.SKIPPED))
         score.mutants = db.num_work_items - len(skip)
-        score.equivalent = len(equiv)
-    print(f"{name}: {score.mutants} mutants ({score.equivalent} listed equivalent), tests: {' '.join(mod.tests)}",
-          flush=True)
+    print(f"{name}: {score.mutants} mutants, tests: {' '.join(mod.tests)}", flush=True)
     subprocess.run([sys.executable, "-m", "cosmic_ray.cli", "exec", str(cfg), str(session)], cwd=work, check=True)
-    skipped = set(skip) | set(equiv)
+    skipped = set(skip)
     with use_db(str(session), WorkDB.Mode.open) as db:
         items = {i.job_id: i for i in db.work_items}
         for job_id, result in db.results:
@@ -227,9 +252,14 @@ def run_python_module(name: str, mod: Module, work: Path) -> Score:
             if result.worker_outcome != WorkerOutcome.NORMAL:
                 score.incompetent += 1
             elif result.test_outcome.value == "survived":
+                lines = [l for l in (result.diff or "").splitlines() if l[:1] in "+-" and l[:3] not in ("+++", "---")]
+                was = [l[1:].strip() for l in lines if l.startswith("-")]
+                now = [l[1:].strip() for l in lines if l.startswith("+")]
+                if len(was) == len(now) == 1 and (was[0], now[0]) in equivalent:
+                    score.equivalent += 1
+                    continue
                 score.survived += 1
-                diff = "".join(l for l in (result.diff or "").splitlines(True) if l[:1] in "+-" and l[:3] not in ("+++", "---"))
-                score.survivors.append(f"{where}: {' | '.join(diff.split(chr(10)))[:240]}")
+                score.survivors.append(f"{where}: {' | '.join(lines)[:240]}")
             elif result.output == "timeout":
                 score.timeout += 1
             else:
@@ -304,6 +334,8 @@ def main(argv: list[str] | None = None) -> int:
     names = list(MODULES) if args.all else (args.module or [])
     if not names:
         ap.error("give --module NAME, --all or --list")
+    # A SIGTERM unwinds like Ctrl-C: the running test process is killed, the copy removed.
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     work = scratch_copy()
     scores = []
     try:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.stats import chi2
 
 from pipeline.causal.citest import g_test
 from pipeline.causal.counts import Marginals, fold_of_rows
@@ -36,6 +37,19 @@ def test_g_test_by_hand():
     r = g_test(TABLE)
     assert r.statistic == pytest.approx(g) and r.dof == 2
     assert r.p_value == pytest.approx(np.exp(-g / 2))  # chi-square with 2 dof: survival exp(-x/2)
+
+
+def test_g_test_by_hand_with_cells_of_one_and_zero():
+    # Cells of count 1 count (1 log(...) is not 0); empty cells add nothing (0 log 0 = 0).
+    # One 2x2 table (no Z): n = 10, rows 5 and 5, columns 2 and 8.
+    t = np.array([[1, 4], [1, 4]], dtype=float)
+    assert g_test(t).statistic == pytest.approx(0.0, abs=1e-12)
+    t = np.array([[1, 0], [1, 8]], dtype=float)
+    # 2 [1 log(1*10/(1*2)) + 1 log(1*10/(9*2)) + 8 log(8*10/(9*8))] = 2 [log 5 + log(10/18) + 8 log(10/9)]
+    g = 2 * (np.log(5) + np.log(10 / 18) + 8 * np.log(10 / 9))
+    r = g_test(t)
+    assert r.statistic == pytest.approx(g) and r.dof == 1
+    assert r.p_value == pytest.approx(chi2.sf(g, 1))
 
 
 def test_a_p_value_equal_to_alpha_is_dependence():

@@ -17,7 +17,7 @@ from pipeline.causal.params import LearnParams
 from pipeline.cli.explain import Params, search_settings
 from pipeline.explain.records import _sentence
 from pipeline.explain.search import Explainer, Solution
-from pipeline.explain.words import contrast_sentence, success_sentence
+from pipeline.explain.words import contrast_sentence, no_solution_sentence, success_sentence
 from pipeline.tasks import ACTION_FAILURE, ACTION_SUCCESS, NOT_ATTEMPTED, load_task
 from tests.planted import cube_frame, sphere_frame
 from tests.tower_planted import tower_frame
@@ -185,3 +185,61 @@ def test_the_not_attempted_actions_do_not_name_the_failed_one(explainers):
     assert _sentence(ex, start, sol) == (
         "The second cube fell because the second cube was stacked too far to the left of the first cube."
     )
+
+
+# -- the sentence forms without words, and the result sentences ------------------------------
+
+
+def _with_words(task: str, words: dict):
+    import dataclasses
+
+    from pipeline.tasks import Words
+
+    spec = load_task(task)
+    return dataclasses.replace(spec, variables=tuple(
+        dataclasses.replace(v, words=Words(**words[v.name])) if v.name in words else v for v in spec.variables))
+
+
+def test_a_variable_without_words_reads_by_its_name():
+    z = [f"z{i}" for i in range(1, 8)]
+    # Only an up word: the down direction falls back on the variable's name, as does the subject.
+    spec = _with_words("cube_stacking", {"dropOff": {"up": "too high"}, "colorUp": {}})
+    assert contrast_sentence(spec, {"dropOff": z}, {"dropOff": "z5"}, {"dropOff": "z4"}, ["dropOff"]) == (
+        "The dropOff too high.")
+    assert contrast_sentence(spec, {"dropOff": z}, {"dropOff": "z1"}, {"dropOff": "z2"}, ["dropOff"]) == (
+        "The dropOff too low in dropOff.")
+    spec = _with_words("cube_stacking", {"dropOff": {"down": "too low"}})
+    assert contrast_sentence(spec, {"dropOff": z}, {"dropOff": "z3"}, {"dropOff": "z2"}, ["dropOff"]) == (
+        "The dropOff too high in dropOff.")
+    # No words at all: an ordered variable reads like a category; a category without names
+    # reads as its state.
+    spec = _with_words("cube_stacking", {"dropOff": {}, "colorUp": {}})
+    assert contrast_sentence(spec, {"dropOff": z}, {"dropOff": "z5"}, {"dropOff": "z4"}, ["dropOff"]) == (
+        "The dropOff z5; z4 would have worked.")
+    assert contrast_sentence(spec, {}, {"colorUp": "Red"}, {"colorUp": "Blue"}, ["colorUp"]) == (
+        "The colorUp Red; Blue would have worked.")
+
+
+def test_a_tower_failure_without_a_failed_outcome_names_the_last_action_given():
+    # No outcome says failure (the outcomes are not in the failure's states): the last action
+    # with a given variable is the one that failed.
+    spec = load_task("cube_tower")
+    xs = [f"x{i}" for i in range(1, 8)]
+    failure = {"xOff_1": "x4", "xOff_2": "x1"}
+    assert contrast_sentence(spec, {"xOff_2": xs}, failure, {**failure, "xOff_2": "x2"}, ["xOff_2"]) == (
+        "The second cube fell because the second cube was stacked too far to the left of the first cube.")
+    failure = {"xOff_1": "x7"}
+    assert contrast_sentence(spec, {"xOff_1": xs}, failure, {"xOff_1": "x6"}, ["xOff_1"]) == (
+        "The first cube fell because the first cube was stacked too far to the right of the base cube.")
+    # A single-action task has no prefix; nor has an empty text.
+    assert contrast_sentence(spec, {}, {}, {}, []) == ""
+
+
+def test_the_no_solution_sentences():
+    assert no_solution_sentence(0.8, 0.61249, 3, "max_nodes") == (
+        "No parametrization within the search's node limit reaches P(success) > 0.8 on enough training data; "
+        "the best found is 0.612.")
+    assert no_solution_sentence(0.75, 0.4, 3, "unreachable") == (
+        "No parametrization reaches P(success) > 0.75 on enough training data; the best possible is 0.400.")
+    assert no_solution_sentence(0.8, 0.5, 3) == (
+        "No parametrization reaches P(success) > 0.8 on enough training data; the best found is 0.500.")
