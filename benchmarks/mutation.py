@@ -111,6 +111,11 @@ _CITEST_RATIO = "ratio = np.where(nz, t * n_z / np.where(expected > 0, expected,
 _CITEST_IGNORED = ("ratio and expected are read only where the cell count is positive (t[nz], ratio[nz]); "
                    "there n_xz, n_yz > 0, so expected >= 1: the guard and both fill values are never read")
 EQUIVALENT: dict[str, list[tuple[str, str, str]]] = {
+    "explain-words": [
+        ("return phrases[0]", "return phrases[ -1]", "the list has one phrase there: [0] and [-1] are the same"),
+        ("up = order.index(was) > order.index(fix)", "up = order.index(was) >= order.index(fix)",
+         "a changed variable's failed and solution states differ, so the indices are never equal"),
+    ],
     "causal-citest": [
         ("g = max(g, 0.0)", "g = max(g, -1.0)",
          "G is >= 0 up to rounding (-1e-12): chdtrc(dof, x) is 1 for every x <= 0, so p is the same"),

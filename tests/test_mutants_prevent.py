@@ -123,3 +123,57 @@ def test_a_real_change_runs_on_the_planned_episodes_stream(advisor, sim, scene):
         assert np.array_equal(fresh.trajectory.positions, again.trajectory.positions)
         assert ep.change == {"xOff": pytest.approx(abs(values["xOff"] - plan["xOff"]))} and ep.change["xOff"] > 0
         assert ep.success_advised == (bool(again.outcome) in set(CUBE.outcome.goal))
+
+
+# -- the figures at hand-worked numbers ---------------------------------------------------------
+
+
+def test_the_reduction_interval_is_the_95_percent_one():
+    from pipeline.prevent import bootstrap_reduction
+
+    # Every episode failed as planned; 100 of 400 failed as advised: the reduction is
+    # 1 - K/400 with K ~ Binomial(400, 0.25) resampled: point 0.75, sd sqrt(0.25 * 0.75 / 400)
+    # = 0.021651, 95 % interval about 0.75 -+ 1.96 * 0.021651 = [0.7076, 0.7924] (an 80 % one
+    # would be [0.7223, 0.7777]).
+    fp = np.ones(400, dtype=bool)
+    fa = np.zeros(400, dtype=bool)
+    fa[:100] = True
+    lo, hi = bootstrap_reduction(fp, fa, 20000, 5, 0.95)
+    assert lo == pytest.approx(0.7076, abs=0.005) and hi == pytest.approx(0.7924, abs=0.005)
+    lo, hi = bootstrap_reduction(fp, fa, 20000, 5, 0.80)
+    assert lo == pytest.approx(0.7223, abs=0.005) and hi == pytest.approx(0.7777, abs=0.005)
+
+
+def test_resamples_without_a_planned_failure_are_dropped():
+    from pipeline.prevent import bootstrap_reduction
+
+    # One planned failure in 10 episodes, prevented: a resample holds it (reduction 1) or
+    # not (0.9^10 = 35 % of them: no reduction defined, dropped). Every kept one reads 1.
+    fp = np.zeros(10, dtype=bool)
+    fp[0] = True
+    assert bootstrap_reduction(fp, np.zeros(10, dtype=bool), 500, 0, 0.95) == (1.0, 1.0)
+    # No planned failure anywhere: no interval; no resamples or no episodes: none either.
+    assert bootstrap_reduction(np.zeros(10, dtype=bool), np.zeros(10, dtype=bool), 50, 0, 0.95) == (None, None)
+    assert bootstrap_reduction(fp, fp, 0, 0, 0.95) == (None, None)
+    assert bootstrap_reduction(fp[:0], fp[:0], 50, 0, 0.95) == (None, None)
+
+
+def _ep(k, plan_ok, adv_ok, changed=(), support=50, realizable=True):
+    from pipeline.prevent import Episode
+
+    return Episode(k, plan_ok, adv_ok, 0.5, bool(changed), bool(changed), realizable, tuple(changed), 0.9, support, {})
+
+
+def test_thin_support_is_strictly_below_the_threshold():
+    from pipeline.prevent import prevention_metrics
+
+    eps = [_ep(0, False, False, ["xOff"], support=19), _ep(1, False, False, ["xOff"], support=20),
+           _ep(2, False, False, ["xOff"], support=None), _ep(3, True, True)]
+    f = prevention_metrics(eps, thin_support=20, resamples=0, seed=0)
+    assert f["remaining_failures"]["corrected_still_failed"] == 3
+    assert f["remaining_failures"]["corrected_still_failed_thin_support"] == 1
+    assert f["error_reduction"] == 0.0 and f["prevented"] == 0 and f["caused"] == 0
+    # No planned failure: no reduction (not a division by zero).
+    f = prevention_metrics([_ep(0, True, True), _ep(1, True, False, ["xOff"])], 20, 0, 0)
+    assert f["error_reduction"] is None and f["caused"] == 1 and f["failure_rate_advised"] == 0.5
+    assert prevention_metrics([], 20, 0, 0)["changed_share"] is None

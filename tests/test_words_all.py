@@ -231,8 +231,18 @@ def test_a_tower_failure_without_a_failed_outcome_names_the_last_action_given():
     failure = {"xOff_1": "x7"}
     assert contrast_sentence(spec, {"xOff_1": xs}, failure, {"xOff_1": "x6"}, ["xOff_1"]) == (
         "The first cube fell because the first cube was stacked too far to the right of the base cube.")
-    # A single-action task has no prefix; nor has an empty text.
-    assert contrast_sentence(spec, {}, {}, {}, []) == ""
+    # No text, no prefix (even with a failed action given).
+    assert contrast_sentence(spec, {}, {"onTop_1": ACTION_FAILURE}, {}, []) == ""
+
+
+def test_the_first_failed_action_is_named():
+    # The docstring's rule: the first action whose outcome is a failure (later ones, given
+    # here as failed too, never happen after it in a trial).
+    spec = load_task("cube_tower")
+    xs = [f"x{i}" for i in range(1, 8)]
+    failure = {"onTop_1": ACTION_SUCCESS, "onTop_2": ACTION_FAILURE, "onTop_3": ACTION_FAILURE, "xOff_3": "x1"}
+    assert contrast_sentence(spec, {"xOff_3": xs}, failure, {**failure, "xOff_3": "x2"}, ["xOff_3"]).startswith(
+        "The second cube fell because the third cube was stacked too far to the left")
 
 
 def test_the_no_solution_sentences():
