@@ -74,7 +74,7 @@ MODULES: dict[str, Module] = {
     "sim2real-bootstrap": Module(
         "pipeline/sim2real.py", ("tests/test_mutants_sim2real.py", "tests/test_sim2real.py"),
         functions=("agreement", "_resample_rates", "bootstrap_agreement", "noise_ceiling", "wilson_interval"),
-        timeout=240, select="bootstrap or wilson or hand or accuracy or noise or agreement",
+        timeout=240, select="mutants or bootstrap or wilson or hand or accuracy or noise or agreement",
     ),
     "prevent": Module("pipeline/prevent.py", ("tests/test_mutants_prevent.py", "tests/test_prevent.py"), timeout=300),
     "adapt": Module("pipeline/adapt.py", ("tests/test_mutants_adapt.py", "tests/test_adapt.py"),
@@ -115,6 +115,21 @@ EQUIVALENT: dict[str, list[tuple[str, str, str]]] = {
         ("return phrases[0]", "return phrases[ -1]", "the list has one phrase there: [0] and [-1] are the same"),
         ("up = order.index(was) > order.index(fix)", "up = order.index(was) >= order.index(fix)",
          "a changed variable's failed and solution states differ, so the indices are never equal"),
+    ],
+    "sim2real-bootstrap": [
+        *[("boots = 1.0 - np.mean(np.abs(rates_a - rates_b), axis=1)", f"boots = {m}np.mean(np.abs(rates_a - rates_b), axis=1)",
+           "the resampled figures enter only through their standard deviation, the same for c - x and c + x")
+          for m in ("2.0 - ", "0.0 - ", "1.0 + ")],
+        *[("resamples: int = 2000,", f"resamples: int = {r},", "every caller passes its resamples (params.yaml)")
+          for r in (1999, 2001)],
+        ("k = np.arange(ni + 1)", "k = np.arange(ni + 2)", "binom.pmf(n + 1, n, p) is 0: the added term is 0"),
+        ("if p.size == 0:", "if p.size == -1:", "without the guard the mean of no losses is NaN, the same answer"),
+        ("return np.clip(centre - half, 0.0, 1.0), np.clip(centre + half, 0.0, 1.0)",
+         "return np.clip(centre - half, 0.0, 2.0), np.clip(centre + half, 0.0, 1.0)",
+         "centre <= 1 and half >= 0: the lower end never exceeds 1"),
+        ("half = float(norm.ppf(0.5 + level / 2.0)) * float(np.std(boots, ddof=1))",
+         "half = float(norm.ppf(0.5 + level / 2.0)) * float(np.std(boots, ddof= 0))",
+         "not observable at the resample counts used: the sd changes by sqrt(R / (R - 1)), 0.025 % at R = 2000"),
     ],
     "causal-citest": [
         ("g = max(g, 0.0)", "g = max(g, -1.0)",

@@ -66,3 +66,33 @@ def test_noise_ceiling_at_hand_worked_points():
     # P = 0.5 at 5 trials: E|0.5 - K/5| = 2 * (1/32 * 0.5 + 5/32 * 0.3 + 10/32 * 0.1) = 0.1875.
     # P = 1 at any n: no loss. Mean loss (0.1875 + 0) / 2.
     assert sim2real.noise_ceiling([0.5, 1.0], [5, 7]) == pytest.approx(1 - 0.1875 / 2)
+
+
+def test_the_lower_end_is_clipped_to_zero():
+    # P_model 1 against 1/20: value 0.05, half width 1.96 * sqrt(0.05 * 0.95 / 20) = 0.0955 > 0.05.
+    fig = sim2real.bootstrap_agreement(np.random.default_rng(4), [1.0], ([1], [20]), 20000)
+    assert fig.value == pytest.approx(0.05)
+    assert fig.low == 0.0 and fig.high == pytest.approx(0.05 + 0.0955, abs=0.004)
+
+
+def test_a_point_without_trials_is_refused_alone():
+    # n = 0 with k = 0: only the trials check catches it.
+    with pytest.raises(ValueError, match="0 <= successes <= trials"):
+        sim2real.bootstrap_agreement(np.random.default_rng(0), [0.5], ([0], [0]), 10)
+
+
+def test_no_points_no_figure():
+    import math
+
+    fig = sim2real.bootstrap_agreement(np.random.default_rng(0), [], ([], []), 10)
+    assert math.isnan(fig.value) and math.isnan(fig.low) and math.isnan(fig.high)
+    assert (fig.points, fig.trials) == (0, 0)
+
+
+def test_the_wilson_interval_of_all_successes_ends_at_one():
+    # k = n = 16: centre + half is 1 + 2e-16 in floating point; the bound is 1 exactly.
+    lo, hi = sim2real.wilson_interval([16, 0], [16, 16])
+    assert hi[0] == 1.0 and lo[1] == 0.0
+    # By hand (z = 1.959964, n = 16): centre (1 + z^2/32) / (1 + z^2/16) = 0.90319, half
+    # z sqrt(z^2 / 1024) / (1 + z^2/16) = 0.09681: 0.80638.
+    assert lo[0] == pytest.approx(0.8064, abs=2e-4)
