@@ -177,3 +177,41 @@ def test_thin_support_is_strictly_below_the_threshold():
     f = prevention_metrics([_ep(0, True, True), _ep(1, True, False, ["xOff"])], 20, 0, 0)
     assert f["error_reduction"] is None and f["caused"] == 1 and f["failure_rate_advised"] == 0.5
     assert prevention_metrics([], 20, 0, 0)["changed_share"] is None
+
+
+def test_a_later_action_is_executed_on_the_earlier_actions_advice(sim, scene):
+    # Two actions (x first): the first advice moves x one interval, the second recolours the
+    # upper cube. The last run executes both: the advised x (not the drawn one) and the colour.
+    from pipeline.advise import Advisor, nearest_inside
+    from pipeline.causal.model import fit_model
+    from pipeline.causal.params import LearnParams
+    from tests.factories import two_action_spec
+    from tests.planted import cube_frame
+
+    spec = two_action_spec()
+    adv = Advisor(fit_model(cube_frame(4000), spec, LearnParams(cv={"folds": 0})), epsilon=0.8, min_support=5)
+    xs, edges = adv.model_.states("xOff"), adv.model_.intervals["xOff"]
+    moved = {}
+
+    def change(advice, plan):
+        if "xOff" in plan:
+            i = xs.index(advice.intervals["xOff"])
+            j = i - 1 if i > 0 else 1
+            moved["xOff"] = nearest_inside(plan["xOff"], *edges.bounds(j), adv.margin)
+            return dataclasses.replace(advice, changed=["xOff"], advised={**plan, "xOff": moved["xOff"]},
+                                       advised_intervals={**advice.intervals, "xOff": xs[j]})
+        return recolour(advice, plan)
+
+    import pipeline.prevent as prevent
+
+    seed = 1000
+    for k in range(3):
+        rec = RecordingSim(sim)
+        rec.spec = spec
+        planned, ok = run_planned(rec, k, seed)
+        ep = prevent.run_advised(rec, Forcing(adv, change), k, seed, planned, ok, scene)
+        assert ep.changed == ("xOff", "colorUp")
+        (plan, _), (first_fix, _), (last, again) = rec.runs
+        assert first_fix == {**plan, "xOff": moved["xOff"]}
+        assert last == {**first_fix, "colorUp": COLOURS[(COLOURS.index(plan["colorUp"]) + 1) % 4]}
+        assert ep.success_advised == (bool(again.outcome) in set(spec.outcome.goal))

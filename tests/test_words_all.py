@@ -231,6 +231,10 @@ def test_a_tower_failure_without_a_failed_outcome_names_the_last_action_given():
     failure = {"xOff_1": "x7"}
     assert contrast_sentence(spec, {"xOff_1": xs}, failure, {"xOff_1": "x6"}, ["xOff_1"]) == (
         "The first cube fell because the first cube was stacked too far to the right of the base cube.")
+    # The failure's states of a search hold the task's outcome too, which is no action's.
+    failure = {"xOff_1": "x4", "xOff_2": "x1", "towerStands": "False"}
+    assert contrast_sentence(spec, {"xOff_2": xs}, failure, {**failure, "xOff_2": "x2"}, ["xOff_2"]).startswith(
+        "The second cube fell because")
     # No text, no prefix (even with a failed action given).
     assert contrast_sentence(spec, {}, {"onTop_1": ACTION_FAILURE}, {}, []) == ""
 
