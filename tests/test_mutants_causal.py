@@ -146,3 +146,32 @@ def test_a_not_attempted_action_is_its_own_state_with_its_own_rows():
     assert 0 < not_attempted < len(df) == enc.n_rows
     assert per_state[-1] == not_attempted
     assert per_state[:-1].sum() == len(df) - not_attempted and per_state[:-1].min() > 0
+
+
+def test_smaller_takes_the_second_list_on_a_tie():
+    from pipeline.causal.gs import smaller
+
+    a, b = ["x"], ["y"]
+    assert smaller(a, b) is b and smaller(["x", "z"], b) is b and smaller(a, ["y", "z"]) is a
+
+
+def test_blankets_are_made_symmetric_by_and():
+    from pipeline.causal.gs import symmetric
+
+    sets = {"a": ["b", "c"], "b": ["a"], "c": [], "d": ["a"]}
+    assert symmetric(sets, ["a", "b", "c", "d"]) == {"a": ["b"], "b": ["a"], "c": [], "d": []}
+
+
+def test_all_subsets_stop_at_the_first_independence_and_report_the_largest_p():
+    # x, y given z: p about 0.03 (TABLE). Given z and w, where w splits every cell in two
+    # halves, G is the same and its dof doubles: a larger p. Subsets are tried in size order.
+    t4 = np.stack([TABLE / 2, TABLE / 2], axis=-1)
+    m = Marginals(t4, ["x", "y", "z", "w"])
+    p, p_zw = g_test(TABLE).p_value, g_test(t4).p_value
+    assert p < p_zw < 0.5
+    # Independent given {z} already: stops there.
+    assert all_subsets_test(CITester(m, alpha=0.01), "x", "y", ["w"], fixed=("z",)) == (True, pytest.approx(p))
+    # Dependent given {z}, independent given {z, w}: the largest p seen is p_zw.
+    assert all_subsets_test(CITester(m, alpha=p), "x", "y", ["w"], fixed=("z",)) == (True, pytest.approx(p_zw))
+    # Dependent given both: no separation, the largest p seen still reported.
+    assert all_subsets_test(CITester(m, alpha=p_zw), "x", "y", ["w"], fixed=("z",)) == (False, pytest.approx(p_zw))
