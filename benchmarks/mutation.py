@@ -127,9 +127,14 @@ EQUIVALENT: dict[str, list[tuple[str, str, str]]] = {
         ("return np.clip(centre - half, 0.0, 1.0), np.clip(centre + half, 0.0, 1.0)",
          "return np.clip(centre - half, 0.0, 2.0), np.clip(centre + half, 0.0, 1.0)",
          "centre <= 1 and half >= 0: the lower end never exceeds 1"),
-        ("half = float(norm.ppf(0.5 + level / 2.0)) * float(np.std(boots, ddof=1))",
-         "half = float(norm.ppf(0.5 + level / 2.0)) * float(np.std(boots, ddof= 0))",
-         "not observable at the resample counts used: the sd changes by sqrt(R / (R - 1)), 0.025 % at R = 2000"),
+        *[("half = float(norm.ppf(0.5 + level / 2.0)) * float(np.std(boots, ddof=1))",
+           f"half = float(norm.ppf(0.5 + level / 2.0)) * float(np.std(boots, ddof= {d}))",
+           "not observable at the resample counts used: the sd changes by sqrt((R - 1) / (R - ddof)), "
+           "0.025 % at R = 2000") for d in (0, 2)],
+        ("if a.size == 0:", "if a.size == -1:", "without the guard the mean of no differences is NaN, the same answer"),
+        ("return np.clip(centre - half, 0.0, 1.0), np.clip(centre + half, 0.0, 1.0)",
+         "return np.clip(centre - half, 0.0, 1.0), np.clip(centre + half, -1.0, 1.0)",
+         "centre >= 0 and half >= 0: the upper end is never below 0"),
     ],
     "causal-citest": [
         ("g = max(g, 0.0)", "g = max(g, -1.0)",

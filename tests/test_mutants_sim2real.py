@@ -96,3 +96,19 @@ def test_the_wilson_interval_of_all_successes_ends_at_one():
     # By hand (z = 1.959964, n = 16): centre (1 + z^2/32) / (1 + z^2/16) = 0.90319, half
     # z sqrt(z^2 / 1024) / (1 + z^2/16) = 0.09681: 0.80638.
     assert lo[0] == pytest.approx(0.8064, abs=2e-4)
+
+
+def test_the_wilson_interval_of_no_success_starts_at_zero():
+    # k = 0, n = 21: centre - half is -1e-17 in floating point; the bound is 0 exactly.
+    lo, hi = sim2real.wilson_interval([0], [21])
+    assert lo[0] == 0.0 and hi[0] > 0.0
+
+
+def test_the_spread_of_a_folded_difference():
+    # P_model 0.5 at a point of (k, n) = (2, 4): the resampled |0.5 - K/4| with K ~ Bin(4, 0.5)
+    # is 0.5 (prob 2/16), 0.25 (8/16) or 0 (6/16): mean 3/16, E[x^2] = 1/16, variance
+    # 1/16 - 9/256 = 7/256, sd 0.165359; half width 1.959964 * 0.165359 = 0.324097 below the
+    # value 1.0. (Without the fold, sd(K/4) = 0.25 would give 0.49.)
+    fig = sim2real.bootstrap_agreement(np.random.default_rng(5), [0.5], ([2], [4]), 20000)
+    assert fig.value == 1.0 and fig.high == 1.0
+    assert fig.low == pytest.approx(1.0 - 0.324097, abs=0.006)
