@@ -136,6 +136,14 @@ EQUIVALENT: dict[str, list[tuple[str, str, str]]] = {
          "return np.clip(centre - half, 0.0, 1.0), np.clip(centre + half, -1.0, 1.0)",
          "centre >= 0 and half >= 0: the upper end is never below 0"),
     ],
+    "prevent": [
+        ("if n == 0 or resamples <= 0:", "if n == 0 or resamples <= -1:",
+         "resamples = 0 draws nothing, so no resample has a planned failure: (None, None) either way"),
+        ("@dataclass(frozen=True)", "@dataclass(frozen=False)", "no code assigns to an Episode"),
+        *[("step = max(1, 2_000_000 // n)", f"step = max(1, {m} // n)",
+           "the chunk size bounds memory only: Generator.integers drawn in chunks gives the same indices")
+          for m in (1999999, 2000001)],
+    ],
     "causal-citest": [
         ("g = max(g, 0.0)", "g = max(g, -1.0)",
          "G is >= 0 up to rounding (-1e-12): chdtrc(dof, x) is 1 for every x <= 0, so p is the same"),

@@ -215,3 +215,39 @@ def test_a_later_action_is_executed_on_the_earlier_actions_advice(sim, scene):
         assert first_fix == {**plan, "xOff": moved["xOff"]}
         assert last == {**first_fix, "colorUp": COLOURS[(COLOURS.index(plan["colorUp"]) + 1) % 4]}
         assert ep.success_advised == (bool(again.outcome) in set(spec.outcome.goal))
+
+
+def test_the_interval_weighs_every_episode_alike():
+    from pipeline.prevent import bootstrap_reduction
+
+    # 10 planned failures, the last one not prevented: the reduction is 1 - K/10 with
+    # K ~ Bin(10, 0.1). P(K >= 2) = 1 - 0.736 = 0.264 > 0.25 and P(K >= 1) = 0.651 < 0.75,
+    # so the 50 % interval (quartiles) is [0.8, 1.0] (episodes drawn with a wrong weight,
+    # the last one twice as often, would give [0.7, 0.9]).
+    fp = np.ones(10, dtype=bool)
+    fa = np.zeros(10, dtype=bool)
+    fa[9] = True
+    assert bootstrap_reduction(fp, fa, 20000, 0, 0.5) == (pytest.approx(0.8), pytest.approx(1.0))
+
+
+def test_a_resample_with_one_planned_failure_counts():
+    from pipeline.prevent import bootstrap_reduction
+
+    # Episode 0 failed as planned and as advised; episode 1 succeeded as planned, failed as
+    # advised. Resamples {0, 0}: reduction 0; {0, 1} (twice as likely): 1 - 2/1 = -1;
+    # {1, 1}: no planned failure, dropped. 95 % interval [-1, 0].
+    assert bootstrap_reduction(np.array([True, False]), np.array([True, True]), 2000, 0, 0.95) == (-1.0, 0.0)
+
+
+def test_prevention_metrics_defaults_and_rates():
+    from pipeline.prevent import bootstrap_reduction, prevention_metrics
+
+    eps = [_ep(k, k % 3 != 0, k % 5 != 0) for k in range(30)]  # none changed
+    f = prevention_metrics(eps, 20, 500, 3)
+    fp = np.array([not e.success_planned for e in eps])
+    fa = np.array([not e.success_advised for e in eps])
+    # The interval is the 95 % one by default.
+    assert f["error_reduction_interval"] == list(bootstrap_reduction(fp, fa, 500, 3, 0.95))
+    assert f["failure_rate_planned"] == 10 / 30 and f["failure_rate_advised"] == 6 / 30
+    assert f["mean_variables_changed"] == 0.0 and f["changed_share"] == 0.0
+    assert f["mean_p_advised_of_changed"] is None and f["success_rate_changed"] is None
