@@ -86,7 +86,7 @@ MODULES: dict[str, Module] = {
     "explain-search": Module("pipeline/explain/search.py", ("tests/test_explain.py", "tests/test_search_edges.py"), timeout=600),
     "explain-closed-loop": Module("pipeline/explain/closed_loop.py", ("tests/test_closed_loop.py",), timeout=600),
     "causal-model": Module("pipeline/causal/model.py", ("tests/test_learn.py", "tests/test_model_files.py"), timeout=600),
-    "ingest": Module("pipeline/ingest.py", ("tests/test_ingest.py",), timeout=600),
+    "ingest": Module("pipeline/ingest.py", ("tests/test_ingest.py", "tests/test_mutants_causal.py"), timeout=600),
     "serve": Module("pipeline/serve.py", ("tests/test_serve.py",), timeout=600),
 }
 
@@ -262,7 +262,9 @@ def run_python_module(name: str, mod: Module, work: Path) -> Score:
     )
     subprocess.run([sys.executable, "-m", "cosmic_ray.cli", "init", str(cfg), str(session)], cwd=work, check=True)
     spans = function_lines(work / mod.path, mod.functions) if mod.functions else None
-    equivalent = {(was, now) for was, now, _ in EQUIVALENT.get(name, [])}
+    # The entries of every module over the same file (sim2real-bootstrap's hold for sim2real).
+    equivalent = {(was, now) for other, m in MODULES.items() if m.path == mod.path
+                  for was, now, _ in EQUIVALENT.get(other, [])}
     skip = []
     with use_db(str(session), WorkDB.Mode.open) as db:
         for item in db.work_items:

@@ -251,3 +251,29 @@ def test_prevention_metrics_defaults_and_rates():
     assert f["failure_rate_planned"] == 10 / 30 and f["failure_rate_advised"] == 6 / 30
     assert f["mean_variables_changed"] == 0.0 and f["changed_share"] == 0.0
     assert f["mean_p_advised_of_changed"] is None and f["success_rate_changed"] is None
+
+
+def test_the_resampling_chunks_add_up_to_the_resamples():
+    from pipeline.prevent import bootstrap_reduction
+
+    fp = np.ones(400, dtype=bool)
+    fa = np.zeros(400, dtype=bool)
+    fa[:100] = True
+    # 400 episodes: chunks of 5000 resamples; 12345 is two whole chunks and a short one.
+    lo, hi = bootstrap_reduction(fp, fa, 12345, 5, 0.95)
+    assert lo == pytest.approx(0.7076, abs=0.006) and hi == pytest.approx(0.7924, abs=0.006)
+    # One resample: an interval of one value.
+    lo, hi = bootstrap_reduction(fp, fa, 1, 5, 0.95)
+    assert lo == hi and 0.6 < lo < 0.9
+    # More episodes than a chunk holds (2,000,000 indices): one resample a chunk.
+    big = np.ones(2_000_001, dtype=bool)
+    assert bootstrap_reduction(big, ~big, 2, 0, 0.95) == (1.0, 1.0)
+
+
+def test_run_episodes_reports_each_episode_once(advisor):
+    from pipeline.prevent import run_episodes
+    from pipeline.sim import resolve_profile
+
+    done = []
+    eps = run_episodes(CUBE, advisor, resolve_profile("default", CUBE.name), [4, 1, 2], 1000, progress=done.append)
+    assert done == [1, 1, 1] and [e.k for e in eps] == [4, 1, 2]
