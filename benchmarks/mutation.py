@@ -105,12 +105,12 @@ OPERATORS = re.compile(
 )
 
 # Mutants that change no behaviour, by module: (the source line, the mutated line, both
-# stripped; the reason). A survivor matching an entry counts as equivalent, not survived;
+# stripped; the reason; optionally the line before, where the same text occurs twice). A survivor matching an entry counts as equivalent, not survived;
 # docs/testing.md lists the same.
 _CITEST_RATIO = "ratio = np.where(nz, t * n_z / np.where(expected > 0, expected, 1.0), 1.0)"
 _CITEST_IGNORED = ("ratio and expected are read only where the cell count is positive (t[nz], ratio[nz]); "
                    "there n_xz, n_yz > 0, so expected >= 1: the guard and both fill values are never read")
-EQUIVALENT: dict[str, list[tuple[str, str, str]]] = {
+EQUIVALENT: dict[str, list[tuple[str, ...]]] = {
     "explain-words": [
         ("return phrases[0]", "return phrases[ -1]", "the list has one phrase there: [0] and [-1] are the same"),
         ("up = order.index(was) > order.index(fix)", "up = order.index(was) >= order.index(fix)",
@@ -143,6 +143,16 @@ EQUIVALENT: dict[str, list[tuple[str, str, str]]] = {
         *[("step = max(1, 2_000_000 // n)", f"step = max(1, {m} // n)",
            "the chunk size bounds memory only: Generator.integers drawn in chunks gives the same indices")
           for m in (1999999, 2000001)],
+        ("step = max(1, 2_000_000 // n)", "step = max( 2, 2_000_000 // n)",
+         "the chunk size bounds memory only (chunks of 2 resamples give the same indices)"),
+        ("if n == 0 or resamples <= 0:", "if n == 0 or resamples < 0:",
+         "resamples = 0 draws nothing, so no resample has a planned failure: (None, None) either way"),
+        *[(f"{x} = sim.run_trial({v}, rng, record=False)", f"{x} = sim.run_trial({v}, rng, record=True)",
+           "record keeps the trial's poses, which the experiment never reads: the same values and outcome")
+          for x, v in (("res", "plan"), ("res", "new"))],
+        ("continue", "break",
+         "an action has no plan only when it was not attempted, and then no later action was: stopping "
+         "and going on both end the loop with nothing more advised", "if not plan:"),
     ],
     "causal-citest": [
         ("g = max(g, 0.0)", "g = max(g, -1.0)",
@@ -263,8 +273,8 @@ def run_python_module(name: str, mod: Module, work: Path) -> Score:
     subprocess.run([sys.executable, "-m", "cosmic_ray.cli", "init", str(cfg), str(session)], cwd=work, check=True)
     spans = function_lines(work / mod.path, mod.functions) if mod.functions else None
     # The entries of every module over the same file (sim2real-bootstrap's hold for sim2real).
-    equivalent = {(was, now) for other, m in MODULES.items() if m.path == mod.path
-                  for was, now, _ in EQUIVALENT.get(other, [])}
+    equivalent = {(e[0], e[1], e[3] if len(e) > 3 else None) for other, m in MODULES.items() if m.path == mod.path
+                  for e in EQUIVALENT.get(other, [])}
     skip = []
     with use_db(str(session), WorkDB.Mode.open) as db:
         for item in db.work_items:
@@ -290,7 +300,10 @@ def run_python_module(name: str, mod: Module, work: Path) -> Score:
                 lines = [l for l in (result.diff or "").splitlines() if l[:1] in "+-" and l[:3] not in ("+++", "---")]
                 was = [l[1:].strip() for l in lines if l.startswith("-")]
                 now = [l[1:].strip() for l in lines if l.startswith("+")]
-                if len(was) == len(now) == 1 and (was[0], now[0]) in equivalent:
+                diff = (result.diff or "").splitlines()
+                cut = next((i for i, l in enumerate(diff) if l.startswith("-") and not l.startswith("---")), 0)
+                before = next((l[1:].strip() for l in reversed(diff[:cut]) if l.startswith(" ") and l.strip()), None)
+                if len(was) == len(now) == 1 and ({(was[0], now[0], None), (was[0], now[0], before)} & equivalent):
                     score.equivalent += 1
                     continue
                 score.survived += 1

@@ -277,3 +277,32 @@ def test_run_episodes_reports_each_episode_once(advisor):
     done = []
     eps = run_episodes(CUBE, advisor, resolve_profile("default", CUBE.name), [4, 1, 2], 1000, progress=done.append)
     assert done == [1, 1, 1] and [e.k for e in eps] == [4, 1, 2]
+
+
+def test_an_advice_the_scene_cannot_realize_is_executed_as_planned():
+    # A glass that is both as wide as the widest containers and as low as the lowest: no
+    # scale of a glass is both (its size and height grow together), and the type is fixed
+    # by the advice itself. The episode keeps its planned run.
+    from pipeline.advise import Advisor
+    from pipeline.causal.model import fit_model
+    from pipeline.causal.params import LearnParams
+    from pipeline.sim import Simulator, resolve_profile
+    from pipeline.sim.simulator import load_scene_module
+    from tests.planted import sphere_frame
+
+    spec = load_task("sphere_dropping")
+    m = fit_model(sphere_frame(4000), spec, LearnParams(cv={"folds": 0}))
+    adv = Advisor(m, epsilon=0.8, min_support=5)
+    size, height = m.states("contSize")[-1], m.states("contHeight")[0]
+
+    def impossible(advice, plan):
+        return dataclasses.replace(advice, changed=["contType", "contSize", "contHeight"],
+                                   advised_intervals={**advice.intervals, "contType": "Glass", "contSize": size,
+                                                      "contHeight": height})
+
+    with Simulator(spec, resolve_profile("default", spec.name)) as s:
+        rec = RecordingSim(s)
+        planned, ok = run_planned(rec, 0, 1000)
+        ep = run_advised(rec, Forcing(adv, impossible), 0, 1000, planned, ok, load_scene_module(spec.scene))
+    assert not ep.realizable and ep.changed == ("contType", "contSize", "contHeight")
+    assert len(rec.runs) == 1 and ep.success_advised == ep.success_planned == ok
