@@ -154,6 +154,11 @@ EQUIVALENT: dict[str, list[tuple[str, ...]]] = {
          "an action has no plan only when it was not attempted, and then no later action was: stopping "
          "and going on both end the loop with nothing more advised", "if not plan:"),
     ],
+    "causal-discretize": [
+        *[("return _PRINT_UNIT.get(self.unit, (1.0, self.unit))[1]", f"return _PRINT_UNIT.get(self.unit, ( {m}, self.unit))[1]",
+           "printed_unit reads the unit of the pair, never its factor") for m in ("2.0", "0.0")],
+        ("@dataclass(frozen=True)", "@dataclass(frozen=False)", "no code assigns to an Intervals"),
+    ],
     "causal-citest": [
         ("g = max(g, 0.0)", "g = max(g, -1.0)",
          "G is >= 0 up to rounding (-1e-12): chdtrc(dof, x) is 1 for every x <= 0, so p is the same"),

@@ -175,3 +175,48 @@ def test_all_subsets_stop_at_the_first_independence_and_report_the_largest_p():
     assert all_subsets_test(CITester(m, alpha=p), "x", "y", ["w"], fixed=("z",)) == (True, pytest.approx(p_zw))
     # Dependent given both: no separation, the largest p seen still reported.
     assert all_subsets_test(CITester(m, alpha=p_zw), "x", "y", ["w"], fixed=("z",)) == (False, pytest.approx(p_zw))
+
+
+# -- discretization: printing, bounds, the errors' numbers ---------------------------------------
+
+
+def test_intervals_print_in_cm_to_a_tenth():
+    from pipeline.causal.discretize import Intervals
+
+    iv = Intervals("z", (-0.0001, 0.1, 0.0125 + 0.1, 0.25), ("z1", "z2", "z3"))
+    # -0.01 cm rounds to 0 (not "-0"); 0.1 m is 10 cm exactly; 11.25 cm prints 11.2 (a tenth,
+    # round half to even of 11.25 in binary: 11.2).
+    assert iv.describe() == "z1: [0, 10], z2: (10, 11.2], z3: (11.2, 25]"
+    assert iv.printed_unit == "cm"
+    # A unit without a print conversion prints as it is.
+    s = Intervals("scalingFactor", (0.4, 0.55, 1.0), ("s1", "s2"), unit="1")
+    assert s.describe() == "s1: [0.4, 0.6], s2: (0.6, 1]" and s.printed_unit == "1"
+
+
+def test_values_on_the_trained_bounds_are_inside():
+    from pipeline.causal.discretize import Intervals
+
+    iv = Intervals("x", (0.0, 1.0, 2.0), ("x1", "x2"))
+    idx, outside = iv.codes(np.array([0.0, 1.0, 2.0, -1e-9, 2.0 + 1e-9]))
+    assert idx.tolist() == [0, 0, 1, 0, 1] and outside.tolist() == [False, False, False, True, True]
+    assert iv.index(2.0) == (1, False) and iv.index(0.0) == (0, False)
+
+
+def test_edges_must_increase_strictly():
+    from pipeline.causal.discretize import Intervals
+    from pipeline.errors import ModelError
+
+    for edges in ((0.0, 0.0, 1.0), (0.0, 1.0, 1.0), (0.0, 2.0, 1.0, 3.0)):
+        with pytest.raises(ModelError, match="edges are not increasing"):
+            Intervals("x", edges, tuple(f"x{i}" for i in range(1, len(edges))))
+
+
+def test_the_discretization_errors_give_their_numbers():
+    from pipeline.causal.discretize import exact_breaks, make_intervals
+    from pipeline.errors import ModelError
+
+    with pytest.raises(ModelError, match=r"not distinct \(\[0\.123457, 0\.123457, 0\.5, 1\.0\]\): too many equal values "
+                                         r"for 3 intervals"):
+        make_intervals("dropOff", np.array([0.1234567, 0.1234567, 0.5, 1.0]), "z")
+    with pytest.raises(ModelError, match="no values to discretize"):
+        exact_breaks(np.array([]), 3)
