@@ -54,3 +54,53 @@ def test_one_se_refuses_a_stronger_prior_worse_by_more_than_one_standard_error()
 def test_one_se_a_single_unit_has_no_spread():
     losses = [np.array([0.3]), np.array([0.2]), np.array([0.2])]
     assert _one_se([10.0, 1.0, None], losses)[0] == 1.0
+
+
+def _prior(q=3):
+    from pipeline.adapt import Prior
+
+    p = np.full(q, 0.5)
+    return Prior(parents=("x",), shape=(q,), p_sim=p, logit_sim=np.zeros(q), support=np.full(q, 100),
+                 features=np.zeros((q, 0)), feature_names=())
+
+
+def _counts(ys_per_config):
+    from pipeline.adapt import RealCounts
+
+    config = np.array([c for c, ys in enumerate(ys_per_config) for _ in ys])
+    success = np.array([y for ys in ys_per_config for y in ys], dtype=bool)
+    return RealCounts(tuple(f"t{i}" for i in range(len(config))), config, success)
+
+
+def test_the_ess_is_chosen_by_leave_one_trial_out_brier_by_hand():
+    from pipeline.adapt import AdaptSettings, select_settings
+
+    # Three configurations, P_sim 0.5, trials (1, 1, 0) at each. Leaving trial j out of its
+    # configuration: ess 1 gives (0.5 + k - y_j) / (1 + n - 1): 1.5/3 = 0.5 for a success
+    # (Brier 0.25), 2.5/3 for the failure (Brier 0.694444); mean (0.25 + 0.25 + 0.694444) / 3
+    # = 0.398148. Off (P_sim alone): 0.25 for every trial. The stronger prior wins.
+    s = AdaptSettings(ess_grid=(1.0, None), l2_grid=(None,), cv_loss="abs")
+    got = select_settings(_prior(), _counts([[1, 1, 0]] * 3), s)
+    assert got["ess"] is None and got["l2"] is None
+    assert got["cv"]["ess_leave_one_trial_out_brier"] == {"off": 0.25, "1": pytest.approx(0.398148, abs=1e-6)}
+    # The l2 loss, leave one configuration out, abs: |0.5 - 2/3| at each.
+    assert got["cv"]["l2_leave_one_configuration_out_abs"] == {"off": pytest.approx(1 / 6, abs=1e-6)}
+    # Deviance: -(2 log 0.5 + log 0.5) / 3 = log 2 per trial.
+    dev = select_settings(_prior(), _counts([[1, 1, 0]] * 3), AdaptSettings(ess_grid=(1.0, None), l2_grid=(None,)))
+    assert dev["cv"]["l2_leave_one_configuration_out_deviance"] == {"off": pytest.approx(np.log(2), abs=1e-6)}
+
+
+def test_a_robot_far_from_the_simulation_gets_a_weak_prior():
+    from pipeline.adapt import AdaptSettings, select_settings
+
+    # Every real trial fails where the simulation says 0.5 (11 a configuration): leaving one
+    # out, ess 1 gives (0.5 + 0) / (1 + 10) = 0.045455 (Brier 0.002066), off keeps 0.5 (0.25).
+    s = AdaptSettings(ess_grid=(10.0, 1.0, None), l2_grid=(None,))
+    got = select_settings(_prior(), _counts([[0] * 11] * 3), s)
+    assert got["ess"] == 1.0
+    assert got["cv"]["ess_leave_one_trial_out_brier"]["1"] == pytest.approx((0.5 / 11) ** 2, abs=1e-6)
+    # ess 10: (5 + 0) / (10 + 10) = 0.25, Brier 0.0625.
+    assert got["cv"]["ess_leave_one_trial_out_brier"]["10"] == pytest.approx(0.0625)
+    # Fewer configurations with trials than min_cv_points: the defaults, said so.
+    few = select_settings(_prior(), _counts([[0] * 11, [], []]), s)
+    assert (few["ess"], few["l2"]) == (s.default_ess, s.default_l2) and few["chosen_by"].startswith("default: 1 ")
