@@ -104,3 +104,13 @@ def test_a_robot_far_from_the_simulation_gets_a_weak_prior():
     # Fewer configurations with trials than min_cv_points: the defaults, said so.
     few = select_settings(_prior(), _counts([[0] * 11, [], []]), s)
     assert (few["ess"], few["l2"]) == (s.default_ess, s.default_l2) and few["chosen_by"].startswith("default: 1 ")
+
+
+def test_fixed_settings_are_used_as_given():
+    from pipeline.adapt import AdaptSettings, fit_adaptation
+
+    # ess 1, no recalibration: (1 * 0.5 + 2) / (1 + 3) = 0.625 where the trials are (1, 1, 0);
+    # the configuration without trials keeps P_sim.
+    a = fit_adaptation(_prior(), _counts([[1, 1, 0], [1, 1, 0], []]), AdaptSettings(), fixed=(1.0, None))
+    assert a.choice["ess"] == 1.0 and a.choice["l2"] is None and a.choice["chosen_by"] == "given"
+    assert a.p_adapted.tolist() == pytest.approx([0.625, 0.625, 0.5])
