@@ -233,6 +233,9 @@ def test_sigterm_stops_with_idle_and_half_sent_clients(serve):
     in_flight = [connect(srv.port) for _ in plans]
     for s, plan in zip(in_flight, plans):
         s.sendall(post(json.dumps({"plan": plan}).encode()))
+    # accepted by the server's loop before the signal (a connection still in the kernel's
+    # accept queue when the listener closes is reset: docs/serve.md, limits)
+    time.sleep(0.3)
     t = time.monotonic()
     srv.proc.send_signal(signal.SIGTERM)
     for s, plan in zip(in_flight, plans):
