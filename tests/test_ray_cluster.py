@@ -7,7 +7,6 @@ does not answer or lacks a module."""
 from __future__ import annotations
 
 import os
-import signal
 import socket
 import threading
 import time
@@ -18,6 +17,7 @@ import pytest
 from pipeline import schema
 from pipeline.errors import ParamsError, SimulationError
 from pipeline.simulate import make_plan, run_simulation
+from tests.factories import kill_a_ray_chunk_worker
 
 ray = pytest.importorskip("ray")
 # Each test starts a cluster of its own (a head and a worker node): the slowest file.
@@ -76,37 +76,13 @@ def test_many_more_chunks_than_the_window_all_arrive_the_same_bytes(cluster, poo
     assert _files(tmp_path) == pool_chunks
 
 
-def _simulate_chunk_pids() -> set[int]:
-    out = set()
-    for p in Path("/proc").iterdir():
-        try:
-            if p.name.isdigit() and (p / "cmdline").read_bytes().startswith(b"ray::simulate_chunk"):
-                out.add(int(p.name))
-        except OSError:
-            continue
-    return out
-
-
 def test_a_worker_killed_mid_chunk_is_retried_and_changes_no_byte(cluster, tmp_path):
     # chunks of 100 trials (~0.2-1 s each): long enough to be caught running
     plan = make_plan("cube_stacking", 1000, seed=6, chunk_size=100)
     ref = tmp_path / "pool"
     run_simulation(plan, ref, PROV, workers=2)
     killed: list[int] = []
-
-    def kill_one() -> None:
-        deadline = time.monotonic() + 120
-        while not killed and time.monotonic() < deadline:
-            first = _simulate_chunk_pids()
-            time.sleep(0.05)
-            both = first & _simulate_chunk_pids()
-            if both:
-                pid = min(both)
-                os.kill(pid, signal.SIGKILL)
-                killed.append(pid)
-            time.sleep(0.01)
-
-    killer = threading.Thread(target=kill_one, daemon=True)
+    killer = threading.Thread(target=kill_a_ray_chunk_worker, args=(killed,), daemon=True)
     killer.start()
     run_simulation(plan, tmp_path / "ray", PROV, executor="ray", workers=2, retries=2)
     killer.join(timeout=5)

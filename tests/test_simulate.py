@@ -21,6 +21,7 @@ import pytest
 import yaml
 
 from pipeline import schema
+from tests.factories import kill_a_ray_chunk_worker
 from pipeline.cli import main
 from pipeline.cli.simulate import provenance
 from pipeline.errors import FolderLockedError, ParamsError, RecordingError, SimulationError, SpecError
@@ -647,32 +648,7 @@ def test_ray_retries_are_simulate_retries(tmp_path, prov, monkeypatch):
     monkeypatch.delenv("RAY_ADDRESS", raising=False)
     killed = []
 
-    def running_a_chunk() -> set[int]:
-        out = set()
-        for p in Path("/proc").iterdir():
-            try:
-                if p.name.isdigit() and (p / "cmdline").read_bytes().startswith(b"ray::simulate_chunk"):
-                    out.add(int(p.name))
-            except OSError:
-                continue
-        return out
-
-    def kill_a_ray_worker():
-        # a worker seen running a chunk twice, 50 ms apart: well inside its chunk (~1 s), not
-        # at its end (a worker killed just as its task returned fails nothing)
-        deadline = time.monotonic() + 120
-        while not killed and time.monotonic() < deadline:
-            first = running_a_chunk()
-            time.sleep(0.05)
-            both = first & running_a_chunk()
-            if both:
-                pid = min(both)
-                os.kill(pid, signal.SIGKILL)
-                killed.append(pid)
-                return
-            time.sleep(0.01)
-
-    killer = threading.Thread(target=kill_a_ray_worker, daemon=True)
+    killer = threading.Thread(target=kill_a_ray_chunk_worker, args=(killed,), daemon=True)
     killer.start()
     error = None
     try:
