@@ -88,6 +88,7 @@ MODULES: dict[str, Module] = {
     "causal-model": Module("pipeline/causal/model.py", ("tests/test_learn.py", "tests/test_model_files.py"), timeout=600),
     "ingest": Module("pipeline/ingest.py", ("tests/test_ingest.py", "tests/test_mutants_causal.py"), timeout=600),
     "serve": Module("pipeline/serve.py", ("tests/test_serve.py",), timeout=600),
+    "runs": Module("pipeline/runs.py", ("tests/test_runs.py",), timeout=240, select="not release_before"),
 }
 
 # cosmic-ray operators kept: the one-token bugs a person makes. Dropped: the exotic binary
