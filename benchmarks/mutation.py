@@ -112,6 +112,11 @@ _CITEST_RATIO = "ratio = np.where(nz, t * n_z / np.where(expected > 0, expected,
 _CITEST_IGNORED = ("ratio and expected are read only where the cell count is positive (t[nz], ratio[nz]); "
                    "there n_xz, n_yz > 0, so expected >= 1: the guard and both fill values are never read")
 EQUIVALENT: dict[str, list[tuple[str, ...]]] = {
+    "runs": [
+        *[('owner = json.loads(os.pread(fd, 4096, 0) or b"null")', f'owner = json.loads(os.pread(fd, {n}, 0) or b"null")',
+           "the lock file holds one short JSON object ({\"pid\", \"host\"}, under 100 bytes): any read of a few KB reads it whole")
+          for n in (4095, 4097)],
+    ],
     "explain-words": [
         ("return phrases[0]", "return phrases[ -1]", "the list has one phrase there: [0] and [-1] are the same"),
         ("up = order.index(was) > order.index(fix)", "up = order.index(was) >= order.index(fix)",

@@ -42,7 +42,6 @@ class Run:
     # The run's trial count: the largest any chunk records (a run grown by a resume with
     # more trials keeps its earlier chunks, which record the earlier count).
     trials: int
-    code: dict[str, Any]
     # chunk index -> file (label as tabulate names it)
     chunks: dict[int, str] = field(default_factory=dict)
     folders: set[str] = field(default_factory=set)
@@ -78,10 +77,11 @@ def run_of(metadata: dict[str, dict[str, str]], where: str) -> tuple[dict[str, A
         return None
     try:
         params = json.loads(run["params"])
-        trials = int(run["trials"])
         index = int(chunk["index"])
         params["fingerprint"] = run["fingerprint"]
-        params["trials"] = trials
+        params["trials"] = int(run["trials"])
+        params["seed"], params["chunk_size"] = int(params["seed"]), int(params["chunk_size"])
+        params["task"], params["profile"] = str(params["task"]), str(params["profile"])
     except (KeyError, ValueError, TypeError) as e:
         raise RecordingError(f"{where}: unreadable simulate run metadata ({type(e).__name__}: {e})") from None
     return params, index
@@ -147,7 +147,7 @@ def survey(files: list[tuple[Path, str]], metadata: dict[Path, dict[str, dict[st
         seen = by_folder.setdefault(folder, {})
         seen.setdefault(fp, label)
         if len(seen) > 1:
-            (fa, la), (fb, lb) = list(seen.items())[:2]
+            (fa, la), (fb, lb) = seen.items()  # the second run seen makes two
             raise TableError(
                 f"{path.parent}: holds chunks of two simulate runs ({la}: fingerprint {fa}; {lb}: fingerprint "
                 f"{fb}): one folder is one run. Re-simulate the run you want with --overwrite, or move the "
@@ -155,11 +155,8 @@ def survey(files: list[tuple[Path, str]], metadata: dict[Path, dict[str, dict[st
             )
         run = runs.get(fp)
         if run is None:
-            run = runs[fp] = Run(
-                fingerprint=fp, task=str(params.get("task")), profile=str(params.get("profile")),
-                seed=int(params.get("seed", 0)), chunk_size=int(params.get("chunk_size", 1)),
-                trials=params["trials"], code=dict(params.get("code") or {}),
-            )
+            run = runs[fp] = Run(fingerprint=fp, task=params["task"], profile=params["profile"], seed=params["seed"],
+                                 chunk_size=params["chunk_size"], trials=params["trials"])
         run.trials = max(run.trials, params["trials"])
         run.folders.add(str(path.parent))
         # a chunk held twice (a copy) is left to the trial-id duplicate check, which names both

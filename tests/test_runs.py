@@ -302,3 +302,80 @@ def test_chunks_of_the_release_before_are_refused_on_resume(tmp_path):
     new = tmp_path / "new"
     run_simulation(make_plan("cube_stacking", 4, seed=0, chunk_size=2), new, PROV, workers=1)
     assert _tabulate(tmp_path / "data", out, new) == 2
+
+
+def test_more_than_ten_missing_chunks_are_counted_after_the_first_ten(tmp_path, capsys):
+    folder = tmp_path / "rec"
+    run_simulation(make_plan("cube_stacking", 13, seed=3, chunk_size=1), folder, PROV, workers=1)
+    for i in range(1, 13):  # 12 of 13 chunks gone
+        (folder / schema.chunk_name(i)).unlink()
+    assert _tabulate(tmp_path / "data", folder) == 2
+    err = capsys.readouterr().err
+    shown = "; ".join(f"chunk {i} (trials {i}-{i})" for i in range(1, 11))
+    assert f"12 of 13 chunks missing: {shown}; and 2 more." in err
+    # eleven missing: ten named, "1 more"
+    run_simulation(make_plan("cube_stacking", 13, seed=3, chunk_size=1), folder, PROV, workers=1)
+    for i in range(2, 13):
+        (folder / schema.chunk_name(i)).unlink()
+    assert _tabulate(tmp_path / "data", folder) == 2
+    assert "11 of 13 chunks missing: " in (err := capsys.readouterr().err) and "(trials 11-11); and 1 more." in err
+    # ten missing: all named, no "more"
+    (folder / schema.chunk_name(0)).unlink()
+    run_simulation(make_plan("cube_stacking", 13, seed=3, chunk_size=1), folder, PROV, workers=1)
+    for i in range(3, 13):
+        (folder / schema.chunk_name(i)).unlink()
+    assert _tabulate(tmp_path / "data", folder) == 2
+    err = capsys.readouterr().err
+    assert "10 of 13 chunks missing: " + "; ".join(f"chunk {i} (trials {i}-{i})" for i in range(3, 13)) + ". Run" in err
+    assert "more." not in err
+
+
+def test_two_undeclared_runs_are_refused_and_real_files_first_change_nothing(six, tmp_path, capsys, monkeypatch):
+    other = tmp_path / "s4"
+    run_simulation(make_plan("cube_stacking", 2, seed=4, chunk_size=2), other, PROV, workers=1)
+    assert _tabulate(tmp_path / "data", six, other) == 2
+    assert "the recordings hold 2 simulate runs" in capsys.readouterr().err
+    # a real sheet listed before the simulated chunks: the chunks are still surveyed (an
+    # incomplete run behind it is still refused)
+    monkeypatch.chdir(tmp_path)
+    Path("ur3.csv").write_text(
+        "trial_id,task,robot,operator,timestamp,xOff,yOff,dropOff,onTop\n"
+        "u1,cube_stacking,ur3,eve,2026-12-01T10:00:00Z,0.01,0,0.02,no\n"
+    )
+    assert main(["ingest", "ur3.csv", "--out", "real", "--allow-missing", "colorUp,colorDown"]) == 0
+    partial = tmp_path / "partial"
+    shutil.copytree(six, partial)
+    (partial / schema.chunk_name(3)).unlink()
+    assert main(["tabulate", "real", str(partial), "--task", "cube_stacking", "--out", "data"]) == 2
+    assert "1 of 6 chunks missing: chunk 3 (trials 6-7)" in capsys.readouterr().err
+    # a declared mix, but only real recordings: named as none
+    assert main(["tabulate", "real", "--task", "cube_stacking", "--out", "data", "--mix", "default/s0"]) == 2
+    assert "the recordings hold the simulate runs none, but the declared mix is ['default/s0']" in capsys.readouterr().err
+
+
+def test_declared_run_names_are_profile_slash_s_seed():
+    from pipeline.runs import parse_declared
+
+    assert parse_declared(["default/s0", "reality-gap/s12", "a/b/s007"], "x") == ["default/s0", "reality-gap/s12",
+                                                                                "a/b/s7"]
+    for bad in ("default/0", "/s3", "s3", "default/s-1", "default/sx", "default/"):
+        with pytest.raises(TableError, match=rf"x: {bad!r} is not a run name"):
+            parse_declared([bad], "x")
+    with pytest.raises(TableError, match="declared twice"):
+        parse_declared(["default/s1", "default/s01"], "x")
+
+
+def test_a_chunk_that_lost_its_chunk_record_is_no_run_and_unreadable_run_metadata_is_named():
+    from pipeline.runs import run_of
+
+    run = {"fingerprint": "f" * 16, "params": json.dumps({"task": "t", "profile": "p", "seed": 1, "chunk_size": 2}),
+           "trials": "4"}
+    # a chunk cut before its whyfail.chunk record (salvage): not counted as a run's chunk
+    assert run_of({schema.RUN_METADATA: run}, "cut.mcap") is None
+    # a real recording: run metadata without a fingerprint, no chunk record
+    assert run_of({schema.RUN_METADATA: {"sheet": "a.csv"}}, "a.mcap") is None
+    params, index = run_of({schema.RUN_METADATA: run, schema.CHUNK_METADATA: {"index": "1"}}, "c.mcap")
+    assert (index, params["trials"], params["seed"], params["chunk_size"]) == (1, 4, 1, 2)
+    broken = {**run, "params": json.dumps({"task": "t", "profile": "p", "seed": 1})}  # no chunk_size
+    with pytest.raises(RecordingError, match=r"c\.mcap: unreadable simulate run metadata \(KeyError"):
+        run_of({schema.RUN_METADATA: broken, schema.CHUNK_METADATA: {"index": "1"}}, "c.mcap")
