@@ -200,7 +200,7 @@ def map_in_order(
                     ray.cancel(ref, force=True)
 
 
-def get(ray: Any, ref: Any, what: str, retries: int) -> Any:
+def get(ray: Any, ref: Any, what: str, retries: int, setting: str = "the command's retries") -> Any:
     """ray.get(ref), with a dead worker or node after `retries` retries, a missing module on a
     node and a Python error in the job each raised as whyfail's own error."""
     dead = (ray.exceptions.WorkerCrashedError, ray.exceptions.NodeDiedError, ray.exceptions.ObjectLostError)
@@ -209,7 +209,7 @@ def get(ray: Any, ref: Any, what: str, retries: int) -> Any:
     except dead as e:
         raise SimulationError(
             f"{what}: its Ray worker died {retries + 1} times ({type(e).__name__}); gave up after "
-            f"{retries} retries (simulate.retries)"
+            f"{retries} retries ({setting})"
         ) from None
     except ray.exceptions.RayTaskError as e:
         raise task_error(ray, e, what) from None

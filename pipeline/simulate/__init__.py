@@ -125,7 +125,8 @@ def _iter_ray(
                 for nxt in islice(pending, 1):
                     running[task.remote(plan, nxt, provenance)] = nxt
                 try:
-                    result = cluster.get(ray, done[0], f"{plan.task}: {_chunk_range(plan, index)}", retries)
+                    result = cluster.get(ray, done[0], f"{plan.task}: {_chunk_range(plan, index)}", retries,
+                                         "simulate.retries")
                 except SimulationError as e:
                     raise SimulationError(f"{e}. The complete chunks in the folder are kept; a re-run resumes "
                                           "from them") from None
