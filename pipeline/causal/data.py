@@ -303,9 +303,14 @@ def _trained_range(breaks: np.ndarray, var: Variable) -> np.ndarray:
 
 def encode_table(
     source: BatchSource, spec: TaskSpec, params: LearnParams, where: str = "trials table",
-    trial_id_at: Callable[[int], str] | None = None,
+    trial_id_at: Callable[[int], str] | None = None, intervals: dict[str, Intervals] | None = None,
+    states: dict[str, list[str]] | None = None,
 ) -> Encoded:
     """Validate the sim rows of `source`, discretize, and count them (see module docstring).
+
+    `intervals` and `states` (a learned model's) count the rows in that model's cells instead
+    of discretizing them anew; the checks that a column varies are then skipped (a subset of
+    the training rows, such as one physics variant's, may succeed every time).
 
     `trial_id_at(row)` names the trial at a row of the source in error messages, when the
     batches do not carry a trial_id column (`parquet_source` reads it only then)."""
@@ -333,6 +338,8 @@ def encode_table(
     values = {c.name: np.concatenate(parts.pop(c.name)) for c in cols}
     seen = {c.name: np.bincount(values[c.name], minlength=len(c.states)) for c in cols if c.kind != "continuous"}
     outcome = spec.outcome.name
+    if intervals is not None:
+        return _count_in(values, cols, intervals, states, params, n_rows, n_sim, dropped, n_dropped)
     if np.count_nonzero(seen[outcome]) < 2:
         only = cols[-1].states[int(np.argmax(seen[outcome]))]
         raise TableError(f"{where}: outcome column {outcome!r} has a single class ({only}) in all {n_rows} rows: nothing to learn")
@@ -357,6 +364,11 @@ def encode_table(
     for c in cont:
         if c.absent_when is not None:
             states[c.name].append(ABSENT)
+    return _count_in(values, cols, intervals, states, params, n_rows, n_sim, dropped, n_dropped)
+
+
+def _count_in(values, cols, intervals, states, params, n_rows, n_sim, dropped, n_dropped) -> Encoded:
+    """Count the decoded `values` in the cells of `intervals` and `states`."""
     folds = params.cv.folds or 1
     shape = (folds, *(len(states[c.name]) for c in cols))
     check_size(shape)

@@ -63,6 +63,19 @@ def _row_count(path: Path) -> int:
     return pq.ParquetFile(path).metadata.num_rows
 
 
+def _variant_counts(path: Path, spec, model, p):
+    """Per physics variant, the outcome nodes' counts per parent cell (pipeline/explain/robust.py),
+    when the table records each trial's physics variant (a run over a physics family)."""
+    import pyarrow.parquet as pq
+    from pipeline.explain.robust import VARIANT_COLUMN, variant_counts
+
+    names = pq.ParquetFile(path).schema_arrow.names
+    if VARIANT_COLUMN not in names:
+        return None
+    cols = [c for c in ["trial_id", "source", VARIANT_COLUMN, *spec.model_nodes] if c in names]
+    return variant_counts(pq.read_table(path, columns=cols).to_pandas(), model, p)
+
+
 def run(args: argparse.Namespace, params: Params) -> int:
     # Imported here, after the arguments are parsed: numpy, pyarrow, scipy and matplotlib
     # cost seconds, and `whyfail learn --help` needs none of them.
@@ -71,6 +84,7 @@ def run(args: argparse.Namespace, params: Params) -> int:
     from pipeline.causal.model import CV_FILE, DAG_PNG_FILE, fit_encoded
     from pipeline.causal.params import LearnParams
     from pipeline.causal.plot import write_dag_png
+    from pipeline.explain.robust import save_variant_counts
 
     path = Path(args.trials)
     spec = load_task(args.task or _task_of(path))
@@ -91,8 +105,10 @@ def run(args: argparse.Namespace, params: Params) -> int:
     if p.cv.folds:
         with progress(p.cv.folds, f"{spec.name}: {p.cv.folds}-fold CV", "fold") as advance:
             report = cross_validate(enc, spec, p, model, progress=advance)
+    variants = _variant_counts(path, spec, model, p)
     with atomic_dir(args.out) as tmp:
         model.save(tmp)
+        save_variant_counts(tmp, variants)
         write_dag_png(tmp / DAG_PNG_FILE, model.nodes, model.edges, model.arc_origin, model.outcome, f"{spec.name}: learned DAG")
         if report is not None:
             (tmp / CV_FILE).write_text(json.dumps(report, indent=2, allow_nan=False) + "\n")

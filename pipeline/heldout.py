@@ -1,0 +1,161 @@
+"""Advice measured on physics the model never saw: leave one physics variant out.
+
+A physics family (pipeline/sim/physics.py) is a mixture of named variants. For each variant
+v, a model is learned on the family's trials of every other variant, and the prevention
+experiment (pipeline/prevent.py: each episode as planned and as advised, the same random
+numbers) runs in v. So each figure below is of physics left out of training: the stand-in
+for a lab's own robot.
+
+Figures per variant (`heldout_metrics`), beside prevent's own:
+  harm_share        successes as planned that failed as advised, over all episodes;
+  changed_needless  plans changed that would have succeeded as planned;
+  promised / realized over the corrected plans: the mean promised P (the Advisor's promise,
+                    `Advice.promise["p"]` when the model gives one, else its P) against the
+                    share of them that succeeded; `calibration_gap` = |promised - realized|;
+  reliability       promised P in bins (`RELIABILITY_BINS`) against the share that succeeded,
+                    over every executed plan (left alone: the plan's P; changed: the promise).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import numpy as np
+
+# Upper edges of the promised-P bins of the reliability table (the last bin holds P = 1).
+RELIABILITY_BINS = (0.5, 0.8, 0.9, 0.95, 0.99, 1.0)
+
+
+@dataclass(frozen=True)
+class Scored:
+    """One episode's planned and advised outcomes with the promise of what was executed."""
+
+    success_planned: bool
+    success_advised: bool
+    # Whether the executed plan differs from the planned one.
+    changed: bool
+    # P promised for the executed plan (None: no estimate, e.g. no support).
+    promised: float | None
+
+
+def bin_of(p: float, edges: Sequence[float] = RELIABILITY_BINS) -> int:
+    """Index of the reliability bin of promised P `p`: the first edge it lies below, the last
+    bin for P = 1 (bins are [0, e0), [e0, e1), ..., [e_{k-2}, 1])."""
+    for i, e in enumerate(edges[:-1]):
+        if p < e:
+            return i
+    return len(edges) - 1
+
+
+def reliability(scored: Sequence[Scored], edges: Sequence[float] = RELIABILITY_BINS) -> list[dict[str, Any]]:
+    """Per bin of promised P: its range, the plans in it, their mean promise and the share that
+    succeeded (as executed); plans without a promise are left out."""
+    rows = []
+    lo = 0.0
+    groups: list[list[Scored]] = [[] for _ in edges]
+    for s in scored:
+        if s.promised is not None:
+            groups[bin_of(s.promised, edges)].append(s)
+    for e, g in zip(edges, groups):
+        rows.append({
+            "low": lo, "high": e, "plans": len(g),
+            "mean_promised": float(np.mean([s.promised for s in g])) if g else None,
+            "realized": (sum(s.success_advised for s in g) / len(g)) if g else None,
+        })
+        lo = e
+    return rows
+
+
+def heldout_metrics(scored: Sequence[Scored]) -> dict[str, Any]:
+    """Harm, needless changes and the calibration of the corrected plans (module docstring)."""
+    n = len(scored)
+    changed = [s for s in scored if s.changed]
+    promised = [s for s in changed if s.promised is not None]
+    mean_promised = float(np.mean([s.promised for s in promised])) if promised else None
+    realized = (sum(s.success_advised for s in promised) / len(promised)) if promised else None
+    harm = sum(s.success_planned and not s.success_advised for s in scored)
+    return {
+        "episodes": n,
+        "harm": harm,
+        "harm_share": harm / n if n else None,
+        "changed": len(changed),
+        "changed_needless": sum(s.success_planned for s in changed),
+        "corrected_promised": mean_promised,
+        "corrected_realized": realized,
+        "calibration_gap": abs(mean_promised - realized) if promised else None,
+        "reliability": reliability(scored),
+    }
+
+
+class Recorder:
+    """An Advisor that remembers its answers: prevent's episode loop sees the Advisor, and the
+    answers give each episode's promise."""
+
+    def __init__(self, advisor):
+        self._advisor = advisor
+        self.answers: list = []
+
+    def __getattr__(self, name):
+        return getattr(self._advisor, name)
+
+    def advise(self, plan, history=None):
+        a = self._advisor.advise(plan, history)
+        self.answers.append(a)
+        return a
+
+
+def promise_of(advice) -> float | None:
+    """The P an answer promises for the plan it says to execute: its `promise` (a robust
+    model's interval) when it has one, else P of the advised plan."""
+    pr = getattr(advice, "promise", None)
+    if isinstance(pr, dict) and pr.get("p") is not None:
+        return float(pr["p"])
+    return float(advice.p_advised)
+
+
+def plan_promise_of(advice) -> float | None:
+    """The P an answer gives the plan as it is: its `plan_promise` when it has one, else its P
+    (None without support)."""
+    pr = getattr(advice, "plan_promise", None)
+    if isinstance(pr, dict) and pr.get("p") is not None:
+        return float(pr["p"])
+    return None if advice.p_success is None else float(advice.p_success)
+
+
+def episode_promise(answers: Sequence, changed: bool) -> float | None:
+    """The promise of an episode's executed plan: of its last answer that changed the plan
+    when the episode ran changed, else what its first answer gave the plan."""
+    if not answers:
+        return None
+    moved = [a for a in answers if a.changed]
+    if changed and moved:
+        return promise_of(moved[-1])
+    return plan_promise_of(answers[0])
+
+
+def run_scored(spec, advisor, physics, episodes: Sequence[int], seed: int, progress=None) -> tuple[list, list[Scored]]:
+    """prevent's episodes `episodes` run in `physics` (a PhysicsProfile, or a family that
+    `pipeline.prevent.episode_physics` draws each episode's physics from), each with its
+    promise: (Episode list, Scored list)."""
+    from pipeline.prevent import run_episode
+    from pipeline.sim import Simulator
+    from pipeline.sim.simulator import load_scene_module
+
+    scene_module = load_scene_module(spec.scene)
+    rec = Recorder(advisor)
+    eps, scored = [], []
+    draw = getattr(physics, "draw", None)
+    first = draw(seed, episodes[0]).physics if draw and len(episodes) else physics
+    with Simulator(spec, first) as sim:
+        for k in episodes:
+            if draw:
+                sim.set_physics(draw(seed, k).physics)
+            rec.answers = []
+            e = run_episode(sim, rec, k, seed, scene_module)
+            eps.append(e)
+            moved = bool(e.changed and e.realizable)
+            scored.append(Scored(e.success_planned, e.success_advised, moved, episode_promise(rec.answers, moved)))
+            if progress:
+                progress(1)
+    return eps, scored

@@ -1,0 +1,198 @@
+"""Robust promises (pipeline/explain/robust.py) on planted cube tables with two physics
+variants, and the held-out figures (pipeline/heldout.py) on hand-worked episodes.
+
+Planted rule (tests/planted.py cube_frame): P(onTop) = 0.97 - 0.22 |xi - 2| - 0.22 |yi - 2|
+- 0.05 zi. Variant "b" is the same, except that in the centre cell at the lowest drop
+(xi = yi = 2, zi = 0) a quarter of its successes are turned into failures: pooled, that cell
+still reads about 0.85; variant b alone about 0.73.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.advise import Advisor
+from pipeline.explain.robust import (
+    RobustModel, RobustSettings, beta_quantile, load_robust, lower_bounds, robust, save_variant_counts,
+    variant_counts,
+)
+from pipeline.heldout import Scored, bin_of, episode_promise, heldout_metrics, reliability
+from pipeline.tasks import load_task
+from tests.planted import cube_frame
+
+CUBE = load_task("cube_stacking")
+CENTRE = {"xOff": 0.0, "yOff": 0.0, "dropOff": 0.01, "colorUp": "Red", "colorDown": "Blue"}
+CELL = ("x3", "y3", "z1")
+
+
+@pytest.fixture(scope="module")
+def table():
+    df = cube_frame(30000, seed=7)
+    rng = np.random.default_rng(3)
+    df["physics_variant"] = np.where(rng.uniform(size=len(df)) < 0.5, "a", "b")
+    xi = np.floor((df["xOff"] + 0.03) / 0.012).astype(int)
+    yi = np.floor((df["yOff"] + 0.03) / 0.012).astype(int)
+    zi = np.floor((df["dropOff"] - 0.004) / (0.096 / 7)).astype(int)
+    centre = (xi == 2) & (yi == 2) & (zi == 0) & (df["physics_variant"] == "b")
+    flip = centre & df["onTop"] & (rng.uniform(size=len(df)) < 0.25)
+    df.loc[flip, "onTop"] = False
+    return df
+
+
+@pytest.fixture(scope="module")
+def fitted(table):
+    from pipeline.causal.model import fit_model
+    from pipeline.causal.params import LearnParams
+
+    p = LearnParams(labels={"dropOff": "z"}, cv={"folds": 0})
+    m = fit_model(table, CUBE, p)
+    return m, variant_counts(table, m, p)
+
+
+def centre_counts(table, m, variant=None):
+    rows = table if variant is None else table[table["physics_variant"] == variant]
+    st = [m.to_states({"xOff": x, "yOff": y, "dropOff": z})[0] for x, y, z in
+          zip(rows["xOff"], rows["yOff"], rows["dropOff"])]
+    hit = np.array([(s["xOff"], s["yOff"], s["dropOff"]) == CELL for s in st])
+    return int(rows["onTop"][hit].sum()), int(hit.sum())
+
+
+def test_beta_quantile_is_the_quantile():
+    # The integral of the Beta(s + 1/2, n - s + 1/2) density up to the bound is q.
+    for s, n, q in [(20, 20, 0.1), (15, 20, 0.1), (3, 40, 0.25)]:
+        b = float(beta_quantile(np.array(s), np.array(n), q))
+        x = np.linspace(1e-9, b, 200001)
+        dens = x ** (s - 0.5) * (1 - x) ** (n - s - 0.5)
+        full = np.linspace(1e-9, 1 - 1e-9, 2000001)
+        tot = np.trapezoid(full ** (s - 0.5) * (1 - full) ** (n - s - 0.5), full)
+        assert np.trapezoid(dens, x) / tot == pytest.approx(q, abs=2e-3)
+    # All successes: the bound is below 1 and rises with n.
+    assert beta_quantile(np.array(20), np.array(20), 0.1) < beta_quantile(np.array(60), np.array(60), 0.1) < 1.0
+
+
+def test_variant_counts_add_up_to_the_model(fitted, table):
+    m, vc = fitted
+    c = m.cpt("onTop")
+    per = vc["onTop"]["variants"]
+    assert sorted(per) == ["a", "b"]
+    n = sum(np.asarray(v["n"]).reshape(c.support.shape) for v in per.values())
+    assert (n == c.support).all()
+    s_b, n_b = centre_counts(table, m, "b")
+    idx = tuple(m.states(v).index(l) for v, l in zip(("xOff", "yOff", "dropOff"), CELL))
+    flat = np.ravel_multi_index(idx, c.support.shape)
+    assert (per["b"]["s"][flat], per["b"]["n"][flat]) == (s_b, n_b)
+
+
+def test_bound_is_the_worse_of_beta_and_the_worst_variant(fitted, table):
+    m, vc = fitted
+    st = RobustSettings(quantile=0.1, shrink=10.0)
+    low = lower_bounds(m, vc, st)["onTop"]
+    idx = tuple(m.states(v).index(l) for v, l in zip(("xOff", "yOff", "dropOff"), CELL))
+    s, n = centre_counts(table, m)
+    s_b, n_b = centre_counts(table, m, "b")
+    s_a, n_a = centre_counts(table, m, "a")
+    pooled = s / n
+    worst = min((s_b + 10 * pooled) / (n_b + 10), (s_a + 10 * pooled) / (n_a + 10))
+    assert (s_b + 10 * pooled) / (n_b + 10) < (s_a + 10 * pooled) / (n_a + 10)  # b is the worse
+    assert low[idx] == pytest.approx(min(worst, float(beta_quantile(np.array(s), np.array(n), 0.1))), abs=1e-12)
+    assert low[idx] == pytest.approx(worst, abs=1e-12)  # the variant, not the sampling, binds here
+    # Without the variants' counts: the Beta bound alone, and it is above the variant bound.
+    alone = lower_bounds(m, None, st)["onTop"]
+    assert alone[idx] == pytest.approx(float(beta_quantile(np.array(s), np.array(n), 0.1)))
+    assert alone[idx] > low[idx]
+    # Shrinking harder pulls the worst variant towards the pooled share.
+    assert lower_bounds(m, vc, RobustSettings(shrink=1000.0))["onTop"][idx] > low[idx]
+    # Every bound is at most the pooled share.
+    _, p = m.outcome_cpt()
+    ok = m.cpt("onTop").support > 0
+    assert (low[ok] <= p[ok] + 1e-12).all()
+
+
+def test_robust_model_rates_by_the_bound(fitted):
+    m, vc = fitted
+    r = robust(m, vc)
+    assert isinstance(r, RobustModel) and isinstance(r, type(m))
+    parents, p_low = r.outcome_cpt()
+    assert parents == m.outcome_cpt()[0]
+    ok = m.cpt("onTop").support > 0
+    assert np.allclose(p_low[ok], r.bounds["onTop"][ok])
+    c = r.cpt("onTop")
+    assert np.allclose(c.table.sum(axis=0), 1.0)
+    assert (c.support == m.cpt("onTop").support).all()
+    st, _ = m.to_states(CENTRE)
+    pr = r.p_interval(st)
+    assert pr["p"] == pytest.approx(m.p_goal(do={k: st[k] for k in ("xOff", "yOff", "dropOff")}))
+    assert pr["low"] < pr["p"] < pr["high"] and pr["level"] == pytest.approx(0.8)
+    assert pr["support"] == m.support("onTop", {k: st[k] for k in ("xOff", "yOff", "dropOff")})
+    assert r.p_interval({"xOff": st["xOff"]}) is None
+
+
+def test_a_plan_sure_on_average_but_not_in_one_physics_is_not_left_alone(fitted):
+    m, vc = fitted
+    plain = Advisor(m, epsilon=0.8, margin=0.5).advise(CENTRE)
+    tough = Advisor(robust(m, vc), epsilon=0.8, margin=0.5).advise(CENTRE)
+    assert plain.p_success > 0.8 and not plain.correct
+    assert tough.p_success < 0.8 and tough.correct
+
+
+def test_saved_counts_load_as_the_same_robust_model(fitted, tmp_path):
+    m, vc = fitted
+    m.save(tmp_path / "m")
+    save_variant_counts(tmp_path / "m", vc)
+    r = load_robust(tmp_path / "m")
+    assert np.allclose(r.outcome_cpt()[1], robust(m, vc).outcome_cpt()[1], equal_nan=True)
+    m.save(tmp_path / "plain")
+    assert np.allclose(load_robust(tmp_path / "plain").outcome_cpt()[1], robust(m, None).outcome_cpt()[1])
+
+
+def test_settings_are_checked():
+    for bad in ({"quantile": 0.0}, {"quantile": 0.5}, {"shrink": -1.0}):
+        with pytest.raises(ValueError):
+            RobustSettings(**bad)
+
+
+# --- held-out figures, hand-worked ----------------------------------------------------------
+def test_bins_edges():
+    assert [bin_of(p) for p in (0.0, 0.49, 0.5, 0.8, 0.9, 0.949, 0.95, 0.989, 0.99, 1.0)] == [0, 0, 1, 2, 3, 3, 4, 4, 5, 5]
+
+
+def test_heldout_metrics_hand_worked():
+    S = Scored
+    eps = [
+        S(True, True, False, 0.97),    # left alone, fine
+        S(False, True, True, 0.96),    # corrected, prevented
+        S(False, False, True, 0.96),   # corrected, still failed
+        S(True, True, True, 0.99),     # changed without need, fine
+        S(True, False, True, 1.0),     # changed without need, harmed
+        S(False, False, False, None),  # left alone without an estimate
+    ]
+    m = heldout_metrics(eps)
+    assert m["episodes"] == 6 and m["harm"] == 1 and m["harm_share"] == pytest.approx(1 / 6)
+    assert m["changed"] == 4 and m["changed_needless"] == 2
+    assert m["corrected_promised"] == pytest.approx((0.96 + 0.96 + 0.99 + 1.0) / 4)
+    assert m["corrected_realized"] == pytest.approx(2 / 4)
+    assert m["calibration_gap"] == pytest.approx(abs(0.9775 - 0.5))
+    rows = {(r["low"], r["high"]): r for r in m["reliability"]}
+    assert rows[(0.95, 0.99)]["plans"] == 3 and rows[(0.95, 0.99)]["realized"] == pytest.approx(2 / 3)
+    assert rows[(0.99, 1.0)]["plans"] == 2 and rows[(0.99, 1.0)]["realized"] == pytest.approx(0.5)
+    assert rows[(0.0, 0.5)]["plans"] == 0 and rows[(0.0, 0.5)]["realized"] is None
+    assert sum(r["plans"] for r in reliability(eps)) == 5
+
+
+class _A:
+    def __init__(self, changed, p_success, p_advised, promise=None, plan_promise=None):
+        self.changed, self.p_success, self.p_advised = changed, p_success, p_advised
+        self.promise, self.plan_promise = promise, plan_promise
+
+
+def test_episode_promise_reads_the_executed_plan():
+    left = _A([], 0.97, 0.97)
+    moved = _A(["xOff"], 0.4, 0.93, promise={"p": 0.98})
+    assert episode_promise([left], False) == 0.97
+    assert episode_promise([moved], True) == 0.98
+    # Changed but not realizable: the plan was executed, so the plan's P is the promise.
+    assert episode_promise([moved], False) == 0.4
+    assert episode_promise([_A([], 0.5, 0.5, plan_promise={"p": 0.6})], False) == 0.6
+    assert episode_promise([_A(["x"], 0.4, 0.93)], True) == 0.93
+    assert episode_promise([], True) is None
