@@ -159,3 +159,31 @@ def run_scored(spec, advisor, physics, episodes: Sequence[int], seed: int, progr
             if progress:
                 progress(1)
     return eps, scored
+
+
+def cell_accuracy(model, trials, min_trials: int = 5) -> dict[str, Any]:
+    """sim2real accuracy of `model` on trials of physics it did not learn from, with the
+    model's outcome-parent cells as the evaluation points: 1 - mean over cells holding at
+    least `min_trials` trials of |P_model(cell) - share of those trials that succeeded|
+    (pipeline/sim2real.py's figure, the points being cells because every planned trial is
+    its own point), and the Brier score over every trial."""
+    from pipeline.sim2real import sim2real_accuracy, success_of
+
+    parents, table = model.outcome_cpt()
+    idx = []
+    for p in parents:
+        col = model.column_states(p, trials[p].tolist())
+        names = model.states(p)
+        idx.append([names.index(c[0]) if c is not None else -1 for c in col])
+    codes = np.array(idx, dtype=np.int64).T if parents else np.zeros((len(trials), 0), dtype=np.int64)
+    ok = (codes >= 0).all(axis=1)
+    y = success_of(trials[model.spec.outcome.name], model.spec).astype(np.float64)
+    p = np.array([table[tuple(c)] for c in codes[ok]]) if parents else np.full(int(ok.sum()), float(table))
+    y = y[ok]
+    cells: dict[tuple, list[int]] = {}
+    for i, c in enumerate(map(tuple, codes[ok])):
+        cells.setdefault(c, []).append(i)
+    big = [v for v in cells.values() if len(v) >= min_trials]
+    acc = sim2real_accuracy([p[v[0]] for v in big], [float(y[v].mean()) for v in big]) if big else None
+    return {"trials": int(ok.sum()), "cells": len(big), "accuracy": acc,
+            "brier": float(np.mean((p - y) ** 2)) if len(y) else None}

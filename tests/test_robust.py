@@ -196,3 +196,24 @@ def test_episode_promise_reads_the_executed_plan():
     assert episode_promise([_A([], 0.5, 0.5, plan_promise={"p": 0.6})], False) == 0.6
     assert episode_promise([_A(["x"], 0.4, 0.93)], True) == 0.93
     assert episode_promise([], True) is None
+
+
+def test_cell_accuracy_hand_worked(fitted, table):
+    from pipeline.heldout import cell_accuracy
+
+    m, _ = fitted
+    own = cell_accuracy(m, table, min_trials=1)
+    # In sample, the MLE share of every cell is the cell's share: accuracy 1.
+    assert own["accuracy"] == pytest.approx(1.0) and own["trials"] == len(table)
+    st = [m.to_states({"xOff": x, "yOff": y, "dropOff": z})[0] for x, y, z in
+          zip(table["xOff"], table["yOff"], table["dropOff"])]
+    hit = np.array([(s["xOff"], s["yOff"], s["dropOff"]) == CELL for s in st])
+    flipped = table.copy()
+    flipped.loc[hit, "onTop"] = ~flipped.loc[hit, "onTop"].astype(bool)
+    s, n = centre_counts(table, m)
+    p = s / n
+    got = cell_accuracy(m, flipped, min_trials=1)
+    assert got["cells"] == own["cells"]
+    assert got["accuracy"] == pytest.approx(1.0 - abs(p - (1.0 - p)) / own["cells"])
+    # Cells with fewer trials than min_trials are not points.
+    assert cell_accuracy(m, table.iloc[:50], min_trials=3)["cells"] < cell_accuracy(m, table.iloc[:50], min_trials=1)["cells"]

@@ -1,0 +1,174 @@
+"""Advice on physics left out of training: leave one physics variant out (pipeline/heldout.py).
+
+For each task and each variant v of its physics family, three advisors face the same
+episodes in v (the same plans, the same random numbers, the same physics draws):
+  paper    the model learned on the single default profile (the paper's), rated by its
+           point estimate: the advisor as it was before the physics family;
+  family   the model learned on every other variant's trials, point estimate;
+  robust   the same model rated by the lower bound of P (pipeline/explain/robust.py).
+Every model has the same number of training trials. Also scored: the default physics, with
+the model learned on the whole family.
+
+Per variant and advisor: error reduction with its paired bootstrap interval, harm (successes
+turned into failures, share of episodes), plans changed and changed without need, promised P
+against realized success over the corrected plans, and the reliability table. The ratio
+printed is the advisors' CPU time per episode, robust over paper. Ends with one JSON line.
+
+    python benchmarks/advise_heldout.py [--tasks cube_stacking sphere_dropping]
+        [--trials 3000] [--episodes 600] [--variants grippy slippery ...] [--cache DIR]
+
+Trials are simulated once per (task, variant, count, seed) into the cache folder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+ARMS = ("paper", "family", "robust")
+
+
+def family_variants(task: str) -> list[str]:
+    """The variants of the task's physics family (its folder's VARIANTS)."""
+    from pipeline.sim.physics import resolve_family
+
+    return list(resolve_family("family", task).names)
+
+
+def simulate(task: str, profile: str, trials: int, seed: int, cache: Path) -> Path:
+    """trials.parquet of `trials` trials of `task` in `profile` (simulated once, cached)."""
+    out = cache / f"{task}-{profile}-n{trials}-s{seed}"
+    table = out / "data" / "trials.parquet"
+    if table.exists():
+        return table
+    env = {**os.environ, "DVC_NO_ANALYTICS": "1", "RERUN_ANALYTICS": "0"}
+    run = [sys.executable, "-m", "pipeline.cli"]
+    subprocess.run([*run, "simulate", task, "--profile", profile, "--trials", str(trials), "--seed", str(seed),
+                    "--trajectories", "none", "--out", str(out / "rec"), "--overwrite"], check=True, env=env, cwd=ROOT)
+    subprocess.run([*run, "tabulate", str(out / "rec"), "--task", task, "--out", str(out / "data")],
+                   check=True, env=env, cwd=ROOT)
+    return table
+
+
+def learn(task: str, frame, out: Path) -> Path:
+    """A model folder learned from `frame` with the params.yaml learn settings of `task`
+    (variants.json written when the frame holds several physics variants)."""
+    import yaml
+    from pipeline.causal.model import fit_model
+    from pipeline.causal.params import LearnParams
+    from pipeline.explain.robust import save_variant_counts, variant_counts
+    from pipeline.tasks import load_task
+
+    spec = load_task(task)
+    raw = yaml.safe_load((ROOT / "params.yaml").read_text())["learn"]["tasks"].get(task, {})
+    p = LearnParams(**{**raw, "cv": {"folds": 0}})
+    m = fit_model(frame, spec, p)
+    m.save(out)
+    save_variant_counts(out, variant_counts(frame, m, p))
+    return out
+
+
+def score(job: tuple) -> dict:
+    """One advisor's episodes in one physics: prevent's and the held-out figures."""
+    task, arm, model_dir, physics_name, episodes, seed = job
+    from pipeline.cli.predict import Params, make_advisor
+    from pipeline.causal.model import CausalModel
+    from pipeline.explain.robust import load_robust
+    from pipeline.heldout import heldout_metrics, run_scored
+    from pipeline.prevent import prevention_metrics
+    from pipeline.sim.physics import resolve_family
+
+    model = load_robust(model_dir) if arm == "robust" else CausalModel.load(model_dir)
+    advisor = make_advisor(model, Params())
+    t0 = time.process_time()
+    eps, scored = run_scored(model.spec, advisor, resolve_family(physics_name, task), list(range(episodes)), seed)
+    cpu = time.process_time() - t0
+    out = prevention_metrics(eps, thin_support=100, resamples=2000, seed=0)
+    out.update(heldout_metrics(scored))
+    out.update(task=task, arm=arm, physics=physics_name, cpu_s=cpu)
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--tasks", nargs="+", default=["cube_stacking", "sphere_dropping"])
+    ap.add_argument("--trials", type=int, default=3000, help="training trials per variant")
+    ap.add_argument("--episodes", type=int, default=600, help="episodes per variant and advisor")
+    ap.add_argument("--variants", nargs="*", help="variants left out (default: all of the family)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--episode-seed", type=int, default=1000)
+    ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    ap.add_argument("--cache", type=Path, default=ROOT / "benchmarks" / ".cache" / "heldout")
+    args = ap.parse_args()
+    import pandas as pd
+
+    t_start = time.perf_counter()
+    jobs = []
+    accuracy = []
+    for task in args.tasks:
+        variants = args.variants or family_variants(task)
+        frames = {}
+        for i, v in enumerate(variants):
+            f = pd.read_parquet(simulate(task, v, args.trials, args.seed + 1 + i, args.cache))
+            f["physics_variant"] = v
+            frames[v] = f
+        k = len(variants) - 1
+        paper = pd.read_parquet(simulate(task, "default", args.trials * k, args.seed, args.cache))
+        mdir = args.cache / "models" / f"{task}-n{args.trials}-s{args.seed}"
+        paper_dir = learn(task, paper, mdir / "paper")
+        whole = pd.concat(list(frames.values()), ignore_index=True)
+        # The whole family with k variants' worth of trials (the same count as every other model).
+        whole_dir = learn(task, whole.sample(n=args.trials * k, random_state=0).sort_index(), mdir / "family")
+        from pipeline.causal.model import CausalModel
+        from pipeline.heldout import cell_accuracy
+
+        paper_model = CausalModel.load(paper_dir)
+        for v in variants:
+            rest = pd.concat([frames[w] for w in variants if w != v], ignore_index=True)
+            d = learn(task, rest, mdir / f"without-{v}")
+            held = frames[v][frames[v]["source"] == "sim"]
+            accuracy.append({"task": task, "physics": v, "paper": cell_accuracy(paper_model, held),
+                             "family": cell_accuracy(CausalModel.load(d), held)})
+            for arm in ARMS:
+                jobs.append((task, arm, paper_dir if arm == "paper" else d, v, args.episodes, args.episode_seed))
+        for arm in ARMS:
+            jobs.append((task, arm, paper_dir if arm == "paper" else whole_dir, "default", args.episodes, args.episode_seed))
+    with ProcessPoolExecutor(max_workers=args.workers) as pool:
+        results = list(pool.map(score, jobs))
+    wall = time.perf_counter() - t_start
+
+    print(f"{'task':16} {'physics':10} {'advisor':7} {'F_p':>4} {'F_a':>4} {'reduction [95 %]':>20} "
+          f"{'harm':>6} {'changed':>7} {'needless':>8} {'promised':>8} {'realized':>8}")
+    for r in results:
+        lo, hi = r["error_reduction_interval"]
+        red = r["error_reduction"]
+        iv = f"{red:.3f} [{lo:.2f}, {hi:.2f}]" if red is not None and lo is not None else "-"
+        pr, re_ = r["corrected_promised"], r["corrected_realized"]
+        print(f"{r['task']:16} {r['physics']:10} {r['arm']:7} {r['failures_planned']:4d} {r['failures_advised']:4d} "
+              f"{iv:>20} {r['harm_share']:6.3f} {r['changed']:7d} {r['changed_needless']:8d} "
+              f"{pr if pr is None else round(pr, 3)!s:>8} {re_ if re_ is None else round(re_, 3)!s:>8}")
+    print("\nsim2real accuracy over the model's cells on the left-out variant's trials (Brier score):")
+    for a in accuracy:
+        print(f"  {a['task']:16} {a['physics']:10} paper {a['paper']['accuracy']:.3f} ({a['paper']['brier']:.3f})"
+              f"  family {a['family']['accuracy']:.3f} ({a['family']['brier']:.3f})")
+    cpu = {arm: sum(r["cpu_s"] for r in results if r["arm"] == arm) for arm in ARMS}
+    ratio = cpu["robust"] / cpu["paper"] if cpu["paper"] else None
+    print(f"advisor CPU per episode, robust / paper: {ratio:.2f}; wall {wall:.0f} s")
+    print(json.dumps({"bench": "advise_heldout", "trials_per_variant": args.trials, "episodes": args.episodes,
+                      "wall_s": round(wall, 1), "cpu_ratio_robust_paper": ratio, "accuracy": accuracy,
+                      "results": [{k: r[k] for k in ("task", "physics", "arm", "failures_planned", "failures_advised",
+                                                     "error_reduction", "error_reduction_interval", "harm_share",
+                                                     "changed", "changed_needless", "corrected_promised",
+                                                     "corrected_realized", "calibration_gap", "reliability")}
+                                  for r in results]}))
+
+
+if __name__ == "__main__":
+    main()
