@@ -39,7 +39,7 @@ def family_variants(task: str) -> list[str]:
     """The variants of the task's physics family (its folder's VARIANTS)."""
     from pipeline.sim.physics import resolve_family
 
-    return list(resolve_family("family", task).names)
+    return list(resolve_family("family", task).variants)
 
 
 def simulate(task: str, profile: str, trials: int, seed: int, cache: Path) -> Path:
@@ -75,9 +75,29 @@ def learn(task: str, frame, out: Path) -> Path:
     return out
 
 
+def adapted(task: str, model_dir: Path, variant: str, args, out: Path) -> Path:
+    """`model_dir` adapted (pipeline/adapt.py, default settings) on lab trials run in
+    `variant`: `--lab-points` plans, `--lab-iterations` trials each (a seed of their own)."""
+    import shutil
+
+    from pipeline.adapt import AdaptSettings, adapt
+    from pipeline.causal.model import CausalModel
+    from pipeline.explain.robust import VARIANTS_FILE
+    from pipeline.heldout import lab_trials
+    from pipeline.sim.physics import resolve_family
+
+    model = CausalModel.load(model_dir)
+    lab = lab_trials(model.spec, resolve_family(variant, task), args.lab_points, args.lab_iterations, 5000, variant)
+    res = adapt(model, lab, variant, AdaptSettings(), f"lab trials in {variant}", source=str(model_dir))
+    res.model.save(out)
+    if (model_dir / VARIANTS_FILE).exists():
+        shutil.copy(model_dir / VARIANTS_FILE, out / VARIANTS_FILE)
+    return out
+
+
 def score(job: tuple) -> dict:
     """One advisor's episodes in one physics: prevent's and the held-out figures."""
-    task, arm, model_dir, physics_name, episodes, seed = job
+    task, arm, model_dir, physics_name, episodes, seed, epsilon = job
     from pipeline.cli.predict import Params, make_advisor
     from pipeline.causal.model import CausalModel
     from pipeline.explain.robust import load_robust
@@ -85,14 +105,14 @@ def score(job: tuple) -> dict:
     from pipeline.prevent import prevention_metrics
     from pipeline.sim.physics import resolve_family
 
-    model = load_robust(model_dir) if arm == "robust" else CausalModel.load(model_dir)
-    advisor = make_advisor(model, Params())
+    model = load_robust(model_dir) if arm in ("robust", "adapted") else CausalModel.load(model_dir)
+    advisor = make_advisor(model, Params() if epsilon is None else Params(epsilon=epsilon))
     t0 = time.process_time()
     eps, scored = run_scored(model.spec, advisor, resolve_family(physics_name, task), list(range(episodes)), seed)
     cpu = time.process_time() - t0
     out = prevention_metrics(eps, thin_support=100, resamples=2000, seed=0)
     out.update(heldout_metrics(scored))
-    out.update(task=task, arm=arm, physics=physics_name, cpu_s=cpu)
+    out.update(task=task, arm=arm, physics=physics_name, cpu_s=cpu, epsilon=advisor.epsilon)
     return out
 
 
@@ -104,6 +124,11 @@ def main() -> None:
     ap.add_argument("--variants", nargs="*", help="variants left out (default: all of the family)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--episode-seed", type=int, default=1000)
+    ap.add_argument("--adapted", action="store_true",
+                    help="also adapt each left-out model on lab trials of the variant and compare its advice")
+    ap.add_argument("--lab-points", type=int, default=36, help="points of the lab's adaptation trials")
+    ap.add_argument("--lab-iterations", type=int, default=2, help="trials per point adapted on")
+    ap.add_argument("--epsilons", type=float, nargs="+", default=[0.8, 0.9, 0.95])
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--cache", type=Path, default=ROOT / "benchmarks" / ".cache" / "heldout")
     args = ap.parse_args()
@@ -112,6 +137,7 @@ def main() -> None:
     t_start = time.perf_counter()
     jobs = []
     accuracy = []
+    adapted_jobs = []
     for task in args.tasks:
         variants = args.variants or family_variants(task)
         frames = {}
@@ -137,11 +163,18 @@ def main() -> None:
             accuracy.append({"task": task, "physics": v, "paper": cell_accuracy(paper_model, held),
                              "family": cell_accuracy(CausalModel.load(d), held)})
             for arm in ARMS:
-                jobs.append((task, arm, paper_dir if arm == "paper" else d, v, args.episodes, args.episode_seed))
+                jobs.append((task, arm, paper_dir if arm == "paper" else d, v, args.episodes, args.episode_seed, None))
+            if args.adapted:
+                a = adapted(task, d, v, args, mdir / f"without-{v}@{v}")
+                for eps in args.epsilons:
+                    for arm, where in (("robust", d), ("adapted", a)):
+                        adapted_jobs.append((task, arm, where, v, args.episodes, args.episode_seed, eps))
         for arm in ARMS:
-            jobs.append((task, arm, paper_dir if arm == "paper" else whole_dir, "default", args.episodes, args.episode_seed))
+            jobs.append((task, arm, paper_dir if arm == "paper" else whole_dir, "default", args.episodes,
+                         args.episode_seed, None))
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
         results = list(pool.map(score, jobs))
+        adapted_results = list(pool.map(score, adapted_jobs))
     wall = time.perf_counter() - t_start
 
     print(f"{'task':16} {'physics':10} {'advisor':7} {'F_p':>4} {'F_a':>4} {'reduction [95 %]':>20} "
@@ -158,6 +191,14 @@ def main() -> None:
     for a in accuracy:
         print(f"  {a['task']:16} {a['physics']:10} paper {a['paper']['accuracy']:.3f} ({a['paper']['brier']:.3f})"
               f"  family {a['family']['accuracy']:.3f} ({a['family']['brier']:.3f})")
+    if adapted_results:
+        print("\nadapted on lab trials of the left-out variant, against simulation only (robust both):")
+        for r in adapted_results:
+            lo, hi = r["error_reduction_interval"]
+            print(f"  {r['task']:16} {r['physics']:10} eps {r['epsilon']:.2f} {r['arm']:8} "
+                  f"{r['failures_planned']:4d} -> {r['failures_advised']:4d}  "
+                  f"{r['error_reduction'] if r['error_reduction'] is None else round(r['error_reduction'], 3)} "
+                  f"[{lo}, {hi}] harm {r['harm_share']:.3f}")
     cpu = {arm: sum(r["cpu_s"] for r in results if r["arm"] == arm) for arm in ARMS}
     ratio = cpu["robust"] / cpu["paper"] if cpu["paper"] else None
     print(f"advisor CPU per episode, robust / paper: {ratio:.2f}; wall {wall:.0f} s")
@@ -167,7 +208,10 @@ def main() -> None:
                                                      "error_reduction", "error_reduction_interval", "harm_share",
                                                      "changed", "changed_needless", "corrected_promised",
                                                      "corrected_realized", "calibration_gap", "reliability")}
-                                  for r in results]}))
+                                  for r in results],
+                      "adapted": [{k: r[k] for k in ("task", "physics", "arm", "epsilon", "failures_planned",
+                                                     "failures_advised", "error_reduction", "error_reduction_interval",
+                                                     "harm_share")} for r in adapted_results]}))
 
 
 if __name__ == "__main__":

@@ -187,3 +187,31 @@ def cell_accuracy(model, trials, min_trials: int = 5) -> dict[str, Any]:
     acc = sim2real_accuracy([p[v[0]] for v in big], [float(y[v].mean()) for v in big]) if big else None
     return {"trials": int(ok.sum()), "cells": len(big), "accuracy": acc,
             "brier": float(np.mean((p - y) ** 2)) if len(y) else None}
+
+
+def lab_trials(spec, physics, points: int, iterations: int, seed: int, robot: str):
+    """Trials a lab would run before asking for advice, in `physics` (a stand-in robot):
+    `points` plans drawn from the task's ranges (point k: `prevent.plan_of(spec, seed, k)`),
+    each executed `iterations` times, trial (k, i) with its own release stream and physics
+    draw, index k * iterations + i of seed + 1. A frame in the form of ingested real trials
+    (source "real", robot `robot`), in trial order, for `pipeline.adapt.adapt`."""
+    import pandas as pd
+
+    from pipeline.prevent import plan_of
+    from pipeline.seeding import trial_rng
+    from pipeline.sim import Simulator
+
+    draw = getattr(physics, "draw", None)
+    rows = []
+    first = draw(seed + 1, 0).physics if draw else physics
+    with Simulator(spec, first) as sim:
+        for k in range(points):
+            plan, _ = plan_of(spec, seed, k)
+            for i in range(iterations):
+                e = k * iterations + i
+                if draw:
+                    sim.set_physics(draw(seed + 1, e).physics)
+                res = sim.run_trial(plan, trial_rng(seed + 1, e), record=False)
+                rows.append({"trial_id": f"{robot}-{k:04d}-{i}", "task": spec.name, "source": "real", "robot": robot,
+                             "point": k, "iteration": i, **res.values, spec.outcome.name: bool(res.outcome)})
+    return pd.DataFrame(rows)
