@@ -58,14 +58,38 @@ def plan_of(spec: TaskSpec, seed: int, k: int) -> tuple[dict[str, Any], np.rando
     return sample_values(spec, rng), rng
 
 
-def run_planned(sim, k: int, seed: int):
-    """Episode k executed as planned: (TrialResult, success)."""
+def episode_physics(sim, family, k: int, seed: int) -> None:
+    """Put `sim` in episode k's physics: `family.draw(seed, k).physics` (a physics family,
+    pipeline.sim.Family); nothing for None (the simulator's own profile) or a plain family
+    (its one profile, set once)."""
+    if family is None:
+        return
+    sim.set_physics(family.draw(seed, k).physics)
+
+
+def as_family(physics, task: str):
+    """`physics` (a PhysicsProfile, a pipeline.sim.Family or a profile name) as a Family."""
+    from pipeline.sim import Family, PhysicsProfile, Variant, resolve_family
+
+    if isinstance(physics, Family):
+        return physics
+    if isinstance(physics, PhysicsProfile):
+        return Family("profile", {"profile": Variant(physics)})
+    if isinstance(physics, str):
+        return resolve_family(physics, task)
+    raise TypeError(f"physics must be a PhysicsProfile, a Family or a profile name, got {physics!r}")
+
+
+def run_planned(sim, k: int, seed: int, family=None):
+    """Episode k executed as planned: (TrialResult, success); with a physics `family`, in
+    its draw for episode k (`episode_physics`)."""
+    episode_physics(sim, family, k, seed)
     plan, rng = plan_of(sim.spec, seed, k)
     res = sim.run_trial(plan, rng, record=False)
     return res, bool(res.outcome) in set(sim.spec.outcome.goal)
 
 
-def run_advised(sim, advisor, k: int, seed: int, planned, ok_plan: bool, scene_module: Any) -> Episode:
+def run_advised(sim, advisor, k: int, seed: int, planned, ok_plan: bool, scene_module: Any, family=None) -> Episode:
     """Episode k with the advisor consulted before each action, in action order.
 
     Before action a the history is the values of the earlier actions' variables and the plan
@@ -73,7 +97,9 @@ def run_advised(sim, advisor, k: int, seed: int, planned, ok_plan: bool, scene_m
     included); a change is realized in the scene and the episode re-run with its own stream,
     so what precedes action a is the same in every run (time orders the causes). A
     single-action task is consulted once. Episode fields: P and decision of the first
-    action, the variables changed over all actions, P and support of the last change."""
+    action, the variables changed over all actions, P and support of the last change.
+    With a physics `family`, every run of the episode is in its draw for episode k (the
+    same physics as planned: common random numbers)."""
     from pipeline.advise import change_size
     from pipeline.explain.closed_loop import realize
 
@@ -109,6 +135,7 @@ def run_advised(sim, advisor, k: int, seed: int, planned, ok_plan: bool, scene_m
             realizable = False
             continue
         _, rng = plan_of(spec, seed, k)
+        episode_physics(sim, family, k, seed)
         res = sim.run_trial(new, rng, record=False)
         ok = bool(res.outcome) in goal
         change.update(change_size(a))
@@ -119,23 +146,29 @@ def run_advised(sim, advisor, k: int, seed: int, planned, ok_plan: bool, scene_m
     )
 
 
-def run_episode(sim, advisor, k: int, seed: int, scene_module: Any) -> Episode:
-    """Episode k: simulate the plan, consult the advisor, simulate the advice if it changed."""
-    res, ok = run_planned(sim, k, seed)
-    return run_advised(sim, advisor, k, seed, res, ok, scene_module)
+def run_episode(sim, advisor, k: int, seed: int, scene_module: Any, family=None) -> Episode:
+    """Episode k: simulate the plan, consult the advisor, simulate the advice if it changed
+    (with a physics `family`, both in its draw for episode k)."""
+    res, ok = run_planned(sim, k, seed, family)
+    return run_advised(sim, advisor, k, seed, res, ok, scene_module, family)
 
 
 def run_episodes(spec: TaskSpec, advisor, physics, episodes: Iterable[int], seed: int, progress=None) -> list[Episode]:
     """The episodes `episodes` (indices) of a run seeded `seed`, in one pybullet process;
-    `progress(1)` is called as each one is done."""
+    `progress(1)` is called as each one is done. `physics`: a PhysicsProfile, a physics
+    family (pipeline.sim.Family) or a profile name (`resolve_family`: "default", "suction",
+    "family", "family-without-suction"); episode k runs in `Family.draw(seed, k).physics`,
+    as planned and as advised."""
     from pipeline.sim import Simulator
     from pipeline.sim.simulator import load_scene_module
 
+    family = as_family(physics, spec.name)
     scene_module = load_scene_module(spec.scene)
     out = []
-    with Simulator(spec, physics) as sim:
+    per_episode = None if family.plain else family
+    with Simulator(spec, family.base) as sim:
         for k in episodes:
-            out.append(run_episode(sim, advisor, k, seed, scene_module))
+            out.append(run_episode(sim, advisor, k, seed, scene_module, per_episode))
             if progress:
                 progress(1)
     return out

@@ -62,8 +62,28 @@ TRIAL_FIELDS = {
 }
 
 
-def trial_json_schema(spec: TaskSpec) -> dict:
-    """JSON schema of the trial channel of task `spec` (values may be null when not recorded)."""
+# A family run's trials record their physics draw (pipeline.sim.physics.Family.recorded):
+# the variant's name and the value simulated of every field the family spreads, as
+# PHYSICS_VARIANT and PHYSICS_PREFIX + field, in the trial message and the trials table. They
+# are not model variables.
+PHYSICS_VARIANT = "physics_variant"
+PHYSICS_PREFIX = "physics_"
+
+
+def is_physics_column(name: str) -> bool:
+    """Whether a trials-table column holds a trial's physics draw (not a model variable)."""
+    return name.startswith(PHYSICS_PREFIX)
+
+
+def physics_columns(fields) -> list[str]:
+    """The trials table's physics columns of a family that spreads `fields` (none if none)."""
+    fields = sorted(fields)
+    return [PHYSICS_VARIANT, *(PHYSICS_PREFIX + f for f in fields)] if fields else []
+
+
+def trial_json_schema(spec: TaskSpec, physics_fields=()) -> dict:
+    """JSON schema of the trial channel of task `spec` (values may be null when not recorded);
+    `physics_fields`: the fields a family run records per trial (physics_columns)."""
     props = dict(TRIAL_FIELDS)
     for v in spec.variables:
         if v.is_continuous:
@@ -71,6 +91,8 @@ def trial_json_schema(spec: TaskSpec) -> dict:
         else:
             props[v.name] = {"type": ["string", "null"], "enum": [*v.categories, None]}
     props[spec.outcome.name] = {"type": "boolean"}
+    for c in physics_columns(physics_fields):
+        props[c] = {"type": "string"} if c == PHYSICS_VARIANT else {"type": "number", "description": "physics draw"}
     return {
         "title": f"{TRIAL_SCHEMA_NAME} ({spec.name})",
         "type": "object",
@@ -179,8 +201,9 @@ def __getattr__(name: str):
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-def trials_schema(spec: TaskSpec) -> pa.Schema:
-    """Arrow schema of trials.parquet for task `spec`."""
+def trials_schema(spec: TaskSpec, physics_fields=()) -> pa.Schema:
+    """Arrow schema of trials.parquet for task `spec`; a table of family runs has their
+    physics columns (`physics_columns(physics_fields)`) after the outcome."""
     import pyarrow as pa
 
     fields = [pa.field(n, t) for n, t in __getattr__("TRIAL_BASE_COLUMNS")]
@@ -188,6 +211,8 @@ def trials_schema(spec: TaskSpec) -> pa.Schema:
         t = pa.float64() if v.is_continuous else pa.dictionary(pa.int32(), pa.string())
         fields.append(pa.field(v.name, t, metadata={"unit": v.unit, "kind": v.kind}))
     fields.append(pa.field(spec.outcome.name, pa.bool_()))
+    for c in physics_columns(physics_fields):
+        fields.append(pa.field(c, pa.dictionary(pa.int32(), pa.string()) if c == PHYSICS_VARIANT else pa.float64()))
     fields.append(pa.field(*__getattr__("RECORDING_COLUMN")))
     return pa.schema(fields, metadata={"task": spec.name})
 

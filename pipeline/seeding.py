@@ -27,6 +27,21 @@ def trial_rng(seed: int, trial_id: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(trial_id,)))
 
 
+# Second spawn-key word of a trial's physics stream (`physics_rng`). Word 1 is the simulate
+# stage's trajectory-keep stream (pipeline/simulate/chunk.py), 5 and 11 the explain stage's.
+PHYSICS_STREAM = 2
+
+
+def physics_rng(seed: int, trial_id: int) -> np.random.Generator:
+    """The stream trial `trial_id` of a run seeded `seed` draws its physics from (a family's
+    variant and spread, `pipeline.sim.physics.Family.draw`): SeedSequence(seed, spawn_key=
+    (trial_id, PHYSICS_STREAM)), apart from `trial_rng(seed, trial_id)`, so drawing physics
+    never moves the trial's plan or release draws."""
+    import numpy as np
+
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(trial_id, PHYSICS_STREAM)))
+
+
 def trial_rngs(seed: int, trials: Sequence[int], tail: tuple[int, ...] = ()) -> list[np.random.Generator]:
     """``np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(k, *tail)))`` for every k
     of `trials` (``trial_rng(seed, k)`` when `tail` is empty), the same streams draw for draw.

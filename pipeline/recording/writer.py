@@ -33,6 +33,7 @@ class TrialWriter:
         spec: TaskSpec,
         run_metadata: dict[str, Any],
         chunk_size: int = 256 * 1024,
+        physics_fields: tuple[str, ...] = (),
     ):
         self._spec = spec
         # mcap's Writer's records and CRCs, with a lean message path (pipeline/recording/chunked.py)
@@ -41,7 +42,7 @@ class TrialWriter:
         trial_schema = self._writer.register_schema(
             name=schema.TRIAL_SCHEMA_NAME,
             encoding="jsonschema",
-            data=json.dumps(schema.trial_json_schema(spec)).encode(),
+            data=json.dumps(schema.trial_json_schema(spec, physics_fields)).encode(),
         )
         tf_schema = self._writer.register_schema(
             name=schema.TRAJECTORY_SCHEMA_NAME,

@@ -4,7 +4,18 @@ Scenes live in the task folders (`pipeline/tasks/<task>/scene.py`, the spec's `s
 only `pipeline/sim/bullet.py` imports pybullet.
 """
 
-from pipeline.sim.physics import PhysicsProfile, default_profiles, resolve_profile
+from pipeline.sim.physics import (
+    FAMILY,
+    Draw,
+    Family,
+    PhysicsProfile,
+    Variant,
+    default_profiles,
+    family_names,
+    resolve_family,
+    resolve_profile,
+)
 from pipeline.sim.simulator import Simulator, TrialResult
 
-__all__ = ["default_profiles", "PhysicsProfile", "resolve_profile", "Simulator", "TrialResult"]
+__all__ = ["default_profiles", "Draw", "FAMILY", "Family", "family_names", "PhysicsProfile", "resolve_family",
+           "resolve_profile", "Simulator", "TrialResult", "Variant"]

@@ -175,6 +175,20 @@ class World:
             physicsClientId=c,
         )
 
+    def set_engine(self, time_step: float, solver_iterations: int, gravity: float, restitution_threshold: float) -> None:
+        """Change the engine settings between trials (time step, solver iterations, gravity,
+        restitution threshold); nothing is called when they are the same."""
+        new = (float(time_step), int(solver_iterations), float(gravity), float(restitution_threshold))
+        if new == (self.time_step, self.solver_iterations, self.gravity, self.restitution_threshold):
+            return
+        self.time_step, self.solver_iterations, self.gravity, self.restitution_threshold = new
+        self._configure()
+        self._block = 1
+
+    def set_mass(self, body: int, mass: float) -> None:
+        """A dynamic body's mass (kg); its inertia follows from its shape."""
+        p.changeDynamics(body, -1, mass=mass, physicsClientId=self.client)
+
     def use_block(self, k: int) -> None:
         """Make each stepSimulation call advance `k` physics steps of `time_step` (a power of 2).
 

@@ -74,6 +74,11 @@ class Simulator:
             physics.time_step, physics.solver_iterations, physics.gravity, physics.restitution_threshold
         )
         self.scene = scene_module.Scene(self.world, physics)
+        self._derive()
+
+    def _derive(self) -> None:
+        """The step counts that follow from the time step (checks, samples, cap, blocks)."""
+        physics, record_hz = self.physics, self.record_hz
         dt = physics.time_step
         self._check_every = max(1, round(1.0 / (physics.check_hz * dt)))
         # Steps between samples (fractional if record_hz does not divide 1/time_step: samples
@@ -88,6 +93,23 @@ class Simulator:
         spacing = round(self._steps_per_sample)
         exact = abs(self._steps_per_sample - spacing) < 1e-9
         self._block_recorded = _pow2_divisor(math.gcd(self._block, spacing)) if exact else 1
+
+    def set_physics(self, physics: PhysicsProfile) -> None:
+        """Run the next trials in `physics` (a family's per-trial draw) without rebuilding the
+        client: the engine settings (time step, solver iterations, gravity, restitution
+        threshold), and the scene's materials, masses and sizes (its `set_physics`). A trial's
+        outcome then depends on its values, its rng and `physics` alone, whatever ran before
+        (tested: a family's trials in any chunking give the same bytes)."""
+        if physics is self.physics:
+            return
+        setter = getattr(self.scene, "set_physics", None)
+        if setter is None:
+            raise SpecError(f"scene {self.spec.scene!r} cannot change physics between trials (it has no set_physics)")
+        ph = physics
+        self.world.set_engine(ph.time_step, ph.solver_iterations, ph.gravity, ph.restitution_threshold)
+        setter(physics)
+        self.physics = physics
+        self._derive()
 
     def run_trial(
         self, values: dict, rng: np.random.Generator, record: bool = True, check: bool = True

@@ -87,9 +87,11 @@ def trial_message(plan: RunPlan, spec: TaskSpec, k: int, result: Any) -> dict[st
     return message_maker(plan, spec)(k, result)
 
 
-def message_maker(plan: RunPlan, spec: TaskSpec) -> Callable[[int, Any], dict[str, Any]]:
-    """`trial_message(plan, spec, k, result)` as a function of (k, result), with what every
-    trial of the run shares (its fields in order, the variables' kinds) read once."""
+def message_maker(plan: RunPlan, spec: TaskSpec) -> Callable[..., dict[str, Any]]:
+    """`trial_message(plan, spec, k, result)` as a function of (k, result, draw=None), with
+    what every trial of the run shares (its fields in order, the variables' kinds) read once.
+    A family run's messages also carry the trial's physics draw (`Family.recorded`:
+    physics_variant, physics_<field>), after the outcome."""
     head: dict[str, Any] = {
         "trial_id": None,
         "task": spec.name,
@@ -105,7 +107,9 @@ def message_maker(plan: RunPlan, spec: TaskSpec) -> Callable[[int, Any], dict[st
     outcome = spec.outcome.name
     trial_id = plan.trial_id
 
-    def make(k: int, result: Any) -> dict[str, Any]:
+    family = plan.family
+
+    def make(k: int, result: Any, draw: Any = None) -> dict[str, Any]:
         msg = head.copy()
         msg["trial_id"] = trial_id(k)
         msg["steps"] = int(result.steps)
@@ -119,6 +123,8 @@ def message_maker(plan: RunPlan, spec: TaskSpec) -> Callable[[int, Any], dict[st
             # None: not recorded (e.g. an action that was not attempted).
             msg[name] = None if x is None else float(x) if continuous else str(x)
         msg[outcome] = bool(result.outcome)
+        if family is not None:
+            msg.update(family.recorded(draw if draw is not None else family.draw(plan.seed, k)))
         return msg
 
     return make
@@ -145,7 +151,8 @@ def simulate_chunk(plan: RunPlan, index: int, provenance: dict[str, str]) -> Chu
     sim = _simulator(plan)
     goal = set(spec.outcome.goal)
     buf = io.BytesIO()
-    writer = TrialWriter(buf, spec, run_metadata_for(plan, provenance))
+    writer = TrialWriter(buf, spec, run_metadata_for(plan, provenance),
+                         physics_fields=plan.family.fields if plan.family is not None else ())
     ks = plan.chunk_trials(index)
     successes = capped = steps = 0
     # Trials are simulated in the scene's preferred order (sphere: by container mesh, which
@@ -164,10 +171,17 @@ def simulate_chunk(plan: RunPlan, index: int, provenance: dict[str, str]) -> Chu
     results: list[Any] = [None] * len(ks)
     failures_only = plan.trajectories == "failures"
     run_trial = sim.run_trial
-    # what the scene can do for the whole chunk at once (the sphere's free fall)
-    sim.prepare([(values[i], rngs[i], records[i]) for i in order])
+    family = plan.family
+    # A family run: each trial's physics from its own stream (Family.draw(seed, k)), set
+    # before it runs; the scene's batch work assumes one physics, so it is not done.
+    draws = [family.draw(plan.seed, k) for k in ks] if family is not None else None
+    if draws is None:
+        # what the scene can do for the whole chunk at once (the sphere's free fall)
+        sim.prepare([(values[i], rngs[i], records[i]) for i in order])
     for i in order:
         record = records[i]
+        if draws is not None:
+            sim.set_physics(draws[i].physics)
         # the values come from the task's own sampler: no need to check them again
         res = run_trial(values[i], rngs[i], record=record, check=False)
         rngs[i] = values[i] = None
@@ -180,7 +194,7 @@ def simulate_chunk(plan: RunPlan, index: int, provenance: dict[str, str]) -> Chu
     for i, k in enumerate(ks):
         res, keep = results[i]
         results[i] = None
-        writer.write_trial(message(k, res), res.poses if keep else None)
+        writer.write_trial(message(k, res, draws[i] if draws is not None else None), res.poses if keep else None)
     writer.add_metadata(
         schema.CHUNK_METADATA,
         {

@@ -18,7 +18,6 @@ import numpy as np
 
 from pipeline import schema
 from pipeline.errors import ParamsError
-from pipeline.params import parse_params
 from pipeline.tasks import TaskSpec, load_task
 
 # Which trials keep their trajectory in the recording: every trial; failures; a share
@@ -46,10 +45,14 @@ class RunPlan:
     trajectories: str
     # Share kept of the trials the mode selects ("fraction": all trials; "failures": failures).
     trajectory_fraction: float
-    # The resolved physics profile (a pipeline.sim.PhysicsProfile).
+    # The resolved physics profile (a pipeline.sim.PhysicsProfile): the profile's, or for a
+    # family the first variant's base (the Simulator starts in it).
     physics: Any
     # The simulating code: versions and content hash (pipeline.provenance.simulating_code).
     code: dict[str, str] = dataclasses.field(default_factory=dict)
+    # The physics family (pipeline.sim.Family) each trial draws its physics from, None for a
+    # plain profile (every trial in `physics`, nothing drawn).
+    family: Any = None
 
     @property
     def task(self) -> str:
@@ -82,6 +85,8 @@ class RunPlan:
             "physics": physics_dict(self.physics),
             "ranges": {v.name: list(v.sample_range) for v in self.spec.variables if v.sample_range},
             "code": dict(self.code),
+            # a family's variants and spreads (a plain profile's params carry no such key)
+            **({"family": self.family.describe()} if self.family is not None else {}),
         }
 
     def fingerprint(self) -> str:
@@ -92,7 +97,11 @@ class RunPlan:
 
 def physics_dict(physics: Any) -> dict[str, Any]:
     """A physics profile as a plain JSON-able dict (for params metadata and fingerprints)."""
-    if dataclasses.is_dataclass(physics):
+    from pipeline.sim.physics import PhysicsProfile, profile_dict
+
+    if isinstance(physics, PhysicsProfile):
+        d = profile_dict(physics)  # the knobs that are off left out
+    elif dataclasses.is_dataclass(physics):
         d = dataclasses.asdict(physics)
     elif hasattr(physics, "model_dump"):
         d = physics.model_dump()
@@ -127,14 +136,16 @@ def make_plan(
 ) -> RunPlan:
     """Validate a run's parameters (before any simulation) and resolve its physics profile.
 
-    `physics_overrides` maps profile name -> task name -> {PhysicsProfile field: value}; only
-    the chosen profile's and task's entry is applied. `ranges` maps task name -> {variable:
+    `profile` is a plain profile, a physics variant, `family` or `family-without-<variant>`
+    (`pipeline.sim.resolve_family`). `physics_overrides` maps profile or variant name -> task
+    name -> {PhysicsProfile field: value, `spread`, `weight`, `extends`}
+    (`pipeline.sim.physics.catalogue`); only the chosen profile's and task's entry is applied,
+    every entry is checked. `ranges` maps task name -> {variable:
     [min, max]} and replaces that uniform variable's sampling range. Raises SpecError
     (unknown task or variable) or ParamsError (anything else), naming the bad key.
     """
-    from pipeline.sim import PhysicsProfile, default_profiles
+    from pipeline.sim.physics import catalogue, resolve_family
 
-    DEFAULT_PROFILES = default_profiles()
     spec = load_task(task)
     if isinstance(trials, bool) or not isinstance(trials, (int, np.integer)) or trials <= 0:
         raise ParamsError(f"trials must be a positive integer, got {trials!r}")
@@ -150,24 +161,18 @@ def make_plan(
         raise ParamsError(f"trajectories must be one of {', '.join(TRAJECTORY_MODES)}, got {trajectories!r}")
     if not 0.0 <= trajectory_fraction <= 1.0:
         raise ParamsError(f"trajectory_fraction must lie in [0, 1], got {trajectory_fraction!r}")
-    valid = ", ".join(DEFAULT_PROFILES)
-    if profile not in DEFAULT_PROFILES:
-        raise ParamsError(f"unknown physics profile {profile!r}; valid profiles: {valid}")
-    physics = None
-    for name, per_task in (physics_overrides or {}).items():
-        if name not in DEFAULT_PROFILES:
-            raise ParamsError(f"physics: unknown physics profile {name!r}; valid profiles: {valid}")
-        for t, fields in (per_task or {}).items():
-            base = DEFAULT_PROFILES[name].get(load_task(t).name)
-            if base is None:
-                raise ParamsError(f"physics.{name}: profile {name!r} has no physics for task {t!r}")
-            merged = parse_params(PhysicsProfile, {**base.model_dump(), **(fields or {})}, f"physics.{name}.{t}")
-            if name == profile and t == spec.name:
-                physics = merged
-    if physics is None:
-        if spec.name not in DEFAULT_PROFILES[profile]:
-            raise ParamsError(f"physics profile {profile!r} has no physics for task {spec.name!r}")
-        physics = DEFAULT_PROFILES[profile][spec.name]
+    overrides = physics_overrides or {}
+    if not isinstance(overrides, dict):
+        raise ParamsError(f"physics: expected profile -> task -> fields, got {overrides!r}")
+    for t in sorted({t for per_task in overrides.values() for t in (per_task or {})}):
+        catalogue(t, overrides)  # every entry checked, not only the run's
+    known = catalogue(spec.name)
+    for name, per_task in overrides.items():
+        if not per_task and name not in known[0] and name not in known[1]:
+            raise ParamsError(f"physics: unknown physics profile {name!r}; valid profiles and variants: "
+                              f"{', '.join([*known[0], *known[1]])}")
+    family = resolve_family(profile, spec.name, overrides)
+    physics = family.base
     for t, by_var in (ranges or {}).items():
         narrowed = with_ranges(load_task(t), by_var or {})
         if narrowed.name == spec.name:
@@ -186,6 +191,7 @@ def make_plan(
         trajectory_fraction=float(trajectory_fraction),
         physics=physics,
         code=simulating_code(get_task(spec.name).package),
+        family=None if family.plain else family,
     )
 
 

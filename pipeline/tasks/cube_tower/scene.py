@@ -25,7 +25,7 @@ from pipeline.sim.bullet import World
 from pipeline.sim.physics import PhysicsProfile
 from pipeline.sim.scene import Setup
 from pipeline.tasks import ACTION_FAILURE, ACTION_SUCCESS, NOT_ATTEMPTED
-from pipeline.tasks.cube_stacking.scene import EDGE, RELEASE_DRAWS, lowest_vertex_offset, release
+from pipeline.tasks.cube_stacking.scene import EDGE, lowest_vertex_offset, release, release_draws
 
 ACTIONS = 3
 _HALF = EDGE / 2
@@ -62,15 +62,52 @@ class Scene:
         for b in self.stack:
             w.set_damping(b, ph.linear_damping, ph.angular_damping)
             w.never_sleep(b)
+        self._shapes = {1.0: shape}
+        # Half edge of each cube of the stack (base first).
+        self._halves = [_HALF] * (ACTIONS + 1)
+
+    def _shape(self, scale: float) -> int:
+        """The cube shape at size `scale` (made once per scale: shapes cannot be freed)."""
+        if scale not in self._shapes:
+            h = _HALF * scale
+            self._shapes[scale] = self.world.box_shape((h, h, h))
+        return self._shapes[scale]
+
+    def set_physics(self, ph: PhysicsProfile) -> None:
+        """Use profile `ph` from the next trial on: materials, masses and damping in place; a
+        cube whose size changes is made anew (pybullet cannot resize a body)."""
+        w, old = self.world, self.physics
+        self.physics = ph
+        if (ph.support_scale, ph.body_scale) != (old.support_scale, old.body_scale):
+            # all anew, in the same order, so the bodies' order in the world never depends on
+            # which trials came before
+            for b in reversed(self.stack):
+                w.remove_body(b)
+            self.base = w.add_body(self._shape(ph.support_scale), ph.support_mass, _PARKING[0])
+            self.cubes = [w.add_body(self._shape(ph.body_scale), ph.body_mass, _PARKING[i + 1])
+                          for i in range(ACTIONS)]
+            for b in (self.base, *self.cubes):
+                w.never_sleep(b)
+            self._halves = [_HALF * ph.support_scale] + [_HALF * ph.body_scale] * ACTIONS
+        self.stack = (self.base, *self.cubes)
+        w.set_material(w.plane, ph.table_friction, ph.table_restitution)
+        w.set_mass(self.base, ph.support_mass)
+        w.set_material(self.base, ph.support_friction, ph.support_restitution)
+        for c in self.cubes:
+            w.set_mass(c, ph.body_mass)
+            w.set_material(c, ph.friction, ph.restitution, ph.rolling_friction, ph.spinning_friction)
+        for b in self.stack:
+            w.set_damping(b, ph.linear_damping, ph.angular_damping)
 
     def reset(self, values: dict, rng) -> Setup:
         w = self.world
         w.forget_contacts(dict(zip(self.stack, _PARKING)))
-        self._n = rng.standard_normal(RELEASE_DRAWS * ACTIONS)
+        self._per = release_draws(self.physics)
+        self._n = rng.standard_normal(self._per * ACTIONS)
         self._values = values
         self._measured: dict = {}
         self._action = 0
-        w.place(self.base, (0.0, 0.0, _HALF))
+        w.place(self.base, (0.0, 0.0, self._halves[0]))
         return self._release(1)
 
     def _release(self, i: int) -> Setup:
@@ -78,10 +115,10 @@ class Scene:
         w, v = self.world, self._values
         below = self.stack[i - 1]
         (bx, by, bz), bq = w.pose(below)
-        n = self._n[RELEASE_DRAWS * (i - 1): RELEASE_DRAWS * i]
-        top = bz + lowest_vertex_offset(bq)
+        n = self._n[self._per * (i - 1): self._per * i]
+        top = bz + lowest_vertex_offset(bq, self._halves[i - 1])
         fall = release(w, self.physics, self.cubes[i - 1], n, bx + float(v[f"xOff_{i}"]),
-                       by + float(v[f"yOff_{i}"]), top, float(v[f"dropOff_{i}"]))
+                       by + float(v[f"yOff_{i}"]), top, float(v[f"dropOff_{i}"]), self._halves[i])
         self._action = i
         # the cube just released first: the rest check stops at the first moving body
         moving = self.stack[i::-1]
@@ -92,12 +129,12 @@ class Scene:
         w = self.world
         up, down = self.stack[i], self.stack[i - 1]
         return bool(
-            w.position(up)[2] > w.position(down)[2] + _HALF and w.touching(up, down) and not w.touching(up, w.plane)
+            w.position(up)[2] > w.position(down)[2] + self._halves[i - 1] and w.touching(up, down) and not w.touching(up, w.plane)
         )
 
     def early_outcome(self) -> bool | None:
         i = self._action
-        if self.world.position(self.stack[i])[2] < self.world.position(self.stack[i - 1])[2] + _HALF:
+        if self.world.position(self.stack[i])[2] < self.world.position(self.stack[i - 1])[2] + self._halves[i - 1]:
             return False
         return None
 

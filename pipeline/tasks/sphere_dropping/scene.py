@@ -194,10 +194,11 @@ def wall_lift(cont_type: str) -> float:
     return lift_of(container_profile(cont_type), _HELD * _check_type(cont_type).height)
 
 
-def early_ceiling(cont_type: str, height: float) -> float:
-    """The height (m) below which a sphere's centre must stay for good, counting its energy,
-    for the early True decision on a `cont_type` container of rim height `height`."""
-    return _HELD * height + RADIUS * wall_lift(cont_type) - PENETRATION
+def early_ceiling(cont_type: str, height: float, radius: float = RADIUS) -> float:
+    """The height (m) below which a sphere's centre (of a ball of `radius`) must stay for
+    good, counting its energy, for the early True decision on a `cont_type` container of rim
+    height `height`."""
+    return _HELD * height + radius * wall_lift(cont_type) - PENETRATION
 
 
 def container_mesh(cont_type: str, scale: float) -> tuple[np.ndarray, np.ndarray]:
@@ -233,11 +234,14 @@ class Scene:
         self.physics = physics
         ph, w = physics, world
         w.set_material(w.plane, ph.table_friction, ph.table_restitution)
-        self.sphere = w.add_body(w.sphere_shape(RADIUS), ph.body_mass, _SPHERE_PARKING)
+        self._balls = {1.0: w.sphere_shape(RADIUS)}
+        self.sphere = w.add_body(self._balls[1.0], ph.body_mass, _SPHERE_PARKING)
         w.set_material(self.sphere, ph.friction, ph.restitution, ph.rolling_friction, ph.spinning_friction)
         w.set_damping(self.sphere, ph.linear_damping, ph.angular_damping)
         w.never_sleep(self.sphere)
         self._inertia = w.local_inertia(self.sphere)
+        # The ball's radius (m) and its rotational energy per unit mass and squared spin.
+        self._radius, self._spin_energy = RADIUS, _SPIN_ENERGY
         # (contType, quantised scale) -> (contSize, contHeight), see _size_height
         self._sizes: dict[tuple[str, int], tuple[float, float]] = {}
         # (contType, quantised scale) -> (mesh shape id, contSize, contHeight)
@@ -251,6 +255,47 @@ class Scene:
         # Scene.prepare's work per trial, by id of the trial's rng: (rng, values, the five
         # release normals, (steps, position, orientation, linear, angular) of the fall or None).
         self._prepared: dict[int, tuple] = {}
+
+    def set_physics(self, ph: PhysicsProfile) -> None:
+        """Use profile `ph` from the next trial on: materials, mass and damping in place; a
+        ball of another size (body_scale) is made anew (pybullet cannot resize a body).
+        Containers are measured (contSize, contHeight), so support_scale does not apply."""
+        w, old = self.world, self.physics
+        self.physics = ph
+        if ph.body_scale != old.body_scale:
+            if ph.body_scale not in self._balls:
+                self._balls[ph.body_scale] = w.sphere_shape(RADIUS * ph.body_scale)
+            # the container goes too (made anew at the next reset, after the ball), so the
+            # bodies' order in the world never depends on which trials came before
+            if self.container is not None:
+                w.remove_body(self.container)
+                self.container, self._key = None, None
+            w.remove_body(self.sphere)
+            self.sphere = w.add_body(self._balls[ph.body_scale], ph.body_mass, _SPHERE_PARKING)
+            w.never_sleep(self.sphere)
+            self._radius = RADIUS * ph.body_scale
+            self._spin_energy = self._radius * self._radius / 5
+        w.set_material(w.plane, ph.table_friction, ph.table_restitution)
+        w.set_mass(self.sphere, ph.body_mass)
+        w.set_material(self.sphere, ph.friction, ph.restitution, ph.rolling_friction, ph.spinning_friction)
+        w.set_damping(self.sphere, ph.linear_damping, ph.angular_damping)
+        if self.container is not None:
+            w.set_material(self.container, ph.support_friction, ph.support_restitution)
+        self._inertia = w.local_inertia(self.sphere)
+        self._prepared.clear()
+
+    def _draws(self) -> int:
+        """Standard normals one release takes from the trial's rng: five, and a sixth (the
+        downward speed's jitter) when drop_speed_std > 0."""
+        return 5 + (self.physics.drop_speed_std > 0)
+
+    def _down(self, n: np.ndarray) -> float:
+        """The downward release speed (m/s, >= 0) given the release normals `n`."""
+        ph = self.physics
+        v = ph.drop_speed
+        if ph.drop_speed_std > 0:
+            v = max(0.0, v + ph.drop_speed_std * float(n[5]))
+        return float(v)
 
     def _container_shape(self, key: tuple[str, int]) -> tuple[int, float, float]:
         if key not in self._shapes:
@@ -278,9 +323,10 @@ class Scene:
         ph = self.physics
         v = ph.lateral_speed_std * n[0:2]
         spin = ph.spin_std * n[2:5]
+        down = self._down(n)
         return (
-            (float(values["xOff"]), float(values["yOff"]), DROP_HEIGHT + RADIUS),
-            (float(v[0]), float(v[1]), 0.0),
+            (float(values["xOff"]), float(values["yOff"]), DROP_HEIGHT + self._radius),
+            (float(v[0]), float(v[1]), -down if down else 0.0),
             tuple(float(a) for a in spin),
         )
 
@@ -307,12 +353,15 @@ class Scene:
         from pipeline.sim.ballistic import BodyState, free_fall
 
         falls = []
+        ph = self.physics
+        # the batch fall starts from rest with the nominal ball (free_fall_steps' bound)
+        batch = ph.drop_speed == 0 and ph.drop_speed_std == 0 and self._radius == RADIUS
         for values, rng, recorded in trials:
             # a trial prepared twice keeps the draws it was first prepared with
             old = self._prepared.get(id(rng))
-            n = old[2] if old is not None and old[0] is rng else rng.standard_normal(5)
+            n = old[2] if old is not None and old[0] is rng else rng.standard_normal(self._draws())
             k = 0
-            if not recorded:
+            if not recorded and batch:
                 _, height = self._size_height(self.order_key(values))
                 k = self.free_fall_steps(height, multiple)
             self._prepared[id(rng)] = (rng, values, n, None)
@@ -349,7 +398,7 @@ class Scene:
             if got[1] is values:
                 prepared = got[3]
         else:
-            n = rng.standard_normal(5)
+            n = rng.standard_normal(self._draws())
         cont_type = str(values["contType"])
         dims = _check_type(cont_type)
         key = self.order_key(values)
@@ -365,7 +414,7 @@ class Scene:
         w.place(self.container, (0.0, 0.0, 0.0))
         self._rim_radius, self._height = size / 2, height
         self._floor = dims.floor * key[1] * SCALE_STEP
-        self._ceiling = early_ceiling(cont_type, height)
+        self._ceiling = early_ceiling(cont_type, height, self._radius)
 
         if prepared is None:
             position, linear, angular = self._release(values, n)
@@ -377,7 +426,11 @@ class Scene:
         # vertically (damping only slows the fall). Until then its centre is more than a
         # radius above the rim: above the table-level test and above the early ceiling
         # (below rim height + radius), so early_outcome would answer None.
-        fall = math.sqrt(2 * max(DROP_HEIGHT - height, 0.0) / ph.gravity)
+        v0 = self._down(n)
+        if v0 == 0.0:
+            fall = math.sqrt(2 * max(DROP_HEIGHT - height, 0.0) / ph.gravity)
+        else:
+            fall = (math.sqrt(v0 * v0 + 2 * ph.gravity * max(DROP_HEIGHT - height, 0.0)) - v0) / ph.gravity
         return Setup(
             bodies=(self.sphere, self.container),
             moving=(self.sphere,),
@@ -392,7 +445,7 @@ class Scene:
         r2, rim2 = x * x + y * y, self._rim_radius**2
         # At table level outside the rim: on the table. (Inside the rim, a fast sphere can
         # dip below the container's floor for a step while the impact is resolved.)
-        if z < RADIUS + 0.5 * self._floor and r2 > rim2:
+        if z < self._radius + 0.5 * self._floor and r2 > rim2:
             return False
         # Inside, and too little energy ever to lift its centre to the ceiling: in the
         # container for good (see the module docstring).
@@ -400,7 +453,7 @@ class Scene:
         if r2 < rim2 and z < ceiling:
             (vx, vy, vz), (wx, wy, wz) = self.world.velocity(self.sphere)
             g = self.physics.gravity
-            e = 0.5 * (vx * vx + vy * vy + vz * vz) + _SPIN_ENERGY * (wx * wx + wy * wy + wz * wz) + g * z
+            e = 0.5 * (vx * vx + vy * vy + vz * vz) + self._spin_energy * (wx * wx + wy * wy + wz * wz) + g * z
             if e < g * ceiling:
                 return True
         return None
