@@ -5,7 +5,9 @@ simulate:
   trials: {cube_stacking: 10000, sphere_dropping: 20000, cube_tower: 10000}
   # Trial k draws all its randomness from SeedSequence(seed, spawn_key=(k,)).
   seed: 0
-  # Physics profile: default | reality-gap (a stand-in for a real robot).
+  # Physics profile: default | reality-gap (a stand-in for a real robot); or a physics variant
+  # (grippy, slippery, parallel, suction, coarse, imperfect), family (their mixture, drawn per
+  # trial), family-without-<variant> (docs/physics.md).
   profile: default
   # Trials per MCAP file (the unit of resume and of parallel work), per task. A worker builds
   # each sphere container body once per chunk (~0.3 ms a body): the paper run's 800,000
@@ -22,7 +24,11 @@ simulate:
   trajectories: failures
   trajectory_fraction: {cube_stacking: 1.0, sphere_dropping: 0.02, cube_tower: 0.05}
   # Physics overrides, profile -> task -> {PhysicsProfile field: value}, e.g.
-  # {default: {cube_stacking: {friction: 0.5}}}.
+  # {default: {cube_stacking: {friction: 0.5}}}. A variant of the family (profile `family`,
+  # docs/physics.md) takes `spread` too, and a new variant `extends` a profile or variant:
+  #   suction: {cube_stacking: {spread: {drop_speed: {uniform: [0.1, 0.4]}}}}
+  #   magnetic: {cube_stacking: {extends: default, weight: 1.0, friction: 0.8,
+  #                              spread: {restitution: {normal: [0.2, 0.05]}}}}
   physics: {}
   # Sampling-range overrides, task -> {variable: [min, max]} in SI units.
   ranges: {}

@@ -70,12 +70,15 @@ class Source:
     # The run the file belongs to, for the `run` column: a simulate run's fingerprint, a
     # sheet's SHA-256 (first 16 hex digits) for a real recording (set by `tabulate`).
     run: str | None = None
+    # The physics fields the file's run draws per trial (a physics family; set by `tabulate`
+    # from the run's params): the table's physics columns are those of every source's.
+    physics: tuple[str, ...] = ()
 
 
 class Sink(Protocol):
     """Receives the tables batch by batch (see ParquetSink)."""
 
-    def start(self, spec: TaskSpec, metadata: dict[str, str] | None = None) -> None: ...
+    def start(self, spec: TaskSpec, metadata: dict[str, str] | None = None, physics: tuple[str, ...] = ()) -> None: ...
     def write_trials(self, table: pa.Table) -> None: ...
     def write_trajectories(self, table: pa.Table) -> None: ...
 
@@ -87,9 +90,10 @@ class ParquetSink:
         self._paths = (Path(trials_path), Path(trajectories_path))
         self._writers: tuple[pq.ParquetWriter, pq.ParquetWriter] | None = None
 
-    def start(self, spec: TaskSpec, metadata: dict[str, str] | None = None) -> None:
-        """Open both files; `metadata` is added to the trials table's schema metadata."""
-        trials = schema.trials_schema(spec)
+    def start(self, spec: TaskSpec, metadata: dict[str, str] | None = None, physics: tuple[str, ...] = ()) -> None:
+        """Open both files; `metadata` is added to the trials table's schema metadata;
+        `physics`: the fields of the table's physics columns (schema.physics_columns)."""
+        trials = schema.trials_schema(spec, physics)
         if metadata:
             trials = trials.with_metadata({**trials.metadata, **{k.encode(): v.encode() for k, v in metadata.items()}})
         self._writers = (
@@ -201,11 +205,11 @@ def find_recordings(paths: list[str | Path], cwd: str | Path | None = None) -> l
 # --- decoding ---------------------------------------------------------------------------
 
 
-def _trial_arrow_schema(spec: TaskSpec) -> pa.Schema:
+def _trial_arrow_schema(spec: TaskSpec, physics: tuple[str, ...] = ()) -> pa.Schema:
     """Arrow schema to decode trial messages (categories as plain strings; no recording and
-    no run: they come from the file)."""
+    no run: they come from the file; `physics`: the physics columns' fields)."""
     fields = []
-    for f in schema.trials_schema(spec):
+    for f in schema.trials_schema(spec, physics):
         if f.name in (schema.RECORDING_COLUMN[0], schema.RUN_COLUMN):
             continue
         fields.append(pa.field(f.name, pa.string() if pa.types.is_dictionary(f.type) else f.type))
@@ -387,9 +391,11 @@ class FileTables:
     trajectories: list[pa.Table]
 
 
-def tabulate_file(spec: TaskSpec, src: Source, salvage: bool = False, threads: bool = True) -> FileTables:
+def tabulate_file(spec: TaskSpec, src: Source, salvage: bool = False, threads: bool = True,
+                  physics: tuple[str, ...] = ()) -> FileTables:
     """Decode and check one file's trial and trajectory messages (see `tabulate`); `threads`
-    lets Arrow's JSON reader use a thread pool."""
+    lets Arrow's JSON reader use a thread pool; `physics`: the fields of the table's physics
+    columns (a trial of a run without them has nulls there)."""
     rep = FileReport(file=src.label)
     out = FileTables(rep, [], [])
     scan = scan_recording(src.path) if salvage else None
@@ -402,7 +408,7 @@ def tabulate_file(spec: TaskSpec, src: Source, salvage: bool = False, threads: b
         rep.truncated_tail = any(hi >= 2**63 for _, hi in lost)
         expected = scan.metadata.get(schema.CHUNK_METADATA, {}).get("trials")
         rep.trials_expected = int(expected) if expected and expected.isdigit() else None
-    arrow_schema, target = _trial_arrow_schema(spec), schema.trials_schema(spec)
+    arrow_schema, target = _trial_arrow_schema(spec, physics), schema.trials_schema(spec, physics)
     trial_ids: list[str | None] = []
     t0_ns: list[int] = []
     dropped_seqs: set[int] = set()
@@ -454,10 +460,10 @@ def tabulate_file(spec: TaskSpec, src: Source, salvage: bool = False, threads: b
     return out
 
 
-def _file_job(task: str, src: Source, salvage: bool, threads: bool) -> FileTables:
+def _file_job(task: str, src: Source, salvage: bool, threads: bool, physics: tuple[str, ...] = ()) -> FileTables:
     """`tabulate_file` by task name, its tables packed to go back to this process (a job for
     a worker process)."""
-    done = tabulate_file(load_task(task), src, salvage, threads)
+    done = tabulate_file(load_task(task), src, salvage, threads, physics)
     done.trials = [_pack(t) for t in done.trials]
     done.trajectories = [_pack(t) for t in done.trajectories]
     return done
@@ -507,8 +513,21 @@ def survey_sources(
         meta = metadata[src.path].get(schema.RUN_METADATA, {})
         sha = meta.get("sheet_sha256")
         run = meta.get("fingerprint") or (sha[:16] if sha else None)
-        labelled.append(dataclasses.replace(src, run=run))
+        labelled.append(dataclasses.replace(src, run=run, physics=_physics_fields(meta, src.label)))
     return labelled, found
+
+
+def _physics_fields(meta: dict[str, str], where: str) -> tuple[str, ...]:
+    """The fields a simulate run's trials record their physics draw of: every field its
+    family's variants spread (the run's params, `family`); none for a plain profile."""
+    raw = meta.get("params")
+    if not raw:
+        return ()
+    try:
+        family = json.loads(raw).get("family") or {}
+        return tuple(sorted({f for v in family.get("variants", {}).values() for f in v.get("spread", {})}))
+    except (ValueError, AttributeError, TypeError):
+        raise RecordingError(f"{where}: the run's params metadata is not the JSON simulate writes") from None
 
 
 def tabulate(
@@ -536,7 +555,13 @@ def tabulate(
     declared = mix.get(spec.name) if isinstance(mix, dict) else mix
     sources, found = survey_sources(sources, salvage, partial, declared)
     incomplete = found.partial() if found is not None else {}
-    sink.start(spec, {schema.PARTIAL_METADATA: json.dumps(incomplete, sort_keys=True)} if incomplete else None)
+    # the physics columns: those of every family run among the sources (none: no columns)
+    physics = tuple(sorted({f for src in sources for f in src.physics}))
+    if physics:
+        sink.start(spec, {schema.PARTIAL_METADATA: json.dumps(incomplete, sort_keys=True)} if incomplete else None,
+                   physics)
+    else:
+        sink.start(spec, {schema.PARTIAL_METADATA: json.dumps(incomplete, sort_keys=True)} if incomplete else None)
     if incomplete:
         log.warning("partial table: %s", "; ".join(
             f"run {name}: {len(r['missing_chunks'])} of {r['chunks_planned']} chunks missing"
@@ -549,9 +574,9 @@ def tabulate(
     total_trials = total_rows = 0
     workers = min(workers, len(sources))
     if workers > 1:
-        files = imap_in_order(_file_job, [(spec.name, src, salvage, False) for src in sources], workers)
+        files = imap_in_order(_file_job, [(spec.name, src, salvage, False, physics) for src in sources], workers)
     else:
-        files = (tabulate_file(spec, src, salvage) for src in sources)
+        files = (tabulate_file(spec, src, salvage, physics=physics) for src in sources)
     try:  # on an error here, the workers stop now (not when the traceback is freed)
         for file_no, done in enumerate(files):
             for rows in map(_unpack, done.trials):

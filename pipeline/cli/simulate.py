@@ -33,7 +33,8 @@ def _models() -> dict[str, type]:
         trials: dict[str, PositiveInt] = Field(default_factory=lambda: task_defaults("simulate", "trials"))
         # Seed of the run: trial k draws from SeedSequence(seed, spawn_key=(k,)).
         seed: NonNegativeInt = 0
-        # Physics profile: default | reality-gap.
+        # Physics profile: default | reality-gap, a variant (grippy, slippery, parallel, suction,
+        # coarse, imperfect), family (their mixture) or family-without-<variant>.
         profile: str = "default"
         # Trials per MCAP file, one number or per task (a task left out: DEFAULT_CHUNK_SIZE).
         chunk_size: PositiveInt | dict[str, PositiveInt] = DEFAULT_CHUNK_SIZE
@@ -51,7 +52,8 @@ def _models() -> dict[str, type]:
         trajectory_fraction: float | dict[str, float] = Field(
             default_factory=lambda: task_defaults("simulate", "trajectory_fraction")
         )
-        # Physics overrides: profile -> task -> {PhysicsProfile field: value}.
+        # Physics overrides: profile or variant -> task -> {PhysicsProfile field: value, and
+        # spread: {field: {uniform|normal|loguniform: [a, b]}}, weight, extends (a new variant)}.
         physics: dict[str, dict[str, dict[str, Any]]] = {}
         # Sampling range overrides: task -> {variable: [min, max]} (SI units).
         ranges: dict[str, dict[str, list[float]]] = {}
@@ -69,7 +71,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, metavar="S", help="seed of the run")
     parser.add_argument("--workers", type=int, metavar="W", help="worker processes (0 = all cores)")
     parser.add_argument("--chunk-size", type=int, metavar="C", help="trials per MCAP file")
-    parser.add_argument("--profile", metavar="NAME", help="physics profile (default, reality-gap)")
+    parser.add_argument("--profile", metavar="NAME",
+                        help="physics profile (default, reality-gap), a variant (grippy, slippery, parallel, "
+                             "suction, coarse, imperfect), family or family-without-VARIANT")
     parser.add_argument("--executor", choices=EXECUTORS, help="process pool (default) or Ray tasks")
     parser.add_argument("--retries", type=int, metavar="R", help="retries of a chunk whose worker died (default 2)")
     parser.add_argument("--trajectories", choices=TRAJECTORY_MODES, help="which trials keep a trajectory")

@@ -186,8 +186,13 @@ class World:
         self._block = 1
 
     def set_mass(self, body: int, mass: float) -> None:
-        """A dynamic body's mass (kg); its inertia follows from its shape."""
-        p.changeDynamics(body, -1, mass=mass, physicsClientId=self.client)
+        """A dynamic body's mass (kg); its inertia follows from its shape. The world's gravity
+        is set again after it: Bullet's setMassProps stores the body's weight as mass * g,
+        adding a body (and setting gravity) as g / inverse mass, which can differ in the last
+        bit; so a body whose mass was changed moves bit for bit as one created with it."""
+        c = self.client
+        p.changeDynamics(body, -1, mass=mass, physicsClientId=c)
+        p.setGravity(0, 0, -self.gravity, physicsClientId=c)
 
     def use_block(self, k: int) -> None:
         """Make each stepSimulation call advance `k` physics steps of `time_step` (a power of 2).

@@ -115,7 +115,14 @@ def resolve_profile(
     if profiles is None:
         profiles = default_profiles()
     if name not in profiles:
-        raise ParamsError(f"unknown physics profile {name!r}; valid profiles: {', '.join(sorted(profiles))}")
+        hint = ""
+        try:
+            if name in family_names(task):
+                hint = (f" ({name!r} is a family of physics, drawn per trial: "
+                        "pipeline.sim.resolve_family(name, task) and Family.draw(seed, k))")
+        except Exception:  # an unknown task: the message below names the profiles
+            pass
+        raise ParamsError(f"unknown physics profile {name!r}; valid profiles: {', '.join(sorted(profiles))}{hint}")
     by_task = profiles[name]
     if task not in by_task:
         raise ParamsError(

@@ -131,6 +131,9 @@ class Scene:
             w.never_sleep(b)
         self._shapes = {1.0: shape}
         self._half_down = self._half_up = _HALF
+        if (ph.body_scale, ph.support_scale) != (1.0, 1.0):  # parts of another size
+            self.physics = ph.model_copy(update={"body_scale": 1.0, "support_scale": 1.0})
+            self.set_physics(ph)
 
     def _shape(self, scale: float) -> int:
         """The cube shape at size `scale` (made once per scale: shapes cannot be freed)."""

@@ -65,6 +65,9 @@ class Scene:
         self._shapes = {1.0: shape}
         # Half edge of each cube of the stack (base first).
         self._halves = [_HALF] * (ACTIONS + 1)
+        if (ph.body_scale, ph.support_scale) != (1.0, 1.0):  # parts of another size
+            self.physics = ph.model_copy(update={"body_scale": 1.0, "support_scale": 1.0})
+            self.set_physics(ph)
 
     def _shape(self, scale: float) -> int:
         """The cube shape at size `scale` (made once per scale: shapes cannot be freed)."""

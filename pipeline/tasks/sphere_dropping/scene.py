@@ -255,6 +255,9 @@ class Scene:
         # Scene.prepare's work per trial, by id of the trial's rng: (rng, values, the five
         # release normals, (steps, position, orientation, linear, angular) of the fall or None).
         self._prepared: dict[int, tuple] = {}
+        if (ph.body_scale, ph.support_scale) != (1.0, 1.0):  # parts of another size
+            self.physics = ph.model_copy(update={"body_scale": 1.0, "support_scale": 1.0})
+            self.set_physics(ph)
 
     def set_physics(self, ph: PhysicsProfile) -> None:
         """Use profile `ph` from the next trial on: materials, mass and damping in place; a
