@@ -175,6 +175,25 @@ class World:
             physicsClientId=c,
         )
 
+    def set_engine(self, time_step: float, solver_iterations: int, gravity: float, restitution_threshold: float) -> None:
+        """Change the engine settings between trials (time step, solver iterations, gravity,
+        restitution threshold); nothing is called when they are the same."""
+        new = (float(time_step), int(solver_iterations), float(gravity), float(restitution_threshold))
+        if new == (self.time_step, self.solver_iterations, self.gravity, self.restitution_threshold):
+            return
+        self.time_step, self.solver_iterations, self.gravity, self.restitution_threshold = new
+        self._configure()
+        self._block = 1
+
+    def set_mass(self, body: int, mass: float) -> None:
+        """A dynamic body's mass (kg); its inertia follows from its shape. The world's gravity
+        is set again after it: Bullet's setMassProps stores the body's weight as mass * g,
+        adding a body (and setting gravity) as g / inverse mass, which can differ in the last
+        bit; so a body whose mass was changed moves bit for bit as one created with it."""
+        c = self.client
+        p.changeDynamics(body, -1, mass=mass, physicsClientId=c)
+        p.setGravity(0, 0, -self.gravity, physicsClientId=c)
+
     def use_block(self, k: int) -> None:
         """Make each stepSimulation call advance `k` physics steps of `time_step` (a power of 2).
 
