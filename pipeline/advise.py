@@ -19,6 +19,16 @@ value already inside stays where it is unless it is closer than the margin to an
 `margin` 0.5 is the midpoint. A changed categorical or ordinal variable gets the solution's
 category. A plan rated above epsilon comes back unchanged; a plan exactly at epsilon is
 not above it and is searched, as the explain search treats a tie.
+
+One advisor: the Python API (`Advisor(model)`), `whyfail predict`, `whyfail serve` and the
+prevent stage all build it from one `AdviseSettings` (its defaults are the `advise` section
+of params.yaml; the params file overrides them), so the same plan gets the same answer
+everywhere. An inventory (pipeline/explain/inventory.py; settings, or per request) limits
+the corrections to what the lab can carry out.
+
+Promises: when the model object offers `p_interval(states) -> {"p", "low", "high", "level"}`
+(of the outcome's parent states), each Advice carries it for the plan (`plan_promise`) and
+for what it advises (`promise`); otherwise both are None.
 """
 
 from __future__ import annotations
@@ -28,13 +38,75 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
-from pipeline.errors import QueryError
+from pipeline.errors import ParamsError, QueryError
 from pipeline.explain.actions import action_model, per_action
+from pipeline.explain.inventory import Allowed, Inventory, parse_inventory, resolve
 from pipeline.explain.query import check_complete, nearest_inside, parse_assignments  # noqa: F401 - nearest_inside: the Advisor's rule, named here too
 from pipeline.explain.records import explain_states
 from pipeline.explain.search import Explainer, SearchSettings
 from pipeline.explain.words import plan_sentence, plan_success_sentence
 from pipeline.tasks import TaskSpec
+
+# Explainers kept for inventories given per request (serve): beyond, the oldest is dropped.
+MAX_REQUEST_INVENTORIES = 32
+
+
+@dataclass(frozen=True)
+class AdviseSettings:
+    """The Advisor's settings: the one source of its defaults (params.yaml `advise`
+    overrides them; `whyfail predict`/`serve` flags override those)."""
+
+    # A plan is executed as it is when P(outcome in X_goal | plan, history) > epsilon.
+    # Default: the best of benchmarks/advise_sweep.py (docs/advise.md).
+    epsilon: float = 0.95
+    # A correction's outcome-parent cell needs at least this many training rows (explain's).
+    min_support: int = SearchSettings.min_support
+    # A corrected value lies at least margin * (interval width) inside the solution's
+    # interval (0.5: the midpoint).
+    margin: float = 0.5
+    # Search limits, as explain's.
+    max_changes: int = SearchSettings.max_changes
+    max_nodes: int = SearchSettings.max_nodes
+    # Variables tried first, per task; a task not listed: its folder's defaults.explain.priority.
+    priority: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
+    # Per task, what the lab can carry out (pipeline/explain/inventory.py; raw mappings or
+    # parsed Inventory objects); a task not listed: no limit.
+    inventory: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        check_epsilon(self.epsilon)
+        check_margin(self.margin)
+        if self.min_support < 0 or self.max_changes < 1 or self.max_nodes < 1:
+            raise ValueError(f"min_support must be >= 0, max_changes and max_nodes >= 1; got {self.min_support}, "
+                             f"{self.max_changes}, {self.max_nodes}")
+
+    def priority_of(self, spec: TaskSpec) -> tuple[str, ...]:
+        """The search priority of `spec`'s task; ParamsError for a name not in the spec."""
+        if spec.name in self.priority:
+            priority = tuple(self.priority[spec.name])
+        else:
+            from pipeline.tasks import task_defaults
+
+            priority = tuple(task_defaults("explain", "priority").get(spec.name, ()))
+        unknown = [v for v in priority if v not in spec.variable_names]
+        if unknown:
+            raise ParamsError(f"advise.priority.{spec.name}: unknown variable(s) {', '.join(unknown)}; "
+                              f"valid: {', '.join(v.name for v in spec.model_variables)}")
+        return priority
+
+
+def check_epsilon(epsilon: Any, name: str = "epsilon") -> float:
+    """`epsilon` as a float in (0, 1); ValueError naming `name` otherwise."""
+    if isinstance(epsilon, bool) or not isinstance(epsilon, (int, float)) or not 0.0 < epsilon < 1.0:
+        raise ValueError(f"{name} must be a number in (0, 1), got {epsilon!r}")
+    return float(epsilon)
+
+
+def check_margin(margin: Any, name: str = "margin") -> float:
+    """`margin` as a float in (0, 0.5]; ValueError naming `name` otherwise."""
+    if isinstance(margin, bool) or not isinstance(margin, (int, float)) or not 0.0 < margin <= 0.5:
+        raise ValueError(f"{name} must be a number in (0, 0.5], got {margin!r}")
+    return float(margin)
 
 
 def action_of(spec: TaskSpec) -> dict[str, int]:
@@ -113,6 +185,14 @@ class Advice:
     nodes_expanded: int = 0
     stop_reason: str = ""
     other_solutions: list[dict[str, Any]] = field(default_factory=list)
+    # The margin used (fraction of an interval's width kept from its edges).
+    margin: float = 0.5
+    # The lab's object the advice uses (an inventory's object, by name), or None.
+    lab_object: str | None = None
+    # P with its interval, {"p", "low", "high", "level"}, of what is advised and of the
+    # plan, when the model offers `p_interval`; else None.
+    promise: dict[str, Any] | None = None
+    plan_promise: dict[str, Any] | None = None
 
     def to_json(self) -> dict[str, Any]:
         """A plain dict (JSON-ready; floats exact)."""
@@ -122,49 +202,59 @@ class Advice:
 class Advisor:
     """P(success) before acting, and the closest correction, from a learned model.
 
-    `model` is a model folder (models/<task>) or a loaded CausalModel (anything with the
-    search's model protocol, `to_states` and `intervals`). Parameters as explain's, plus
-    `margin` (fraction of an interval's width kept from its edges).
+    `model` is a model folder (models/<task>, or an adapted models/<task>@<robot>) or a
+    loaded CausalModel (anything with the search's model protocol, `to_states` and
+    `intervals`). `settings` (AdviseSettings; default: its defaults, those of params.yaml)
+    with keyword overrides: `Advisor(m, epsilon=0.9)` is `Advisor(m, AdviseSettings(epsilon=0.9))`.
     """
 
-    def __init__(
-        self,
-        model: str | Path | Any,
-        epsilon: float = 0.8,
-        min_support: int = 20,
-        margin: float = 0.1,
-        max_changes: int = 8,
-        max_nodes: int = 20000,
-        priority: tuple[str, ...] | list[str] = (),
-        cache: bool = True,
-    ):
-        if not 0.0 < epsilon < 1.0:
-            raise ValueError(f"epsilon must be in (0, 1), got {epsilon}")
-        if not 0.0 < margin <= 0.5:
-            raise ValueError(f"margin must be in (0, 0.5], got {margin}")
+    def __init__(self, model: str | Path | Any, settings: AdviseSettings | None = None, *, cache: bool = True,
+                 **overrides: Any):
+        from dataclasses import replace
+
         if isinstance(model, (str, Path)):
             from pipeline.causal.model import CausalModel
 
             model = CausalModel.load(model)
         self.model_ = model
         self.spec_: TaskSpec = model.spec
-        self.epsilon = epsilon
-        self.min_support = min_support
-        self.margin = margin
+        settings = settings or AdviseSettings()
+        if not isinstance(overrides.get("priority", {}), Mapping):  # a list: this task's priority
+            overrides["priority"] = {**settings.priority, self.spec_.name: tuple(overrides["priority"])}
+        if overrides:
+            settings = replace(settings, **overrides)
+        self.settings = settings
+        self.epsilon = settings.epsilon
+        self.min_support = settings.min_support
+        self.margin = settings.margin
         self.settings_ = SearchSettings(
-            epsilon=epsilon, min_support=min_support, max_changes=max_changes, max_nodes=max_nodes,
-            priority=tuple(priority),
+            epsilon=settings.epsilon, min_support=settings.min_support, max_changes=settings.max_changes,
+            max_nodes=settings.max_nodes, priority=settings.priority_of(self.spec_),
         )
         self.actions_ = action_of(self.spec_)
         self.results_ = results_of_actions(self.spec_)
         # cache=False asks the model at every search node (a baseline for benchmarks).
         self.cache = cache
         self._explainers: dict[tuple, Explainer] = {}
+        self._request_keys: list[tuple] = []
         self._parents = list(model.parents(model.outcome))
         # A multi-action task whose action outcomes are nodes: each action is rated by its
         # own outcome (pipeline/explain/actions.py); the views per action, cached.
         self.per_action_ = per_action(model)
         self._views: dict = {}
+        # The inventory of the settings for this task, checked against the spec and the model
+        # now (InventoryError naming what no correction could satisfy).
+        raw = settings.inventory.get(self.spec_.name)
+        self.inventory_: Allowed | None = self.allowed(raw, "advise.inventory." + self.spec_.name) if raw else None
+
+    def allowed(self, raw: Any, where: str = "inventory") -> Allowed | None:
+        """An inventory (raw mapping or Inventory) parsed and resolved against this model."""
+        if raw is None:
+            return None
+        inv = raw if isinstance(raw, Inventory) else parse_inventory(self.spec_, raw, where)
+        if not inv.variables and not inv.objects:
+            return None
+        return resolve(inv, self.model_, where)
 
     def model_for(self, action: int):
         """The model whose outcome rates action `action` (the task's model when the actions'
@@ -173,15 +263,22 @@ class Advisor:
             return self.model_
         return action_model(self.model_, action, self._views)
 
-    def explainer(self, fixed: tuple[str, ...], action: int | None = None) -> Explainer:
-        """The (cached) explainer that never changes `fixed`, rating action `action`."""
-        key = (fixed, action if self.per_action_ else None)
+    def explainer(self, fixed: tuple[str, ...], action: int | None = None, allowed: Allowed | None = None,
+                  per_request: bool = False) -> Explainer:
+        """The (cached) explainer that never changes `fixed`, rating action `action`, moving
+        only within `allowed` (an inventory resolved by `allowed()`)."""
+        key = (fixed, action if self.per_action_ else None, allowed.key if allowed else None)
         ex = self._explainers.get(key)
         if ex is None:
             from dataclasses import replace
 
             model = self.model_for(action) if action is not None else self.model_
-            ex = Explainer(model, replace(self.settings_, fixed=fixed), cache=self.cache)
+            limits = {"allowed": allowed.allowed, "joint": allowed.joint} if allowed else {}
+            ex = Explainer(model, replace(self.settings_, fixed=fixed, **limits), cache=self.cache)
+            if per_request:
+                self._request_keys.append(key)
+                if len(self._request_keys) > MAX_REQUEST_INVENTORIES:
+                    self._explainers.pop(self._request_keys.pop(0), None)
             self._explainers[key] = ex
         return ex
 
@@ -202,13 +299,17 @@ class Advisor:
             )
         return acts[0]
 
-    def advise(self, plan: Mapping[str, Any], history: Mapping[str, Any] | None = None) -> Advice:
-        """Advice for executing `plan` (model variable -> value, SI units or category) after
-        `history` (values of earlier actions, evidence). Values are checked as in
-        `parse_assignments` (QueryError naming the variable)."""
+    def advise(self, plan: Mapping[str, Any], history: Mapping[str, Any] | None = None,
+               inventory: Any = None) -> Advice:
+        """Advice for executing `plan` (model variable -> value, SI units or category, in
+        any case) after `history` (values of earlier actions, evidence). Values are checked
+        as in `parse_assignments` (QueryError naming the variable). `inventory` (a mapping as
+        in pipeline/explain/inventory.py, or an Inventory) replaces the settings' inventory
+        for this call (InventoryError naming what is wrong)."""
         spec, m = self.spec_, self.model_
         plan = values_from_json(spec, plan, "plan")
         history = values_from_json(spec, history, "history")
+        allowed = self.inventory_ if inventory is None else self.allowed(inventory)
         both = sorted(set(plan) & set(history))
         if both:
             raise QueryError(f"{', '.join(both)} given in both the plan and the history")
@@ -230,7 +331,7 @@ class Advisor:
         check_complete(spec, given, required, where="plan")
         states, outside = m.to_states(given)
         fixed = tuple(sorted(v for v in states if v not in plan or self.actions_[v] != action))
-        ex = self.explainer(fixed, action)
+        ex = self.explainer(fixed, action, allowed, per_request=inventory is not None)
         start = {v: s for v, s in states.items() if v in ex.relevant}
         result, sentence = explain_states(ex, start)
         support = self._support(states, rated)
@@ -245,16 +346,32 @@ class Advisor:
         changed: list[str] = []
         p_adv = result.p_now
         others: list[dict[str, Any]] = []
+        used = None
         if correct and result.found:
             sol = result.solution
             changed = list(sol.changed)
             for v in changed:
+                adv_states[v] = sol.states[v]
+            group = allowed.object_names if allowed else ()
+            if any(v in group for v in changed):
+                # One of the lab's objects: all of its variables take its values.
+                used = allowed.choose_object(m, adv_states, plan)
+                if used is None:  # pragma: no cover - the search's goal test chose its states
+                    raise AssertionError(f"no object of the inventory has the states {adv_states}")
+                for v in group:
+                    if v in plan:
+                        advised[v] = used.get(v)
+                changed += [v for v in group if v in plan and v not in changed and advised[v] != plan[v]]
+            for v in sol.changed:
+                if v in group:
+                    continue
                 target = sol.states[v]
-                adv_states[v] = target
                 if v in m.intervals:
                     iv = m.intervals[v]
                     lo, hi = iv.bounds(list(iv.labels).index(target))
                     advised[v] = nearest_inside(plan[v], lo, hi, self.margin)
+                    if allowed is not None:
+                        advised[v] = allowed.value(m, v, target, plan[v], advised[v])
                 else:
                     advised[v] = target
             p_adv = sol.p
@@ -264,14 +381,18 @@ class Advisor:
             others = [{"intervals": {v: o.states[v] for v in o.changed}, "p": o.p, "changed": list(o.changed)}
                       for o in result.others]
             # Before acting the words are of the plan (the spec's `plan` words), not the past.
-            sizes = {v: abs(advised[v] - plan[v]) for v in changed
+            sizes = {v: abs(advised[v] - plan[v]) for v in sol.changed
                      if isinstance(advised[v], float) and isinstance(plan[v], float)}
-            said = plan_sentence(spec, {v: m.states(v) for v in changed}, states, sol.states, changed, sizes,
-                                 action if spec.actions else None, p_now)
+            said = plan_sentence(spec, {v: m.states(v) for v in sol.changed}, states, sol.states, list(sol.changed),
+                                 sizes, action if spec.actions else None, p_now)
             sentence = said or sentence
+            if used is not None:
+                sentence += f" Use the lab's {used.name}."
         elif not correct:
             sentence = plan_success_sentence(spec, result.p_now, self.epsilon, action if spec.actions else None,
                                              rated.outcome)
+        elif allowed is not None:
+            sentence += " (Corrections were limited to the lab's inventory.)"
         if support == 0:
             sentence = no_support_sentence(rated, {p: states[p] for p in rated.parents(rated.outcome)}) + (
                 " " + sentence if correct and result.found else "")
@@ -297,6 +418,10 @@ class Advisor:
             nodes_expanded=result.nodes_expanded,
             stop_reason=result.stop_reason,
             other_solutions=others,
+            margin=self.margin,
+            lab_object=used.name if used is not None else None,
+            promise=promise_of(rated, adv_states),
+            plan_promise=promise_of(rated, states),
         )
 
     def _support(self, states: Mapping[str, str], model=None) -> int | None:
@@ -305,6 +430,19 @@ class Advisor:
         if any(p not in states for p in parents):
             return None
         return int(model.support(model.outcome, {p: states[p] for p in parents}))
+
+
+def promise_of(model, states: Mapping[str, str]) -> dict[str, Any] | None:
+    """`model.p_interval` of the outcome's parent states ({"p", "low", "high", "level"}), when
+    the model offers it and every parent is known; else None."""
+    p_interval = getattr(model, "p_interval", None)
+    if p_interval is None:
+        return None
+    parents = list(model.parents(model.outcome))
+    if any(p not in states for p in parents):
+        return None
+    out = p_interval({p: states[p] for p in parents})
+    return None if out is None else dict(out)
 
 
 def no_support_sentence(model, config: Mapping[str, str]) -> str:

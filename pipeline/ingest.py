@@ -26,7 +26,7 @@ from pipeline.errors import RecordingError, SheetError, SpecError
 from pipeline.recording.reader import read_recording
 from pipeline.recording.writer import TrialWriter
 from pipeline.rosbag import read_tf_trajectory
-from pipeline.tasks import TaskSpec, list_tasks, load_task
+from pipeline.tasks import TaskSpec, list_tasks, load_task, match_category
 from pipeline.trajectory import Trajectory
 
 # Columns every sheet must have (plus the task's outcome column).
@@ -113,9 +113,9 @@ def _number(v, raw: str) -> tuple[float | None, str | None]:
 
 
 def _category(v, raw: str) -> tuple[str | None, str | None]:
-    for c in v.categories:
-        if c.lower() == raw.lower():
-            return c, None
+    c = match_category(v.categories, raw)
+    if c is not None:
+        return c, None
     return None, f"{raw!r} is not one of {', '.join(v.categories)}"
 
 

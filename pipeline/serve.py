@@ -6,10 +6,14 @@ Routes (all answers are JSON objects):
                   variables: [{name, kind, unit, actionable, action, categories,
                   physical_range}]}]}
   POST /advise   body {"model": NAME (optional when one model is served), "plan": {var: value},
-                  "history": {var: value} (optional)} -> the Advice (pipeline.advise.Advice)
+                  "history": {var: value}, "epsilon": number in (0, 1), "margin": number in
+                  (0, 0.5], "inventory": {variables, objects} (all optional; docs/advise.md)}
+                  -> the Advice (pipeline.advise.Advice)
 Errors: {"error": message}; 400 bad JSON (a number literal above MAX_NUMBER_CHARS characters
 or arrays/objects nested deeper than MAX_DEPTH included), unknown variables, values outside
-the physical range (the message `whyfail predict` prints), 404 unknown route or model, 405
+the physical range (the message `whyfail predict` prints), an epsilon or margin out of range,
+an inventory the task does not know (naming the variable, object or category), 404 unknown
+route or model (an adapted model is served as <task>@<robot>, its folder's name), 405
 wrong method, 503 a model that failed to load, 500 an unexpected error in one request
 (logged; the server keeps serving). The HTTP layer (pipeline/serve_http.py) adds its own:
 400 malformed HTTP, 401 no or wrong token, 403 Host or Origin not allowed, 408 timeouts,
@@ -24,7 +28,7 @@ import json
 import logging
 import re
 import threading
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Callable, Mapping
 
 from pipeline.errors import ParamsError, WhyfailError
@@ -36,6 +40,10 @@ MAX_BODY_BYTES = 65536
 # Longest JSON number literal accepted (characters): a float64 needs at most 17 significant
 # digits and an exponent; int() of a longer literal is quadratic and stops at 4300 digits.
 MAX_NUMBER_CHARS = 64
+# Advisors kept per served model for requests giving their own epsilon or margin.
+MAX_VARIANTS = 16
+# Fields of a POST /advise body.
+REQUEST_FIELDS = ("model", "plan", "history", "epsilon", "margin", "inventory")
 # Deepest nesting of arrays and objects in a request body; a request uses 2 ({"plan": {...}}),
 # and json.loads recurses in C (a RecursionError at about a thousand).
 MAX_DEPTH = 16
@@ -90,6 +98,25 @@ class ServedModel:
     advisor: Any = None
     error: str = ""
     lock: threading.Lock = field(default_factory=threading.Lock)
+    # Advisors of the same model at a request's epsilon and margin, by (epsilon, margin).
+    variants: dict = field(default_factory=dict)
+
+    def advisor_at(self, epsilon: float | None, margin: float | None):
+        """The advisor at a request's epsilon and margin (None: the served settings); the
+        most recent MAX_VARIANTS are kept."""
+        a = self.advisor
+        key = (a.epsilon if epsilon is None else epsilon, a.margin if margin is None else margin)
+        if key == (a.epsilon, a.margin):
+            return a
+        v = self.variants.pop(key, None)
+        if v is None:
+            from pipeline.advise import Advisor
+
+            v = Advisor(a.model_, replace(a.settings, epsilon=key[0], margin=key[1]), cache=a.cache)
+            if len(self.variants) >= MAX_VARIANTS:
+                self.variants.pop(next(iter(self.variants)))
+        self.variants[key] = v
+        return v
 
     def describe(self) -> dict[str, Any]:
         out: dict[str, Any] = {"name": self.name, "available": self.advisor is not None, "error": self.error or None}
@@ -98,7 +125,8 @@ class ServedModel:
             spec = a.spec_
             out.update(
                 task=spec.name, outcome=spec.outcome.name, epsilon=a.epsilon, margin=a.margin,
-                min_support=a.min_support,
+                min_support=a.min_support, robot=(a.model_.adaptation or {}).get("robot") if hasattr(a.model_, "adaptation") else None,
+                inventory=a.inventory_.inventory.to_json() if a.inventory_ else None,
                 variables=[
                     {
                         "name": v.name, "kind": v.kind, "unit": v.unit, "actionable": v.actionable,
@@ -170,9 +198,21 @@ class AdviceService:
             return 400, {"error": f"request body is not valid JSON: {e}"}
         if not isinstance(req, dict):
             return 400, {"error": f"request body must be a JSON object, got {type(req).__name__}"}
-        unknown = sorted(set(req) - {"model", "plan", "history"})
+        unknown = sorted(set(req) - set(REQUEST_FIELDS))
         if unknown:
-            return 400, {"error": f"unknown request field(s) {', '.join(unknown)}; fields: model, plan, history"}
+            return 400, {"error": f"unknown request field(s) {', '.join(unknown)}; fields: {', '.join(REQUEST_FIELDS)}"}
+        from pipeline.advise import check_epsilon, check_margin
+
+        settings = {}
+        for key, check in (("epsilon", check_epsilon), ("margin", check_margin)):
+            if req.get(key) is not None:
+                try:
+                    settings[key] = check(req[key])
+                except ValueError as e:
+                    return 400, {"error": str(e)}
+        if req.get("inventory") is not None and not isinstance(req["inventory"], Mapping):
+            return 400, {"error": f"inventory: expected an object with 'variables' and/or 'objects', got "
+                                  f"{type(req['inventory']).__name__}"}
         name = req.get("model")
         if name is None:
             if len(self.models) != 1:
@@ -189,7 +229,8 @@ class AdviceService:
             return 400, {"error": f"plan: expected an object {{name: value}}, got {type(req['plan']).__name__}"}
         try:
             with served.lock:
-                advice = served.advisor.advise(req["plan"], req.get("history"))
+                advisor = served.advisor_at(settings.get("epsilon"), settings.get("margin"))
+                advice = advisor.advise(req["plan"], req.get("history"), inventory=req.get("inventory"))
         except WhyfailError as e:
             return 400, {"error": str(e)}
         return 200, {"model": name, **advice.to_json()}

@@ -115,7 +115,8 @@ def test_advice_never_changes_the_history():
     # xOff = 1 cm (x4) already happened; the next action's plan y5 is bad: only yOff/dropOff move.
     a = adv.advise({"yOff": 0.025, "dropOff": 0.01}, history={"xOff": 0.01})
     assert a.action == 1 and a.history == {"xOff": 0.01} and "xOff" not in a.advised
-    assert a.changeable == ["yOff", "dropOff"] and a.changed == ["yOff"]
+    # In the task's search priority (dropOff first: the cube task's defaults.explain.priority).
+    assert a.changeable == ["dropOff", "yOff"] and a.changed == ["yOff"]
     # P is of the plan given the history: x4 (0.75 factor) with y3, z1 is about 0.75 > 0.7.
     assert a.advised_intervals == {"yOff": "y3", "dropOff": "z1"} and a.p_advised == pytest.approx(0.75, abs=0.04)
     # With the history at x3 the same plan needs less.

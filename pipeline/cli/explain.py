@@ -35,6 +35,7 @@ def _models() -> dict[str, type]:
     """The params models of `whyfail explain`, built on first use: `whyfail explain --help`
     imports no pydantic (the module `__getattr__` below)."""
     from pydantic import Field, field_validator
+    from pipeline.explain.search import SearchSettings as D  # the search's defaults: one place
     from pipeline.params import StrictModel
 
     class Validity(StrictModel):
@@ -47,15 +48,15 @@ def _models() -> dict[str, type]:
         """The `explain` section of params.yaml (also read by `whyfail predict`)."""
 
         # Success threshold: a solution has P(outcome in X_goal | do(solution)) > epsilon.
-        epsilon: float = Field(0.8, gt=0, lt=1)
+        epsilon: float = Field(D.epsilon, gt=0, lt=1)
         # Per task, a threshold in place of `epsilon` (docs/explain.md, explanation validity).
         # Default: the task folders' `defaults.explain.epsilon`.
         task_epsilon: dict[str, float] = Field(default_factory=lambda: task_defaults("explain", "epsilon"))
         # A solution's outcome-parent configuration needs at least this many training rows.
-        min_support: int = Field(20, ge=0)
+        min_support: int = Field(D.min_support, ge=0)
         # Search limit: most single-interval steps from the failure, and most nodes generated.
-        max_changes: int = Field(8, ge=1)
-        max_nodes: int = Field(20000, ge=1)
+        max_changes: int = Field(D.max_changes, ge=1)
+        max_nodes: int = Field(D.max_nodes, ge=1)
         # Variables tried first, per task (the others follow in spec order): decides which of
         # several minimal solutions is "the" closest one (Table I, Example 2). Default: each task
         # folder's `defaults.explain.priority`.
@@ -141,14 +142,25 @@ def split_targets(targets: list[str]) -> tuple[list[str], list[str]]:
 
 
 def model_dir(place: str) -> Path:
-    """A model folder, or models/<task> for a task name."""
-    if place in list_tasks() and not Path(place).is_dir():
-        return Path(MODELS_DIR) / place
-    if not Path(place).is_dir():
-        raise ModelError(
-            f"{place}: neither a model folder nor a task name (tasks: {', '.join(list_tasks())})"
-        )
-    return Path(place)
+    """A model folder; models/<task> for a task name, models/<task>@<robot> for an adapted
+    model's name. ModelError saying how to build it when the folder does not exist."""
+    path = Path(place)
+    if path.is_dir():
+        return path
+    task, _, robot = path.name.partition("@")
+    if len(path.parts) == 1 and task in list_tasks():
+        path = Path(MODELS_DIR) / place
+        if path.is_dir():
+            return path
+    if task not in list_tasks():
+        raise ModelError(f"no model at {place}: not a folder, and {task!r} is not a task "
+                         f"(tasks: {', '.join(list_tasks())}; an adapted model: <task>@<robot>)")
+    if robot:
+        how = (f"'dvc repro adapt@{task}-{robot}' (a stage of dvc.yaml's adapt) or 'whyfail adapt models/{task} "
+               f"recordings/real/{task}/<sheet>.mcap --robot {robot} --out {path}'")
+    else:
+        how = (f"'dvc repro learn@{task}' or 'whyfail learn data/{task}/trials.parquet --task {task} --out {path}'")
+    raise ModelError(f"no model at {path}: build it with {how}")
 
 
 def load_model(place: str):

@@ -6,6 +6,7 @@ params (also read by `whyfail serve` and the prevent stage)."""
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 from typing import Any
 
 from pipeline.cli import lazy_models
@@ -13,37 +14,50 @@ from pipeline.errors import QueryError
 
 HELP = "P(success) of a planned action and, below epsilon, the corrected plan as values to execute"
 
-__all__ = ["HELP", "Params", "add_arguments", "run", "make_advisor", "format_advice"]
-
-
-def _default_priority() -> dict[str, list[str]]:
-    from pipeline.cli.explain import Params as ExplainParams
-
-    return dict(ExplainParams().priority)
+__all__ = ["HELP", "Params", "add_arguments", "run", "make_advisor", "format_advice", "read_inventory"]
 
 
 def _models() -> dict[str, type]:
     """The params models of `whyfail predict`, built on first use: `whyfail predict --help`
     imports no pydantic (the module `__getattr__` below)."""
+    from typing import Any as _Any
+
     from pydantic import Field
+    from pipeline.advise import AdviseSettings as D  # the Advisor's defaults: one place
     from pipeline.params import StrictModel
 
     class Params(StrictModel):
-        """The `advise` section of params.yaml: the Advisor's settings."""
+        """The `advise` section of params.yaml: the Advisor's settings (pipeline.advise.
+        AdviseSettings, whose defaults these are)."""
 
         # A plan is executed as it is when P(outcome in X_goal | plan, history) > epsilon.
-        # Defaults: the best of benchmarks/advise_sweep.py (README, Results).
-        epsilon: float = Field(0.95, gt=0, lt=1)
+        epsilon: float = Field(D.epsilon, gt=0, lt=1)
         # A correction's outcome-parent configuration needs at least this many training rows.
-        min_support: int = Field(20, ge=0)
+        min_support: int = Field(D.min_support, ge=0)
         # A corrected value lies at least margin * (interval width) inside the solution's
         # interval (0.5: the midpoint).
-        margin: float = Field(0.5, gt=0, le=0.5)
+        margin: float = Field(D.margin, gt=0, le=0.5)
         # Search limits, as explain's.
-        max_changes: int = Field(8, ge=1)
-        max_nodes: int = Field(20000, ge=1)
-        # Variables tried first, per task (as explain's priority).
-        priority: dict[str, list[str]] = Field(default_factory=_default_priority)
+        max_changes: int = Field(D.max_changes, ge=1)
+        max_nodes: int = Field(D.max_nodes, ge=1)
+        # Variables tried first, per task (as explain's priority); a task not listed: its
+        # folder's defaults.explain.priority.
+        priority: dict[str, list[str]] = Field(default_factory=dict)
+        # Per task, what the lab can carry out (docs/advise.md, Inventory): checked against
+        # the task when an advisor is made.
+        inventory: dict[str, dict[str, _Any]] = Field(default_factory=dict)
+
+        def settings(self, **overrides: _Any):
+            """These params as the Advisor's AdviseSettings (with command-line overrides)."""
+            raw = {k: v for k, v in self.model_dump().items()}
+            raw["priority"] = {t: tuple(v) for t, v in raw["priority"].items()}
+            raw.update({k: v for k, v in overrides.items() if v is not None})
+            try:
+                return D(**raw)
+            except ValueError as e:
+                from pipeline.errors import ParamsError
+
+                raise ParamsError(str(e)) from None
 
     return {"Params": Params}
 
@@ -51,20 +65,38 @@ def _models() -> dict[str, type]:
 __getattr__ = lazy_models(__name__, _models, "Params")
 
 
-def make_advisor(model: Any, params: Params):
-    """An Advisor for a model folder (or loaded model) with these settings."""
+def make_advisor(model: Any, params: Params, **overrides: Any):
+    """The Advisor of a model folder, a model name (models/<task>, models/<task>@<robot>) or
+    a loaded model, with these params (and overrides such as epsilon=0.9): the one advisor
+    of predict, serve and prevent."""
     from pipeline.advise import Advisor
-    from pipeline.causal.model import CausalModel
-    from pipeline.cli.explain import model_dir, search_settings
+    from pipeline.cli.explain import model_dir
 
-    if not isinstance(model, CausalModel):
+    if isinstance(model, (str, Path)):
+        from pipeline.causal.model import CausalModel
+
         model = CausalModel.load(model_dir(str(model)))
-    # search_settings checks the priority names against the spec (ParamsError).
-    s = search_settings(params, model.spec)
-    return Advisor(
-        model, epsilon=params.epsilon, min_support=params.min_support, margin=params.margin,
-        max_changes=params.max_changes, max_nodes=params.max_nodes, priority=s.priority,
-    )
+    return Advisor(model, params.settings(**overrides))
+
+
+def read_inventory(path: str) -> dict[str, Any]:
+    """An inventory file (YAML or JSON; docs/advise.md); ParamsError naming the file."""
+    import yaml
+
+    from pipeline.errors import ParamsError
+
+    try:
+        raw = yaml.safe_load(Path(path).read_text())
+    except FileNotFoundError:
+        raise ParamsError(f"--inventory {path}: file not found") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise ParamsError(f"--inventory {path}: cannot read it: {e}") from None
+    except yaml.YAMLError as e:
+        raise ParamsError(f"--inventory {path}: not valid YAML or JSON: {e}") from None
+    if not isinstance(raw, dict):
+        raise ParamsError(f"--inventory {path}: expected a mapping with 'variables' and/or 'objects', "
+                          f"got {type(raw).__name__}")
+    return raw
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -78,7 +110,36 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--history", nargs="+", default=[], metavar="NAME=VALUE",
         help="values of earlier actions (multi-action tasks): evidence, never changed",
     )
+    add_settings_arguments(parser)
+    parser.add_argument("--inventory", metavar="FILE",
+                        help="what the lab can carry out (YAML or JSON: variables' ranges and steps, objects; "
+                             "docs/advise.md); replaces the params' inventory of the task")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+
+
+def add_settings_arguments(parser: argparse.ArgumentParser) -> None:
+    """--epsilon and --margin (predict and serve): override the params."""
+    parser.add_argument("--epsilon", type=float, metavar="P",
+                        help="execute a plan as it is when P(success) > P, in (0, 1) (default: the params' advise.epsilon)")
+    parser.add_argument("--margin", type=float, metavar="F",
+                        help="place a corrected value F x (interval width) inside its interval, in (0, 0.5] "
+                             "(default: the params' advise.margin)")
+
+
+def overrides_of(args: argparse.Namespace) -> dict[str, Any]:
+    """The settings given on the command line, checked (ParamsError naming the flag)."""
+    from pipeline.advise import check_epsilon, check_margin
+    from pipeline.errors import ParamsError
+
+    out = {}
+    for name, check in (("epsilon", check_epsilon), ("margin", check_margin)):
+        x = getattr(args, name, None)
+        if x is not None:
+            try:
+                out[name] = check(x, f"--{name}")
+            except ValueError as e:
+                raise ParamsError(str(e)) from None
+    return out
 
 
 def _value(m, var: str, x: Any, state: str) -> str:
@@ -110,6 +171,12 @@ def format_advice(m, a) -> str:
     if a.changed:
         lines.append(f"P(success) advised: {a.p_advised:.3f} (changed: {', '.join(a.changed)}; "
                      f"training rows there: {a.support_advised})")
+    if a.lab_object:
+        lines.append(f"the lab's object to use: {a.lab_object}")
+    for label, pr in (("plan", a.plan_promise), ("advised", a.promise)):
+        if pr:
+            lines.append(f"promised P ({label}): {pr['p']:.3f} [{pr['low']:.3f}, {pr['high']:.3f}] "
+                         f"at level {pr['level']:g}")
     lines.append(a.sentence)
     return "\n".join(lines)
 
@@ -122,10 +189,16 @@ def run(args: argparse.Namespace, params: Params) -> int:
     if len(places) != 1 or not items:
         raise QueryError("predict takes one model folder (or task) and NAME=VALUE items, e.g. "
                          "whyfail predict models/<task> NAME=VALUE ...")
-    advisor = make_advisor(places[0], params)
+    overrides = overrides_of(args)
+    inventory = read_inventory(args.inventory) if args.inventory else None
+    advisor = make_advisor(places[0], params, **overrides)
     plan = parse_assignments(advisor.spec_, items)
     history = parse_assignments(advisor.spec_, args.history)
-    advice = advisor.advise(plan, history)
+    if inventory is not None:
+        from pipeline.explain.inventory import parse_inventory
+
+        inventory = parse_inventory(advisor.spec_, inventory, f"--inventory {args.inventory}")
+    advice = advisor.advise(plan, history, inventory=inventory)
     if args.json:
         print_json(advice.to_json())
     else:

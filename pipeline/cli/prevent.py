@@ -57,7 +57,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from pipeline.tasks import list_tasks
 
     parser.add_argument("targets", nargs="*", metavar="TASK|MODEL",
-                        help=f"model folders or task names (models/TASK; default: {', '.join(list_tasks())})")
+                        help="model folders, task names (models/TASK) or adapted models' names (models/TASK@ROBOT, "
+                             f"reported as TASK@ROBOT); default: {', '.join(list_tasks())}")
     parser.add_argument("--out", default=METRICS_FILE,
                         help=f"metrics file (default {METRICS_FILE}); other tasks' entries in it are kept")
     parser.add_argument("--episodes", type=int, help="episodes per task (overrides the params)")
@@ -103,12 +104,19 @@ def run(args: argparse.Namespace, params: Params) -> int:
         n = args.episodes if args.episodes is not None else params.episodes.get(spec.name)
         if n is None:
             raise ParamsError(f"prevent.episodes has no entry for task {spec.name!r}")
-        make_advisor(m, adv_params)  # checks the params against the spec before any work
-        metrics[spec.name] = {"advisor": {"epsilon": adv_params.epsilon, "margin": adv_params.margin,
-                                          "min_support": adv_params.min_support}, "seed": params.seed}
+        make_advisor(m, adv_params)  # checks the params (and the inventory) against the model before any work
+        # An adapted model (models/<task>@<robot>) has its own entry beside the task's.
+        robot = (getattr(m, "adaptation", None) or {}).get("robot")
+        key = f"{spec.name}@{robot}" if robot else spec.name
+        if key in metrics:
+            raise ParamsError(f"{place}: a second model of {key}; give each task (or adapted model) once")
+        metrics[key] = {"advisor": {"epsilon": adv_params.epsilon, "margin": adv_params.margin,
+                                    "min_support": adv_params.min_support}, "seed": params.seed}
+        if robot:
+            metrics[key]["model"] = key
         for profile in params.profiles:
             resolve_profile(profile, spec.name)  # unknown profile: an error now
-            jobs.append((str(model_dir(place)), spec.name, profile, n))
+            jobs.append((str(model_dir(place)), key, profile, n))
     # Each job's episodes run in parts of at most PART_EPISODES (episode k's randomness is its
     # own, so the parts join to the same episodes whatever the split and the worker count):
     # the parts of the long jobs keep every worker busy to the end.
@@ -171,7 +179,9 @@ def _part(part: tuple, adv_params, seed: int, progress=None) -> list:
 
     _, model, task, profile, lo, hi = part
     advisor = make_advisor(local(model), adv_params)
-    return run_episodes(advisor.spec_, advisor, resolve_profile(profile, task), range(lo, hi), seed, progress)
+    # `task` names the job (the task, or <task>@<robot> for an adapted model); physics are the task's.
+    return run_episodes(advisor.spec_, advisor, resolve_profile(profile, advisor.spec_.name), range(lo, hi), seed,
+                        progress)
 
 
 def _pct(x: float | None) -> str:

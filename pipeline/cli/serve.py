@@ -48,7 +48,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from pipeline.serve import MAX_BODY_BYTES, Limits
 
     d = Limits()
-    parser.add_argument("models", nargs="+", metavar="MODEL|TASK", help="model folders (or task names, meaning models/TASK)")
+    from pipeline.cli.predict import add_settings_arguments
+
+    parser.add_argument("models", nargs="+", metavar="MODEL|TASK",
+                        help="model folders, task names (models/TASK) or adapted models' names (models/TASK@ROBOT); "
+                             "served under the folder's name")
+    add_settings_arguments(parser)
     parser.add_argument("--bind", default="127.0.0.1", help="address to listen on (default 127.0.0.1: this machine only; "
                         f"any other needs --token)")
     parser.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"TCP port (default {DEFAULT_PORT}; 0: any free port)")
@@ -133,7 +138,7 @@ def policy_of(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace, params: Params) -> int:
-    from pipeline.cli.predict import make_advisor
+    from pipeline.cli.predict import make_advisor, overrides_of
     from pipeline.serve import AdviceService, Limits, load_models
 
     if not 0 <= args.port <= 65535:
@@ -143,7 +148,9 @@ def run(args: argparse.Namespace, params: Params) -> int:
     limits = Limits(max_connections=args.max_connections, idle_timeout=args.idle_timeout,
                     header_timeout=args.header_timeout, body_timeout=args.body_timeout)
     policy = policy_of(args)
-    models = load_models(args.models, lambda place: make_advisor(place, params))
+    overrides = overrides_of(args)
+    params.settings(**overrides)  # bad settings: an error before any model is loaded
+    models = load_models(args.models, lambda place: make_advisor(place, params, **overrides))
     if all(m.advisor is None for m in models):
         raise WhyfailError("no model could be loaded: " + "; ".join(f"{m.name}: {m.error}" for m in models))
     service = AdviceService(models, args.max_body)

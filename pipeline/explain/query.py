@@ -6,14 +6,15 @@ import math
 from typing import Any, Iterable, Mapping, Sequence
 
 from pipeline.errors import QueryError
-from pipeline.tasks import ACTION_SUCCESS, NOT_ATTEMPTED, TaskSpec
+from pipeline.tasks import ACTION_SUCCESS, NOT_ATTEMPTED, TaskSpec, match_category
 
 
 def parse_assignments(spec: TaskSpec, items: Iterable[str]) -> dict[str, Any]:
     """`["a=0.015", "b=Red"]` -> {"a": 0.015, "b": "Red"} for variables a, b of `spec`, validated.
 
-    Continuous values are numbers in the spec's unit (metres); categories are spelled as in
-    the spec. QueryError lists the valid names or values on any mistake.
+    Continuous values are numbers in the spec's unit (metres); categories are the spec's, in
+    any case (`low` is `Low`, as operator sheets are read: `match_category`). QueryError lists
+    the valid names or values on any mistake.
     """
     model_vars = {v.name: v for v in spec.model_variables}
     valid = ", ".join(model_vars)
@@ -45,9 +46,10 @@ def parse_assignments(spec: TaskSpec, items: Iterable[str]) -> dict[str, Any]:
                 )
             values[name] = x
         else:
-            if raw not in var.categories:
+            category = match_category(var.categories, raw)
+            if category is None:
                 raise QueryError(f"{name}={raw!r}: not a category of {name}; valid: {', '.join(var.categories)}")
-            values[name] = raw
+            values[name] = category
     return values
 
 

@@ -74,6 +74,14 @@ class SearchSettings:
     # variables (then breadth-first order): a sequence task's explanation blames an earlier
     # action only when the failed action's own change does not suffice as well.
     fewest_variables: bool = False
+    # What the lab can do (pipeline/explain/inventory.py): per variable, the states a change
+    # may take, as (variable, states) pairs; a variable not listed may take any state. A
+    # step of an ordered variable goes to the nearest allowed state below or above.
+    allowed: tuple[tuple[str, tuple[str, ...]], ...] = ()
+    # Groups of variables set together by one object the lab has (a container's type, size
+    # and height), as (variables, allowed state tuples) pairs: a node that changes any of a
+    # group's variables is a solution only if the group's states are one of the tuples.
+    joint: tuple[tuple[tuple[str, ...], frozenset[tuple[str, ...]]], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -264,6 +272,8 @@ class Explainer:
         }
         self._states = {v: list(model.states(v)) for v in model.nodes if v != model.outcome}
         self._index = {v: {s: i for i, s in enumerate(st)} for v, st in self._states.items()}
+        self._allowed = {v: {self._index[v][x] for x in states if x in self._index.get(v, {})}
+                         for v, states in settings.allowed if v in self._index}
         self._p_cache: dict[tuple, float] = {}
         self._results: dict[tuple, SearchResult] = {}
         # Nodes linked to the outcome by some path of the graph; the others (e.g. colours the
@@ -384,9 +394,16 @@ class Explainer:
         # ABSENT (an action not attempted) is a state of the data, never a correction.
         if ABSENT in self._states[var]:
             n = self._states[var].index(ABSENT)
+        allowed = self._allowed.get(var)
+        if allowed is None:
+            if self._ordered.get(var, False):
+                return [j for j in (i - 1, i + 1) if 0 <= j < n]
+            return [j for j in range(n) if j != i]
         if self._ordered.get(var, False):
-            return [j for j in (i - 1, i + 1) if 0 <= j < n]
-        return [j for j in range(n) if j != i]
+            below = [j for j in range(i - 1, -1, -1) if j in allowed][:1]
+            above = [j for j in range(i + 1, n) if j in allowed][:1]
+            return below + above
+        return [j for j in range(n) if j != i and j in allowed]
 
     def neighbours(self, var: str, state: str) -> list[str]:
         """States one step from `state`: adjacent intervals (lower first) or other categories."""
@@ -469,6 +486,35 @@ class Explainer:
             self._grid_cache[key] = values
         return values
 
+    def _joint_check(self, start: Mapping[str, str], order: Sequence[str], x0: tuple[int, ...], digits):
+        """The goal test's object rule (SearchSettings.joint) for one search: a function of a
+        node (a grid code when `digits` is given, else state indices) that is False when the
+        node changes a group's variables to a tuple no object has; None without groups."""
+        pos = {v: i for i, v in enumerate(order)}
+        checks = []
+        for names, combos in self.settings.joint:
+            moving = [v for v in names if v in pos]
+            if not moving:
+                continue
+            # Group variables the search holds must keep their given states.
+            held = [(k, v) for k, v in enumerate(names) if v not in pos and v in start]
+            ok = {tuple(self._index[v][c[names.index(v)]] for v in moving)
+                  for c in combos if all(c[k] == start[v] for k, v in held)}
+            idx = tuple(pos[v] for v in moving)
+            checks.append((idx, tuple(x0[i] for i in idx), frozenset(ok)))
+        if not checks:
+            return None
+
+        def joint_ok(y) -> bool:
+            x = digits[y] if digits is not None else y
+            for idx, x0g, ok in checks:
+                g = tuple(x[i] for i in idx)
+                if g != x0g and g not in ok:
+                    return False
+            return True
+
+        return joint_ok
+
     def search(self, start: Mapping[str, str], expand: bool = True) -> SearchResult:
         """Breadth-first search from the failure's states `start` (model variable -> state).
 
@@ -531,6 +577,7 @@ class Explainer:
             def children(x: tuple[int, ...]) -> list[tuple[str, tuple[int, ...]]]:
                 return [(var, x[:i] + (j,) + x[i + 1 :]) for i, var in enumerate(order) for j in nbrs[i][x[i]]]
 
+        joint_ok = self._joint_check(start, order, x0, digits)
         seen = {root}
         level = [(0, root)] if expand else []
         depth = 0
@@ -552,7 +599,7 @@ class Explainer:
                     seen.add(y)
                     p, n = evaluate(y)
                     ok = n >= min_support
-                    is_sol = ok and p > eps
+                    is_sol = ok and p > eps and (joint_ok is None or joint_ok(y))
                     cid = len(raw)
                     raw.append((cid, node_id, var, p, ok, is_sol, y))
                     if ok and p > best_p:

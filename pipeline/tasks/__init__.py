@@ -25,7 +25,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib import resources
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Sequence
 
 from pipeline.errors import SpecError
 
@@ -490,3 +490,13 @@ def sample_values(spec: TaskSpec, rng: np.random.Generator) -> dict[str, Any]:
 
 # The per-trial streams live in pipeline.seeding; re-exported here, where the stages find them.
 from pipeline.seeding import first_randoms, spawned_seed_state, trial_rng, trial_rngs  # noqa: E402,F401
+
+
+def match_category(categories: Sequence[str], raw: str) -> str | None:
+    """The category of `categories` spelled `raw` in any case (`low` -> `Low`), None if none:
+    how operator sheets, `whyfail predict`, `whyfail serve` and inventories read categories."""
+    folded = str(raw).strip().casefold()
+    for c in categories:
+        if c.casefold() == folded:
+            return c
+    return None
