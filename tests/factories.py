@@ -45,3 +45,36 @@ def kill_a_ray_chunk_worker(killed: list[int], seconds: float = 120.0) -> None:
             killed.append(pid)
             return
         time.sleep(0.01)
+
+
+def cube_and_adapted_models(root, robot: str = "ur3"):
+    """A cube model learned on planted simulated trials (models/cube_stacking under `root`)
+    and the same model adapted by `whyfail adapt` to `robot` with 240 planted real trials of
+    the operator-sheet form, worse than the simulation at high drops (models/cube_stacking@ROBOT).
+    Returns (model folder, adapted folder)."""
+    from pathlib import Path
+
+    import numpy as np
+
+    from pipeline.causal.model import fit_model
+    from pipeline.causal.params import LearnParams
+    from pipeline.cli import main
+    from tests.planted import cube_frame, write_trials
+
+    root = Path(root)
+    spec = load_task("cube_stacking")
+    sim_dir, adapted_dir = root / "models" / "cube_stacking", root / "models" / f"cube_stacking@{robot}"
+    fit_model(cube_frame(12000, seed=2), spec, LearnParams(labels={"dropOff": "z"}, cv={"folds": 0})).save(sim_dir)
+    real = cube_frame(240, seed=11)
+    rng = np.random.default_rng(12)
+    # The robot fails more often from high drops than the simulation says.
+    real["onTop"] = real["onTop"] & ~((real["dropOff"] > 0.05) & (rng.uniform(0, 1, len(real)) < 0.6))
+    real = real.assign(source="real", robot=robot, operator="op", profile=None,
+                       trial_id=[f"{robot}-{k:03d}" for k in range(len(real))],
+                       timestamp=[f"2026-12-01T09:{k // 60:02d}:{k % 60:02d}Z" for k in range(len(real))])
+    sheet = root / f"{robot}.parquet"
+    write_trials(sheet, real, spec)
+    code = main(["adapt", str(sim_dir), str(sheet), "--robot", robot, "--out", str(adapted_dir)])
+    if code != 0:
+        raise RuntimeError(f"whyfail adapt exited {code}")
+    return sim_dir, adapted_dir

@@ -85,13 +85,11 @@ def _merge(path: Path, metrics: dict[str, Any]) -> dict[str, Any]:
 def run(args: argparse.Namespace, params: Params) -> int:
     from pipeline.atomic import write_text
     from pipeline.cli.explain import load_model, model_dir
-    from pipeline.cli.predict import Params as AdviseParams, make_advisor
     from pipeline.errors import ParamsError
-    from pipeline.params import load_section
     from pipeline.sim import resolve_profile
     from pipeline.tasks import list_tasks
 
-    adv_params = load_section(args.params, "advise", AdviseParams) if args.params else AdviseParams()
+    adv_params = advise_params(args.params)
     if args.episodes is not None and args.episodes < 1:
         raise ParamsError(f"--episodes {args.episodes}: must be at least 1")
     if args.workers < 0:
@@ -104,7 +102,7 @@ def run(args: argparse.Namespace, params: Params) -> int:
         n = args.episodes if args.episodes is not None else params.episodes.get(spec.name)
         if n is None:
             raise ParamsError(f"prevent.episodes has no entry for task {spec.name!r}")
-        make_advisor(m, adv_params)  # checks the params (and the inventory) against the model before any work
+        advisor_for(m, adv_params)  # checks the params (and the inventory) against the model before any work
         # An adapted model (models/<task>@<robot>) has its own entry beside the task's.
         robot = (getattr(m, "adaptation", None) or {}).get("robot")
         key = f"{spec.name}@{robot}" if robot else spec.name
@@ -157,6 +155,22 @@ def run(args: argparse.Namespace, params: Params) -> int:
     return 0
 
 
+def advise_params(params_file: str | None):
+    """The Advisor's params prevent reads: the `advise` section of the params file (the
+    section predict and serve read), or its defaults."""
+    from pipeline.cli.predict import Params as AdviseParams
+    from pipeline.params import load_section
+
+    return load_section(params_file, "advise", AdviseParams) if params_file else AdviseParams()
+
+
+def advisor_for(model, adv_params):
+    """The advisor prevent consults: predict's and serve's (pipeline.cli.predict.make_advisor)."""
+    from pipeline.cli.predict import make_advisor
+
+    return make_advisor(model, adv_params)
+
+
 def _shipper(executor: str):
     """How a job carries a model folder: its path (this machine's workers), or its bytes
     (Ray: a node need not share this file system), one copy per folder."""
@@ -172,13 +186,12 @@ def _shipper(executor: str):
 def _part(part: tuple, adv_params, seed: int, progress=None) -> list:
     """Episodes lo..hi-1 of one (model folder, task, profile) job (runs in a worker; the
     folder a path or a pipeline.cluster.Shipped); `progress(1)` as each episode is done."""
-    from pipeline.cli.predict import make_advisor
     from pipeline.cluster import local
     from pipeline.prevent import run_episodes
     from pipeline.sim import resolve_profile
 
     _, model, task, profile, lo, hi = part
-    advisor = make_advisor(local(model), adv_params)
+    advisor = advisor_for(local(model), adv_params)
     # `task` names the job (the task, or <task>@<robot> for an adapted model); physics are the task's.
     return run_episodes(advisor.spec_, advisor, resolve_profile(profile, advisor.spec_.name), range(lo, hi), seed,
                         progress)
