@@ -263,7 +263,8 @@ def place(reach: Reach | None, iv, i: int, target: float, planned: float) -> flo
     best = None
     for k in (k0, k0 + 1):
         k = min(max(k, k_lo), k_hi)
-        key = (abs(at(k) - target), abs(at(k) - planned))
+        # Distances rounded as the grid is (0.0175 lies as far from 0.015 as from 0.02).
+        key = (round(abs(at(k) - target), 12), round(abs(at(k) - planned), 12))
         if best is None or key < best[0]:
             best = (key, k)
     return at(best[1])
