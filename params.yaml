@@ -101,11 +101,19 @@ advise:
   # outcome-parent cell has at least min_support training rows, each changed value placed
   # margin x (interval width) inside the solution's interval (0.5: the midpoint). Defaults
   # measured by benchmarks/advise_sweep.py (README, Results).
+  # These values are pipeline.advise.AdviseSettings' defaults (the Python API's too).
   epsilon: 0.95
   min_support: 20
   margin: 0.5
   max_changes: 8
   max_nodes: 20000
+  # What the lab can carry out, per task (docs/advise.md, Inventory): each variable's
+  # reachable range [min, max] (SI units) and resolution (step), the categories it has, and
+  # its objects (e.g. the containers: type, size, height). {}: no limit.
+  #   sphere_dropping:
+  #     variables: {xOff: {range: [-0.05, 0.05], step: 0.005}}
+  #     objects: [{name: glass-8, contType: Glass, contSize: 0.08, contHeight: 0.11}]
+  inventory: {}
 prevent:
   # Episodes per task (plans drawn from the task's sampling ranges): about +-2 % on the
   # error reduction at the default model (README).
