@@ -61,7 +61,7 @@ def test_a_value_is_rounded_to_the_nearest_multiple_of_the_step_inside_the_inter
     assert place(Reach(step=0.01), IV, 1, 0.0101, 0.0) == 0.02  # the upper edge is x2's own
     assert place(Reach(step=0.01), IV, 0, 0.004, 0.0) == 0.0  # the first interval is closed
     assert place(Reach(step=0.01), IV, 0, 0.006, 0.0) == 0.01
-    # 0.03 / 0.005 is 5.999999999999999 in floating point: 0.03 is still on the grid.
+    # The trained range's upper edge is on the grid and x3's own.
     assert place(s5, IV, 2, 0.0299, 0.0) == 0.03
 
 
@@ -267,3 +267,53 @@ def test_serve_takes_an_inventory_in_the_request(tmp_path, sphere):
     assert status == 400 and "'Mug' is not a contType of task 'sphere_dropping'" in body["error"]
     status, body = post({"plan": SPHERE_BAD, "inventory": {"variables": {"xOff": {"range": [0.2, 0.25]}}}})
     assert status == 400 and "xOff: no value the lab can reach" in body["error"]
+
+
+def test_float_fuzz_keeps_the_last_multiple_of_the_step():
+    iv = Intervals("xOff", (0.0, 0.1, 0.2, 0.3), ("x1", "x2", "x3"))
+    # 0.3 / 0.1 is 2.9999999999999996 in floating point: 0.3 is the third multiple, x3's one.
+    assert place(Reach(step=0.1), iv, 2, 0.29, 0.0) == 0.3
+    assert place(Reach(step=0.1), iv, 1, 0.19, 0.0) == 0.2
+
+
+def test_a_one_point_range_is_a_range():
+    inv = parse_inventory(SPHERE, {"variables": {"xOff": {"range": [0.01, 0.01]}}})
+    assert inv.reach("xOff").range == (0.01, 0.01)
+
+
+def test_a_plan_keeps_its_own_container_when_the_fix_is_elsewhere(sphere):
+    # A container the lab's list does not hold, planned too far right: the fix moves xOff and
+    # leaves the container as planned (the inventory limits changes, not the plan).
+    plan = {"xOff": 0.05, "yOff": 0.0, "contType": "Plate", "contSize": 0.25, "contHeight": 0.02}
+    adv = Advisor(sphere, epsilon=0.7, min_support=5)
+    free = adv.advise(plan)
+    a = adv.advise(plan, inventory={"objects": CONTAINERS})
+    assert free.changed == ["xOff"] and a.changed == ["xOff"] and a.lab_object is None
+    assert a.advised == free.advised
+    states = sphere.to_states(plan)[0]
+    lab = {tuple(sphere.to_states({k: c[k] for k in ("contSize", "contHeight")})[0].values()) for c in CONTAINERS}
+    assert (states["contSize"], states["contHeight"]) not in lab  # the plan's container is not the lab's
+
+
+def test_of_two_fitting_containers_the_nearest_to_the_plan(sphere):
+    glass9 = {"name": "glass-9", "contType": "Glass", "contSize": 0.09, "contHeight": 0.115}
+    adv = Advisor(sphere, epsilon=0.85, min_support=5)
+    for objects in ([glass9, CONTAINERS[2]], [CONTAINERS[2], glass9]):
+        a = adv.advise(SPHERE_BAD, inventory={"objects": objects})
+        assert a.lab_object == "glass-8" and a.advised["contSize"] == 0.08
+    far = {"name": "glass-10", "contType": "Glass", "contSize": 0.10, "contHeight": 0.116}
+    assert adv.advise(SPHERE_BAD, inventory={"objects": [far, glass9]}).lab_object == "glass-9"
+
+
+def test_resolved_categories_are_the_search_allowed_states(sphere, cube):
+    al = resolve(parse_inventory(SPHERE, {"variables": {"contColor": {"categories": ["blue", "Red"]}}}), sphere)
+    # In the model's state order, whatever order the lab lists them in.
+    assert al.allowed == (("contColor", ("Red", "Blue")),) and al.joint == ()
+    al = resolve(parse_inventory(CUBE, {"variables": {"colorUp": {"categories": ["Green"]}}}), cube)
+    assert al.allowed == (("colorUp", ("Green",)),)
+    al = resolve(parse_inventory(SPHERE, {"objects": CONTAINERS}), sphere)
+    names, combos = al.joint[0]
+    assert names == ("contType", "contSize", "contHeight")
+    assert combos == {tuple(sphere.to_states({k: c[k].capitalize() if isinstance(c[k], str) else c[k] for k in names})[0][k]
+                            for k in names) for c in CONTAINERS}
+    assert dict(al.allowed)["contType"] == ("Glass", "Plate", "Bowl")

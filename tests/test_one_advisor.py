@@ -341,3 +341,23 @@ def test_promises_come_from_the_models_p_interval(root):
     assert {p: a.intervals[p] for p in parents} in wrapped.asked
     assert all(set(q) == set(parents) for q in wrapped.asked)
     assert dataclasses.asdict(a)["promise"] == a.promise
+
+
+def test_serve_takes_epsilon_and_margin_flags(root):
+    folder = root / "models" / "cube_stacking"
+    plan = {"xOff": 0.013, "yOff": 0.0, "dropOff": 0.01}
+    s = Server(["models/cube_stacking", "--epsilon", "0.6", "--margin", "0.1"], root)
+    try:
+        served = s.get("/models")["models"][0]
+        assert (served["epsilon"], served["margin"]) == (0.6, 0.1)
+        status, body = s.post({"plan": plan})
+        assert status == 200 and body == {"model": "cube_stacking", **as_json(Advisor(folder, epsilon=0.6, margin=0.1)
+                                                                             .advise(plan))}
+        # A request's own epsilon still wins for its answer.
+        status, body = s.post({"plan": plan, "epsilon": 0.95})
+        assert body == {"model": "cube_stacking", **as_json(Advisor(folder, epsilon=0.95, margin=0.1).advise(plan))}
+    finally:
+        s.stop()
+    p = subprocess.run([*WHYFAIL, "serve", "models/cube_stacking", "--epsilon", "1.5", "--port", "0"],
+                       capture_output=True, text=True, env=ENV, cwd=root, timeout=TIMEOUT)
+    assert p.returncode == 2 and "--epsilon must be a number in (0, 1), got 1.5" in p.stderr and "listening" not in p.stdout
