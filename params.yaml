@@ -120,6 +120,16 @@ advise:
   #     variables: {xOff: {range: [-0.05, 0.05], step: 0.005}}
   #     objects: [{name: glass-8, contType: Glass, contSize: 0.08, contHeight: 0.11}]
   inventory: {}
+  # What a plan is rated by: bound (the lower bound of P: the cell's Beta(s+1/2, n-s+1/2)
+  # quantile, and the worst physics variant of the training trials shrunk by `shrink`
+  # pseudo-trials towards the pooled share; docs/advise.md) | estimate (the paper's P).
+  rating: bound
+  quantile: 0.1
+  shrink: 10.0
+  # No correction rated above epsilon within reach: the best rated one, if it beats the
+  # plan's rating by fallback_gain (null: leave the plan), searched fallback_depth x deeper.
+  fallback_gain: 0.05
+  fallback_depth: 4
 prevent:
   # Episodes per task (plans drawn from the task's sampling ranges): about +-2 % on the
   # error reduction at the default model (README).

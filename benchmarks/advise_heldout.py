@@ -63,35 +63,30 @@ def learn(task: str, frame, out: Path) -> Path:
     import yaml
     from pipeline.causal.model import fit_model
     from pipeline.causal.params import LearnParams
-    from pipeline.explain.robust import save_variant_counts, variant_counts
+    from pipeline.explain.robust import variant_counts
     from pipeline.tasks import load_task
 
     spec = load_task(task)
     raw = yaml.safe_load((ROOT / "params.yaml").read_text())["learn"]["tasks"].get(task, {})
     p = LearnParams(**{**raw, "cv": {"folds": 0}})
     m = fit_model(frame, spec, p)
+    m.variant_counts = variant_counts(frame, m, p)
     m.save(out)
-    save_variant_counts(out, variant_counts(frame, m, p))
     return out
 
 
 def adapted(task: str, model_dir: Path, variant: str, args, out: Path) -> Path:
     """`model_dir` adapted (pipeline/adapt.py, default settings) on lab trials run in
     `variant`: `--lab-points` plans, `--lab-iterations` trials each (a seed of their own)."""
-    import shutil
-
     from pipeline.adapt import AdaptSettings, adapt
     from pipeline.causal.model import CausalModel
-    from pipeline.explain.robust import VARIANTS_FILE
     from pipeline.heldout import lab_trials
     from pipeline.sim.physics import resolve_family
 
     model = CausalModel.load(model_dir)
     lab = lab_trials(model.spec, resolve_family(variant, task), args.lab_points, args.lab_iterations, 5000, variant)
     res = adapt(model, lab, variant, AdaptSettings(), f"lab trials in {variant}", source=str(model_dir))
-    res.model.save(out)
-    if (model_dir / VARIANTS_FILE).exists():
-        shutil.copy(model_dir / VARIANTS_FILE, out / VARIANTS_FILE)
+    res.model.save(out)  # with the simulation's variants.json (a field of the model)
     return out
 
 

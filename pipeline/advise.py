@@ -49,6 +49,11 @@ from pipeline.tasks import TaskSpec
 
 # Explainers kept for inventories given per request (serve): beyond, the oldest is dropped.
 MAX_REQUEST_INVENTORIES = 32
+# Fallback searches kept (one per best rating met; a model has few distinct cell values).
+MAX_FALLBACK_EXPLAINERS = 64
+
+
+RATINGS = ("bound", "estimate")
 
 
 @dataclass(frozen=True)
@@ -72,10 +77,29 @@ class AdviseSettings:
     # Per task, what the lab can carry out (pipeline/explain/inventory.py; raw mappings or
     # parsed Inventory objects); a task not listed: no limit.
     inventory: Mapping[str, Any] = field(default_factory=dict)
+    # What a plan is rated by (pipeline/explain/robust.py): "bound", the lower bound of P
+    # (the cell's Beta quantile, and the worst physics variant of the training trials shrunk
+    # towards the pooled share); "estimate", the point estimate (the paper's advisor).
+    rating: str = "bound"
+    quantile: float = 0.1
+    shrink: float = 10.0
+    # When no correction within reach is rated above epsilon, the best rated one is advised
+    # if it beats the plan's rating by at least this much (None: the plan is left as it is,
+    # the paper's rule). Its search may go fallback_depth times max_changes deep.
+    fallback_gain: float | None = 0.05
+    fallback_depth: int = 4
 
     def __post_init__(self) -> None:
         check_epsilon(self.epsilon)
         check_margin(self.margin)
+        if self.rating not in RATINGS:
+            raise ValueError(f"rating must be one of {', '.join(RATINGS)}, got {self.rating!r}")
+        if not 0.0 < self.quantile < 0.5 or not self.shrink >= 0.0:
+            raise ValueError(f"quantile must be in (0, 0.5) and shrink >= 0; got {self.quantile}, {self.shrink}")
+        if self.fallback_gain is not None and not 0.0 <= self.fallback_gain < 1.0:
+            raise ValueError(f"fallback_gain must be in [0, 1) or None, got {self.fallback_gain}")
+        if self.fallback_depth < 1:
+            raise ValueError(f"fallback_depth must be >= 1, got {self.fallback_depth}")
         if self.min_support < 0 or self.max_changes < 1 or self.max_nodes < 1:
             raise ValueError(f"min_support must be >= 0, max_changes and max_nodes >= 1; got {self.min_support}, "
                              f"{self.max_changes}, {self.max_nodes}")
@@ -193,6 +217,9 @@ class Advice:
     # plan, when the model offers `p_interval`; else None.
     promise: dict[str, Any] | None = None
     plan_promise: dict[str, Any] | None = None
+    # Whether the correction is the best rated within reach rather than one above epsilon
+    # (AdviseSettings.fallback_gain).
+    fallback: bool = False
 
     def to_json(self) -> dict[str, Any]:
         """A plain dict (JSON-ready; floats exact)."""
@@ -216,13 +243,19 @@ class Advisor:
             from pipeline.causal.model import CausalModel
 
             model = CausalModel.load(model)
-        self.model_ = model
-        self.spec_: TaskSpec = model.spec
         settings = settings or AdviseSettings()
         if not isinstance(overrides.get("priority", {}), Mapping):  # a list: this task's priority
-            overrides["priority"] = {**settings.priority, self.spec_.name: tuple(overrides["priority"])}
+            overrides["priority"] = {**settings.priority, model.spec.name: tuple(overrides["priority"])}
         if overrides:
             settings = replace(settings, **overrides)
+        from pipeline.causal.model import CausalModel
+        from pipeline.explain.robust import RobustModel, RobustSettings, robust
+
+        # A model of another kind (the search's protocol) is rated as it rates itself.
+        if settings.rating == "bound" and isinstance(model, CausalModel) and not isinstance(model, RobustModel):
+            model = robust(model, settings=RobustSettings(settings.quantile, settings.shrink))
+        self.model_ = model
+        self.spec_: TaskSpec = model.spec
         self.settings = settings
         self.epsilon = settings.epsilon
         self.min_support = settings.min_support
@@ -237,6 +270,7 @@ class Advisor:
         self.cache = cache
         self._explainers: dict[tuple, Explainer] = {}
         self._request_keys: list[tuple] = []
+        self._fallback_keys: list[tuple] = []
         self._parents = list(model.parents(model.outcome))
         # A multi-action task whose action outcomes are nodes: each action is rated by its
         # own outcome (pipeline/explain/actions.py); the views per action, cached.
@@ -264,17 +298,24 @@ class Advisor:
         return action_model(self.model_, action, self._views)
 
     def explainer(self, fixed: tuple[str, ...], action: int | None = None, allowed: Allowed | None = None,
-                  per_request: bool = False) -> Explainer:
+                  per_request: bool = False, epsilon: float | None = None) -> Explainer:
         """The (cached) explainer that never changes `fixed`, rating action `action`, moving
-        only within `allowed` (an inventory resolved by `allowed()`)."""
-        key = (fixed, action if self.per_action_ else None, allowed.key if allowed else None)
+        only within `allowed` (an inventory resolved by `allowed()`); `epsilon` (the
+        fallback's search: the best rating within reach) in place of the settings'."""
+        key = (fixed, action if self.per_action_ else None, allowed.key if allowed else None, epsilon)
         ex = self._explainers.get(key)
         if ex is None:
             from dataclasses import replace
 
             model = self.model_for(action) if action is not None else self.model_
             limits = {"allowed": allowed.allowed, "joint": allowed.joint} if allowed else {}
+            if epsilon is not None:
+                limits.update(epsilon=epsilon, max_changes=self.settings_.max_changes * self.settings.fallback_depth)
             ex = Explainer(model, replace(self.settings_, fixed=fixed, **limits), cache=self.cache)
+            if epsilon is not None:
+                self._fallback_keys.append(key)
+                if len(self._fallback_keys) > MAX_FALLBACK_EXPLAINERS:
+                    self._explainers.pop(self._fallback_keys.pop(0), None)
             if per_request:
                 self._request_keys.append(key)
                 if len(self._request_keys) > MAX_REQUEST_INVENTORIES:
@@ -341,6 +382,16 @@ class Advisor:
             p_now = None
         changeable = list(result.searchable)
         correct = not (result.p_now > self.epsilon)
+        gain = self.settings.fallback_gain
+        fallback = False
+        if correct and not result.found and gain is not None and support != 0 and result.best_p >= result.p_now + gain \
+                and result.stop_reason != "not_searched":
+            # Nothing within reach is rated above epsilon: the closest of the best rated.
+            fb = self.explainer(fixed, action, allowed, per_request=inventory is not None,
+                                epsilon=math.nextafter(result.best_p, -math.inf))
+            again = fb.search_cached(start)
+            if again.found:
+                result, fallback = again, True
         advised = dict(plan)
         adv_states = dict(states)
         changed: list[str] = []
@@ -386,6 +437,9 @@ class Advisor:
             said = plan_sentence(spec, {v: m.states(v) for v in sol.changed}, states, sol.states, list(sol.changed),
                                  sizes, action if spec.actions else None, p_now)
             sentence = said or sentence
+            if fallback:
+                sentence = (f"No correction within reach is rated above P = {self.epsilon:.2f}; the best rated "
+                            f"(P = {sol.p:.2f}): " + sentence)
             if used is not None:
                 sentence += f" Use the lab's {used.name}."
         elif not correct:
@@ -422,6 +476,7 @@ class Advisor:
             lab_object=used.name if used is not None else None,
             promise=promise_of(rated, adv_states),
             plan_promise=promise_of(rated, states),
+            fallback=fallback,
         )
 
     def _support(self, states: Mapping[str, str], model=None) -> int | None:

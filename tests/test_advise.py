@@ -21,6 +21,10 @@ from pipeline.tasks import Variable, load_task
 from tests.factories import two_action_spec
 from tests.planted import cube_frame
 
+# The paper's advisor (point estimates, no fallback): these tests check its mechanics on
+# planted probabilities; tests/test_robust.py checks the default rating by the bound.
+PAPER = dict(rating="estimate", fallback_gain=None)
+
 CUBE = load_task("cube_stacking")
 CENTRE = {"xOff": 0.0, "yOff": 0.0, "dropOff": 0.01}
 BAD_X = {"xOff": 0.025, "yOff": 0.0, "dropOff": 0.01}
@@ -62,7 +66,7 @@ def test_nearest_inside_hand_worked():
 
 
 def test_a_plan_rated_above_epsilon_comes_back_unchanged(model):
-    a = Advisor(model, epsilon=0.8, min_support=5).advise(CENTRE)
+    a = Advisor(model, **PAPER, epsilon=0.8, min_support=5).advise(CENTRE)
     assert a.p_success > 0.9 and not a.correct and not a.found
     assert a.advised == CENTRE and a.changed == [] and a.p_advised == a.p_success
     assert a.intervals == a.advised_intervals == {"xOff": "x3", "yOff": "y3", "dropOff": "z1"}
@@ -72,7 +76,7 @@ def test_a_plan_rated_above_epsilon_comes_back_unchanged(model):
 def test_a_bad_plan_gets_the_nearest_point_of_the_solution_moved_inside(model):
     # x5 (0.53) -> x4 (0.75) is not above 0.8; x3 (0.97) is: two steps of xOff.
     for margin in (0.1, 0.25, 0.5):
-        a = Advisor(model, epsilon=0.8, min_support=5, margin=margin).advise(BAD_X)
+        a = Advisor(model, **PAPER, epsilon=0.8, min_support=5, margin=margin).advise(BAD_X)
         assert a.correct and a.found and a.changed == ["xOff"]
         assert a.intervals["xOff"] == "x5" and a.advised_intervals["xOff"] == "x3"
         lo, hi = bounds(model, "xOff", "x3")
@@ -88,10 +92,10 @@ def test_a_bad_plan_gets_the_nearest_point_of_the_solution_moved_inside(model):
 def test_a_plan_exactly_at_epsilon_is_searched_as_the_search_does(model):
     # The search's goal is P > epsilon: a plan at exactly epsilon is not above it.
     plan = {"xOff": 0.01, "yOff": 0.0, "dropOff": 0.01}  # x4: about 0.75
-    p = Advisor(model, epsilon=0.5, min_support=5).advise(plan).p_success
-    tie = Advisor(model, epsilon=p, min_support=5).advise(plan)
+    p = Advisor(model, **PAPER, epsilon=0.5, min_support=5).advise(plan).p_success
+    tie = Advisor(model, **PAPER, epsilon=p, min_support=5).advise(plan)
     assert tie.p_success == p and tie.correct and tie.found and tie.changed == ["xOff"]
-    below = Advisor(model, epsilon=math.nextafter(p, 0.0), min_support=5).advise(plan)
+    below = Advisor(model, **PAPER, epsilon=math.nextafter(p, 0.0), min_support=5).advise(plan)
     assert not below.correct and below.changed == [] and below.advised == plan
 
 
@@ -100,7 +104,7 @@ def test_advice_never_changes_a_variable_the_robot_cannot_act_on():
         CUBE, variables=tuple(dataclasses.replace(v, actionable=False) if v.name == "xOff" else v for v in CUBE.variables)
     )
     m = fit(spec)
-    a = Advisor(m, epsilon=0.8, min_support=5).advise(BAD_X)
+    a = Advisor(m, **PAPER, epsilon=0.8, min_support=5).advise(BAD_X)
     assert "xOff" not in a.changeable and "xOff" not in a.changed
     assert a.advised["xOff"] == BAD_X["xOff"] and a.advised_intervals["xOff"] == "x5"
     # Without xOff the best reachable P is 0.53 (x5 with y3, z1): no correction.
@@ -111,7 +115,7 @@ def test_advice_never_changes_the_history():
     spec = two_action_spec()
     m = fit(spec)
     assert action_of(spec) == {"xOff": 0, "yOff": 1, "dropOff": 1, "colorUp": 1, "colorDown": 1}
-    adv = Advisor(m, epsilon=0.7, min_support=5)
+    adv = Advisor(m, **PAPER, epsilon=0.7, min_support=5)
     # xOff = 1 cm (x4) already happened; the next action's plan y5 is bad: only yOff/dropOff move.
     a = adv.advise({"yOff": 0.025, "dropOff": 0.01}, history={"xOff": 0.01})
     assert a.action == 1 and a.history == {"xOff": 0.01} and "xOff" not in a.advised

@@ -21,6 +21,10 @@ from pipeline.explain.search import Explainer, SearchSettings
 from pipeline.tasks import load_task
 from tests.planted import cube_frame, sphere_frame
 
+# The paper's advisor (point estimates, no fallback): these tests check its mechanics on
+# planted probabilities; tests/test_robust.py checks the default rating by the bound.
+PAPER = dict(rating="estimate", fallback_gain=None)
+
 CUBE, SPHERE = load_task("cube_stacking"), load_task("sphere_dropping")
 BAD_X = {"xOff": 0.025, "yOff": 0.0, "dropOff": 0.01}
 # Intervals [0, 1], (1, 2], (2, 3] cm.
@@ -93,7 +97,7 @@ def test_allowed_states_shape_the_searchs_steps(cube):
 
 
 def test_a_correction_stays_inside_the_range_on_the_grid(cube):
-    adv = Advisor(cube, epsilon=0.8, min_support=5)
+    adv = Advisor(cube, **PAPER, epsilon=0.8, min_support=5)
     free = adv.advise(BAD_X)
     assert free.changed == ["xOff"] and free.advised_intervals["xOff"] == "x3"
     lo, hi = edges(cube, "xOff", "x3")
@@ -120,7 +124,7 @@ def test_a_correction_stays_inside_the_range_on_the_grid(cube):
 
 
 def test_grid_steps_too_coarse_for_an_interval_skip_it(cube):
-    adv = Advisor(cube, epsilon=0.8, min_support=5)
+    adv = Advisor(cube, **PAPER, epsilon=0.8, min_support=5)
     lo3, hi3 = edges(cube, "xOff", "x3")
     step = 0.04  # multiples 0 and +-0.04: only 0 lies in the trained range, inside x3
     al = adv.allowed({"variables": {"xOff": {"step": step}}})
@@ -131,7 +135,7 @@ def test_grid_steps_too_coarse_for_an_interval_skip_it(cube):
 
 def test_the_settings_inventory_is_the_default_and_a_request_replaces_it(cube):
     lo, hi = edges(cube, "xOff", "x3")
-    settings = AdviseSettings(epsilon=0.8, min_support=5, inventory={"cube_stacking": {"variables": {
+    settings = AdviseSettings(**PAPER, epsilon=0.8, min_support=5, inventory={"cube_stacking": {"variables": {
         "xOff": {"range": [math.nextafter(hi, 1.0), 0.03]}}}})
     adv = Advisor(cube, settings)
     assert not adv.advise(BAD_X).found
@@ -143,7 +147,7 @@ SPHERE_BAD = {"xOff": 0.0, "yOff": 0.0, "contType": "Glass", "contSize": 0.07, "
 
 
 def test_a_container_correction_names_one_of_the_labs_containers(sphere):
-    adv = Advisor(sphere, epsilon=0.85, min_support=5)
+    adv = Advisor(sphere, **PAPER, epsilon=0.85, min_support=5)
     free = adv.advise(SPHERE_BAD)
     assert free.found and free.lab_object is None
     a = adv.advise(SPHERE_BAD, inventory={"objects": CONTAINERS})
@@ -161,7 +165,7 @@ def test_a_container_correction_names_one_of_the_labs_containers(sphere):
 
 
 def test_every_container_correction_is_a_lab_container(sphere):
-    adv = Advisor(sphere, epsilon=0.8, min_support=5)
+    adv = Advisor(sphere, **PAPER, epsilon=0.8, min_support=5)
     rng = np.random.default_rng(2)
     names = ("contType", "contSize", "contHeight")
     lab = {(c["contType"].capitalize(), c["contSize"], c["contHeight"]): c["name"] for c in CONTAINERS}
@@ -235,8 +239,10 @@ def test_predict_reads_an_inventory_file(tmp_path, sphere, capsys):
     argv = ["predict", str(folder), *[f"{k}={v}" for k, v in SPHERE_BAD.items()], "--epsilon", "0.85", "--json"]
     assert main([*argv, "--inventory", str(path)]) == 0
     got = json.loads(capsys.readouterr().out)
+    # predict at the params' defaults is the API at its defaults (rated by the bound).
     expected = Advisor(sphere, epsilon=0.85).advise(SPHERE_BAD, inventory={"objects": CONTAINERS})
     assert got["lab_object"] == expected.lab_object and got["advised"] == expected.advised
+    assert got["lab_object"] in {c["name"] for c in CONTAINERS}
     json_path = tmp_path / "lab.json"
     json_path.write_text(json.dumps({"objects": CONTAINERS}))
     assert main([*argv, "--inventory", str(json_path)]) == 0
@@ -255,7 +261,7 @@ def test_serve_takes_an_inventory_in_the_request(tmp_path, sphere):
 
     folder = tmp_path / "sphere_dropping"
     sphere.save(folder)
-    svc = AdviceService([ServedModel("sphere_dropping", make_advisor(folder, Params()))])
+    svc = AdviceService([ServedModel("sphere_dropping", make_advisor(folder, Params(**PAPER)))])
 
     def post(body):
         return svc.handle("POST", "/advise", json.dumps(body).encode())
@@ -285,7 +291,7 @@ def test_a_plan_keeps_its_own_container_when_the_fix_is_elsewhere(sphere):
     # A container the lab's list does not hold, planned too far right: the fix moves xOff and
     # leaves the container as planned (the inventory limits changes, not the plan).
     plan = {"xOff": 0.05, "yOff": 0.0, "contType": "Plate", "contSize": 0.25, "contHeight": 0.02}
-    adv = Advisor(sphere, epsilon=0.7, min_support=5)
+    adv = Advisor(sphere, **PAPER, epsilon=0.7, min_support=5)
     free = adv.advise(plan)
     a = adv.advise(plan, inventory={"objects": CONTAINERS})
     assert free.changed == ["xOff"] and a.changed == ["xOff"] and a.lab_object is None
@@ -297,7 +303,7 @@ def test_a_plan_keeps_its_own_container_when_the_fix_is_elsewhere(sphere):
 
 def test_of_two_fitting_containers_the_nearest_to_the_plan(sphere):
     glass9 = {"name": "glass-9", "contType": "Glass", "contSize": 0.09, "contHeight": 0.115}
-    adv = Advisor(sphere, epsilon=0.85, min_support=5)
+    adv = Advisor(sphere, **PAPER, epsilon=0.85, min_support=5)
     for objects in ([glass9, CONTAINERS[2]], [CONTAINERS[2], glass9]):
         a = adv.advise(SPHERE_BAD, inventory={"objects": objects})
         assert a.lab_object == "glass-8" and a.advised["contSize"] == 0.08

@@ -326,11 +326,12 @@ class WithInterval:
 def test_promises_come_from_the_models_p_interval(root):
     sim = CausalModel.load(root / "models" / "cube_stacking")
     plan = {"xOff": 0.025, "yOff": 0.0, "dropOff": 0.01}
-    plain = Advisor(sim).advise(plan)
+    # Rated by the point estimate, a CausalModel has no p_interval: no promise.
+    plain = Advisor(sim, rating="estimate").advise(plan)
     assert plain.promise is None and plain.plan_promise is None
     assert plain.to_json()["promise"] is None and "plan_promise" in plain.to_json()
     wrapped = WithInterval(sim)
-    a = Advisor(wrapped).advise(plan)
+    a = Advisor(wrapped, rating="estimate").advise(plan)
     assert a.found and a.changed == ["xOff"]
     parents = sim.parents(sim.outcome)
     assert a.plan_promise == {"p": pytest.approx(plain.p_success), "low": pytest.approx(plain.p_success - 0.05),

@@ -9,13 +9,14 @@ still reads about 0.85; variant b alone about 0.73.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
 from pipeline.advise import Advisor
 from pipeline.explain.robust import (
-    RobustModel, RobustSettings, beta_quantile, load_robust, lower_bounds, robust, save_variant_counts,
-    variant_counts,
+    RobustModel, RobustSettings, beta_quantile, load_robust, lower_bounds, robust, variant_counts,
 )
 from pipeline.heldout import Scored, bin_of, episode_promise, heldout_metrics, reliability
 from pipeline.tasks import load_task
@@ -138,11 +139,13 @@ def test_a_plan_sure_on_average_but_not_in_one_physics_is_not_left_alone(fitted)
 
 def test_saved_counts_load_as_the_same_robust_model(fitted, tmp_path):
     m, vc = fitted
-    m.save(tmp_path / "m")
-    save_variant_counts(tmp_path / "m", vc)
+    import dataclasses
+
+    m.save(tmp_path / "plain")
+    dataclasses.replace(m, variant_counts=vc).save(tmp_path / "m")
+    assert (tmp_path / "m" / "variants.json").exists() and not (tmp_path / "plain" / "variants.json").exists()
     r = load_robust(tmp_path / "m")
     assert np.allclose(r.outcome_cpt()[1], robust(m, vc).outcome_cpt()[1], equal_nan=True)
-    m.save(tmp_path / "plain")
     assert np.allclose(load_robust(tmp_path / "plain").outcome_cpt()[1], robust(m, None).outcome_cpt()[1])
 
 
@@ -217,3 +220,60 @@ def test_cell_accuracy_hand_worked(fitted, table):
     assert got["accuracy"] == pytest.approx(1.0 - abs(p - (1.0 - p)) / own["cells"])
     # Cells with fewer trials than min_trials are not points.
     assert cell_accuracy(m, table.iloc[:50], min_trials=3)["cells"] < cell_accuracy(m, table.iloc[:50], min_trials=1)["cells"]
+
+
+# --- the Advisor's fallback and default rating ---------------------------------------------
+BAD_X = {"xOff": 0.025, "yOff": 0.0, "dropOff": 0.01, "colorUp": "Red", "colorDown": "Blue"}
+
+
+def best_supported(m, min_support):
+    _, p = m.outcome_cpt()
+    n = m.cpt(m.outcome).support
+    return float(p[n >= min_support].max())
+
+
+def test_without_a_correction_above_epsilon_the_best_rated_one(fitted):
+    m, _ = fitted
+    best = best_supported(m, 5)
+    assert best < 0.99
+    paper = Advisor(m, rating="estimate", fallback_gain=None, epsilon=0.99, min_support=5).advise(BAD_X)
+    assert paper.correct and not paper.found and paper.changed == [] and not paper.fallback
+    fb = Advisor(m, rating="estimate", epsilon=0.99, min_support=5).advise(BAD_X)
+    assert fb.correct and fb.found and fb.fallback and fb.changed
+    assert fb.p_advised == pytest.approx(best)
+    assert fb.sentence.startswith("No correction within reach is rated above P = 0.99; the best rated (P = ")
+    # The gain: the best must beat the plan's P by fallback_gain, no less.
+    gain = best - fb.p_success
+    just = Advisor(m, rating="estimate", epsilon=0.99, min_support=5, fallback_gain=gain).advise(BAD_X)
+    assert just.fallback
+    above = Advisor(m, rating="estimate", epsilon=0.99, min_support=5,
+                    fallback_gain=math.nextafter(gain, 1.0)).advise(BAD_X)
+    assert not above.fallback and above.changed == []
+    # A correction above epsilon exists: no fallback.
+    normal = Advisor(m, rating="estimate", epsilon=0.6, min_support=5).advise(BAD_X)
+    assert normal.found and not normal.fallback and normal.p_advised > 0.6
+
+
+def test_the_default_rating_is_the_bound(fitted):
+    m, vc = fitted
+    import dataclasses
+
+    mv = dataclasses.replace(m, variant_counts=vc)
+    a = Advisor(mv)
+    assert isinstance(a.model_, RobustModel)
+    st, _ = m.to_states(CENTRE)
+    cell = {k: st[k] for k in ("xOff", "yOff", "dropOff")}
+    got = a.advise(CENTRE)
+    assert got.p_success == pytest.approx(float(a.model_.p_interval(cell)["low"]))
+    assert got.plan_promise["p"] == pytest.approx(m.p_goal(do=cell))
+    assert Advisor(m, rating="estimate").model_ is m
+
+
+def test_advise_settings_are_checked():
+    from pipeline.advise import AdviseSettings
+
+    for bad in ({"rating": "mean"}, {"quantile": 0.5}, {"shrink": -1.0}, {"fallback_gain": 1.0},
+                {"fallback_gain": -0.1}, {"fallback_depth": 0}):
+        with pytest.raises(ValueError):
+            AdviseSettings(**bad)
+    assert AdviseSettings(fallback_gain=0.0).fallback_gain == 0.0

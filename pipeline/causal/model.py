@@ -78,6 +78,7 @@ PARAMS_FILE = "params.json"
 DAG_TEXT_FILE = "dag.txt"
 DAG_PNG_FILE = "dag.png"
 CV_FILE = "cv.json"
+VARIANTS_FILE = "variants.json"
 P_BY_CATEGORY_FILE = "p_by_category.json"
 # model.json keys of an adapted model (pipeline/adapt.py).
 ADAPTATION_KEYS = ("adapted_from", "robot", "trial_ids", "adaptation")
@@ -108,6 +109,9 @@ class CausalModel:
     # A view whose outcome is another node (an action's own outcome): (node, goal states);
     # None: the task's outcome. Made by `for_outcome`; never saved.
     target: tuple[str, tuple[str, ...]] | None = None
+    # Per rated node, per physics variant of the training trials: successes and trials per
+    # parent cell (pipeline/explain/robust.py); saved as variants.json; None: one physics.
+    variant_counts: dict | None = None
 
     def __post_init__(self) -> None:
         self._axis = {n: i for i, n in enumerate(self.nodes)}
@@ -407,6 +411,8 @@ class CausalModel:
             _dump(tmp / PARAMS_FILE, self.params)
             (tmp / DAG_TEXT_FILE).write_text(self.dag_text())
             _dump(tmp / P_BY_CATEGORY_FILE, self.p_by_category())
+            if self.variant_counts is not None:
+                (tmp / VARIANTS_FILE).write_text(json.dumps(self.variant_counts, indent=1, sort_keys=True) + "\n")
 
     @classmethod
     def load(cls, directory: str | Path, spec: TaskSpec | None = None) -> "CausalModel":
@@ -449,6 +455,7 @@ class CausalModel:
             training=meta.get("training", {}),
             params=schema.read_model_json(d / PARAMS_FILE),
             adaptation={k: meta[k] for k in ADAPTATION_KEYS if k in meta},
+            variant_counts=schema.read_model_json(d / VARIANTS_FILE) if (d / VARIANTS_FILE).exists() else None,
         )
         if bn is not None:
             m.__dict__["bn"] = bn

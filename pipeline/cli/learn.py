@@ -84,7 +84,6 @@ def run(args: argparse.Namespace, params: Params) -> int:
     from pipeline.causal.model import CV_FILE, DAG_PNG_FILE, fit_encoded
     from pipeline.causal.params import LearnParams
     from pipeline.causal.plot import write_dag_png
-    from pipeline.explain.robust import save_variant_counts
 
     path = Path(args.trials)
     spec = load_task(args.task or _task_of(path))
@@ -105,10 +104,9 @@ def run(args: argparse.Namespace, params: Params) -> int:
     if p.cv.folds:
         with progress(p.cv.folds, f"{spec.name}: {p.cv.folds}-fold CV", "fold") as advance:
             report = cross_validate(enc, spec, p, model, progress=advance)
-    variants = _variant_counts(path, spec, model, p)
+    model.variant_counts = _variant_counts(path, spec, model, p)
     with atomic_dir(args.out) as tmp:
         model.save(tmp)
-        save_variant_counts(tmp, variants)
         write_dag_png(tmp / DAG_PNG_FILE, model.nodes, model.edges, model.arc_origin, model.outcome, f"{spec.name}: learned DAG")
         if report is not None:
             (tmp / CV_FILE).write_text(json.dumps(report, indent=2, allow_nan=False) + "\n")

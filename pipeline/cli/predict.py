@@ -20,7 +20,7 @@ __all__ = ["HELP", "Params", "add_arguments", "run", "make_advisor", "format_adv
 def _models() -> dict[str, type]:
     """The params models of `whyfail predict`, built on first use: `whyfail predict --help`
     imports no pydantic (the module `__getattr__` below)."""
-    from typing import Any as _Any
+    from typing import Any as _Any, Literal as _Literal
 
     from pydantic import Field
     from pipeline.advise import AdviseSettings as D  # the Advisor's defaults: one place
@@ -46,6 +46,15 @@ def _models() -> dict[str, type]:
         # Per task, what the lab can carry out (docs/advise.md, Inventory): checked against
         # the task when an advisor is made.
         inventory: dict[str, dict[str, _Any]] = Field(default_factory=dict)
+        # Rated by the lower bound of P ("bound") or its point estimate ("estimate"); the
+        # bound's Beta quantile and variant shrinkage (docs/advise.md, Robust promises).
+        rating: _Literal["bound", "estimate"] = D.rating
+        quantile: float = Field(D.quantile, gt=0, lt=0.5)
+        shrink: float = Field(D.shrink, ge=0)
+        # No correction above epsilon within reach: the best rated one if it beats the plan by
+        # this much (null: leave the plan), searched up to fallback_depth x max_changes deep.
+        fallback_gain: float | None = Field(D.fallback_gain, ge=0, lt=1)
+        fallback_depth: int = Field(D.fallback_depth, ge=1)
 
         def settings(self, **overrides: _Any):
             """These params as the Advisor's AdviseSettings (with command-line overrides)."""

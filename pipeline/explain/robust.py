@@ -26,17 +26,16 @@ Advisor says so). Without variant counts only the Beta bound applies.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
 
-from pipeline.errors import ModelError
 
-# Written into a model folder by learn when the trials carry their physics variant.
-VARIANTS_FILE = "variants.json"
+from pipeline.causal.model import VARIANTS_FILE  # noqa: E402,F401 - written by CausalModel.save
+
+# The trials table's column naming each trial's physics variant (a family run).
 VARIANT_COLUMN = "physics_variant"
 
 
@@ -112,10 +111,13 @@ class RobustModel:
 
 def robust(model, counts: Mapping[str, Any] | None = None, settings: RobustSettings | None = None):
     """`model` with each rated node's P(goal | cell) replaced by its lower bound (module
-    docstring); `counts` as `variant_counts` returns (None: the pooled bound only)."""
+    docstring); `counts` as `variant_counts` returns (default: the model's own
+    `variant_counts`, saved with it; None there: the pooled bound only)."""
     from pipeline.causal.parameters import CPT
 
     settings = settings or RobustSettings()
+    if counts is None:
+        counts = getattr(model, "variant_counts", None)
     bounds = lower_bounds(model, counts, settings)
     cpts = dict(model.cpts)
     for node, goal in outcome_nodes(model).items():
@@ -172,7 +174,15 @@ def _robust_class(base: type) -> type:
             hi = float(beta_quantile(np.array(s), np.array(n), 1.0 - q))
             return {"p": p, "low": float(self.bounds[node][idx]), "high": hi, "level": 1.0 - 2.0 * q, "support": n}
 
-        cls = type("Robust" + base.__name__, (base, RobustModel), {"p_interval": p_interval, "__doc__": robust.__doc__})
+        def for_outcome(self, node, goal_states):
+            """The view rating `node` (CausalModel.for_outcome), with the bounds kept."""
+            view = base.for_outcome(self, node, goal_states)
+            if view is not self:
+                view.base_cpts, view.bounds, view.robust_settings = self.base_cpts, self.bounds, self.robust_settings
+            return view
+
+        cls = type("Robust" + base.__name__, (base, RobustModel),
+                   {"p_interval": p_interval, "for_outcome": for_outcome, "__doc__": robust.__doc__})
         _CLASSES[base] = cls
     return cls
 
@@ -214,35 +224,14 @@ def variant_counts(df, model, params, column: str = VARIANT_COLUMN) -> dict[str,
     return out
 
 
-def save_variant_counts(directory: str | Path, counts: Mapping[str, Any] | None) -> None:
-    """Write `counts` as variants.json into a model folder (nothing when None)."""
-    if counts is None:
-        return
-    path = Path(directory) / VARIANTS_FILE
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(counts, indent=1, sort_keys=True) + "\n")
-    tmp.replace(path)
-
-
-def load_variant_counts(directory: str | Path) -> dict[str, Any] | None:
-    """variants.json of a model folder (None when absent)."""
-    path = Path(directory) / VARIANTS_FILE
-    if not path.exists():
-        return None
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError) as e:
-        raise ModelError(f"{path}: not readable as JSON: {e}") from None
-
-
 def load_robust(directory: str | Path, settings: RobustSettings | None = None):
     """The robust model of a model folder (its variants.json when present)."""
     from pipeline.causal.model import CausalModel
 
-    return robust(CausalModel.load(directory), load_variant_counts(directory), settings)
+    return robust(CausalModel.load(directory), None, settings)
 
 
 __all__ = [
-    "RobustSettings", "RobustModel", "robust", "lower_bounds", "beta_quantile", "variant_counts",
-    "save_variant_counts", "load_variant_counts", "load_robust", "VARIANTS_FILE", "VARIANT_COLUMN",
+    "RobustSettings", "RobustModel", "robust", "lower_bounds", "beta_quantile", "variant_counts", "load_robust",
+    "VARIANTS_FILE", "VARIANT_COLUMN",
 ]
