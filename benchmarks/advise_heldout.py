@@ -1,18 +1,21 @@
 """Advice on physics left out of training: leave one physics variant out (pipeline/heldout.py).
 
-For each task and each variant v of its physics family, three advisors face the same
+For each task and each variant v of its physics family, four advisors face the same
 episodes in v (the same plans, the same random numbers, the same physics draws):
-  paper    the model learned on the single default profile (the paper's), rated by its
-           point estimate: the advisor as it was before the physics family;
-  family   the model learned on every other variant's trials, point estimate;
-  robust   the same model rated by the lower bound of P (pipeline/explain/robust.py).
+  before   the model learned on the single default profile (the paper's), rated by its
+           point estimate, no fallback: the advisor as it was before the physics family;
+  paper    the same model with the Advisor's defaults (rated by the lower bound of P,
+           pipeline/explain/robust.py; the best rated correction when none reaches epsilon);
+  family   the model learned on every other variant's trials, point estimate, fallback;
+  robust   that model with the Advisor's defaults: what whyfail ships.
 Every model has the same number of training trials. Also scored: the default physics, with
 the model learned on the whole family.
 
 Per variant and advisor: error reduction with its paired bootstrap interval, harm (successes
 turned into failures, share of episodes), plans changed and changed without need, promised P
 against realized success over the corrected plans, and the reliability table. The ratio
-printed is the advisors' CPU time per episode, robust over paper. Ends with one JSON line.
+printed is the CPU time per episode (simulation and advice), robust over before. Ends with
+one JSON line.
 
     python benchmarks/advise_heldout.py [--tasks cube_stacking sphere_dropping]
         [--trials 3000] [--episodes 600] [--variants grippy slippery ...] [--cache DIR]
@@ -32,7 +35,13 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-ARMS = ("paper", "family", "robust")
+# Advisor -> (model: the paper's single-profile one or the family's, its settings).
+ARMS = {
+    "before": ("paper", {"rating": "estimate", "fallback_gain": None}),
+    "paper": ("paper", {}),
+    "family": ("family", {"rating": "estimate"}),
+    "robust": ("family", {}),
+}
 
 
 def family_variants(task: str) -> list[str]:
@@ -95,13 +104,15 @@ def score(job: tuple) -> dict:
     task, arm, model_dir, physics_name, episodes, seed, epsilon = job
     from pipeline.cli.predict import Params, make_advisor
     from pipeline.causal.model import CausalModel
-    from pipeline.explain.robust import load_robust
     from pipeline.heldout import heldout_metrics, run_scored
     from pipeline.prevent import prevention_metrics
     from pipeline.sim.physics import resolve_family
 
-    model = load_robust(model_dir) if arm in ("robust", "adapted") else CausalModel.load(model_dir)
-    advisor = make_advisor(model, Params() if epsilon is None else Params(epsilon=epsilon))
+    model = CausalModel.load(model_dir)
+    settings = dict(ARMS.get(arm, ("", {}))[1])
+    if epsilon is not None:
+        settings["epsilon"] = epsilon
+    advisor = make_advisor(model, Params(**settings))
     t0 = time.process_time()
     eps, scored = run_scored(model.spec, advisor, resolve_family(physics_name, task), list(range(episodes)), seed)
     cpu = time.process_time() - t0
@@ -157,15 +168,15 @@ def main() -> None:
             held = frames[v][frames[v]["source"] == "sim"]
             accuracy.append({"task": task, "physics": v, "paper": cell_accuracy(paper_model, held),
                              "family": cell_accuracy(CausalModel.load(d), held)})
-            for arm in ARMS:
-                jobs.append((task, arm, paper_dir if arm == "paper" else d, v, args.episodes, args.episode_seed, None))
+            for arm, (which, _) in ARMS.items():
+                jobs.append((task, arm, paper_dir if which == "paper" else d, v, args.episodes, args.episode_seed, None))
             if args.adapted:
                 a = adapted(task, d, v, args, mdir / f"without-{v}@{v}")
                 for eps in args.epsilons:
                     for arm, where in (("robust", d), ("adapted", a)):
                         adapted_jobs.append((task, arm, where, v, args.episodes, args.episode_seed, eps))
-        for arm in ARMS:
-            jobs.append((task, arm, paper_dir if arm == "paper" else whole_dir, "default", args.episodes,
+        for arm, (which, _) in ARMS.items():
+            jobs.append((task, arm, paper_dir if which == "paper" else whole_dir, "default", args.episodes,
                          args.episode_seed, None))
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
         results = list(pool.map(score, jobs))
@@ -195,14 +206,15 @@ def main() -> None:
                   f"{r['error_reduction'] if r['error_reduction'] is None else round(r['error_reduction'], 3)} "
                   f"[{lo}, {hi}] harm {r['harm_share']:.3f}")
     cpu = {arm: sum(r["cpu_s"] for r in results if r["arm"] == arm) for arm in ARMS}
-    ratio = cpu["robust"] / cpu["paper"] if cpu["paper"] else None
-    print(f"advisor CPU per episode, robust / paper: {ratio:.2f}; wall {wall:.0f} s")
+    ratio = cpu["robust"] / cpu["before"] if cpu["before"] else None
+    print(f"episode CPU (simulation and advice), robust / before: {ratio:.2f}; wall {wall:.0f} s")
     print(json.dumps({"bench": "advise_heldout", "trials_per_variant": args.trials, "episodes": args.episodes,
-                      "wall_s": round(wall, 1), "cpu_ratio_robust_paper": ratio, "accuracy": accuracy,
+                      "wall_s": round(wall, 1), "cpu_ratio_robust_before": ratio, "accuracy": accuracy,
                       "results": [{k: r[k] for k in ("task", "physics", "arm", "failures_planned", "failures_advised",
                                                      "error_reduction", "error_reduction_interval", "harm_share",
                                                      "changed", "changed_needless", "corrected_promised",
-                                                     "corrected_realized", "calibration_gap", "reliability")}
+                                                     "corrected_realized", "calibration_gap", "reliability",
+                                                     "remaining_failures")}
                                   for r in results],
                       "adapted": [{k: r[k] for k in ("task", "physics", "arm", "epsilon", "failures_planned",
                                                      "failures_advised", "error_reduction", "error_reduction_interval",
