@@ -277,3 +277,34 @@ def test_advise_settings_are_checked():
         with pytest.raises(ValueError):
             AdviseSettings(**bad)
     assert AdviseSettings(fallback_gain=0.0).fallback_gain == 0.0
+
+
+def test_an_adapted_model_is_never_rated_above_the_simulation(fitted):
+    """Real trials that raise a cell's P do not raise its bound; real trials that lower it do."""
+    import dataclasses
+
+    from pipeline.causal.parameters import CPT
+
+    m, vc = fitted
+    sim = lower_bounds(m, vc, RobustSettings())["onTop"]
+    c = m.cpt("onTop")
+    idx = tuple(m.states(v).index(l) for v, l in zip(("xOff", "yOff", "dropOff"), CELL))
+    goal = m.state_names["onTop"].index("True")
+
+    def with_p(p, extra):
+        t = c.table.copy()
+        t[(goal, *idx)], t[(1 - goal, *idx)] = p, 1.0 - p
+        sup = c.support.copy()
+        sup[idx] += extra
+        return dataclasses.replace(m, cpts={**m.cpts, "onTop": CPT(c.node, c.parents, t, sup)}, variant_counts=vc,
+                                   adaptation={"robot": "r"})
+
+    bold = lower_bounds(with_p(0.999, 200), vc, RobustSettings())["onTop"]
+    assert bold[idx] == pytest.approx(sim[idx])
+    careful = lower_bounds(with_p(0.5, 200), vc, RobustSettings())["onTop"]
+    n = c.support[idx] + 200
+    assert careful[idx] == pytest.approx(float(beta_quantile(np.array(round(0.5 * n)), np.array(n), 0.1)))
+    assert careful[idx] < sim[idx]
+    # Other cells are the simulation's.
+    other = tuple(0 if i else 1 for i in idx)
+    assert bold[other] == pytest.approx(sim[other], nan_ok=True)

@@ -14,7 +14,8 @@ smaller of
      from the pooled counts (s successes of n), and
   2. over the physics variants the training trials came from (`counts`, written by learn as
      variants.json when the table has a `physics_variant` column), the smallest variant's
-     rate shrunk towards the pooled one: (s_v + k p) / (n_v + k), k = `shrink` pseudo-trials.
+     rate shrunk towards the pooled one: (s_v + k p) / (n_v + k), k = `shrink` pseudo-trials
+     (for an adapted model, also the simulation's own bound: `lower_bounds`).
 Every search and every decision then runs on this lower bound: the Advisor leaves a plan
 alone only when its bound is above epsilon, and a correction lands where the bound is.
 `RobustModel.p_interval(states)` gives the promise of a cell: the point estimate (the pooled
@@ -87,19 +88,29 @@ def cell_counts(model, node: str, goal: tuple[str, ...]) -> tuple[np.ndarray, np
 
 
 def lower_bounds(model, counts: Mapping[str, Mapping[str, Any]] | None, settings: RobustSettings) -> dict[str, np.ndarray]:
-    """Node -> the lower bound of P(goal | parent cell), shape of the node's parent cells."""
+    """Node -> the lower bound of P(goal | parent cell), shape of the node's parent cells.
+
+    With the variants' counts, the simulation's own bound is taken too (its pooled counts are
+    the variants' sum): for a model adapted to a robot (pipeline/adapt.py), whose P mixes in
+    real trials, the bound is the smaller of the adapted one and the simulation's, so real
+    trials can make the advice more careful but not bolder than the simulation allows. For a
+    model learned on the simulation alone both are the same."""
     out = {}
+    q, k = settings.quantile, settings.shrink
     for node, goal in outcome_nodes(model).items():
         s, n = cell_counts(model, node, goal)
-        pooled = np.where(n > 0, s / np.maximum(n, 1.0), 0.0)
-        low = beta_quantile(s, n, settings.quantile)
+        low = beta_quantile(s, n, q)
         per = (counts or {}).get(node)
         if per:
-            for name, vc in sorted(per["variants"].items()):
-                sv = np.asarray(vc["s"], dtype=np.float64).reshape(n.shape)
-                nv = np.asarray(vc["n"], dtype=np.float64).reshape(n.shape)
-                k = settings.shrink
-                shrunk = np.where(nv + k > 0, (sv + k * pooled) / np.maximum(nv + k, 1e-300), pooled)
+            parts = [(np.asarray(vc["s"], dtype=np.float64).reshape(n.shape),
+                      np.asarray(vc["n"], dtype=np.float64).reshape(n.shape))
+                     for _, vc in sorted(per["variants"].items())]
+            s_sim = sum(sv for sv, _ in parts)
+            n_sim = sum(nv for _, nv in parts)
+            pooled = np.where(n_sim > 0, s_sim / np.maximum(n_sim, 1.0), 0.0)
+            low = np.where(n_sim > 0, np.minimum(low, beta_quantile(s_sim, n_sim, q)), low)
+            for sv, nv in parts:
+                shrunk = (sv + k * pooled) / np.maximum(nv + k, 1e-300)
                 low = np.where(nv > 0, np.minimum(low, shrunk), low)
         out[node] = np.where(n > 0, low, np.nan)
     return out
