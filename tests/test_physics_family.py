@@ -60,6 +60,9 @@ def test_physics_stream_is_its_own_and_draws_are_deterministic():
     assert not np.array_equal(keep, a)
     d1, d2 = fam.draw(7, 4), fam.draw(7, 4)
     assert d1 == d2 and d1.values
+    # the variant is the first uniform of the physics stream, by equal weights
+    names = list(fam.variants)
+    assert d1.variant == names[int(physics_rng(7, 4).random() * len(names))]
     assert fam.draw(7, 5) != d1 and fam.draw(8, 4) != d1
     # the drawn values are the physics simulated, inside the variant's ranges
     variant = fam.variants[d1.variant]
@@ -69,6 +72,8 @@ def test_physics_stream_is_its_own_and_draws_are_deterministic():
         if kind == "uniform":
             assert lo <= x <= hi
     # the mixture reaches every variant with about equal weight
+    sizes = [fam.draw(0, k).physics.body_scale for k in range(300)]
+    assert len(set(sizes)) > 10 and all(abs(x * 1000 - round(x * 1000)) < 1e-9 for x in sizes)
     seen = [fam.draw(0, k).variant for k in range(600)]
     counts = {v: seen.count(v) for v in fam.variants}
     assert min(counts.values()) > 60, counts
