@@ -22,6 +22,7 @@ and their restitutions, so each surface below has its own coefficient.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from statistics import NormalDist
@@ -29,8 +30,9 @@ from typing import Any
 
 from pydantic import NonNegativeFloat, PositiveFloat, PositiveInt
 
-from pipeline.errors import ParamsError
+from pipeline.errors import ParamsError, SpecError
 from pipeline.params import StrictModel
+from pipeline.schema import PHYSICS_PREFIX, PHYSICS_VARIANT
 
 
 class PhysicsProfile(StrictModel):
@@ -120,7 +122,7 @@ def resolve_profile(
             if name in family_names(task):
                 hint = (f" ({name!r} is a family of physics, drawn per trial: "
                         "pipeline.sim.resolve_family(name, task) and Family.draw(seed, k))")
-        except Exception:  # an unknown task: the message below names the profiles
+        except (ParamsError, SpecError):  # an unknown task: the message below names the profiles
             pass
         raise ParamsError(f"unknown physics profile {name!r}; valid profiles: {', '.join(sorted(profiles))}{hint}")
     by_task = profiles[name]
@@ -144,6 +146,7 @@ _RESOLUTION = {"body_scale": 1e-3, "support_scale": 1e-3}
 KNOBS_OFF = {"drop_speed": 0.0, "drop_speed_std": 0.0, "body_scale": 1.0, "support_scale": 1.0}
 
 
+@functools.cache
 def _field_bounds(name: str) -> tuple[float, float, bool, bool]:
     """(lower, upper, lower excluded, integer) of PhysicsProfile field `name`."""
     info = PhysicsProfile.model_fields[name]
@@ -364,7 +367,6 @@ def with_values(base: PhysicsProfile, values: dict[str, float]) -> PhysicsProfil
     return base.model_copy(update={k: int(x) if _field_bounds(k)[3] else float(x) for k, x in values.items()})
 
 
-from pipeline.schema import PHYSICS_PREFIX, PHYSICS_VARIANT  # noqa: E402 - the keys a draw is recorded under
 
 
 def profile_dict(physics: PhysicsProfile) -> dict[str, Any]:
