@@ -196,7 +196,10 @@ def test_tabulate_writes_physics_columns_and_mixes_with_a_plain_run(tmp_path):
     for r in rows:
         if r["profile"] == "family":
             assert r["physics_variant"] in fam.variants
-            assert r["physics_friction"] == getattr(fam.physics_of(r), "friction")
+            drawn = fam.draw(3, int(r["trial_id"].rsplit("-", 1)[1]))
+            assert r["physics_variant"] == drawn.variant
+            assert r["physics_friction"] == drawn.physics.friction
+            assert r["physics_solver_iterations"] == drawn.physics.solver_iterations
         else:  # the plain run's rows: no draw
             assert r["physics_variant"] is None and r["physics_friction"] is None
     # the physics columns are no model variables
@@ -290,6 +293,12 @@ def test_sphere_imperfect_ball_is_another_size():
         res = sim.run_trial(values, np.random.default_rng(0))
     s = res.trajectory.bodies.index("sphere")
     assert res.trajectory.positions[s][0, 2] == pytest.approx(DROP_HEIGHT + RADIUS * 1.03, abs=1e-12)
+    # a suction release pushes the ball down: one step later it has fallen 0.2 m/s * dt more
+    z = []
+    for update in ({}, {"drop_speed": 0.2}):
+        with Simulator(spec, ph.model_copy(update=update), record_hz=240.0) as sim:
+            z.append(sim.run_trial(values, np.random.default_rng(0)).trajectory.positions[s][:, 2])
+    assert z[0][1] - z[1][1] == pytest.approx(0.2 / 240.0, rel=1e-3)
 
 
 # --- bad input ----------------------------------------------------------------------------
@@ -355,6 +364,12 @@ def test_check_spread_accepts_what_the_variants_use():
     assert check_spread({"friction": {"normal": [0.4, 0.05]}}, "x") == {"friction": ("normal", (0.4, 0.05))}
     # min == max is a point, not an error
     assert check_spread({"friction": {"uniform": [0.4, 0.4]}}, "x")["friction"] == ("uniform", (0.4, 0.4))
+    # a non-negative field may start at 0, a positive one may not
+    assert check_spread({"friction": {"uniform": [0.0, 0.3]}}, "x")["friction"] == ("uniform", (0.0, 0.3))
+    with pytest.raises(ParamsError, match=r"x.body_mass.uniform: min 0.0 is outside the field's bounds \(body_mass > 0\)"):
+        check_spread({"body_mass": {"uniform": [0.0, 0.1]}}, "x")
+    with pytest.raises(ParamsError, match="x.weight: must be a positive number"):
+        Variant(PhysicsProfile(), {}, weight=0.0, where="x")
 
 
 # --- prevent ------------------------------------------------------------------------------
@@ -374,3 +389,34 @@ def test_prevent_episodes_run_in_the_family_draw_of_the_simulate_trial(tmp_path)
             assert sim.physics == fam.draw(3, k).physics
     assert as_family(CUBE_DEFAULT, "cube_stacking").plain
     assert isinstance(as_family(fam, "cube_stacking"), Family)
+
+
+def test_prevent_in_a_variant_runs_planned_and_advised_in_the_episode_draw(tmp_path, monkeypatch):
+    """Episode k of prevent in a physics variant: every run of it (as planned, as advised) is
+    in `Family.draw(seed, k).physics`; as planned it is the simulate stage's trial k."""
+    from itertools import groupby
+
+    from planted import cube_frame
+
+    from pipeline.advise import Advisor
+    from pipeline.causal.model import fit_model
+    from pipeline.prevent import run_episodes
+
+    advisor = Advisor(fit_model(cube_frame(3000, seed=8), CUBE), min_support=5)
+    trials = _trials(_simulate(tmp_path / "s", "cube_stacking", "suction", 16, 16))
+    calls = []
+    original = Simulator.run_trial
+
+    def recording(self, values, rng, record=True, check=True):
+        calls.append(self.physics)
+        return original(self, values, rng, record, check)
+
+    monkeypatch.setattr(Simulator, "run_trial", recording)
+    eps = run_episodes(CUBE, advisor, "suction", range(16), 3)
+    fam = resolve_family("suction", "cube_stacking")
+    assert [p for p, _ in groupby(calls)] == [fam.draw(3, k).physics for k in range(16)]
+    assert len(calls) > 16  # some episodes were advised and run again
+    assert [e.success_planned for e in eps] == [t["onTop"] for t in trials]
+    for e in eps:
+        if not (e.changed and e.realizable):
+            assert e.success_advised == e.success_planned
