@@ -10,7 +10,12 @@ and may define
   prepare(trials)               given the trials about to run, in run order, as (values, rng,
                                 recorded) tuples, work out in one batch what it can before
                                 their resets (the sphere: its free fall, `Setup.elapsed_steps`);
-                                a reset whose trial was not prepared works as without it.
+                                a reset whose trial was not prepared works as without it;
+  set_physics(physics)          use another PhysicsProfile from the next reset on (materials,
+                                masses, sizes; a physics family's per-trial draw), leaving
+                                the world as a Scene built in it would be (Simulator.set_physics
+                                sets the engine; a scene without it cannot run a family).
+A scene honours every knob of its profile from its construction on (sizes included).
 Scenes touch pybullet only through `pipeline.sim.bullet.World`.
 """
 
