@@ -331,7 +331,7 @@ class Advisor:
         check_complete(spec, given, required, where="plan")
         states, outside = m.to_states(given)
         fixed = tuple(sorted(v for v in states if v not in plan or self.actions_[v] != action))
-        ex = self.explainer(fixed, action, allowed, per_request=inventory is not None)
+        ex = self.explainer(fixed, action, allowed, per_request=inventory is not None and allowed is not None)
         start = {v: s for v, s in states.items() if v in ex.relevant}
         result, sentence = explain_states(ex, start)
         support = self._support(states, rated)

@@ -317,3 +317,36 @@ def test_resolved_categories_are_the_search_allowed_states(sphere, cube):
     assert combos == {tuple(sphere.to_states({k: c[k].capitalize() if isinstance(c[k], str) else c[k] for k in names})[0][k]
                             for k in names) for c in CONTAINERS}
     assert dict(al.allowed)["contType"] == ("Glass", "Plate", "Bowl")
+
+
+def test_per_request_settings_and_inventories_are_bounded(tmp_path, cube, monkeypatch):
+    import pipeline.advise
+    from pipeline.cli.predict import Params, make_advisor
+    from pipeline.serve import MAX_VARIANTS, AdviceService, ServedModel
+
+    folder = tmp_path / "cube_stacking"
+    cube.save(folder)
+    served = ServedModel("cube_stacking", make_advisor(folder, Params(min_support=5)))
+    svc = AdviceService([served])
+    plan = {"xOff": 0.013, "yOff": 0.0, "dropOff": 0.01}
+    for k in range(MAX_VARIANTS + 3):
+        eps = 0.5 + k / 100
+        status, body = svc.handle("POST", "/advise", json.dumps({"plan": plan, "epsilon": eps}).encode())
+        assert status == 200 and body["epsilon"] == eps
+        assert body["correct"] == (not body["p_success"] > eps)
+    assert len(served.variants) == MAX_VARIANTS
+    monkeypatch.setattr(pipeline.advise, "MAX_REQUEST_INVENTORIES", 3)
+    adv = served.advisor
+    own = adv.advise(BAD_X).to_json()
+    iv = cube.intervals["yOff"]
+    # Five inventories with five different allowed sets of yOff (from interval i up).
+    for i in range(5):
+        lo = iv.bounds(i)[1]
+        adv.advise(BAD_X, inventory={"variables": {"yOff": {"range": [lo, 0.03]}}})
+    assert len(adv._request_keys) == 3 and len(adv._explainers) == 4  # three, and the settings' own
+    # The same allowed states share an explainer: no new key.
+    adv.advise(BAD_X, inventory={"variables": {"yOff": {"range": [iv.bounds(4)[1], 0.03]}}})
+    assert len(adv._request_keys) == 3
+    # The settings' explainer survives the requests' inventories.
+    assert adv.advise(BAD_X).to_json() == own == make_advisor(folder, Params(min_support=5)).advise(BAD_X).to_json()
+    assert len(adv._explainers) == 4

@@ -4,10 +4,10 @@ An inventory belongs to one task (params.yaml `advise.inventory.<task>`, a serve
 `inventory`, `whyfail predict --inventory FILE`); docs/advise.md shows the format:
 
     variables:                      # per model variable the robot sets (all keys optional)
-      xOff: {range: [-0.03, 0.03], step: 0.001}   # reachable [min, max] (SI units, closed), resolution
-      colorUp: {categories: [Red, Blue]}          # the categories the lab has (any case)
+      <continuous>: {range: [min, max], step: s}  # reachable range (SI units, closed), resolution
+      <categorical>: {categories: [A, B]}         # the categories the lab has (any case)
     objects:                        # things the lab has, each setting several variables at once
-      - {name: small glass, contType: Glass, contSize: 0.08, contHeight: 0.11}
+      - {name: <its name>, <variable>: <value>, <variable>: <value>, ...}
 
 A correction moves only within it:
   * a continuous variable goes to an interval only if some value of the interval (the
