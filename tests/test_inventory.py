@@ -350,3 +350,30 @@ def test_per_request_settings_and_inventories_are_bounded(tmp_path, cube, monkey
     # The settings' explainer survives the requests' inventories.
     assert adv.advise(BAD_X).to_json() == own == make_advisor(folder, Params(min_support=5)).advise(BAD_X).to_json()
     assert len(adv._explainers) == 4
+
+
+def test_the_params_inventory_reaches_every_advisor(tmp_path, sphere):
+    from pipeline.cli.predict import Params, make_advisor
+    from pipeline.cli.prevent import advise_params, advisor_for
+    from pipeline.errors import WhyfailError
+    from pipeline.serve import ServedModel
+
+    folder = tmp_path / "sphere_dropping"
+    sphere.save(folder)
+    params = tmp_path / "params.yaml"
+    params.write_text(yaml.safe_dump({"advise": {"epsilon": 0.85, "min_support": 5,
+                                                 "inventory": {"sphere_dropping": {"objects": CONTAINERS}}}}))
+    adv = advisor_for(str(folder), advise_params(str(params)))
+    a = adv.advise(SPHERE_BAD)
+    assert a.lab_object == "glass-8"
+    assert a.to_json() == Advisor(sphere, epsilon=0.85, min_support=5).advise(SPHERE_BAD, inventory={"objects": CONTAINERS}).to_json()
+    described = ServedModel("sphere_dropping", adv).describe()["inventory"]
+    assert [o["name"] for o in described["objects"]] == ["bowl-23", "plate-17", "glass-8"]
+    assert described["objects"][1]["contType"] == "Plate"  # as the spec spells it
+    # Another task's inventory does not touch this one.
+    other = Params(inventory={"cube_stacking": {"variables": {"xOff": {"step": 0.001}}}}, epsilon=0.85, min_support=5)
+    assert make_advisor(folder, other).advise(SPHERE_BAD).lab_object is None
+    params.write_text(yaml.safe_dump({"advise": {"inventory": {"sphere_dropping": {"objects": [
+        {"name": "mug", "contType": "Mug", "contSize": 0.1, "contHeight": 0.1}]}}}}))
+    with pytest.raises(WhyfailError, match=r"advise.inventory.sphere_dropping.objects\[0\] \(mug\).contType: 'Mug'"):
+        advisor_for(str(folder), advise_params(str(params)))
