@@ -104,7 +104,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "targets",
         nargs="+",
         metavar="MODEL|TASK NAME=VALUE",
-        help="a model folder (or task name, meaning models/TASK) and the planned values (metres, categories)",
+        help="a model folder, a task name (models/TASK) or an adapted model's name (models/TASK@ROBOT), and the "
+             "planned values (metres; categories in any case)",
     )
     parser.add_argument(
         "--history", nargs="+", default=[], metavar="NAME=VALUE",
