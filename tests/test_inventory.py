@@ -323,3 +323,63 @@ def test_resolved_categories_are_the_search_allowed_states(sphere, cube):
     assert combos == {tuple(sphere.to_states({k: c[k].capitalize() if isinstance(c[k], str) else c[k] for k in names})[0][k]
                             for k in names) for c in CONTAINERS}
     assert dict(al.allowed)["contType"] == ("Glass", "Plate", "Bowl")
+
+
+def test_per_request_settings_and_inventories_are_bounded(tmp_path, cube, monkeypatch):
+    import pipeline.advise
+    from pipeline.cli.predict import Params, make_advisor
+    from pipeline.serve import MAX_VARIANTS, AdviceService, ServedModel
+
+    folder = tmp_path / "cube_stacking"
+    cube.save(folder)
+    served = ServedModel("cube_stacking", make_advisor(folder, Params(min_support=5)))
+    svc = AdviceService([served])
+    plan = {"xOff": 0.013, "yOff": 0.0, "dropOff": 0.01}
+    for k in range(MAX_VARIANTS + 3):
+        eps = 0.5 + k / 100
+        status, body = svc.handle("POST", "/advise", json.dumps({"plan": plan, "epsilon": eps}).encode())
+        assert status == 200 and body["epsilon"] == eps
+        assert body["correct"] == (not body["p_success"] > eps)
+    assert len(served.variants) == MAX_VARIANTS
+    monkeypatch.setattr(pipeline.advise, "MAX_REQUEST_INVENTORIES", 3)
+    adv = served.advisor
+    own = adv.advise(BAD_X).to_json()
+    iv = cube.intervals["yOff"]
+    # Five inventories with five different allowed sets of yOff (from interval i up).
+    for i in range(5):
+        lo = iv.bounds(i)[1]
+        adv.advise(BAD_X, inventory={"variables": {"yOff": {"range": [lo, 0.03]}}})
+    assert len(adv._request_keys) == 3 and len(adv._explainers) == 4  # three, and the settings' own
+    # The same allowed states share an explainer: no new key.
+    adv.advise(BAD_X, inventory={"variables": {"yOff": {"range": [iv.bounds(4)[1], 0.03]}}})
+    assert len(adv._request_keys) == 3
+    # The settings' explainer survives the requests' inventories.
+    assert adv.advise(BAD_X).to_json() == own == make_advisor(folder, Params(min_support=5)).advise(BAD_X).to_json()
+    assert len(adv._explainers) == 4
+
+
+def test_the_params_inventory_reaches_every_advisor(tmp_path, sphere):
+    from pipeline.cli.predict import Params, make_advisor
+    from pipeline.cli.prevent import advise_params, advisor_for
+    from pipeline.errors import WhyfailError
+    from pipeline.serve import ServedModel
+
+    folder = tmp_path / "sphere_dropping"
+    sphere.save(folder)
+    params = tmp_path / "params.yaml"
+    params.write_text(yaml.safe_dump({"advise": {"epsilon": 0.85, "min_support": 5,
+                                                 "inventory": {"sphere_dropping": {"objects": CONTAINERS}}}}))
+    adv = advisor_for(str(folder), advise_params(str(params)))
+    a = adv.advise(SPHERE_BAD)
+    assert a.lab_object == "glass-8"
+    assert a.to_json() == Advisor(sphere, epsilon=0.85, min_support=5).advise(SPHERE_BAD, inventory={"objects": CONTAINERS}).to_json()
+    described = ServedModel("sphere_dropping", adv).describe()["inventory"]
+    assert [o["name"] for o in described["objects"]] == ["bowl-23", "plate-17", "glass-8"]
+    assert described["objects"][1]["contType"] == "Plate"  # as the spec spells it
+    # Another task's inventory does not touch this one.
+    other = Params(inventory={"cube_stacking": {"variables": {"xOff": {"step": 0.001}}}}, epsilon=0.85, min_support=5)
+    assert make_advisor(folder, other).advise(SPHERE_BAD).lab_object is None
+    params.write_text(yaml.safe_dump({"advise": {"inventory": {"sphere_dropping": {"objects": [
+        {"name": "mug", "contType": "Mug", "contSize": 0.1, "contHeight": 0.1}]}}}}))
+    with pytest.raises(WhyfailError, match=r"advise.inventory.sphere_dropping.objects\[0\] \(mug\).contType: 'Mug'"):
+        advisor_for(str(folder), advise_params(str(params)))
