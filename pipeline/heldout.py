@@ -215,3 +215,50 @@ def lab_trials(spec, physics, points: int, iterations: int, seed: int, robot: st
                 rows.append({"trial_id": f"{robot}-{k:04d}-{i}", "task": spec.name, "source": "real", "robot": robot,
                              "point": k, "iteration": i, **res.values, spec.outcome.name: bool(res.outcome)})
     return pd.DataFrame(rows)
+
+
+def leave_one_out(trials, spec, learn_params, advise_params, episodes: int, seed: int, resamples: int = 2000,
+                  bootstrap_seed: int = 0, level: float = 0.95, variants: Sequence[str] | None = None,
+                  progress=None) -> dict[str, Any]:
+    """Leave one physics variant out of a family run's trials table (`trials`, with its
+    `physics_variant` column): per variant v, the model learned without v's trials is scored
+    in v: the prevention figures of `episodes` episodes (seed `seed`; each episode's physics
+    drawn from v alone) with harm, needless changes, promises and reliability
+    (`heldout_metrics`), and the sim2real accuracy over the model's cells on v's own trials
+    (`cell_accuracy`). TableError when the table holds fewer than two variants."""
+    from pipeline.advise import Advisor
+    from pipeline.causal.model import fit_model
+    from pipeline.errors import TableError
+    from pipeline.explain.robust import VARIANT_COLUMN, variant_counts
+    from pipeline.prevent import prevention_metrics
+    from pipeline.sim.physics import resolve_family
+
+    if VARIANT_COLUMN not in trials.columns:
+        raise TableError(f"trials of {spec.name}: no {VARIANT_COLUMN!r} column: not a physics family run "
+                         f"(simulate with --profile family)")
+    sim = trials[trials["source"] == "sim"] if "source" in trials.columns else trials
+    names = sorted(str(v) for v in sim[VARIANT_COLUMN].dropna().unique())
+    if len(names) < 2:
+        raise TableError(f"trials of {spec.name}: {len(names)} physics variant(s) ({', '.join(names)}); leaving "
+                         f"one out needs at least two")
+    if variants:
+        unknown = [v for v in variants if v not in names]
+        if unknown:
+            raise TableError(f"trials of {spec.name}: no trials of variant(s) {', '.join(unknown)}; "
+                             f"the table holds {', '.join(names)}")
+        names = list(variants)
+    out: dict[str, Any] = {}
+    for v in names:
+        rest = sim[sim[VARIANT_COLUMN].astype(str) != v]
+        held = sim[sim[VARIANT_COLUMN].astype(str) == v]
+        model = fit_model(rest, spec, learn_params)
+        model.variant_counts = variant_counts(rest, model, learn_params)
+        advisor = Advisor(model, advise_params)
+        eps, scored = run_scored(spec, advisor, resolve_family(v, spec.name), list(range(episodes)), seed, progress)
+        fig = prevention_metrics(eps, 100, resamples, bootstrap_seed, level)
+        fig.update(heldout_metrics(scored))
+        fig["trained_on"] = {"trials": len(rest), "variants": sorted(set(names) - {v}) if not variants
+                             else sorted(str(x) for x in rest[VARIANT_COLUMN].unique())}
+        fig["sim2real"] = cell_accuracy(model, held)
+        out[v] = fig
+    return out

@@ -33,6 +33,7 @@ COMMANDS = {
     "predict": "P(success) of a planned action, and the corrected plan below epsilon",
     "serve": "serve the advisor as JSON over HTTP (POST /advise) on 127.0.0.1",
     "prevent": "failures prevented by consulting the advisor (plans vs advised plans, same random numbers)",
+    "heldout": "advice and model scored on physics left out of training (leave one variant out)",
     "sim2real": "sim2real accuracy of a model against real trials, and the paper's plots",
     "review": "review failures in the rerun viewer",
     "report": "the key results per task as one compact table, from the metrics files",
