@@ -7,8 +7,9 @@ simulate:
   seed: 0
   # Physics profile: default | reality-gap (a stand-in for a real robot); or a physics variant
   # (grippy, slippery, parallel, suction, coarse, imperfect), family (their mixture, drawn per
-  # trial), family-without-<variant> (docs/physics.md).
-  profile: default
+  # trial), family-without-<variant> (docs/physics.md). The default, family, learns the models
+  # on the mixture (docs/heldout.md); `default` is the paper's single profile (metrics/paper/).
+  profile: family
   # Trials per MCAP file (the unit of resume and of parallel work), per task. A worker builds
   # each sphere container body once per chunk (~0.3 ms a body): the paper run's 800,000
   # spheres go in chunks of 10,000 (README, the paper run).

@@ -141,10 +141,16 @@ class LoopTrial:
 
 
 def _physics_for(row: Mapping[str, Any], task: str):
-    """The physics the trial ran with: its recording's run params, else its named profile."""
+    """The physics the trial ran with: a family run's trial its own recorded draw
+    (physics_variant and physics_<field> columns), else its recording's run params, else its
+    named profile."""
     from pipeline.errors import RecordingError
     from pipeline.recording.reader import read_metadata
-    from pipeline.sim import PhysicsProfile, resolve_profile
+    from pipeline.sim import PhysicsProfile, resolve_family, resolve_profile
+
+    variant = row.get(schema.PHYSICS_VARIANT)
+    if isinstance(variant, str) and variant:
+        return resolve_family(str(row.get("profile") or "family"), task).physics_of(dict(row))
 
     rec = row.get(schema.RECORDING_COLUMN[0])
     if rec and Path(rec).exists():

@@ -225,7 +225,9 @@ def measure_validity(model, settings, failed, records: Sequence[Mapping[str, Any
     intervals, solution_intervals, changed)."""
     import pandas as pd
 
+    from pipeline import schema
     from pipeline.explain.batch import explain_failures
+    from pipeline.explain.closed_loop import _physics_for
     from pipeline.explain.search import Explainer
     from pipeline.sim import Simulator, resolve_profile
     from pipeline.sim.simulator import load_scene_module
@@ -238,13 +240,19 @@ def measure_validity(model, settings, failed, records: Sequence[Mapping[str, Any
         with Simulator(spec, resolve_profile(profile, spec.name)) as sim:
             if profile == "default":
                 sim_rows = failed[(failed["source"] == "sim")]
-                if "profile" in sim_rows:
+                family = schema.PHYSICS_VARIANT in sim_rows and sim_rows[schema.PHYSICS_VARIANT].notna().any()
+                if "profile" in sim_rows and not family:
                     sim_rows = sim_rows[sim_rows["profile"].fillna("default") == "default"]
                 rows = {str(r["trial_id"]): r for r in sim_rows.to_dict("records")}
                 recs = [r for r in records if str(r.get("trial_id")) in rows]
                 cases = sample_cases(spec, rows, recs, per_action, seed)
-                reruns = [rerun(sim, spec, model.intervals, c, scene_module) for c in cases]
-                entry = {"cases": "failed trials of the table (the model was learned on them)"}
+                reruns = []
+                for c in cases:
+                    if family:  # a family run's trial reruns in its own recorded physics
+                        sim.set_physics(_physics_for(rows[c.trial_id], spec.name))
+                    reruns.append(rerun(sim, spec, model.intervals, c, scene_module))
+                entry = {"cases": "failed trials of the table (the model was learned on them)"
+                         + (", each in its own recorded physics" if family else "")}
             else:
                 fresh, n = fresh_failures(sim, spec, plans, seed)
                 frame = pd.DataFrame(fresh)
