@@ -308,3 +308,41 @@ def test_an_adapted_model_is_never_rated_above_the_simulation(fitted):
     # Other cells are the simulation's.
     other = tuple(0 if i else 1 for i in idx)
     assert bold[other] == pytest.approx(sim[other], nan_ok=True)
+
+
+def test_learn_reads_a_family_table_and_writes_its_variant_counts(table, tmp_path):
+    """A family run's physics columns are records, not variables: learn accepts them, learns
+    the same network as without them, and counts each variant into variants.json."""
+    import json
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from pipeline import schema
+    from pipeline.cli import main
+
+    sch = schema.trials_schema(CUBE)
+    base = pa.Table.from_pandas(table[[f.name for f in sch]], schema=sch, preserve_index=False)
+    pq.write_table(base, tmp_path / "plain.parquet")
+    fam = base.append_column("physics_variant", pa.array(table["physics_variant"].tolist()))
+    fam = fam.append_column("physics_friction", pa.array(np.linspace(0.1, 0.9, len(table))))
+    pq.write_table(fam, tmp_path / "family.parquet")
+    p = tmp_path / "params.yaml"
+    p.write_text("learn:\n  tasks:\n    cube_stacking: {labels: {dropOff: z}, cv: {folds: 0}}\n")
+    for name in ("plain", "family"):
+        assert main(["learn", str(tmp_path / f"{name}.parquet"), "--task", "cube_stacking", "--params", str(p),
+                     "--out", str(tmp_path / name)]) == 0
+    assert (tmp_path / "plain" / "network.bifxml").read_bytes() == (tmp_path / "family" / "network.bifxml").read_bytes()
+    assert not (tmp_path / "plain" / "variants.json").exists()
+    got = json.loads((tmp_path / "family" / "variants.json").read_text())
+    m, vc = fitted_of(table)
+    assert got == json.loads(json.dumps(vc))
+
+
+def fitted_of(table):
+    from pipeline.causal.model import fit_model
+    from pipeline.causal.params import LearnParams
+
+    p = LearnParams(labels={"dropOff": "z"}, cv={"folds": 0})
+    m = fit_model(table, CUBE, p)
+    return m, variant_counts(table, m, p)

@@ -79,10 +79,12 @@ def trial_id_reader(path: str | Path) -> Callable[[int], str]:
 
 
 def check_columns(spec: TaskSpec, names: list[str], where: str) -> None:
-    """TableError naming every column the spec expects but the table lacks, and the reverse."""
+    """TableError naming every column the spec expects but the table lacks, and the reverse.
+    A family run's physics columns (physics_variant, physics_<field>) are records of the
+    trial, not model variables: allowed, and not read."""
     expected = schema.trials_schema(spec).names
     missing = [c for c in expected if c not in names]
-    extra = [c for c in names if c not in expected]
+    extra = [c for c in names if c not in expected and not schema.is_physics_column(c)]
     if missing or extra:
         parts = []
         if missing:
