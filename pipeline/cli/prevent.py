@@ -86,7 +86,7 @@ def run(args: argparse.Namespace, params: Params) -> int:
     from pipeline.atomic import write_text
     from pipeline.cli.explain import load_model, model_dir
     from pipeline.errors import ParamsError
-    from pipeline.sim import resolve_profile
+    from pipeline.sim import resolve_family
     from pipeline.tasks import list_tasks
 
     adv_params = advise_params(args.params)
@@ -113,7 +113,7 @@ def run(args: argparse.Namespace, params: Params) -> int:
         if robot:
             metrics[key]["model"] = key
         for profile in params.profiles:
-            resolve_profile(profile, spec.name)  # unknown profile: an error now
+            resolve_family(profile, spec.name)  # unknown profile: an error now
             jobs.append((str(model_dir(place)), key, profile, n))
     # Each job's episodes run in parts of at most PART_EPISODES (episode k's randomness is its
     # own, so the parts join to the same episodes whatever the split and the worker count):
@@ -188,12 +188,13 @@ def _part(part: tuple, adv_params, seed: int, progress=None) -> list:
     folder a path or a pipeline.cluster.Shipped); `progress(1)` as each episode is done."""
     from pipeline.cluster import local
     from pipeline.prevent import run_episodes
-    from pipeline.sim import resolve_profile
+    from pipeline.sim import resolve_family
 
     _, model, task, profile, lo, hi = part
     advisor = advisor_for(local(model), adv_params)
     # `task` names the job (the task, or <task>@<robot> for an adapted model); physics are the task's.
-    return run_episodes(advisor.spec_, advisor, resolve_profile(profile, advisor.spec_.name), range(lo, hi), seed,
+    # A plain profile, a physics variant or a family (each episode its own draw).
+    return run_episodes(advisor.spec_, advisor, resolve_family(profile, advisor.spec_.name), range(lo, hi), seed,
                         progress)
 
 
