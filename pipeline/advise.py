@@ -84,8 +84,8 @@ class AdviseSettings:
     quantile: float = 0.1
     shrink: float = 10.0
     # When no correction within reach is rated above epsilon, the best rated one is advised
-    # if its rating beats the plan's point estimate by at least this much (None: the plan is
-    # left as it is, the paper's rule). Its search may go fallback_depth times max_changes deep.
+    # if its rating beats the plan's rating by at least this much (None: the plan is left as
+    # it is, the paper's rule). Its search may go fallback_depth times max_changes deep.
     fallback_gain: float | None = 0.05
     fallback_depth: int = 4
 
@@ -384,13 +384,10 @@ class Advisor:
         correct = not (result.p_now > self.epsilon)
         gain = self.settings.fallback_gain
         fallback = False
-        # The plan's point estimate (its rating when the model is rated by its estimate).
-        plan_p = (promise_of(rated, states) or {}).get("p", result.p_now)
-        if correct and not result.found and gain is not None and support != 0 and result.best_p >= plan_p + gain \
+        if correct and not result.found and gain is not None and support != 0 and result.best_p >= result.p_now + gain \
                 and result.stop_reason != "not_searched":
             # Nothing within reach is rated above epsilon: the closest of the best rated, when
-            # even its bound beats the plan's point estimate by `gain` (a plan is given up
-            # only for one surely better).
+            # its rating beats the plan's by `gain` (ratings: the bounds, by default).
             fb = self.explainer(fixed, action, allowed, per_request=inventory is not None,
                                 epsilon=math.nextafter(result.best_p, -math.inf))
             again = fb.search_cached(start)

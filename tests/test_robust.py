@@ -348,9 +348,10 @@ def fitted_of(table):
     return m, variant_counts(table, m, p)
 
 
-def test_a_fallback_must_beat_the_plans_point_estimate(fitted):
-    """Rated by the bound, the best rated correction is advised only when its bound beats the
-    plan's point estimate (not merely the plan's own bound) by fallback_gain."""
+def test_a_fallback_compares_bounds(fitted):
+    """Rated by the bound, the best rated correction is advised when its bound beats the
+    plan's bound by fallback_gain, even if not the plan's point estimate (a measured choice:
+    docs/heldout.md)."""
     m, vc = fitted
     r = robust(m, vc)
     st, _ = m.to_states(BAD_X)
@@ -360,7 +361,8 @@ def test_a_fallback_must_beat_the_plans_point_estimate(fitted):
     best_low = float(np.nanmax(np.where(n >= 5, r.bounds["onTop"], np.nan)))
     assert plan_low < plan_est < best_low
     between = (best_low - plan_est) + (plan_est - plan_low) / 2  # beats the bound, not the estimate
-    no = Advisor(r, epsilon=0.99, min_support=5, fallback_gain=between).advise(BAD_X)
-    assert not no.fallback and no.changed == [] and no.plan_promise["p"] == pytest.approx(plan_est)
-    yes = Advisor(r, epsilon=0.99, min_support=5, fallback_gain=best_low - plan_est).advise(BAD_X)
-    assert yes.fallback and yes.p_advised == pytest.approx(best_low)
+    yes = Advisor(r, epsilon=0.99, min_support=5, fallback_gain=between).advise(BAD_X)
+    assert yes.fallback and yes.p_advised == pytest.approx(best_low) and yes.plan_promise["p"] == pytest.approx(plan_est)
+    above = math.nextafter(best_low - plan_low, 1.0)
+    no = Advisor(r, epsilon=0.99, min_support=5, fallback_gain=above).advise(BAD_X)
+    assert not no.fallback and no.changed == []
