@@ -116,3 +116,8 @@ def test_readme_results_block_is_the_report_of_the_committed_metrics(capsys):
     assert m, "README.md has no <!-- report:start --> ... <!-- report:end --> block"
     assert main(["report", "--metrics", str(REPO / "metrics"), "--markdown"]) == 0
     assert m.group(1) == capsys.readouterr().out
+    # The paper's single profile, beside it: `whyfail report --metrics metrics/paper`.
+    m = re.search(r"<!-- report-paper:start[^>]*-->\n(.*?)<!-- report-paper:end -->", readme, re.S)
+    assert m, "README.md has no <!-- report-paper:start --> ... <!-- report-paper:end --> block"
+    assert main(["report", "--metrics", str(REPO / "metrics" / "paper"), "--markdown"]) == 0
+    assert m.group(1) == capsys.readouterr().out
