@@ -38,7 +38,7 @@ import rerun.blueprint as rrb
 from pipeline.review.content import Review, TrialReview, _each, _eye, action_bodies, corrected_actions, release_index, scene_bodies
 from pipeline.review.cpt import CPT_CELL, OutcomeCPT, _cpt_grid, cpt_cell, cpt_heatmap, cpt_labels, cpt_legend, viridis
 from pipeline.review.replay import action_events
-from pipeline.review.series import OUTCOME_RANGE, legend_corners, trial_series
+from pipeline.review.series import FAILURE_TIMELINE, OUTCOME_RANGE, cursor_time, legend_corners, trial_series
 from pipeline.review.shapes import _same_setup, mesh_wireframe, vertex_normals
 from pipeline.review.text import _fmt_p, explanation_markdown, fix_label, index_markdown, tab_name, tree_note
 from pipeline.review.tree import TREE_COLORS, TREE_LEGEND, TreeDrawing, tree_drawing, tree_table
@@ -198,16 +198,24 @@ def log_scene(rec: rr.RecordingStream) -> None:
     )
 
 
-def log_trajectory_columns(rec: rr.RecordingStream, root: str, traj: Trajectory, bodies: Sequence[str] | None = None) -> None:
-    """All poses of a trajectory with one send_columns call per body (sim_time in seconds);
-    only `bodies` when given."""
+def _times(t, shift: float) -> list:
+    """The index columns of rows at sim_time `t` (seconds) of a trial that failed at `shift`:
+    sim_time and since_failure (t - shift)."""
+    t = np.asarray(t, dtype=float)
+    return [rr.TimeColumn(RERUN_TIMELINE, duration=t), rr.TimeColumn(FAILURE_TIMELINE, duration=t - shift)]
+
+
+def log_trajectory_columns(rec: rr.RecordingStream, root: str, traj: Trajectory, bodies: Sequence[str] | None = None,
+                           shift: float = 0.0) -> None:
+    """All poses of a trajectory with one send_columns call per body (sim_time in seconds, and
+    since_failure: sim_time - `shift`); only `bodies` when given."""
     t = np.asarray(traj.t, dtype=float)
     for b, body in enumerate(traj.bodies):
         if bodies is not None and body not in bodies:
             continue
         rec.send_columns(
             f"{root}/{rr.escape_entity_path_part(body)}",
-            indexes=[rr.TimeColumn(RERUN_TIMELINE, duration=t)],
+            indexes=_times(t, shift),
             columns=rr.Transform3D.columns(
                 translation=np.asarray(traj.positions[b], dtype=np.float32),
                 quaternion=np.asarray(traj.quaternions[b], dtype=np.float32),
@@ -215,10 +223,11 @@ def log_trajectory_columns(rec: rr.RecordingStream, root: str, traj: Trajectory,
         )
 
 
-def log_trajectory_rows(rec: rr.RecordingStream, root: str, traj: Trajectory) -> None:
+def log_trajectory_rows(rec: rr.RecordingStream, root: str, traj: Trajectory, shift: float = 0.0) -> None:
     """The same poses with one log call per pose (the slow way; kept for the benchmark)."""
     for k, t in enumerate(np.asarray(traj.t, dtype=float)):
         rec.set_time(RERUN_TIMELINE, duration=float(t))
+        rec.set_time(FAILURE_TIMELINE, duration=float(t) - shift)
         for b, body in enumerate(traj.bodies):
             rec.log(
                 f"{root}/{rr.escape_entity_path_part(body)}",
@@ -230,12 +239,12 @@ def log_trajectory_rows(rec: rr.RecordingStream, root: str, traj: Trajectory) ->
     rec.reset_time()
 
 
-def _scalars(rec: rr.RecordingStream, path: str, t: np.ndarray, v: np.ndarray) -> None:
-    rec.send_columns(path, indexes=[rr.TimeColumn(RERUN_TIMELINE, duration=np.asarray(t, dtype=float))],
+def _scalars(rec: rr.RecordingStream, path: str, t: np.ndarray, v: np.ndarray, shift: float = 0.0) -> None:
+    rec.send_columns(path, indexes=_times(t, shift),
                      columns=rr.Scalars.columns(scalars=np.asarray(v, dtype=float)))
 
 
-def log_series(rec: rr.RecordingStream, spec: TaskSpec, trial: TrialReview, root: str) -> None:
+def log_series(rec: rr.RecordingStream, spec: TaskSpec, trial: TrialReview, root: str, shift: float = 0.0) -> None:
     """Time series of the trial (`trial_series`): the failing body's height (cm) from its
     release, as run and for the fix, and the outcome (1 while the goal can still be reached, 0
     once it failed) with a marker at the moment it failed."""
@@ -243,21 +252,21 @@ def log_series(rec: rr.RecordingStream, spec: TaskSpec, trial: TrialReview, root
     if s is None:
         return
     rec.log(f"{root}/series/height/actual", rr.SeriesLines(colors=[(0, 114, 178)], names=[f"{s.body} (this trial)"], widths=[2.0]), static=True)
-    _scalars(rec, f"{root}/series/height/actual", s.t, s.height_cm)
+    _scalars(rec, f"{root}/series/height/actual", s.t, s.height_cm, shift)
     if s.fix_t is not None:
         rec.log(f"{root}/series/height/fix", rr.SeriesLines(colors=[GHOST_COLOR], names=[f"{s.body} (the fix)"], widths=[2.0]), static=True)
-        _scalars(rec, f"{root}/series/height/fix", s.fix_t, s.fix_height_cm)
+        _scalars(rec, f"{root}/series/height/fix", s.fix_t, s.fix_height_cm, shift)
     name = spec.outcome.name
     rec.log(f"{root}/series/outcome/{name}", rr.SeriesLines(colors=[(213, 94, 0)], names=[f"{name} still reachable"], widths=[2.0]), static=True)
-    _scalars(rec, f"{root}/series/outcome/{name}", s.t_all, s.reachable)
+    _scalars(rec, f"{root}/series/outcome/{name}", s.t_all, s.reachable, shift)
     if s.failed_k is not None:
         k, t = s.failed_k, s.t
         for path, value in ((f"{root}/series/height/failed", s.height_cm[k]), (f"{root}/series/outcome/failed", 0.0)):
             rec.log(path, rr.SeriesPoints(colors=[(213, 94, 0)], markers=["cross"], marker_sizes=[8.0], names=[f"failed ({t[k]:.2f} s)"]), static=True)
-            _scalars(rec, path, t[k : k + 1], np.array([value]))
+            _scalars(rec, path, t[k : k + 1], np.array([value]), shift)
         rec.send_columns(  # (not `log`: that would stamp the row with the wall time)
             f"{root}/events",
-            indexes=[rr.TimeColumn(RERUN_TIMELINE, duration=[float(t[k])])],
+            indexes=_times([float(t[k])], shift),
             columns=rr.TextLog.columns(text=[f"{name} failed at {t[k]:.2f} s"], level=["WARN"]),
         )
 
@@ -266,7 +275,7 @@ ACTION_MARKER_COLOR = (0, 158, 115)  # Okabe-Ito bluish green: released, stood
 ACTION_FAILED_COLOR = (213, 94, 0)  # vermillion: the action failed
 
 
-def log_action_markers(rec: rr.RecordingStream, spec: TaskSpec, trial: TrialReview, root: str) -> None:
+def log_action_markers(rec: rr.RecordingStream, spec: TaskSpec, trial: TrialReview, root: str, shift: float = 0.0) -> None:
     """Per-action markers on the sim_time timeline of a multi-action trial's replay: a text
     log event when each action was released and when its outcome was decided (WARN if it
     failed), and marker series on the outcome plot (released: at 1; decided: 1 if the action
@@ -276,7 +285,7 @@ def log_action_markers(rec: rr.RecordingStream, spec: TaskSpec, trial: TrialRevi
     events = action_events(spec, trial.replay)
     rec.send_columns(
         f"{root}/events",
-        indexes=[rr.TimeColumn(RERUN_TIMELINE, duration=[t for t, *_ in events])],
+        indexes=_times([t for t, *_ in events], shift),
         columns=rr.TextLog.columns(
             text=[text for _, _, text, _, _ in events],
             level=["WARN" if kind == "decided" and state != ACTION_SUCCESS else "INFO" for _, kind, _, _, state in events],
@@ -286,11 +295,11 @@ def log_action_markers(rec: rr.RecordingStream, spec: TaskSpec, trial: TrialRevi
     decided = [(t, i, state) for t, kind, _, i, state in events if kind == "decided"]
     rec.log(f"{root}/series/outcome/released", rr.SeriesPoints(colors=[ACTION_MARKER_COLOR], markers=["up"], marker_sizes=[6.0],
                                                                names=["action released"]), static=True)
-    _scalars(rec, f"{root}/series/outcome/released", np.array([t for t, _ in released]), np.ones(len(released)))
+    _scalars(rec, f"{root}/series/outcome/released", np.array([t for t, _ in released]), np.ones(len(released)), shift)
     rec.log(f"{root}/series/outcome/decided", rr.SeriesPoints(colors=[ACTION_MARKER_COLOR], markers=["diamond"], marker_sizes=[6.0],
                                                               names=["action decided (1 stood, 0 failed)"]), static=True)
     _scalars(rec, f"{root}/series/outcome/decided", np.array([t for t, _, _ in decided]),
-             np.array([1.0 if state == ACTION_SUCCESS else 0.0 for _, _, state in decided]))
+             np.array([1.0 if state == ACTION_SUCCESS else 0.0 for _, _, state in decided]), shift)
 
 
 def log_trial(
@@ -311,6 +320,7 @@ def log_trial(
     bodies = scene_bodies(spec, trial.values)
     traj = trial.replay.trajectory if trial.replay is not None else trial.trajectory
     moving = set(traj.bodies) if traj is not None else set()
+    shift = cursor_time(spec, trial)  # since_failure = sim_time - shift
     for body in bodies:
         path = f"{world}/{rr.escape_entity_path_part(body.name)}"
         rec.log(path, _shape_archetype(body.shape, body.color), static=True)
@@ -321,7 +331,7 @@ def log_trial(
                 static=True,
             )
     if traj is not None:
-        (log_trajectory_rows if per_pose else log_trajectory_columns)(rec, world, traj)
+        (log_trajectory_rows if per_pose else log_trajectory_columns)(rec, world, traj, shift=shift)
     e = trial.explanation or {}
     ghost_values = trial.fix.values if trial.fix is not None else trial.solution_values
     if ghost_values is not None:
@@ -349,7 +359,7 @@ def log_trial(
             g0 = np.asarray(ghost.position, dtype=float)
             if fix_traj is not None and ghost.name in fix_traj.bodies:
                 g0 = fix_traj.positions[fix_traj.bodies.index(ghost.name), release_index(fix_traj, fix_ends, action)]
-                log_trajectory_columns(rec, f"{world}/ghost", fix_traj, bodies=[ghost.name])
+                log_trajectory_columns(rec, f"{world}/ghost", fix_traj, bodies=[ghost.name], shift=shift)
             else:
                 rec.log(path, rr.Transform3D(translation=ghost.position, quaternion=rr.Quaternion(xyzw=ghost.quaternion)), static=True)
             a0 = np.asarray(body.position, dtype=float)
@@ -363,8 +373,8 @@ def log_trial(
                 rr.Arrows3D(origins=arrows_o, vectors=arrows_v, colors=[GHOST_COLOR], radii=[0.0015]),
                 static=True,
             )
-    log_series(rec, spec, trial, root)
-    log_action_markers(rec, spec, trial, root)
+    log_series(rec, spec, trial, root, shift)
+    log_action_markers(rec, spec, trial, root, shift)
     drawing = tree_drawing(spec, e, max_tree_nodes)
     table = tree_table(drawing) if drawing is not None else ""
     rec.log(
@@ -429,7 +439,7 @@ def review_blueprint(review: Review) -> rrb.Blueprint:
     """One tab per trial after an index tab; every tab has views of its own (a view is never
     placed in two containers): the 3D replay with the height and outcome time series under it;
     the explanation, the search tree and the CPT beside it. The first trial's tab is open and
-    the time panel shows `sim_time`."""
+    the time panel shows `since_failure`, paused."""
     with_cpt = review.cpt is not None
     index_views: list[Any] = [rrb.TextDocumentView(origin=INDEX_ENTITY, name="Trials")]
     if with_cpt:
@@ -484,7 +494,8 @@ def review_blueprint(review: Review) -> rrb.Blueprint:
         rrb.Tabs(*tabs, active_tab=1 if review.trials else 0),
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
-        rrb.TimePanel(state="collapsed", timeline=RERUN_TIMELINE),
+        # Paused on since_failure: the served page puts the cursor at 0, every trial's failure.
+        rrb.TimePanel(state="collapsed", timeline=FAILURE_TIMELINE, play_state="paused"),
         auto_views=False,
     )
 

@@ -18,6 +18,9 @@ from pipeline.tasks import TaskSpec
 LEGEND_BOX = (0.5, 0.4)
 CORNERS = ("RightTop", "LeftTop", "RightBottom", "LeftBottom")  # preferred first, on a tie
 OUTCOME_RANGE = (-0.1, 1.1)  # the outcome plot's y axis
+# The review's second timeline: a trial's sim_time minus the moment it failed (`cursor_time`),
+# so that one cursor, at 0, shows every trial's tab at its own failure. The time panel opens on it.
+FAILURE_TIMELINE = "since_failure"
 
 
 @dataclass(frozen=True)
@@ -58,6 +61,18 @@ def trial_series(spec: TaskSpec, trial: TrialReview) -> TrialSeries | None:
     reachable = np.where(t_all < decided, 1.0, 0.0) if failed else np.ones_like(t_all)
     k = min(int(np.searchsorted(t, decided)), len(t) - 1) if failed else None
     return TrialSeries(body, t, z, fix_t, fix_z, t_all, reachable, k)
+
+
+def cursor_time(spec: TaskSpec, trial: TrialReview) -> float:
+    """The moment the review opens a trial at (seconds since release, the `sim_time` of the
+    failure's marker): when it failed; a trial that did not fail, at rest (its last pose); 0
+    without a trajectory. The review's `since_failure` timeline is `sim_time` minus this."""
+    s = trial_series(spec, trial)
+    if s is None:
+        return 0.0
+    if s.failed_k is not None:
+        return float(s.t[s.failed_k])
+    return float(s.t_all[-1])
 
 
 def legend_corner(points: np.ndarray, marker: tuple[float, float] | None, x_range: tuple[float, float],

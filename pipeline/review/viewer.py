@@ -17,6 +17,7 @@ from typing import Any, Sequence
 from urllib.parse import quote
 
 from pipeline.errors import ReviewError
+from pipeline.review.series import FAILURE_TIMELINE
 from pipeline.workers import die_with_parent_preexec
 
 # The files of rerun's web viewer (embedded in the rerun CLI of the rerun-sdk wheel) that the
@@ -159,14 +160,80 @@ def guard_script() -> str:
     )
 
 
-def viewer_page(index_html: bytes) -> bytes:
+def _pb(fields: Sequence[tuple[int, object]]) -> bytes:
+    """Protobuf wire bytes of (field number, value) pairs: int as varint, str and nested
+    lists of pairs (sub-messages) length-delimited."""
+
+    def varint(n: int) -> bytes:
+        out = bytearray()
+        while True:
+            out.append((n & 0x7F) | (0x80 if n > 0x7F else 0))
+            n >>= 7
+            if not n:
+                return bytes(out)
+
+    out = bytearray()
+    for num, value in fields:
+        if isinstance(value, int):
+            out += varint(num << 3) + varint(value)
+        else:
+            data = value.encode() if isinstance(value, str) else _pb(value)  # type: ignore[arg-type]
+            out += varint(num << 3 | 2) + varint(len(data)) + data
+    return bytes(out)
+
+
+def set_cursor_request(timeline: str = FAILURE_TIMELINE, time_ns: int = 0) -> bytes:
+    """rerun 0.41's Viewer Control request (`rerun.viewer_control.v1alpha1.ViewerControlRequest`,
+    its `set_time_cursor`, field 6) that pauses the active recording at `time_ns` on `timeline`:
+    SetTimeCursorRequest {timeline (2): Timeline {name (1)}, time (3): TimelineTime {time (1)},
+    play_state (5): PLAY_STATE_PAUSED (1)}."""
+    return _pb([(6, [(2, [(1, timeline)]), (3, [(1, time_ns)]), (5, 1)])])
+
+
+def cursor_script(timeline: str = FAILURE_TIMELINE, time_ns: int = 0) -> str:
+    """JavaScript that puts the viewer's time cursor at `time_ns` on `timeline`, paused, once the
+    recording has loaded: rerun 0.41's blueprint has no cursor position, so the page asks the
+    viewer itself, through the Viewer Control API of its handle (`window._handle`:
+    `viewer_state()` answers a GetStateResponse, `viewer_control(bytes)` takes a request). It
+    polls every 0.25 s until nothing is loading and a recording has `timeline`, sends
+    `set_cursor_request`, and stops once the state has reported the cursor there four times in a
+    row (or after 20 requests), so that it never fights the reviewer's own scrubbing."""
+    req = ",".join(str(b) for b in set_cursor_request(timeline, time_ns))
+    return (
+        "<script>(function(){"
+        f"var REQ=new Uint8Array([{req}]),TL={json.dumps(timeline)},T={int(time_ns)},sent=0,ok=0;"
+        # protobuf wire fields of bytes b: [[number, value]] (varints as numbers, length-delimited as bytes)
+        "function vi(b,q){var v=0,s=1,c;do{c=b[q.p++];v+=(c&127)*s;s*=128}while(c>=128);return v}"
+        "function pf(b){var o=[],q={p:0};while(q.p<b.length){var t=vi(b,q),w=t%8,v=null;"
+        "if(w==0)v=vi(b,q);else if(w==2){var l=vi(b,q);v=b.slice(q.p,q.p+l);q.p+=l}"
+        "else if(w==1)q.p+=8;else if(w==5)q.p+=4;else break;o.push([Math.floor(t/8),v])}return o}"
+        "function get(f,n){return f.filter(function(x){return x[0]==n}).map(function(x){return x[1]})}"
+        "var td=new TextDecoder();"
+        "function name(tl){var n=get(pf(tl),1);return n.length?td.decode(n[0]):''}"
+        "function tick(){var h=window._handle;try{if(h){var s=pf(new Uint8Array(h.viewer_state()));"
+        # GetStateResponse: recordings (3), loading (7); ViewerRecording: timelines (2) ->
+        # ViewerTimeline: timeline (1), current_time (3) -> TimeCursor: timeline (1), time (3) -> time (1)
+        "var recs=get(s,3).map(pf);"
+        "var has=recs.some(function(r){return get(r,2).some(function(t){return get(pf(t),1).some(function(x){return name(x)==TL})})});"
+        "if(!get(s,7).length&&has){"
+        "var at=recs.some(function(r){return get(r,3).some(function(c){c=pf(c);"
+        "var tt=get(c,3).map(function(x){var v=get(pf(x),1);return v.length?v[0]:0});"
+        "return get(c,1).some(function(x){return name(x)==TL})&&tt.length&&tt[0]==T})});"
+        "if(at){if(++ok>=4)return}else{ok=0;sent++;h.viewer_control(REQ)}}}}catch(e){}"
+        "if(sent<20)setTimeout(tick,250)}"
+        "tick()})();</script>"
+    )
+
+
+def viewer_page(index_html: bytes, cursor: bool = True) -> bytes:
     """rerun's index.html for an offline review: links to other hosts (web fonts) removed,
-    `guard_script` first in the head."""
+    `guard_script` first in the head and, with `cursor`, `cursor_script` (the time cursor at
+    every trial's failure) after it."""
     html = index_html.decode("utf-8")
     html = re.sub(r"<link\b[^>]*\bhref=\"https?://[^\"]*\"[^>]*>", "", html, flags=re.S)
     i = html.find("<head>")
     at = i + len("<head>") if i >= 0 else 0
-    return (html[:at] + guard_script() + html[at:]).encode("utf-8")
+    return (html[:at] + guard_script() + (cursor_script() if cursor else "") + html[at:]).encode("utf-8")
 
 
 def content_security_policy() -> str:

@@ -248,7 +248,10 @@ def pb_fields(data: bytes) -> list[tuple[int, object]]:
 VIEWER_CONTROL_SCHEMA: dict[str, dict[int, tuple[str, str]]] = {
     "GetStateResponse": {1: ("location", "str"), 2: ("active_store_id", "str"), 3: ("recordings", "ViewerRecording"),
                          5: ("views", "ViewerView"), 6: ("viewer_version", "str"), 7: ("loading", "ViewerLoadingSource")},
-    "ViewerRecording": {1: ("store_id", "str"), 2: ("timelines", "ViewerTimeline"), 4: ("location", "str")},
+    "ViewerRecording": {1: ("store_id", "str"), 2: ("timelines", "ViewerTimeline"), 3: ("current_time", "TimeCursor"),
+                        4: ("location", "str"), 5: ("play_state", "int")},
+    "TimeCursor": {1: ("timeline", "Timeline"), 3: ("time", "TimelineTime")},
+    "TimelineTime": {1: ("time", "int")},
     "ViewerTimeline": {1: ("timeline", "Timeline"), 3: ("time_range", "TimeRange")},
     "Timeline": {1: ("name", "str")},
     "TimeRange": {1: ("start", "int"), 2: ("end", "int")},

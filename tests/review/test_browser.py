@@ -21,6 +21,7 @@ from pipeline.review.content import select_trials  # noqa: E402
 from pipeline.review.cpt import VIRIDIS  # noqa: E402
 from pipeline.review.log import trial_root  # noqa: E402
 from pipeline.review.text import short_id  # noqa: E402
+from pipeline.review.series import FAILURE_TIMELINE  # noqa: E402
 from pipeline.review.tree import TREE_COLORS  # noqa: E402
 from pipeline.schema import RERUN_APP_ID, RERUN_TIMELINE  # noqa: E402
 
@@ -69,6 +70,22 @@ def _views_by_trial(state: dict, ids: list[str]) -> dict[str, dict[str, list[dic
             if origin.startswith("/" + trial_root(i) + "/") or (cls == "3D" and name.startswith(f"#{short_id(i)} ")):
                 out[i].setdefault(cls, []).append(v)
     return out
+
+
+PAUSED = 1  # rerun.viewer_control.v1alpha1.PlayState.PLAY_STATE_PAUSED
+
+
+def cursor_of(state: dict, store: str) -> tuple[str | None, int | None, int | None]:
+    """The recording's time cursor from a decoded GetStateResponse: (timeline, time in ns, play
+    state), the time 0 when the viewer leaves it out (protobuf's default)."""
+    for r in state.get("recordings", []):
+        if one(r, "store_id") == store:
+            cur = one(r, "current_time")
+            if cur is None:
+                return None, None, one(r, "play_state")
+            tt = one(cur, "time")
+            return one(one(cur, "timeline", {}), "name"), None if tt is None else one(tt, "time", 0), one(r, "play_state")
+    return None, None, None
 
 
 def _tab_of(blueprint: dict, container: str, view_origins: dict[str, str]) -> set[str]:
@@ -145,7 +162,11 @@ def test_review_in_headless_chromium(cube_data, cube_model, cube_explained, tmp_
             t_loaded = time.monotonic() - t0
             assert one(state, "viewer_version", "").startswith("0.41"), state.get("viewer_version")
             rec = next(r for r in state["recordings"] if one(r, "store_id") == store)
-            assert [one(one(t, "timeline"), "name") for t in rec["timelines"]] == [RERUN_TIMELINE]
+            assert sorted(one(one(t, "timeline"), "name") for t in rec["timelines"]) == sorted([RERUN_TIMELINE, FAILURE_TIMELINE])
+            # The time cursor: the page puts it at 0 on since_failure (every trial's failure), paused.
+            while cursor_of(vc.state(), store) != (FAILURE_TIMELINE, 0, PAUSED):
+                assert left() > 0, f"the cursor is not at the failure: {cursor_of(vc.state(), store)}"
+                b.pump(0.5)
             for i, v in views.items():  # each trial's own views (and a CPT view per tab, below)
                 assert sorted((c, len(vs)) for c, vs in v.items()) == [("2D", 1), ("3D", 1), ("TextDocument", 1), ("TimeSeries", 2)], (i, v)
             assert sum(one(v, "origin") == "/model/cpt_map" for v in state["views"]) == n + 1
@@ -192,6 +213,8 @@ def test_review_in_headless_chromium(cube_data, cube_model, cube_explained, tmp_
                         break
                 print(path, flush=True)
                 assert done, f"trial {i}'s tab after {time.monotonic() - t0:.0f} s: {counts} ({path})"
+                # still at the failure in this tab (the viewer's cursor, read from the page)
+                assert cursor_of(vc.state(), store) == (FAILURE_TIMELINE, 0, PAUSED), cursor_of(vc.state(), store)
                 shown.append(explanation(now))
             print(f"loaded in {t_loaded:.0f} s, {n} tabs checked in {time.monotonic() - t0:.0f} s", flush=True)
 

@@ -194,3 +194,36 @@ def test_a_tab_without_a_tree_says_why(tmp_path):
     views = {(type(v).__name__, str(v.origin)) for v in _views(review_blueprint(review).root_container)}
     assert ("TextDocumentView", f"{bare}/{TREE_NOTE}") in views and ("Spatial2DView", f"{bare}/tree") not in views
     assert ("Spatial2DView", f"{full}/tree") in views
+
+
+def _ns(td) -> int:
+    return int(pd.Timedelta(td).value)
+
+
+def test_since_failure_timeline_is_sim_time_minus_the_failure(cube_review):
+    # Every temporal row of a trial (poses, the ghost's, series, events) is on both timelines,
+    # since_failure = sim_time - the moment the trial failed (its marker's sim_time), so that
+    # one cursor at 0 shows every trial at its failure; a trial that did not fail: at rest.
+    path, review, *_ = cube_review
+    ents = read_rrd(path)
+    failed_seen = 0
+    for t in review.trials:
+        root = "/" + trial_root(t.trial_id) + "/"
+        rows = [r for k, rs in ents.items() if k.startswith(root) for r in rs if not r["_static"]]
+        if not rows:  # no trajectory: the setup, static
+            assert t.trajectory is None and t.replay is None, t.trial_id
+            continue
+        marker = [r for r in ents.get(root + "series/height/failed", []) if not r["_static"]]
+        if marker:
+            failed_seen += 1
+            shift = _ns(marker[0]["sim_time"])
+            assert _ns(marker[0]["since_failure"]) == 0
+        else:  # at rest: the last pose
+            shift = max(_ns(r["sim_time"]) for r in ents[root + "world/cube_up"] if not r["_static"])
+        for r in rows:
+            assert r.get("since_failure") is not None, (t.trial_id, r)
+            assert abs(_ns(r["since_failure"]) - (_ns(r["sim_time"]) - shift)) <= 2, (t.trial_id, r)
+        if t.trajectory is not None:
+            poses = [_ns(r["since_failure"]) for r in ents[root + "world/cube_up"] if not r["_static"]]
+            assert min(poses) < 0 <= max(poses) or max(poses) == 0
+    assert failed_seen >= 2

@@ -24,7 +24,9 @@ from pipeline.review.viewer import (  # noqa: E402
     _stop_process,
     _wait_port,
     content_security_policy,
+    cursor_script,
     rerun_executable,
+    set_cursor_request,
     serve_web,
     stop_server,
     viewer_page,
@@ -122,6 +124,27 @@ def test_guard_page_and_csp_unit():
     assert "connect-src 'self';" in csp and "default-src 'none';" in csp
     assert viewer_url("0.0.0.0", 9090, "a b.rrd") == (
         "http://127.0.0.1:9090/?url=http%3A%2F%2F127.0.0.1%3A9090%2Fa%2520b.rrd&persist=0&notebook=0&hide_welcome_screen")
+
+
+def test_cursor_request_is_rerun_041_set_time_cursor():
+    # ViewerControlRequest.set_time_cursor (6) = SetTimeCursorRequest {timeline (2) {name (1)},
+    # time (3) {time (1)}, play_state (5) = PAUSED (1)}, the field numbers of the descriptor
+    # compiled into rerun-sdk 0.41, decoded field by field (tests/review/cdp.py).
+    from cdp import pb_fields
+
+    (kind, body), = pb_fields(set_cursor_request("since_failure", 1_500_000_000))
+    assert kind == 6
+    fields = pb_fields(body)
+    assert [n for n, _ in fields] == [2, 3, 5]
+    assert pb_fields(fields[0][1]) == [(1, b"since_failure")]
+    assert pb_fields(fields[1][1]) == [(1, 1_500_000_000)]
+    assert fields[2][1] == 1
+    assert pb_fields(pb_fields(set_cursor_request())[0][1])[1] == (3, bytes([0x08, 0x00]))  # 0 ns, on since_failure
+    page = viewer_page(b"<html><head></head></html>").decode()
+    script = cursor_script()
+    assert script in page and page.index("var ok=[location.origin];") < page.index(script)
+    assert "new Uint8Array([" + ",".join(map(str, set_cursor_request())) + "])" in script
+    assert cursor_script() not in viewer_page(b"<html><head></head></html>", cursor=False).decode()
 
 
 def test_connect_streams_to_a_running_server(cube_review, tmp_path):
