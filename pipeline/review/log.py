@@ -35,7 +35,8 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from pipeline.review.content import Review, TrialReview, _each, _eye, action_bodies, corrected_actions, release_index, scene_bodies
+from pipeline.review.camera import fitted_eye
+from pipeline.review.content import Review, TrialReview, _each, action_bodies, corrected_actions, release_index, scene_bodies
 from pipeline.review.cpt import CPT_CELL, OutcomeCPT, _cpt_grid, cpt_cell, cpt_heatmap, cpt_labels, cpt_legend, viridis
 from pipeline.review.replay import action_events
 from pipeline.review.series import FAILURE_TIMELINE, OUTCOME_RANGE, cursor_time, legend_corners, trial_series
@@ -451,9 +452,9 @@ def review_blueprint(review: Review) -> rrb.Blueprint:
             )
         )
     tabs: list[Any] = [rrb.Horizontal(*index_views, column_shares=[3, 2] if with_cpt else None, name="Index")]
-    eye, target = _eye(review.spec)
     for t in review.trials:
         root = trial_root(t.trial_id)
+        eye, target = fitted_eye(review.spec, t)  # fitted to the trial's bodies
         name = tab_name(t)
         drawing = tree_drawing(review.spec, t.explanation or {}, review.max_tree_nodes)
         series = trial_series(review.spec, t)
