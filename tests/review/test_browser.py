@@ -17,7 +17,7 @@ os.environ.setdefault("RERUN_ANALYTICS", "0")
 from cdp import one, pb_encode, pb_fields  # noqa: E402 (tests/review/cdp.py)
 from review_helpers import CUBE, free_port  # noqa: E402 (tests/review/review_helpers.py)
 
-from pipeline.review.content import select_trials  # noqa: E402
+from pipeline.review.content import scene_bodies, select_trials  # noqa: E402
 from pipeline.review.cpt import VIRIDIS  # noqa: E402
 from pipeline.review.log import trial_root  # noqa: E402
 from pipeline.review.text import short_id  # noqa: E402
@@ -56,8 +56,18 @@ def _regions_of_a_trial_tab(img: np.ndarray) -> dict[str, int]:
     }
 
 
+def _body_pixels(img: np.ndarray, rgb) -> int:
+    """Pixels of the 3D view (the left three fifths, under the tab bar) of the hue of `rgb`,
+    whatever the shading: the colour's direction within 1 degree or so, not dark."""
+    h, w, _ = img.shape
+    left = img[int(0.08 * h):int(0.7 * h), int(0.02 * w):int(0.58 * w)].astype(float)
+    c = np.asarray(rgb, dtype=float) / np.linalg.norm(rgb)
+    norm = np.linalg.norm(left, axis=-1)
+    return int(((left @ c) / np.maximum(norm, 1e-9) > 0.995)[norm > 60].sum())
+
+
 _MINIMA = {"3D view: table": 2000, "3D view: ghost": 30, "explanation: text": 400, "tree: failure node": 20,
-           "tree: fix node": 20, "CPT: viridis cells": 300}
+           "tree: fix node": 20, "CPT: viridis cells": 300, "3D view: the failing body": 2500}
 
 
 def _views_by_trial(state: dict, ids: list[str]) -> dict[str, dict[str, list[dict]]]:
@@ -114,7 +124,7 @@ def test_review_in_headless_chromium(cube_data, cube_model, cube_explained, tmp_
     if binary is None:
         pytest.skip("no Chromium or Chrome on this machine (Debian: apt-get install -y chromium; or set WHYFAIL_CHROMIUM)")
     pytest.importorskip("websocket", reason="websocket-client (the test extra) is not installed")
-    root, _, _ = cube_data
+    root, trials, _ = cube_data
     parquet, _ = cube_explained
     n = 3
     ids = select_trials(read_records(parquet, CUBE.name, select_only=True), None, n, ["sim", "real"])
@@ -193,6 +203,9 @@ def test_review_in_headless_chromium(cube_data, cube_model, cube_explained, tmp_
                 h, w, _ = a.shape
                 return a[int(0.09 * h):int(0.31 * h), int(0.61 * w):int(0.99 * w)]
 
+            # The failing body (the upper cube) in the colour of its row, seen by the fitted camera.
+            rows = trials.set_index("trial_id").loc[ids].to_dict("index")
+            body_color = {i: next(b.color for b in scene_bodies(CUBE, rows[i]) if b.name == "cube_up") for i in ids}
             shown = []
             for k, i in enumerate(ids):
                 if k:  # make the trial's tab active, as a click on its title would
@@ -205,6 +218,7 @@ def test_review_in_headless_chromium(cube_data, cube_model, cube_explained, tmp_
                         path = b.screenshot(shots / f"trial-{k + 1}.png", timeout_s=max(5.0, left()))
                         now = _png(path)
                         counts = _regions_of_a_trial_tab(now)
+                        counts["3D view: the failing body"] = _body_pixels(now, body_color[i])
                         new = all((np.abs(explanation(now) - e).max(axis=-1) > 60).mean() > 0.01 for e in shown)
                     except Exception as e:  # the websocket's timeout on a busy page
                         counts, new = {"screenshot": repr(e)}, False
