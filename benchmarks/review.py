@@ -18,9 +18,12 @@ failure's explanation record from the search, written as the explain stage write
 
 3. Browser (`--browser`): `whyfail review --serve` of --browser-failures failures opened in
    headless Chromium (tests/review/cdp.py), from the page's navigation to the viewer ready
-   (the review's recording active, nothing loading, every trial's views there), against the goal
-   of 20 s; side by side, interleaved, the same served by another checkout (`--baseline-root
-   DIR`, e.g. the release before: `git archive <commit> | tar -x -C DIR`), and their ratio.
+   (the review's recording active, nothing loading, every trial's views there) and to the time
+   cursor at the failure (since_failure 0), against the goal of 20 s; side by side,
+   interleaved, the same served by another checkout (`--baseline-root DIR`, e.g. the release
+   before: `git archive <commit> | tar -x -C DIR`), and their ratio. The inputs are made by the
+   pipeline's commands (simulate, tabulate, learn, explain), so every trial is re-simulated at
+   240 Hz as in the pipeline's own review.
 
     .venv/bin/python benchmarks/review.py --browser --browser-failures 20 --baseline-root OLD_CHECKOUT [--repeat 2]
 
@@ -194,9 +197,27 @@ def time_command(spec, trials, trajs, records, model, failures: int, repeat: int
     return {**med("review"), "runs": repeat, "floors": {k: med(k) for k in floors}}
 
 
-def browser_ready_s(root: Path, d: Path, failures: int, timeout_s: float = 900.0) -> float:
-    """Seconds from the page's navigation to the viewer ready, for the review served by the
-    checkout at `root` (its `pipeline` first on the path) of the inputs in `d`."""
+def pipeline_inputs(d: Path, trials: int = 300) -> None:
+    """A review's inputs made as the pipeline makes them, in `d`: `whyfail simulate
+    cube_stacking` (trajectories of the failures), `tabulate` (d/data), `learn` (d/model),
+    `explain` with every tree kept (d/e.parquet). The trials' ids and seeds are the simulate
+    stage's, so the review re-simulates each at 240 Hz, as it does the pipeline's own."""
+    run = lambda *a: subprocess.run([*CLI, *a], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # noqa: E731
+    run("simulate", "cube_stacking", "--trials", str(trials), "--out", str(d / "rec"), "--workers", "1",
+        "--chunk-size", "150", "--trajectories", "failures")
+    run("tabulate", str(d / "rec"), "--out", str(d / "data"))
+    run("learn", str(d / "data" / "trials.parquet"), "--out", str(d / "model"))
+    (d / "params.yaml").write_text("explain:\n  epsilon: 0.5\n  min_support: 1\n  trees: all\n")
+    run("explain", str(d / "model"), "--trials", str(d / "data" / "trials.parquet"), "--out", str(d / "e.parquet"),
+        "--no-closed-loop", "--params", str(d / "params.yaml"))
+
+
+def browser_ready_s(root: Path, d: Path, failures: int, timeout_s: float = 900.0) -> dict:
+    """Seconds from the page's navigation to the viewer ready (`loaded_s`: the review's
+    recording active, nothing loading, every trial's views there) and, for a review with the
+    since_failure timeline, to the time cursor at 0 on it (`at_failure_s`, None otherwise),
+    for the review served by the checkout at `root` (its `pipeline` first on the path) of the
+    inputs in `d`."""
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "review"))
     from cdp import SOFTWARE_WEBGPU_ARGS, Browser, ViewerControl, find_chromium, one
 
@@ -219,18 +240,28 @@ def browser_ready_s(root: Path, d: Path, failures: int, timeout_s: float = 900.0
             vc = ViewerControl(b)
             t0 = time.monotonic()
             b.call("Page.navigate", url=url)
+            loaded = None
             while True:
                 try:
                     if vc.ready():
                         st = vc.state()
                         series = sum(one(v, "class") == "TimeSeries" for v in st["views"])
-                        if one(st, "active_store_id", "").startswith("Recording:") and not st["loading"] and series >= 2 * failures:
-                            return time.monotonic() - t0
+                        rec = next((r for r in st["recordings"] if one(r, "store_id", "").startswith("Recording:")), None)
+                        if loaded is None and rec is not None and not st["loading"] and series >= 2 * failures:
+                            loaded = time.monotonic() - t0
+                        if loaded is not None:
+                            names = {one(one(t, "timeline"), "name") for t in rec["timelines"]}
+                            if "since_failure" not in names:
+                                return {"loaded_s": loaded, "at_failure_s": None}
+                            cur = one(rec, "current_time")
+                            if cur is not None and one(one(cur, "timeline", {}), "name") == "since_failure" \
+                                    and one(one(cur, "time", {}) or {}, "time", 0) == 0:
+                                return {"loaded_s": loaded, "at_failure_s": time.monotonic() - t0}
                 except Exception:  # a busy page answers late: ask again
                     pass
                 if time.monotonic() - t0 > timeout_s:
                     raise SystemExit(f"{root}: not ready within {timeout_s:g} s")
-                b.pump(0.5)
+                b.pump(0.25)
     finally:
         proc.terminate()
         try:
@@ -241,35 +272,38 @@ def browser_ready_s(root: Path, d: Path, failures: int, timeout_s: float = 900.0
 
 
 def browser_main(args) -> int:
-    """--browser: the review served to Chromium, this checkout against --baseline-root."""
-    spec, trials, trajs = simulate_failures(args.browser_failures, args.record_hz)
-    model = fit_model(trials, spec)
-    ex = Explainer(model, SearchSettings(epsilon=0.8, min_support=5))
-    names = [v.name for v in spec.model_variables]
-    records = [explanation_record(ex, {v: r[v] for v in names}, trial_id=r["trial_id"], source="sim")
-               for r in trials[~trials["onTop"]].to_dict("records")]
+    """--browser: the review served to Chromium, this checkout against --baseline-root, on
+    inputs made by the pipeline's own commands (`pipeline_inputs`)."""
     here = Path(__file__).resolve().parents[1]
     roots = {"new": here, **({"old": args.baseline_root.resolve()} if args.baseline_root else {})}
-    times: dict[str, list[float]] = {k: [] for k in roots}
+    times: dict[str, list[dict]] = {k: [] for k in roots}
+    loads: list[float] = []
     with tempfile.TemporaryDirectory() as d:
         d = Path(d)
-        write_inputs(d, spec, trials, trajs, records, model)
+        pipeline_inputs(d)
         for _ in range(args.repeat):  # interleaved, so that the machine's load weighs on each alike
             for name, root in roots.items():
+                loads.append(os.getloadavg()[0])
                 times[name].append(browser_ready_s(root, d, args.browser_failures))
-                print(f"{name}: ready in {times[name][-1]:.1f} s", flush=True)
-    med = {k: statistics.median(v) for k, v in times.items()}
+                r = times[name][-1]
+                print(f"{name}: loaded in {r['loaded_s']:.1f} s"
+                      + (f", cursor at the failure at {r['at_failure_s']:.1f} s" if r["at_failure_s"] is not None else "")
+                      + f" (load average {loads[-1]:.1f})", flush=True)
+    med = {k: statistics.median(x["loaded_s"] for x in v) for k, v in times.items()}
+    at = [x["at_failure_s"] for x in times["new"] if x["at_failure_s"] is not None]
+    ready = statistics.median(at) if at else med["new"]
     ratio = med["old"] / med["new"] if "old" in med else None
-    load = os.getloadavg()[0]
-    print(f"review of {args.browser_failures} failures ready in Chromium: new {med['new']:.1f} s"
-          + (f", old {med['old']:.1f} s, old / new {ratio:.2f}x" if ratio else "")
-          + f" (medians of {args.repeat}; load average {load:.1f}; goal <= 20 s on an idle 2-core host)")
+    load = max(loads) if loads else os.getloadavg()[0]
+    print(f"review of {args.browser_failures} failures in Chromium: new loaded {med['new']:.1f} s, ready at the failure "
+          f"{ready:.1f} s" + (f"; old loaded {med['old']:.1f} s, old / new {ratio:.2f}x" if ratio else "")
+          + f" (medians of {args.repeat}; load average up to {load:.1f}; goal <= 20 s on an idle 2-core host)")
     print(json.dumps({
         "benchmark": "review_browser", "failures": args.browser_failures, "repeat": args.repeat,
-        "ready_s": {k: [round(x, 2) for x in v] for k, v in times.items()},
-        "median_ready_s": {k: round(v, 2) for k, v in med.items()},
-        "ratio_old_vs_new": None if ratio is None else round(ratio, 3), "load_average": round(load, 2),
-        "goals": {"ready_s": {"goal": 20.0, "value": round(med["new"], 2), "met": med["new"] <= 20.0}},
+        "runs": {k: [{kk: None if vv is None else round(vv, 2) for kk, vv in x.items()} for x in v] for k, v in times.items()},
+        "median_loaded_s": {k: round(v, 2) for k, v in med.items()}, "median_ready_at_failure_s": round(ready, 2),
+        "ratio_old_vs_new": None if ratio is None else round(ratio, 3),
+        "load_average": {"min": round(min(loads), 2), "max": round(load, 2)} if loads else None,
+        "goals": {"ready_s": {"goal": 20.0, "value": round(ready, 2), "met": ready <= 20.0}},
     }))
     return 0
 

@@ -21,7 +21,10 @@ One recording holds every reviewed trial, each under its own entity `trials/<tri
   model/legend, index                markdown: the CPT's axes; the list of reviewed trials
 
 The default blueprint has an index tab and one tab per trial, each with views of its own.
-Everything but the poses, the series and the event log is static.
+Everything but the poses, the series and the event log is static; those are on two timelines,
+`sim_time` and `since_failure` (sim_time minus the trial's moment of failure, so that the one
+cursor at 0 shows every trial at its failure). Each trial's 3D view starts from a camera fitted
+to its bodies (`pipeline.review.camera`).
 
 Frame: world, metres, +x the robot's right, +y away from the robot, +z up; quaternions xyzw.
 """
@@ -439,8 +442,8 @@ def _cpt_view(review: Review, name: str, trial_id: str | None = None) -> rrb.Spa
 def review_blueprint(review: Review) -> rrb.Blueprint:
     """One tab per trial after an index tab; every tab has views of its own (a view is never
     placed in two containers): the 3D replay with the height and outcome time series under it;
-    the explanation, the search tree and the CPT beside it. The first trial's tab is open and
-    the time panel shows `since_failure`, paused."""
+    the explanation, the search tree and the CPT beside it. The index tab is open (the served
+    page opens the first trial's once loaded) and the time panel shows `since_failure`, paused."""
     with_cpt = review.cpt is not None
     index_views: list[Any] = [rrb.TextDocumentView(origin=INDEX_ENTITY, name="Trials")]
     if with_cpt:
@@ -492,7 +495,9 @@ def review_blueprint(review: Review) -> rrb.Blueprint:
             )
         )
     return rrb.Blueprint(
-        rrb.Tabs(*tabs, active_tab=1 if review.trials else 0),
+        # The index first: the viewer draws it several times faster than a trial's tab while the
+        # recording loads; the served page then opens the first trial's (`viewer.cursor_script`).
+        rrb.Tabs(*tabs, active_tab=0),
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
         # Paused on since_failure: the served page puts the cursor at 0, every trial's failure.

@@ -195,7 +195,10 @@ def cursor_script(timeline: str = FAILURE_TIMELINE, time_ns: int = 0) -> str:
     recording has loaded: rerun 0.41's blueprint has no cursor position, so the page asks the
     viewer itself, through the Viewer Control API of its handle (`window._handle`:
     `viewer_state()` answers a GetStateResponse, `viewer_control(bytes)` takes a request). It
-    polls every 0.25 s until nothing is loading and a recording has `timeline`, sends
+    polls every 0.25 s until nothing is loading and a recording has `timeline`; then it opens
+    the first trial's tab (the blueprint opens on the index tab, which the viewer draws several
+    times faster than a trial's while the recording loads: the Tabs container's `active_tab`
+    moved from its first tab to its second, through GetBlueprint and SetBlueprint), sends
     `set_cursor_request`, and stops once the state has reported the cursor there four times in a
     row (or after 20 requests), so that it never fights the reviewer's own scrubbing."""
     req = ",".join(str(b) for b in set_cursor_request(timeline, time_ns))
@@ -210,12 +213,29 @@ def cursor_script(timeline: str = FAILURE_TIMELINE, time_ns: int = 0) -> str:
         "function get(f,n){return f.filter(function(x){return x[0]==n}).map(function(x){return x[1]})}"
         "var td=new TextDecoder();"
         "function name(tl){var n=get(pf(tl),1);return n.length?td.decode(n[0]):''}"
+        # protobuf encoding: a varint, a length-delimited field, a string field
+        "var te=new TextEncoder(),tab=0;"
+        "function en(n){var o=[];do{var b=n%128;n=Math.floor(n/128);o.push(n?b|128:b)}while(n);return o}"
+        "function ld(n,b){return en(n*8+2).concat(en(b.length),Array.from(b))}"
+        "function sf(n,x){return ld(n,te.encode(x))}"
+        # The blueprint opens on the index tab (cheap to draw while loading); once loaded, the first
+        # trial's tab: GetBlueprint (12) {recording (2) {store_id (1)}} -> GetBlueprintResponse
+        # {json (2)}; the Tabs container's active_tab moved from its first tab to its second;
+        # SetBlueprint (14) {json (2), recording (3) {store_id (1)}}.
+        "function first(h,store){tab=1;"
+        "h.viewer_control(new Uint8Array(ld(12,ld(2,sf(1,store))))).then(function(r){"
+        "var g=get(pf(new Uint8Array(r)),12),j=get(pf(g[0]),2),bp=JSON.parse(td.decode(j[0]));"
+        "for(var k in bp){var c=bp[k]&&bp[k].ContainerBlueprint;"
+        "if(c&&c.container_kind=='Tabs'&&c.contents&&c.contents.length>1&&c.active_tab==c.contents[0]){c.active_tab=c.contents[1];"
+        "return h.viewer_control(new Uint8Array(ld(14,sf(2,JSON.stringify(bp)).concat(ld(3,sf(1,store))))))}}"
+        "}).then(function(){tab=2},function(){tab=2})}"
         "function tick(){var h=window._handle;try{if(h){var s=pf(new Uint8Array(h.viewer_state()));"
         # GetStateResponse: recordings (3), loading (7); ViewerRecording: timelines (2) ->
         # ViewerTimeline: timeline (1), current_time (3) -> TimeCursor: timeline (1), time (3) -> time (1)
         "var recs=get(s,3).map(pf);"
         "var has=recs.some(function(r){return get(r,2).some(function(t){return get(pf(t),1).some(function(x){return name(x)==TL})})});"
-        "if(!get(s,7).length&&has){"
+        "if(!get(s,7).length&&has&&tab==0){var sid=get(s,2);first(h,sid.length?td.decode(sid[0]):'')}"
+        "else if(!get(s,7).length&&has&&tab==2){"
         "var at=recs.some(function(r){return get(r,3).some(function(c){c=pf(c);"
         "var tt=get(c,3).map(function(x){var v=get(pf(x),1);return v.length?v[0]:0});"
         "return get(c,1).some(function(x){return name(x)==TL})&&tt.length&&tt[0]==T})});"
