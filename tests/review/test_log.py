@@ -227,3 +227,16 @@ def test_since_failure_timeline_is_sim_time_minus_the_failure(cube_review):
             poses = [_ns(r["since_failure"]) for r in ents[root + "world/cube_up"] if not r["_static"]]
             assert min(poses) < 0 <= max(poses) or max(poses) == 0
     assert failed_seen >= 2
+
+
+def test_blueprint_opens_on_the_index_and_since_failure_paused(cube_review):
+    # The index tab first (the served page opens the first trial's once loaded); the time
+    # panel on since_failure, paused, so that the page's cursor at 0 stays there.
+    from pipeline.review.log import review_blueprint
+    from pipeline.review.series import FAILURE_TIMELINE
+
+    _, review, *_ = cube_review
+    bp = review_blueprint(review)
+    tabs = bp.root_container
+    assert tabs.active_tab == 0 and tabs.contents[0].name == "Index" and len(tabs.contents) == len(review.trials) + 1
+    assert (bp.time_panel.timeline, bp.time_panel.play_state) == (FAILURE_TIMELINE, "paused")
