@@ -17,10 +17,11 @@ os.environ.setdefault("RERUN_ANALYTICS", "0")
 from cdp import one, pb_encode, pb_fields  # noqa: E402 (tests/review/cdp.py)
 from review_helpers import CUBE, free_port  # noqa: E402 (tests/review/review_helpers.py)
 
-from pipeline.review.content import select_trials  # noqa: E402
+from pipeline.review.content import scene_bodies, select_trials  # noqa: E402
 from pipeline.review.cpt import VIRIDIS  # noqa: E402
 from pipeline.review.log import trial_root  # noqa: E402
 from pipeline.review.text import short_id  # noqa: E402
+from pipeline.review.series import FAILURE_TIMELINE  # noqa: E402
 from pipeline.review.tree import TREE_COLORS  # noqa: E402
 from pipeline.schema import RERUN_APP_ID, RERUN_TIMELINE  # noqa: E402
 
@@ -55,8 +56,18 @@ def _regions_of_a_trial_tab(img: np.ndarray) -> dict[str, int]:
     }
 
 
+def _body_pixels(img: np.ndarray, rgb) -> int:
+    """Pixels of the 3D view (the left three fifths, under the tab bar) of the hue of `rgb`,
+    whatever the shading: the colour's direction within 1 degree or so, not dark."""
+    h, w, _ = img.shape
+    left = img[int(0.08 * h):int(0.7 * h), int(0.02 * w):int(0.58 * w)].astype(float)
+    c = np.asarray(rgb, dtype=float) / np.linalg.norm(rgb)
+    norm = np.linalg.norm(left, axis=-1)
+    return int(((left @ c) / np.maximum(norm, 1e-9) > 0.995)[norm > 60].sum())
+
+
 _MINIMA = {"3D view: table": 2000, "3D view: ghost": 30, "explanation: text": 400, "tree: failure node": 20,
-           "tree: fix node": 20, "CPT: viridis cells": 300}
+           "tree: fix node": 20, "CPT: viridis cells": 300, "3D view: the failing body": 2500}
 
 
 def _views_by_trial(state: dict, ids: list[str]) -> dict[str, dict[str, list[dict]]]:
@@ -69,6 +80,22 @@ def _views_by_trial(state: dict, ids: list[str]) -> dict[str, dict[str, list[dic
             if origin.startswith("/" + trial_root(i) + "/") or (cls == "3D" and name.startswith(f"#{short_id(i)} ")):
                 out[i].setdefault(cls, []).append(v)
     return out
+
+
+PAUSED = 1  # rerun.viewer_control.v1alpha1.PlayState.PLAY_STATE_PAUSED
+
+
+def cursor_of(state: dict, store: str) -> tuple[str | None, int | None, int | None]:
+    """The recording's time cursor from a decoded GetStateResponse: (timeline, time in ns, play
+    state), the time 0 when the viewer leaves it out (protobuf's default)."""
+    for r in state.get("recordings", []):
+        if one(r, "store_id") == store:
+            cur = one(r, "current_time")
+            if cur is None:
+                return None, None, one(r, "play_state")
+            tt = one(cur, "time")
+            return one(one(cur, "timeline", {}), "name"), None if tt is None else one(tt, "time", 0), one(r, "play_state")
+    return None, None, None
 
 
 def _tab_of(blueprint: dict, container: str, view_origins: dict[str, str]) -> set[str]:
@@ -97,7 +124,7 @@ def test_review_in_headless_chromium(cube_data, cube_model, cube_explained, tmp_
     if binary is None:
         pytest.skip("no Chromium or Chrome on this machine (Debian: apt-get install -y chromium; or set WHYFAIL_CHROMIUM)")
     pytest.importorskip("websocket", reason="websocket-client (the test extra) is not installed")
-    root, _, _ = cube_data
+    root, trials, _ = cube_data
     parquet, _ = cube_explained
     n = 3
     ids = select_trials(read_records(parquet, CUBE.name, select_only=True), None, n, ["sim", "real"])
@@ -145,7 +172,11 @@ def test_review_in_headless_chromium(cube_data, cube_model, cube_explained, tmp_
             t_loaded = time.monotonic() - t0
             assert one(state, "viewer_version", "").startswith("0.41"), state.get("viewer_version")
             rec = next(r for r in state["recordings"] if one(r, "store_id") == store)
-            assert [one(one(t, "timeline"), "name") for t in rec["timelines"]] == [RERUN_TIMELINE]
+            assert sorted(one(one(t, "timeline"), "name") for t in rec["timelines"]) == sorted([RERUN_TIMELINE, FAILURE_TIMELINE])
+            # The time cursor: the page puts it at 0 on since_failure (every trial's failure), paused.
+            while cursor_of(vc.state(), store) != (FAILURE_TIMELINE, 0, PAUSED):
+                assert left() > 0, f"the cursor is not at the failure: {cursor_of(vc.state(), store)}"
+                b.pump(0.5)
             for i, v in views.items():  # each trial's own views (and a CPT view per tab, below)
                 assert sorted((c, len(vs)) for c, vs in v.items()) == [("2D", 1), ("3D", 1), ("TextDocument", 1), ("TimeSeries", 2)], (i, v)
             assert sum(one(v, "origin") == "/model/cpt_map" for v in state["views"]) == n + 1
@@ -172,6 +203,9 @@ def test_review_in_headless_chromium(cube_data, cube_model, cube_explained, tmp_
                 h, w, _ = a.shape
                 return a[int(0.09 * h):int(0.31 * h), int(0.61 * w):int(0.99 * w)]
 
+            # The failing body (the upper cube) in the colour of its row, seen by the fitted camera.
+            rows = trials.set_index("trial_id").loc[ids].to_dict("index")
+            body_color = {i: next(b.color for b in scene_bodies(CUBE, rows[i]) if b.name == "cube_up") for i in ids}
             shown = []
             for k, i in enumerate(ids):
                 if k:  # make the trial's tab active, as a click on its title would
@@ -184,6 +218,7 @@ def test_review_in_headless_chromium(cube_data, cube_model, cube_explained, tmp_
                         path = b.screenshot(shots / f"trial-{k + 1}.png", timeout_s=max(5.0, left()))
                         now = _png(path)
                         counts = _regions_of_a_trial_tab(now)
+                        counts["3D view: the failing body"] = _body_pixels(now, body_color[i])
                         new = all((np.abs(explanation(now) - e).max(axis=-1) > 60).mean() > 0.01 for e in shown)
                     except Exception as e:  # the websocket's timeout on a busy page
                         counts, new = {"screenshot": repr(e)}, False
@@ -192,6 +227,8 @@ def test_review_in_headless_chromium(cube_data, cube_model, cube_explained, tmp_
                         break
                 print(path, flush=True)
                 assert done, f"trial {i}'s tab after {time.monotonic() - t0:.0f} s: {counts} ({path})"
+                # still at the failure in this tab (the viewer's cursor, read from the page)
+                assert cursor_of(vc.state(), store) == (FAILURE_TIMELINE, 0, PAUSED), cursor_of(vc.state(), store)
                 shown.append(explanation(now))
             print(f"loaded in {t_loaded:.0f} s, {n} tabs checked in {time.monotonic() - t0:.0f} s", flush=True)
 
