@@ -116,6 +116,9 @@ def _tiny_params(path: Path) -> None:
     p["advise"]["min_support"] = 3
     # 1,200 cubes put ~7 rows in each of the 175 outcome-parent configurations
     p["explain"]["min_support"] = 3
+    # 2,000 family spheres learn xOff, yOff -> inCont only (contSize's arc needs more trials),
+    # whose best cell reads 0.80: a threshold the tiny model can reach.
+    p["explain"]["task_epsilon"] = {**p["explain"].get("task_epsilon", {}), "sphere_dropping": 0.6}
     p["explain"]["validity"] = {"per_action": 4, "plans": 12, "seed": 0, "profiles": ["default", "reality-gap"]}
     p["sim2real"]["sim_trials_per_point"] = 4
     p["sim2real"]["resamples"] = 100
@@ -267,7 +270,7 @@ def test_explanations_metrics_plots_review(pipeline_run):
         lines = (work / "explanations" / f"{task}.jsonl").read_text().splitlines()
         records = [json.loads(line) for line in lines]
         assert len(records) == counts["failures"] > 0
-        assert sum(r["found"] for r in records) == counts["explained"] > 0
+        assert sum(r["found"] for r in records) == counts["explained"] > 0, task
         # Explanation validity per physics profile: a share of the re-simulated failures.
         for profile in ("default", "reality-gap"):
             v = counts["validity"]["profiles"][profile]
