@@ -167,6 +167,23 @@ def tasks_in(files: dict[str, Any], known: list[str]) -> list[str]:
     return [*known, *sorted(extra - set(known))]
 
 
+def beside(lines: list[tuple[str, dict[str, str]]], other: list[tuple[str, dict[str, str]]], tasks: list[str],
+           name: str) -> tuple[list[tuple[str, dict[str, str]]], list[str]]:
+    """Two reports side by side: per task its column, then the other report's column headed
+    "<name>"; rows in `lines` order, rows only the other has after them."""
+    columns = [c for t in tasks for c in (t, f"{t} {name}")]
+    theirs = dict(other)
+    merged = []
+    for label, cells in lines:
+        row = dict(cells)
+        row.update({f"{t} {name}": v for t, v in theirs.pop(label, {}).items()})
+        merged.append((label, row))
+    for label, cells in other:
+        if label in theirs:
+            merged.append((label, {f"{t} {name}": v for t, v in cells.items()}))
+    return merged, columns
+
+
 def _present(lines, tasks: list[str]) -> list[str]:
     return [t for t in tasks if any(t in cells for _, cells in lines)]
 
@@ -206,5 +223,5 @@ def format_markdown(lines: list[tuple[str, dict[str, str]]], tasks: list[str]) -
     return "\n".join(out) + "\n"
 
 
-__all__ = ["Row", "ROWS", "MAX_WIDTH", "collect", "tasks_in", "format_text", "format_markdown",
+__all__ = ["Row", "ROWS", "MAX_WIDTH", "collect", "beside", "tasks_in", "format_text", "format_markdown",
            "fmt_count", "fmt_loss", "fmt_share", "fmt_interval"]

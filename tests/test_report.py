@@ -114,10 +114,26 @@ def test_readme_results_block_is_the_report_of_the_committed_metrics(capsys):
     readme = (REPO / "README.md").read_text()
     m = re.search(r"<!-- report:start[^>]*-->\n(.*?)<!-- report:end -->", readme, re.S)
     assert m, "README.md has no <!-- report:start --> ... <!-- report:end --> block"
-    assert main(["report", "--metrics", str(REPO / "metrics"), "--markdown"]) == 0
+    # The family's figures, and the paper's single profile beside them (metrics/paper/).
+    assert main(["report", "--metrics", str(REPO / "metrics"), "--markdown", "--beside", str(REPO / "metrics" / "paper"),
+                 "(paper)"]) == 0
     assert m.group(1) == capsys.readouterr().out
-    # The paper's single profile, beside it: `whyfail report --metrics metrics/paper`.
-    m = re.search(r"<!-- report-paper:start[^>]*-->\n(.*?)<!-- report-paper:end -->", readme, re.S)
-    assert m, "README.md has no <!-- report-paper:start --> ... <!-- report-paper:end --> block"
-    assert main(["report", "--metrics", str(REPO / "metrics" / "paper"), "--markdown"]) == 0
-    assert m.group(1) == capsys.readouterr().out
+
+
+def test_beside_puts_each_tasks_other_figure_next_to_it():
+    from pipeline.report import beside, format_markdown
+
+    mine = [("arcs", {"a": "3", "b": "7"}), ("loss", {"a": "0.1"})]
+    theirs = [("arcs", {"a": "4"}), ("only theirs", {"b": "x"})]
+    lines, cols = beside(mine, theirs, ["a", "b"], "(p)")
+    assert cols == ["a", "a (p)", "b", "b (p)"]
+    assert lines == [("arcs", {"a": "3", "b": "7", "a (p)": "4"}), ("loss", {"a": "0.1"}), ("only theirs", {"b (p)": "x"})]
+    table = format_markdown(lines, cols)
+    assert table.splitlines()[0] == "| | a | a (p) | b | b (p) |"
+    assert table.splitlines()[2] == "| arcs | 3 | 4 | 7 | — |"
+
+
+def test_beside_needs_a_folder(tmp_path, capsys):
+    (tmp_path / "m").mkdir()
+    assert main(["report", "--metrics", str(tmp_path / "m"), "--beside", str(tmp_path / "none"), "(p)"]) == 2
+    assert "none: no such metrics folder (--beside)" in capsys.readouterr().err

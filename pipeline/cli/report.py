@@ -8,7 +8,7 @@ from pathlib import Path
 
 from pipeline.cli import lazy_models
 from pipeline.errors import MetricsError
-from pipeline.report import collect, format_markdown, format_text, tasks_in
+from pipeline.report import beside, collect, format_markdown, format_text, tasks_in
 from pipeline.tasks import list_tasks
 
 HELP = ("print the key results per task (CV losses, sim2real accuracies, prevention rates) "
@@ -34,6 +34,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="folder of the metrics files (default: metrics)")
     parser.add_argument("--markdown", action="store_true", help="a markdown table (the README's Results block)")
     parser.add_argument("--task", action="append", metavar="TASK", help="only this task (repeatable)")
+    parser.add_argument("--beside", nargs=2, metavar=("DIR", "NAME"),
+                        help="another metrics folder's figures beside each task's, headed '<task> NAME' "
+                             "(e.g. metrics/paper '(paper)')")
 
 
 def read_metrics(folder: Path) -> dict[str, object]:
@@ -55,5 +58,10 @@ def run(args: argparse.Namespace, params: Params) -> int:
     files = read_metrics(args.metrics)
     tasks = args.task or tasks_in(files, list_tasks())
     lines = collect(files, tasks)
+    if args.beside:
+        folder, name = Path(args.beside[0]), args.beside[1]
+        if not folder.is_dir():
+            raise MetricsError(f"{folder}: no such metrics folder (--beside)")
+        lines, tasks = beside(lines, collect(read_metrics(folder), tasks), tasks, name)
     print((format_markdown if args.markdown else format_text)(lines, tasks), end="")
     return 0
