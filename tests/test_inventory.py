@@ -367,17 +367,19 @@ def test_the_params_inventory_reaches_every_advisor(tmp_path, sphere):
     folder = tmp_path / "sphere_dropping"
     sphere.save(folder)
     params = tmp_path / "params.yaml"
-    params.write_text(yaml.safe_dump({"advise": {"epsilon": 0.85, "min_support": 5,
+    params.write_text(yaml.safe_dump({"advise": {"epsilon": 0.85, "min_support": 5, **PAPER,
                                                  "inventory": {"sphere_dropping": {"objects": CONTAINERS}}}}))
     adv = advisor_for(str(folder), advise_params(str(params)))
     a = adv.advise(SPHERE_BAD)
     assert a.lab_object == "glass-8"
-    assert a.to_json() == Advisor(sphere, epsilon=0.85, min_support=5).advise(SPHERE_BAD, inventory={"objects": CONTAINERS}).to_json()
+    assert a.to_json() == Advisor(sphere, **PAPER, epsilon=0.85, min_support=5).advise(
+        SPHERE_BAD, inventory={"objects": CONTAINERS}).to_json()
     described = ServedModel("sphere_dropping", adv).describe()["inventory"]
     assert [o["name"] for o in described["objects"]] == ["bowl-23", "plate-17", "glass-8"]
     assert described["objects"][1]["contType"] == "Plate"  # as the spec spells it
     # Another task's inventory does not touch this one.
-    other = Params(inventory={"cube_stacking": {"variables": {"xOff": {"step": 0.001}}}}, epsilon=0.85, min_support=5)
+    other = Params(inventory={"cube_stacking": {"variables": {"xOff": {"step": 0.001}}}}, epsilon=0.85, min_support=5,
+                   **PAPER)
     assert make_advisor(folder, other).advise(SPHERE_BAD).lab_object is None
     params.write_text(yaml.safe_dump({"advise": {"inventory": {"sphere_dropping": {"objects": [
         {"name": "mug", "contType": "Mug", "contSize": 0.1, "contHeight": 0.1}]}}}}))
