@@ -2,6 +2,8 @@
 
 import os
 
+import pytest
+
 os.environ.setdefault("DVC_NO_ANALYTICS", "1")
 os.environ.setdefault("RERUN_ANALYTICS", "0")
 os.environ.setdefault("MPLBACKEND", "Agg")
@@ -46,3 +48,13 @@ def pytest_collection_modifyitems(session, config, items):
     first = [i for i in items if i.path.name in LONGEST_FIRST]
     if first:
         items[:] = first + [i for i in items if i.path.name not in LONGEST_FIRST]
+
+
+
+@pytest.fixture(scope="session")
+def cube_model_dir(tmp_path_factory):
+    """A CausalModel fitted once per worker on tests/factories.py's planted cube trials (60,000),
+    with 2000 of them beside it as trials.parquet. Read-only: tests write elsewhere."""
+    from tests.factories import planted_cube_model_dir
+
+    return planted_cube_model_dir(tmp_path_factory.mktemp("model"))

@@ -4,7 +4,16 @@ test file imports another)."""
 from __future__ import annotations
 
 import dataclasses
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
+import numpy as np
+import pandas as pd
+
+from pipeline import schema
 from pipeline.tasks import TaskSpec, load_task
 
 
@@ -45,3 +54,140 @@ def kill_a_ray_chunk_worker(killed: list[int], seconds: float = 120.0) -> None:
             killed.append(pid)
             return
         time.sleep(0.01)
+
+
+# -- trial tables ----------------------------------------------------------------------------
+COLOURS = ["Red", "Blue", "Green", "Orange"]
+CM = 0.01
+
+
+def expit(x):
+    return 1.0 / (1.0 + np.exp(-x))
+
+
+def logit_sim(x, y, d):
+    """Planted simulation: success falls with |offset| and drop height (lengths in metres)."""
+    return 3.0 - 1.2 * np.abs(x / CM) - 1.2 * np.abs(y / CM) - 0.3 * d / CM
+
+
+def frame(rows: dict) -> pd.DataFrame:
+    """A trial table of `rows` with every base column of the schema (missing ones empty)."""
+    df = pd.DataFrame(rows)
+    for name, _ in schema.TRIAL_BASE_COLUMNS + [schema.RECORDING_COLUMN]:
+        if name not in df:
+            df[name] = None
+    return df
+
+
+def sim_rows(n: int, seed: int) -> pd.DataFrame:
+    """n simulated cube trials, uniform offsets, success drawn from `logit_sim`."""
+    rng = np.random.default_rng(seed)
+    x, y, d = rng.uniform(-0.03, 0.03, n), rng.uniform(-0.03, 0.03, n), rng.uniform(0.004, 0.1, n)
+    return frame({
+        "trial_id": [f"sim-{i}" for i in range(n)], "task": "cube_stacking", "source": "sim",
+        "xOff": x, "yOff": y, "dropOff": d, "colorUp": rng.choice(COLOURS, n), "colorDown": rng.choice(COLOURS, n),
+        "onTop": rng.random(n) < expit(logit_sim(x, y, d)),
+    })
+
+
+def planted_cube_trials(n=60000, seed=0):
+    """Cube trials whose success follows a known rule: P = a(x) a(y) c(z) with
+    a = 1 inside 0.6 cm, 0.88 inside 1.8 cm, else 0.05; c = 1 below 4.5 cm, 0.88 below 5.9, else 0.4
+    (the equal-frequency intervals of uniform offsets are the paper's: x3 = (-0.6, 0.6] cm ...)."""
+    rng = np.random.default_rng(seed)
+    x, y = rng.uniform(-0.03, 0.03, n), rng.uniform(-0.03, 0.03, n)
+    z = rng.uniform(0.004, 0.1, n)
+    a = lambda v: np.select([np.abs(v) <= 0.006, np.abs(v) <= 0.018], [1.0, 0.88], 0.05)  # noqa: E731
+    p = a(x) * a(y) * np.select([z <= 0.045, z <= 0.059], [1.0, 0.88], 0.4)
+    colors = np.array(["Red", "Blue", "Green", "Orange"])
+    return pd.DataFrame(
+        {
+            "trial_id": [f"cube_stacking-default-s0-{i:07d}" for i in range(n)],
+            "task": "cube_stacking",
+            "source": np.where(np.arange(n) % 50 == 0, "real", "sim"),
+            "robot": np.where(np.arange(n) % 50 == 0, "tiago", None),
+            "has_trajectory": np.arange(n) % 10 == 0,
+            "xOff": x, "yOff": y, "dropOff": z,
+            "colorUp": colors[rng.integers(4, size=n)], "colorDown": colors[rng.integers(4, size=n)],
+            "onTop": rng.random(n) < p,
+        }
+    )
+
+
+def planted_cube_model_dir(root: Path) -> Path:
+    """A CausalModel fitted on `planted_cube_trials()`, saved under root/cube_stacking, with the
+    first 2000 trials beside it (root/trials.parquet)."""
+    from pipeline.causal.model import fit_model
+    from pipeline.causal.params import LearnParams
+
+    df = planted_cube_trials()
+    m = fit_model(df, load_task("cube_stacking"), LearnParams(labels={"dropOff": "z"}, cv={"folds": 0}))
+    d = root / "cube_stacking"
+    m.save(d)
+    df.iloc[:2000].to_parquet(d.parent / "trials.parquet")
+    return d
+
+
+# -- subprocesses and other CPUs' kernels ---------------------------------------------------
+def subprocess_env() -> dict[str, str]:
+    """The environment of a command the tests run: this venv first on PATH, no telemetry, git's author."""
+    env = dict(os.environ)
+    env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
+    env.update(
+        DVC_NO_ANALYTICS="1", CI="true", MPLBACKEND="Agg",
+        GIT_AUTHOR_NAME="whyfail", GIT_AUTHOR_EMAIL="test@whyfail.invalid",
+        GIT_COMMITTER_NAME="whyfail", GIT_COMMITTER_EMAIL="test@whyfail.invalid",
+    )
+    return env
+
+
+# OpenBLAS kernels, newest first, with the CPU flags each needs (/proc/cpuinfo names).
+CORETYPES = (
+    ("SkylakeX", {"avx512f", "avx512cd", "avx512bw", "avx512dq", "avx512vl"}),
+    ("Haswell", {"avx2", "fma"}),
+    ("Sandybridge", {"avx"}),
+    ("Nehalem", {"sse4_2"}),
+)
+
+PROBE = """
+import json, numpy as np, threadpoolctl
+from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+rng = np.random.default_rng(0)
+x = rng.normal(size=(200, 3))
+a = rng.normal(size=(40, 5))
+probe = [float(np.linalg.norm(r)) for r in x] + (a.T @ a).ravel().tolist() + np.exp(x[:, 0]).tolist()
+blas = [i.get("architecture") for i in threadpoolctl.threadpool_info() if i.get("internal_api") == "openblas"]
+print(json.dumps({"found": [f for f in __cpu_dispatch__ if __cpu_features__.get(f)], "blas": blas, "probe": probe}))
+"""
+
+
+def kernel_probe(env: dict[str, str]) -> dict:
+    """numpy's dispatch targets, OpenBLAS's kernels and a few rounded results under `env`."""
+    r = subprocess.run([sys.executable, "-c", PROBE], env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def _cpu_flags() -> set[str]:
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return set()
+    line = next((ln for ln in text.splitlines() if ln.startswith("flags")), "")
+    return set(line.partition(":")[2].split())
+
+
+def other_kernels() -> dict[str, str]:
+    """The environment of a stand-in for another CPU: numpy's newest dispatch targets this
+    CPU has switched off (the oldest one kept, or the only one dropped), and an OpenBLAS
+    kernel other than the one it picks here that this CPU can still run."""
+    here = kernel_probe(subprocess_env())
+    found = here["found"]
+    env = {"NPY_DISABLE_CPU_FEATURES": " ".join(found[1:] if len(found) > 1 else found)}
+    flags = _cpu_flags()
+    default = {b.lower() for b in here["blas"] if b}
+    for name, needs in CORETYPES:
+        if name.lower() not in default and needs <= flags:
+            env["OPENBLAS_CORETYPE"] = name
+            break
+    return {k: v for k, v in env.items() if v}

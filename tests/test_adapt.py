@@ -10,47 +10,20 @@ import pandas as pd
 import pytest
 import yaml
 
-from pipeline import adapt, adapted, schema, sim2real
+from pipeline import adapt, adapted, sim2real
 from pipeline.causal.model import CausalModel, fit_model
 from pipeline.cli import main
 import planted
+from tests.factories import CM, COLOURS, frame, logit_sim, sim_rows
+from tests.factories import expit as _expit
 from pipeline.tasks import load_task
 
 CUBE = load_task("cube_stacking")
-COLOURS = ["Red", "Blue", "Green", "Orange"]
-CM = 0.01
-
-
-def _expit(x):
-    return 1.0 / (1.0 + np.exp(-x))
-
-
-def logit_sim(x, y, d):
-    """Planted simulation: success falls with |offset| and drop height (lengths in metres)."""
-    return 3.0 - 1.2 * np.abs(x / CM) - 1.2 * np.abs(y / CM) - 0.3 * d / CM
 
 
 def p_real(x, y, d):
     """Planted robot: like the simulation at low drops, worse with every cm of height."""
     return _expit(logit_sim(x, y, d) + 1.0 - 0.6 * d / CM)
-
-
-def frame(rows: dict) -> pd.DataFrame:
-    df = pd.DataFrame(rows)
-    for name, _ in schema.TRIAL_BASE_COLUMNS + [schema.RECORDING_COLUMN]:
-        if name not in df:
-            df[name] = None
-    return df
-
-
-def sim_rows(n: int, seed: int) -> pd.DataFrame:
-    rng = np.random.default_rng(seed)
-    x, y, d = rng.uniform(-0.03, 0.03, n), rng.uniform(-0.03, 0.03, n), rng.uniform(0.004, 0.1, n)
-    return frame({
-        "trial_id": [f"sim-{i}" for i in range(n)], "task": "cube_stacking", "source": "sim",
-        "xOff": x, "yOff": y, "dropOff": d, "colorUp": rng.choice(COLOURS, n), "colorDown": rng.choice(COLOURS, n),
-        "onTop": rng.random(n) < _expit(logit_sim(x, y, d)),
-    })
 
 
 POINTS = [(x * CM, y * CM, d * CM) for x in (0, 1, 2) for y in (0, 1, 2) for d in (1.0, 3.5, 6.0, 8.5)]

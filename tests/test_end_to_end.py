@@ -13,10 +13,8 @@ CPU can run), and both must write the same dvc.lock."""
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import pandas as pd
@@ -26,6 +24,7 @@ import yaml
 from pipeline import schema
 from pipeline.causal.model import CausalModel
 from pipeline.recording.reader import read_recording
+from tests.factories import kernel_probe as _probe, other_kernels as _other_kernels, subprocess_env as _env
 
 # Two fresh clones each run the whole mission: minutes. `-m "not slow"` leaves them out of a
 # developer's quick run; the README's full command (the CI gate) runs them.
@@ -34,68 +33,6 @@ pytestmark = pytest.mark.slow
 REPO = Path(__file__).resolve().parents[1]
 TASKS = ["cube_stacking", "sphere_dropping", "cube_tower"]
 TRIALS = {"cube_stacking": 1200, "sphere_dropping": 2000, "cube_tower": 1200}
-
-
-def _env() -> dict[str, str]:
-    env = dict(os.environ)
-    env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
-    env.update(
-        DVC_NO_ANALYTICS="1", CI="true", MPLBACKEND="Agg",
-        GIT_AUTHOR_NAME="whyfail", GIT_AUTHOR_EMAIL="test@whyfail.invalid",
-        GIT_COMMITTER_NAME="whyfail", GIT_COMMITTER_EMAIL="test@whyfail.invalid",
-    )
-    return env
-
-
-# OpenBLAS kernels, newest first, with the CPU flags each needs (/proc/cpuinfo names).
-CORETYPES = (
-    ("SkylakeX", {"avx512f", "avx512cd", "avx512bw", "avx512dq", "avx512vl"}),
-    ("Haswell", {"avx2", "fma"}),
-    ("Sandybridge", {"avx"}),
-    ("Nehalem", {"sse4_2"}),
-)
-
-PROBE = """
-import json, numpy as np, threadpoolctl
-from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
-rng = np.random.default_rng(0)
-x = rng.normal(size=(200, 3))
-a = rng.normal(size=(40, 5))
-probe = [float(np.linalg.norm(r)) for r in x] + (a.T @ a).ravel().tolist() + np.exp(x[:, 0]).tolist()
-blas = [i.get("architecture") for i in threadpoolctl.threadpool_info() if i.get("internal_api") == "openblas"]
-print(json.dumps({"found": [f for f in __cpu_dispatch__ if __cpu_features__.get(f)], "blas": blas, "probe": probe}))
-"""
-
-
-def _probe(env: dict[str, str]) -> dict:
-    r = subprocess.run([sys.executable, "-c", PROBE], env=env, capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0, r.stderr
-    return json.loads(r.stdout.strip().splitlines()[-1])
-
-
-def _cpu_flags() -> set[str]:
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return set()
-    line = next((ln for ln in text.splitlines() if ln.startswith("flags")), "")
-    return set(line.partition(":")[2].split())
-
-
-def _other_kernels() -> dict[str, str]:
-    """The environment of a stand-in for another CPU: numpy's newest dispatch targets this
-    CPU has switched off (the oldest one kept, or the only one dropped), and an OpenBLAS
-    kernel other than the one it picks here that this CPU can still run."""
-    here = _probe(_env())
-    found = here["found"]
-    env = {"NPY_DISABLE_CPU_FEATURES": " ".join(found[1:] if len(found) > 1 else found)}
-    flags = _cpu_flags()
-    default = {b.lower() for b in here["blas"] if b}
-    for name, needs in CORETYPES:
-        if name.lower() not in default and needs <= flags:
-            env["OPENBLAS_CORETYPE"] = name
-            break
-    return {k: v for k, v in env.items() if v}
 
 
 def _run(cmd: list[str], cwd: Path) -> str:

@@ -20,6 +20,7 @@ from pipeline.explain.query import check_complete, parse_assignments
 from pipeline.explain.records import FIELDS, explanation_record, read_explanations_jsonl, write_explanations
 from pipeline.explain.search import Explainer, SearchSettings, searchable_variables
 from pipeline.tasks import load_task
+from tests.factories import planted_cube_trials
 
 
 class TinyNetwork:
@@ -329,43 +330,7 @@ def test_missing_parent_is_an_error_listing_required_and_optional():
 
 
 # -- a real CausalModel fitted on a planted rule --------------------------------------------
-def planted_cube_trials(n=60000, seed=0):
-    """Cube trials whose success follows a known rule: P = a(x) a(y) c(z) with
-    a = 1 inside 0.6 cm, 0.88 inside 1.8 cm, else 0.05; c = 1 below 4.5 cm, 0.88 below 5.9, else 0.4
-    (the equal-frequency intervals of uniform offsets are the paper's: x3 = (-0.6, 0.6] cm ...)."""
-    import pandas as pd
-
-    rng = np.random.default_rng(seed)
-    x, y = rng.uniform(-0.03, 0.03, n), rng.uniform(-0.03, 0.03, n)
-    z = rng.uniform(0.004, 0.1, n)
-    a = lambda v: np.select([np.abs(v) <= 0.006, np.abs(v) <= 0.018], [1.0, 0.88], 0.05)  # noqa: E731
-    p = a(x) * a(y) * np.select([z <= 0.045, z <= 0.059], [1.0, 0.88], 0.4)
-    colors = np.array(["Red", "Blue", "Green", "Orange"])
-    return pd.DataFrame(
-        {
-            "trial_id": [f"cube_stacking-default-s0-{i:07d}" for i in range(n)],
-            "task": "cube_stacking",
-            "source": np.where(np.arange(n) % 50 == 0, "real", "sim"),
-            "robot": np.where(np.arange(n) % 50 == 0, "tiago", None),
-            "has_trajectory": np.arange(n) % 10 == 0,
-            "xOff": x, "yOff": y, "dropOff": z,
-            "colorUp": colors[rng.integers(4, size=n)], "colorDown": colors[rng.integers(4, size=n)],
-            "onTop": rng.random(n) < p,
-        }
-    )
-
-
-@pytest.fixture(scope="module")
-def cube_model_dir(tmp_path_factory):
-    from pipeline.causal.model import fit_model
-    from pipeline.causal.params import LearnParams
-
-    df = planted_cube_trials()
-    m = fit_model(df, load_task("cube_stacking"), LearnParams(labels={"dropOff": "z"}, cv={"folds": 0}))
-    d = tmp_path_factory.mktemp("model") / "cube_stacking"
-    m.save(d)
-    df.iloc[:2000].to_parquet(d.parent / "trials.parquet")
-    return d
+# (cube_model_dir: tests/conftest.py, the model of tests/factories.py's planted_cube_trials)
 
 
 def test_real_model_fast_path_equals_p_goal(cube_model_dir):

@@ -11,7 +11,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from pipeline.cli.explain import MIN_PARTS
-from tests.test_explain import cube_model_dir, planted_cube_trials  # noqa: F401 (the fixture)
+from tests.factories import planted_cube_trials
 
 # Parts (and Parquet row groups) of 150 records: the 2000-trial table's failures make several.
 BATCH = 150

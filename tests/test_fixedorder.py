@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from pipeline.fixedorder import matvec, rmatvec, solve, weighted_gram
-from tests.test_end_to_end import _env, _other_kernels
+from tests.factories import other_kernels as _other_kernels, subprocess_env as _env
 
 A = np.array([[1.0, 2.0], [3.0, -1.0], [0.5, 4.0]])
 

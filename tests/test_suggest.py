@@ -15,7 +15,7 @@ from pipeline.cli import main
 from pipeline.errors import SheetError
 from pipeline.ingest import parse_sheet
 from pipeline.tasks import load_task, sample_values, trial_rng
-from test_adapt import frame, sim_rows
+from tests.factories import frame, sim_rows
 
 CUBE = load_task("cube_stacking")
 

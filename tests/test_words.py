@@ -109,7 +109,7 @@ def explainers():
     from pipeline.causal.model import fit_model
     from pipeline.causal.params import LearnParams
     from pipeline.cli.explain import Params, search_settings
-    from test_explain import planted_cube_trials
+    from tests.factories import planted_cube_trials
 
     params = Params()
     cube = fit_model(planted_cube_trials(), load_task("cube_stacking"), LearnParams(labels={"dropOff": "z"}, cv={"folds": 0}))
