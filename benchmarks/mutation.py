@@ -67,7 +67,10 @@ MODULES: dict[str, Module] = {
     "words-tables": Module("pipeline/tasks/*/task.yaml", ("tests/test_words_all.py", "tests/test_words.py"), timeout=120),
     "explain-words": Module("pipeline/explain/words.py", ("tests/test_words_all.py", "tests/test_words.py"), timeout=120),
     "causal-citest": Module("pipeline/causal/citest.py", ("tests/test_mutants_causal.py", "tests/test_gs.py"), timeout=180),
-    "causal-gs": Module("pipeline/causal/gs.py", ("tests/test_mutants_causal.py", "tests/test_gs.py"), timeout=240),
+    # The tests take seconds: a mutant that loops forever (a `break` made `continue` in a
+    # `while True`) is a timeout after a minute, not four.
+    "causal-gs": Module("pipeline/causal/gs.py", ("tests/test_mutants_gs.py", "tests/test_mutants_causal.py", "tests/test_gs.py"),
+                        timeout=60),
     "causal-discretize": Module("pipeline/causal/discretize.py",
                                 ("tests/test_mutants_causal.py", "tests/test_discretize.py"), timeout=180),
     "causal-cv": Module("pipeline/causal/cv.py", ("tests/test_mutants_causal.py", "tests/test_learn.py"), timeout=300),
