@@ -73,7 +73,8 @@ MODULES: dict[str, Module] = {
                         timeout=60),
     "causal-discretize": Module("pipeline/causal/discretize.py",
                                 ("tests/test_mutants_causal.py", "tests/test_discretize.py"), timeout=180),
-    "causal-cv": Module("pipeline/causal/cv.py", ("tests/test_mutants_causal.py", "tests/test_learn.py"), timeout=300),
+    "causal-cv": Module("pipeline/causal/cv.py", ("tests/test_mutants_cv.py", "tests/test_mutants_causal.py", "tests/test_learn.py"),
+                        timeout=60),
     "sim2real-bootstrap": Module(
         "pipeline/sim2real.py", ("tests/test_mutants_sim2real.py", "tests/test_sim2real.py"),
         functions=("agreement", "_resample_rates", "bootstrap_agreement", "noise_ceiling", "wilson_interval"),
@@ -82,14 +83,17 @@ MODULES: dict[str, Module] = {
     "prevent": Module("pipeline/prevent.py", ("tests/test_mutants_prevent.py", "tests/test_prevent.py"), timeout=300),
     "adapt": Module("pipeline/adapt.py", ("tests/test_mutants_adapt.py", "tests/test_adapt.py"),
                     functions=("fit_recalibration", "recalibrated", "dirichlet", "_theta", "select_settings", "_one_se",
-                               "fit_adaptation", "predict_with"), timeout=300),
+                               "fit_adaptation", "predict_with"), timeout=90,
+                    # The sim2real scoring of adapted models (5 s of fixture) is adapt-all's.
+                    select="not no_scored_trial"),
     "adapt-all": Module("pipeline/adapt.py", ("tests/test_mutants_adapt.py", "tests/test_adapt.py"), timeout=600),
     "advise": Module("pipeline/advise.py", ("tests/test_advise.py", "tests/test_prevent.py"), timeout=600),
     "sim2real": Module("pipeline/sim2real.py", ("tests/test_mutants_sim2real.py", "tests/test_sim2real.py"), timeout=600),
     "explain-search": Module("pipeline/explain/search.py", ("tests/test_explain.py", "tests/test_search_edges.py"), timeout=600),
     "explain-closed-loop": Module("pipeline/explain/closed_loop.py", ("tests/test_closed_loop.py",), timeout=600),
     "causal-model": Module("pipeline/causal/model.py", ("tests/test_learn.py", "tests/test_model_files.py"), timeout=600),
-    "ingest": Module("pipeline/ingest.py", ("tests/test_ingest.py", "tests/test_mutants_causal.py"), timeout=600),
+    "ingest": Module("pipeline/ingest.py", ("tests/test_mutants_ingest.py", "tests/test_ingest.py", "tests/test_mutants_causal.py"),
+                     timeout=60),
     "serve": Module("pipeline/serve.py", ("tests/test_serve.py",), timeout=600),
     "runs": Module("pipeline/runs.py", ("tests/test_runs.py",), timeout=240, select="not release_before"),
 }
@@ -115,6 +119,41 @@ _CITEST_RATIO = "ratio = np.where(nz, t * n_z / np.where(expected > 0, expected,
 _CITEST_IGNORED = ("ratio and expected are read only where the cell count is positive (t[nz], ratio[nz]); "
                    "there n_xz, n_yz > 0, so expected >= 1: the guard and both fill values are never read")
 EQUIVALENT: dict[str, list[tuple[str, ...]]] = {
+    "causal-cv": [
+        *[('"sd": float(np.std(finite, ddof=1)) if len(finite) > 1 and len(finite) == len(values) else None,',
+           f'"sd": float(np.std(finite, ddof=1)) if len(finite) {m} and len(finite) == len(values) else None,',
+           "the spread is given only when every fold is finite (len(finite) == len(values)), and "
+           "cross_validate refuses fewer than 2 folds: len(finite) >= 2 there") for m in ("> 0", ">= 1")],
+    ],
+    "causal-gs": [
+        ("@dataclass(frozen=True)", "@dataclass(frozen=False)", "no code assigns to a Knowledge"),
+        ("if x == y or x == knowledge.sink or x in out or (x, y) in forbidden:",
+         "if x == y and x == knowledge.sink or x in out or (x, y) in forbidden:",
+         "functional(y, y) is False: the marginal of one variable twice is 1-D, its sum a scalar, read as "
+         "fewer than 2 states"),
+        ("if functional(y, x) and x not in roots and nodes.index(x) > nodes.index(y):",
+         "if functional(y, x) and x not in roots and nodes.index(x) >= nodes.index(y):",
+         "x != y there, so the indices are never equal"),
+        ("max_p = 0.0", "max_p = -1.0", "the empty subset is always tested first and every p is >= 0"),
+        ("for size in range(len(cand) + 1):", "for size in range(len(cand) + 2):",
+         "there is no subset of len(cand) + 1 of cand: the extra size tests nothing"),
+        ("if e in und and (x, y) not in forbidden:", "if e in und or (x, y) not in forbidden:",
+         "direct is called only on an edge in und (a rule's edge, a v-structure's arc not yet directed, an "
+         "orient entry checked to be in und), never forbidden (forbidden arcs are directed before und is made)"),
+        ("return False", "return True",
+         "direct's last line: never reached (it is called only on undirected, unforbidden edges)",
+         "return True"),
+        ("if not (into(x, z) and into(y, z)):", "if not (into(x, z) or into(y, z)):",
+         "an arc of a found v-structure stops pointing into z only by being directed z -> x: adding x -> z "
+         "then closes a two-arc cycle, which the cycle check skips the same way"),
+        *[("break", "continue",
+           "after a Meek rule directs x -> y the edge has left und: the reverse direction's rules call direct "
+           "on it, which does nothing", 'changed |= direct(x, y, "meek")')],
+        ("state[n] = 2", "state[n] = 3", "check_acyclic reads only state == 1 (on the path) and membership"),
+        ("(x, y) for i, x in enumerate(nodes) for y in nodes[i + 1 :]",
+         "(x, y) for i, x in enumerate(nodes) for y in nodes[i + 0 :]",
+         "the added pairs are (x, x), and no node is in its own blanket"),
+    ],
     "runs": [
         *[('owner = json.loads(os.pread(fd, 4096, 0) or b"null")', f'owner = json.loads(os.pread(fd, {n}, 0) or b"null")',
            "the lock file holds one short JSON object ({\"pid\", \"host\"}, under 100 bytes): any read of a few KB reads it whole")

@@ -43,6 +43,9 @@ def test_the_shrink_phase_drops_a_member_the_later_ones_screen_off():
     assert markov_blanket(t, "x", ["y", "m", "x"]) == ["m"]
     # A whitelisted member stays whatever the tests say.
     assert markov_blanket(t, "x", ["y", "m", "x"], whitelisted=["y"]) == ["y", "m"]
+    # y's blanket is {m}; whitelisted, x is in it from the start (grow would not add it).
+    assert markov_blanket(t, "y", ["y", "m", "x"]) == ["m"]
+    assert markov_blanket(t, "y", ["y", "m", "x"], whitelisted=["x"]) == ["x", "m"]
 
 
 def test_the_default_alpha_is_five_percent():
@@ -52,6 +55,11 @@ def test_the_default_alpha_is_five_percent():
     assert p == pytest.approx(0.0448, abs=5e-4)
     assert grow_shrink(m, ["x", "y"], Knowledge()).undirected == [("x", "y")]
     assert grow_shrink(m, ["x", "y"], Knowledge(), alpha=0.04).undirected == []
+    # G = 2 (2*28 log(28/25) + 2*22 log(22/25)) = 1.44: p = 0.23, independent at the default.
+    m = Marginals(np.array([[28.0, 22.0], [22.0, 28.0]]), ["x", "y"])
+    assert g_test(m.of(["x", "y"])).p_value == pytest.approx(0.230, abs=1e-3)
+    assert grow_shrink(m, ["x", "y"], Knowledge()).undirected == []
+    assert grow_shrink(m, ["x", "y"], Knowledge(), alpha=0.25).undirected == [("x", "y")]
 
 
 def test_a_structure_from_a_skeleton_alone_ran_no_tests():
@@ -176,7 +184,7 @@ def test_a_deterministic_child_takes_the_first_parent_in_node_order():
 def test_edges_list_by_parent_then_child_in_node_order():
     from pipeline.causal.gs import Structure
 
-    s = Structure(nodes=["a", "b", "c"], arcs={("b", "a"): "meek", ("a", "c"): "meek", ("b", "c"): "meek"})
+    s = Structure(nodes=["a", "b", "c"], arcs={("b", "c"): "meek", ("a", "c"): "meek", ("b", "a"): "meek"})
     assert s.edges == [("a", "c"), ("b", "a"), ("b", "c")]
     assert s.parents("c") == ["a", "b"]
 
@@ -184,11 +192,11 @@ def test_edges_list_by_parent_then_child_in_node_order():
 def test_sepset_triples_without_a_p_value_sort_as_p_zero():
     from pipeline.causal.gs import sepset_test
 
-    # a - b - c - d; a, c separated by {} (no p given: 0), b, d by {} (p 0.0 given): a tie, so
+    # a - b - c - d; a, c separated by {} (p 0.0 given), b, d by {} (no p given: 0): a tie, so
     # node order: the triple at b first, a -> b <- c; b -> c <- d then conflicts and is skipped.
     adjacent = {frozenset(e) for e in (("a", "b"), ("b", "c"), ("c", "d"))}
     sep = {frozenset(("a", "c")): set(), frozenset(("b", "d")): set()}
-    s = orient(["a", "b", "c", "d"], adjacent, sep, Knowledge(), detect=sepset_test(sep, {frozenset(("b", "d")): 0.0}))
+    s = orient(["a", "b", "c", "d"], adjacent, sep, Knowledge(), detect=sepset_test(sep, {frozenset(("a", "c")): 0.0}))
     assert set(s.arcs) == {("a", "b"), ("c", "b")}
 
 
@@ -260,4 +268,26 @@ def test_meek_rule_four_looks_past_a_parent_not_adjacent_to_x():
     k = Knowledge(forbidden=(("y", "b"), ("c", "d"), ("y", "c")))
     s = orient(["b", "c", "d", "x", "y"], {frozenset(e) for e in edges}, {}, k, detect=lambda x, z, y: (False, 1.0))
     assert s.arcs == {("b", "y"): "knowledge", ("d", "c"): "knowledge", ("c", "y"): "knowledge", ("x", "y"): "meek"}
+    assert s.undirected == [("c", "x"), ("d", "x")]
+
+
+def test_a_shielded_pair_does_not_end_the_search_at_its_node():
+    calls = []
+
+    def detect(x, z, y):
+        calls.append((x, z, y))
+        return False, 1.0
+
+    # a, b, c all adjacent to z; a - b adjacent: the pairs (a, c) and (b, c) are unshielded.
+    edges = [("a", "z"), ("b", "z"), ("c", "z"), ("a", "b")]
+    orient(["a", "b", "c", "z"], {frozenset(e) for e in edges}, {}, Knowledge(), detect=detect)
+    assert [c for c in calls if c[1] == "z"] == [("a", "z", "c"), ("b", "z", "c")]
+
+
+def test_meek_rule_three_directs_x_to_y():
+    # c -> y <- d (a v-structure, c and d not adjacent), x - c, x - d, x - y: x -> y.
+    edges = [("c", "y"), ("d", "y"), ("x", "c"), ("x", "d"), ("x", "y")]
+    s = orient(["c", "d", "x", "y"], {frozenset(e) for e in edges}, {}, Knowledge(),
+               detect=lambda x, z, y: ((x, z, y) == ("c", "y", "d"), 0.01))
+    assert s.arcs == {("c", "y"): "v-structure", ("d", "y"): "v-structure", ("x", "y"): "meek"}
     assert s.undirected == [("c", "x"), ("d", "x")]

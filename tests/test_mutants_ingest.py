@@ -1,0 +1,1 @@
+"""ingest: the behaviours the broader tests let through."""
