@@ -119,6 +119,11 @@ _CITEST_RATIO = "ratio = np.where(nz, t * n_z / np.where(expected > 0, expected,
 _CITEST_IGNORED = ("ratio and expected are read only where the cell count is positive (t[nz], ratio[nz]); "
                    "there n_xz, n_yz > 0, so expected >= 1: the guard and both fill values are never read")
 EQUIVALENT: dict[str, list[tuple[str, ...]]] = {
+    "ingest": [
+        ("@dataclass(frozen=True)", "@dataclass(frozen=False)", "no code assigns to, or hashes, a RealTrial or a Sheet"),
+        ("rec = read_recording(f, trajectories=False)", "rec = read_recording(f, trajectories=True)",
+         "ingested_outcomes reads the trial records only: the trajectories read besides change no outcome"),
+    ],
     "causal-cv": [
         *[('"sd": float(np.std(finite, ddof=1)) if len(finite) > 1 and len(finite) == len(values) else None,',
            f'"sd": float(np.std(finite, ddof=1)) if len(finite) {m} and len(finite) == len(values) else None,',

@@ -100,3 +100,62 @@ def test_a_file_the_csv_reader_refuses_is_a_problem_of_no_line(tmp_path):
     # A cell above the csv module's field size limit (131072 characters).
     got = problems(write(tmp_path / "s.csv", CUBE_HEADER, CUBE_ROW.format(tid="c1", x=0.0, ok=1) + "," + "x" * 200_000))
     assert got == [(0, "", "not a readable CSV file: field larger than field limit (131072)")]
+
+
+def test_every_outcome_label_reads_as_its_outcome(tmp_path):
+    labels = {"true": True, "1": True, "yes": True, "Success": True, "false": False, "0": False, "No": False,
+              "failure": False}
+    rows = [CUBE_ROW.format(tid=f"c{i}", x=0.0, ok=label) for i, label in enumerate(labels)]
+    sheet = parse_sheet(write(tmp_path / "s.csv", CUBE_HEADER, *rows))
+    assert [rt.trial["onTop"] for rt in sheet.trials] == list(labels.values())
+
+
+def test_rows_after_a_row_of_the_wrong_length_are_still_checked(tmp_path):
+    got = problems(write(tmp_path / "s.csv", CUBE_HEADER, "c1,cube_stacking", CUBE_ROW.format(tid="c2", x="abc", ok=1)))
+    assert [(ln, col) for ln, col, _ in got] == [(2, ""), (3, "xOff")]
+
+
+def test_a_sheet_that_is_not_utf8_is_a_problem_of_line_1(tmp_path):
+    path = tmp_path / "s.csv"
+    path.write_bytes(CUBE_HEADER.encode() + b"\n" + b"c1,cube_stacking,tiag\xf6,ann\n")
+    got = problems(path)
+    assert len(got) == 1 and got[0][:2] == (1, "") and got[0][2].startswith("not UTF-8 text: 'utf-8' codec can't decode")
+
+
+def test_an_output_of_another_sheet_is_named_with_its_hash_prefix(tmp_path):
+    from pipeline.ingest import check_output
+
+    sheet = parse_sheet(write(tmp_path / "tiago.csv", CUBE_HEADER, CUBE_ROW.format(tid="c1", x=0.0, ok=1)))
+    sha = "0123456789abcdef" * 4
+    with pytest.raises(SheetError) as e:
+        check_output(sheet, "tiago.csv", {"sheet": "old/tiago.csv", "sheet_sha256": sha}, {"c1"})
+    assert e.value.problems[0][:2] == (0, "")  # a problem of the file, not of a line
+    assert "it was written from another sheet, old/tiago.csv (SHA-256 0123456789ab…)" in e.value.problems[0][2]
+    with pytest.raises(SheetError) as e:
+        check_output(sheet, "tiago.csv", {"sheet": "tiago.csv", "sheet_sha256": sha}, {"other"})
+    assert "it holds 1 trials of an earlier sheet at this path (SHA-256 0123456789ab…)" in e.value.problems[0][2]
+    # The same sheet again, or an edit keeping one of its trials: fine.
+    check_output(sheet, "tiago.csv", {"sheet": "tiago.csv", "sheet_sha256": sheet.sha256}, set())
+    check_output(sheet, "tiago.csv", {"sheet": "tiago.csv", "sheet_sha256": sha}, {"c1"})
+
+
+def test_every_trial_of_a_sheet_is_checked_against_the_ingested_ones(tmp_path):
+    # c1 is new; c2, after it, was ingested with the other outcome: refused all the same.
+    rows = [CUBE_ROW.format(tid="c1", x=0.0, ok=1), CUBE_ROW.format(tid="c2", x=0.0, ok=1)]
+    sheet = parse_sheet(write(tmp_path / "tiago.csv", CUBE_HEADER, *rows))
+    with pytest.raises(SheetError) as e:
+        check_against_ingested(sheet, {"c2": (False, "tiago.mcap")})
+    assert [(ln, col) for ln, col, _ in e.value.problems] == [(3, "onTop")]
+    with pytest.raises(SheetError, match="'c2' was already ingested from another sheet, in ur3.mcap"):
+        check_against_ingested(sheet, {"c2": (True, "ur3.mcap")}, overwrite=True)
+
+
+def test_an_empty_robot_or_operator_is_named(tmp_path):
+    row = CUBE_ROW.format(tid="c1", x=0.0, ok=1)
+    for column, blanked in (("robot", row.replace(",tiago,", ",,")), ("operator", row.replace(",ann,", ",,"))):
+        assert problems(write(tmp_path / f"{column}.csv", CUBE_HEADER, blanked)) == [(2, column, "empty")]
+
+
+def test_a_column_given_twice_is_named(tmp_path):
+    got = problems(write(tmp_path / "s.csv", CUBE_HEADER + ",xOff", CUBE_ROW.format(tid="c1", x=0.0, ok=1) + ",0.0"))
+    assert (1, "xOff", "column appears twice") in got
