@@ -114,3 +114,92 @@ def test_fixed_settings_are_used_as_given():
     a = fit_adaptation(_prior(), _counts([[1, 1, 0], [1, 1, 0], []]), AdaptSettings(), fixed=(1.0, None))
     assert a.choice["ess"] == 1.0 and a.choice["l2"] is None and a.choice["chosen_by"] == "given"
     assert a.p_adapted.tolist() == pytest.approx([0.625, 0.625, 0.5])
+
+
+def test_a_prior_of_strength_zero_without_trials_keeps_the_recalibrated_p():
+    # ess 0 and n 0: (0 * p + 0) / 0 is undefined; the configuration keeps p_recal.
+    p = np.array([0.3, 0.6])
+    assert dirichlet(p, np.array([0.0, 2.0]), np.array([0.0, 4.0]), 0.0).tolist() == [0.3, 0.5]
+
+
+def test_the_deviance_of_a_certain_simulation_is_clipped_to_one_in_a_million():
+    from pipeline.adapt import AdaptSettings, Prior, select_settings
+
+    # P_sim 1 and 0 where the trials are (1, 1, 0): the deviance reads P as 1 - 1e-6 and 1e-6.
+    prior = Prior(parents=("x",), shape=(3,), p_sim=np.array([1.0, 0.0, 0.5]), logit_sim=np.zeros(3),
+                  support=np.full(3, 100), features=np.zeros((3, 0)), feature_names=())
+    got = select_settings(prior, _counts([[1, 1, 0]] * 3), AdaptSettings(ess_grid=(None,), l2_grid=(None,)))
+    hi, lo = 1 - 1e-6, 1e-6
+    dev = [-(2 * np.log(hi) + np.log(1 - hi)) / 3, -(2 * np.log(lo) + np.log(1 - lo)) / 3, np.log(2)]
+    assert got["cv"]["l2_leave_one_configuration_out_deviance"] == {"off": pytest.approx(np.mean(dev), abs=1e-6)}
+
+
+def test_an_unsimulated_configuration_tried_on_the_robot_is_adapted():
+    from pipeline.adapt import AdaptSettings, Prior, fit_adaptation
+
+    # Configurations 0 and 1 were never simulated (support 0); 0 has real trials (1, 1, 0).
+    prior = Prior(parents=("x",), shape=(3,), p_sim=np.full(3, 0.5), logit_sim=np.zeros(3),
+                  support=np.array([0, 0, 100]), features=np.zeros((3, 0)), feature_names=())
+    a = fit_adaptation(prior, _counts([[1, 1, 0], [], [1]]), AdaptSettings(), fixed=(1.0, None))
+    # (1 * 0.5 + 2) / (1 + 3) = 0.625; untried and unsimulated keeps P_sim; (0.5 + 1) / 2 = 0.75.
+    assert a.p_adapted.tolist() == pytest.approx([0.625, 0.5, 0.75])
+
+
+def test_predict_with_a_parent_left_out_averages_the_adapted_p_over_its_states():
+    from pipeline.adapt import AdaptSettings, RealCounts, fit_adaptation, predict_with, prior_of
+    from pipeline.causal.model import fit_model
+    from pipeline.tasks import load_task
+    from tests.factories import sim_rows
+
+    model = fit_model(sim_rows(6000, 3), load_task("cube_stacking"))
+    prior = prior_of(model)
+    assert prior.parents == ("xOff", "yOff", "dropOff")
+    # Trials at three configurations, all failures: the adapted P moves away from P_sim there.
+    config = np.repeat([0, 5, prior.q - 1], 4)
+    counts = RealCounts(tuple(f"t{i}" for i in range(config.size)), config, np.zeros(config.size, dtype=bool))
+    a = fit_adaptation(prior, counts, AdaptSettings(), fixed=(1.0, None))
+    states = {p: model.states(p)[0] for p in prior.parents}
+    assert predict_with(model, a, states) == pytest.approx(a.p_adapted[0])
+    # dropOff left out: sum over its states z of P(z) P_adapted(x1, y1, z) (the parents are
+    # independent roots, so P(z | x1, y1) = P(z)).
+    pz = np.asarray(model.cpt("dropOff").table, dtype=float)
+    nz = len(model.states("dropOff"))
+    expected = float(np.dot(pz, a.p_adapted[:nz]))
+    got = predict_with(model, a, {"xOff": states["xOff"], "yOff": states["yOff"]})
+    assert isinstance(got, float) and got == pytest.approx(expected, abs=1e-12)
+    assert got != pytest.approx(float(np.dot(pz, prior.p_sim[:nz])), abs=1e-3)
+
+
+def test_the_recalibration_is_the_minimum_of_its_objective():
+    from pipeline.adapt import fit_recalibration
+
+    # The optimality condition of the penalized binomial likelihood: the gradient
+    # X^T (n p - k) + l2 (theta - theta_0) is 0 (theta_0: a = 0, b = 1, w = 0), on 60 random problems.
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        q, d = 30, int(rng.integers(0, 3))
+        X = np.column_stack([np.ones(q), rng.normal(size=q), rng.normal(size=(q, d))])
+        n = rng.integers(0, 20, q).astype(float)
+        k = np.floor(n * rng.random(q))
+        for l2 in (0.3, 3.0, 30.0):
+            theta = fit_recalibration(X, k, n, l2)
+            theta0 = np.zeros(X.shape[1])
+            theta0[1] = 1.0
+            p = 1.0 / (1.0 + np.exp(-X @ theta))
+            grad = X.T @ (n * p - k) + l2 * (theta - theta0)
+            assert np.max(np.abs(grad)) < 1e-7, (q, d, l2)
+
+
+def test_the_strongest_prior_within_one_standard_error_is_taken_whatever_the_grid_order():
+    from pipeline.adapt import AdaptSettings, select_settings
+
+    # Five successes and a failure at each of 3 configurations, P_sim 0.5. Leaving one out,
+    # ess 30: a success gives (15 + 4) / 35, Brier (16/35)^2; the failure 20/35, (20/35)^2:
+    # mean (5 (16/35)^2 + (20/35)^2) / 6 = 0.228571. ess 3 is best by mean (0.191406), but 30
+    # is within one standard error of it: the strongest such prior is chosen, 30, whatever
+    # order the grid lists them in.
+    for grid in ((1.0, 3.0, 10.0, 30.0), (30.0, 10.0, 3.0, 1.0)):
+        got = select_settings(_prior(), _counts([[1] * 5 + [0]] * 3), AdaptSettings(ess_grid=grid, l2_grid=(None,)))
+        brier = got["cv"]["ess_leave_one_trial_out_brier"]
+        assert brier["30"] == pytest.approx((5 * (16 / 35) ** 2 + (20 / 35) ** 2) / 6, abs=1e-6)
+        assert min(brier, key=brier.get) == "3" and got["ess"] == 30.0
