@@ -203,3 +203,21 @@ def test_the_strongest_prior_within_one_standard_error_is_taken_whatever_the_gri
         brier = got["cv"]["ess_leave_one_trial_out_brier"]
         assert brier["30"] == pytest.approx((5 * (16 / 35) ** 2 + (20 / 35) ** 2) / 6, abs=1e-6)
         assert min(brier, key=brier.get) == "3" and got["ess"] == 30.0
+
+
+def test_the_recalibration_reaches_the_minimum_where_a_full_newton_step_overshoots():
+    from pipeline.adapt import fit_recalibration
+
+    # All-or-nothing configurations, a spread-out logit and a weak penalty: the likelihood is
+    # nearly flat far out, a full Newton step overshoots and the step must be halved.
+    rng = np.random.default_rng(1)
+    for _ in range(40):
+        q = 6
+        X = np.column_stack([np.ones(q), rng.normal(scale=4, size=q)])
+        n = rng.integers(1, 200, q).astype(float)
+        k = np.where(rng.random(q) < 0.5, n, 0.0)
+        for l2 in (0.01, 0.3):
+            theta = fit_recalibration(X, k, n, l2)
+            p = 1.0 / (1.0 + np.exp(-X @ theta))
+            grad = X.T @ (n * p - k) + l2 * (theta - np.array([0.0, 1.0]))
+            assert np.max(np.abs(grad)) < 1e-7 * max(1.0, float(np.max(np.abs(theta)))), l2
