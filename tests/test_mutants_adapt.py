@@ -221,3 +221,33 @@ def test_the_recalibration_reaches_the_minimum_where_a_full_newton_step_overshoo
             p = 1.0 / (1.0 + np.exp(-X @ theta))
             grad = X.T @ (n * p - k) + l2 * (theta - np.array([0.0, 1.0]))
             assert np.max(np.abs(grad)) < 1e-7 * max(1.0, float(np.max(np.abs(theta)))), l2
+
+
+def test_configurations_with_one_trial_each_are_cross_validated():
+    from pipeline.adapt import AdaptSettings, select_settings
+
+    # One trial at each of 3 configurations: 3 held-out configurations, enough (min_cv_points 3).
+    got = select_settings(_prior(), _counts([[1], [0], [1]]), AdaptSettings(ess_grid=(1.0, None), l2_grid=(None,)))
+    assert got["chosen_by"].startswith("cross-validation")
+    # Leaving the only trial out, ess 1 gives the prior 0.5: Brier 0.25 for each, as off.
+    assert got["cv"]["ess_leave_one_trial_out_brier"] == {"1": 0.25, "off": 0.25}
+
+
+def test_the_cv_means_are_reported_to_six_decimals():
+    from pipeline.adapt import AdaptSettings, select_settings
+
+    got = select_settings(_prior(), _counts([[1, 1, 0]] * 3), AdaptSettings(ess_grid=(1.0, None), l2_grid=(None,), cv_loss="abs"))
+    # (0.25 + 0.25 + 0.694444...) / 3 = 0.3981481...: rounded, not approximated.
+    assert got["cv"]["ess_leave_one_trial_out_brier"]["1"] == 0.398148
+
+
+def test_an_unsimulated_untried_configuration_keeps_p_sim_even_when_recalibrated():
+    from pipeline.adapt import AdaptSettings, Prior, fit_adaptation
+
+    # Configuration 0 was never simulated nor tried: it keeps P_sim (0.5); the recalibration
+    # (l2 = 3, every trial a failure) moves the others below 0.5.
+    prior = Prior(parents=("x",), shape=(3,), p_sim=np.full(3, 0.5), logit_sim=np.zeros(3),
+                  support=np.array([0, 100, 100]), features=np.zeros((3, 0)), feature_names=())
+    a = fit_adaptation(prior, _counts([[], [0] * 6, [0] * 6]), AdaptSettings(), fixed=(1.0, 3.0))
+    assert a.p_adapted[0] == 0.5
+    assert a.p_recal[0] < 0.45 and a.p_adapted[1] < 0.45 and a.p_adapted[2] < 0.45
