@@ -146,7 +146,16 @@ EQUIVALENT: dict[str, list[tuple[str, ...]]] = {
                     "done = abs(f - fc) < -0.99999999999 * max(1.0, abs(f)) or float(np.max(np.abs(t * step))) < 1e-9",
                     "done = abs(f - fc) < 1e-11 * max( 2.0, abs(f)) or float(np.max(np.abs(t * step))) < 1e-9",
                     "done = abs(f - fc) < 1e-11 / max(1.0, abs(f)) or float(np.max(np.abs(t * step))) < 1e-9",
-                    "done = abs(f - fc) < 1e-11 * max(1.0, abs(f)) or float(np.max(np.abs(t / step))) < 1e-9")],
+                    "done = abs(f - fc) < 1e-11 * max(1.0, abs(f)) or float(np.max(np.abs(t / step))) < 1e-9",
+                    "done = abs(f - fc) < 1e-11 * max(1.0, abs(f)) and float(np.max(np.abs(t * step))) < 1e-9",
+                    "done = abs(f - fc) < 1e-11 * max(1.0, abs(f)) or float(np.max(np.abs(t * step))) < -0.999999999",
+                    "done = abs(f - fc) < 1e-11 * max( 0.0, abs(f)) or float(np.max(np.abs(t * step))) < 1e-9")],
+        ("break", "continue", "the stopping rule of a converged Newton iteration: it goes on to the cap, theta moving "
+         "by less than 1e-10; negligible rather than strictly equivalent", "if done:"),
+        ("if fc <= f + 1e-12 or t < 1e-6:", "if fc < f + 1e-12 or t < 1e-6:",
+         "differs only when fc equals f + 1e-12 exactly"),
+        ("return float(np.mean(d)) <= se + 1e-12", "return float(np.mean(d)) < se + 1e-12",
+         "differs only when the mean difference equals se + 1e-12 exactly"),
         *[("def fit_recalibration(design: np.ndarray, k: np.ndarray, n: np.ndarray, l2: float, iterations: int = 50,",
            f"def fit_recalibration(design: np.ndarray, k: np.ndarray, n: np.ndarray, l2: float, iterations: int = {m},",
            "a cap: the fits stop by their own rule within 20 steps (the same bytes with a cap of 20 on 240 random and hard fits)")

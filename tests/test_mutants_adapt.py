@@ -120,6 +120,8 @@ def test_a_prior_of_strength_zero_without_trials_keeps_the_recalibrated_p():
     # ess 0 and n 0: (0 * p + 0) / 0 is undefined; the configuration keeps p_recal.
     p = np.array([0.3, 0.6])
     assert dirichlet(p, np.array([0.0, 2.0]), np.array([0.0, 4.0]), 0.0).tolist() == [0.3, 0.5]
+    # ess 0 and one trial (ess + n = 1): the trial alone.
+    assert dirichlet(p, np.array([1.0, 0.0]), np.array([1.0, 1.0]), 0.0).tolist() == [1.0, 0.0]
 
 
 def test_the_deviance_of_a_certain_simulation_is_clipped_to_one_in_a_million():
