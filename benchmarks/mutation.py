@@ -95,6 +95,10 @@ MODULES: dict[str, Module] = {
     "ingest": Module("pipeline/ingest.py", ("tests/test_mutants_ingest.py", "tests/test_ingest.py", "tests/test_mutants_causal.py"),
                      timeout=60),
     "serve": Module("pipeline/serve.py", ("tests/test_serve.py",), timeout=600),
+    "explain-robust": Module("pipeline/explain/robust.py", ("tests/test_robust.py",), timeout=60),
+    "heldout": Module("pipeline/heldout.py", ("tests/test_robust.py",),
+                      functions=("bin_of", "reliability", "heldout_metrics", "promise_of", "plan_promise_of",
+                                 "episode_promise", "cell_accuracy"), timeout=60),
     "runs": Module("pipeline/runs.py", ("tests/test_runs.py",), timeout=240, select="not release_before"),
 }
 
