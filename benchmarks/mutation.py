@@ -210,6 +210,18 @@ EQUIVALENT: dict[str, list[tuple[str, ...]]] = {
            "the lock file holds one short JSON object ({\"pid\", \"host\"}, under 100 bytes): any read of a few KB reads it whole")
           for n in (4095, 4097)],
     ],
+    "heldout": [
+        ("acc = sim2real_accuracy([p[v[0]] for v in big], [float(y[v].mean()) for v in big]) if big else None",
+         "acc = sim2real_accuracy([p[v[ -1]] for v in big], [float(y[v].mean()) for v in big]) if big else None",
+         "every trial of a cell has the cell's P: its first and last trial give the same P"),
+        ("codes = np.array(idx, dtype=np.int64).T if parents else np.zeros((len(trials), 0), dtype=np.int64)",
+         "codes = np.array(idx, dtype=np.int64).T if parents else np.zeros((len(trials), 1), dtype=np.int64)",
+         "without parents every trial is in the one cell either way (a column of zeros is one cell too), and P "
+         "comes from the 0-d table, not from the codes"),
+        ("idx.append([names.index(c[0]) if c is not None else -1 for c in col])",
+         "idx.append([names.index(c[0]) if c is not None else - 2 for c in col])",
+         "any negative code marks a missing value: -2 is left out as -1 is (`codes >= 0`)"),
+    ],
     "explain-words": [
         ("return phrases[0]", "return phrases[ -1]", "the list has one phrase there: [0] and [-1] are the same"),
         ("up = order.index(was) > order.index(fix)", "up = order.index(was) >= order.index(fix)",

@@ -366,3 +366,69 @@ def test_a_fallback_compares_bounds(fitted):
     above = math.nextafter(best_low - plan_low, 1.0)
     no = Advisor(r, epsilon=0.99, min_support=5, fallback_gain=above).advise(BAD_X)
     assert not no.fallback and no.changed == []
+
+
+# --- held-out figures: the mutants' cases ---------------------------------------------------
+def test_reliability_bins_carry_their_mean_promise():
+    rows = reliability([Scored(True, True, False, 0.96), Scored(True, False, True, 0.98), Scored(False, True, True, 0.3)])
+    by = {(r["low"], r["high"]): r for r in rows}
+    assert by[(0.95, 0.99)]["mean_promised"] == pytest.approx(0.97)
+    assert by[(0.0, 0.5)]["mean_promised"] == pytest.approx(0.3) and by[(0.0, 0.5)]["realized"] == 1.0
+    assert by[(0.5, 0.8)]["mean_promised"] is None
+
+
+def test_the_last_change_and_the_first_answer_give_the_promise():
+    a1 = _A(["xOff_1"], 0.3, 0.9, promise={"p": 0.91})
+    a2 = _A(["xOff_2"], 0.5, 0.95, promise={"p": 0.97})
+    assert episode_promise([a1, _A([], 0.99, 0.99), a2], True) == 0.97
+    assert episode_promise([_A([], 0.6, 0.6), _A([], 0.8, 0.8)], False) == 0.6
+
+
+def test_cell_accuracy_counts_cells_from_five_trials_and_leaves_out_missing_values(fitted, table):
+    from pipeline.heldout import cell_accuracy
+
+    m, _ = fitted
+    st = [m.to_states({"xOff": x, "yOff": y, "dropOff": z})[0] for x, y, z in
+          zip(table["xOff"], table["yOff"], table["dropOff"])]
+    hit = np.array([(s["xOff"], s["yOff"], s["dropOff"]) == CELL for s in st])
+    cell = table[hit]
+    other = table[~hit].iloc[:4]  # four trials of some other cells: never a point at the default
+    # Five trials of the cell: a point (the default min_trials is 5); four: not.
+    five = pd_concat(cell.iloc[:5], other)
+    four = pd_concat(cell.iloc[:4], other)
+    assert cell_accuracy(m, five)["cells"] == 1 and cell_accuracy(m, four)["cells"] == 0
+    # A trial missing a parent's value is left out (not binned into some cell).
+    missing = pd_concat(cell.iloc[:5], other)
+    missing.iloc[0, missing.columns.get_loc("dropOff")] = float("nan")
+    got = cell_accuracy(m, missing)
+    assert got["trials"] == len(missing) - 1 and got["cells"] == 0
+    # Brier score, hand-worked: the mean of (P - y)^2 over the trials.
+    _, table_p = m.outcome_cpt()
+    idx = tuple(m.states(v).index(l) for v, l in zip(("xOff", "yOff", "dropOff"), CELL))
+    p = float(table_p[idx])
+    y = cell.iloc[:5]["onTop"].astype(float).to_numpy()
+    assert cell_accuracy(m, cell.iloc[:5])["brier"] == pytest.approx(float(np.mean((p - y) ** 2)))
+    assert cell_accuracy(m, cell.iloc[:5])["accuracy"] == pytest.approx(1.0 - abs(p - y.mean()))
+
+
+def test_cell_accuracy_of_a_model_whose_outcome_has_no_parents():
+    from pipeline.causal.model import fit_model
+    from pipeline.causal.params import LearnParams
+    from pipeline.heldout import cell_accuracy
+
+    df = cube_frame(4000, seed=9)
+    df["onTop"] = np.random.default_rng(5).uniform(size=len(df)) < 0.3
+    m = fit_model(df, CUBE, LearnParams(labels={"dropOff": "z"}, cv={"folds": 0}))
+    assert m.parents("onTop") == []
+    got = cell_accuracy(m, df.iloc[:100])
+    share = float(df["onTop"].mean())
+    y = df.iloc[:100]["onTop"].astype(float)
+    assert got["cells"] == 1 and got["trials"] == 100
+    assert got["accuracy"] == pytest.approx(1.0 - abs(share - y.mean()))
+    assert got["brier"] == pytest.approx(float(np.mean((share - y) ** 2)))
+
+
+def pd_concat(*frames):
+    import pandas as pd
+
+    return pd.concat(frames, ignore_index=True)
