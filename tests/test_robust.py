@@ -432,3 +432,139 @@ def pd_concat(*frames):
     import pandas as pd
 
     return pd.concat(frames, ignore_index=True)
+
+
+# --- robust model: edge cells, actions, defaults --------------------------------------------
+@pytest.fixture(scope="module")
+def edged(table, fitted):
+    """The planted table with one cell that always fails (x1 y1 z7) and one that always
+    succeeds (the centre at the lowest drop), cells as the model bins them (the intervals
+    depend on the values alone, so the refitted model has the same cells)."""
+    from pipeline.causal.model import fit_model
+    from pipeline.causal.params import LearnParams
+
+    df = table.copy()
+    m0, _ = fitted
+    cells = [tuple(m0.to_states({"xOff": x, "yOff": y, "dropOff": z})[0][v] for v in ("xOff", "yOff", "dropOff"))
+             for x, y, z in zip(df["xOff"], df["yOff"], df["dropOff"])]
+    df.loc[np.array([c == ("x1", "y1", "z7") for c in cells]), "onTop"] = False
+    df.loc[np.array([c == CELL for c in cells]), "onTop"] = True
+    p = LearnParams(labels={"dropOff": "z"}, cv={"folds": 0})
+    m = fit_model(df, CUBE, p)
+    return m, variant_counts(df, m, p)
+
+
+def test_cells_that_always_fail_or_always_succeed(edged):
+    m, vc = edged
+    r = robust(m, vc)
+    parents, p = m.outcome_cpt()
+    never = tuple(m.states(v).index(l) for v, l in zip(parents, ("x1", "y1", "z7")))
+    always = tuple(m.states(v).index(l) for v, l in zip(parents, CELL))
+    assert p[never] == 0.0 and p[always] == 1.0
+    # Never: the bound is 0 (not its Beta quantile above the estimate), the table unchanged.
+    assert r.bounds["onTop"][never] == 0.0
+    assert np.array_equal(r.cpt("onTop").table[(slice(None), *never)], m.cpt("onTop").table[(slice(None), *never)])
+    # Always: the failure state takes 1 - bound.
+    low = r.bounds["onTop"][always]
+    n = m.cpt("onTop").support[always]
+    assert 0.9 < low < 1.0 and low <= float(beta_quantile(np.array(n), np.array(n), 0.1)) + 1e-12
+    col = r.cpt("onTop").table[(slice(None), *always)]
+    goal = m.state_names["onTop"].index("True")
+    assert col[goal] == pytest.approx(low) and col[1 - goal] == pytest.approx(1.0 - low)
+    assert np.allclose(r.cpt("onTop").table.sum(axis=0), 1.0)
+    # A cell with no trials keeps the model's placeholder and has no bound.
+    n_all = m.cpt("onTop").support
+    if (n_all == 0).any():
+        empty = tuple(int(i[0]) for i in np.nonzero(n_all == 0))
+        assert np.isnan(r.bounds["onTop"][empty])
+
+
+def test_an_adapted_cell_only_real_trials_reached_keeps_its_own_bound(edged):
+    import dataclasses
+
+    from pipeline.causal.parameters import CPT
+
+    m, vc = edged
+    c = m.cpt("onTop")
+    idx = tuple(m.states(v).index(l) for v, l in zip(("xOff", "yOff", "dropOff"), ("x1", "y1", "z7")))
+    flat = int(np.ravel_multi_index(idx, c.support.shape))
+    # The simulation never saw that cell: its variants' counts there are 0.
+    blind = {"onTop": {"parents": vc["onTop"]["parents"], "variants": {
+        v: {"s": [0 if i == flat else x for i, x in enumerate(d["s"])],
+            "n": [0 if i == flat else x for i, x in enumerate(d["n"])]} for v, d in vc["onTop"]["variants"].items()}}}
+    goal = m.state_names["onTop"].index("True")
+    t = c.table.copy()
+    t[(goal, *idx)], t[(1 - goal, *idx)] = 0.5, 0.5
+    sup = c.support.copy()
+    sup[idx] = 40
+    adapted = dataclasses.replace(m, cpts={**m.cpts, "onTop": CPT(c.node, c.parents, t, sup)}, adaptation={"robot": "r"})
+    got = lower_bounds(adapted, blind, RobustSettings())["onTop"][idx]
+    assert got == pytest.approx(float(beta_quantile(np.array(20), np.array(40), 0.1)))
+
+
+def test_the_towers_action_outcomes_are_rated_by_their_bounds(tmp_path):
+    from pipeline.causal.model import fit_model
+    from pipeline.causal.params import LearnParams
+    from pipeline.explain.robust import outcome_nodes
+    from tests.tower_planted import tower_frame
+
+    tower = load_task("cube_tower")
+    m = fit_model(tower_frame(6000, seed=1), tower, LearnParams(cv={"folds": 0}))
+    nodes = outcome_nodes(m)
+    actions = [a.outcome for a in tower.actions if a.outcome in m.nodes]
+    assert actions and set(actions) < set(nodes) and tower.outcome.name in nodes
+    r = robust(m)
+    for node in actions:
+        view = r.for_outcome(node, nodes[node])
+        assert view is not r and view.bounds is r.bounds
+        parents = view.parents(node)
+        _, p = view.outcome_cpt()
+        ok = view.cpt(node).support > 0
+        assert np.allclose(p[ok], r.bounds[node][ok])
+        cell = {q: view.states(q)[0] for q in parents}
+        pi = view.p_interval(cell)
+        if pi is not None:
+            assert pi["low"] <= pi["p"]
+
+
+def test_robust_settings_defaults_are_the_advisors():
+    from pipeline.advise import AdviseSettings
+
+    d = AdviseSettings()
+    assert (RobustSettings().quantile, RobustSettings().shrink) == (d.quantile, d.shrink) == (0.1, 10.0)
+    assert RobustSettings(shrink=0.0).shrink == 0.0 and RobustSettings(shrink=0.5).shrink == 0.5
+
+
+def test_variant_counts_need_two_variants_and_read_sim_rows_only(table, fitted):
+    from pipeline.causal.params import LearnParams
+
+    m, vc = fitted
+    p = LearnParams(labels={"dropOff": "z"}, cv={"folds": 0})
+    assert variant_counts(table.drop(columns=["physics_variant"]), m, p) is None
+    assert variant_counts(table.assign(physics_variant="a"), m, p) is None
+    # Without a source column every row counts; a real row is not counted.
+    no_source = variant_counts(table.drop(columns=["source"]), m, p)
+    assert no_source == vc
+    with_real = table.copy()
+    with_real.loc[with_real.index[:100], "source"] = "real"
+    got = variant_counts(with_real, m, p)
+    assert sum(sum(v["n"]) for v in got["onTop"]["variants"].values()) == len(table) - 100
+
+
+def test_p_interval_of_a_cell_without_trials_is_none(edged):
+    m, vc = edged
+    r = robust(m, vc)
+    n = m.cpt("onTop").support
+    parents = m.parents("onTop")
+    if (n == 0).any():
+        empty = tuple(int(i[0]) for i in np.nonzero(n == 0))
+        assert r.p_interval({q: m.states(q)[i] for q, i in zip(parents, empty)}) is None
+    # A cell with one trial still has an interval (n == 1 is not "no trials").
+    from pipeline.causal.parameters import CPT
+    import dataclasses
+
+    c = m.cpt("onTop")
+    sup = c.support.copy()
+    sup[(0, 0, 0)] = 1
+    one = robust(dataclasses.replace(m, cpts={**m.cpts, "onTop": CPT(c.node, c.parents, c.table, sup)}), vc)
+    assert one.p_interval({q: m.states(q)[0] for q in parents})["support"] == 1

@@ -77,28 +77,30 @@ def beta_quantile(s: np.ndarray, n: np.ndarray, q: float) -> np.ndarray:
     return betaincinv(s + 0.5, n - s + 0.5, q)
 
 
-def cell_counts(model, node: str, goal: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
-    """(successes, trials) per parent cell of `node` from its CPT and support (MLE: the
-    CPT is the share)."""
+def cell_counts(model, node: str, goal: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(successes, trials, P(goal)) per parent cell of `node` from its CPT and support (MLE:
+    the CPT is the share; a cell without trials has 0 of 0)."""
     c = model.cpt(node)
     gi = [model.state_names[node].index(g) for g in goal]
     n = c.support.astype(np.float64)
     p = c.table[gi].sum(axis=0)
-    return np.where(n > 0, np.rint(p * n), 0.0), n
+    return np.rint(p * n), n, p
 
 
 def lower_bounds(model, counts: Mapping[str, Mapping[str, Any]] | None, settings: RobustSettings) -> dict[str, np.ndarray]:
-    """Node -> the lower bound of P(goal | parent cell), shape of the node's parent cells.
+    """Node -> the lower bound of P(goal | parent cell), shape of the node's parent cells (NaN
+    where the cell has no trials); never above the cell's P.
 
     With the variants' counts, the simulation's own bound is taken too (its pooled counts are
     the variants' sum): for a model adapted to a robot (pipeline/adapt.py), whose P mixes in
     real trials, the bound is the smaller of the adapted one and the simulation's, so real
-    trials can make the advice more careful but not bolder than the simulation allows. For a
-    model learned on the simulation alone both are the same."""
+    trials can make the advice more careful but not bolder than the simulation allows (a
+    cell only real trials reached keeps its own bound). For a model learned on the
+    simulation alone both are the same."""
     out = {}
     q, k = settings.quantile, settings.shrink
     for node, goal in outcome_nodes(model).items():
-        s, n = cell_counts(model, node, goal)
+        s, n, p = cell_counts(model, node, goal)
         low = beta_quantile(s, n, q)
         per = (counts or {}).get(node)
         if per:
@@ -107,12 +109,13 @@ def lower_bounds(model, counts: Mapping[str, Mapping[str, Any]] | None, settings
                      for _, vc in sorted(per["variants"].items())]
             s_sim = sum(sv for sv, _ in parts)
             n_sim = sum(nv for _, nv in parts)
-            pooled = np.where(n_sim > 0, s_sim / np.maximum(n_sim, 1.0), 0.0)
-            low = np.where(n_sim > 0, np.minimum(low, beta_quantile(s_sim, n_sim, q)), low)
-            for sv, nv in parts:
-                shrunk = (sv + k * pooled) / np.maximum(nv + k, 1e-300)
-                low = np.where(nv > 0, np.minimum(low, shrunk), low)
-        out[node] = np.where(n > 0, low, np.nan)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                pooled = s_sim / n_sim  # NaN where no variant has a trial (never read there)
+                low = np.where(n_sim > 0, np.minimum(low, beta_quantile(s_sim, n_sim, q)), low)
+                for sv, nv in parts:
+                    low = np.where(nv > 0, np.minimum(low, (sv + k * pooled) / (nv + k)), low)
+        # A cell without a success reads 0, not its Beta quantile.
+        out[node] = np.where(n > 0, np.minimum(low, p), np.nan)
     return out
 
 
@@ -139,12 +142,12 @@ def robust(model, counts: Mapping[str, Any] | None = None, settings: RobustSetti
         t = c.table.copy()
         pg = t[gi].sum(axis=0)
         po = t[oi].sum(axis=0)
-        ok = np.isfinite(low)
-        new_g = np.where(ok, low, pg)
-        # Goal states share the bound as they shared P; the rest share 1 - bound.
+        new_g = np.where(np.isfinite(low), low, pg)
+        # Goal states share the bound as they shared P (a cell of P 0 has a bound of 0); the
+        # rest share 1 - bound as they shared 1 - P, or equally where 1 - P was 0.
         with np.errstate(invalid="ignore", divide="ignore"):
-            t[gi] = np.where(pg > 0, t[gi] * (new_g / np.where(pg > 0, pg, 1.0)), new_g / len(gi))
-            t[oi] = np.where(po > 0, t[oi] * ((1.0 - new_g) / np.where(po > 0, po, 1.0)), (1.0 - new_g) / max(len(oi), 1))
+            t[gi] = t[gi] * np.where(pg > 0, new_g / pg, 0.0)
+            t[oi] = np.where(po > 0, t[oi] * ((1.0 - new_g) / po), (1.0 - new_g) / len(oi))
         cpts[node] = CPT(node=c.node, parents=c.parents, table=t, support=c.support)
     cls = _robust_class(type(model))
     kwargs = {f.name: getattr(model, f.name) for f in fields(model) if f.init}
