@@ -210,6 +210,13 @@ EQUIVALENT: dict[str, list[tuple[str, ...]]] = {
            "the lock file holds one short JSON object ({\"pid\", \"host\"}, under 100 bytes): any read of a few KB reads it whole")
           for n in (4095, 4097)],
     ],
+    "explain-robust": [
+        ('p = params.model_copy(update={"cv": params.cv.model_copy(update={"folds": 0})})',
+         'p = params.model_copy(update={"cv": params.cv.model_copy(update={"folds": 1})})',
+         "encode_table counts `folds or 1` folds: 0 and 1 are the one fold"),
+        *[("t[gi] = t[gi] * np.where(pg > 0, new_g / pg, 0.0)", f"t[gi] = t[gi] * np.where(pg > 0, new_g / pg, {v})",
+           "where P(goal) is 0 the goal states hold 0, so any factor leaves them 0") for v in ("-1.0", "1.0")],
+    ],
     "heldout": [
         ("acc = sim2real_accuracy([p[v[0]] for v in big], [float(y[v].mean()) for v in big]) if big else None",
          "acc = sim2real_accuracy([p[v[ -1]] for v in big], [float(y[v].mean()) for v in big]) if big else None",

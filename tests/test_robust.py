@@ -568,3 +568,83 @@ def test_p_interval_of_a_cell_without_trials_is_none(edged):
     sup[(0, 0, 0)] = 1
     one = robust(dataclasses.replace(m, cpts={**m.cpts, "onTop": CPT(c.node, c.parents, c.table, sup)}), vc)
     assert one.p_interval({q: m.states(q)[0] for q in parents})["support"] == 1
+
+
+def test_a_three_state_outcome_keeps_the_split_of_its_other_states(tmp_path):
+    """The tower's action outcomes have success, failure and not_attempted: the bound takes
+    success's place, and failure and not_attempted share the rest as they shared 1 - P (or
+    equally where 1 - P was 0)."""
+    from pipeline.causal.model import fit_model
+    from pipeline.causal.params import LearnParams
+    from tests.tower_planted import tower_frame
+
+    tower = load_task("cube_tower")
+    m = fit_model(tower_frame(6000, seed=1), tower, LearnParams(cv={"folds": 0}))
+    node = next(a.outcome for a in tower.actions if a.outcome in m.nodes and len(m.state_names[a.outcome]) == 3)
+    r = robust(m)
+    old, new = m.cpt(node).table, r.cpt(node).table
+    gi = m.state_names[node].index("success")
+    oi = [i for i in range(3) if i != gi]
+    ok = m.cpt(node).support > 0
+    assert np.allclose(new.sum(axis=0), 1.0)
+    po = old[oi].sum(axis=0)
+    for i in oi:
+        split = np.where(po > 0, old[i] / np.where(po > 0, po, 1.0), 0.5)
+        assert np.allclose(new[i][ok], (split * (1.0 - new[gi]))[ok])
+
+
+def test_hand_made_counts_with_one_trial(edged):
+    """Variants' counts of one trial in a cell still count (n > 0, not n > 1)."""
+    import dataclasses
+
+    from pipeline.causal.parameters import CPT
+
+    m, _ = edged
+    c = m.cpt("onTop")
+    idx = tuple(m.states(v).index(l) for v, l in zip(("xOff", "yOff", "dropOff"), CELL))
+    flat = int(np.ravel_multi_index(idx, c.support.shape))
+    size = int(c.support.size)
+
+    def counts(a, b):
+        return {"onTop": {"parents": list(c.parents), "variants": {
+            "a": {"s": [a[0] if i == flat else 0 for i in range(size)], "n": [a[1] if i == flat else 0 for i in range(size)]},
+            "b": {"s": [b[0] if i == flat else 0 for i in range(size)], "n": [b[1] if i == flat else 0 for i in range(size)]}}}}
+
+    sup = c.support.copy()
+    sup[idx] = 1000
+    adapted = dataclasses.replace(m, cpts={**m.cpts, "onTop": CPT(c.node, c.parents, c.table, sup)}, adaptation={"robot": "r"})
+    st = RobustSettings()
+    # One simulated failure there: the variant's shrunk share is 0.
+    assert lower_bounds(adapted, counts((0, 1), (0, 0)), st)["onTop"][idx] == 0.0
+    # One simulated success: the simulation's Beta bound of 1 of 1 binds (the variant's share is 1).
+    one = float(beta_quantile(np.array(1), np.array(1), 0.1))
+    assert lower_bounds(adapted, counts((1, 1), (0, 0)), st)["onTop"][idx] == pytest.approx(one)
+
+
+def test_a_cell_without_trials_keeps_its_placeholder(edged):
+    import dataclasses
+
+    from pipeline.causal.parameters import CPT
+
+    m, vc = edged
+    c = m.cpt("onTop")
+    sup = c.support.copy()
+    sup[(0, 0, 0)] = 0
+    t = c.table.copy()
+    t[:, 0, 0, 0] = 0.5
+    hollow = dataclasses.replace(m, cpts={**m.cpts, "onTop": CPT(c.node, c.parents, t, sup)})
+    r = robust(hollow, None)
+    assert np.isnan(r.bounds["onTop"][0, 0, 0])
+    assert np.array_equal(r.cpt("onTop").table[:, 0, 0, 0], [0.5, 0.5])
+    assert r.p_interval({q: m.states(q)[0] for q in c.parents}) is None
+    # A cell of one trial has a bound.
+    sup[(0, 0, 0)] = 1
+    one = robust(dataclasses.replace(m, cpts={**m.cpts, "onTop": CPT(c.node, c.parents, t, sup)}), None)
+    assert np.isfinite(one.bounds["onTop"][0, 0, 0])
+
+
+def test_robust_settings_are_frozen():
+    import dataclasses
+
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        RobustSettings().quantile = 0.2
