@@ -591,6 +591,21 @@ def test_a_three_state_outcome_keeps_the_split_of_its_other_states(tmp_path):
     for i in oi:
         split = np.where(po > 0, old[i] / np.where(po > 0, po, 1.0), 0.5)
         assert np.allclose(new[i][ok], (split * (1.0 - new[gi]))[ok])
+    # A supported cell where the action always succeeded: the other two states share 1 - bound equally.
+    import dataclasses
+
+    from pipeline.causal.parameters import CPT
+
+    c = m.cpt(node)
+    cell = tuple(int(i[0]) for i in np.nonzero(c.support > 0))
+    t = c.table.copy()
+    t[(slice(None), *cell)] = 0.0
+    t[(gi, *cell)] = 1.0
+    sure = robust(dataclasses.replace(m, cpts={**m.cpts, node: CPT(c.node, c.parents, t, c.support)}))
+    col = sure.cpt(node).table[(slice(None), *cell)]
+    low = sure.bounds[node][cell]
+    assert 0.0 < low < 1.0 and col[gi] == pytest.approx(low)
+    assert col[oi[0]] == pytest.approx((1.0 - low) / 2) and col[oi[1]] == pytest.approx((1.0 - low) / 2)
 
 
 def test_hand_made_counts_with_one_trial(edged):
