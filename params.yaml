@@ -146,6 +146,15 @@ prevent:
   level: 0.95
   # Corrections into cells with fewer training rows count as thin support.
   thin_support: 100
+heldout:
+  # `whyfail heldout` (not a DVC stage; docs/heldout.md): per physics variant of a family
+  # table, episodes of plans scored with the model learned without it, their seed, and the
+  # bootstrap of the error reduction's interval.
+  episodes: 300
+  seed: 2000
+  resamples: 2000
+  bootstrap_seed: 0
+  level: 0.95
 sim2real:
   # Bootstrap resamples behind every interval, their seed (also of the re-simulated
   # reference trials) and the interval level.
