@@ -152,9 +152,9 @@ def test_noise_ceiling_hand_worked():
 import yaml  # noqa: E402
 
 import planted  # noqa: E402
-from pipeline import schema  # noqa: E402
 from pipeline.cli import main  # noqa: E402
 from pipeline.causal.model import CausalModel, fit_model  # noqa: E402
+from tests.factories import frame as cube_frame  # noqa: E402 - a trial table with every base column
 
 COLOURS = ["Red", "Blue", "Green", "Orange"]
 
@@ -162,14 +162,6 @@ COLOURS = ["Red", "Blue", "Green", "Orange"]
 def p_planted(x, y, d):
     """Planted truth: success near the centre, falling with the drop height; else 5 %."""
     return np.where((np.abs(x) < 0.012) & (np.abs(y) < 0.012), 0.95 - 6 * d, 0.05)
-
-
-def cube_frame(rows: list[dict]) -> pd.DataFrame:
-    df = pd.DataFrame(rows)
-    for name, _ in schema.TRIAL_BASE_COLUMNS + [schema.RECORDING_COLUMN]:
-        if name not in df:
-            df[name] = None
-    return df
 
 
 def sim_rows(n: int, seed: int) -> pd.DataFrame:
