@@ -347,7 +347,7 @@ def test_a_killed_worker_is_replaced_and_its_chunk_retried(tmp_path, prov):
             "--workers", "2", "--out", str(out)]
     proc = _start(args)
     _until("two workers", proc, lambda: len(_pool_workers(proc.pid)) == 2)
-    (killed,) = _kill_worker_at("mid-chunk", proc, out)  # a real pybullet worker, in the middle of a chunk
+    (killed,) = _kill_worker_at("mid-chunk", proc, out, 8)  # a real pybullet worker, in the middle of a chunk
     stdout, stderr = proc.communicate(timeout=300)
     assert proc.returncode == 0, stderr
     assert "600 trials (600 simulated, 0 resumed)" in stdout
@@ -413,7 +413,7 @@ _SYSCALLS = {  # write, writev, sendto, sendmsg / read, readv, recvfrom, recvmsg
 # Each run has chunks left to give when the kill lands (no worker is stopping then).
 KILL_RUNS = {
     "start-up": (40, 10, "none", 30.0),
-    "mid-chunk": (160, 40, "all", 240.0),
+    "mid-chunk": (160, 20, "all", 240.0),
     "mid-send": (160, 40, "all", 240.0),
     "result-sent": (80, 10, "none", 30.0),
 }
@@ -457,8 +457,8 @@ def _until(what: str, proc: subprocess.Popen, check, timeout: float = 60.0):
     pytest.fail(f"no {what} within {timeout} s")
 
 
-def _kill_worker_at(moment: str, proc: subprocess.Popen, out: Path) -> set[int]:
-    """SIGKILL pool worker(s) of the run `proc` at `moment`; the pids killed."""
+def _kill_worker_at(moment: str, proc: subprocess.Popen, out: Path, n_chunks: int) -> set[int]:
+    """SIGKILL pool worker(s) of the run `proc` (of `n_chunks` chunks) at `moment`; the pids killed."""
     if moment == "start-up":
         # each of the first two workers the moment it exists (starting Python, importing)
         # (a replacement is started only after both, so the first two pids are the two)
@@ -471,7 +471,10 @@ def _kill_worker_at(moment: str, proc: subprocess.Popen, out: Path) -> set[int]:
         return killed
     _until("chunk file", proc, lambda: list(out.glob("chunk-*.mcap")), 120)
     if moment == "mid-chunk":
-        # a worker frozen (SIGSTOP) in its own code, not in a system call: simulating
+        # a worker frozen (SIGSTOP) in its own code, not in a system call: simulating. Only
+        # while at most n_chunks - 3 chunk files are written: a worker is told to stop (and
+        # runs its own code closing down, a death nobody needs to retry) once every chunk is
+        # given out, and by then the driver has written all but the last two (two workers).
         def frozen_in_user_code():
             for w in _pool_workers(proc.pid):
                 before = _in_syscall(w)[2]
@@ -479,7 +482,8 @@ def _kill_worker_at(moment: str, proc: subprocess.Popen, out: Path) -> set[int]:
                 os.kill(w, signal.SIGSTOP)
                 time.sleep(0.01)
                 _, kind, ticks = _in_syscall(w)
-                if kind == "user" and ticks > before:  # and it was running just before
+                # and it was running just before, with chunks still to give out
+                if kind == "user" and ticks > before and len(list(out.glob("chunk-*.mcap"))) <= n_chunks - 3:
                     return w
                 os.kill(w, signal.SIGCONT)
             return None
@@ -558,7 +562,7 @@ def test_a_worker_killed_at_any_moment_neither_hangs_nor_changes_a_byte(moment, 
         start_new_session=True)
     stdout = stderr = ""
     try:
-        killed = _kill_worker_at(moment, proc, out)
+        killed = _kill_worker_at(moment, proc, out, -(-trials // chunk))
         stdout, stderr = proc.communicate(timeout=90)
     except subprocess.TimeoutExpired:
         pytest.fail(f"whyfail simulate hung after a worker was killed {moment}")
