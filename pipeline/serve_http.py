@@ -16,6 +16,8 @@ What uvicorn does not do by itself, and this module adds (docs/serve.md):
 - SIGTERM/SIGINT: uvicorn's graceful shutdown (stop accepting, close idle connections, let
   answers in flight finish), with a request whose body is still arriving answered 503, and
   without re-raising the signal afterwards (the command prints `stopped` and exits 0).
+  Before the listening socket closes, the connections the kernel has already queued on it
+  are accepted and their requests answered (closing it would reset them): `drain_s`.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import asyncio
 import contextlib
 import http
 import logging
+import select
 import signal
 import socket
 import sys
@@ -39,6 +42,11 @@ from pipeline.explain.records import record_json
 from pipeline.serve import AccessPolicy, AdviceService, Limits
 
 log = logging.getLogger("whyfail.serve")
+
+# At shutdown: how long connections still queued on the listening socket are accepted, and
+# how long those accepted get to deliver the request they already sent.
+DRAIN_S = 0.2
+DRAIN_READ_S = 0.02
 
 # Methods HTTP defines; another one is answered 501 (these get 405 where a route lacks them).
 KNOWN_METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "DELETE", "PATCH", "OPTIONS", "CONNECT", "TRACE"})
@@ -326,12 +334,31 @@ class AdvisorServer(Server):
 
     async def shutdown(self, sockets: list[socket.socket] | None = None) -> None:
         self.app.stopping = True
+        await self.drain_accept_queue()
         await super().shutdown(sockets=sockets)
 
+    async def drain_accept_queue(self, drain_s: float = DRAIN_S) -> int:
+        """Let the event loop accept the connections queued on the listening sockets (for at
+        most `drain_s`), and read what the connections have sent, before the sockets close;
+        the number of rounds a queued connection was seen (0: none was waiting)."""
+        listening = [s for server in self.servers for s in server.sockets]
+        deadline = asyncio.get_running_loop().time() + drain_s
+        rounds = 0
+        while listening and asyncio.get_running_loop().time() < deadline:
+            waiting, _, _ = select.select(listening, [], [], 0)
+            if not waiting:
+                break
+            rounds += 1
+            await asyncio.sleep(0)  # the loop's accept handler runs
+        # Accepted (now or just before): their transports read, and a request already sent is
+        # parsed and handed to the app (a task the graceful shutdown waits for).
+        await asyncio.sleep(DRAIN_READ_S)
+        return rounds
 
-def serve(service: AdviceService, policy: AccessPolicy, limits: Limits, sock: socket.socket,
-          on_started: Callable[[], None], access_log: bool = False) -> None:
-    """Serve on the listening socket `sock` until SIGTERM or SIGINT (then stop gracefully)."""
+
+def make_server(service: AdviceService, policy: AccessPolicy, limits: Limits,
+                on_started: Callable[[], None], access_log: bool = False) -> AdvisorServer:
+    """The uvicorn server of `service` (not yet listening; `serve` runs it)."""
     app = AdvisorApp(service, policy, limits)
     protocol = type("LimitedAdvisorProtocol", (AdvisorProtocol,), {"limits": limits})
     config = Config(
@@ -341,4 +368,10 @@ def serve(service: AdviceService, policy: AccessPolicy, limits: Limits, sock: so
     )
     if not access_log:  # uvicorn's warnings repeat this module's (a malformed request is logged here with its reason)
         logging.getLogger("uvicorn.error").setLevel(logging.ERROR)
-    AdvisorServer(config, app, on_started).run(sockets=[sock])
+    return AdvisorServer(config, app, on_started)
+
+
+def serve(service: AdviceService, policy: AccessPolicy, limits: Limits, sock: socket.socket,
+          on_started: Callable[[], None], access_log: bool = False) -> None:
+    """Serve on the listening socket `sock` until SIGTERM or SIGINT (then stop gracefully)."""
+    make_server(service, policy, limits, on_started, access_log).run(sockets=[sock])

@@ -233,9 +233,8 @@ def test_sigterm_stops_with_idle_and_half_sent_clients(serve):
     in_flight = [connect(srv.port) for _ in plans]
     for s, plan in zip(in_flight, plans):
         s.sendall(post(json.dumps({"plan": plan}).encode()))
-    # accepted by the server's loop before the signal (a connection still in the kernel's
-    # accept queue when the listener closes is reset: docs/serve.md, limits)
-    time.sleep(0.3)
+    # no wait: some may still be in the kernel's accept queue, or accepted and not yet read,
+    # when the signal comes (the shutdown drains both)
     t = time.monotonic()
     srv.proc.send_signal(signal.SIGTERM)
     for s, plan in zip(in_flight, plans):
@@ -429,13 +428,13 @@ class _Page(BaseHTTPRequestHandler):
 
 @pytest.fixture
 def browser():
-    from cdp import find_chromium
+    from tests.review.cdp import find_chromium
 
     binary = find_chromium()
     if binary is None:
         pytest.skip("no Chromium or Chrome on this machine (Debian: apt-get install -y chromium; or set WHYFAIL_CHROMIUM)")
     pytest.importorskip("websocket", reason="websocket-client (the test extra) is not installed")
-    from cdp import Browser
+    from tests.review.cdp import Browser
 
     with Browser(binary, width=800, height=600, extra_args=["--host-resolver-rules=MAP rebind.test 127.0.0.1"]) as b:
         yield b
@@ -513,3 +512,69 @@ def test_a_page_under_a_rebinding_name_reads_nothing(serve, browser):
     assert r.get("status") == 403 and "variables" not in r["text"] and "not allowed" in json.loads(r["text"])["error"], r
     r = _fetch(browser, "/advise", method="POST", headers={"Content-Type": "application/json"}, body=json.dumps({"plan": PLAN}))
     assert r.get("status") == 403 and "p_success" not in r["text"], r
+
+
+def test_connections_queued_at_shutdown_are_answered_not_reset():
+    """Connections the kernel has queued on the listening socket, with their requests sent,
+    when the graceful shutdown starts: accepted and answered before the socket closes (closing
+    it with them queued resets them). In process, so that no turn of the event loop runs
+    between the connects and the shutdown: the queue is full when it starts."""
+    import asyncio
+
+    from pipeline.serve import AccessPolicy, AdviceService, Limits
+    from pipeline.serve_http import make_server
+
+    async def scenario():
+        listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        listener.bind(("127.0.0.1", 0))
+        listener.listen(64)
+        listener.setblocking(False)
+        server = make_server(AdviceService([]), AccessPolicy(), Limits(), lambda: None)
+        server.config.load()
+        server.lifespan = server.config.lifespan_class(server.config)
+        await server.startup(sockets=[listener])
+        queued = [connect(listener.getsockname()[1]) for _ in range(5)]  # the kernel's handshake only
+        for s in queued:
+            s.sendall(get("/health"))
+        await server.shutdown(sockets=[listener])  # drains, then closes
+        return queued
+
+    for s in asyncio.run(scenario()):
+        status, _, body = read_answer(s)
+        assert status == 200 and json.loads(body)["models"] == 0, body
+        assert closed_by_server(s)
+        s.close()
+
+
+def test_without_the_drain_queued_connections_are_reset():
+    """The same queue, the drain given no time: what the drain prevents (each connection is
+    reset or closed unanswered), so that the test above measures the drain, not luck."""
+    import asyncio
+
+    from pipeline.serve import AccessPolicy, AdviceService, Limits
+    from pipeline.serve_http import make_server
+
+    async def scenario():
+        listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        listener.bind(("127.0.0.1", 0))
+        listener.listen(64)
+        listener.setblocking(False)
+        server = make_server(AdviceService([]), AccessPolicy(), Limits(), lambda: None)
+        server.config.load()
+        server.lifespan = server.config.lifespan_class(server.config)
+        await server.startup(sockets=[listener])
+        queued = [connect(listener.getsockname()[1]) for _ in range(5)]
+        for s in queued:
+            s.sendall(get("/health"))
+        server.drain_accept_queue = lambda: asyncio.sleep(0, result=0)  # no drain
+        await server.shutdown(sockets=[listener])
+        return queued
+
+    unanswered = 0
+    for s in asyncio.run(scenario()):
+        try:
+            read_answer(s)
+        except (ConnectionError, OSError):
+            unanswered += 1
+        s.close()
+    assert unanswered == 5
