@@ -64,16 +64,16 @@ class Module:
 
 # Ordered by value: the modules that decide what a user reads first.
 MODULES: dict[str, Module] = {
-    "words-tables": Module("pipeline/tasks/*/task.yaml", ("tests/test_words_all.py", "tests/test_words.py"), timeout=120),
-    "explain-words": Module("pipeline/explain/words.py", ("tests/test_words_all.py", "tests/test_words.py"), timeout=120),
-    "causal-citest": Module("pipeline/causal/citest.py", ("tests/test_mutants_causal.py", "tests/test_gs.py"), timeout=180),
+    "words-tables": Module("pipeline/tasks/*/task.yaml", ("tests/explain/test_words_all.py", "tests/explain/test_words.py"), timeout=120),
+    "explain-words": Module("pipeline/explain/words.py", ("tests/explain/test_words_all.py", "tests/explain/test_words.py"), timeout=120),
+    "causal-citest": Module("pipeline/causal/citest.py", ("tests/causal/test_mutants_causal.py", "tests/causal/test_gs.py"), timeout=180),
     # The tests take seconds: a mutant that loops forever (a `break` made `continue` in a
     # `while True`) is a timeout after a minute, not four.
-    "causal-gs": Module("pipeline/causal/gs.py", ("tests/test_mutants_gs.py", "tests/test_mutants_causal.py", "tests/test_gs.py"),
+    "causal-gs": Module("pipeline/causal/gs.py", ("tests/causal/test_mutants_gs.py", "tests/causal/test_mutants_causal.py", "tests/causal/test_gs.py"),
                         timeout=60),
     "causal-discretize": Module("pipeline/causal/discretize.py",
-                                ("tests/test_mutants_causal.py", "tests/test_discretize.py"), timeout=180),
-    "causal-cv": Module("pipeline/causal/cv.py", ("tests/test_mutants_cv.py", "tests/test_mutants_causal.py", "tests/test_learn.py"),
+                                ("tests/causal/test_mutants_causal.py", "tests/causal/test_discretize.py"), timeout=180),
+    "causal-cv": Module("pipeline/causal/cv.py", ("tests/causal/test_mutants_cv.py", "tests/causal/test_mutants_causal.py", "tests/causal/test_learn.py"),
                         timeout=60),
     "sim2real-bootstrap": Module(
         "pipeline/sim2real.py", ("tests/test_mutants_sim2real.py", "tests/test_sim2real.py"),
@@ -89,14 +89,14 @@ MODULES: dict[str, Module] = {
     "adapt-all": Module("pipeline/adapt.py", ("tests/test_mutants_adapt.py", "tests/test_adapt.py"), timeout=600),
     "advise": Module("pipeline/advise.py", ("tests/test_advise.py", "tests/test_prevent.py"), timeout=600),
     "sim2real": Module("pipeline/sim2real.py", ("tests/test_mutants_sim2real.py", "tests/test_sim2real.py"), timeout=600),
-    "explain-search": Module("pipeline/explain/search.py", ("tests/test_explain.py", "tests/test_search_edges.py"), timeout=600),
-    "explain-closed-loop": Module("pipeline/explain/closed_loop.py", ("tests/test_closed_loop.py",), timeout=600),
-    "causal-model": Module("pipeline/causal/model.py", ("tests/test_learn.py", "tests/test_model_files.py"), timeout=600),
-    "ingest": Module("pipeline/ingest.py", ("tests/test_mutants_ingest.py", "tests/test_ingest.py", "tests/test_mutants_causal.py"),
+    "explain-search": Module("pipeline/explain/search.py", ("tests/explain/test_explain.py", "tests/explain/test_search_edges.py"), timeout=600),
+    "explain-closed-loop": Module("pipeline/explain/closed_loop.py", ("tests/explain/test_closed_loop.py",), timeout=600),
+    "causal-model": Module("pipeline/causal/model.py", ("tests/causal/test_learn.py", "tests/causal/test_model_files.py"), timeout=600),
+    "ingest": Module("pipeline/ingest.py", ("tests/test_mutants_ingest.py", "tests/test_ingest.py", "tests/causal/test_mutants_causal.py"),
                      timeout=60),
     "serve": Module("pipeline/serve.py", ("tests/test_serve.py",), timeout=600),
-    "explain-robust": Module("pipeline/explain/robust.py", ("tests/test_robust.py",), timeout=60),
-    "heldout": Module("pipeline/heldout.py", ("tests/test_robust.py",),
+    "explain-robust": Module("pipeline/explain/robust.py", ("tests/explain/test_robust.py",), timeout=60),
+    "heldout": Module("pipeline/heldout.py", ("tests/explain/test_robust.py",),
                       functions=("bin_of", "reliability", "heldout_metrics", "promise_of", "plan_promise_of",
                                  "episode_promise", "cell_accuracy"), timeout=60),
     "runs": Module("pipeline/runs.py", ("tests/test_runs.py",), timeout=240, select="not release_before"),

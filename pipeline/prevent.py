@@ -50,6 +50,9 @@ class Episode:
     support_advised: int | None
     # |advised - planned| per changed continuous variable (SI units).
     change: dict[str, float] = field(default_factory=dict)
+    # The changed continuous variables' values in the advised run (measured ones as the
+    # scene measured them), SI units.
+    realized: dict[str, float] = field(default_factory=dict)
 
 
 def plan_of(spec: TaskSpec, seed: int, k: int) -> tuple[dict[str, Any], np.random.Generator]:
@@ -110,6 +113,7 @@ def run_advised(sim, advisor, k: int, seed: int, planned, ok_plan: bool, scene_m
     first = None
     changed: list[str] = []
     change: dict[str, float] = {}
+    realized: dict[str, float] = {}
     realizable = True
     last = None
     for action in sorted(set(advisor.actions_.values())):
@@ -129,8 +133,10 @@ def run_advised(sim, advisor, k: int, seed: int, planned, ok_plan: bool, scene_m
         # the episode's own draws: a changed earlier action may let them happen now.
         drawn, _ = plan_of(spec, seed, k)
         base = {**drawn, **{v: x for v, x in res.values.items() if x is not None}}
+        # A lab's object (an inventory's container) is realized at its own size, not the cell's.
+        exact = {v: a.advised[v] for v in a.changed if a.lab_object is not None and isinstance(a.advised[v], float)}
         new = realize(spec, advisor.model_.intervals, base, a.advised_intervals, a.changed, "nearest", None,
-                      scene_module, margin=advisor.margin)
+                      scene_module, margin=advisor.margin, exact=exact)
         if new is None:  # the action is executed as planned
             realizable = False
             continue
@@ -139,10 +145,11 @@ def run_advised(sim, advisor, k: int, seed: int, planned, ok_plan: bool, scene_m
         res = sim.run_trial(new, rng, record=False)
         ok = bool(res.outcome) in goal
         change.update(change_size(a))
+        realized.update({v: res.values[v] for v in a.changed if isinstance(res.values.get(v), float)})
     return Episode(
         k=k, success_planned=ok_plan, success_advised=ok, p_planned=first.p_success, correct=first.correct,
         found=first.found, realizable=realizable, changed=tuple(changed), p_advised=(last or first).p_advised,
-        support_advised=(last or first).support_advised, change=change,
+        support_advised=(last or first).support_advised, change=change, realized=realized,
     )
 
 

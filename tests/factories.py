@@ -25,9 +25,12 @@ def two_action_spec() -> TaskSpec:
 
 
 def kill_a_ray_chunk_worker(killed: list[int], seconds: float = 120.0) -> None:
-    """SIGKILL one Ray worker seen running `simulate_chunk` twice, 50 ms apart (well inside its
-    chunk, not at its end: a worker killed just as its task returned fails nothing); its pid is
-    appended to `killed`. Gives up after `seconds`. Run it on a thread beside the run."""
+    """SIGKILL one Ray worker in the middle of a `simulate_chunk` task; its pid is appended to
+    `killed`. A worker seen running the task twice, 50 ms apart, is stopped (SIGSTOP) and
+    killed only if, stopped, it is still running the task and is in its own code, not in a
+    system call (sending its result, or done: a worker killed just as its task returned
+    fails nothing); else it is let go on and another moment is tried. Gives up after
+    `seconds`. Run it on a thread beside the run."""
     import os
     import signal
     import time
@@ -43,16 +46,28 @@ def kill_a_ray_chunk_worker(killed: list[int], seconds: float = 120.0) -> None:
                 continue
         return out
 
+    def in_own_code(pid: int) -> bool:
+        try:
+            return (Path(f"/proc/{pid}/cmdline").read_bytes().startswith(b"ray::simulate_chunk")
+                    and Path(f"/proc/{pid}/syscall").read_text().split()[:1] == ["-1"])
+        except OSError:
+            return False
+
     deadline = time.monotonic() + seconds
     while not killed and time.monotonic() < deadline:
         first = running()
         time.sleep(0.05)
-        both = first & running()
-        if both:
-            pid = min(both)
-            os.kill(pid, signal.SIGKILL)
-            killed.append(pid)
-            return
+        for pid in sorted(first & running()):
+            try:
+                os.kill(pid, signal.SIGSTOP)
+            except ProcessLookupError:
+                continue
+            time.sleep(0.01)  # stopped by now
+            if in_own_code(pid):
+                os.kill(pid, signal.SIGKILL)
+                killed.append(pid)
+                return
+            os.kill(pid, signal.SIGCONT)
         time.sleep(0.01)
 
 

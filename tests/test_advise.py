@@ -22,7 +22,7 @@ from tests.factories import two_action_spec
 from tests.planted import cube_frame
 
 # The paper's advisor (point estimates, no fallback): these tests check its mechanics on
-# planted probabilities; tests/test_robust.py checks the default rating by the bound.
+# planted probabilities; tests/explain/test_robust.py checks the default rating by the bound.
 PAPER = dict(rating="estimate", fallback_gain=None)
 
 CUBE = load_task("cube_stacking")

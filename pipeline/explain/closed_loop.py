@@ -68,9 +68,14 @@ def realize(
     rng: np.random.Generator | None,
     scene_module: Any = None,
     margin: float = 0.1,
+    exact: Mapping[str, float] | None = None,
 ) -> dict[str, Any] | None:
     """The sampled values of the trial with `changed` moved into the solution's states.
 
+    `exact`: measured variables to realize at these values rather than placed in their
+    intervals (a lab's object: its exact size); the knob is set from the first of them in
+    the spec's order (within the knob's physical range), and the others follow the scene's
+    shape (a lab's object of other proportions keeps the first variable's value, not the others').
     Returns None when the solution cannot be realized in the scene (no knob value puts every
     changed measured variable in its interval for any allowed type).
     """
@@ -124,7 +129,14 @@ def realize(
             hi = min(hi, inverse(sel, b))
         if lo < hi:
             out[selector] = sel
-            out[knob] = place(lo, hi, float(values[knob]))
+            pinned = [v.name for v in spec.variables if v.name in measured and exact and v.name in exact]
+            if pinned:
+                # The scene's objects of one type are scaled copies of one shape: the knob
+                # gives the first variable its exact value, the others follow the shape.
+                at = getattr(scene_module, table[pinned[0]][2])(sel, float(exact[pinned[0]]))
+                out[knob] = float(min(max(at, knob_range[0]), knob_range[1]))
+            else:
+                out[knob] = place(lo, hi, float(values[knob]))
             return out
     return None
 

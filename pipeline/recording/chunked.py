@@ -8,7 +8,7 @@ index entry at the chunk's end): more than the rest of a cube trial's recording.
 message is one struct.pack of its header appended to a list with its data, and a chunk's
 message index one pack. Every other record (header, schemas, channels, chunk, chunk and
 metadata indexes, statistics, data end, summary, footer) is mcap's own record class, written
-by mcap's own code; tests/test_recording_chunked.py compares whole files with mcap's Writer.
+by mcap's own code; tests/recording/test_recording_chunked.py compares whole files with mcap's Writer.
 The one choice beyond mcap's Writer: the chunk compressor (zstd at a given level).
 """
 

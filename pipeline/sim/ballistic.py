@@ -4,7 +4,7 @@ A dropped sphere spends about half of its trial in free fall: no contact, no con
 nothing but gravity, damping and Bullet's integrator. `free_fall` advances N such bodies by
 their own numbers of steps with the operations Bullet 3.2 (double precision, as pybullet is
 built) performs in a step of a btRigidBody that touches nothing, in the same order, so the
-state it returns is bit for bit the one pybullet reaches by stepping (tests/test_ballistic.py
+state it returns is bit for bit the one pybullet reaches by stepping (tests/sim/test_ballistic.py
 compares them on every component of thousands of random releases). One step:
 
   damping     v *= (1 - linear_damping)^dt,  w *= (1 - angular_damping)^dt

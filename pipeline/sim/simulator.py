@@ -259,7 +259,7 @@ class Simulator:
     def prepare(self, trials: list[tuple[dict, np.random.Generator, bool]]) -> None:
         """Tell the scene which trials run next, in run order ((values, rng, recorded) each),
         so that it can do in one batch what it would do trial by trial (the sphere's free
-        fall); results are the same bit for bit either way (tests/test_ballistic.py)."""
+        fall); results are the same bit for bit either way (tests/sim/test_ballistic.py)."""
         fn = getattr(self.scene, "prepare", None)
         if fn is not None:
             fn(trials, self._check_every)

@@ -36,7 +36,7 @@ that height lies on the wall or the rim's edge, with the centre at least R * lif
 (a contact normal on the edge of a concave rim is no flatter than the wall below it), so the
 centre would be above the ceiling. inCont. On a plate the rim is lower than a resting
 sphere's centre, so this bound, not a bound below the rim, is what decides it. Checked
-against full runs to rest (tests/test_simulate_early.py); the trial's `steps` then count to
+against full runs to rest (tests/simulate/test_simulate_early.py); the trial's `steps` then count to
 that moment rather than to rest.
 """
 
@@ -352,7 +352,7 @@ class Scene:
         """Draw each trial's release normals now (from its own rng, as reset would) and
         compute the free fall of the unrecorded ones in one batch (`pipeline.sim.ballistic`),
         `free_fall_steps` steps each; their resets then place the sphere where pybullet's
-        stepping would have brought it, bit for bit (tests/test_ballistic.py)."""
+        stepping would have brought it, bit for bit (tests/sim/test_ballistic.py)."""
         from pipeline.sim.ballistic import BodyState, free_fall
 
         falls = []

@@ -161,7 +161,7 @@ def cube_data(tmp_path_factory):
     from pipeline.cli import main
 
     root = tmp_path_factory.mktemp("cube")
-    real = Path(__file__).resolve().parents[1] / "recordings" / "real" / "cube_stacking"
+    real = Path(__file__).resolve().parents[2] / "recordings" / "real" / "cube_stacking"
     assert main(["simulate", "cube_stacking", "--trials", "400", "--chunk-size", "400", "--workers", "1",
                  "--out", str(root / "sim")]) == 0
     assert main(["ingest", str(real / "tiago-2026-11-30.csv"), "--out", str(root / "real")]) == 0

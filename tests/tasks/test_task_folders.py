@@ -10,7 +10,7 @@ import pytest
 from pipeline.errors import SpecError
 from pipeline.tasks import get_task, list_tasks, load_task, register, registry
 
-PIPELINE = Path(__file__).resolve().parents[1] / "pipeline"
+PIPELINE = Path(__file__).resolve().parents[2] / "pipeline"
 TASKS_DIR = PIPELINE / "tasks"
 
 

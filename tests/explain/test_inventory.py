@@ -22,7 +22,7 @@ from pipeline.tasks import load_task
 from tests.planted import cube_frame, sphere_frame
 
 # The paper's advisor (point estimates, no fallback): these tests check its mechanics on
-# planted probabilities; tests/test_robust.py checks the default rating by the bound.
+# planted probabilities; tests/explain/test_robust.py checks the default rating by the bound.
 PAPER = dict(rating="estimate", fallback_gain=None)
 
 CUBE, SPHERE = load_task("cube_stacking"), load_task("sphere_dropping")
@@ -385,3 +385,59 @@ def test_the_params_inventory_reaches_every_advisor(tmp_path, sphere):
         {"name": "mug", "contType": "Mug", "contSize": 0.1, "contHeight": 0.1}]}}}}))
     with pytest.raises(WhyfailError, match=r"advise.inventory.sphere_dropping.objects\[0\] \(mug\).contType: 'Mug'"):
         advisor_for(str(folder), advise_params(str(params)))
+
+
+# --- a lab's container realized at its own size -------------------------------------------------
+def test_realize_sets_the_knob_from_the_exact_size_inside_the_cell():
+    from pipeline.explain.closed_loop import realize
+    from pipeline.sim.simulator import load_scene_module
+
+    scene = load_scene_module(SPHERE.scene)
+    iv = {"contSize": Intervals("contSize", (0.05, 0.07, 0.09, 0.3), ("s1", "s2", "s3")),
+          "contHeight": Intervals("contHeight", (0.01, 0.1, 0.2), ("h1", "h2"))}
+    values = {"xOff": 0.0, "yOff": 0.0, "contType": "Glass", "scalingFactor": 0.5, "contColor": "red"}
+    # the glass of rim 8 cm: its knob, not the midpoint of s2 (7-9 cm)
+    out = realize(SPHERE, iv, values, {"contSize": "s2"}, ["contSize"], "nearest", None, scene, margin=0.5,
+                  exact={"contSize": 0.081})
+    assert out["scalingFactor"] == pytest.approx(scene.scaling_for_size("Glass", 0.081), rel=1e-12)
+    mid = realize(SPHERE, iv, values, {"contSize": "s2"}, ["contSize"], "nearest", None, scene, margin=0.5)
+    assert mid["scalingFactor"] == pytest.approx(scene.scaling_for_size("Glass", 0.08), rel=1e-12)
+    # an exact size is kept even where the cell's interval ends before it (the lab's object
+    # was chosen by its states; the scene's shape decides the rest)
+    out = realize(SPHERE, iv, values, {"contSize": "s2"}, ["contSize"], "nearest", None, scene, margin=0.5,
+                  exact={"contSize": 0.095})
+    assert out["scalingFactor"] == pytest.approx(scene.scaling_for_size("Glass", 0.095), rel=1e-12)
+    # the spec's first variable with an exact value sets the knob (contSize, in either order of
+    # the change); the other follows the shape
+    both = {"contSize": "s2", "contHeight": "h2"}
+    out = realize(SPHERE, iv, values, both, ["contSize", "contHeight"], "nearest", None, scene, margin=0.5,
+                  exact={"contSize": 0.08, "contHeight": 0.12})
+    assert out["scalingFactor"] == pytest.approx(scene.scaling_for_size("Glass", 0.08), rel=1e-12)
+    out = realize(SPHERE, iv, values, both, ["contHeight", "contSize"], "nearest", None, scene, margin=0.5,
+                  exact={"contSize": 0.08, "contHeight": 0.12})
+    assert out["scalingFactor"] == pytest.approx(scene.scaling_for_size("Glass", 0.08), rel=1e-12)
+    out = realize(SPHERE, iv, values, both, ["contHeight", "contSize"], "nearest", None, scene, margin=0.5,
+                  exact={"contHeight": 0.12})
+    assert out["scalingFactor"] == pytest.approx(scene.scaling_for_height("Glass", 0.12), rel=1e-12)
+    # never beyond the knob's physical range (scalingFactor 0.05-5)
+    out = realize(SPHERE, iv, values, {"contSize": "s2"}, ["contSize"], "nearest", None, scene, margin=0.5,
+                  exact={"contSize": 1e-4})
+    assert out["scalingFactor"] == 0.05
+
+
+def test_prevent_simulates_the_labs_container_at_its_own_size(sphere):
+    """Episodes of the prevention experiment in real pybullet, the advice limited to the lab's
+    containers: every advised run that changed the container ran it at the lab container's
+    rim size as the scene measured it (not the middle of the advised size interval)."""
+    from pipeline.advise import AdviseSettings
+    from pipeline.prevent import run_episodes
+
+    settings = AdviseSettings(**PAPER, epsilon=0.85, min_support=5, inventory={SPHERE.name: {"objects": CONTAINERS}})
+    adv = Advisor(sphere, settings=settings)
+    episodes = run_episodes(SPHERE, adv, "default", range(40), seed=7)
+    sizes = {c["contSize"] for c in CONTAINERS}
+    used = [e for e in episodes if "contSize" in e.changed and e.realizable]
+    assert len(used) >= 3, [e.changed for e in episodes]
+    for e in used:
+        # (the scene measures the rim of the scaled mesh: within 0.2 mm of the size asked for)
+        assert min(abs(e.realized["contSize"] - s) for s in sizes) < 2e-4, (e.k, e.realized)

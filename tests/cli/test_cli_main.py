@@ -6,7 +6,7 @@ from pathlib import Path
 
 from pipeline import __version__
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def _module(*args: str, cwd: Path = REPO) -> subprocess.CompletedProcess:

@@ -184,7 +184,7 @@ def test_dvc_stage_entry_reads_params_yaml(tmp_path, capsys):
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(
         {"simulate": {"trials": {"cube_stacking": 6}, "chunk_size": 3, "workers": 2, "seed": 9}}
     ))
-    stage = Path(__file__).resolve().parents[1] / "stages" / "simulate.py"
+    stage = Path(__file__).resolve().parents[2] / "stages" / "simulate.py"
     done = subprocess.run([sys.executable, str(stage), "cube_stacking", "--out", "rec"], cwd=tmp_path,
                           capture_output=True, text=True, env={**os.environ, "CI": "true"}, timeout=120)
     assert done.returncode == 0, done.stderr
