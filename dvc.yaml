@@ -1,10 +1,15 @@
 # The whole mission. Each stage runs `stages/<verb>.py`, which is `whyfail <verb> --params params.yaml`;
 # `params` lists exactly the keys a stage reads, so a change re-runs that stage and what follows.
+# Every per-task stage is one `foreach` over params.yaml `tasks` (a task is its folder
+# pipeline/tasks/<task> and an entry there, docs/tasks.md); each depends on its own task
+# folder and the generic task code, never on another task's folder. The stages of real
+# trials run over params.yaml `real`: its sheets (ingest), adapted robots (adapt) and tasks
+# (sim2real); a task without real trials has none of them.
 stages:
   simulate:
-    foreach: [cube_stacking, sphere_dropping, cube_tower]
+    foreach: ${tasks}
     do:
-      cmd: python stages/simulate.py ${item} --out recordings/sim/${item}
+      cmd: python stages/simulate.py ${key} --out recordings/sim/${key}
       deps:
         - stages/simulate.py
         - pipeline/simulate
@@ -15,9 +20,11 @@ stages:
         - pipeline/provenance.py
         - pipeline/cluster.py
         - pipeline/runs.py
-        - pipeline/tasks
+        - pipeline/tasks/__init__.py
+        - pipeline/tasks/views.py
+        - pipeline/tasks/${key}
       params:
-        - simulate.trials.${item}
+        - simulate.trials.${key}
         - simulate.seed
         - simulate.profile
         - simulate.chunk_size
@@ -27,39 +34,32 @@ stages:
         - simulate.physics
         - simulate.ranges
       outs:
-        - recordings/sim/${item}
+        - recordings/sim/${key}
 
+  # One stage a sheet: recordings/real/<task>/<sheet>.csv (and the task's bags) -> <sheet>.mcap.
   ingest:
-    cmd: >-
-      python stages/ingest.py recordings/real/cube_stacking/tiago-2026-11-30.csv recordings/real/cube_stacking/ur3-2026-11-30.csv
-      --out recordings/real/cube_stacking/ &&
-      python stages/ingest.py recordings/real/sphere_dropping/tiago-2026-11-30.csv --out recordings/real/sphere_dropping/ &&
-      python stages/ingest.py recordings/real/cube_tower/tiago-2026-11-30.csv --out recordings/real/cube_tower/
-    deps:
-      - stages/ingest.py
-      - pipeline/ingest.py
-      - pipeline/rosbag.py
-      - pipeline/cli/ingest.py
-      - pipeline/recording/writer.py
-      - recordings/real/cube_stacking/tiago-2026-11-30.csv
-      - recordings/real/cube_stacking/ur3-2026-11-30.csv
-      - recordings/real/cube_stacking/bags
-      - recordings/real/sphere_dropping/tiago-2026-11-30.csv
-      - recordings/real/sphere_dropping/bags
-      - recordings/real/cube_tower/tiago-2026-11-30.csv
-      - recordings/real/cube_tower/bags
-    params:
-      - ingest
-    outs:
-      - recordings/real/cube_stacking/tiago-2026-11-30.mcap
-      - recordings/real/cube_stacking/ur3-2026-11-30.mcap
-      - recordings/real/sphere_dropping/tiago-2026-11-30.mcap
-      - recordings/real/cube_tower/tiago-2026-11-30.mcap
-
-  tabulate:
-    foreach: [cube_stacking, sphere_dropping, cube_tower]
+    foreach: ${real.sheets}
     do:
-      cmd: python stages/tabulate.py recordings/sim/${item} recordings/real/${item} --task ${item} --out data/${item}
+      cmd: python stages/ingest.py recordings/real/${item.task}/${item.sheet}.csv --out recordings/real/${item.task}/
+      deps:
+        - stages/ingest.py
+        - pipeline/ingest.py
+        - pipeline/rosbag.py
+        - pipeline/cli/ingest.py
+        - pipeline/recording/writer.py
+        - recordings/real/${item.task}/${item.sheet}.csv
+        - recordings/real/${item.task}/bags
+      params:
+        - ingest
+      outs:
+        - recordings/real/${item.task}/${item.sheet}.mcap
+
+  # A task's table: its simulation and `real` (its real trials' folder; a task without real
+  # trials names its simulation folder again, read once: the table holds simulation alone).
+  tabulate:
+    foreach: ${tasks}
+    do:
+      cmd: python stages/tabulate.py recordings/sim/${key} ${item.real} --task ${key} --out data/${key}
       deps:
         - stages/tabulate.py
         - pipeline/tables.py
@@ -67,161 +67,127 @@ stages:
         - pipeline/recording/reader.py
         - pipeline/runs.py
         - pipeline/schema.py
-        - recordings/sim/${item}
-        - recordings/real/${item}
+        - recordings/sim/${key}
+        - ${item.real}
       params:
         - tabulate
       outs:
-        - data/${item}/trials.parquet
-        - data/${item}/trajectories.parquet
+        - data/${key}/trials.parquet
+        - data/${key}/trajectories.parquet
 
   learn:
-    foreach: [cube_stacking, sphere_dropping, cube_tower]
+    foreach: ${tasks}
     do:
-      cmd: python stages/learn.py data/${item}/trials.parquet --task ${item} --out models/${item} --metrics metrics/learn_${item}.json
+      cmd: python stages/learn.py data/${key}/trials.parquet --task ${key} --out models/${key} --metrics metrics/learn_${key}.json
       deps:
         - stages/learn.py
         - pipeline/causal
         - pipeline/cli/learn.py
-        - pipeline/tasks/${item}/task.yaml
-        - data/${item}/trials.parquet
+        - pipeline/tasks/${key}/task.yaml
+        - data/${key}/trials.parquet
       params:
-        - learn.tasks.${item}
+        - learn.tasks.${key}
       outs:
-        - models/${item}
+        - models/${key}
       metrics:
-        - metrics/learn_${item}.json:
+        - metrics/learn_${key}.json:
             cache: false
 
   explain:
-    cmd: python stages/explain.py cube_stacking sphere_dropping cube_tower --metrics metrics
-    deps:
-      - stages/explain.py
-      - pipeline/explain
-      - pipeline/cli/explain.py
-      - pipeline/tasks
-      - pipeline/sim
-      - models/cube_stacking
-      - models/sphere_dropping
-      - models/cube_tower
-      - data/cube_stacking/trials.parquet
-      - data/sphere_dropping/trials.parquet
-      - data/cube_tower/trials.parquet
-    params:
-      - explain
-    outs:
-      - explanations/cube_stacking.parquet
-      - explanations/cube_stacking.jsonl
-      - explanations/sphere_dropping.parquet
-      - explanations/sphere_dropping.jsonl
-      - explanations/cube_tower.parquet
-      - explanations/cube_tower.jsonl
-    metrics:
-      - metrics/explain_cube_stacking.json:
-          cache: false
-      - metrics/explain_sphere_dropping.json:
-          cache: false
-      - metrics/explain_cube_tower.json:
-          cache: false
+    foreach: ${tasks}
+    do:
+      cmd: python stages/explain.py ${key} --metrics metrics
+      deps:
+        - stages/explain.py
+        - pipeline/explain
+        - pipeline/cli/explain.py
+        - pipeline/tasks/__init__.py
+        - pipeline/tasks/views.py
+        - pipeline/tasks/${key}
+        - pipeline/sim
+        - models/${key}
+        - data/${key}/trials.parquet
+      params:
+        - explain
+      outs:
+        - explanations/${key}.parquet
+        - explanations/${key}.jsonl
+      metrics:
+        - metrics/explain_${key}.json:
+            cache: false
 
   prevent:
-    cmd: python stages/prevent.py cube_stacking sphere_dropping cube_tower --out metrics/prevention.json
-    deps:
-      - stages/prevent.py
-      - pipeline/prevent.py
-      - pipeline/advise.py
-      - pipeline/cli/prevent.py
-      - pipeline/cli/predict.py
-      - pipeline/explain
-      - pipeline/sim
-      - pipeline/tasks
-      - models/cube_stacking
-      - models/sphere_dropping
-      - models/cube_tower
-    params:
-      - prevent
-      - advise
-    metrics:
-      - metrics/prevention.json:
-          cache: false
+    foreach: ${tasks}
+    do:
+      cmd: python stages/prevent.py ${key} --out metrics/prevention_${key}.json
+      deps:
+        - stages/prevent.py
+        - pipeline/prevent.py
+        - pipeline/advise.py
+        - pipeline/cli/prevent.py
+        - pipeline/cli/predict.py
+        - pipeline/explain
+        - pipeline/sim
+        - pipeline/tasks/__init__.py
+        - pipeline/tasks/views.py
+        - pipeline/tasks/${key}
+        - models/${key}
+      params:
+        - prevent
+        - advise
+      metrics:
+        - metrics/prevention_${key}.json:
+            cache: false
 
+  # The tasks with real trials: the model against them, and the model adapted to each robot
+  # scored on the trials it never saw.
   sim2real:
-    cmd: >-
-      python stages/sim2real.py models/cube_stacking data/cube_stacking/trials.parquet
-      models/sphere_dropping data/sphere_dropping/trials.parquet
-      models/cube_tower data/cube_tower/trials.parquet --out metrics --plots plots
-    deps:
-      - stages/sim2real.py
-      - pipeline/sim2real.py
-      - pipeline/adapted.py
-      - pipeline/sim2real_actions.py
-      - pipeline/explain/actions.py
-      - pipeline/plots.py
-      - pipeline/cli/sim2real.py
-      - pipeline/adapt.py
-      - pipeline/cli/adapt.py
-      - pipeline/sim
-      - pipeline/tasks
-      - models/cube_stacking
-      - models/sphere_dropping
-      - models/cube_tower
-      - data/cube_stacking/trials.parquet
-      - data/sphere_dropping/trials.parquet
-      - data/cube_tower/trials.parquet
-    params:
-      - sim2real
-      - adapt
-    outs:
-      - metrics/sim2real_cube_stacking.csv:
-          cache: false
-      - metrics/sim2real_sphere_dropping.csv:
-          cache: false
-      - metrics/adapt_curve_cube_stacking.csv:
-          cache: false
-      - metrics/adapt_curve_sphere_dropping.csv:
-          cache: false
-      - metrics/adapt_curve_cube_tower.csv:
-          cache: false
-      - metrics/sim2real_cube_tower.csv:
-          cache: false
-    metrics:
-      - metrics/sim2real.json:
-          cache: false
-    plots:
-      - plots/cpt_cube_stacking.png:
-          cache: false
-      - plots/cpt_sphere_dropping.png:
-          cache: false
-      - plots/sim2real_cube_stacking_tiago.png:
-          cache: false
-      - plots/sim2real_cube_stacking_ur3.png:
-          cache: false
-      - plots/sim2real_sphere_dropping_tiago.png:
-          cache: false
-      - plots/dag_cube_stacking.png:
-          cache: false
-      - plots/dag_sphere_dropping.png:
-          cache: false
-      - plots/adapt_curve_cube_stacking.png:
-          cache: false
-      - plots/adapt_curve_sphere_dropping.png:
-          cache: false
-      - plots/adapt_curve_cube_tower.png:
-          cache: false
-      - plots/cpt_cube_tower.png:
-          cache: false
-      - plots/sim2real_cube_tower_tiago.png:
-          cache: false
-      - plots/dag_cube_tower.png:
-          cache: false
+    foreach: ${real.tasks}
+    do:
+      cmd: >-
+        python stages/sim2real.py models/${item} data/${item}/trials.parquet
+        --out metrics --json metrics/sim2real_${item}.json --plots plots
+      deps:
+        - stages/sim2real.py
+        - pipeline/sim2real.py
+        - pipeline/adapted.py
+        - pipeline/sim2real_actions.py
+        - pipeline/explain/actions.py
+        - pipeline/plots.py
+        - pipeline/cli/sim2real.py
+        - pipeline/adapt.py
+        - pipeline/cli/adapt.py
+        - pipeline/sim
+        - pipeline/tasks/__init__.py
+        - pipeline/tasks/views.py
+        - pipeline/tasks/${item}
+        - models/${item}
+        - data/${item}/trials.parquet
+      params:
+        - sim2real
+        - adapt
+      outs:
+        - metrics/sim2real_${item}.csv:
+            cache: false
+        - metrics/adapt_curve_${item}.csv:
+            cache: false
+      metrics:
+        - metrics/sim2real_${item}.json:
+            cache: false
+      plots:
+        - plots/cpt_${item}.png:
+            cache: false
+        - plots/dag_${item}.png:
+            cache: false
+        - plots/adapt_curve_${item}.png:
+            cache: false
+      # (plots/sim2real_<task>_<robot>.png, one a robot, are written beside these, not declared:
+      # a stage's outputs cannot vary in number per item.)
 
   # One model per task and robot: the simulation model adapted with that robot's real trials
   # (its ingested recording holds only its trials).
   adapt:
-    foreach:
-      cube_stacking-tiago: {task: cube_stacking, robot: tiago, sheet: tiago-2026-11-30}
-      cube_stacking-ur3: {task: cube_stacking, robot: ur3, sheet: ur3-2026-11-30}
-      sphere_dropping-tiago: {task: sphere_dropping, robot: tiago, sheet: tiago-2026-11-30}
+    foreach: ${real.adapt}
     do:
       cmd: >-
         python stages/adapt.py models/${item.task} recordings/real/${item.task}/${item.sheet}.mcap
@@ -238,20 +204,22 @@ stages:
         - models/${item.task}@${item.robot}
 
   review:
-    foreach: [cube_stacking, sphere_dropping, cube_tower]
+    foreach: ${tasks}
     do:
       # rerun stamps fresh ids into every .rrd, so DVC tracks its content digest (the same
       # for the same data) and the .rrd beside it is the viewer's file, git-ignored.
-      cmd: python stages/review.py models/${item} --save review/${item}.rrd && python -m pipeline.review.digest review/${item}.rrd
+      cmd: python stages/review.py models/${key} --save review/${key}.rrd && python -m pipeline.review.digest review/${key}.rrd
       deps:
         - stages/review.py
         - pipeline/review
         - pipeline/cli/review.py
-        - pipeline/tasks
-        - models/${item}
-        - data/${item}/trials.parquet
-        - data/${item}/trajectories.parquet
-        - explanations/${item}.parquet
+        - pipeline/tasks/__init__.py
+        - pipeline/tasks/views.py
+        - pipeline/tasks/${key}
+        - models/${key}
+        - data/${key}/trials.parquet
+        - data/${key}/trajectories.parquet
+        - explanations/${key}.parquet
       params:
         - review.failures
         - review.sources
@@ -259,4 +227,4 @@ stages:
         - review.replay_hz
         - review.max_tree_nodes
       outs:
-        - review/${item}.rrd.digest.json
+        - review/${key}.rrd.digest.json

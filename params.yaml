@@ -1,4 +1,29 @@
 # One top-level key per stage; dvc.yaml lists exactly the keys each stage reads.
+# The tasks the pipeline runs: each is its folder pipeline/tasks/<task> and an entry here
+# (dvc.yaml runs every per-task stage over this list; docs/tasks.md, Adding a task). real:
+# the folder tabulate reads the task's real trials from, recordings/real/<task>; a task
+# without real trials names its simulation folder, recordings/sim/<task> (read once: its
+# table holds simulation alone). Its counts come from simulate.trials.<task> and
+# learn.tasks.<task> (dvc.yaml tracks those per task).
+tasks:
+  cube_stacking: {real: recordings/real/cube_stacking}
+  sphere_dropping: {real: recordings/real/sphere_dropping}
+  cube_tower: {real: recordings/real/cube_tower}
+# Real trials (docs/sheets.md), one stage each in dvc.yaml: the operator sheets ingested,
+# recordings/real/<task>/<sheet>.csv (and bags/) -> <sheet>.mcap; the robots whose model is
+# adapted with their sheet's trials (models/<task>@<robot>); the tasks sim2real scores
+# against their real trials. A task without real trials is in none of them.
+real:
+  sheets:
+    cube_stacking-tiago: {task: cube_stacking, robot: tiago, sheet: tiago-2026-11-30}
+    cube_stacking-ur3: {task: cube_stacking, robot: ur3, sheet: ur3-2026-11-30}
+    sphere_dropping-tiago: {task: sphere_dropping, robot: tiago, sheet: tiago-2026-11-30}
+    cube_tower-tiago: {task: cube_tower, robot: tiago, sheet: tiago-2026-11-30}
+  adapt:
+    cube_stacking-tiago: {task: cube_stacking, robot: tiago, sheet: tiago-2026-11-30}
+    cube_stacking-ur3: {task: cube_stacking, robot: ur3, sheet: ur3-2026-11-30}
+    sphere_dropping-tiago: {task: sphere_dropping, robot: tiago, sheet: tiago-2026-11-30}
+  tasks: [cube_stacking, sphere_dropping, cube_tower]
 simulate:
   # Trials per task: a small default that runs the whole mission in minutes. The paper's
   # counts (20,000 cubes, 800,000 spheres) are the `paper` run in the README.
@@ -131,6 +156,11 @@ advise:
   # plan's rating by fallback_gain (null: leave the plan), searched fallback_depth x deeper.
   fallback_gain: 0.05
   fallback_depth: 4
+  # Per task, its own values of any of the settings above (epsilon, min_support, margin,
+  # max_changes, max_nodes, rating, quantile, shrink, fallback_gain, fallback_depth), in
+  # place of the common ones for that task alone, e.g. {cube_tower: {epsilon: 0.85}} (a
+  # task whose best cells are rated below the common epsilon); a command-line flag wins.
+  tasks: {}
 prevent:
   # Episodes per task (plans drawn from the task's sampling ranges): about +-2 % on the
   # error reduction at the default model (README).

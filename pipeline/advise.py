@@ -54,6 +54,9 @@ MAX_FALLBACK_EXPLAINERS = 64
 
 
 RATINGS = ("bound", "estimate")
+# The settings a task may hold its own value of (AdviseSettings.tasks).
+TASK_SETTINGS = ("epsilon", "min_support", "margin", "max_changes", "max_nodes", "rating", "quantile", "shrink",
+                 "fallback_gain", "fallback_depth")
 
 
 @dataclass(frozen=True)
@@ -88,6 +91,9 @@ class AdviseSettings:
     # it is, the paper's rule). Its search may go fallback_depth times max_changes deep.
     fallback_gain: float | None = 0.05
     fallback_depth: int = 4
+    # Per task, settings in place of the ones above (any of TASK_SETTINGS), e.g.
+    # {"cube_tower": {"epsilon": 0.85}}; a task not listed keeps the ones above.
+    tasks: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         check_epsilon(self.epsilon)
@@ -103,6 +109,31 @@ class AdviseSettings:
         if self.min_support < 0 or self.max_changes < 1 or self.max_nodes < 1:
             raise ValueError(f"min_support must be >= 0, max_changes and max_nodes >= 1; got {self.min_support}, "
                              f"{self.max_changes}, {self.max_nodes}")
+        for task, own in self.tasks.items():
+            unknown = sorted(set(own) - set(TASK_SETTINGS))
+            if unknown:
+                raise ValueError(f"tasks.{task}: unknown setting(s) {', '.join(unknown)}; "
+                                 f"a task may set {', '.join(TASK_SETTINGS)}")
+            try:
+                self.for_task(task)
+            except ValueError as e:
+                raise ValueError(f"tasks.{task}: {e}") from None
+
+    def for_task(self, task: str) -> "AdviseSettings":
+        """These settings with task `task`'s own (`tasks[task]`) in place of the common ones."""
+        from dataclasses import replace
+
+        own = self.tasks.get(task)
+        return replace(self, **own, tasks={}) if own else self
+
+    def without_tasks_setting(self, names) -> "AdviseSettings":
+        """These settings with `names` dropped from every task's own: a value given for every
+        task (a command-line flag) is not overridden by a task's params."""
+        names = set(names)
+        tasks = {t: {k: v for k, v in own.items() if k not in names} for t, own in self.tasks.items()}
+        from dataclasses import replace
+
+        return replace(self, tasks={t: own for t, own in tasks.items() if own})
 
     def priority_of(self, spec: TaskSpec) -> tuple[str, ...]:
         """The search priority of `spec`'s task; ParamsError for a name not in the spec."""
@@ -244,6 +275,9 @@ class Advisor:
 
             model = CausalModel.load(model)
         settings = settings or AdviseSettings()
+        # The task's own settings (advise.tasks.<task>) in place of the common ones; keyword
+        # overrides win over both.
+        settings = settings.without_tasks_setting(overrides).for_task(model.spec.name)
         if not isinstance(overrides.get("priority", {}), Mapping):  # a list: this task's priority
             overrides["priority"] = {**settings.priority, model.spec.name: tuple(overrides["priority"])}
         if overrides:

@@ -92,11 +92,11 @@ ROWS: tuple[Row, ...] = (
     Row("arcs", "learn_{task}.json", "n_arcs", fmt_count),
     Row("CV pred loss", "learn_{task}.json", "cv_pred_mean", fmt_loss, sd="cv_pred_sd"),
     Row("CV log loss, BDeu (nats/row)", "learn_{task}.json", "cv_logl_bdeu_mean", fmt_loss),
-    Row("sim2real accuracy", "sim2real.json", "tasks/{task}/accuracy/*", fmt_interval),
-    Row("noise ceiling", "sim2real.json", "tasks/{task}/accuracy/*/noise_ceiling", fmt_interval),
-    Row("correspondence", "sim2real.json", "tasks/{task}/correspondence/*", fmt_interval),
-    Row("model vs fresh sim trials", "sim2real.json", "tasks/{task}/model_vs_sim", fmt_interval),
-    Row("adapted, leave one point out", "sim2real.json", "tasks/{task}/adapted/*/leave_one_point_out", fmt_interval),
+    Row("sim2real accuracy", "sim2real_{task}.json", "tasks/{task}/accuracy/*", fmt_interval),
+    Row("noise ceiling", "sim2real_{task}.json", "tasks/{task}/accuracy/*/noise_ceiling", fmt_interval),
+    Row("correspondence", "sim2real_{task}.json", "tasks/{task}/correspondence/*", fmt_interval),
+    Row("model vs fresh sim trials", "sim2real_{task}.json", "tasks/{task}/model_vs_sim", fmt_interval),
+    Row("adapted, leave one point out", "sim2real_{task}.json", "tasks/{task}/adapted/*/leave_one_point_out", fmt_interval),
     Row("failed trials", "explain_{task}.json", "failures", fmt_count),
     Row("failures explained", "explain_{task}.json", "explained", fmt_count),
     # Explanation validity: the share of explained failures whose change, re-simulated with
@@ -107,8 +107,8 @@ ROWS: tuple[Row, ...] = (
     Row("  ... action", "explain_{task}.json", "validity/profiles/reality-gap/by_action/*/share", fmt_share),
     Row("blamed earlier cube stays (default physics)", "explain_{task}.json", "validity/profiles/default/earlier_stayed_share", fmt_share),
     Row("blamed earlier cube stays (reality-gap)", "explain_{task}.json", "validity/profiles/reality-gap/earlier_stayed_share", fmt_share),
-    Row("error reduction, advised (default physics)", "prevention.json", "{task}/default", fmt_reduction),
-    Row("error reduction, advised (reality-gap)", "prevention.json", "{task}/reality-gap", fmt_reduction),
+    Row("error reduction, advised (default physics)", "prevention_{task}.json", "{task}/default", fmt_reduction),
+    Row("error reduction, advised (reality-gap)", "prevention_{task}.json", "{task}/reality-gap", fmt_reduction),
 )
 
 

@@ -19,13 +19,16 @@ def _metrics(folder: Path) -> Path:
         "learn_cube_stacking.json": {"n_rows": 1234, "n_arcs": 3, "cv_pred_mean": 0.1234, "cv_pred_sd": 0.00456,
                                      "cv_logl_mean": None, "cv_logl_bdeu_mean": 8.0, "something_new": 1},
         "learn_sphere_dropping.json": {"n_rows": 20000, "cv_pred_mean": 0.2, "cv_pred_sd": None},
-        "sim2real.json": {"definition": {}, "tasks": {
+        # One file a task, holding that task's entry (what sim2real@<task> writes).
+        "sim2real_cube_stacking.json": {"definition": {}, "tasks": {
             "cube_stacking": {"accuracy": {"tiago": {"value": 0.836, "ci_low": 0.801, "ci_high": 0.872, "noise_ceiling": 0.886},
                                            "ur3": {"value": 0.5}},
-                              "model_vs_sim": {"value": 0.812, "ci_low": 0.795, "ci_high": 0.829}},
-            "sphere_dropping": {"skipped": "no real trials"}}},
+                              "model_vs_sim": {"value": 0.812, "ci_low": 0.795, "ci_high": 0.829}}}},
+        "sim2real_sphere_dropping.json": {"definition": {}, "tasks": {"sphere_dropping": {"skipped": "no real trials"}}},
+        # Another task's entry in a task's file is not that task's figure.
+        "prevention_sphere_dropping.json": {"cube_stacking": {"default": {"error_reduction": 0.1}}},
         "explain_cube_stacking.json": {"failures": 7484, "explained": 7361},
-        "prevention.json": {"cube_stacking": {
+        "prevention_cube_stacking.json": {"cube_stacking": {
             "advisor": {"epsilon": 0.95}, "seed": 1000,
             "default": {"error_reduction": 0.99462, "error_reduction_interval": [0.98886, 0.99866]},
             "reality-gap": {"error_reduction": 0.5}}},
@@ -68,15 +71,16 @@ def test_markdown_table(tmp_path, capsys):
 
 
 def test_a_new_metric_is_one_row(tmp_path):
-    files = {"prevention.json": {"cube_stacking": {"advised": {"error_reduction": 0.625}}}}
-    rows = (*ROWS, Row("error reduction", "prevention.json", "{task}/advised/error_reduction", fmt_share))
+    files = {"prevention_cube_stacking.json": {"cube_stacking": {"advised": {"error_reduction": 0.625}}}}
+    rows = (*ROWS, Row("error reduction", "prevention_{task}.json", "{task}/advised/error_reduction", fmt_share))
     assert collect(files, ["cube_stacking"], rows) == [("error reduction", {"cube_stacking": "62 %"})]
     assert collect(files, ["cube_stacking"]) == []
 
 
 def test_tasks_come_from_the_registry_and_per_task_files():
-    files = {"learn_cube_tower.json": {"n_rows": 5}, "learn_.json": {}, "sim2real.json": {}}
-    assert tasks_in(files, ["cube_stacking"]) == ["cube_stacking", "cube_tower"]
+    files = {"learn_cube_tower.json": {"n_rows": 5}, "learn_.json": {}, "sim2real.json": {},
+             "prevention_ring_drop.json": {}}
+    assert tasks_in(files, ["cube_stacking"]) == ["cube_stacking", "cube_tower", "ring_drop"]
 
 
 def test_many_tasks_stay_within_100_columns():
@@ -90,9 +94,9 @@ def test_many_tasks_stay_within_100_columns():
 
 def test_bad_or_missing_metrics_are_clear_errors(tmp_path, capsys):
     folder = _metrics(tmp_path / "metrics")
-    (folder / "sim2real.json").write_text('{"tasks": {')
+    (folder / "sim2real_cube_stacking.json").write_text('{"tasks": {')
     assert main(["report", "--metrics", str(folder)]) == 2
-    assert re.search(r"sim2real\.json: not JSON: .* at line 1, column 12", capsys.readouterr().err)
+    assert re.search(r"sim2real_cube_stacking\.json: not JSON: .* at line 1, column 12", capsys.readouterr().err)
     assert main(["report", "--metrics", str(tmp_path / "none")]) == 2
     assert "none: no such metrics folder" in capsys.readouterr().err
     empty = tmp_path / "empty"

@@ -26,6 +26,21 @@ def _models() -> dict[str, type]:
     from pipeline.advise import AdviseSettings as D  # the Advisor's defaults: one place
     from pipeline.params import StrictModel
 
+    class TaskAdvice(StrictModel):
+        """One task's own Advisor settings (advise.tasks.<task>): each one given replaces the
+        common one for that task (checked as the common ones are)."""
+
+        epsilon: float = Field(D.epsilon, gt=0, lt=1)
+        min_support: int = Field(D.min_support, ge=0)
+        margin: float = Field(D.margin, gt=0, le=0.5)
+        max_changes: int = Field(D.max_changes, ge=1)
+        max_nodes: int = Field(D.max_nodes, ge=1)
+        rating: _Literal["bound", "estimate"] = D.rating
+        quantile: float = Field(D.quantile, gt=0, lt=0.5)
+        shrink: float = Field(D.shrink, ge=0)
+        fallback_gain: float | None = Field(D.fallback_gain, ge=0, lt=1)
+        fallback_depth: int = Field(D.fallback_depth, ge=1)
+
     class Params(StrictModel):
         """The `advise` section of params.yaml: the Advisor's settings (pipeline.advise.
         AdviseSettings, whose defaults these are)."""
@@ -55,12 +70,19 @@ def _models() -> dict[str, type]:
         # this much (null: leave the plan), searched up to fallback_depth x max_changes deep.
         fallback_gain: float | None = Field(D.fallback_gain, ge=0, lt=1)
         fallback_depth: int = Field(D.fallback_depth, ge=1)
+        # Per task, its own values of the settings above (e.g. {cube_tower: {epsilon: 0.85}});
+        # a task not listed, and a setting a task does not give, take the common ones.
+        tasks: dict[str, TaskAdvice] = Field(default_factory=dict)
 
         def settings(self, **overrides: _Any):
-            """These params as the Advisor's AdviseSettings (with command-line overrides)."""
-            raw = {k: v for k, v in self.model_dump().items()}
+            """These params as the Advisor's AdviseSettings (with command-line overrides, which
+            win over the tasks' own settings too)."""
+            raw = {k: v for k, v in self.model_dump().items() if k != "tasks"}
             raw["priority"] = {t: tuple(v) for t, v in raw["priority"].items()}
-            raw.update({k: v for k, v in overrides.items() if v is not None})
+            given = {k: v for k, v in overrides.items() if v is not None}
+            raw.update(given)
+            raw["tasks"] = {t: {k: v for k, v in own.model_dump(exclude_unset=True).items() if k not in given}
+                            for t, own in self.tasks.items()}
             try:
                 return D(**raw)
             except ValueError as e:
@@ -68,10 +90,10 @@ def _models() -> dict[str, type]:
 
                 raise ParamsError(str(e)) from None
 
-    return {"Params": Params}
+    return {"Params": Params, "TaskAdvice": TaskAdvice}
 
 
-__getattr__ = lazy_models(__name__, _models, "Params")
+__getattr__ = lazy_models(__name__, _models, "Params", "TaskAdvice")
 
 
 def make_advisor(model: Any, params: Params, **overrides: Any):

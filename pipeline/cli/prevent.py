@@ -102,14 +102,16 @@ def run(args: argparse.Namespace, params: Params) -> int:
         n = args.episodes if args.episodes is not None else params.episodes.get(spec.name)
         if n is None:
             raise ParamsError(f"prevent.episodes has no entry for task {spec.name!r}")
-        advisor_for(m, adv_params)  # checks the params (and the inventory) against the model before any work
+        # The advisor checks the params (and the inventory) against the model before any work;
+        # its settings are the task's own where advise.tasks.<task> gives them.
+        advisor = advisor_for(m, adv_params)
         # An adapted model (models/<task>@<robot>) has its own entry beside the task's.
         robot = (getattr(m, "adaptation", None) or {}).get("robot")
         key = f"{spec.name}@{robot}" if robot else spec.name
         if key in metrics:
             raise ParamsError(f"{place}: a second model of {key}; give each task (or adapted model) once")
-        metrics[key] = {"advisor": {"epsilon": adv_params.epsilon, "margin": adv_params.margin,
-                                    "min_support": adv_params.min_support}, "seed": params.seed}
+        metrics[key] = {"advisor": {"epsilon": advisor.epsilon, "margin": advisor.margin,
+                                    "min_support": advisor.min_support}, "seed": params.seed}
         if robot:
             metrics[key]["model"] = key
         for profile in params.profiles:

@@ -70,6 +70,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="pairs of a model folder (models/<task>) and its trials table (data/<task>/trials.parquet)",
     )
     parser.add_argument("--out", required=True, type=Path, help="metrics folder: sim2real.json, sim2real_<task>.csv")
+    parser.add_argument("--json", type=Path, metavar="FILE",
+                        help=f"the metrics file (default: OUT/{METRICS_FILE}); one task's stage writes metrics/sim2real_<task>.json")
     parser.add_argument("--plots", type=Path, help="write the PNG figures into this folder")
     parser.add_argument("--workers", type=int, default=0,
                         help="processes, one task each (0 = all cores; the results are the same whatever the number)")
@@ -207,8 +209,9 @@ def run(args: argparse.Namespace, params: Params) -> int:
         if d["curve"] is not None:
             with atomic_path(args.out / CURVE_CSV.format(task=d["task"]), suffix=".csv") as tmp:
                 d["curve"].to_csv(tmp, index=False, float_format="%.6g")
-    write_text(args.out / METRICS_FILE, json.dumps(metrics, indent=2, sort_keys=False) + "\n")
-    print(f"wrote {args.out / METRICS_FILE}")
+    path = args.json or args.out / METRICS_FILE
+    write_text(path, json.dumps(metrics, indent=2, sort_keys=False) + "\n")
+    print(f"wrote {path}")
     return 0
 
 
