@@ -98,9 +98,23 @@ def run(args: argparse.Namespace, params: Params) -> int:
         else:
             report.unlink(missing_ok=True)  # a report of an earlier run would describe other tables
     damaged = sum(1 for f in result.files if f.damage)
+    if result.trials and not _has_real(out / schema.TRIALS_FILE):
+        # A task without real trials (none ingested, or no real folder given): learned and
+        # explained from simulation alone; sim2real has nothing to score it against.
+        log.info("%s: no real trials among %s: the table holds simulation alone", result.task,
+                 ", ".join(map(str, args.recordings)))
     log.info(
         "%s: %d trials, %d trajectory rows from %d file(s) on %d worker(s)%s -> %s",
         result.task, result.trials, result.trajectory_rows, len(sources), workers,
         f", {damaged} damaged (salvaged, see {out / SALVAGE_REPORT_FILE})" if damaged else "", out,
     )
     return 0
+
+
+def _has_real(trials_file: Path) -> bool:
+    """Whether the trials table just written holds a real trial (its source column)."""
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    source = pq.read_table(trials_file, columns=["source"]).column("source")
+    return bool(pc.any(pc.equal(source.cast("string"), "real")).as_py())
