@@ -134,9 +134,12 @@ def pipeline_run(clones):
 
 def test_every_stage_ran(pipeline_run):
     work, log = pipeline_run
-    for stage in ["simulate@cube_stacking", "simulate@sphere_dropping", "ingest", "tabulate@cube_stacking",
-                  "learn@sphere_dropping", "explain", "prevent", "sim2real", "review@sphere_dropping"]:
+    for stage in ["simulate@cube_stacking", "simulate@sphere_dropping", "ingest@cube_stacking-ur3",
+                  "ingest@cube_tower-tiago", "tabulate@cube_stacking", "learn@sphere_dropping"]:
         assert f"Running stage '{stage}'" in log
+    for task in TASKS:  # one stage a task (a foreach over params.yaml tasks)
+        for verb in ("explain", "prevent", "sim2real", "review"):
+            assert f"Running stage '{verb}@{task}'" in log
 
 
 def test_adapted_models_load_and_sim2real_scores_them_held_out(pipeline_run):
@@ -145,8 +148,9 @@ def test_adapted_models_load_and_sim2real_scores_them_held_out(pipeline_run):
         assert f"Running stage 'adapt@{task}-{robot}'" in log
         m = CausalModel.load(work / "models" / f"{task}@{robot}")
         assert m.adaptation["robot"] == robot and m.adaptation["adapted_from"] == f"models/{task}"
-    s2r = json.loads((work / "metrics/sim2real.json").read_text())
     for task in TASKS:
+        s2r = json.loads((work / f"metrics/sim2real_{task}.json").read_text())
+        assert list(s2r["tasks"]) == [task]
         for robot, e in s2r["tasks"][task]["adapted"].items():
             if task == "cube_tower":  # a sequence task's points score its actions: not adapted
                 assert "not scored" in e["skipped"]
@@ -201,8 +205,9 @@ def test_models_load_and_answer(pipeline_run):
 
 def test_explanations_metrics_plots_review(pipeline_run):
     work, _ = pipeline_run
-    prevention = json.loads((work / "metrics/prevention.json").read_text())
     for task in TASKS:
+        prevention = json.loads((work / f"metrics/prevention_{task}.json").read_text())
+        assert list(prevention) == [task]
         counts = json.loads((work / "metrics" / f"explain_{task}.json").read_text())
         lines = (work / "explanations" / f"{task}.jsonl").read_text().splitlines()
         records = [json.loads(line) for line in lines]
@@ -228,7 +233,7 @@ def test_explanations_metrics_plots_review(pipeline_run):
         # in file order among those that kept their search tree.
         assert _reviewed_trials(work, task) == [r["trial_id"] for r in records if r["tree"]][:3]
     # sim2real accuracy = 1 - mean over points |P_model - P_real|, from the per-point table.
-    s2r = json.loads((work / "metrics/sim2real.json").read_text())
+    s2r = json.loads((work / "metrics/sim2real_cube_stacking.json").read_text())
     points = pd.read_csv(work / "metrics" / "sim2real_cube_stacking.csv", keep_default_na=False)
     tiago = points[points["robot"] == "tiago"]
     assert s2r["tasks"]["cube_stacking"]["accuracy"]["tiago"]["value"] == pytest.approx(
@@ -305,7 +310,7 @@ README_END = "<!-- end of tiny-run figures -->"
 
 def _tiny_figures(work: Path) -> dict[str, dict[str, str]]:
     """The tiny run's figures, formatted as the README's tiny-run table prints them."""
-    s2r = json.loads((work / "metrics/sim2real.json").read_text())["tasks"]
+    s2r = {t: json.loads((work / f"metrics/sim2real_{t}.json").read_text())["tasks"][t] for t in TASKS}
     figs: dict[str, dict[str, str]] = {}
 
     def put(name: str, task: str, value: str) -> None:
@@ -352,7 +357,10 @@ def test_second_repro_does_nothing_and_learn_param_reruns_downstream_only(pipeli
     (work / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     out = _run(["dvc", "repro"], work)
     # the model folder records the params it was learned with, so what reads it runs again
-    for rerun in ["learn@cube_stacking", "explain", "prevent", "sim2real", "review@cube_stacking"]:
+    for rerun in ["learn@cube_stacking", "explain@cube_stacking", "prevent@cube_stacking", "sim2real@cube_stacking",
+                  "review@cube_stacking"]:
         assert f"Running stage '{rerun}'" in out
-    for untouched in ["simulate@cube_stacking", "tabulate@cube_stacking", "ingest", "learn@sphere_dropping"]:
+    # another task's stages read other models: they stay
+    for untouched in ["simulate@cube_stacking", "tabulate@cube_stacking", "ingest@cube_stacking-tiago",
+                      "learn@sphere_dropping", "explain@sphere_dropping", "prevent@cube_tower", "sim2real@sphere_dropping"]:
         assert f"Running stage '{untouched}'" not in out

@@ -295,20 +295,31 @@ def test_spec_relation_is_what_the_simulator_measures(tmp_path):
 REPO = Path(__file__).resolve().parents[1]
 
 
-def test_shipped_sheets_are_named_robot_date_and_listed_in_dvc_yaml():
+def test_shipped_sheets_are_named_robot_date_and_listed_in_params_yaml():
     import yaml
 
     sheets = sorted(p.relative_to(REPO).as_posix() for p in (REPO / "recordings" / "real").glob("*/*.csv"))
     assert len(sheets) == 4  # cube: tiago, ur3; sphere: tiago; tower: tiago
+    # dvc.yaml's ingest runs one stage per params.yaml real.sheets entry: every shipped sheet
+    # is one, under its task and robot, and every entry is a shipped sheet.
+    params = yaml.safe_load((REPO / "params.yaml").read_text())
+    entries = params["real"]["sheets"]
+    listed = sorted(f"recordings/real/{e['task']}/{e['sheet']}.csv" for e in entries.values())
+    assert listed == sheets
+    assert all(key == f"{e['task']}-{e['robot']}" and e["sheet"].startswith(f"{e['robot']}-") for key, e in entries.items())
     stage = yaml.safe_load((REPO / "dvc.yaml").read_text())["stages"]["ingest"]
+    assert stage["foreach"] == "${real.sheets}"
+    assert "recordings/real/${item.task}/${item.sheet}.csv" in stage["do"]["deps"]
+    assert stage["do"]["outs"] == ["recordings/real/${item.task}/${item.sheet}.mcap"]
+    # every task with real trials is one of the pipeline's, and its tabulate reads its real folder
+    assert set(params["real"]["tasks"]) == {e["task"] for e in entries.values()} <= set(params["tasks"])
+    assert all(params["tasks"][t]["real"] == f"recordings/real/{t}" for t in params["real"]["tasks"])
     for rel in sheets:
         sheet = parse_sheet(REPO / rel)  # every model column present, nothing contradicts the spec
         assert sheet.warnings == ()
         robots = {rt.trial["robot"] for rt in sheet.trials}
         days = {rt.trial["timestamp"][:10] for rt in sheet.trials}
         assert Path(rel).name == f"{robots.pop()}-{days.pop()}.csv" and not robots and not days
-        assert rel in stage["cmd"] and rel in stage["deps"]
-        assert rel.replace(".csv", ".mcap") in stage["outs"]
 
 
 def _ingest(sheet: Path, out: Path, *extra) -> int:

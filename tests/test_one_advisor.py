@@ -362,3 +362,70 @@ def test_serve_takes_epsilon_and_margin_flags(root):
     p = subprocess.run([*WHYFAIL, "serve", "models/cube_stacking", "--epsilon", "1.5", "--port", "0"],
                        capture_output=True, text=True, env=ENV, cwd=root, timeout=TIMEOUT)
     assert p.returncode == 2 and "--epsilon must be a number in (0, 1), got 1.5" in p.stderr and "listening" not in p.stdout
+
+
+def test_a_tasks_own_settings_in_the_api_predict_serve_and_prevent(root, tmp_path):
+    """advise.tasks.cube_stacking.epsilon: the cube's advisor takes it in the API, predict,
+    serve and prevent alike; the sphere keeps the common epsilon; a command-line flag wins."""
+    from pipeline.cli.predict import Params as AdviseParams
+    from pipeline.cli.prevent import advise_params, advisor_for
+
+    raw = yaml.safe_load(PARAMS.read_text())
+    raw["advise"]["tasks"] = {"cube_stacking": {"epsilon": 0.6}}
+    params = tmp_path / "params.yaml"
+    params.write_text(yaml.safe_dump(raw, sort_keys=False))
+    cube, sphere = (str(root / "models" / t) for t in ("cube_stacking", "sphere_dropping"))
+    plan = {"xOff": 0.013, "yOff": 0.0, "dropOff": 0.01}  # rated between 0.6 and 0.95
+    settings = AdviseParams(**raw["advise"]).settings()
+    own = Advisor(cube, settings).advise(plan)
+    assert own.epsilon == 0.6 and not own.correct
+    assert as_json(own) == as_json(Advisor(cube, epsilon=0.6).advise(plan))
+    assert Advisor(sphere, settings).epsilon == 0.95 == advisor_for(sphere, advise_params(str(params))).epsilon
+    assert advisor_for(cube, advise_params(str(params))).epsilon == 0.6
+    # A keyword override (the API) or a flag (predict, serve) wins over the task's own.
+    assert Advisor(cube, settings, epsilon=0.9).epsilon == 0.9
+    code, out, err = predict_subprocess(cube, plan, "--params", str(params))
+    assert code == 0, err
+    assert json.loads(out) == as_json(own)
+    code, out, err = predict_subprocess(cube, plan, "--params", str(params), "--epsilon", "0.9")
+    assert code == 0 and json.loads(out)["epsilon"] == 0.9 and json.loads(out)["correct"], err
+    s = Server([cube, sphere, "--params", str(params)], root)
+    try:
+        served = {m["task"]: m["epsilon"] for m in s.get("/models")["models"]}
+        assert served == {"cube_stacking": 0.6, "sphere_dropping": 0.95}
+        status, body = s.post({"model": "cube_stacking", "plan": plan})
+        assert status == 200 and body == {"model": "cube_stacking", **as_json(own)}
+    finally:
+        s.stop()
+    p = subprocess.run([*WHYFAIL, "prevent", cube, sphere, "--episodes", "2", "--workers", "1",
+                        "--out", str(tmp_path / "prevention.json"), "--params", str(params)],
+                       capture_output=True, text=True, env=ENV, cwd=root, timeout=600)
+    assert p.returncode == 0, p.stderr
+    metrics = json.loads((tmp_path / "prevention.json").read_text())
+    assert {t: m["advisor"]["epsilon"] for t, m in metrics.items()} == {"cube_stacking": 0.6, "sphere_dropping": 0.95}
+
+
+@pytest.mark.parametrize("own,message", [
+    ({"epsilon": 1.5}, r"advise\.tasks\.cube_stacking\.epsilon|tasks.*epsilon"),
+    ({"epsilom": 0.9}, r"epsilom"),
+])
+def test_bad_task_settings_are_refused_naming_them(tmp_path, own, message):
+    from pipeline.cli.predict import Params as AdviseParams
+    from pipeline.errors import ParamsError
+    from pipeline.params import load_section
+
+    raw = yaml.safe_load(PARAMS.read_text())
+    raw["advise"]["tasks"] = {"cube_stacking": own}
+    params = tmp_path / "params.yaml"
+    params.write_text(yaml.safe_dump(raw, sort_keys=False))
+    with pytest.raises(ParamsError, match=message):
+        load_section(params, "advise", AdviseParams)
+    with pytest.raises(ValueError, match="tasks.cube_stacking"):
+        AdviseSettings(tasks={"cube_stacking": own})
+
+
+def test_for_task_replaces_only_the_tasks_own_settings():
+    s = AdviseSettings(min_support=7, tasks={"cube_tower": {"epsilon": 0.85, "fallback_gain": None}})
+    tower, cube = s.for_task("cube_tower"), s.for_task("cube_stacking")
+    assert (tower.epsilon, tower.fallback_gain, tower.min_support, tower.tasks) == (0.85, None, 7, {})
+    assert cube == s and (cube.epsilon, cube.fallback_gain) == (0.95, 0.05)
