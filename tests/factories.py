@@ -224,3 +224,43 @@ def other_kernels() -> dict[str, str]:
             env["OPENBLAS_CORETYPE"] = name
             break
     return {k: v for k, v in env.items() if v}
+
+
+# -- the tiny pipeline in a temporary copy of the repository --------------------------------
+def tiny_params(path: Path, trials: dict[str, int]) -> None:
+    """The end-to-end tests' tiny params (minutes, not hours) written over `path`, with these
+    trial counts per task."""
+    import yaml
+
+    p = yaml.safe_load(path.read_text())
+    p["simulate"]["trials"] = dict(trials)
+    p["simulate"]["chunk_size"] = 400
+    p["simulate"]["workers"] = 2
+    for t in p["learn"]["tasks"].values():
+        t["cv"]["folds"] = 3
+    p["prevent"]["episodes"] = {"cube_stacking": 40, "sphere_dropping": 40, "cube_tower": 40}
+    p["prevent"]["resamples"] = 100
+    p["advise"]["min_support"] = 3
+    # 1,200 cubes put ~7 rows in each of the 175 outcome-parent configurations
+    p["explain"]["min_support"] = 3
+    # 2,000 family spheres learn xOff, yOff -> inCont only (contSize's arc needs more trials),
+    # whose best cell reads 0.80: a threshold the tiny model can reach.
+    p["explain"]["task_epsilon"] = {**p["explain"].get("task_epsilon", {}), "sphere_dropping": 0.6}
+    p["explain"]["validity"] = {"per_action": 4, "plans": 12, "seed": 0, "profiles": ["default", "reality-gap"]}
+    p["sim2real"]["sim_trials_per_point"] = 4
+    p["sim2real"]["resamples"] = 100
+    p["sim2real"]["curve_repeats"] = 2
+    p["review"]["failures"] = 3
+    path.write_text(yaml.safe_dump(p, sort_keys=False))
+
+
+def copy_tracked(repo: Path, work: Path) -> None:
+    """Copy the files git tracks in checkout `repo` (as they are in its work tree) into `work`."""
+    import shutil
+
+    files = subprocess.run(["git", "ls-files", "-z"], cwd=repo, capture_output=True, check=True).stdout
+    for rel in filter(None, files.decode().split("\0")):
+        src = repo / rel
+        if src.is_file():
+            (work / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src, work / rel)

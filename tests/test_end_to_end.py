@@ -24,7 +24,8 @@ import yaml
 from pipeline import schema
 from pipeline.causal.model import CausalModel
 from pipeline.recording.reader import read_recording
-from tests.factories import kernel_probe as _probe, other_kernels as _other_kernels, subprocess_env as _env
+from tests.factories import copy_tracked, kernel_probe as _probe, other_kernels as _other_kernels, subprocess_env as _env
+from tests.factories import tiny_params
 
 # Two fresh clones each run the whole mission: minutes. `-m "not slow"` leaves them out of a
 # developer's quick run; the README's full command (the CI gate) runs them.
@@ -41,43 +42,10 @@ def _run(cmd: list[str], cwd: Path) -> str:
     return r.stdout + r.stderr
 
 
-def _tiny_params(path: Path) -> None:
-    p = yaml.safe_load(path.read_text())
-    p["simulate"]["trials"] = dict(TRIALS)
-    p["simulate"]["chunk_size"] = 400
-    p["simulate"]["workers"] = 2
-    for t in p["learn"]["tasks"].values():
-        t["cv"]["folds"] = 3
-    p["prevent"]["episodes"] = {"cube_stacking": 40, "sphere_dropping": 40, "cube_tower": 40}
-    p["prevent"]["resamples"] = 100
-    p["advise"]["min_support"] = 3
-    # 1,200 cubes put ~7 rows in each of the 175 outcome-parent configurations
-    p["explain"]["min_support"] = 3
-    # 2,000 family spheres learn xOff, yOff -> inCont only (contSize's arc needs more trials),
-    # whose best cell reads 0.80: a threshold the tiny model can reach.
-    p["explain"]["task_epsilon"] = {**p["explain"].get("task_epsilon", {}), "sphere_dropping": 0.6}
-    p["explain"]["validity"] = {"per_action": 4, "plans": 12, "seed": 0, "profiles": ["default", "reality-gap"]}
-    p["sim2real"]["sim_trials_per_point"] = 4
-    p["sim2real"]["resamples"] = 100
-    p["sim2real"]["curve_repeats"] = 2
-    p["review"]["failures"] = 3
-    path.write_text(yaml.safe_dump(p, sort_keys=False))
-
-
-def _copy_tracked(work: Path) -> None:
-    """Copy the files git tracks in this checkout (as they are in its work tree) into `work`."""
-    files = subprocess.run(["git", "ls-files", "-z"], cwd=REPO, capture_output=True, check=True).stdout
-    for rel in filter(None, files.decode().split("\0")):
-        src = REPO / rel
-        if src.is_file():
-            (work / rel).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(src, work / rel)
-
-
 def _fresh_clone(work: Path, message: str) -> None:
     """A fresh copy of the tracked files at `work`, with the tiny params, committed."""
-    _copy_tracked(work)
-    _tiny_params(work / "params.yaml")
+    copy_tracked(REPO, work)
+    tiny_params(work / "params.yaml", TRIALS)
     _run(["git", "init", "-q"], work)
     _run(["git", "add", "-A"], work)
     _run(["git", "commit", "-qm", message], work)

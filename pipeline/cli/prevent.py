@@ -99,9 +99,10 @@ def run(args: argparse.Namespace, params: Params) -> int:
     for place in args.targets or list_tasks():
         m = load_model(place)
         spec = m.spec
-        n = args.episodes if args.episodes is not None else params.episodes.get(spec.name)
+        n = args.episodes if args.episodes is not None else params.episodes.get(
+            spec.name, task_defaults("prevent", "episodes").get(spec.name))  # else the task folder's default
         if n is None:
-            raise ParamsError(f"prevent.episodes has no entry for task {spec.name!r}")
+            raise ParamsError(f"prevent.episodes has no entry for task {spec.name!r} (nor its folder's defaults.prevent)")
         # The advisor checks the params (and the inventory) against the model before any work;
         # its settings are the task's own where advise.tasks.<task> gives them.
         advisor = advisor_for(m, adv_params)

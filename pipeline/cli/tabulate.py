@@ -102,7 +102,7 @@ def run(args: argparse.Namespace, params: Params) -> int:
         # A task without real trials (none ingested, or no real folder given): learned and
         # explained from simulation alone; sim2real has nothing to score it against.
         log.info("%s: no real trials among %s: the table holds simulation alone", result.task,
-                 ", ".join(map(str, args.recordings)))
+                 ", ".join(dict.fromkeys(map(str, args.recordings))))
     log.info(
         "%s: %d trials, %d trajectory rows from %d file(s) on %d worker(s)%s -> %s",
         result.task, result.trials, result.trajectory_rows, len(sources), workers,
