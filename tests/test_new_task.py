@@ -140,6 +140,7 @@ def test_a_change_in_the_toy_folder_re_runs_its_stages_only(copy):
     assert set(status) == {f"{v}@{TOY}" for v in ("simulate", "explain", "prevent", "review")}, status
     assert all(s == [{"changed deps": {f"pipeline/tasks/{TOY}": "modified"}}] for s in status.values()), status
     ran = _ran(_run(["dvc", "repro", *TOY_TARGETS], work))
-    # The toy's stages that read its folder re-run; its simulation comes out the same bytes,
-    # so tabulate and learn have nothing new to read.
-    assert ran == {f"simulate@{TOY}", f"explain@{TOY}", f"prevent@{TOY}", f"review@{TOY}"}
+    # The toy's stages that read its folder re-run (and what reads their outputs: the
+    # recordings carry the code's fingerprint); the other task's simulation stays.
+    assert {f"simulate@{TOY}", f"explain@{TOY}", f"prevent@{TOY}", f"review@{TOY}"} <= ran
+    assert {s for s in ran if not s.endswith(f"@{TOY}")} == set()
