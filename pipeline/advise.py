@@ -92,7 +92,7 @@ class AdviseSettings:
     fallback_gain: float | None = 0.05
     fallback_depth: int = 4
     # Per task, settings in place of the ones above (any of TASK_SETTINGS), e.g.
-    # {"cube_tower": {"epsilon": 0.85}}; a task not listed keeps the ones above.
+    # {"<task>": {"epsilon": 0.85}}; a task not listed keeps the ones above.
     tasks: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:

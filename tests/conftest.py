@@ -15,7 +15,7 @@ os.environ.setdefault("RAY_agent_register_timeout_ms", "120000")
 # The longest file first. With `-n 2 --dist loadfile` (the README's test command) each file
 # runs whole in one worker, in this order: the end-to-end file starts at once on one worker
 # while the other runs the rest, rather than last on a worker that has already done half.
-LONGEST_FIRST = ("test_end_to_end.py",)
+LONGEST_FIRST = ("test_end_to_end.py", "test_new_task.py")
 
 # Besides the tests marked in their files (the two fresh clones of test_end_to_end.py, the
 # headless browser, the tower's long physics), the slowest ones: each starts a local Ray

@@ -70,7 +70,7 @@ def _models() -> dict[str, type]:
         # this much (null: leave the plan), searched up to fallback_depth x max_changes deep.
         fallback_gain: float | None = Field(D.fallback_gain, ge=0, lt=1)
         fallback_depth: int = Field(D.fallback_depth, ge=1)
-        # Per task, its own values of the settings above (e.g. {cube_tower: {epsilon: 0.85}});
+        # Per task, its own values of the settings above (e.g. {<task>: {epsilon: 0.85}});
         # a task not listed, and a setting a task does not give, take the common ones.
         tasks: dict[str, TaskAdvice] = Field(default_factory=dict)
 
