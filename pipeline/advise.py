@@ -34,7 +34,7 @@ for what it advises (`promise`); otherwise both are None.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -121,18 +121,14 @@ class AdviseSettings:
 
     def for_task(self, task: str) -> "AdviseSettings":
         """These settings with task `task`'s own (`tasks[task]`) in place of the common ones."""
-        from dataclasses import replace
-
         own = self.tasks.get(task)
         return replace(self, **own, tasks={}) if own else self
 
-    def without_tasks_setting(self, names) -> "AdviseSettings":
+    def common_to_all(self, names) -> "AdviseSettings":
         """These settings with `names` dropped from every task's own: a value given for every
-        task (a command-line flag) is not overridden by a task's params."""
+        task (a command-line flag, an API keyword) is not replaced by a task's params."""
         names = set(names)
         tasks = {t: {k: v for k, v in own.items() if k not in names} for t, own in self.tasks.items()}
-        from dataclasses import replace
-
         return replace(self, tasks={t: own for t, own in tasks.items() if own})
 
     def priority_of(self, spec: TaskSpec) -> tuple[str, ...]:
@@ -277,7 +273,7 @@ class Advisor:
         settings = settings or AdviseSettings()
         # The task's own settings (advise.tasks.<task>) in place of the common ones; keyword
         # overrides win over both.
-        settings = settings.without_tasks_setting(overrides).for_task(model.spec.name)
+        settings = settings.common_to_all(overrides).for_task(model.spec.name)
         if not isinstance(overrides.get("priority", {}), Mapping):  # a list: this task's priority
             overrides["priority"] = {**settings.priority, model.spec.name: tuple(overrides["priority"])}
         if overrides:
