@@ -24,7 +24,8 @@ import yaml
 from pipeline import schema
 from pipeline.causal.model import CausalModel
 from pipeline.recording.reader import read_recording
-from tests.factories import kernel_probe as _probe, other_kernels as _other_kernels, subprocess_env as _env
+from tests.factories import copy_tracked, kernel_probe as _probe, other_kernels as _other_kernels, subprocess_env as _env
+from tests.factories import tiny_params
 
 # Two fresh clones each run the whole mission: minutes. `-m "not slow"` leaves them out of a
 # developer's quick run; the README's full command (the CI gate) runs them.
@@ -41,43 +42,10 @@ def _run(cmd: list[str], cwd: Path) -> str:
     return r.stdout + r.stderr
 
 
-def _tiny_params(path: Path) -> None:
-    p = yaml.safe_load(path.read_text())
-    p["simulate"]["trials"] = dict(TRIALS)
-    p["simulate"]["chunk_size"] = 400
-    p["simulate"]["workers"] = 2
-    for t in p["learn"]["tasks"].values():
-        t["cv"]["folds"] = 3
-    p["prevent"]["episodes"] = {"cube_stacking": 40, "sphere_dropping": 40, "cube_tower": 40}
-    p["prevent"]["resamples"] = 100
-    p["advise"]["min_support"] = 3
-    # 1,200 cubes put ~7 rows in each of the 175 outcome-parent configurations
-    p["explain"]["min_support"] = 3
-    # 2,000 family spheres learn xOff, yOff -> inCont only (contSize's arc needs more trials),
-    # whose best cell reads 0.80: a threshold the tiny model can reach.
-    p["explain"]["task_epsilon"] = {**p["explain"].get("task_epsilon", {}), "sphere_dropping": 0.6}
-    p["explain"]["validity"] = {"per_action": 4, "plans": 12, "seed": 0, "profiles": ["default", "reality-gap"]}
-    p["sim2real"]["sim_trials_per_point"] = 4
-    p["sim2real"]["resamples"] = 100
-    p["sim2real"]["curve_repeats"] = 2
-    p["review"]["failures"] = 3
-    path.write_text(yaml.safe_dump(p, sort_keys=False))
-
-
-def _copy_tracked(work: Path) -> None:
-    """Copy the files git tracks in this checkout (as they are in its work tree) into `work`."""
-    files = subprocess.run(["git", "ls-files", "-z"], cwd=REPO, capture_output=True, check=True).stdout
-    for rel in filter(None, files.decode().split("\0")):
-        src = REPO / rel
-        if src.is_file():
-            (work / rel).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(src, work / rel)
-
-
 def _fresh_clone(work: Path, message: str) -> None:
     """A fresh copy of the tracked files at `work`, with the tiny params, committed."""
-    _copy_tracked(work)
-    _tiny_params(work / "params.yaml")
+    copy_tracked(REPO, work)
+    tiny_params(work / "params.yaml", TRIALS)
     _run(["git", "init", "-q"], work)
     _run(["git", "add", "-A"], work)
     _run(["git", "commit", "-qm", message], work)
@@ -134,9 +102,12 @@ def pipeline_run(clones):
 
 def test_every_stage_ran(pipeline_run):
     work, log = pipeline_run
-    for stage in ["simulate@cube_stacking", "simulate@sphere_dropping", "ingest", "tabulate@cube_stacking",
-                  "learn@sphere_dropping", "explain", "prevent", "sim2real", "review@sphere_dropping"]:
+    for stage in ["simulate@cube_stacking", "simulate@sphere_dropping", "ingest@cube_stacking-ur3",
+                  "ingest@cube_tower-tiago", "tabulate@cube_stacking", "learn@sphere_dropping"]:
         assert f"Running stage '{stage}'" in log
+    for task in TASKS:  # one stage a task (a foreach over params.yaml tasks)
+        for verb in ("explain", "prevent", "sim2real", "review"):
+            assert f"Running stage '{verb}@{task}'" in log
 
 
 def test_adapted_models_load_and_sim2real_scores_them_held_out(pipeline_run):
@@ -145,8 +116,9 @@ def test_adapted_models_load_and_sim2real_scores_them_held_out(pipeline_run):
         assert f"Running stage 'adapt@{task}-{robot}'" in log
         m = CausalModel.load(work / "models" / f"{task}@{robot}")
         assert m.adaptation["robot"] == robot and m.adaptation["adapted_from"] == f"models/{task}"
-    s2r = json.loads((work / "metrics/sim2real.json").read_text())
     for task in TASKS:
+        s2r = json.loads((work / f"metrics/sim2real_{task}.json").read_text())
+        assert list(s2r["tasks"]) == [task]
         for robot, e in s2r["tasks"][task]["adapted"].items():
             if task == "cube_tower":  # a sequence task's points score its actions: not adapted
                 assert "not scored" in e["skipped"]
@@ -201,8 +173,9 @@ def test_models_load_and_answer(pipeline_run):
 
 def test_explanations_metrics_plots_review(pipeline_run):
     work, _ = pipeline_run
-    prevention = json.loads((work / "metrics/prevention.json").read_text())
     for task in TASKS:
+        prevention = json.loads((work / f"metrics/prevention_{task}.json").read_text())
+        assert list(prevention) == [task]
         counts = json.loads((work / "metrics" / f"explain_{task}.json").read_text())
         lines = (work / "explanations" / f"{task}.jsonl").read_text().splitlines()
         records = [json.loads(line) for line in lines]
@@ -228,7 +201,7 @@ def test_explanations_metrics_plots_review(pipeline_run):
         # in file order among those that kept their search tree.
         assert _reviewed_trials(work, task) == [r["trial_id"] for r in records if r["tree"]][:3]
     # sim2real accuracy = 1 - mean over points |P_model - P_real|, from the per-point table.
-    s2r = json.loads((work / "metrics/sim2real.json").read_text())
+    s2r = json.loads((work / "metrics/sim2real_cube_stacking.json").read_text())
     points = pd.read_csv(work / "metrics" / "sim2real_cube_stacking.csv", keep_default_na=False)
     tiago = points[points["robot"] == "tiago"]
     assert s2r["tasks"]["cube_stacking"]["accuracy"]["tiago"]["value"] == pytest.approx(
@@ -305,7 +278,7 @@ README_END = "<!-- end of tiny-run figures -->"
 
 def _tiny_figures(work: Path) -> dict[str, dict[str, str]]:
     """The tiny run's figures, formatted as the README's tiny-run table prints them."""
-    s2r = json.loads((work / "metrics/sim2real.json").read_text())["tasks"]
+    s2r = {t: json.loads((work / f"metrics/sim2real_{t}.json").read_text())["tasks"][t] for t in TASKS}
     figs: dict[str, dict[str, str]] = {}
 
     def put(name: str, task: str, value: str) -> None:
@@ -352,7 +325,10 @@ def test_second_repro_does_nothing_and_learn_param_reruns_downstream_only(pipeli
     (work / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     out = _run(["dvc", "repro"], work)
     # the model folder records the params it was learned with, so what reads it runs again
-    for rerun in ["learn@cube_stacking", "explain", "prevent", "sim2real", "review@cube_stacking"]:
+    for rerun in ["learn@cube_stacking", "explain@cube_stacking", "prevent@cube_stacking", "sim2real@cube_stacking",
+                  "review@cube_stacking"]:
         assert f"Running stage '{rerun}'" in out
-    for untouched in ["simulate@cube_stacking", "tabulate@cube_stacking", "ingest", "learn@sphere_dropping"]:
+    # another task's stages read other models: they stay
+    for untouched in ["simulate@cube_stacking", "tabulate@cube_stacking", "ingest@cube_stacking-tiago",
+                      "learn@sphere_dropping", "explain@sphere_dropping", "prevent@cube_tower", "sim2real@sphere_dropping"]:
         assert f"Running stage '{untouched}'" not in out

@@ -99,17 +99,20 @@ def run(args: argparse.Namespace, params: Params) -> int:
     for place in args.targets or list_tasks():
         m = load_model(place)
         spec = m.spec
-        n = args.episodes if args.episodes is not None else params.episodes.get(spec.name)
+        n = args.episodes if args.episodes is not None else params.episodes.get(
+            spec.name, task_defaults("prevent", "episodes").get(spec.name))  # else the task folder's default
         if n is None:
-            raise ParamsError(f"prevent.episodes has no entry for task {spec.name!r}")
-        advisor_for(m, adv_params)  # checks the params (and the inventory) against the model before any work
+            raise ParamsError(f"prevent.episodes has no entry for task {spec.name!r} (nor its folder's defaults.prevent)")
+        # The advisor checks the params (and the inventory) against the model before any work;
+        # its settings are the task's own where advise.tasks.<task> gives them.
+        advisor = advisor_for(m, adv_params)
         # An adapted model (models/<task>@<robot>) has its own entry beside the task's.
         robot = (getattr(m, "adaptation", None) or {}).get("robot")
         key = f"{spec.name}@{robot}" if robot else spec.name
         if key in metrics:
             raise ParamsError(f"{place}: a second model of {key}; give each task (or adapted model) once")
-        metrics[key] = {"advisor": {"epsilon": adv_params.epsilon, "margin": adv_params.margin,
-                                    "min_support": adv_params.min_support}, "seed": params.seed}
+        metrics[key] = {"advisor": {"epsilon": advisor.epsilon, "margin": advisor.margin,
+                                    "min_support": advisor.min_support}, "seed": params.seed}
         if robot:
             metrics[key]["model"] = key
         for profile in params.profiles:
