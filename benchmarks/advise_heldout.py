@@ -19,6 +19,12 @@ one JSON line.
 
     python benchmarks/advise_heldout.py [--tasks cube_stacking sphere_dropping]
         [--trials 3000] [--episodes 600] [--variants grippy slippery ...] [--cache DIR]
+        [--physics design.yaml]
+
+`--physics FILE`: another design of the family, a YAML file with params.yaml's
+`simulate.physics` overrides (variant -> task -> {spread: ..., or a new variant with
+`extends`}, docs/physics.md); its variants are simulated and scored with it (the cache keys
+carry the file's name). benchmarks/physics_wide.yaml is the design of docs/heldout.md.
 
 Trials are simulated once per (task, variant, count, seed) into the cache folder.
 """
@@ -44,23 +50,37 @@ ARMS = {
 }
 
 
-def family_variants(task: str) -> list[str]:
-    """The variants of the task's physics family (its folder's VARIANTS)."""
+def physics_overrides(path: Path | None) -> dict | None:
+    """The `simulate.physics` overrides of a design file (None without one)."""
+    if path is None:
+        return None
+    import yaml
+
+    raw = yaml.safe_load(Path(path).read_text()) or {}
+    return (raw.get("simulate") or {}).get("physics") or {}
+
+
+def family_variants(task: str, design: Path | None = None) -> list[str]:
+    """The variants of the task's physics family (its folder's VARIANTS, and a design's)."""
     from pipeline.sim.physics import resolve_family
 
-    return list(resolve_family("family", task).variants)
+    return list(resolve_family("family", task, physics_overrides(design)).variants)
 
 
-def simulate(task: str, profile: str, trials: int, seed: int, cache: Path) -> Path:
-    """trials.parquet of `trials` trials of `task` in `profile` (simulated once, cached)."""
-    out = cache / f"{task}-{profile}-n{trials}-s{seed}"
+def simulate(task: str, profile: str, trials: int, seed: int, cache: Path, design: Path | None = None) -> Path:
+    """trials.parquet of `trials` trials of `task` in `profile` (simulated once, cached);
+    `design`: a file of physics overrides (simulate --params)."""
+    tag = f"-{Path(design).stem}" if design is not None and profile != "default" else ""
+    out = cache / f"{task}-{profile}{tag}-n{trials}-s{seed}"
     table = out / "data" / "trials.parquet"
     if table.exists():
         return table
     env = {**os.environ, "DVC_NO_ANALYTICS": "1", "RERUN_ANALYTICS": "0"}
     run = [sys.executable, "-m", "pipeline.cli"]
+    extra = ["--params", str(Path(design).resolve())] if tag else []
     subprocess.run([*run, "simulate", task, "--profile", profile, "--trials", str(trials), "--seed", str(seed),
-                    "--trajectories", "none", "--out", str(out / "rec"), "--overwrite"], check=True, env=env, cwd=ROOT)
+                    "--trajectories", "none", "--out", str(out / "rec"), "--overwrite", *extra],
+                   check=True, env=env, cwd=ROOT)
     subprocess.run([*run, "tabulate", str(out / "rec"), "--task", task, "--out", str(out / "data")],
                    check=True, env=env, cwd=ROOT)
     return table
@@ -93,7 +113,8 @@ def adapted(task: str, model_dir: Path, variant: str, args, out: Path) -> Path:
     from pipeline.sim.physics import resolve_family
 
     model = CausalModel.load(model_dir)
-    lab = lab_trials(model.spec, resolve_family(variant, task), args.lab_points, args.lab_iterations, 5000, variant)
+    physics = resolve_family(variant, task, physics_overrides(args.physics))
+    lab = lab_trials(model.spec, physics, args.lab_points, args.lab_iterations, 5000, variant)
     res = adapt(model, lab, variant, AdaptSettings(), f"lab trials in {variant}", source=str(model_dir))
     res.model.save(out)  # with the simulation's variants.json (a field of the model)
     return out
@@ -101,7 +122,7 @@ def adapted(task: str, model_dir: Path, variant: str, args, out: Path) -> Path:
 
 def score(job: tuple) -> dict:
     """One advisor's episodes in one physics: prevent's and the held-out figures."""
-    task, arm, model_dir, physics_name, episodes, seed, epsilon = job
+    task, arm, model_dir, physics_name, episodes, seed, epsilon, design = job
     from pipeline.cli.predict import Params, make_advisor
     from pipeline.causal.model import CausalModel
     from pipeline.heldout import heldout_metrics, run_scored
@@ -114,7 +135,8 @@ def score(job: tuple) -> dict:
         settings["epsilon"] = epsilon
     advisor = make_advisor(model, Params(**settings))
     t0 = time.process_time()
-    eps, scored = run_scored(model.spec, advisor, resolve_family(physics_name, task), list(range(episodes)), seed)
+    eps, scored = run_scored(model.spec, advisor, resolve_family(physics_name, task, physics_overrides(design)),
+                             list(range(episodes)), seed)
     cpu = time.process_time() - t0
     out = prevention_metrics(eps, thin_support=100, resamples=2000, seed=0)
     out.update(heldout_metrics(scored))
@@ -128,6 +150,9 @@ def main() -> None:
     ap.add_argument("--trials", type=int, default=3000, help="training trials per variant")
     ap.add_argument("--episodes", type=int, default=600, help="episodes per variant and advisor")
     ap.add_argument("--variants", nargs="*", help="variants left out (default: all of the family)")
+    ap.add_argument("--new", nargs="*", default=[],
+                    help="variants (of --physics) never trained on: scored once with the model of the whole family, "
+                         "like the default physics (an untuned check of a design)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--episode-seed", type=int, default=1000)
     ap.add_argument("--adapted", action="store_true",
@@ -136,6 +161,8 @@ def main() -> None:
     ap.add_argument("--lab-iterations", type=int, default=2, help="trials per point adapted on")
     ap.add_argument("--epsilons", type=float, nargs="+", default=[0.8, 0.9, 0.95])
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    ap.add_argument("--physics", type=Path, default=None,
+                    help="a design of the family: YAML with simulate.physics overrides (module docstring)")
     ap.add_argument("--cache", type=Path, default=ROOT / "benchmarks" / ".cache" / "heldout")
     args = ap.parse_args()
     import pandas as pd
@@ -145,15 +172,16 @@ def main() -> None:
     accuracy = []
     adapted_jobs = []
     for task in args.tasks:
-        variants = args.variants or family_variants(task)
+        variants = [v for v in args.variants or family_variants(task, args.physics) if v not in args.new]
         frames = {}
         for i, v in enumerate(variants):
-            f = pd.read_parquet(simulate(task, v, args.trials, args.seed + 1 + i, args.cache))
+            f = pd.read_parquet(simulate(task, v, args.trials, args.seed + 1 + i, args.cache, args.physics))
             f["physics_variant"] = v
             frames[v] = f
         k = len(variants) - 1
         paper = pd.read_parquet(simulate(task, "default", args.trials * k, args.seed, args.cache))
-        mdir = args.cache / "models" / f"{task}-n{args.trials}-s{args.seed}"
+        tag = f"-{args.physics.stem}" if args.physics is not None else ""
+        mdir = args.cache / "models" / f"{task}{tag}-n{args.trials}-s{args.seed}"
         paper_dir = learn(task, paper, mdir / "paper")
         whole = pd.concat(list(frames.values()), ignore_index=True)
         # The whole family with k variants' worth of trials (the same count as every other model).
@@ -169,15 +197,17 @@ def main() -> None:
             accuracy.append({"task": task, "physics": v, "paper": cell_accuracy(paper_model, held),
                              "family": cell_accuracy(CausalModel.load(d), held)})
             for arm, (which, _) in ARMS.items():
-                jobs.append((task, arm, paper_dir if which == "paper" else d, v, args.episodes, args.episode_seed, None))
+                jobs.append((task, arm, paper_dir if which == "paper" else d, v, args.episodes, args.episode_seed, None,
+                             args.physics))
             if args.adapted:
                 a = adapted(task, d, v, args, mdir / f"without-{v}@{v}")
                 for eps in args.epsilons:
                     for arm, where in (("robust", d), ("adapted", a)):
-                        adapted_jobs.append((task, arm, where, v, args.episodes, args.episode_seed, eps))
-        for arm, (which, _) in ARMS.items():
-            jobs.append((task, arm, paper_dir if which == "paper" else whole_dir, "default", args.episodes,
-                         args.episode_seed, None))
+                        adapted_jobs.append((task, arm, where, v, args.episodes, args.episode_seed, eps, args.physics))
+        for physics in ["default", *args.new]:
+            for arm, (which, _) in ARMS.items():
+                jobs.append((task, arm, paper_dir if which == "paper" else whole_dir, physics, args.episodes,
+                             args.episode_seed, None, None if physics == "default" else args.physics))
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
         results = list(pool.map(score, jobs))
         adapted_results = list(pool.map(score, adapted_jobs))
