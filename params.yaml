@@ -127,6 +127,9 @@ advise:
   rating: bound
   quantile: 0.1
   shrink: 10.0
+  # 1: a cell is rated by the worst bound of itself and its neighbouring intervals along each
+  # actionable continuous variable (deep inside the region that succeeds); 0: the cell alone.
+  neighbours: 1
   # No correction rated above epsilon within reach: the best rated one, if it beats the
   # plan's rating by fallback_gain (null: leave the plan), searched fallback_depth x deeper.
   fallback_gain: 0.05

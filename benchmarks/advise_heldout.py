@@ -24,7 +24,8 @@ one JSON line.
 `--physics FILE`: another design of the family, a YAML file with params.yaml's
 `simulate.physics` overrides (variant -> task -> {spread: ..., or a new variant with
 `extends`}, docs/physics.md); its variants are simulated and scored with it (the cache keys
-carry the file's name). benchmarks/physics_wide.yaml is the design of docs/heldout.md.
+carry the file's name for the variants it names). benchmarks/physics_wide.yaml is the wider
+family of docs/heldout.md; benchmarks/physics_worn.yaml adds the variant `worn` alone.
 
 Trials are simulated once per (task, variant, count, seed) into the cache folder.
 """
@@ -70,7 +71,8 @@ def family_variants(task: str, design: Path | None = None) -> list[str]:
 def simulate(task: str, profile: str, trials: int, seed: int, cache: Path, design: Path | None = None) -> Path:
     """trials.parquet of `trials` trials of `task` in `profile` (simulated once, cached);
     `design`: a file of physics overrides (simulate --params)."""
-    tag = f"-{Path(design).stem}" if design is not None and profile != "default" else ""
+    # Only the variants the design names are its own; the others are the task folder's.
+    tag = f"-{Path(design).stem}" if design is not None and profile in physics_overrides(design) else ""
     out = cache / f"{task}-{profile}{tag}-n{trials}-s{seed}"
     table = out / "data" / "trials.parquet"
     if table.exists():

@@ -83,6 +83,10 @@ class AdviseSettings:
     rating: str = "bound"
     quantile: float = 0.1
     shrink: float = 10.0
+    # 1: a cell is rated by the worst bound of itself and its neighbouring intervals along
+    # each actionable continuous variable (robust.py, "neighbours"); 0: the cell alone.
+    # Measured on the left-out physics variants (docs/heldout.md, "Rated by the neighbours").
+    neighbours: int = 1
     # When no correction within reach is rated above epsilon, the best rated one is advised
     # if its rating beats the plan's rating by at least this much (None: the plan is left as
     # it is, the paper's rule). Its search may go fallback_depth times max_changes deep.
@@ -94,6 +98,8 @@ class AdviseSettings:
         check_margin(self.margin)
         if self.rating not in RATINGS:
             raise ValueError(f"rating must be one of {', '.join(RATINGS)}, got {self.rating!r}")
+        if self.neighbours not in (0, 1) or isinstance(self.neighbours, bool):
+            raise ValueError(f"neighbours must be 0 or 1, got {self.neighbours!r}")
         if not 0.0 < self.quantile < 0.5 or not self.shrink >= 0.0:
             raise ValueError(f"quantile must be in (0, 0.5) and shrink >= 0; got {self.quantile}, {self.shrink}")
         if self.fallback_gain is not None and not 0.0 <= self.fallback_gain < 1.0:
@@ -253,7 +259,7 @@ class Advisor:
 
         # A model of another kind (the search's protocol) is rated as it rates itself.
         if settings.rating == "bound" and isinstance(model, CausalModel) and not isinstance(model, RobustModel):
-            model = robust(model, settings=RobustSettings(settings.quantile, settings.shrink))
+            model = robust(model, settings=RobustSettings(settings.quantile, settings.shrink, settings.neighbours))
         self.model_ = model
         self.spec_: TaskSpec = model.spec
         self.settings = settings

@@ -140,7 +140,8 @@ def test_params_yaml_is_the_advisors_defaults():
 
     raw = yaml.safe_load(PARAMS.read_text())
     d = AdviseSettings()
-    for key in ("epsilon", "min_support", "margin", "max_changes", "max_nodes"):
+    for key in ("epsilon", "min_support", "margin", "max_changes", "max_nodes", "quantile", "shrink", "neighbours",
+                "fallback_gain", "fallback_depth"):
         assert raw["advise"][key] == getattr(d, key) == getattr(AdviseParams(), key), key
     assert (d.epsilon, d.margin) == (0.95, 0.5)
     assert AdviseParams().settings() == d and raw["advise"].get("inventory", {}) == {}

@@ -273,7 +273,8 @@ def test_advise_settings_are_checked():
     from pipeline.advise import AdviseSettings
 
     for bad in ({"rating": "mean"}, {"quantile": 0.5}, {"shrink": -1.0}, {"fallback_gain": 1.0},
-                {"fallback_gain": -0.1}, {"fallback_depth": 0}):
+                {"fallback_gain": -0.1}, {"fallback_depth": 0}, {"neighbours": 2}, {"neighbours": -1},
+                {"neighbours": True}):
         with pytest.raises(ValueError):
             AdviseSettings(**bad)
     assert AdviseSettings(fallback_gain=0.0).fallback_gain == 0.0

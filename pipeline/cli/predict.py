@@ -51,6 +51,9 @@ def _models() -> dict[str, type]:
         rating: _Literal["bound", "estimate"] = D.rating
         quantile: float = Field(D.quantile, gt=0, lt=0.5)
         shrink: float = Field(D.shrink, ge=0)
+        # 1: rated by the worst bound of a cell and its neighbours along each actionable
+        # continuous variable; 0: the cell alone (docs/advise.md, Robust promises).
+        neighbours: _Literal[0, 1] = D.neighbours
         # No correction above epsilon within reach: the best rated one if it beats the plan by
         # this much (null: leave the plan), searched up to fallback_depth x max_changes deep.
         fallback_gain: float | None = Field(D.fallback_gain, ge=0, lt=1)

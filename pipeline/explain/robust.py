@@ -15,7 +15,12 @@ smaller of
   2. over the physics variants the training trials came from (`counts`, written by learn as
      variants.json when the table has a `physics_variant` column), the smallest variant's
      rate shrunk towards the pooled one: (s_v + k p) / (n_v + k), k = `shrink` pseudo-trials
-     (for an adapted model, also the simulation's own bound: `lower_bounds`).
+     (for an adapted model, also the simulation's own bound: `lower_bounds`);
+  3. with `neighbours` = 1 (the Advisor's default), the same bound of each neighbouring cell
+     along every continuous variable the robot acts on (the interval just below and just
+     above, where it has trials): a cell is rated by the worst of itself and its neighbours,
+     so a plan or a correction is rated high only deep inside the region that succeeds, where
+     a shift of the success boundary (other physics) by one interval still leaves it inside.
 Every search and every decision then runs on this lower bound: the Advisor leaves a plan
 alone only when its bound is above epsilon, and a correction lands where the bound is.
 `RobustModel.p_interval(states)` gives the promise of a cell: the point estimate (the pooled
@@ -48,12 +53,17 @@ class RobustSettings:
     quantile: float = 0.1
     # Pseudo-trials of the pooled rate added to each variant's counts.
     shrink: float = 10.0
+    # 1: a cell's bound is the worst of its own and its neighbours' along each actionable
+    # continuous variable (module docstring, 3); 0: the cell alone.
+    neighbours: int = 0
 
     def __post_init__(self) -> None:
         if not 0.0 < self.quantile < 0.5:
             raise ValueError(f"robust quantile must be in (0, 0.5), got {self.quantile}")
         if not self.shrink >= 0.0:
             raise ValueError(f"robust shrink must be >= 0, got {self.shrink}")
+        if self.neighbours not in (0, 1):
+            raise ValueError(f"robust neighbours must be 0 or 1, got {self.neighbours!r}")
 
 
 def outcome_nodes(model) -> dict[str, tuple[str, ...]]:
@@ -116,7 +126,46 @@ def lower_bounds(model, counts: Mapping[str, Mapping[str, Any]] | None, settings
                     low = np.where(nv > 0, np.minimum(low, (sv + k * pooled) / (nv + k)), low)
         # A cell without a success reads 0, not its Beta quantile.
         out[node] = np.where(n > 0, np.minimum(low, p), np.nan)
+        if settings.neighbours:
+            out[node] = worst_of_neighbours(out[node], neighbour_axes(model, node))
     return out
+
+
+def neighbour_axes(model, node: str) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """Axis of `node`'s parent cells -> (state index of the interval just below, just above)
+    per state, for every parent that is continuous (discretized) and actionable; a state
+    without such a neighbour (the first or last interval, or a state that is not an interval,
+    such as `na`) maps to itself."""
+    actionable = {v.name for v in model.spec.model_variables if v.actionable}
+    out = {}
+    for axis, parent in enumerate(model.parents(node)):
+        if parent not in model.intervals or parent not in actionable:
+            continue
+        states = list(model.state_names[parent])
+        labels = list(model.intervals[parent].labels)
+        below = np.arange(len(states))
+        above = np.arange(len(states))
+        for j, lab in enumerate(labels):
+            if lab not in states:
+                continue
+            i = states.index(lab)
+            if j > 0 and labels[j - 1] in states:
+                below[i] = states.index(labels[j - 1])
+            if j + 1 < len(labels) and labels[j + 1] in states:
+                above[i] = states.index(labels[j + 1])
+        out[axis] = (below, above)
+    return out
+
+
+def worst_of_neighbours(bound: np.ndarray, axes: Mapping[int, tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+    """Per cell the smallest of its `bound` and its neighbours' along each axis of `axes`
+    (neighbour_axes); neighbours without trials (NaN) are passed over, and a cell without
+    trials stays NaN."""
+    out = bound.copy()
+    for axis, (below, above) in axes.items():
+        for idx in (below, above):
+            out = np.fmin(out, np.take(bound, idx, axis=axis))
+    return np.where(np.isnan(bound), np.nan, out)
 
 
 class RobustModel:
@@ -247,5 +296,6 @@ def load_robust(directory: str | Path, settings: RobustSettings | None = None):
 
 __all__ = [
     "RobustSettings", "RobustModel", "robust", "lower_bounds", "beta_quantile", "variant_counts", "load_robust",
+    "neighbour_axes", "worst_of_neighbours",
     "VARIANTS_FILE", "VARIANT_COLUMN",
 ]
