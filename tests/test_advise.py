@@ -171,17 +171,27 @@ def run_cli(argv, capsys):
     return code, out.out, out.err
 
 
-def test_cli_predict_prints_the_same_advice(model_dir, capsys):
+def test_cli_predict_prints_the_same_advice(model_dir, capsys, tmp_path):
     from pipeline.cli.predict import Params, make_advisor
 
-    code, out, err = run_cli(["predict", str(model_dir), "xOff=0.025", "yOff=0", "dropOff=0.01", "--json"], capsys)
+    # The planted peak is one cell (0.97) among cells of 0.75: rated with its neighbours it
+    # reads 0.68 and no plan is left alone; the printing is checked with the cell alone.
+    params = tmp_path / "params.yaml"
+    params.write_text("advise: {neighbours: 0}\n")
+    cli = ["--params", str(params)]
+    code, out, err = run_cli(["predict", str(model_dir), "xOff=0.025", "yOff=0", "dropOff=0.01", "--json", *cli],
+                             capsys)
     assert code == 0, err
-    expected = make_advisor(model_dir, Params()).advise(BAD_X).to_json()
+    expected = make_advisor(model_dir, Params(neighbours=0)).advise(BAD_X).to_json()
     assert json.loads(out) == json.loads(json.dumps(expected))
-    code, out, _ = run_cli(["predict", str(model_dir), "xOff=0.025", "yOff=0", "dropOff=0.01"], capsys)
+    code, out, _ = run_cli(["predict", str(model_dir), "xOff=0.025", "yOff=0", "dropOff=0.01", *cli], capsys)
     assert code == 0 and ": correct" in out and "*" in out and "too far to the right" in out
-    code, out, _ = run_cli(["predict", str(model_dir), "xOff=0", "yOff=0", "dropOff=0.01"], capsys)
+    code, out, _ = run_cli(["predict", str(model_dir), "xOff=0", "yOff=0", "dropOff=0.01", *cli], capsys)
     assert code == 0 and ": go ahead" in out and "*" not in out
+    # At the defaults (neighbours 1) the same centre plan is not rated above epsilon (it is
+    # the best rated cell, so there is nothing better to advise).
+    code, out, _ = run_cli(["predict", str(model_dir), "xOff=0", "yOff=0", "dropOff=0.01"], capsys)
+    assert code == 0 and ": go ahead" not in out and ": no correction found" in out
     code, out, err = run_cli(["predict", str(model_dir), "xOff=0", "yOff=0", "dropOff=0.01", "--history", "colorUp=Red"], capsys)
     assert code == 2 and "earlier actions only" in err and out == ""
     code, _, err = run_cli(["predict", str(model_dir), "xOff=0.5", "yOff=0", "dropOff=0.01"], capsys)

@@ -190,13 +190,14 @@ def test_epsilon_and_margin_from_the_command_line_and_the_request(root, server):
     folder = root / "models" / "cube_stacking"
     plan = {"xOff": 0.013, "yOff": 0.0, "dropOff": 0.01}
     default = Advisor(folder).advise(plan)
-    low = Advisor(folder, epsilon=0.6, margin=0.1).advise(plan)
-    # The plan is rated between 0.6 and 0.95: corrected at the default, left alone at 0.6.
-    assert 0.6 < default.p_success <= 0.95 and default.found and not low.correct
-    code, out, err = predict_subprocess(str(folder), plan, "--epsilon", "0.6", "--margin", "0.1")
+    low = Advisor(folder, epsilon=0.3, margin=0.1).advise(plan)
+    # The plan is rated (with its cell's neighbours) between 0.3 and 0.95: corrected at the
+    # default (the best rated correction, which moves xOff), left alone at 0.3.
+    assert 0.3 < default.p_success <= 0.95 and default.found and "xOff" in default.changed and not low.correct
+    code, out, err = predict_subprocess(str(folder), plan, "--epsilon", "0.3", "--margin", "0.1")
     assert code == 0, err
     assert json.loads(out) == as_json(low)
-    status, body = server.post({"model": "cube_stacking", "plan": plan, "epsilon": 0.6, "margin": 0.1})
+    status, body = server.post({"model": "cube_stacking", "plan": plan, "epsilon": 0.3, "margin": 0.1})
     assert status == 200 and body == {"model": "cube_stacking", **as_json(low)}
     # The margin places the corrected value: 0.1 and 0.5 of the interval's width inside.
     m = CausalModel.load(folder)

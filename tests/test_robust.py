@@ -131,7 +131,8 @@ def test_robust_model_rates_by_the_bound(fitted):
 
 def test_a_plan_sure_on_average_but_not_in_one_physics_is_not_left_alone(fitted):
     m, vc = fitted
-    plain = Advisor(m, epsilon=0.8, margin=0.5).advise(CENTRE)
+    # The cell alone (neighbours 0): the variants' part of the bound makes the difference.
+    plain = Advisor(m, epsilon=0.8, margin=0.5, neighbours=0).advise(CENTRE)
     tough = Advisor(robust(m, vc), epsilon=0.8, margin=0.5).advise(CENTRE)
     assert plain.p_success > 0.8 and not plain.correct
     assert tough.p_success < 0.8 and tough.correct
@@ -664,3 +665,88 @@ def test_robust_settings_are_frozen():
 
     with pytest.raises(dataclasses.FrozenInstanceError):
         RobustSettings().quantile = 0.2
+
+
+# --- rated by the neighbours (RobustSettings.neighbours) ----------------------------------
+def test_a_cell_takes_the_worst_bound_of_its_neighbours_along_each_axis_not_the_diagonals():
+    from pipeline.explain.robust import worst_of_neighbours
+
+    nan = float("nan")
+    bound = np.array([[0.2, 0.9, nan],
+                      [0.9, 0.95, 0.9]])
+    # Axis 0: two intervals; axis 1: three (state index of the interval below, above).
+    axes = {0: (np.array([0, 0]), np.array([1, 1])), 1: (np.array([0, 0, 1]), np.array([1, 2, 2]))}
+    got = worst_of_neighbours(bound, axes)
+    # (1, 1): its neighbours (0, 1), (1, 0), (1, 2) read 0.9; the diagonal (0, 0) at 0.2 is not
+    # one. (1, 2): (0, 2) has no trials and is passed over. (0, 2) stays without trials.
+    want = np.array([[0.2, 0.2, nan],
+                     [0.2, 0.9, 0.9]])
+    np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
+    np.testing.assert_allclose(got[~np.isnan(want)], want[~np.isnan(want)])
+    # Only the axes given: along axis 1 alone (1, 1) reads min(0.95, 0.9, 0.9) and (1, 0)
+    # min(0.9, 0.95); (0, 1) min(0.9, 0.2).
+    one = worst_of_neighbours(bound, {1: axes[1]})
+    assert (one[1, 1], one[1, 0], one[0, 1], one[0, 0]) == (0.9, 0.9, 0.2, 0.2)
+    np.testing.assert_array_equal(worst_of_neighbours(bound, {}), bound)
+
+
+def test_neighbours_follow_the_intervals_order_skip_na_and_variables_the_robot_cannot_set():
+    from types import SimpleNamespace as NS
+
+    from pipeline.explain.robust import neighbour_axes
+
+    spec = NS(model_variables=[NS(name="x", actionable=True), NS(name="t", actionable=False),
+                               NS(name="c", actionable=True)])
+    model = NS(spec=spec, parents=lambda node: ["c", "x", "t"],
+               intervals={"x": NS(labels=["x1", "x2", "x3"]), "t": NS(labels=["t1", "t2"])},
+               # The states as the model holds them: not in interval order, and `na`.
+               state_names={"c": ["Red", "Blue"], "x": ["x2", "x1", "x3", "na"], "t": ["t1", "t2", "na"]})
+    axes = neighbour_axes(model, "out")
+    assert list(axes) == [1]  # x only: c is categorical, t is measured
+    below, above = axes[1]
+    # x2 (state 0) lies between x1 (state 1) and x3 (state 2); x1 has none below, x3 none above.
+    assert below.tolist() == [1, 1, 0, 3]
+    assert above.tolist() == [2, 0, 2, 3]
+
+
+def test_the_planted_cells_bound_is_the_worst_of_its_neighbours(fitted):
+    m, vc = fitted
+    own = lower_bounds(m, vc, RobustSettings())["onTop"]
+    deep = lower_bounds(m, vc, RobustSettings(neighbours=1))["onTop"]
+    parents = list(m.parents("onTop"))
+    assert sorted(parents) == ["dropOff", "xOff", "yOff"]
+    at = {v: m.states(v).index(l) for v, l in zip(("xOff", "yOff", "dropOff"), CELL)}
+    idx = tuple(at[p] for p in parents)
+    expected = own[idx]
+    for axis, p in enumerate(parents):
+        labels = list(m.intervals[p].labels)
+        j = labels.index(m.states(p)[idx[axis]])
+        for k in (j - 1, j + 1):
+            if 0 <= k < len(labels):
+                nb = list(idx)
+                nb[axis] = m.states(p).index(labels[k])
+                expected = min(expected, own[tuple(nb)])
+    assert deep[idx] == pytest.approx(expected)
+    # The planted centre's neighbours along xOff read 0.97 - 0.22 = 0.75 or less: lower than
+    # its own bound, so the rule changes it; no cell is rated above its own bound.
+    assert deep[idx] < own[idx] - 0.05
+    ok = ~np.isnan(own)
+    assert np.all(deep[ok] <= own[ok]) and np.array_equal(np.isnan(deep), np.isnan(own))
+
+
+def test_the_advisor_rates_by_the_neighbours_by_default(fitted):
+    import dataclasses
+
+    m, vc = fitted
+    mv = dataclasses.replace(m, variant_counts=vc)
+    deep = lower_bounds(m, vc, RobustSettings(neighbours=1))["onTop"]
+    own = lower_bounds(m, vc, RobustSettings())["onTop"]
+    np.testing.assert_array_equal(Advisor(mv).model_.bounds["onTop"], deep)
+    np.testing.assert_array_equal(Advisor(mv, neighbours=0).model_.bounds["onTop"], own)
+    st, _ = m.to_states(CENTRE)
+    got = Advisor(mv).advise(CENTRE)
+    cell = tuple(m.states(p).index(st[p]) for p in m.parents("onTop"))
+    assert got.p_success == pytest.approx(float(deep[cell]))
+    # The promise's point is still the cell's pooled share; its low end the rating.
+    assert got.plan_promise["p"] == pytest.approx(m.p_goal(do={p: st[p] for p in m.parents("onTop")}))
+    assert got.plan_promise["low"] == pytest.approx(float(deep[cell]))
