@@ -122,7 +122,9 @@ def test_advice_prevents_failures_in_real_physics_deterministically(cube_model_d
     from pipeline.sim import resolve_profile
 
     spec = load_task("cube_stacking")
-    adv = make_advisor(cube_model_dir, Params(epsilon=0.8, min_support=5, margin=0.5))
+    # The cell's own rating (neighbours 0): on this small model no cell's neighbourhood is
+    # rated above 0.8, and these are the mechanics of corrections that reach epsilon.
+    adv = make_advisor(cube_model_dir, Params(epsilon=0.8, min_support=5, margin=0.5, neighbours=0))
     physics = resolve_profile("default", spec.name)
     eps = run_episodes(spec, adv, physics, range(60), 1000)
     f = prevention_metrics(eps, 100, 200, 0)
@@ -184,7 +186,7 @@ def test_a_multi_action_task_is_advised_action_by_action_with_the_measured_histo
 
     spec = two_action_spec()  # xOff is action 0; yOff, dropOff and the colours action 1
     # Epsilon 0.3: P(onTop | xOff) marginalizes the later action (about 0.45 at the centre).
-    adv = Recording(make_advisor(CausalModel.load(cube_model_dir, spec=spec), Params(epsilon=0.3, min_support=5)))
+    adv = Recording(make_advisor(CausalModel.load(cube_model_dir, spec=spec), Params(epsilon=0.3, min_support=5, neighbours=0)))
     eps = run_episodes(spec, adv, resolve_profile("default", spec.name), range(16), 1000)
     assert len(adv.calls) == 32
     for (p0, h0, a0), (p1, h1, a1), e in zip(adv.calls[::2], adv.calls[1::2], eps):
