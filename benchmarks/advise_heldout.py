@@ -159,6 +159,8 @@ def main() -> None:
     ap.add_argument("--episode-seed", type=int, default=1000)
     ap.add_argument("--adapted", action="store_true",
                     help="also adapt each left-out model on lab trials of the variant and compare its advice")
+    ap.add_argument("--adapted-only", action="store_true",
+                    help="with --adapted: only the adapted comparison (not the four advisors)")
     ap.add_argument("--lab-points", type=int, default=36, help="points of the lab's adaptation trials")
     ap.add_argument("--lab-iterations", type=int, default=2, help="trials per point adapted on")
     ap.add_argument("--epsilons", type=float, nargs="+", default=[0.8, 0.9, 0.95])
@@ -210,6 +212,8 @@ def main() -> None:
             for arm, (which, _) in ARMS.items():
                 jobs.append((task, arm, paper_dir if which == "paper" else whole_dir, physics, args.episodes,
                              args.episode_seed, None, None if physics == "default" else args.physics))
+    if args.adapted and args.adapted_only:
+        jobs = []
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
         results = list(pool.map(score, jobs))
         adapted_results = list(pool.map(score, adapted_jobs))
@@ -239,7 +243,8 @@ def main() -> None:
                   f"[{lo}, {hi}] harm {r['harm_share']:.3f}")
     cpu = {arm: sum(r["cpu_s"] for r in results if r["arm"] == arm) for arm in ARMS}
     ratio = cpu["robust"] / cpu["before"] if cpu["before"] else None
-    print(f"episode CPU (simulation and advice), robust / before: {ratio:.2f}; wall {wall:.0f} s")
+    print(f"episode CPU (simulation and advice), robust / before: {ratio if ratio is None else round(ratio, 2)}; "
+          f"wall {wall:.0f} s")
     print(json.dumps({"bench": "advise_heldout", "trials_per_variant": args.trials, "episodes": args.episodes,
                       "wall_s": round(wall, 1), "cpu_ratio_robust_before": ratio, "accuracy": accuracy,
                       "results": [{k: r[k] for k in ("task", "physics", "arm", "failures_planned", "failures_advised",
