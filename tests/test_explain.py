@@ -392,9 +392,16 @@ def test_cli_bad_input_exits_2_with_the_valid_choices(cube_model_dir, capsys, it
     assert code == 2 and message in err and out == ""
 
 
-def test_cli_predict(cube_model_dir, capsys):
-    code, out, _ = run_cli(["predict", str(cube_model_dir), "xOff=0", "yOff=0", "dropOff=0.01"], capsys)
+def test_cli_predict(cube_model_dir, capsys, tmp_path):
+    # The centre cell alone is rated above epsilon; with its neighbours (the default) on this
+    # small model it is not.
+    params = tmp_path / "params.yaml"
+    params.write_text("advise: {neighbours: 0}\n")
+    code, out, _ = run_cli(["predict", str(cube_model_dir), "xOff=0", "yOff=0", "dropOff=0.01", "--params", str(params)],
+                           capsys)
     assert code == 0 and "go ahead" in out
+    code, out, _ = run_cli(["predict", str(cube_model_dir), "xOff=0", "yOff=0", "dropOff=0.01"], capsys)
+    assert code == 0 and "go ahead" not in out
     code, out, _ = run_cli(["predict", str(cube_model_dir), "xOff=0", "yOff=0", "dropOff=0.2", "--json"], capsys)
     res = json.loads(out)
     assert res["outside_range"] == ["dropOff"] and res["correct"]

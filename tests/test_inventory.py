@@ -236,11 +236,16 @@ def test_predict_reads_an_inventory_file(tmp_path, sphere, capsys):
     sphere.save(folder)
     path = tmp_path / "lab.yaml"
     path.write_text(yaml.safe_dump({"objects": CONTAINERS}))
-    argv = ["predict", str(folder), *[f"{k}={v}" for k, v in SPHERE_BAD.items()], "--epsilon", "0.85", "--json"]
+    # Rated by the cell's own bound (neighbours 0): this small model's cells rated with their
+    # neighbours reach no container correction.
+    params = tmp_path / "params.yaml"
+    params.write_text("advise: {neighbours: 0}\n")
+    argv = ["predict", str(folder), *[f"{k}={v}" for k, v in SPHERE_BAD.items()], "--epsilon", "0.85", "--json",
+            "--params", str(params)]
     assert main([*argv, "--inventory", str(path)]) == 0
     got = json.loads(capsys.readouterr().out)
-    # predict at the params' defaults is the API at its defaults (rated by the bound).
-    expected = Advisor(sphere, epsilon=0.85).advise(SPHERE_BAD, inventory={"objects": CONTAINERS})
+    # predict with those params is the API with the same settings (rated by the bound).
+    expected = Advisor(sphere, epsilon=0.85, neighbours=0).advise(SPHERE_BAD, inventory={"objects": CONTAINERS})
     assert got["lab_object"] == expected.lab_object and got["advised"] == expected.advised
     assert got["lab_object"] in {c["name"] for c in CONTAINERS}
     json_path = tmp_path / "lab.json"
@@ -332,7 +337,8 @@ def test_per_request_settings_and_inventories_are_bounded(tmp_path, cube, monkey
 
     folder = tmp_path / "cube_stacking"
     cube.save(folder)
-    served = ServedModel("cube_stacking", make_advisor(folder, Params(min_support=5)))
+    # The cell's own rating: no fallback search, so the settings have one explainer.
+    served = ServedModel("cube_stacking", make_advisor(folder, Params(min_support=5, neighbours=0)))
     svc = AdviceService([served])
     plan = {"xOff": 0.013, "yOff": 0.0, "dropOff": 0.01}
     for k in range(MAX_VARIANTS + 3):
@@ -354,7 +360,8 @@ def test_per_request_settings_and_inventories_are_bounded(tmp_path, cube, monkey
     adv.advise(BAD_X, inventory={"variables": {"yOff": {"range": [iv.bounds(4)[1], 0.03]}}})
     assert len(adv._request_keys) == 3
     # The settings' explainer survives the requests' inventories.
-    assert adv.advise(BAD_X).to_json() == own == make_advisor(folder, Params(min_support=5)).advise(BAD_X).to_json()
+    assert adv.advise(BAD_X).to_json() == own == make_advisor(folder, Params(min_support=5, neighbours=0)).advise(
+        BAD_X).to_json()
     assert len(adv._explainers) == 4
 
 

@@ -163,7 +163,9 @@ def test_the_advisor_rates_each_action_by_its_own_outcome_and_prevents_on_real_p
     p_model = view.p_goal({}, {"xOff_1": m.to_states({"xOff_1": 0.027})[0]["xOff_1"]})
     # Rated by the bound (the default): the promise's point is the model's P, the rating below it.
     assert a.plan_promise["p"] == pytest.approx(p_model) and a.p_success <= p_model
-    assert a.correct and a.found and a.changed == ["xOff_1"] and 0.0 < a.advised["xOff_1"] < 0.015 and a.p_advised > 0.95
+    # Rated with its neighbours, the correction goes deep inside the region that succeeds: the
+    # centre's interval (within 1.5 cm of the axis), not the first interval right of it.
+    assert a.correct and a.found and a.changed == ["xOff_1"] and abs(a.advised["xOff_1"]) < 0.015 and a.p_advised > 0.95
     # Episodes whose first cube was planned far off centre (it falls): advised, it stays, the
     # later actions happen with the episode's own draws, and the tower mostly stands.
     ks = [k for k in range(400) if abs(plan_of(TOWER, 1000, k)[0]["xOff_1"]) > 0.026][:6]
