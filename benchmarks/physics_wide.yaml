@@ -6,8 +6,9 @@
 # iterations up to coarse's 1/120 s and 10. Variants keep what they target.
 # `worn` is a new variant whose ranges were written down before any run of this design:
 # polished parts (low friction, some bounce) on a coarse engine with a parallel-finger
-# release; every factor lies inside the wide family's ranges, the combination is new. It is
-# never trained on (--new worn) and scored once.
+# release; every factor lies inside the wide family's ranges, the combination is new. It was
+# scored (never trained on: --new worn) with the six variants of the task folders, not with
+# this design (benchmarks/physics_worn.yaml).
 simulate:
   physics:
     # --- sphere_dropping

@@ -1,9 +1,10 @@
 # One new physics variant for benchmarks/advise_heldout.py --physics ... --new worn
 # (docs/heldout.md, "An untuned check"): its ranges were written down before any run with it
 # and it is never trained on. Worn, polished parts (low friction, some bounce) on a coarser
-# engine setting (1/120 s, 15-30 solver iterations) with a parallel-finger release: each
-# factor but friction lies inside the ranges of the family's six variants; the combination
-# is new. The same as `worn` in benchmarks/physics_wide.yaml.
+# engine setting (1/120 s, 15-30 solver iterations) with a parallel-finger release. Its
+# friction overlaps slippery's range, its time step is coarse's, its solver iterations lie
+# between coarse's (10-20) and the others' (50), its release is parallel's: the combination
+# is in no variant of the family. The same as `worn` in benchmarks/physics_wide.yaml.
 simulate:
   physics:
     worn:
