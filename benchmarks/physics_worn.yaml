@@ -1,5 +1,5 @@
 # One new physics variant for benchmarks/advise_heldout.py --physics ... --new worn
-# (docs/heldout.md, "An untuned check"): its ranges were written down before any run with it
+# (docs/heldout.md, "What it found with the neighbours rating"): its ranges were written down before any run with it
 # and it is never trained on. Worn, polished parts (low friction, some bounce) on a coarser
 # engine setting (1/120 s, 15-30 solver iterations) with a parallel-finger release. Its
 # friction overlaps slippery's range, its time step is coarse's, its solver iterations lie
