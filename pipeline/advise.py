@@ -56,7 +56,7 @@ MAX_FALLBACK_EXPLAINERS = 64
 RATINGS = ("bound", "estimate")
 # The settings a task may hold its own value of (AdviseSettings.tasks).
 TASK_SETTINGS = ("epsilon", "min_support", "margin", "max_changes", "max_nodes", "rating", "quantile", "shrink",
-                 "fallback_gain", "fallback_depth")
+                 "neighbours", "fallback_gain", "fallback_depth")
 
 
 @dataclass(frozen=True)

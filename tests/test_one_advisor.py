@@ -374,6 +374,7 @@ def test_a_tasks_own_settings_in_the_api_predict_serve_and_prevent(root, tmp_pat
 
     raw = yaml.safe_load(PARAMS.read_text())
     raw["advise"]["tasks"] = {"cube_stacking": {"epsilon": 0.6}}
+    raw["advise"]["neighbours"] = 0  # the cell's own bound: the plan below is rated in (0.6, 0.95)
     params = tmp_path / "params.yaml"
     params.write_text(yaml.safe_dump(raw, sort_keys=False))
     cube, sphere = (str(root / "models" / t) for t in ("cube_stacking", "sphere_dropping"))
@@ -381,7 +382,7 @@ def test_a_tasks_own_settings_in_the_api_predict_serve_and_prevent(root, tmp_pat
     settings = AdviseParams(**raw["advise"]).settings()
     own = Advisor(cube, settings).advise(plan)
     assert own.epsilon == 0.6 and not own.correct
-    assert as_json(own) == as_json(Advisor(cube, epsilon=0.6).advise(plan))
+    assert as_json(own) == as_json(Advisor(cube, epsilon=0.6, neighbours=0).advise(plan))
     assert Advisor(sphere, settings).epsilon == 0.95 == advisor_for(sphere, advise_params(str(params))).epsilon
     assert advisor_for(cube, advise_params(str(params))).epsilon == 0.6
     # A keyword override (the API) or a flag (predict, serve) wins over the task's own.
