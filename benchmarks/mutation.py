@@ -87,9 +87,25 @@ MODULES: dict[str, Module] = {
                     # The sim2real scoring of adapted models (5 s of fixture) is adapt-all's.
                     select="not no_scored_trial"),
     "adapt-all": Module("pipeline/adapt.py", ("tests/test_mutants_adapt.py", "tests/test_adapt.py"), timeout=600),
-    "advise": Module("pipeline/advise.py", ("tests/test_advise.py", "tests/test_prevent.py"), timeout=600),
+    # The Advisor's decisions (its settings' checks, the plan's action, the search, the
+    # fallback, the values advised, the caches), through its own tests and those of its
+    # inventory, its rating by the bound and the tower's per-action outcomes: 12 s a run.
+    "advise": Module("pipeline/advise.py", ("tests/test_mutants_advise.py", "tests/test_advise.py", "tests/test_inventory.py",
+                                            "tests/test_robust.py", "tests/test_tower_queries.py"),
+                     functions=("AdviseSettings", "check_epsilon", "check_margin", "action_of", "results_of_actions",
+                                "Advisor", "promise_of"), timeout=90),
+    "advise-all": Module("pipeline/advise.py", ("tests/test_mutants_advise.py", "tests/test_advise.py", "tests/test_inventory.py",
+                                                "tests/test_robust.py", "tests/test_tower_queries.py", "tests/test_prevent.py"),
+                         timeout=90),
     "sim2real": Module("pipeline/sim2real.py", ("tests/test_mutants_sim2real.py", "tests/test_sim2real.py"), timeout=600),
-    "explain-search": Module("pipeline/explain/search.py", ("tests/test_explain.py", "tests/test_search_edges.py"), timeout=600),
+    # The search itself (its steps, goal test, depth and node limits, solutions' order) and
+    # the variables and neighbour states it tries; the caches and grids are explain-search-all's.
+    "explain-search": Module("pipeline/explain/search.py", ("tests/test_explain.py", "tests/test_search_edges.py",
+                                                            "tests/test_inventory.py"),
+                             functions=("searchable_variables", "Explainer._neighbour_indices", "Explainer.search"),
+                             timeout=60),
+    "explain-search-all": Module("pipeline/explain/search.py", ("tests/test_explain.py", "tests/test_search_edges.py",
+                                                                "tests/test_inventory.py"), timeout=120),
     "explain-closed-loop": Module("pipeline/explain/closed_loop.py", ("tests/test_closed_loop.py",), timeout=600),
     "causal-model": Module("pipeline/causal/model.py", ("tests/test_learn.py", "tests/test_model_files.py"), timeout=600),
     "ingest": Module("pipeline/ingest.py", ("tests/test_mutants_ingest.py", "tests/test_ingest.py", "tests/test_mutants_causal.py"),
@@ -123,6 +139,29 @@ _CITEST_RATIO = "ratio = np.where(nz, t * n_z / np.where(expected > 0, expected,
 _CITEST_IGNORED = ("ratio and expected are read only where the cell count is positive (t[nz], ratio[nz]); "
                    "there n_xz, n_yz > 0, so expected >= 1: the guard and both fill values are never read")
 EQUIVALENT: dict[str, list[tuple[str, ...]]] = {
+    "advise": [
+        *[(f"{head}self.actions_.get(p, 0){tail}", f"{head}self.actions_.get(p, {m}){tail}",
+           "every parent of a rated outcome is a model variable of the spec, and action_of maps every one: "
+           "the default is never read")
+          for head, tail in (("required = [p for p in parents if ", " <= action and p not in self.results_"),
+                             ("or ", " < action]")) for m in ("1", "-1")],
+        ("return acts[0]", "return acts[ -1]", "acts holds exactly one action (checked just above)"),
+        ("late = [v for v in history if self.actions_[v] >= acts[0]]",
+         "late = [v for v in history if self.actions_[v] >= acts[ -1]]", "acts holds exactly one action here"),
+        ('f"values of earlier actions only (the plan is action {acts[0]})"',
+         'f"values of earlier actions only (the plan is action {acts[ -1]})"', "acts holds exactly one action here"),
+        ("f\"history: {', '.join(late)} belong(s) to action {acts[0]} or later; the history holds \"",
+         "f\"history: {', '.join(late)} belong(s) to action {acts[ -1]} or later; the history holds \"",
+         "acts holds exactly one action here"),
+        ("fixed = tuple(sorted(v for v in states if v not in plan or self.actions_[v] != action))",
+         "fixed = tuple(sorted(v for v in states if v not in plan and self.actions_[v] != action))",
+         "the states are those of the plan (all of the current action, checked) and of the history (all of "
+         "earlier actions, checked): not in the plan and of another action say the same"),
+        ("if isinstance(advised[v], float) and isinstance(plan[v], float)}",
+         "if isinstance(advised[v], float) or isinstance(plan[v], float)}",
+         "a changed continuous variable's planned value is a float (parse_assignments) and so is its advised "
+         "one (nearest_inside, the inventory's grid of a float step); a categorical's are both names"),
+    ],
     "adapt": [
         ("p = prior.p_sim[g] if theta is None else float(_expit(matvec(design[g : g + 1], theta))[0])",
          "p = prior.p_sim[g] if theta is None else float(_expit(matvec(design[g : g + 2], theta))[0])",
@@ -360,14 +399,20 @@ def run_tests(cmd: list[str], cwd: Path, timeout: float) -> tuple[str, str]:
 
 
 def function_lines(path: Path, names: tuple[str, ...]) -> list[tuple[int, int]]:
-    """Line spans (1-based, inclusive) of the top-level functions `names` in `path`."""
+    """Line spans (1-based, inclusive) of the top-level functions or classes `names` in
+    `path`; `Class.method` names one method of a top-level class."""
     tree = ast.parse(path.read_text())
-    spans = [(n.lineno, n.end_lineno) for n in tree.body
-             if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)) and n.name in names]
-    missing = set(names) - {n.name for n in tree.body if hasattr(n, "name")}
+    found: dict[str, tuple[int, int]] = {}
+    for n in tree.body:
+        if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            found[n.name] = (n.lineno, n.end_lineno)
+            if isinstance(n, ast.ClassDef):
+                found.update({f"{n.name}.{m.name}": (m.lineno, m.end_lineno) for m in n.body
+                              if isinstance(m, (ast.FunctionDef, ast.AsyncFunctionDef))})
+    missing = set(names) - set(found)
     if missing:
-        raise SystemExit(f"{path}: no top-level function {', '.join(sorted(missing))}")
-    return spans
+        raise SystemExit(f"{path}: no top-level function, class or method {', '.join(sorted(missing))}")
+    return [found[n] for n in names]
 
 
 def run_python_module(name: str, mod: Module, work: Path) -> Score:

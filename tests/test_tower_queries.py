@@ -163,3 +163,12 @@ def test_an_explanation_blaming_an_earlier_cube_counts_on_it_staying(model):
         p2_given = v2.p_goal({"xOff_2": labels[5], "onTop_1": "success"}, {"xOff_1": far})
         assert p == pytest.approx(p1 * p2_given, abs=1e-9)
         assert p <= p1 + 1e-12 and p < p2_given  # a first cube that falls there costs the second
+
+
+def test_each_action_is_searched_by_its_own_explainer(model):
+    adv = Advisor(model, epsilon=0.9, min_support=5)
+    assert adv.per_action_
+    ex = {k: adv.explainer((), k) for k in (1, 2, 3)}
+    outcomes = [ex[k].model.outcome for k in (1, 2, 3)]
+    assert len(set(outcomes)) == 3 and outcomes == [adv.model_for(k).outcome for k in (1, 2, 3)]
+    assert adv.explainer((), 2) is ex[2] and len(adv._explainers) == 3
