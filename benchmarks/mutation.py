@@ -110,7 +110,10 @@ MODULES: dict[str, Module] = {
     "causal-model": Module("pipeline/causal/model.py", ("tests/test_learn.py", "tests/test_model_files.py"), timeout=600),
     "ingest": Module("pipeline/ingest.py", ("tests/test_mutants_ingest.py", "tests/test_ingest.py", "tests/test_mutants_causal.py"),
                      timeout=60),
-    "serve": Module("pipeline/serve.py", ("tests/test_serve.py",), timeout=600),
+    # The service and its HTTP limits; the server's timeouts (idle, slow heads: seconds of
+    # waiting each) and the browser test are left out: they test pipeline/cli/serve.py.
+    "serve": Module("pipeline/serve.py", ("tests/test_serve.py", "tests/test_serve_http.py"), timeout=60,
+                    select="not another_origin and not idle and not slow_head and not never_asks"),
     "explain-robust": Module("pipeline/explain/robust.py", ("tests/test_robust.py",), timeout=60),
     "heldout": Module("pipeline/heldout.py", ("tests/test_robust.py",),
                       functions=("bin_of", "reliability", "heldout_metrics", "promise_of", "plan_promise_of",
@@ -139,6 +142,17 @@ _CITEST_RATIO = "ratio = np.where(nz, t * n_z / np.where(expected > 0, expected,
 _CITEST_IGNORED = ("ratio and expected are read only where the cell count is positive (t[nz], ratio[nz]); "
                    "there n_xz, n_yz > 0, so expected >= 1: the guard and both fill values are never read")
 EQUIVALENT: dict[str, list[tuple[str, ...]]] = {
+    "explain-search": [
+        ("if self._ordered.get(var, False):", "if self._ordered.get(var, True):",
+         "every searched variable is a model variable of the spec, which _ordered maps: the default is never read"),
+        ("below = [j for j in range(i - 1, -1, -1) if j in allowed][:1]",
+         "below = [j for j in range(i - 1, - 2, -1) if j in allowed][:1]",
+         "the extra index -1 is never an allowed state index (those are >= 0)"),
+        ("break", "continue",
+         "at max_nodes: the rest of the children loop without effect (each meets the same full tree), then the "
+         "level loop stops on stop == 'max_nodes' the same way", 'stop = "max_nodes"'),
+        ("if ok and p > best_p:", "if ok and p >= best_p:", "a tie sets best_p to the value it holds"),
+    ],
     "advise": [
         *[(f"{head}self.actions_.get(p, 0){tail}", f"{head}self.actions_.get(p, {m}){tail}",
            "every parent of a rated outcome is a model variable of the spec, and action_of maps every one: "

@@ -210,6 +210,74 @@ def test_nothing_reaches_epsilon_is_a_result_with_the_best_p():
     assert r.best_p == pytest.approx(0.95) and r.stop_reason == "max_changes"
 
 
+def test_a_search_through_every_state_without_a_solution_is_exhausted():
+    # The sphere from (x2, Glass): 3 x 3 states of xOff and contType (curvature released, so
+    # no parent-determined shortcut). The best is (x2, Bowl), 0.90, below 0.95: every state is
+    # generated (9 nodes: 4 at depth 1, 4 at depth 2) and expanded, then nothing is left.
+    ex = Explainer(sphere_network(), SearchSettings(epsilon=0.95, priority=("xOff", "contType")))
+    r = ex.search({"xOff": "x2", "contType": "Glass", "contCurvature": "None"})
+    assert not r.found and r.stop_reason == "exhausted" and r.best_p == pytest.approx(0.90)
+    assert len(r.tree) == 9 and r.nodes_expanded == 9
+    assert sorted((n.states["xOff"], n.states["contType"]) for n in r.tree) == sorted(
+        itertools.product(("x1", "x2", "x3"), ("Glass", "Plate", "Bowl")))
+    # Not expanded: the failure alone, not searched.
+    one = ex.search({"xOff": "x2", "contType": "Glass", "contCurvature": "None"}, expand=False)
+    assert not one.found and one.stop_reason == "not_searched" and len(one.tree) == 1 and one.nodes_expanded == 0
+    assert one.p_now == pytest.approx(0.3) and one.best_p == pytest.approx(0.3)
+
+
+def test_a_start_outside_the_model_is_refused_by_name():
+    ex = Explainer(cube_network(), SearchSettings(priority=CUBE_PRIORITY))
+    # A colour is not searched (not an ancestor of the outcome), yet its state is checked.
+    with pytest.raises(KeyError, match="colorUp='Pink' is not a state of the model"):
+        ex.search(cube_start("x4", "y3", "z4") | {"colorUp": "Pink"})
+    with pytest.raises(KeyError, match="zOff='z1' is not a state of the model"):
+        ex.search(cube_start("x4", "y3", "z4") | {"zOff": "z1"})
+
+
+def test_only_an_expanded_parent_determined_search_builds_the_grid():
+    # Every outcome parent given and actionable: P is the CPT entry of a grid code. The grid
+    # of the searched variables is built for a search that expands, never for the failure
+    # alone (a prediction of success).
+    ex = Explainer(cube_network(), SearchSettings(priority=CUBE_PRIORITY))
+    ex.search(cube_start("x3", "y3", "z1"), expand=False)
+    assert ex._grids == {}
+    r = ex.search(cube_start("x4", "y3", "z4"))
+    assert list(ex._grids) == [r.searchable] and ex._grids[r.searchable] is not None and r.tree_pairs
+
+
+def test_the_grid_of_a_search_holding_a_parent_is_of_the_held_state():
+    # dropOff held (fixed): the grid over xOff and yOff gives P at the failure's own dropOff.
+    # From (x5, y3): x4 is 0.85 * CUBE_Z[z]; at z1 that is 0.85 > 0.8, at z3 0.8075 > 0.8, at
+    # z4 0.7225, and x3 (1.0 * 0.85) is needed.
+    settings = SearchSettings(priority=CUBE_PRIORITY, fixed=("dropOff",))
+    ex = Explainer(cube_network(), settings)
+    for z, x, p in (("z1", "x4", 0.85), ("z4", "x3", 0.85), ("z3", "x4", 0.8075)):
+        r = ex.search(cube_start("x5", "y3", z))
+        assert r.tree_pairs and r.solution.states["xOff"] == x and r.solution.states["dropOff"] == z
+        assert r.solution.p == pytest.approx(p)
+        assert r.tree_dicts() == Explainer(cube_network(), settings).search(cube_start("x5", "y3", z)).tree_dicts()
+
+
+def test_the_node_limit_stops_the_search_at_exactly_max_nodes():
+    # From (x4, y3, z4) nothing exceeds 0.99 within reach of 10 nodes: the root, its 6
+    # children, then the first child z3's new children z2, (x3, z3), (x5, z3): 10, and stop.
+    ex = Explainer(cube_network(), SearchSettings(epsilon=0.99, max_nodes=10, priority=CUBE_PRIORITY))
+    r = ex.search(cube_start("x4", "y3", "z4"))
+    assert not r.found and r.stop_reason == "max_nodes" and len(r.tree) == 10 and r.nodes_expanded == 2
+    assert [(n.states["xOff"], n.states["dropOff"]) for n in r.tree[7:]] == [("x4", "z2"), ("x3", "z3"), ("x5", "z3")]
+
+
+def test_an_ordered_variable_steps_to_the_nearest_allowed_state_each_way():
+    ex = Explainer(cube_network(), SearchSettings(allowed=(("xOff", ("x1", "x3", "x5")), ("colorUp", ("Red",)))))
+    assert ex.neighbours("xOff", "x1") == ["x3"] and ex.neighbours("xOff", "x3") == ["x1", "x5"]
+    assert ex.neighbours("xOff", "x2") == ["x1", "x3"] and ex.neighbours("xOff", "x5") == ["x3"]
+    # Not limited: one interval each way; a category: every other allowed one.
+    assert ex.neighbours("yOff", "y1") == ["y2"] and ex.neighbours("yOff", "y3") == ["y2", "y4"]
+    assert ex.neighbours("colorUp", "Blue") == ["Red"] and ex.neighbours("colorUp", "Red") == []
+    assert Explainer(cube_network(), SearchSettings()).neighbours("colorUp", "Blue") == ["Red", "Green", "Orange"]
+
+
 def test_cache_answers_repeated_configurations_without_the_model():
     ex = Explainer(cube_network(), SearchSettings(priority=CUBE_PRIORITY))
     ex.search(cube_start("x4", "y3", "z4"))

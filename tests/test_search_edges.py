@@ -160,3 +160,42 @@ def test_fewest_variables_prefers_one_variable_moved_twice(tmp_path):
     r = fewest.search(start("x1", "y2", "z1"))
     assert r.solution.changed == ("xOff",) and r.solution.states["xOff"] == "x3" and r.solution.p == 0.85
     assert [o.changed for o in r.others] == [("dropOff", "xOff")]
+
+
+def test_the_other_solutions_list_by_p_highest_first(tmp_path):
+    # From (x2, y2, z2), four solutions at depth 1, in breadth-first order x1 (34/40 = 0.85),
+    # y1 (35/40 = 0.875), y3 (38/40 = 0.95), z1 (36/40 = 0.9): the first found is the
+    # solution, the others by P, highest first (neither breadth-first nor lowest first).
+    m = hand_model(tmp_path, {("x1", "y2", "z2"): (34, 40), ("x2", "y1", "z2"): (35, 40),
+                              ("x2", "y3", "z2"): (38, 40), ("x2", "y2", "z1"): (36, 40)})
+    ex = Explainer(m, SearchSettings(epsilon=0.8, min_support=20, priority=("xOff", "yOff", "dropOff")))
+    r = ex.search(start("x2", "y2", "z2"))
+    assert r.solution.states == start("x1", "y2", "z2") and r.solution.p == 0.85
+    assert [(o.changed, o.p) for o in r.others] == [(("yOff",), 0.95), (("dropOff",), 0.9), (("yOff",), 0.875)]
+    assert [o.states["yOff"] for o in r.others] == ["y3", "y2", "y1"]
+
+
+def test_the_best_p_is_of_supported_nodes_only_the_failure_included(tmp_path):
+    # The failure (x2, y2, z2) at 30/40 = 0.75 (supported) beats every node one step away
+    # (2/40); the 0.9 two steps away is beyond max_changes = 1: the best P is the failure's.
+    far = {("x1", "y1", "z2"): (36, 40)}
+    m = hand_model(tmp_path, {("x2", "y2", "z2"): (30, 40), **far})
+    ex = Explainer(m, SearchSettings(epsilon=0.8, min_support=20, max_changes=1))
+    r = ex.search(start("x2", "y2", "z2"))
+    assert not r.found and r.stop_reason == "max_changes" and r.best_p == 0.75 and len(r.tree) == 7
+    # The same failure on 10 rows (not supported) counts for nothing: the best is 2/40.
+    m = hand_model(tmp_path, {("x2", "y2", "z2"): (9, 10), **far})
+    ex = Explainer(m, SearchSettings(epsilon=0.8, min_support=20, max_changes=1))
+    r = ex.search(start("x2", "y2", "z2"))
+    assert not r.found and r.p_now == 0.9 and r.best_p == 0.05
+
+
+def test_the_tree_as_dicts_holds_every_node(tmp_path):
+    m = hand_model(tmp_path, {("x2", "y2", "z1"): (36, 40)})
+    ex = Explainer(m, SearchSettings(epsilon=0.8, min_support=20, priority=("dropOff", "xOff", "yOff")))
+    r = ex.search(start("x1", "y2", "z2"))
+    assert r.tree_pairs  # the grid search
+    d = r.tree_dicts()
+    assert len(d) == len(r.tree) > 7
+    assert [x["intervals"] for x in d] == [n.states for n in r.tree]
+    assert [(x["id"], x["parent"], x["p"]) for x in d] == [(n.id, n.parent, n.p) for n in r.tree]
