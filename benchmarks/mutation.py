@@ -111,9 +111,10 @@ MODULES: dict[str, Module] = {
     "ingest": Module("pipeline/ingest.py", ("tests/test_mutants_ingest.py", "tests/test_ingest.py", "tests/test_mutants_causal.py"),
                      timeout=60),
     # The service and its HTTP limits; the server's timeouts (idle, slow heads: seconds of
-    # waiting each) and the browser test are left out: they test pipeline/cli/serve.py.
-    "serve": Module("pipeline/serve.py", ("tests/test_serve.py", "tests/test_serve_http.py"), timeout=60,
-                    select="not another_origin and not idle and not slow_head and not never_asks"),
+    # waiting each) and the browser tests are left out: they test the HTTP server around it.
+    "serve": Module("pipeline/serve.py", ("tests/test_mutants_serve.py", "tests/test_serve.py", "tests/test_serve_http.py"),
+                    timeout=60,
+                    select="not another_origin and not gets_cors and not rebinding_name and not idle and not slow_head and not never_asks"),
     "explain-robust": Module("pipeline/explain/robust.py", ("tests/test_robust.py",), timeout=60),
     "heldout": Module("pipeline/heldout.py", ("tests/test_robust.py",),
                       functions=("bin_of", "reliability", "heldout_metrics", "promise_of", "plan_promise_of",
@@ -142,6 +143,18 @@ _CITEST_RATIO = "ratio = np.where(nz, t * n_z / np.where(expected > 0, expected,
 _CITEST_IGNORED = ("ratio and expected are read only where the cell count is positive (t[nz], ratio[nz]); "
                    "there n_xz, n_yz > 0, so expected >= 1: the guard and both fill values are never read")
 EQUIVALENT: dict[str, list[tuple[str, ...]]] = {
+    "serve": [
+        ("@dataclass(frozen=True)", "@dataclass(frozen=False)", "no code assigns to, or hashes, a Limits or an AccessPolicy"),
+        ('if body.count(b"[") + body.count(b"{") > max_depth:', 'if body.count(b"[") + body.count(b"{") >= max_depth:',
+         "a body with exactly max_depth opening brackets nests at most max_depth deep: scanning it refuses nothing"),
+        ('route = path.split("?", 1)[0].rstrip("/") or "/"', 'route = path.split("?", 2)[0].rstrip("/") or "/"',
+         "the part before the first ? is the same whatever the number of splits"),
+        ('return host.split("]", 1)[0] + "]"', 'return host.split("]", 2)[0] + "]"',
+         "the part before the first ] is the same whatever the number of splits"),
+        ('return host.rsplit(":", 1)[0] if host.count(":") == 1 else host',
+         'return host.rsplit(":", 2)[0] if host.count(":") == 1 else host',
+         "the host has exactly one colon there: at most one split either way"),
+    ],
     "explain-search": [
         ("if self._ordered.get(var, False):", "if self._ordered.get(var, True):",
          "every searched variable is a model variable of the spec, which _ordered maps: the default is never read"),

@@ -149,7 +149,10 @@ def test_depth_and_number_limits_are_exact():
 
     assert nesting_depth(b'{"a": [[1], {"b": [2]}]}') == 4
     assert nesting_depth(b'{"a": "[[[[{{{{", "b": "\\"[["}') == 1  # brackets in strings (and escaped quotes) do not count
-    assert parse_json_body(b"[" * 16 + b"]" * 16, max_depth=16) == parse_json_body(b"[" * 16 + b"]" * 16, max_depth=16)
+    deep: list = []
+    for _ in range(15):
+        deep = [deep]
+    assert parse_json_body(b"[" * 16 + b"]" * 16, max_depth=16) == deep  # 16 deep: accepted, parsed
     with pytest.raises(BodyRefused, match="17 deep; at most 16"):
         parse_json_body(b"[" * 17 + b"]" * 17, max_depth=16)
     assert parse_json_body(b"[" + b"1" * 64 + b"]", max_number=64) == [int("1" * 64)]
