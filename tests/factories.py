@@ -25,16 +25,33 @@ def two_action_spec() -> TaskSpec:
 
 
 def kill_a_ray_chunk_worker(killed: list[int], seconds: float = 120.0) -> None:
-    """SIGKILL one Ray worker in the middle of a `simulate_chunk` task; its pid is appended to
-    `killed`. A worker seen running the task twice, 50 ms apart, is stopped (SIGSTOP) and
-    killed only if, stopped, it is still running the task and is in its own code, not in a
-    system call (sending its result, or done: a worker killed just as its task returned
-    fails nothing); else it is let go on and another moment is tried. Gives up after
-    `seconds`. Run it on a thread beside the run."""
+    """SIGKILL one Ray worker early in a `simulate_chunk` task; its pid is appended to
+    `killed`. Only a task whose start was seen (the worker's title turned to the task between
+    two looks; a worker of this process's own Ray cluster) is killed, 50-400 ms after: far from its end (a chunk of 1,000 cubes takes a
+    second or more), since a worker killed as its task returns fails nothing. A start seen
+    too late (a loaded host) is passed over for the next. Gives up after `seconds`. Run it on a
+    thread beside the run."""
     import os
     import signal
     import time
     from pathlib import Path
+
+    me = os.getpid()
+
+    def ours(pid: int) -> bool:
+        """A descendant of this process (the Ray cluster this run started), not a worker of
+        another run still shutting down."""
+        for _ in range(64):
+            try:
+                status = Path(f"/proc/{pid}/status").read_text()
+            except OSError:
+                return False
+            pid = int(next(line for line in status.splitlines() if line.startswith("PPid:")).split()[1])
+            if pid == me:
+                return True
+            if pid <= 1:
+                return False
+        return False
 
     def running() -> set[int]:
         out = set()
@@ -44,30 +61,27 @@ def kill_a_ray_chunk_worker(killed: list[int], seconds: float = 120.0) -> None:
                     out.add(int(p.name))
             except OSError:
                 continue
-        return out
-
-    def in_own_code(pid: int) -> bool:
-        try:
-            return (Path(f"/proc/{pid}/cmdline").read_bytes().startswith(b"ray::simulate_chunk")
-                    and Path(f"/proc/{pid}/syscall").read_text().split()[:1] == ["-1"])
-        except OSError:
-            return False
+        return {pid for pid in out if ours(pid)}
 
     deadline = time.monotonic() + seconds
+    before = running()  # already running when the watch began: their start was not seen
+    started: dict[int, float] = {}  # pid -> when its task was first seen running
     while not killed and time.monotonic() < deadline:
-        first = running()
-        time.sleep(0.05)
-        for pid in sorted(first & running()):
-            try:
-                os.kill(pid, signal.SIGSTOP)
-            except ProcessLookupError:
-                continue
-            time.sleep(0.01)  # stopped by now
-            if in_own_code(pid):
-                os.kill(pid, signal.SIGKILL)
+        now_running, now = running(), time.monotonic()
+        for pid in now_running - before:
+            started[pid] = now
+        for pid in list(started):
+            if pid not in now_running:
+                del started[pid]
+        before = now_running
+        for pid, t in sorted(started.items()):
+            if 0.05 <= now - t <= 0.4:
+                try:
+                    os.kill(pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    continue
                 killed.append(pid)
                 return
-            os.kill(pid, signal.SIGCONT)
         time.sleep(0.01)
 
 
