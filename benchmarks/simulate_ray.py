@@ -56,12 +56,12 @@ def _empty_job(payload: int) -> bytes:
 
 def pool_overhead(jobs: int, workers: int, payload: int) -> float:
     """Seconds per empty job on the spawned pool, the pool's start-up excluded."""
-    from pipeline.workers import spawn_pool
+    from pipeline.workers import Pool
 
-    with spawn_pool(workers) as pool:
-        list(pool.map(_empty_job, [payload] * workers))  # the workers started
+    with Pool(workers, keep_idle=True) as pool:
+        list(pool.run(_empty_job, [(payload,)] * workers))  # the workers started
         t0 = time.perf_counter()
-        list(pool.map(_empty_job, [payload] * jobs))
+        list(pool.run(_empty_job, [(payload,)] * jobs))
         seconds = time.perf_counter() - t0
     return seconds / jobs
 

@@ -19,6 +19,7 @@ from itertools import islice
 from typing import Any, TypeVar
 
 from pipeline.errors import ParamsError, SimulationError
+from pipeline.workers import RETRIES
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -170,7 +171,7 @@ def task_error(ray: Any, e: BaseException, what: str) -> BaseException:
 
 
 def map_in_order(
-    fn: Callable[..., T], jobs: list[tuple], workers: int = 0, retries: int = 2,
+    fn: Callable[..., T], jobs: list[tuple], workers: int = 0, retries: int = RETRIES,
     done: Callable[[int], None] | None = None, what: str = "a job",
 ) -> Iterator[T]:
     """`fn(*job)` for every job as Ray tasks, yielded in the jobs' order (at most `window`

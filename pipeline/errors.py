@@ -49,8 +49,13 @@ class SimulationError(WhyfailError):
 
 
 class WorkerDiedError(WhyfailError):
-    """A worker process of a parallel stage (explain, tabulate, prevent, sim2real) died: killed
-    by a signal or out of memory. The command did not finish."""
+    """A worker process of a parallel stage (explain, tabulate, prevent, sim2real) died, killed
+    by a signal or out of memory, more times than its job's retries allow. The command did not
+    finish."""
+
+
+class WorkerError(WhyfailError):
+    """A job on a worker process raised an error that could not be sent back as it was."""
 
 
 class FolderLockedError(WhyfailError):

@@ -83,12 +83,16 @@ def track(items: Iterable[T], total: int | None, desc: str, unit: str = "it") ->
 
 def map_in_order(fn: Callable[..., T], jobs: list[tuple], workers: int,
                  done: Callable[[int], None] | None = None, executor: str = "process",
-                 retries: int = 2) -> list[T]:
-    """`fn(*job)` for every job, in this process (`workers` <= 1) or on `workers` spawned
-    processes, or as Ray tasks (`executor` "ray": pipeline.cluster, a job whose worker died
-    retried `retries` times); the results in the jobs' order whatever order they finish in,
-    `done(i)` called here as job i finishes (to advance a bar), and a job's error raised as
-    soon as it arrives."""
+                 retries: int | None = None) -> list[T]:
+    """`fn(*job)` for every job, in this process (`workers` <= 1), on `workers` spawned
+    processes (pipeline.workers.Pool), or as Ray tasks (`executor` "ray": pipeline.cluster);
+    a job whose worker died is retried `retries` times (default pipeline.workers.RETRIES).
+    The results come in the jobs' order whatever order they finish in, `done(i)` is called
+    here as job i finishes (to advance a bar), and a job's error is raised as soon as it
+    arrives."""
+    from pipeline.workers import RETRIES, Pool
+
+    retries = RETRIES if retries is None else retries
     if executor == "ray":
         from pipeline.cluster import map_in_order as ray_map
 
@@ -100,61 +104,30 @@ def map_in_order(fn: Callable[..., T], jobs: list[tuple], workers: int,
             if done:
                 done(i)
         return out
-    import concurrent.futures as cf
-
-    from pipeline.workers import spawn_pool, worker_died
-
+    results: dict[int, T] = {}
     # the workers end with this process, even if it is killed (pipeline.workers)
-    with spawn_pool(workers) as pool:
-        futures = {pool.submit(fn, *job): i for i, job in enumerate(jobs)}
-        finished = 0
-        try:
-            for f in cf.as_completed(futures):
-                f.result()
-                finished += 1
-                if done:
-                    done(futures[f])
-        except cf.process.BrokenProcessPool:
-            raise worker_died(len(jobs) - finished, len(jobs)) from None
-        return [f.result() for f in futures]
+    with Pool(min(workers, len(jobs)), retries) as pool:
+        for i, result in pool.run(fn, jobs):
+            results[i] = result
+            if done:
+                done(i)
+    return [results[i] for i in range(len(jobs))]
 
 
 def imap_in_order(fn: Callable[..., T], jobs: list[tuple], workers: int, ahead: int | None = None) -> Iterator[T]:
     """`fn(*job)` for every job, yielded one by one in the jobs' order: in this process
-    (`workers` <= 1) or on `workers` spawned processes with at most `ahead` (default
-    2 x workers) jobs running or done ahead of the one awaited, so memory holds a few results,
-    not all. A job's error is raised when its turn comes, after every earlier job's result:
-    the first error in the jobs' order, the same as in one process. Stopping early (an error,
-    the caller's) cancels the jobs not started and waits for the running ones."""
+    (`workers` <= 1) or on `workers` spawned processes (pipeline.workers.Pool) with at most
+    `ahead` (default 2 x workers) jobs running or done ahead of the one awaited, so memory
+    holds a few results, not all. A job's error is raised when its turn comes, after every
+    earlier job's result: the first error in the jobs' order, the same as in one process. A
+    job whose worker died is retried (pipeline.workers.RETRIES times). Stopping early (an
+    error, the caller's) ends the workers, the running jobs with them."""
     if workers <= 1:
         for job in jobs:
             yield fn(*job)
         return
-    import concurrent.futures as cf
-    from collections import deque
+    from pipeline.workers import Pool
 
-    from pipeline.workers import spawn_pool, worker_died
-
-    todo = iter(jobs)
-    pool = spawn_pool(workers)
-    pending: deque = deque()
-    try:
-        for job in todo:
-            pending.append(pool.submit(fn, *job))
-            if len(pending) >= (ahead or 2 * workers):
-                break
-        finished = 0
-        while pending:
-            try:
-                result = pending.popleft().result()
-            except cf.process.BrokenProcessPool:
-                raise worker_died(len(jobs) - finished, len(jobs)) from None
-            finished += 1
-            job = next(todo, None)
-            if job is not None:
-                pending.append(pool.submit(fn, *job))
+    with Pool(min(workers, len(jobs))) as pool:
+        for _, result in pool.run(fn, jobs, ordered=True, ahead=ahead):
             yield result
-    finally:
-        for f in pending:
-            f.cancel()
-        pool.shutdown(wait=True, cancel_futures=True)

@@ -384,7 +384,8 @@ def run_stage(args: argparse.Namespace, params: Params, places: list[str]) -> in
 
 
 def _pool(workers: int):
-    """The explain stage's pool (pipeline.workers.spawn_pool)."""
-    from pipeline.workers import spawn_pool
+    """The explain stage's pool (pipeline.workers.Pool): its workers wait from one task to the
+    next, keeping their Explainers."""
+    from pipeline.workers import Pool
 
-    return spawn_pool(workers)
+    return Pool(workers, keep_idle=True)

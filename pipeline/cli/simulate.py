@@ -13,6 +13,7 @@ from pipeline.progress import progress
 from pipeline.provenance import write_provenance
 from pipeline.schema import EXECUTORS, TRAJECTORY_MODES
 from pipeline.tasks import list_tasks, task_defaults
+from pipeline.workers import RETRIES
 
 # Trials per MCAP file unless params.yaml says otherwise.
 DEFAULT_CHUNK_SIZE = 1000
@@ -43,7 +44,7 @@ def _models() -> dict[str, type]:
         # process (a local pool) or ray (RAY_ADDRESS, else a local Ray).
         executor: Literal[EXECUTORS] = "process"
         # Times a chunk is retried after its worker process died (killed, a physics-engine crash).
-        retries: NonNegativeInt = 2
+        retries: NonNegativeInt = RETRIES
         # Trajectory sample rate (Hz).
         record_hz: PositiveFloat = 30.0
         # Which trials keep a trajectory: all | failures | fraction | none.
@@ -75,7 +76,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="physics profile (default, reality-gap), a variant (grippy, slippery, parallel, "
                              "suction, coarse, imperfect), family or family-without-VARIANT")
     parser.add_argument("--executor", choices=EXECUTORS, help="process pool (default) or Ray tasks")
-    parser.add_argument("--retries", type=int, metavar="R", help="retries of a chunk whose worker died (default 2)")
+    parser.add_argument("--retries", type=int, metavar="R", help=f"retries of a chunk whose worker died (default {RETRIES})")
     parser.add_argument("--trajectories", choices=TRAJECTORY_MODES, help="which trials keep a trajectory")
     parser.add_argument(
         "--overwrite",

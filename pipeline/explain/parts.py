@@ -10,7 +10,6 @@ of the same task; the records do not depend on what the caches hold (they are ex
 
 from __future__ import annotations
 
-import concurrent.futures as cf
 import os
 import tempfile
 from pathlib import Path
@@ -21,7 +20,7 @@ import pandas as pd
 from pipeline.explain.batch import explain_failures
 from pipeline.explain.records import SUMMARY_FIELDS, joined_explanations, write_part
 from pipeline.explain.search import Explainer, SearchSettings
-from pipeline.workers import worker_died
+from pipeline.workers import Pool
 
 # Per worker process: the Explainer of each (model folder, settings) it was given parts of.
 _EXPLAINERS: dict[tuple[str, SearchSettings], Explainer] = {}
@@ -50,7 +49,7 @@ def explain_part(model_dir: str, settings: SearchSettings, trees: str, rows: pd.
 
 
 def explain_in_parts(
-    pool: cf.Executor,
+    pool: Pool,
     model_dir: str,
     spec,
     settings: SearchSettings,
@@ -63,38 +62,28 @@ def explain_in_parts(
     where: str = "",
     advance: Callable[[int], None] | None = None,
 ) -> list[dict[str, Any]]:
-    """Explain `failed` on `pool` in parts of `batch_rows` rows and write both outputs
-    atomically (the parts are joined in order as they arrive; `advance(n)` as a part of n
-    rows is done). A part's error is raised as soon as it arrives; the pool is then shut
-    down and nothing is left: no output, no part file. Returns the records' summaries."""
+    """Explain `failed` on `pool` (pipeline.workers.Pool) in parts of `batch_rows` rows and
+    write both outputs atomically (the parts are joined in order as they arrive; `advance(n)`
+    as a part of n rows is done). A part whose worker died is run again (the pool's retries).
+    A part's error is raised as soon as it arrives; the pool is then closed and nothing is
+    left: no output, no part file. Returns the records' summaries."""
     parquet_path = Path(parquet_path)
     parquet_path.parent.mkdir(parents=True, exist_ok=True)
     starts = list(range(0, len(failed), batch_rows))
     with tempfile.TemporaryDirectory(prefix=f".{parquet_path.name}.parts.", dir=parquet_path.parent) as folder:
-        futures: list[cf.Future] = []
         try:
             with joined_explanations(spec, parquet_path, jsonl_path) as add:
-                futures = [
-                    pool.submit(explain_part, model_dir, settings, trees, failed.iloc[lo:lo + batch_rows], folder,
-                                i, batch_rows, summary_fields, where)
-                    for i, lo in enumerate(starts)
-                ]
-                position = {f: i for i, f in enumerate(futures)}
+                jobs = [(model_dir, settings, trees, failed.iloc[lo:lo + batch_rows], folder, i, batch_rows,
+                         summary_fields, where) for i, lo in enumerate(starts)]
                 summary: list[dict[str, Any]] = []
-                pending, finished, joined = set(futures), set(), 0
-                while joined < len(futures):
-                    done, pending = cf.wait(pending, return_when=cf.FIRST_COMPLETED)
-                    for f in done:
-                        try:
-                            f.result()  # a part's error: at once
-                        except cf.process.BrokenProcessPool:
-                            raise worker_died(len(futures) - joined, len(futures)) from None
-                        if advance:
-                            advance(min(batch_rows, len(failed) - starts[position[f]]))
-                        finished.add(f)
-                    # (only parts seen done above: one finishing meanwhile is counted next round)
-                    while joined < len(futures) and futures[joined] in finished:
-                        jsonl, arrow, part_summary = futures[joined].result()
+                finished: dict[int, tuple[str, str, list]] = {}
+                joined = 0
+                for i, part in pool.run(explain_part, jobs):  # a part's error: at once
+                    if advance:
+                        advance(min(batch_rows, len(failed) - starts[i]))
+                    finished[i] = part
+                    while joined in finished:
+                        jsonl, arrow, part_summary = finished.pop(joined)
                         add(jsonl, arrow)
                         os.unlink(jsonl)
                         os.unlink(arrow)
@@ -103,7 +92,5 @@ def explain_in_parts(
                 return summary
         except BaseException:
             # No worker may still be writing into the folder when it is removed.
-            for f in futures:
-                f.cancel()
-            pool.shutdown(wait=True, cancel_futures=True)
+            pool.close()
             raise

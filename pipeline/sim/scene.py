@@ -46,3 +46,20 @@ class Setup:
     # from here. A multiple of the simulator's check interval; 0 for a trial that must be
     # stepped from its release (a recorded one, whose every sample comes from pybullet).
     elapsed_steps: int = 0
+
+
+class BoxShapes:
+    """A world's box collision shapes, one per scale of `half_extents` (m): `shapes(scale)` is
+    made at its first call and reused after (pybullet cannot free a shape, and a new one at
+    each trial of a physics family would grow the world)."""
+
+    def __init__(self, world, half_extents: tuple[float, float, float]):
+        self.world = world
+        self.half_extents = half_extents
+        self._made: dict[float, int] = {}
+
+    def __call__(self, scale: float) -> int:
+        """The shape at size `scale` (1.0: `half_extents` themselves)."""
+        if scale not in self._made:
+            self._made[scale] = self.world.box_shape(tuple(h * scale for h in self.half_extents))
+        return self._made[scale]

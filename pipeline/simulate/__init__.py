@@ -1,7 +1,7 @@
 """The simulate stage's run logic: plan a run as chunks of trials (`plan`), simulate a chunk into
 one MCAP file's bytes (`chunk`), find the chunks a folder already holds (`folder`: resume, the
-lock, the final check), and run the missing ones in-process, on the process pool (`pool`) or
-as Ray tasks (pipeline.cluster).
+lock, the final check), and run the missing ones in-process, on the process pool
+(pipeline.workers.Pool) or as Ray tasks (pipeline.cluster).
 
 Trial k of a run depends on (task, physics profile, seed, k) alone: its randomness is
 `trial_rng(seed, k)` and each worker runs trials in a fresh-per-trial scene, so the set of
@@ -51,7 +51,7 @@ from pipeline.simulate.plan import (
     physics_dict,
     with_ranges,
 )
-from pipeline.simulate.pool import _iter_pool, _RemoteTraceback  # noqa: F401 - tests use the private names
+from pipeline.workers import RETRIES, Pool, _RemoteTraceback  # noqa: F401 - tests use the private name
 
 log = logging.getLogger(__name__)
 
@@ -104,8 +104,31 @@ def _iter_inprocess(plan: RunPlan, todo: list[int], provenance: dict[str, str]) 
         close_simulator()
 
 
+def _iter_pool(
+    plan: RunPlan, todo: list[int], provenance: dict[str, str], workers: int, retries: int = RETRIES
+) -> Iterator[ChunkResult]:
+    """Run chunks on `workers` spawned processes (pipeline.workers.Pool), yielding each as it
+    finishes. A worker that dies (SIGKILL, the OOM killer, a segfault in the physics engine) is
+    replaced and its chunk retried; after `retries` retries of one chunk, SimulationError names
+    it and its trial range, complete chunks yielded first. A Python error in a chunk is raised
+    here, with the worker's traceback as its cause."""
+
+    def gave_up(i: int, deaths: int, retries: int, unfinished: int, jobs: int) -> SimulationError:
+        return SimulationError(
+            f"{plan.task}: {_chunk_range(plan, todo[i])}: the worker process simulating it died "
+            f"{deaths} times (killed, or crashed in the physics engine); gave up after "
+            f"{retries} retr{'y' if retries == 1 else 'ies'} (simulate.retries). The complete "
+            f"chunks in the folder are kept; a re-run resumes from them"
+        )
+
+    with Pool(workers, retries, finalizer=close_simulator, gave_up=gave_up, unit="chunk", prefix=f"{plan.task}: ",
+              describe=lambda i: f"simulating {_chunk_range(plan, todo[i])}", log=log) as pool:
+        for _, result in pool.run(simulate_chunk, [(plan, index, provenance) for index in todo]):
+            yield result
+
+
 def _iter_ray(
-    plan: RunPlan, todo: list[int], provenance: dict[str, str], workers: int, retries: int = 2
+    plan: RunPlan, todo: list[int], provenance: dict[str, str], workers: int, retries: int = RETRIES
 ) -> Iterator[ChunkResult]:
     """Run chunks as Ray tasks (at most `cluster.window` in flight), yielding each as it
     finishes; Ray retries a chunk whose worker or node died `retries` times."""
@@ -153,7 +176,7 @@ def run_simulation(
     executor: str = "process",
     overwrite: bool = False,
     progress: Callable[[int], None] | None = None,
-    retries: int = 2,
+    retries: int = RETRIES,
 ) -> RunSummary:
     """Simulate every chunk of `plan` that `out_dir` does not already hold complete.
 

@@ -122,21 +122,22 @@ def test_a_line_from_shared_parts_is_the_full_encoding(cube_model_dir):
 
 def test_a_worker_that_dies_is_a_named_error_and_leaves_no_output(cube_model_dir, small_batches, tmp_path, capsys,
                                                                    monkeypatch):
-    """A worker process that dies (here: at start-up, as under SIGKILL or the OOM killer) ends
-    the stage with exit 2 and WorkerDiedError's message, not a BrokenProcessPool traceback."""
-    import concurrent.futures as cf
-    import multiprocessing as mp
+    """Worker processes that die (here: every one at start-up, as under SIGKILL or the OOM
+    killer) are replaced and the part retried; once a part's retries are spent, the stage ends
+    with exit 2 and WorkerDiedError's message, not a traceback."""
     import os
 
     import pipeline.cli.explain as cli
+    from pipeline.workers import RETRIES, Pool
 
-    monkeypatch.setattr(cli, "_pool", lambda n: cf.ProcessPoolExecutor(
-        n, mp_context=mp.get_context("spawn"), initializer=os._exit, initargs=(9,)))
+    monkeypatch.setattr(cli, "_pool", lambda n: Pool(n, keep_idle=True, initializer=os._exit, initargs=(9,)))
     trials = cube_model_dir.parent / "trials.parquet"
     out = tmp_path / "dead" / "cube_stacking.parquet"
     code, err = run_stage(cube_model_dir, trials, out, 2, capsys)
     assert code == 2, err
     assert "a worker process died" in err and "jobs unfinished" in err and "Traceback" not in err
+    assert f"died (killed by a signal, or out of memory) {RETRIES + 1} time(s) running job " in err
+    assert f"gave up after {RETRIES} retries" in err
     assert not out.exists() and not out.with_suffix(".jsonl").exists()
     # no part folder left beside the outputs
     assert not [p for p in out.parent.glob("*") if ".parts." in p.name]

@@ -24,7 +24,7 @@ import numpy as np
 
 from pipeline.sim.bullet import World, quaternion_from_euler
 from pipeline.sim.physics import PhysicsProfile
-from pipeline.sim.scene import Setup
+from pipeline.sim.scene import BoxShapes, Setup
 
 # Cube edge length (m).
 EDGE = 0.05
@@ -120,7 +120,9 @@ class Scene:
         self.world = world
         self.physics = physics
         ph, w = physics, world
-        shape = world.box_shape((_HALF, _HALF, _HALF))
+        # one collision shape per cube size (made once: shapes cannot be freed)
+        self._shape = BoxShapes(world, (_HALF, _HALF, _HALF))
+        shape = self._shape(1.0)
         w.set_material(w.plane, ph.table_friction, ph.table_restitution)
         self.down = w.add_body(shape, ph.support_mass, _PARKING[0])
         w.set_material(self.down, ph.support_friction, ph.support_restitution)
@@ -129,18 +131,10 @@ class Scene:
         for b in (self.down, self.up):
             w.set_damping(b, ph.linear_damping, ph.angular_damping)
             w.never_sleep(b)
-        self._shapes = {1.0: shape}
         self._half_down = self._half_up = _HALF
         if (ph.body_scale, ph.support_scale) != (1.0, 1.0):  # parts of another size
             self.physics = ph.model_copy(update={"body_scale": 1.0, "support_scale": 1.0})
             self.set_physics(ph)
-
-    def _shape(self, scale: float) -> int:
-        """The cube shape at size `scale` (made once per scale: shapes cannot be freed)."""
-        if scale not in self._shapes:
-            h = _HALF * scale
-            self._shapes[scale] = self.world.box_shape((h, h, h))
-        return self._shapes[scale]
 
     def set_physics(self, ph: PhysicsProfile) -> None:
         """Use profile `ph` from the next trial on: materials, masses and damping of the

@@ -23,7 +23,7 @@ import math
 
 from pipeline.sim.bullet import World
 from pipeline.sim.physics import PhysicsProfile
-from pipeline.sim.scene import Setup
+from pipeline.sim.scene import BoxShapes, Setup
 from pipeline.tasks import ACTION_FAILURE, ACTION_SUCCESS, NOT_ATTEMPTED
 from pipeline.tasks.cube_stacking.scene import EDGE, lowest_vertex_offset, release, release_draws
 
@@ -49,7 +49,9 @@ class Scene:
         self.world = world
         self.physics = physics
         ph, w = physics, world
-        shape = world.box_shape((_HALF, _HALF, _HALF))
+        # one collision shape per cube size (made once: shapes cannot be freed)
+        self._shape = BoxShapes(world, (_HALF, _HALF, _HALF))
+        shape = self._shape(1.0)
         w.set_material(w.plane, ph.table_friction, ph.table_restitution)
         self.base = w.add_body(shape, ph.support_mass, _PARKING[0])
         w.set_material(self.base, ph.support_friction, ph.support_restitution)
@@ -62,19 +64,11 @@ class Scene:
         for b in self.stack:
             w.set_damping(b, ph.linear_damping, ph.angular_damping)
             w.never_sleep(b)
-        self._shapes = {1.0: shape}
         # Half edge of each cube of the stack (base first).
         self._halves = [_HALF] * (ACTIONS + 1)
         if (ph.body_scale, ph.support_scale) != (1.0, 1.0):  # parts of another size
             self.physics = ph.model_copy(update={"body_scale": 1.0, "support_scale": 1.0})
             self.set_physics(ph)
-
-    def _shape(self, scale: float) -> int:
-        """The cube shape at size `scale` (made once per scale: shapes cannot be freed)."""
-        if scale not in self._shapes:
-            h = _HALF * scale
-            self._shapes[scale] = self.world.box_shape((h, h, h))
-        return self._shapes[scale]
 
     def set_physics(self, ph: PhysicsProfile) -> None:
         """Use profile `ph` from the next trial on: materials, masses and damping in place; a
