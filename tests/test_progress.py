@@ -261,15 +261,18 @@ def test_map_in_order_keeps_the_jobs_order_and_reports_each_job_once():
 
 @pytest.mark.parametrize("ordered", ["map_in_order", "imap_in_order"])
 def test_a_worker_that_dies_is_a_named_error(ordered):
-    """A worker killed mid-run (here it exits at once, as under SIGKILL or the OOM killer) is a
-    WorkerDiedError (exit 2 in the CLI), not concurrent.futures' BrokenProcessPool."""
+    """A worker killed mid-run (here it exits at once, as under SIGKILL or the OOM killer) is
+    replaced and its job run again; a job that kills every worker it is given is, once its
+    retries are spent, a WorkerDiedError (exit 2 in the CLI) naming it."""
     import pipeline.progress as progress
     from pipeline.errors import WhyfailError, WorkerDiedError
+    from pipeline.workers import RETRIES
 
     jobs = [("2",), ("__import__('os')._exit(9)",), ("3",)]
     with pytest.raises(WorkerDiedError, match=r"a worker process died .* with [123] of 3 jobs unfinished") as e:
         out = getattr(progress, ordered)(eval, jobs, 2)
         list(out)
     assert isinstance(e.value, WhyfailError)
+    assert f"{RETRIES + 1} time(s) running job 2 of 3, gave up after {RETRIES} retries" in str(e.value)
     # the same jobs without the dying one run to the end, in order
     assert list(getattr(progress, ordered)(eval, [jobs[0], jobs[2]], 2)) == [2, 3]
