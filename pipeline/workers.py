@@ -251,6 +251,7 @@ class Pool:
         self._busy: list[_Worker] = []  # the workers with a job
         self._idle: list[_Worker] = []  # alive, waiting for a job
         self._stopping: list[Any] = []  # processes told to stop
+        self._run: object | None = None  # the run giving out jobs now
 
     def __enter__(self) -> "Pool":
         return self
@@ -292,6 +293,9 @@ class Pool:
         order with at most `ahead` (default 2 x workers) jobs running or done ahead of the
         one awaited (a job's error raised when its turn comes: the first in the jobs' order).
         Stopping early (an error, the caller's) ends the pool's workers."""
+        if self._busy:  # an earlier run was left unfinished: its jobs' workers end
+            self.close()
+        me = self._run = object()  # this run owns the pool until another one starts
         total = len(jobs)
         window = (ahead or 2 * self.workers) if ordered else total
         retry: deque[int] = deque()  # jobs whose worker died, given again first
@@ -433,7 +437,9 @@ class Pool:
                         self.log.warning("%s%s died after sending its %s (nothing lost)", self.prefix, who, self.unit)
             complete = True
         finally:
-            if not complete:
+            if self._run is not me:
+                pass  # a later run took the pool over (and ended this one's workers)
+            elif not complete:
                 self.close()
             else:
                 for p in self._stopping:

@@ -149,3 +149,16 @@ def test_stopping_early_ends_the_running_workers(tmp_path):
     assert workers and all(p.is_alive() for p in workers)
     run.close()  # the caller stops: the jobs still running end with their workers
     assert not any(p.is_alive() for p in workers) and pool._busy == [] and pool._idle == []
+
+
+def test_a_run_left_unfinished_does_not_disturb_the_next(tmp_path):
+    with Pool(2, keep_idle=True) as pool:
+        first = pool.run(getpid, [(0.0,), (60.0,), (60.0,)], ordered=True)
+        next(first)
+        stale = [w.process for w in pool._busy]
+        # the next run ends the first one's running jobs, and gets its own results only
+        assert list(pool.run(square, [(x,) for x in range(6)], ordered=True)) == [(x, x * x) for x in range(6)]
+        assert stale and not any(p.is_alive() for p in stale)
+        kept = [w.process for w in pool._idle]
+        first.close()  # the old run, closed late, leaves the pool's workers alone
+        assert kept and all(p.is_alive() for p in kept) and [w.process for w in pool._idle] == kept
