@@ -121,3 +121,17 @@ def test_a_compounds_parts_keep_their_sizes_and_offsets(world):
     world.step(480)
     assert world.position(on_post)[2] == pytest.approx(0.06 + BALL, abs=1e-4)
     assert world.position(on_pillar)[2] == pytest.approx(0.1 + BALL, abs=1e-4)
+
+
+def test_box_shapes_are_made_once_per_scale_at_the_scaled_size(world):
+    from pipeline.sim.scene import BoxShapes
+
+    shapes = BoxShapes(world, (0.02, 0.02, 0.03))
+    one, half = shapes(1.0), shapes(0.5)
+    assert shapes(1.0) == one and shapes(0.5) == half and one != half  # a cache, one shape a scale
+    # a body of each rests on the table at its half height (z): the shape is the scaled box
+    a = world.add_body(one, 0.1, (0.0, 0.0, 0.05))
+    b = world.add_body(half, 0.1, (0.2, 0.0, 0.05))
+    world.step(480)
+    assert world.position(a)[2] == pytest.approx(0.03, abs=1e-3)
+    assert world.position(b)[2] == pytest.approx(0.015, abs=1e-3)
