@@ -6,6 +6,7 @@ from __future__ import annotations
 import functools
 import logging
 import os
+import re
 import signal
 import time
 from pathlib import Path
@@ -62,10 +63,10 @@ def test_a_worker_that_dies_is_replaced_and_its_job_run_again(ordered, tmp_path,
     assert got == {x: x + 100 for x in range(4)}
     dead = sorted(int(p.name) for p in (tmp_path / "1").iterdir())
     assert len(dead) == 2 and not any(list((tmp_path / str(x)).iterdir()) for x in (0, 2, 3))
-    # (the second worker killed has the larger pid)
-    assert [r.getMessage() for r in caplog.records] == [
-        f"worker pid {pid} (SIGKILL) died while running job 2 of 4; starting a new worker, retry {n} of {RETRIES}"
-        for n, pid in enumerate(dead, 1)]
+    # one warning a death, in order, naming the worker (either may have died first) and the job
+    said = [re.fullmatch(rf"worker pid (\d+) \(SIGKILL\) died while running job 2 of 4; starting a new worker, "
+                         rf"retry (\d) of {RETRIES}", r.getMessage()) for r in caplog.records]
+    assert all(said) and sorted(int(m[1]) for m in said) == dead and [m[2] for m in said] == ["1", "2"]
 
 
 @pytest.mark.parametrize("retries", [0, 1])
