@@ -517,11 +517,10 @@ def test_a_page_under_a_rebinding_name_reads_nothing(serve, browser):
     assert r.get("status") == 403 and "p_success" not in r["text"], r
 
 
-def test_connections_queued_at_shutdown_are_answered_not_reset():
-    """Connections the kernel has queued on the listening socket, with their requests sent,
-    when the graceful shutdown starts: accepted and answered before the socket closes (closing
-    it with them queued resets them). In process, so that no turn of the event loop runs
-    between the connects and the shutdown: the queue is full when it starts."""
+def _shutdown_with_a_full_accept_queue(drain: bool) -> list[socket.socket]:
+    """A server (in process) with five connections queued on its listening socket, their
+    requests sent, when its graceful shutdown starts (no turn of the event loop between the
+    connects and the shutdown); with `drain` False the drain is given no time. The clients."""
     import asyncio
 
     from pipeline.serve import AccessPolicy, AdviceService, Limits
@@ -539,10 +538,19 @@ def test_connections_queued_at_shutdown_are_answered_not_reset():
         queued = [connect(listener.getsockname()[1]) for _ in range(5)]  # the kernel's handshake only
         for s in queued:
             s.sendall(get("/health"))
+        if not drain:
+            server.drain_accept_queue = lambda: asyncio.sleep(0, result=0)
         await server.shutdown(sockets=[listener])  # drains, then closes
         return queued
 
-    for s in asyncio.run(scenario()):
+    return asyncio.run(scenario())
+
+
+def test_connections_queued_at_shutdown_are_answered_not_reset():
+    """Connections the kernel has queued on the listening socket, with their requests sent,
+    when the graceful shutdown starts: accepted and answered before the socket closes (closing
+    it with them queued resets them)."""
+    for s in _shutdown_with_a_full_accept_queue(drain=True):
         status, _, body = read_answer(s)
         assert status == 200 and json.loads(body)["models"] == 0, body
         assert closed_by_server(s)
@@ -552,29 +560,8 @@ def test_connections_queued_at_shutdown_are_answered_not_reset():
 def test_without_the_drain_queued_connections_are_reset():
     """The same queue, the drain given no time: what the drain prevents (each connection is
     reset or closed unanswered), so that the test above measures the drain, not luck."""
-    import asyncio
-
-    from pipeline.serve import AccessPolicy, AdviceService, Limits
-    from pipeline.serve_http import make_server
-
-    async def scenario():
-        listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        listener.bind(("127.0.0.1", 0))
-        listener.listen(64)
-        listener.setblocking(False)
-        server = make_server(AdviceService([]), AccessPolicy(), Limits(), lambda: None)
-        server.config.load()
-        server.lifespan = server.config.lifespan_class(server.config)
-        await server.startup(sockets=[listener])
-        queued = [connect(listener.getsockname()[1]) for _ in range(5)]
-        for s in queued:
-            s.sendall(get("/health"))
-        server.drain_accept_queue = lambda: asyncio.sleep(0, result=0)  # no drain
-        await server.shutdown(sockets=[listener])
-        return queued
-
     unanswered = 0
-    for s in asyncio.run(scenario()):
+    for s in _shutdown_with_a_full_accept_queue(drain=False):
         try:
             read_answer(s)
         except (ConnectionError, OSError):
