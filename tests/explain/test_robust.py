@@ -709,6 +709,24 @@ def test_neighbours_follow_the_intervals_order_skip_na_and_variables_the_robot_c
     assert above.tolist() == [2, 0, 2, 3]
 
 
+def test_an_interval_the_model_has_no_state_for_is_nobodys_neighbour():
+    """An interval without a state in the model (no training trial fell in it): the cells on
+    either side of it have no neighbour across it, and the intervals after it are still
+    looked up."""
+    from types import SimpleNamespace as NS
+
+    from pipeline.explain.robust import neighbour_axes
+
+    model = NS(spec=NS(model_variables=[NS(name="x", actionable=True)]), parents=lambda node: ["x"],
+               intervals={"x": NS(labels=["x1", "x2", "x3", "x4"])},
+               state_names={"x": ["x3", "x1", "x4", "na"]})  # x2 missing
+    below, above = neighbour_axes(model, "out")[0]
+    # x3 (state 0): nothing below across x2, x4 above; x1 (1): nothing above across x2;
+    # x4 (2): x3 below, nothing above; na (3) is itself.
+    assert below.tolist() == [0, 1, 0, 3]
+    assert above.tolist() == [2, 1, 2, 3]
+
+
 def test_the_planted_cells_bound_is_the_worst_of_its_neighbours(fitted):
     m, vc = fitted
     own = lower_bounds(m, vc, RobustSettings())["onTop"]
