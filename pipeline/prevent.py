@@ -134,7 +134,8 @@ def run_advised(sim, advisor, k: int, seed: int, planned, ok_plan: bool, scene_m
         drawn, _ = plan_of(spec, seed, k)
         base = {**drawn, **{v: x for v, x in res.values.items() if x is not None}}
         # A lab's object (an inventory's container) is realized at its own size, not the cell's.
-        exact = {v: a.advised[v] for v in a.changed if a.lab_object is not None and isinstance(a.advised[v], float)}
+        # (realize reads the measured continuous ones)
+        exact = {v: a.advised[v] for v in a.changed} if a.lab_object is not None else None
         new = realize(spec, advisor.model_.intervals, base, a.advised_intervals, a.changed, "nearest", None,
                       scene_module, margin=advisor.margin, exact=exact)
         if new is None:  # the action is executed as planned
