@@ -337,23 +337,18 @@ class AdvisorServer(Server):
         await self.drain_accept_queue()
         await super().shutdown(sockets=sockets)
 
-    async def drain_accept_queue(self, drain_s: float = DRAIN_S) -> int:
+    async def drain_accept_queue(self, drain_s: float = DRAIN_S) -> None:
         """Let the event loop accept the connections queued on the listening sockets (for at
-        most `drain_s`), and read what the connections have sent, before the sockets close;
-        the number of rounds a queued connection was seen (0: none was waiting)."""
+        most `drain_s`), and read what the connections have sent, before the sockets close."""
         listening = [s for server in self.servers for s in server.sockets]
         deadline = asyncio.get_running_loop().time() + drain_s
-        rounds = 0
         while listening and asyncio.get_running_loop().time() < deadline:
-            waiting, _, _ = select.select(listening, [], [], 0)
-            if not waiting:
+            if not select.select(listening, [], [], 0)[0]:
                 break
-            rounds += 1
             await asyncio.sleep(0)  # the loop's accept handler runs
         # Accepted (now or just before): their transports read, and a request already sent is
         # parsed and handed to the app (a task the graceful shutdown waits for).
         await asyncio.sleep(DRAIN_READ_S)
-        return rounds
 
 
 def make_server(service: AdviceService, policy: AccessPolicy, limits: Limits,

@@ -539,7 +539,7 @@ def _shutdown_with_a_full_accept_queue(drain: bool) -> list[socket.socket]:
         for s in queued:
             s.sendall(get("/health"))
         if not drain:
-            server.drain_accept_queue = lambda: asyncio.sleep(0, result=0)
+            server.drain_accept_queue = lambda: asyncio.sleep(0)
         await server.shutdown(sockets=[listener])  # drains, then closes
         return queued
 
